@@ -1,0 +1,140 @@
+//! The discrete action set of the paper (eq. 5-6): two rotations in place and, for each of
+//! `radius_count` turning radii r_i = radius_base * radius_growth^i, the four sign
+//! combinations of (w_i, v_i), with w_i = min(w_max, v_max / r_i) and
+//! v_i = min(v_max, w_max * r_i). Every action of radius r_i keeps |v / w| = r_i.
+//!
+//! The index order is fixed and part of the checkpoint format:
+//!
+//! | index          | action                     |
+//! |----------------|----------------------------|
+//! | 0              | (+w_max, 0): rotate left   |
+//! | 1              | (-w_max, 0): rotate right  |
+//! | 2 + 4i + 0     | (+w_i, +v_i): forward, turning centre on the left  |
+//! | 2 + 4i + 1     | (-w_i, +v_i): forward, turning centre on the right |
+//! | 2 + 4i + 2     | (+w_i, -v_i): reverse, turning centre on the right |
+//! | 2 + 4i + 3     | (-w_i, -v_i): reverse, turning centre on the left  |
+//!
+//! With the defaults that is 42 actions; i = 9 (r = 5.12 m) is the straightest. Names
+//! (`r0.32 fwd-left`) give the radius, the direction of travel and the side of the turning
+//! centre.
+
+use crate::config::{ActionsConfig, RobotConfig};
+use crate::geometry::Pose;
+use crate::robot::arc;
+use serde::{Deserialize, Serialize};
+
+/// One velocity command, held for one control interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Action {
+    /// Angular speed, rad/s (counter-clockwise positive).
+    pub w: f32,
+    /// Linear speed, m/s (forward positive).
+    pub v: f32,
+}
+
+/// The fixed, ordered set of discrete actions, with the control interval.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionSet {
+    actions: Vec<Action>,
+    dt: f32,
+    substeps: usize,
+}
+
+impl ActionSet {
+    pub fn new(robot: &RobotConfig, config: &ActionsConfig) -> Self {
+        let mut actions = vec![Action { w: robot.w_max, v: 0.0 }, Action { w: -robot.w_max, v: 0.0 }];
+        for i in 0..config.radius_count {
+            let r = config.radius_base * config.radius_growth.powi(i as i32);
+            let w = robot.w_max.min(robot.v_max / r);
+            let v = robot.v_max.min(robot.w_max * r);
+            actions.extend([
+                Action { w, v },
+                Action { w: -w, v },
+                Action { w, v: -v },
+                Action { w: -w, v: -v },
+            ]);
+        }
+        Self { actions, dt: config.dt, substeps: config.substeps }
+    }
+
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    pub fn get(&self, index: usize) -> Option<Action> {
+        self.actions.get(index).copied()
+    }
+
+    pub fn actions(&self) -> &[Action] {
+        &self.actions
+    }
+
+    /// Control interval, seconds.
+    pub fn dt(&self) -> f32 {
+        self.dt
+    }
+
+    /// Collision sub-steps per interval (K).
+    pub fn substeps(&self) -> usize {
+        self.substeps
+    }
+
+    /// The pose after sub-step `k` of `K` of action `a` from `pose` (k = K is the full
+    /// interval).
+    pub fn substep_pose(&self, pose: &Pose, a: Action, k: usize) -> Pose {
+        arc(pose, a.w, a.v, self.dt * k as f32 / self.substeps as f32)
+    }
+
+    /// A short human name, for logs and tables: `rot+`, `r0.32 fwd-left`, ...
+    pub fn name(&self, index: usize) -> String {
+        match index {
+            0 => "rotate-left".into(),
+            1 => "rotate-right".into(),
+            i if i < self.actions.len() => {
+                let a = self.actions[i];
+                let r = (a.v / a.w).abs();
+                let dir = if a.v > 0.0 { "fwd" } else { "rev" };
+                let side = if (a.w > 0.0) == (a.v > 0.0) { "left" } else { "right" };
+                format!("r{r:.2} {dir}-{side}")
+            }
+            _ => format!("invalid({index})"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_42_actions_in_order() {
+        let set = ActionSet::new(&RobotConfig::default(), &ActionsConfig::default());
+        assert_eq!(set.len(), 42);
+        assert_eq!(set.get(0), Some(Action { w: 1.0, v: 0.0 }));
+        assert_eq!(set.get(1), Some(Action { w: -1.0, v: 0.0 }));
+        // i = 0: r = 0.01 -> w = min(1, 30) = 1, v = min(0.3, 0.01) = 0.01.
+        assert_eq!(set.get(2), Some(Action { w: 1.0, v: 0.01 }));
+        assert_eq!(set.get(3), Some(Action { w: -1.0, v: 0.01 }));
+        assert_eq!(set.get(4), Some(Action { w: 1.0, v: -0.01 }));
+        assert_eq!(set.get(5), Some(Action { w: -1.0, v: -0.01 }));
+        // i = 5: r = 0.32 -> w = 0.3 / 0.32 = 0.9375, v = 0.3.
+        let a = set.get(2 + 4 * 5).unwrap();
+        assert!((a.w - 0.9375).abs() < 1e-6 && (a.v - 0.3).abs() < 1e-6);
+        // i = 9: r = 5.12, the straightest.
+        let a = set.get(41).unwrap();
+        assert!((a.w + 0.3 / 5.12).abs() < 1e-6 && (a.v + 0.3).abs() < 1e-6);
+        for (i, a) in set.actions().iter().enumerate().skip(2) {
+            let r = 0.01 * 2f32.powi(((i - 2) / 4) as i32);
+            assert!(((a.v / a.w).abs() - r).abs() < 1e-4 * r.max(1.0), "action {i}");
+            assert!(a.w.abs() <= 1.0 + 1e-6 && a.v.abs() <= 0.3 + 1e-6);
+        }
+        assert_eq!(set.name(0), "rotate-left");
+        assert_eq!(set.name(4), "r0.01 rev-right");
+        assert_eq!(set.name(41), "r5.12 rev-left");
+        assert!(set.get(42).is_none());
+    }
+}

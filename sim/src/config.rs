@@ -1,0 +1,345 @@
+//! The simulator's part of the configuration: robot, lidar, actions, mask, observation,
+//! reward and episode. Each section is one TOML table of `config/default.toml`; every
+//! field has the default of SPEC.md, and [`SimConfig::validate`] rejects impossible values
+//! with the dotted name of the field (`lidar.beams`), so a bad file never reaches a run.
+
+use serde::{Deserialize, Serialize};
+
+/// A configuration value that cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid config: {field} {problem}")]
+pub struct ConfigError {
+    /// Dotted path of the field, e.g. `robot.width`.
+    pub field: String,
+    /// What is wrong with it, including the value found.
+    pub problem: String,
+}
+
+fn err(field: &str, problem: impl Into<String>) -> ConfigError {
+    ConfigError { field: field.to_string(), problem: problem.into() }
+}
+
+/// `value` must be finite and > 0.
+fn positive(field: &str, value: f32) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(err(field, format!("must be a finite number > 0 (got {value})")))
+    }
+}
+
+/// `value` must be finite and >= 0.
+fn non_negative(field: &str, value: f32) -> Result<(), ConfigError> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        Err(err(field, format!("must be a finite number >= 0 (got {value})")))
+    }
+}
+
+fn finite(field: &str, value: f32) -> Result<(), ConfigError> {
+    if value.is_finite() { Ok(()) } else { Err(err(field, format!("must be a finite number (got {value})"))) }
+}
+
+/// The robot's body and motion limits (SPEC section 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Footprint extent along the robot's x axis (forward), metres.
+    pub length: f32,
+    /// Footprint extent along the robot's y axis (left), metres.
+    pub width: f32,
+    /// Largest linear speed, m/s, forward and reverse.
+    pub v_max: f32,
+    /// Largest angular speed, rad/s.
+    pub w_max: f32,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self { length: 0.35, width: 0.35, v_max: 0.3, w_max: 1.0 }
+    }
+}
+
+/// The 2D lidar at the robot centre (SPEC section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LidarConfig {
+    /// Beams evenly over 360 degrees, beam 0 along the heading, counter-clockwise.
+    pub beams: usize,
+    /// Shortest range reported, metres.
+    pub range_min: f32,
+    /// Longest range; a beam with no return reads this, metres.
+    pub range_max: f32,
+    /// Standard deviation of Gaussian range noise, metres (0 = off).
+    pub noise_sigma: f32,
+    /// Probability that a beam reads no return (range_max).
+    pub dropout: f32,
+}
+
+impl Default for LidarConfig {
+    fn default() -> Self {
+        Self { beams: 500, range_min: 0.05, range_max: 8.0, noise_sigma: 0.0, dropout: 0.0 }
+    }
+}
+
+/// The discrete action set (SPEC section 3) and the control interval.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActionsConfig {
+    /// Turning radius of the sharpest turn, metres (r_0).
+    pub radius_base: f32,
+    /// r_i = radius_base * radius_growth^i.
+    pub radius_growth: f32,
+    /// How many radii; the set has 2 + 4 * radius_count actions.
+    pub radius_count: usize,
+    /// Control interval, seconds.
+    pub dt: f32,
+    /// Collision sub-steps per interval (K).
+    pub substeps: usize,
+}
+
+impl Default for ActionsConfig {
+    fn default() -> Self {
+        Self { radius_base: 0.01, radius_growth: 2.0, radius_count: 10, dt: 0.5, substeps: 10 }
+    }
+}
+
+/// The precomputed action mask (SPEC section 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaskConfig {
+    /// A beam must read farther than the swept boundary plus this, metres.
+    pub margin: f32,
+    /// Whether executing an action stops at its last safe sub-step (the masked methods) or
+    /// runs the whole interval whatever the mask says (SAC, SAC-HY).
+    pub enforce: bool,
+}
+
+impl Default for MaskConfig {
+    fn default() -> Self {
+        Self { margin: 0.01, enforce: true }
+    }
+}
+
+/// How the target is encoded for the policy (SPEC section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationConfig {
+    /// The target distance is divided by this, metres.
+    pub distance_scale: f32,
+    /// Gaussian noise on the observed target position, metres (0 = off).
+    pub target_noise_xy: f32,
+    /// Gaussian noise on the observed target heading, radians (0 = off).
+    pub target_noise_theta: f32,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self { distance_scale: 5.0, target_noise_xy: 0.0, target_noise_theta: 0.0 }
+    }
+}
+
+/// Reward weights and terminal rewards (SPEC section 7; HOPE's defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// Weight of the time penalty -tanh(t / time_horizon).
+    pub w_time: f32,
+    /// Weight of the progress term (d_prev - d) / max(d_0, 1 m).
+    pub w_dist: f32,
+    /// Weight of the IoU improvement term.
+    pub w_iou: f32,
+    /// T of the time penalty, in steps.
+    pub time_horizon: f32,
+    /// Every reward part, terminal ones included, is multiplied by this.
+    pub reward_scale: f32,
+    /// Terminal reward on success (before scaling).
+    pub success: f32,
+    /// Terminal reward on collision (before scaling).
+    pub collision: f32,
+    /// Terminal reward when every action is invalid (before scaling).
+    pub stuck: f32,
+    /// Terminal reward on timeout (before scaling).
+    pub timeout: f32,
+    /// IoU(robot, target) at or above this is a success.
+    pub success_iou: f32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            w_time: 1.0,
+            w_dist: 5.0,
+            w_iou: 10.0,
+            time_horizon: 2000.0,
+            reward_scale: 0.1,
+            success: 50.0,
+            collision: -50.0,
+            stuck: -50.0,
+            timeout: -1.0,
+            success_iou: 0.6,
+        }
+    }
+}
+
+/// Episode limits (SPEC section 7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EpisodeConfig {
+    /// Steps before the episode is truncated.
+    pub max_steps: u32,
+}
+
+impl Default for EpisodeConfig {
+    fn default() -> Self {
+        Self { max_steps: 400 }
+    }
+}
+
+/// Everything the simulator needs: the sections `[robot]` .. `[episode]` of the config file.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SimConfig {
+    pub robot: RobotConfig,
+    pub lidar: LidarConfig,
+    pub actions: ActionsConfig,
+    pub mask: MaskConfig,
+    pub observation: ObservationConfig,
+    pub reward: RewardConfig,
+    pub episode: EpisodeConfig,
+}
+
+/// More beams than this is certainly a typo (a real 2D lidar has at most a few thousand).
+pub const MAX_BEAMS: usize = 16_384;
+/// More sub-steps than this makes the mask table needlessly large.
+pub const MAX_SUBSTEPS: usize = 1_000;
+
+impl SimConfig {
+    /// Checks every field; the first impossible one is named in the error.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = &self.robot;
+        positive("robot.length", r.length)?;
+        positive("robot.width", r.width)?;
+        positive("robot.v_max", r.v_max)?;
+        positive("robot.w_max", r.w_max)?;
+
+        let l = &self.lidar;
+        if l.beams == 0 || l.beams > MAX_BEAMS {
+            return Err(err("lidar.beams", format!("must be in 1..={MAX_BEAMS} (got {})", l.beams)));
+        }
+        non_negative("lidar.range_min", l.range_min)?;
+        positive("lidar.range_max", l.range_max)?;
+        if l.range_max <= l.range_min {
+            return Err(err(
+                "lidar.range_max",
+                format!("must be larger than lidar.range_min ({} <= {})", l.range_max, l.range_min),
+            ));
+        }
+        non_negative("lidar.noise_sigma", l.noise_sigma)?;
+        if !(l.dropout >= 0.0 && l.dropout < 1.0) {
+            return Err(err("lidar.dropout", format!("must be in [0, 1) (got {})", l.dropout)));
+        }
+
+        let a = &self.actions;
+        positive("actions.radius_base", a.radius_base)?;
+        if !(a.radius_growth.is_finite() && a.radius_growth > 1.0) {
+            return Err(err(
+                "actions.radius_growth",
+                format!("must be a finite number > 1 (got {})", a.radius_growth),
+            ));
+        }
+        if a.radius_count == 0 || a.radius_count > 32 {
+            return Err(err("actions.radius_count", format!("must be in 1..=32 (got {})", a.radius_count)));
+        }
+        let r_last = a.radius_base * a.radius_growth.powi(a.radius_count as i32 - 1);
+        if !r_last.is_finite() {
+            return Err(err(
+                "actions.radius_growth",
+                format!("makes the largest radius overflow (radius_count {})", a.radius_count),
+            ));
+        }
+        positive("actions.dt", a.dt)?;
+        if a.substeps == 0 || a.substeps > MAX_SUBSTEPS {
+            return Err(err(
+                "actions.substeps",
+                format!("must be in 1..={MAX_SUBSTEPS} (got {})", a.substeps),
+            ));
+        }
+
+        non_negative("mask.margin", self.mask.margin)?;
+
+        let o = &self.observation;
+        positive("observation.distance_scale", o.distance_scale)?;
+        non_negative("observation.target_noise_xy", o.target_noise_xy)?;
+        non_negative("observation.target_noise_theta", o.target_noise_theta)?;
+
+        let w = &self.reward;
+        for (name, v) in [
+            ("reward.w_time", w.w_time),
+            ("reward.w_dist", w.w_dist),
+            ("reward.w_iou", w.w_iou),
+            ("reward.success", w.success),
+            ("reward.collision", w.collision),
+            ("reward.stuck", w.stuck),
+            ("reward.timeout", w.timeout),
+        ] {
+            finite(name, v)?;
+        }
+        positive("reward.time_horizon", w.time_horizon)?;
+        positive("reward.reward_scale", w.reward_scale)?;
+        if !(w.success_iou > 0.0 && w.success_iou <= 1.0) {
+            return Err(err("reward.success_iou", format!("must be in (0, 1] (got {})", w.success_iou)));
+        }
+
+        if self.episode.max_steps == 0 {
+            return Err(err("episode.max_steps", "must be at least 1 (got 0)"));
+        }
+        Ok(())
+    }
+
+    /// The robot footprint's circumscribed radius, metres.
+    pub fn circumscribed_radius(&self) -> f32 {
+        0.5 * self.robot.length.hypot(self.robot.width)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        SimConfig::default().validate().unwrap();
+        assert!((SimConfig::default().circumscribed_radius() - 0.2475).abs() < 1e-3);
+    }
+
+    #[test]
+    fn impossible_values_name_their_field() {
+        type Spoil = Box<dyn Fn(&mut SimConfig)>;
+        let cases: Vec<(&str, Spoil)> = vec![
+            ("robot.width", Box::new(|c| c.robot.width = -0.35)),
+            ("robot.length", Box::new(|c| c.robot.length = f32::NAN)),
+            ("robot.v_max", Box::new(|c| c.robot.v_max = 0.0)),
+            ("lidar.beams", Box::new(|c| c.lidar.beams = 0)),
+            ("lidar.range_max", Box::new(|c| c.lidar.range_max = 0.01)),
+            ("lidar.noise_sigma", Box::new(|c| c.lidar.noise_sigma = f32::INFINITY)),
+            ("lidar.dropout", Box::new(|c| c.lidar.dropout = 1.0)),
+            ("actions.radius_growth", Box::new(|c| c.actions.radius_growth = 1.0)),
+            ("actions.substeps", Box::new(|c| c.actions.substeps = 0)),
+            ("actions.dt", Box::new(|c| c.actions.dt = f32::NAN)),
+            ("mask.margin", Box::new(|c| c.mask.margin = -0.01)),
+            ("observation.distance_scale", Box::new(|c| c.observation.distance_scale = 0.0)),
+            ("reward.success_iou", Box::new(|c| c.reward.success_iou = 1.5)),
+            ("reward.w_iou", Box::new(|c| c.reward.w_iou = f32::NAN)),
+            ("episode.max_steps", Box::new(|c| c.episode.max_steps = 0)),
+        ];
+        for (field, spoil) in cases {
+            let mut c = SimConfig::default();
+            spoil(&mut c);
+            let e = c.validate().expect_err(field);
+            assert_eq!(e.field, field, "{e}");
+            assert!(e.to_string().contains(field));
+        }
+    }
+}

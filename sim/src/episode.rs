@@ -1,0 +1,250 @@
+//! Episodes: reset in a world with a start and a target, step with an action index, get the
+//! observation, the reward by part and how the episode ended, in Gymnasium's terms
+//! (`terminated` for success / collision / stuck, `truncated` for the time limit).
+
+use crate::actions::ActionSet;
+use crate::config::{ConfigError, SimConfig};
+use crate::geometry::Pose;
+use crate::lidar::{Lidar, Scan};
+use crate::mask::{ActionMask, MaskTable};
+use crate::observation::{Observation, encode_target};
+use crate::reward::{Outcome, RewardParts, RewardTracker};
+use crate::robot::Footprint;
+use crate::world::World;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use std::sync::Arc;
+
+/// Everything derived once from a [`SimConfig`]: footprint, actions, lidar and the
+/// precomputed mask table. Share one between many environments.
+#[derive(Debug)]
+pub struct EnvSpec {
+    pub config: SimConfig,
+    pub footprint: Footprint,
+    pub actions: ActionSet,
+    pub lidar: Lidar,
+    pub mask_table: MaskTable,
+}
+
+impl EnvSpec {
+    /// Validates the config and precomputes the mask table (about a millisecond).
+    pub fn new(config: SimConfig) -> Result<Arc<Self>, ConfigError> {
+        config.validate()?;
+        let footprint = Footprint::from_config(&config.robot);
+        let actions = ActionSet::new(&config.robot, &config.actions);
+        let lidar = Lidar::new(&config.lidar);
+        let mask_table = MaskTable::new(&footprint, &actions, &lidar, config.mask.margin);
+        Ok(Arc::new(Self { config, footprint, actions, lidar, mask_table }))
+    }
+
+    /// Length of a flattened observation: beams + 5 + actions.
+    pub fn observation_len(&self) -> usize {
+        self.lidar.beams() + crate::observation::TARGET_LEN + self.actions.len()
+    }
+}
+
+/// What a caller did wrong; the environment itself never panics on input.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SimError {
+    #[error("action index {index} is out of range (the action set has {count})")]
+    InvalidAction { index: usize, count: usize },
+    #[error("the episode has ended ({0:?}); call reset first")]
+    EpisodeOver(Outcome),
+    #[error("no episode is running; call reset first")]
+    NotReset,
+    #[error("the {which} pose is not finite: {pose:?}")]
+    NonFinitePose { which: &'static str, pose: Pose },
+    #[error("the start pose {0:?} collides with an obstacle")]
+    StartInCollision(Pose),
+}
+
+/// The result of one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub observation: Observation,
+    pub reward: RewardParts,
+    /// How the episode ended, if it did.
+    pub outcome: Option<Outcome>,
+    /// The task ended (success, collision, stuck): no bootstrapping beyond.
+    pub terminated: bool,
+    /// The time limit cut the episode: bootstrap from the next observation.
+    pub truncated: bool,
+    /// Sub-steps actually driven (the mask may stop the action early).
+    pub substeps: u8,
+}
+
+/// One simulated robot in one world.
+pub struct Env {
+    spec: Arc<EnvSpec>,
+    rng: ChaCha8Rng,
+    world: Option<Arc<World>>,
+    pose: Pose,
+    target: Pose,
+    steps: u32,
+    tracker: RewardTracker,
+    scan: Scan,
+    mask: ActionMask,
+    ended: Option<Outcome>,
+}
+
+impl Env {
+    /// A new environment; `seed` drives sensor and target noise.
+    pub fn new(spec: Arc<EnvSpec>, seed: u64) -> Self {
+        Self {
+            spec,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            world: None,
+            pose: Pose::default(),
+            target: Pose::default(),
+            steps: 0,
+            tracker: RewardTracker::new(0.0, 0.0),
+            scan: Scan::default(),
+            mask: ActionMask::default(),
+            ended: None,
+        }
+    }
+
+    pub fn spec(&self) -> &Arc<EnvSpec> {
+        &self.spec
+    }
+
+    /// Starts an episode at `start`, to reach `target`.
+    pub fn reset(&mut self, world: Arc<World>, start: Pose, target: Pose) -> Result<Observation, SimError> {
+        if !start.is_finite() {
+            return Err(SimError::NonFinitePose { which: "start", pose: start });
+        }
+        if !target.is_finite() {
+            return Err(SimError::NonFinitePose { which: "target", pose: target });
+        }
+        if world.collides(&self.spec.footprint, &start) {
+            return Err(SimError::StartInCollision(start));
+        }
+        self.world = Some(world);
+        self.pose = start;
+        self.target = target;
+        self.steps = 0;
+        self.ended = None;
+        let d = start.position().distance(target.position());
+        self.tracker = RewardTracker::new(d, self.spec.footprint.iou(&start, &target));
+        self.sense();
+        Ok(self.observation())
+    }
+
+    /// Drives action `index` for one control interval (or the part of it the mask allows,
+    /// when `mask.enforce` is on).
+    pub fn step(&mut self, index: usize) -> Result<Step, SimError> {
+        if let Some(o) = self.ended {
+            return Err(SimError::EpisodeOver(o));
+        }
+        let world = self.world.clone().ok_or(SimError::NotReset)?;
+        let spec = Arc::clone(&self.spec);
+        let action =
+            spec.actions.get(index).ok_or(SimError::InvalidAction { index, count: spec.actions.len() })?;
+
+        let mut collided = false;
+        let mut driven = 0u8;
+        if !self.mask.all_invalid() {
+            let allowed = if spec.config.mask.enforce {
+                self.mask.max_step[index] as usize
+            } else {
+                spec.actions.substeps()
+            };
+            let from = self.pose;
+            for k in 1..=allowed {
+                let p = spec.actions.substep_pose(&from, action, k);
+                self.pose = p;
+                driven = k as u8;
+                if world.collides(&spec.footprint, &p) {
+                    collided = true;
+                    break;
+                }
+            }
+        }
+        self.steps += 1;
+        let stuck_before = self.mask.all_invalid();
+        self.sense();
+
+        let distance = self.pose.position().distance(self.target.position());
+        let iou = spec.footprint.iou(&self.pose, &self.target);
+        let outcome = if collided {
+            Some(Outcome::Collision)
+        } else if iou >= spec.config.reward.success_iou {
+            Some(Outcome::Success)
+        } else if stuck_before || self.mask.all_invalid() {
+            Some(Outcome::Stuck)
+        } else if self.steps >= spec.config.episode.max_steps {
+            Some(Outcome::Timeout)
+        } else {
+            None
+        };
+        let reward = self.tracker.step(&spec.config.reward, self.steps, distance, iou, outcome);
+        self.ended = outcome;
+        Ok(Step {
+            observation: self.observation(),
+            reward,
+            outcome,
+            terminated: outcome.is_some_and(Outcome::terminated),
+            truncated: outcome == Some(Outcome::Timeout),
+            substeps: driven,
+        })
+    }
+
+    fn sense(&mut self) {
+        let world = self.world.as_ref().expect("sense after reset");
+        self.spec.lidar.scan(world, &self.pose, &mut self.rng, &mut self.scan);
+        self.spec.mask_table.evaluate(&self.scan, &mut self.mask);
+    }
+
+    /// The current observation (with fresh target noise if configured).
+    pub fn observation(&mut self) -> Observation {
+        let cfg = &self.spec.config;
+        let max = cfg.lidar.range_max;
+        let mut target = self.target;
+        let o = &cfg.observation;
+        if o.target_noise_xy > 0.0 {
+            let n = Normal::new(0.0, o.target_noise_xy).expect("validated");
+            target.x += n.sample(&mut self.rng);
+            target.y += n.sample(&mut self.rng);
+        }
+        if o.target_noise_theta > 0.0 {
+            target.theta += Normal::new(0.0, o.target_noise_theta).expect("validated").sample(&mut self.rng);
+        }
+        Observation {
+            lidar: self.scan.ranges.iter().map(|r| r / max).collect(),
+            target: encode_target(&self.pose, &target, o.distance_scale),
+            mask: self.mask.fractions().collect(),
+        }
+    }
+
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+
+    pub fn target(&self) -> Pose {
+        self.target
+    }
+
+    /// The current scan, metres.
+    pub fn scan(&self) -> &Scan {
+        &self.scan
+    }
+
+    pub fn mask(&self) -> &ActionMask {
+        &self.mask
+    }
+
+    /// Steps taken in this episode.
+    pub fn steps(&self) -> u32 {
+        self.steps
+    }
+
+    /// How the episode ended, if it has.
+    pub fn outcome(&self) -> Option<Outcome> {
+        self.ended
+    }
+
+    pub fn world(&self) -> Option<&Arc<World>> {
+        self.world.as_ref()
+    }
+}

@@ -1,0 +1,176 @@
+//! The one configuration file of `escape`: the embedded default (`config/default.toml`),
+//! a user's file on top of it, and `--set key=value` overrides on top of that. Every
+//! subcommand reads it the same way.
+
+use anyhow::{Context, Result, anyhow, bail};
+use escape_sim::SimConfig;
+use escape_sim::config as sim;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The default configuration, as shipped. `escape config show` prints it.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+/// The whole configuration: one field per section of the file. The simulator's sections
+/// are those of [`SimConfig`]; the crates that come later add theirs here.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub robot: sim::RobotConfig,
+    pub lidar: sim::LidarConfig,
+    pub actions: sim::ActionsConfig,
+    pub mask: sim::MaskConfig,
+    pub observation: sim::ObservationConfig,
+    pub reward: sim::RewardConfig,
+    pub episode: sim::EpisodeConfig,
+}
+
+impl Config {
+    /// The default, overlaid with the file at `path` (if any), then with `overrides`
+    /// (`section.key=value`, the value in TOML syntax; a bare word is a string), then
+    /// validated. Errors name the file, the key and what was wrong.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let mut table: toml::Table = DEFAULT_TOML.parse().expect("the embedded default config parses");
+        if let Some(path) = path {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading config file {}", path.display()))?;
+            // Parsed on its own first, so that a wrong key or type is reported at its line in
+            // the user's file (every field has a default, so a partial file is complete).
+            toml::from_str::<Config>(&text).map_err(|e| anyhow!("config file {}: {e}", path.display()))?;
+            let user: toml::Table =
+                text.parse().map_err(|e| anyhow!("config file {}: {e}", path.display()))?;
+            merge(&mut table, user);
+        }
+        for o in overrides {
+            let (key, value) = o.split_once('=').ok_or_else(|| {
+                anyhow!("--set {o:?}: expected section.key=value, e.g. --set robot.v_max=0.25")
+            })?;
+            set_path(&mut table, key.trim(), parse_value(value.trim()))
+                .with_context(|| format!("--set {o:?}"))?;
+        }
+        let source =
+            path.map_or_else(|| "the default config".to_string(), |p| format!("config file {}", p.display()));
+        let merged = toml::to_string(&table).expect("a table serialises");
+        let config: Config = toml::from_str(&merged)
+            .map_err(|e| anyhow!("{e}"))
+            .with_context(|| format!("in {source} with {} --set override(s)", overrides.len()))?;
+        config
+            .sim()
+            .validate()
+            .with_context(|| format!("in {source} with {} --set override(s)", overrides.len()))?;
+        Ok(config)
+    }
+
+    /// The simulator's sections.
+    pub fn sim(&self) -> SimConfig {
+        SimConfig {
+            robot: self.robot.clone(),
+            lidar: self.lidar.clone(),
+            actions: self.actions.clone(),
+            mask: self.mask.clone(),
+            observation: self.observation.clone(),
+            reward: self.reward.clone(),
+            episode: self.episode.clone(),
+        }
+    }
+
+    /// The configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the config serialises")
+    }
+}
+
+/// Overlays `top` onto `base`, table by table.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+fn parse_value(s: &str) -> toml::Value {
+    format!("v = {s}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(s.to_string()))
+}
+
+fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()> {
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("key {key:?} has an empty part");
+    }
+    let (last, sections) = parts.split_last().expect("split yields at least one part");
+    let mut t = table;
+    for s in sections {
+        t = t
+            .entry(s.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| anyhow!("{s} is a value, not a section"))?;
+    }
+    t.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chain(e: &anyhow::Error) -> String {
+        format!("{e:#}")
+    }
+
+    #[test]
+    fn the_default_file_is_the_default_config() {
+        let c = Config::load(None, &[]).unwrap();
+        assert_eq!(c, Config::default(), "config/default.toml and the Default impls disagree");
+    }
+
+    #[test]
+    fn a_user_file_and_overrides_apply_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("my.toml");
+        std::fs::write(&path, "[robot]\nv_max = 0.25\n[lidar]\nbeams = 360\n").unwrap();
+        let c = Config::load(Some(&path), &["lidar.beams=720".into(), "mask.enforce=false".into()]).unwrap();
+        assert_eq!(c.robot.v_max, 0.25);
+        assert_eq!(c.lidar.beams, 720);
+        assert!(!c.mask.enforce);
+        assert_eq!(c.robot.w_max, 1.0, "untouched keys keep the default");
+    }
+
+    #[test]
+    fn bad_configs_name_what_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let e = Config::load(Some(&write("neg.toml", "[robot]\nwidth = -0.35\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("robot.width") && chain(&e).contains("neg.toml"), "{}", chain(&e));
+        let e = Config::load(Some(&write("zero.toml", "[lidar]\nbeams = 0\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("lidar.beams"), "{}", chain(&e));
+        let e = Config::load(Some(&write("nan.toml", "[robot]\nv_max = nan\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("robot.v_max"), "{}", chain(&e));
+        let e = Config::load(Some(&write("typo.toml", "[robot]\nvmax = 0.3\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("vmax"), "{}", chain(&e));
+        let e = Config::load(Some(&write("sect.toml", "[robto]\nv_max = 0.3\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("robto"), "{}", chain(&e));
+        let e = Config::load(Some(&write("type.toml", "[lidar]\nbeams = \"many\"\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("beams"), "{}", chain(&e));
+        let e = Config::load(Some(&write("syntax.toml", "[lidar\nbeams = 3\n")), &[]).unwrap_err();
+        assert!(chain(&e).contains("syntax.toml"), "{}", chain(&e));
+        let e = Config::load(None, &["robot.v_max".into()]).unwrap_err();
+        assert!(chain(&e).contains("section.key=value"), "{}", chain(&e));
+        let e = Config::load(None, &["reward.success_iou=2".into()]).unwrap_err();
+        assert!(chain(&e).contains("reward.success_iou"), "{}", chain(&e));
+        let e = Config::load(Some(Path::new("/nonexistent/escape.toml")), &[]).unwrap_err();
+        assert!(chain(&e).contains("/nonexistent/escape.toml"), "{}", chain(&e));
+    }
+}
