@@ -23,6 +23,7 @@ pub struct Config {
     pub observation: sim::ObservationConfig,
     pub reward: sim::RewardConfig,
     pub episode: sim::EpisodeConfig,
+    pub scenarios: sim::ScenarioConfig,
 }
 
 impl Config {

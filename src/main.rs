@@ -3,6 +3,8 @@
 
 mod bench;
 mod config;
+mod render;
+mod scenarios;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -44,8 +46,9 @@ enum Command {
     Eval(Pending),
     /// Serve a trained policy to robots over gRPC. [not implemented yet: issue #7]
     Serve(Pending),
-    /// Generate, inspect and render scenarios. [not implemented yet: issue #3]
-    Scenarios(Pending),
+    /// Generate the fixed scenario sets; show, render and import scenarios.
+    #[command(subcommand)]
+    Scenarios(scenarios::Scenarios),
     /// Benchmarks that print their figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -74,7 +77,7 @@ enum ConfigCommand {
 fn pending(name: &str, issue: u32, what: &str) -> Result<ExitCode> {
     eprintln!(
         "escape {name}: not implemented yet — {what} lands with issue #{issue}. \
-         What works today: `escape bench sim`, `escape config`; see the README's Status section."
+         What works today: `escape scenarios`, `escape bench sim`, `escape config`; see the README's Status section."
     );
     Ok(ExitCode::from(2))
 }
@@ -90,7 +93,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Actor(_) => pending("actor", 6, "the actor service"),
         Command::Eval(_) => pending("eval", 4, "the evaluator"),
         Command::Serve(_) => pending("serve", 7, "policy serving"),
-        Command::Scenarios(_) => pending("scenarios", 3, "the scenario generator"),
+        Command::Scenarios(s) => scenarios::run(s, &load()?),
         Command::Bench(b) => bench::run(b, &load()?),
         Command::Config(c) => {
             match c {
@@ -110,6 +113,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn main() -> ExitCode {
+    // `escape ... | head` should end quietly, as other command-line tools do, rather than
+    // panic on a closed pipe.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,

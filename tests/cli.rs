@@ -48,3 +48,84 @@ fn bench_sim_prints_its_figure() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("steps/s") && text.contains("lidar scan"), "{text}");
 }
+
+#[test]
+fn scenarios_generate_show_render_and_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sets");
+    let o = escape(&[
+        "scenarios",
+        "generate",
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "scenarios.train=10",
+        "--set",
+        "scenarios.test=5",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("first-attempt agreement") && text.contains("test: 5 scenarios"), "{text}");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["test"]["count"], 5);
+    let mut files: Vec<_> = std::fs::read_dir(out.join("test")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    assert_eq!(files.len(), 5);
+    assert_eq!(std::fs::read_dir(out.join("train")).unwrap().count(), 10);
+
+    let o = escape(&["scenarios", "show", files[4].to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && text.contains("N+C+S+L") && text.contains("exit width"), "{text}");
+
+    let png = dir.path().join("s.png");
+    let o = escape(&["scenarios", "render", files[2].to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(bytes.len() > 2000);
+
+    // A broken file: the error names it, and show fails.
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"format\": \"escape-scenario\", \"version\": 2}").unwrap();
+    let o = escape(&["scenarios", "show", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.json"));
+
+    // A Nav2 map: a 3 m x 2 m room of 5 cm pixels.
+    let (w, h) = (60usize, 40usize);
+    let mut pgm = format!("P5\n{w} {h}\n255\n").into_bytes();
+    for r in 0..h {
+        for c in 0..w {
+            pgm.push(if r == 0 || c == 0 || r == h - 1 || c == w - 1 { 0 } else { 254 });
+        }
+    }
+    std::fs::write(dir.path().join("map.pgm"), pgm).unwrap();
+    std::fs::write(dir.path().join("map.yaml"), "image: map.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n").unwrap();
+    let imported = dir.path().join("imported.json");
+    let o = escape(&[
+        "scenarios",
+        "import-map",
+        dir.path().join("map.yaml").to_str().unwrap(),
+        "--start",
+        "0.6,1.0,0",
+        "--target",
+        "2.4,1.0,3.14",
+        "--out",
+        imported.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(escape(&["scenarios", "show", imported.to_str().unwrap()]).status.success());
+    let o = escape(&[
+        "scenarios",
+        "import-map",
+        "x.yaml",
+        "--start",
+        "0,0",
+        "--target",
+        "1,1,0",
+        "--out",
+        "y.json",
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("x,y,theta"));
+}

@@ -210,6 +210,84 @@ pub struct SimConfig {
     pub episode: EpisodeConfig,
 }
 
+/// The scenario generator, classifier and fixed sets (SPEC section 9). The feature
+/// thresholds that follow from the robot (narrow exit: between the robot's width and its
+/// circumscribed diameter; false gaps: narrower than the robot) are taken from `[robot]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScenarioConfig {
+    /// Seed of the fixed sets; the same seed gives byte-identical files.
+    pub seed: u64,
+    /// Scenarios in the training set, spread evenly over the five categories.
+    pub train: usize,
+    /// Scenarios in the test set, spread evenly over the five categories.
+    pub test: usize,
+    /// Constrained space (C): an obstacle within this of the footprint at the start, metres.
+    pub constrained_distance: f32,
+    /// Long corridor (L): shortest escape route longer than this, metres.
+    pub long_route: f32,
+    /// Sparse obstacles (S): at least this many false gaps.
+    pub sparse_min_gaps: u32,
+    /// False gaps are counted within this distance of the start, metres.
+    pub sparse_radius: f32,
+    /// Gaps narrower than this are closed walls, not false exits, metres.
+    pub sparse_min_gap: f32,
+    /// Cell size of the classifier's clearance grid, metres.
+    pub grid_cell: f32,
+    /// The exit width is measured outside this radius around the start and the target,
+    /// metres, so that a tight start is not taken for a narrow exit.
+    pub exit_ignore_radius: f32,
+    /// Generation attempts per scenario until the classifier agrees with the category.
+    pub max_attempts: u32,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self {
+            seed: 2025,
+            train: 1800,
+            test: 360,
+            constrained_distance: 0.05,
+            long_route: 4.0,
+            sparse_min_gaps: 2,
+            sparse_radius: 2.0,
+            sparse_min_gap: 0.05,
+            grid_cell: 0.02,
+            exit_ignore_radius: 0.35,
+            max_attempts: 50,
+        }
+    }
+}
+
+impl ScenarioConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        positive("scenarios.constrained_distance", self.constrained_distance)?;
+        positive("scenarios.long_route", self.long_route)?;
+        positive("scenarios.sparse_radius", self.sparse_radius)?;
+        non_negative("scenarios.sparse_min_gap", self.sparse_min_gap)?;
+        positive("scenarios.grid_cell", self.grid_cell)?;
+        if self.grid_cell > 0.1 {
+            return Err(err(
+                "scenarios.grid_cell",
+                format!("must be at most 0.1 m (got {})", self.grid_cell),
+            ));
+        }
+        non_negative("scenarios.exit_ignore_radius", self.exit_ignore_radius)?;
+        if self.max_attempts == 0 {
+            return Err(err("scenarios.max_attempts", "must be at least 1 (got 0)"));
+        }
+        for (name, n) in [("scenarios.train", self.train), ("scenarios.test", self.test)] {
+            if n % 5 != 0 || n > 1_000_000 {
+                return Err(err(
+                    name,
+                    format!("must be a multiple of 5 (one share per category), at most 1,000,000 (got {n})"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// More beams than this is certainly a typo (a real 2D lidar has at most a few thousand).
 pub const MAX_BEAMS: usize = 16_384;
 /// More sub-steps than this makes the mask table needlessly large.

@@ -28,15 +28,17 @@ pub mod clutter;
 pub mod config;
 pub mod episode;
 pub mod geometry;
+pub mod grid;
 pub mod lidar;
 pub mod mask;
 pub mod observation;
 pub mod reward;
 pub mod robot;
+pub mod scenario;
 pub mod world;
 
 pub use actions::{Action, ActionSet};
-pub use config::{ConfigError, SimConfig};
+pub use config::{ConfigError, ScenarioConfig, SimConfig};
 pub use episode::{Env, EnvSpec, SimError, Step};
 pub use geometry::Pose;
 pub use lidar::{Lidar, Scan};

@@ -79,6 +79,23 @@ pub(crate) enum BodyShape {
     Ball(Ball),
 }
 
+impl Body {
+    /// Distance from `p` to this obstacle (0 inside).
+    pub fn point_distance(&self, p: Vec2) -> f32 {
+        match &self.shape {
+            BodyShape::Cuboid(c) => {
+                let q = self.pose.inverse_transform_point(p).abs() - c.half_extents;
+                q.max(Vec2::ZERO).length()
+            }
+            BodyShape::Ball(b) => (p.distance(self.pose.translation) - b.radius).max(0.0),
+            BodyShape::Polygon(poly) => {
+                use parry2d::query::PointQuery;
+                poly.distance_to_point(&self.pose, p, true)
+            }
+        }
+    }
+}
+
 impl BodyShape {
     pub fn as_shape(&self) -> &dyn Shape {
         match self {

@@ -1,0 +1,184 @@
+//! The fixed scenario sets: train (1,800) and test (360), each split evenly over the five
+//! categories, generated deterministically from one seed. Scenario `i` of a set is drawn
+//! from a seed mixed from (set seed, set name, i, attempt); attempts go on until the
+//! classifier's labels are exactly the category's, so a set never holds a mislabelled
+//! scenario, and the first-attempt agreement rate says how well the generator's knobs hit
+//! their features.
+
+use super::{Category, Scenario, ScenarioError, write_atomic};
+use crate::config::{ActionsConfig, RobotConfig, ScenarioConfig};
+use crate::robot::Footprint;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// The two fixed sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SetName {
+    Train,
+    Test,
+}
+
+impl SetName {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SetName::Train => "train",
+            SetName::Test => "test",
+        }
+    }
+
+    fn salt(self) -> u64 {
+        match self {
+            SetName::Train => 0x7472_6169_6e00_0000,
+            SetName::Test => 0x7465_7374_0000_0000,
+        }
+    }
+
+    pub fn count(self, cfg: &ScenarioConfig) -> usize {
+        match self {
+            SetName::Train => cfg.train,
+            SetName::Test => cfg.test,
+        }
+    }
+}
+
+/// SplitMix64: a well-mixed 64-bit value from any input.
+pub fn mix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    x ^ (x >> 31)
+}
+
+/// The seed of attempt `attempt` at scenario `index` of `set`.
+pub fn scenario_seed(set_seed: u64, set: SetName, index: usize, attempt: u32) -> u64 {
+    mix(mix(mix(set_seed ^ set.salt()) ^ index as u64) ^ attempt as u64)
+}
+
+/// Scenario `index` of a set of `count` belongs to this category: the set is five equal
+/// blocks, in the order of Table I.
+pub fn category_of(index: usize, count: usize) -> Category {
+    let share = (count / 5).max(1);
+    Category::ALL[(index / share).min(4)]
+}
+
+/// Short file-name form of a category.
+pub fn slug(c: Category) -> &'static str {
+    match c {
+        Category::Simple => "simple",
+        Category::N => "n",
+        Category::NC => "nc",
+        Category::NCS => "ncs",
+        Category::NCSL => "ncsl",
+    }
+}
+
+/// A generated member of a set, with how many attempts it took.
+#[derive(Debug, Clone)]
+pub struct Generated {
+    pub scenario: Scenario,
+    pub attempts: u32,
+}
+
+/// Scenario `index` of `set`: the first attempt whose labels match its category (or the
+/// last attempt, marked by `attempts == max_attempts` and labels that differ).
+pub fn generate_member(
+    set: SetName,
+    index: usize,
+    robot: &RobotConfig,
+    actions: &ActionsConfig,
+    cfg: &ScenarioConfig,
+) -> Generated {
+    let category = category_of(index, set.count(cfg));
+    let mut last = None;
+    for attempt in 0..cfg.max_attempts {
+        let seed = scenario_seed(cfg.seed, set, index, attempt);
+        let mut scenario = super::generate::generate(category, seed, robot, actions, cfg);
+        scenario.name = format!("{}-{index:04}-{}", set.as_str(), slug(category));
+        if Category::from_labels(&scenario.labels) == Some(category) {
+            return Generated { scenario, attempts: attempt + 1 };
+        }
+        last = Some(scenario);
+    }
+    Generated { scenario: last.expect("max_attempts >= 1"), attempts: cfg.max_attempts }
+}
+
+/// Generates a whole set on `threads` threads; `progress` is called with the number done.
+/// The result is in index order and does not depend on the thread count.
+pub fn generate_set(
+    set: SetName,
+    robot: &RobotConfig,
+    actions: &ActionsConfig,
+    cfg: &ScenarioConfig,
+    threads: usize,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Vec<Generated> {
+    let count = set.count(cfg);
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let mut slots: Vec<Option<Generated>> = vec![None; count];
+    let results = std::sync::Mutex::new(&mut slots);
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= count {
+                        break;
+                    }
+                    let g = generate_member(set, i, robot, actions, cfg);
+                    results.lock().expect("no thread panics while holding the lock")[i] = Some(g);
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+                }
+            });
+        }
+    });
+    slots.into_iter().map(|g| g.expect("every index generated")).collect()
+}
+
+/// Where scenario `s` of `set` goes under `dir`.
+pub fn member_path(dir: &Path, set: SetName, s: &Scenario) -> PathBuf {
+    dir.join(set.as_str()).join(format!("{}.json", s.name))
+}
+
+/// Writes a set under `dir/<set>/`, one file per scenario.
+pub fn write_set(dir: &Path, set: SetName, members: &[Generated]) -> Result<(), ScenarioError> {
+    let sub = dir.join(set.as_str());
+    std::fs::create_dir_all(&sub)
+        .map_err(|source| ScenarioError::Io { path: sub.display().to_string(), source })?;
+    for g in members {
+        let path = member_path(dir, set, &g.scenario);
+        write_atomic(&path, g.scenario.to_json().as_bytes())
+            .map_err(|source| ScenarioError::Io { path: path.display().to_string(), source })?;
+    }
+    Ok(())
+}
+
+/// Reads every scenario of `dir/<set>/`, sorted by file name.
+pub fn load_set(dir: &Path, set: SetName, footprint: &Footprint) -> Result<Vec<Scenario>, ScenarioError> {
+    let sub = dir.join(set.as_str());
+    let entries = std::fs::read_dir(&sub)
+        .map_err(|source| ScenarioError::Io { path: sub.display().to_string(), source })?;
+    let mut paths: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    paths.sort();
+    paths.iter().map(|p| Scenario::load(p, footprint)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_and_categories() {
+        assert_ne!(scenario_seed(1, SetName::Train, 0, 0), scenario_seed(1, SetName::Test, 0, 0));
+        assert_ne!(scenario_seed(1, SetName::Test, 0, 0), scenario_seed(1, SetName::Test, 1, 0));
+        assert_ne!(scenario_seed(1, SetName::Test, 0, 0), scenario_seed(1, SetName::Test, 0, 1));
+        assert_eq!(scenario_seed(7, SetName::Test, 3, 2), scenario_seed(7, SetName::Test, 3, 2));
+        assert_eq!(category_of(0, 360), Category::Simple);
+        assert_eq!(category_of(71, 360), Category::Simple);
+        assert_eq!(category_of(72, 360), Category::N);
+        assert_eq!(category_of(359, 360), Category::NCSL);
+    }
+}

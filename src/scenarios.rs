@@ -1,0 +1,266 @@
+//! `escape scenarios ...`: generate the fixed sets, inspect, render and import scenarios.
+
+use crate::config::Config;
+use anyhow::{Context, Result, bail};
+use escape_sim::scenario::sets::{self, SetName};
+use escape_sim::scenario::{Category, Scenario, rosmap};
+use escape_sim::{Footprint, Pose};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum Scenarios {
+    /// Generate the fixed train and test sets into a folder (one JSON file per scenario and a
+    /// manifest), with progress; prints the time taken and how often the generator's first
+    /// attempt already had its category's labels.
+    Generate {
+        /// Output folder; `<out>/train/`, `<out>/test/` and `<out>/manifest.json` are written.
+        #[arg(long, default_value = "scenarios")]
+        out: PathBuf,
+        /// Which set(s) to generate.
+        #[arg(long, value_enum, default_value_t = Which::Both)]
+        only: Which,
+        /// Worker threads (0 = one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Generate one scenario of a category from a seed.
+    Sample {
+        /// simple, N, N+C, N+C+S or N+C+S+L.
+        #[arg(long)]
+        category: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output JSON file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Print each scenario's labels and measures (exit width, start clearance, route
+    /// length, false gaps), re-measured by the classifier and compared with the file.
+    Show {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
+    /// Draw a scenario to PNG: obstacles, the start (red) and target (blue) footprints, and
+    /// the generator's walk (grey).
+    Render {
+        file: PathBuf,
+        /// Output PNG (default: the scenario's path with .png).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Import a ROS map_server / Nav2 map (YAML + PGM) with a start and a target as a
+    /// scenario.
+    ImportMap {
+        /// The map's YAML file.
+        map: PathBuf,
+        /// Start pose in the map frame: x,y,theta (metres, radians).
+        #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
+        start: Pose,
+        /// Target pose in the map frame: x,y,theta.
+        #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
+        target: Pose,
+        /// Output JSON file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum Which {
+    Train,
+    Test,
+    Both,
+}
+
+fn parse_pose(s: &str) -> Result<Pose, String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [x, y, theta] if v.iter().all(|x| x.is_finite()) => Ok(Pose::new(x, y, theta)),
+        _ => Err(format!("expected x,y,theta (three finite numbers), got {s:?}")),
+    }
+}
+
+pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
+    let footprint = Footprint::from_config(&config.robot);
+    match cmd {
+        Scenarios::Generate { out, only, threads } => generate(config, out, *only, *threads),
+        Scenarios::Sample { category, seed, out } => {
+            let c = Category::parse(category).with_context(|| {
+                format!("unknown category {category:?}: one of simple, N, N+C, N+C+S, N+C+S+L")
+            })?;
+            let s = escape_sim::scenario::generate::generate(
+                c,
+                *seed,
+                &config.robot,
+                &config.actions,
+                &config.scenarios,
+            );
+            s.save(out)?;
+            print_scenario(&s, out);
+            Ok(ExitCode::SUCCESS)
+        }
+        Scenarios::Show { files } => {
+            let mut failed = false;
+            for f in files {
+                match Scenario::load(f, &footprint) {
+                    Ok(s) => {
+                        print_scenario(&s, f);
+                        let world = s.world()?;
+                        let (labels, measures) = escape_sim::scenario::classify::classify(
+                            &world,
+                            (s.bounds.min.into(), s.bounds.max.into()),
+                            &s.start,
+                            &s.target,
+                            &config.robot,
+                            &config.scenarios,
+                        );
+                        if labels != s.labels || measures != s.measures {
+                            println!(
+                                "  re-measured now: labels {} {}",
+                                label_str(&labels),
+                                measures_str(&measures)
+                            );
+                        }
+                    }
+                    Err(e) => {
+                        eprintln!("error: {e}");
+                        failed = true;
+                    }
+                }
+            }
+            Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+        }
+        Scenarios::Render { file, out } => {
+            let s = Scenario::load(file, &footprint)?;
+            let out = out.clone().unwrap_or_else(|| file.with_extension("png"));
+            crate::render::render(&s, &footprint, &[], &out)?;
+            println!("{}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Scenarios::ImportMap { map, start, target, out } => {
+            let s = rosmap::import(map, *start, *target, &config.robot, &config.scenarios)?;
+            s.save(out)?;
+            print_scenario(&s, out);
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn label_str(labels: &[escape_sim::scenario::Feature]) -> String {
+    if labels.is_empty() {
+        "[]".into()
+    } else {
+        format!("[{}]", labels.iter().map(|f| format!("{f:?}")).collect::<Vec<_>>().join("+"))
+    }
+}
+
+fn measures_str(m: &escape_sim::scenario::Measures) -> String {
+    let opt = |v: Option<f32>| v.map_or("none".to_string(), |v| format!("{v:.3} m"));
+    let at = m.exit_at.map_or(String::new(), |p| format!(" at ({:.2}, {:.2})", p[0], p[1]));
+    format!(
+        "exit width {}{at}, start clearance {:.3} m, route length {}, false gaps {}",
+        opt(m.exit_width),
+        m.start_clearance,
+        opt(m.route_length),
+        m.false_gaps
+    )
+}
+
+fn print_scenario(s: &Scenario, path: &Path) {
+    println!(
+        "{}: {} (category {}, seed {}), {} obstacles, walk {} actions",
+        path.display(),
+        label_str(&s.labels),
+        s.category.map_or("none", |c| c.as_str()),
+        s.seed,
+        s.obstacles.len(),
+        s.walk.actions.len()
+    );
+    println!("  {}", measures_str(&s.measures));
+}
+
+fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result<ExitCode> {
+    let threads =
+        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let sets: Vec<SetName> = match which {
+        Which::Train => vec![SetName::Train],
+        Which::Test => vec![SetName::Test],
+        Which::Both => vec![SetName::Train, SetName::Test],
+    };
+    let cfg = &config.scenarios;
+    let mut manifest = serde_json::Map::new();
+    manifest.insert("format".into(), "escape-scenario-sets".into());
+    manifest.insert("version".into(), 1.into());
+    manifest.insert("seed".into(), cfg.seed.into());
+    let mut failures = 0;
+    for set in sets {
+        let count = set.count(cfg);
+        if count == 0 {
+            continue;
+        }
+        let bar = ProgressBar::new(count as u64).with_style(
+            ProgressStyle::with_template("{prefix:>6} [{bar:40}] {pos}/{len} scenarios {per_sec} eta {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(set.as_str());
+        let t = Instant::now();
+        let members = sets::generate_set(set, &config.robot, &config.actions, cfg, threads, &|_| bar.inc(1));
+        bar.finish_and_clear();
+        let secs = t.elapsed().as_secs_f64();
+        sets::write_set(out, set, &members)?;
+
+        let mut per: BTreeMap<&str, (usize, usize, u64)> = BTreeMap::new(); // first-try ok, total, attempts
+        for g in &members {
+            let c = g.scenario.category.expect("generated");
+            let e = per.entry(c.as_str()).or_default();
+            e.0 += (g.attempts == 1) as usize;
+            e.1 += 1;
+            e.2 += g.attempts as u64;
+            if Category::from_labels(&g.scenario.labels) != Some(c) {
+                failures += 1;
+                eprintln!(
+                    "warning: {} still has labels {} after {} attempts",
+                    g.scenario.name,
+                    label_str(&g.scenario.labels),
+                    g.attempts
+                );
+            }
+        }
+        let first: usize = per.values().map(|v| v.0).sum();
+        let attempts: u64 = per.values().map(|v| v.2).sum();
+        println!(
+            "{}: {count} scenarios in {secs:.1} s on {threads} thread(s) ({:.1} ms each, {attempts} generated), \
+             written to {}",
+            set.as_str(),
+            1e3 * secs * threads as f64 / attempts as f64,
+            out.join(set.as_str()).display()
+        );
+        println!(
+            "  first-attempt agreement of requested category and classifier labels: {first}/{count} ({:.1}%)",
+            100.0 * first as f64 / count as f64
+        );
+        let mut cats = serde_json::Map::new();
+        for (c, (ok, n, a)) in Category::ALL.iter().filter_map(|c| per.get_key_value(c.as_str())) {
+            println!("    {c:8} {ok:4}/{n:<4} first try, {:.2} attempts on average", *a as f64 / *n as f64);
+            cats.insert(c.to_string(), serde_json::json!({ "count": n, "first_try": ok, "attempts": a }));
+        }
+        manifest.insert(
+            set.as_str().into(),
+            serde_json::json!({ "count": count, "first_try_agreement": first as f64 / count as f64, "categories": cats }),
+        );
+    }
+    let text = serde_json::to_string_pretty(&serde_json::Value::Object(manifest))? + "\n";
+    escape_sim::scenario::write_atomic(&out.join("manifest.json"), text.as_bytes())?;
+    if failures > 0 {
+        bail!("{failures} scenario(s) did not reach their category's labels within scenarios.max_attempts");
+    }
+    Ok(ExitCode::SUCCESS)
+}
