@@ -31,6 +31,16 @@ pub enum Bench {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// A* planning time on the test-set scenarios (0.02 m cells by default), as the guide
+    /// and the ros-nav baselines run it, and the evaluator's episodes per second.
+    Astar {
+        /// Inflation radii to time, metres.
+        #[arg(long, value_delimiter = ',', default_value = "0.18,0.2475")]
+        inflation: Vec<f32>,
+        /// Grid cell, metres.
+        #[arg(long, default_value_t = 0.02)]
+        cell: f32,
+    },
     /// SAC updates per second and inference latency. [not implemented yet: issue #5]
     Learner,
     /// Replay server insert and sample rates over loopback gRPC. [not implemented yet: issue #6]
@@ -40,6 +50,7 @@ pub enum Bench {
 pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
     match bench {
         Bench::Sim { steps, boxes, discs, seed } => sim(config, *steps, *boxes, *discs, *seed),
+        Bench::Astar { inflation, cell } => astar(config, inflation, *cell),
         Bench::Learner => crate::pending("bench learner", 5, "the learner benchmark"),
         Bench::Replay => crate::pending("bench replay", 6, "the replay benchmark"),
     }
@@ -156,5 +167,48 @@ fn sim(config: &Config, steps: u64, boxes: usize, discs: usize, seed: u64) -> Re
          collision check of one action's {k} sub-steps {collide_us:.2} us",
         sample.len()
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn astar(config: &Config, inflations: &[f32], cell: f32) -> Result<ExitCode> {
+    use escape_sim::scenario::sets::{SetName, generate_set};
+    if !(cell.is_finite() && cell > 0.0 && cell <= 0.1) {
+        bail!("--cell must be in (0, 0.1] m (got {cell})");
+    }
+    let test: Vec<_> =
+        generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 2, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .collect();
+    let worlds: Vec<_> = test.iter().map(|s| s.world()).collect::<Result<_, _>>()?;
+    println!("escape bench astar: {} test-set scenarios, {cell} m cells, one thread", test.len());
+    for &r in inflations {
+        if !(r.is_finite() && r > 0.0) {
+            bail!("inflation radii must be > 0 (got {r})");
+        }
+        let mut times = Vec::with_capacity(test.len());
+        let mut found = 0;
+        for (s, w) in test.iter().zip(&worlds) {
+            let t = Instant::now();
+            let p = escape_sim::planning::plan_astar(
+                w,
+                (s.bounds.min.into(), s.bounds.max.into()),
+                s.start.position(),
+                s.target.position(),
+                r,
+                cell,
+            );
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            found += p.is_some() as usize;
+        }
+        times.sort_by(f64::total_cmp);
+        let mean = times.iter().sum::<f64>() / times.len() as f64;
+        println!(
+            "  inflation {r:.4} m: mean {mean:.2} ms, median {:.2} ms, max {:.2} ms per plan; path found in {found}/{}",
+            times[times.len() / 2],
+            times[times.len() - 1],
+            test.len()
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

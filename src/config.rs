@@ -24,6 +24,8 @@ pub struct Config {
     pub reward: sim::RewardConfig,
     pub episode: sim::EpisodeConfig,
     pub scenarios: sim::ScenarioConfig,
+    pub guide: escape_sim::planning::guide::GuideConfig,
+    pub eval: escape_eval::EvalConfig,
 }
 
 impl Config {
@@ -55,11 +57,29 @@ impl Config {
         let config: Config = toml::from_str(&merged)
             .map_err(|e| anyhow!("{e}"))
             .with_context(|| format!("in {source} with {} --set override(s)", overrides.len()))?;
-        config
-            .sim()
-            .validate()
-            .with_context(|| format!("in {source} with {} --set override(s)", overrides.len()))?;
+        let context = || format!("in {source} with {} --set override(s)", overrides.len());
+        config.sim().validate().with_context(context)?;
+        config.scenarios.validate().with_context(context)?;
+        config.validate_rest().with_context(context)?;
         Ok(config)
+    }
+
+    fn validate_rest(&self) -> Result<()> {
+        let g = &self.guide;
+        for (name, v) in [
+            ("guide.inflation", g.inflation),
+            ("guide.cell", g.cell),
+            ("guide.reach", g.reach),
+            ("guide.rotate_threshold", g.rotate_threshold),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("invalid config: {name} must be a finite number > 0 (got {v})");
+            }
+        }
+        if self.eval.per_category == 0 {
+            bail!("invalid config: eval.per_category must be at least 1 (got 0)");
+        }
+        Ok(())
     }
 
     /// The simulator's sections.
@@ -169,6 +189,12 @@ mod tests {
         assert!(chain(&e).contains("syntax.toml"), "{}", chain(&e));
         let e = Config::load(None, &["robot.v_max".into()]).unwrap_err();
         assert!(chain(&e).contains("section.key=value"), "{}", chain(&e));
+        let e = Config::load(None, &["scenarios.test=7".into()]).unwrap_err();
+        assert!(chain(&e).contains("scenarios.test"), "{}", chain(&e));
+        let e = Config::load(None, &["guide.cell=0".into()]).unwrap_err();
+        assert!(chain(&e).contains("guide.cell"), "{}", chain(&e));
+        let e = Config::load(None, &["eval.per_category=0".into()]).unwrap_err();
+        assert!(chain(&e).contains("eval.per_category"), "{}", chain(&e));
         let e = Config::load(None, &["reward.success_iou=2".into()]).unwrap_err();
         assert!(chain(&e).contains("reward.success_iou"), "{}", chain(&e));
         let e = Config::load(Some(Path::new("/nonexistent/escape.toml")), &[]).unwrap_err();

@@ -3,6 +3,7 @@
 
 mod bench;
 mod config;
+mod eval;
 mod render;
 mod scenarios;
 
@@ -41,9 +42,8 @@ enum Command {
     Learner(Pending),
     /// Run an actor (simulated episodes streamed to replay). [not implemented yet: issue #6]
     Actor(Pending),
-    /// Evaluate a method on the fixed test set (Tables I and II, MCAP logs).
-    /// [not implemented yet: issue #4]
-    Eval(Pending),
+    /// Evaluate methods on the fixed test set: Tables I and II (Markdown and JSON), MCAP logs.
+    Eval(eval::EvalArgs),
     /// Serve a trained policy to robots over gRPC. [not implemented yet: issue #7]
     Serve(Pending),
     /// Generate the fixed scenario sets; show, render and import scenarios.
@@ -77,7 +77,7 @@ enum ConfigCommand {
 fn pending(name: &str, issue: u32, what: &str) -> Result<ExitCode> {
     eprintln!(
         "escape {name}: not implemented yet — {what} lands with issue #{issue}. \
-         What works today: `escape scenarios`, `escape bench sim`, `escape config`; see the README's Status section."
+         What works today: `escape eval`, `escape scenarios`, `escape bench sim`, `escape config`; see the README's Status section."
     );
     Ok(ExitCode::from(2))
 }
@@ -91,7 +91,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Replay(_) => pending("replay", 6, "the replay server"),
         Command::Learner(_) => pending("learner", 6, "the learner service"),
         Command::Actor(_) => pending("actor", 6, "the actor service"),
-        Command::Eval(_) => pending("eval", 4, "the evaluator"),
+        Command::Eval(a) => eval::run(a, &load()?),
         Command::Serve(_) => pending("serve", 7, "policy serving"),
         Command::Scenarios(s) => scenarios::run(s, &load()?),
         Command::Bench(b) => bench::run(b, &load()?),

@@ -74,8 +74,20 @@ impl Canvas {
     }
 }
 
-/// Draws `scenario` (and `trajectory`, if any) to a PNG at `out`.
-pub fn render(scenario: &Scenario, footprint: &Footprint, trajectory: &[Pose], out: &Path) -> Result<()> {
+/// Draws `scenario` to a PNG at `out`.
+pub fn render(scenario: &Scenario, footprint: &Footprint, out: &Path) -> Result<()> {
+    render_episode(scenario, footprint, &[], None, out)
+}
+
+/// Draws `scenario` with an episode's `trajectory` (footprints from red to blue) and the
+/// planned `path` (green), if any.
+pub fn render_episode(
+    scenario: &Scenario,
+    footprint: &Footprint,
+    trajectory: &[Pose],
+    path: Option<&[Vec2]>,
+    out: &Path,
+) -> Result<()> {
     let min = Vec2::from(scenario.bounds.min);
     let max = Vec2::from(scenario.bounds.max);
     let size = (max - min) * SCALE;
@@ -130,6 +142,12 @@ pub fn render(scenario: &Scenario, footprint: &Footprint, trajectory: &[Pose], o
                 Transform::identity(),
                 None,
             );
+        }
+    }
+
+    if let Some(path) = path {
+        for w in path.windows(2) {
+            c.line(w[0], w[1], Color::from_rgba8(30, 170, 60, 230), 2.0);
         }
     }
 

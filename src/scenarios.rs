@@ -140,7 +140,7 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
         Scenarios::Render { file, out } => {
             let s = Scenario::load(file, &footprint)?;
             let out = out.clone().unwrap_or_else(|| file.with_extension("png"));
-            crate::render::render(&s, &footprint, &[], &out)?;
+            crate::render::render(&s, &footprint, &out)?;
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }

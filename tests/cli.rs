@@ -129,3 +129,40 @@ fn scenarios_generate_show_render_and_import() {
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("x,y,theta"));
 }
+
+#[test]
+fn eval_prints_tables_and_writes_json_mcap_and_pictures() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("eval.json");
+    let mcap = dir.path().join("mcap");
+    let pngs = dir.path().join("png");
+    let o = escape(&[
+        "eval",
+        "--methods",
+        "ros-nav@0.20,rrt@0.18",
+        "--per-category",
+        "2",
+        "--set",
+        "scenarios.test=10",
+        "--json",
+        json.to_str().unwrap(),
+        "--mcap",
+        mcap.to_str().unwrap(),
+        "--render",
+        pngs.to_str().unwrap(),
+        "--mcap-every",
+        "5",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("Table I") && text.contains("Table II") && text.contains("| N+C+S+L |"), "{text}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["episodes"], 10);
+    assert_eq!(report["methods"].as_array().unwrap().len(), 2);
+    assert_eq!(report["results"]["rrt@0.18"].as_array().unwrap().len(), 10);
+    // Episodes 0 and 5 of each method are logged and drawn.
+    assert_eq!(std::fs::read_dir(&mcap).unwrap().count(), 4);
+    assert_eq!(std::fs::read_dir(&pngs).unwrap().count(), 4);
+    let o = escape(&["eval", "--methods", "dwa@0.2", "--per-category", "1"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("unknown method \"dwa@0.2\""));
+}

@@ -144,12 +144,9 @@ impl Env {
 
         let mut collided = false;
         let mut driven = 0u8;
-        if !self.mask.all_invalid() {
-            let allowed = if spec.config.mask.enforce {
-                self.mask.max_step[index] as usize
-            } else {
-                spec.actions.substeps()
-            };
+        let enforce = spec.config.mask.enforce;
+        if !(enforce && self.mask.all_invalid()) {
+            let allowed = if enforce { self.mask.max_step[index] as usize } else { spec.actions.substeps() };
             let from = self.pose;
             for k in 1..=allowed {
                 let p = spec.actions.substep_pose(&from, action, k);
@@ -162,7 +159,9 @@ impl Env {
             }
         }
         self.steps += 1;
-        let stuck_before = self.mask.all_invalid();
+        // Stuck is the masked robot's dead end: no action may move it. Without the mask the
+        // robot can always drive (and answers for its collisions), so it is never stuck.
+        let stuck_before = enforce && self.mask.all_invalid();
         self.sense();
 
         let distance = self.pose.position().distance(self.target.position());
@@ -171,7 +170,7 @@ impl Env {
             Some(Outcome::Collision)
         } else if iou >= spec.config.reward.success_iou {
             Some(Outcome::Success)
-        } else if stuck_before || self.mask.all_invalid() {
+        } else if stuck_before || (enforce && self.mask.all_invalid()) {
             Some(Outcome::Stuck)
         } else if self.steps >= spec.config.episode.max_steps {
             Some(Outcome::Timeout)

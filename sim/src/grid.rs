@@ -11,10 +11,12 @@ use crate::world::World;
 use glam::Vec2;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
+use std::ops::Deref;
 
-/// Lazily computed clearances over a rectangle of a world.
-pub struct ClearanceGrid<'w> {
-    world: &'w World,
+/// Lazily computed clearances over a rectangle of a world. `W` is whatever holds the world:
+/// `&World` for a one-off query, `Arc<World>` for a grid that lives through an episode.
+pub struct ClearanceGrid<W: Deref<Target = World>> {
+    world: W,
     origin: Vec2,
     cell: f32,
     nx: usize,
@@ -36,10 +38,10 @@ pub struct GridPath {
     pub length: f32,
 }
 
-impl<'w> ClearanceGrid<'w> {
+impl<W: Deref<Target = World>> ClearanceGrid<W> {
     /// A grid of square cells of side `cell` covering `[min, max]`; clearances are capped at
     /// `cap` (anything farther reads `cap`).
-    pub fn new(world: &'w World, min: Vec2, max: Vec2, cell: f32, cap: f32) -> Self {
+    pub fn new(world: W, min: Vec2, max: Vec2, cell: f32, cap: f32) -> Self {
         let size = (max - min).max(Vec2::splat(cell));
         let nx = (size.x / cell).ceil() as usize;
         let ny = (size.y / cell).ceil() as usize;
@@ -103,7 +105,7 @@ impl<'w> ClearanceGrid<'w> {
         best
     }
 
-    fn neighbours(&self, ix: usize, iy: usize) -> impl Iterator<Item = (usize, usize, f32)> + use<> {
+    fn neighbours(&self, ix: usize, iy: usize) -> impl Iterator<Item = (usize, usize, f32)> + use<W> {
         const D: f32 = std::f32::consts::SQRT_2;
         let (nx, ny) = (self.nx as isize, self.ny as isize);
         let (x, y) = (ix as isize, iy as isize);

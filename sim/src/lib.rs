@@ -32,6 +32,7 @@ pub mod grid;
 pub mod lidar;
 pub mod mask;
 pub mod observation;
+pub mod planning;
 pub mod reward;
 pub mod robot;
 pub mod scenario;

@@ -53,7 +53,8 @@ struct Profile {
 }
 
 fn profile(category: Category) -> Profile {
-    let narrow = Some((0.03, 0.055));
+    // Exit widths 0.39-0.49 m: the whole narrow range above the mask's margin.
+    let narrow = Some((0.02, 0.07));
     let loose = (0.12, 0.3);
     let tight = (0.02, 0.04);
     match category {

@@ -1,0 +1,192 @@
+//! Tables I and II of the paper from episode results: Markdown for people, JSON for tools.
+
+use crate::run::EpisodeResult;
+use escape_sim::Outcome;
+use escape_sim::scenario::Category;
+use serde::{Deserialize, Serialize};
+
+/// Success of one method in one category.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CategoryStats {
+    pub category: String,
+    pub episodes: usize,
+    pub success: f64,
+}
+
+/// Everything the tables say about one method.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodReport {
+    pub name: String,
+    pub episodes: usize,
+    pub per_category: Vec<CategoryStats>,
+    /// Fraction of episodes in which the planner found a path (planners only).
+    pub planning: Option<f64>,
+    /// Fraction of planned episodes that then succeeded (planners only).
+    pub control: Option<f64>,
+    /// Fraction of all episodes that succeeded.
+    pub total: f64,
+    pub collision: f64,
+    pub stuck: f64,
+    pub timeout: f64,
+    /// Fraction of episodes with no path (the robot never moved).
+    pub no_path: f64,
+    /// Mean steps and driven length of the successful episodes.
+    pub mean_steps: Option<f64>,
+    pub mean_path_length: Option<f64>,
+}
+
+/// Summarises one method's results.
+pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
+    let n = results.len().max(1) as f64;
+    let frac = |f: &dyn Fn(&EpisodeResult) -> bool| results.iter().filter(|r| f(r)).count() as f64 / n;
+    let per_category = Category::ALL
+        .iter()
+        .filter_map(|c| {
+            let rs: Vec<_> = results.iter().filter(|r| r.category == *c).collect();
+            (!rs.is_empty()).then(|| CategoryStats {
+                category: c.as_str().into(),
+                episodes: rs.len(),
+                success: rs.iter().filter(|r| r.success()).count() as f64 / rs.len() as f64,
+            })
+        })
+        .collect();
+    let planners = results.iter().any(|r| r.planned.is_some());
+    let planned = results.iter().filter(|r| r.planned == Some(true)).count();
+    let successes: Vec<_> = results.iter().filter(|r| r.success()).collect();
+    let mean = |f: &dyn Fn(&EpisodeResult) -> f64| {
+        (!successes.is_empty()).then(|| successes.iter().map(|r| f(r)).sum::<f64>() / successes.len() as f64)
+    };
+    MethodReport {
+        name: name.into(),
+        episodes: results.len(),
+        per_category,
+        planning: planners.then(|| planned as f64 / n),
+        control: planners.then(|| if planned == 0 { 0.0 } else { successes.len() as f64 / planned as f64 }),
+        total: successes.len() as f64 / n,
+        collision: frac(&|r| r.outcome == Some(Outcome::Collision)),
+        stuck: frac(&|r| r.outcome == Some(Outcome::Stuck)),
+        timeout: frac(&|r| r.outcome == Some(Outcome::Timeout)),
+        no_path: frac(&|r| r.outcome.is_none()),
+        mean_steps: mean(&|r| r.steps as f64),
+        mean_path_length: mean(&|r| r.path_length as f64),
+    }
+}
+
+/// The paper's Table II total success, where it reports the method.
+pub fn paper_total(name: &str) -> Option<f64> {
+    Some(match name {
+        "ros-nav@0.18" => 0.003,
+        "ros-nav@0.20" => 0.203,
+        "ros-nav@0.23" => 0.483,
+        "ros-nav@0.25" => 0.372,
+        "rrt@0.18" => 0.236,
+        "rrt@0.20" => 0.467,
+        "rrt@0.23" => 0.464,
+        "rrt@0.25" => 0.317,
+        "sac" => 0.400,
+        "ppo" => 0.292,
+        "sac-am" => 0.469,
+        "sac-hy" => 0.564,
+        "ours" => 0.758,
+        _ => return None,
+    })
+}
+
+/// Table I: success per category (rows) for every method (columns).
+pub fn table_i(reports: &[MethodReport]) -> String {
+    let mut s = String::from("| category |");
+    for r in reports {
+        s += &format!(" {} |", r.name);
+    }
+    s += "\n|---|";
+    s += &"---|".repeat(reports.len());
+    s += "\n";
+    for c in Category::ALL {
+        let mut row = format!("| {} |", c.as_str());
+        let mut any = false;
+        for r in reports {
+            match r.per_category.iter().find(|x| x.category == c.as_str()) {
+                Some(x) => {
+                    any = true;
+                    row += &format!(" {:.3} |", x.success);
+                }
+                None => row += " – |",
+            }
+        }
+        if any {
+            s += &row;
+            s += "\n";
+        }
+    }
+    let mut row = String::from("| **total** |");
+    for r in reports {
+        row += &format!(" **{:.3}** |", r.total);
+    }
+    s + &row + "\n"
+}
+
+/// Table II: planning, control and total success (and how the rest ended) per method.
+pub fn table_ii(reports: &[MethodReport]) -> String {
+    let opt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+    let mut s = String::from(
+        "| method | planning | control | total | paper total | collision | stuck | timeout | no path | mean steps | mean path (m) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in reports {
+        s += &format!(
+            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
+            r.name,
+            opt(r.planning),
+            opt(r.control),
+            r.total,
+            opt(paper_total(&r.name)),
+            r.collision,
+            r.stuck,
+            r.timeout,
+            r.no_path,
+            r.mean_steps.map_or("–".into(), |v| format!("{v:.1}")),
+            r.mean_path_length.map_or("–".into(), |v| format!("{v:.2}")),
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn r(category: Category, outcome: Option<Outcome>, planned: Option<bool>) -> EpisodeResult {
+        EpisodeResult {
+            episode: 0,
+            scenario: 0,
+            category,
+            outcome,
+            planned,
+            steps: 10,
+            path_length: 1.0,
+            total_reward: 0.0,
+        }
+    }
+
+    #[test]
+    fn rates_by_hand() {
+        let results = vec![
+            r(Category::Simple, Some(Outcome::Success), Some(true)),
+            r(Category::Simple, Some(Outcome::Collision), Some(true)),
+            r(Category::N, None, Some(false)),
+            r(Category::N, Some(Outcome::Success), Some(true)),
+        ];
+        let m = summarize("ros-nav@0.20", &results);
+        assert_eq!(m.planning, Some(0.75));
+        assert!((m.control.unwrap() - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(m.total, 0.5);
+        assert_eq!(m.collision, 0.25);
+        assert_eq!(m.no_path, 0.25);
+        assert_eq!(m.per_category[0].success, 0.5);
+        assert_eq!(m.per_category[1].success, 0.5);
+        let t = table_i(std::slice::from_ref(&m));
+        assert!(t.contains("| simple | 0.500 |") && t.contains("**0.500**"), "{t}");
+        let t2 = table_ii(&[m]);
+        assert!(t2.contains("| ros-nav@0.20 | 0.750 | 0.667 | 0.500 | 0.203 |"), "{t2}");
+    }
+}

@@ -1,0 +1,208 @@
+//! Running evaluation episodes, on several threads, reproducibly: each episode's result
+//! depends only on the method, the scenario and the episode's seed.
+
+use crate::episodes::EvalEpisode;
+use crate::method::{EpisodeContext, Method};
+use escape_sim::scenario::{Category, Scenario};
+use escape_sim::{Env, EnvSpec, Outcome, Pose, RewardParts, SimConfig, World};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// How one episode went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub episode: usize,
+    pub scenario: usize,
+    pub category: Category,
+    /// None when the method's planner found no path (the robot never moved).
+    pub outcome: Option<Outcome>,
+    /// Some(found) for planners, None for methods without a planning stage.
+    pub planned: Option<bool>,
+    pub steps: u32,
+    /// Distance driven by the robot centre, metres.
+    pub path_length: f32,
+    /// Sum of the rewards.
+    pub total_reward: f32,
+}
+
+impl EpisodeResult {
+    pub fn success(&self) -> bool {
+        self.outcome == Some(Outcome::Success)
+    }
+}
+
+/// One step of an episode, for logs and pictures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    /// Pose after the step.
+    pub pose: Pose,
+    pub action: usize,
+    pub reward: RewardParts,
+    /// The scan and mask seen after the step.
+    pub ranges: Vec<f32>,
+    pub mask: Vec<f32>,
+}
+
+/// Everything about one episode that a log or a picture needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeTrace {
+    pub result: EpisodeResult,
+    pub scenario_name: String,
+    pub start: Pose,
+    pub target: Pose,
+    /// Scan and mask at the start.
+    pub ranges0: Vec<f32>,
+    pub mask0: Vec<f32>,
+    pub steps: Vec<StepRecord>,
+    pub planned_path: Option<Vec<glam::Vec2>>,
+}
+
+/// The simulator twice: masked execution and whole-interval execution.
+pub struct Specs {
+    pub masked: Arc<EnvSpec>,
+    pub unmasked: Arc<EnvSpec>,
+}
+
+impl Specs {
+    pub fn new(config: &SimConfig) -> Result<Self, escape_sim::ConfigError> {
+        let mut m = config.clone();
+        m.mask.enforce = true;
+        let mut u = config.clone();
+        u.mask.enforce = false;
+        Ok(Self { masked: EnvSpec::new(m)?, unmasked: EnvSpec::new(u)? })
+    }
+}
+
+/// Runs one episode; with `trace`, records every step.
+pub fn run_episode(
+    method: &mut dyn Method,
+    specs: &Specs,
+    scenario: &Scenario,
+    world: &Arc<World>,
+    episode: &EvalEpisode,
+    trace: bool,
+) -> (EpisodeResult, Option<EpisodeTrace>) {
+    let spec = if method.enforce_mask() { &specs.masked } else { &specs.unmasked };
+    let bounds = (scenario.bounds.min.into(), scenario.bounds.max.into());
+    let ctx =
+        EpisodeContext { world, bounds, start: episode.start, target: episode.target, seed: episode.seed };
+    let planned = method.begin(&ctx);
+    let mut env = Env::new(Arc::clone(spec), episode.seed);
+    let mut result = EpisodeResult {
+        episode: episode.index,
+        scenario: episode.scenario,
+        category: episode.category,
+        outcome: None,
+        planned,
+        steps: 0,
+        path_length: 0.0,
+        total_reward: 0.0,
+    };
+    let mut obs = match env.reset(Arc::clone(world), episode.start, episode.target) {
+        Ok(o) => o,
+        Err(_) => {
+            // An episode whose start collides cannot be driven; it counts as a collision.
+            result.outcome = Some(Outcome::Collision);
+            return (result, None);
+        }
+    };
+    let mut tr = trace.then(|| EpisodeTrace {
+        result: result.clone(),
+        scenario_name: scenario.name.clone(),
+        start: episode.start,
+        target: episode.target,
+        ranges0: env.scan().ranges.clone(),
+        mask0: obs.mask.clone(),
+        steps: Vec::new(),
+        planned_path: method.planned_path().map(|p| p.points.clone()),
+    });
+    if planned == Some(false) {
+        if let Some(t) = tr.as_mut() {
+            t.result = result.clone();
+        }
+        return (result, tr);
+    }
+    let mut last = env.pose();
+    loop {
+        let action = method.act(&env, &obs);
+        let step = match env.step(action) {
+            Ok(s) => s,
+            Err(_) => {
+                // A method that names no valid action has failed the episode.
+                result.outcome = Some(Outcome::Stuck);
+                break;
+            }
+        };
+        result.steps += 1;
+        result.path_length += env.pose().position().distance(last.position());
+        result.total_reward += step.reward.total();
+        last = env.pose();
+        if let Some(t) = tr.as_mut() {
+            t.steps.push(StepRecord {
+                pose: env.pose(),
+                action,
+                reward: step.reward,
+                ranges: env.scan().ranges.clone(),
+                mask: step.observation.mask.clone(),
+            });
+        }
+        obs = step.observation;
+        if step.outcome.is_some() {
+            result.outcome = step.outcome;
+            break;
+        }
+    }
+    if let Some(t) = tr.as_mut() {
+        t.result = result.clone();
+    }
+    (result, tr)
+}
+
+/// What an evaluation runs over: the simulator, the test set with its worlds, the episodes.
+pub struct Workload<'a> {
+    pub specs: &'a Specs,
+    pub test: &'a [Scenario],
+    /// `test[i]`'s world.
+    pub worlds: &'a [Arc<World>],
+    pub episodes: &'a [EvalEpisode],
+}
+
+/// Runs every episode with a fresh method from `make` per thread; `on_done` sees each
+/// result (and its trace when `traced(index)`) as it finishes. Results are in episode order.
+pub fn evaluate(
+    make: &(dyn Fn() -> Box<dyn Method> + Sync),
+    work: &Workload<'_>,
+    threads: usize,
+    traced: &(dyn Fn(usize) -> bool + Sync),
+    on_done: &(dyn Fn(&EpisodeResult, Option<EpisodeTrace>) + Sync),
+) -> Vec<EpisodeResult> {
+    let Workload { specs, test, worlds, episodes } = *work;
+    let next = AtomicUsize::new(0);
+    let slots = std::sync::Mutex::new(vec![None; episodes.len()]);
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                let mut method = make();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= episodes.len() {
+                        break;
+                    }
+                    let ep = &episodes[i];
+                    let (r, t) = run_episode(
+                        method.as_mut(),
+                        specs,
+                        &test[ep.scenario],
+                        &worlds[ep.scenario],
+                        ep,
+                        traced(i),
+                    );
+                    on_done(&r, t);
+                    slots.lock().expect("no panics under the lock")[i] = Some(r);
+                }
+            });
+        }
+    });
+    slots.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every episode ran")).collect()
+}

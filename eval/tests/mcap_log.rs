@@ -1,0 +1,55 @@
+//! MCAP episode logs read back by an independent reader: the Python `mcap` package with
+//! `mcap-protobuf-support` (installed by .ci/run). The test fails, not skips, without them.
+
+use escape_eval::episodes::episodes;
+use escape_eval::method::{Baseline, Method};
+use escape_eval::run::{Specs, run_episode};
+use escape_sim::config::{ActionsConfig, RobotConfig, ScenarioConfig};
+use escape_sim::scenario::sets::{SetName, generate_set};
+use escape_sim::{ActionSet, Footprint, SimConfig};
+use std::process::Command;
+use std::sync::Arc;
+
+#[test]
+fn python_mcap_reads_what_we_wrote() {
+    let (robot, actions_cfg) = (RobotConfig::default(), ActionsConfig::default());
+    let cfg = ScenarioConfig { test: 10, ..ScenarioConfig::default() };
+    let test: Vec<_> = generate_set(SetName::Test, &robot, &actions_cfg, &cfg, 2, &|_| {})
+        .into_iter()
+        .map(|g| g.scenario)
+        .collect();
+    let footprint = Footprint::from_config(&robot);
+    let actions = ActionSet::new(&robot, &actions_cfg);
+    let eps = episodes(&test, 1, 3, &actions, &footprint);
+    let specs = Specs::new(&SimConfig::default()).unwrap();
+    let mut method = Baseline::parse("rrt@0.18").unwrap();
+    let mut traces = Vec::new();
+    for ep in &eps[..3] {
+        let world = Arc::new(test[ep.scenario].world().unwrap());
+        let (_, trace) =
+            run_episode(&mut method as &mut dyn Method, &specs, &test[ep.scenario], &world, ep, true);
+        traces.push(trace.expect("traced"));
+    }
+    assert!(traces.iter().all(|t| !t.steps.is_empty()), "every traced episode drove");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("episodes.mcap");
+    escape_eval::mcap_log::write_episodes(&log, &test, &traces, &footprint, &SimConfig::default()).unwrap();
+    let expected = serde_json::json!({
+        "steps": traces.iter().map(|t| t.steps.len()).collect::<Vec<_>>(),
+        "first_scan": traces[0].ranges0,
+        "beams": 500,
+    });
+    let exp = dir.path().join("expected.json");
+    std::fs::write(&exp, expected.to_string()).unwrap();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
+    let out = Command::new("python3").arg(script).arg(&log).arg(&exp).output().expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "the Python reader rejected the log: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("python mcap summary: {summary}");
+    assert_eq!(summary["schemas"]["/scan"], "foxglove.LaserScan");
+}

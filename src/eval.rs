@@ -1,0 +1,225 @@
+//! `escape eval`: run methods on the fixed test set, print Tables I and II as Markdown,
+//! write them as JSON, and log episodes to MCAP.
+
+use crate::config::Config;
+use anyhow::{Context, Result, bail};
+use escape_eval::episodes::episodes;
+use escape_eval::method::{Baseline, Method};
+use escape_eval::report::{MethodReport, summarize, table_i, table_ii};
+use escape_eval::run::{EpisodeTrace, Specs, Workload, evaluate};
+use escape_sim::scenario::sets::{self, SetName};
+use escape_sim::{ActionSet, Footprint, World};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Methods, comma-separated: `ros-nav@R` (A* inflated by R m + the tracker), `rrt@R`
+    /// (bidirectional RRT + the tracker), or `baselines` for the paper's eight (both at
+    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies (`--checkpoint`) come with issue #7.
+    #[arg(long, default_value = "baselines", value_delimiter = ',')]
+    pub methods: Vec<String>,
+    /// Episodes per category (default: eval.per_category, 200).
+    #[arg(long)]
+    pub per_category: Option<usize>,
+    /// Read the test set from this folder (as `escape scenarios generate` writes it) instead
+    /// of generating it from `[scenarios]`.
+    #[arg(long, value_name = "DIR")]
+    pub scenarios: Option<PathBuf>,
+    /// Write the tables and every episode's result as JSON here.
+    #[arg(long, default_value = "eval.json")]
+    pub json: PathBuf,
+    /// Write MCAP episode logs (Foxglove) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub mcap: Option<PathBuf>,
+    /// Log every K-th episode to MCAP (1 = all; each is ~0.5-2 MB).
+    #[arg(long, default_value_t = 50)]
+    pub mcap_every: usize,
+    /// One MCAP file per method run (episodes one after another in time) instead of one
+    /// per episode.
+    #[arg(long)]
+    pub mcap_single: bool,
+    /// Draw the logged episodes (every `--mcap-every`-th) as PNG into this folder: the
+    /// scenario, the planned path and the robot's footprints from red (start) to blue (end).
+    #[arg(long, value_name = "DIR")]
+    pub render: Option<PathBuf>,
+    /// Worker threads (0 = one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for m in &args.methods {
+        let m = m.trim();
+        if m == "baselines" {
+            out.extend(Baseline::paper_set());
+        } else if Baseline::parse(m).is_some() {
+            out.push(m.to_string());
+        } else {
+            bail!("unknown method {m:?}: use ros-nav@R, rrt@R (R in metres, e.g. ros-nav@0.20) or baselines");
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
+    let names = method_names(args)?;
+    let threads = if args.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        args.threads
+    };
+    let per_category = args.per_category.unwrap_or(config.eval.per_category);
+    if per_category == 0 {
+        bail!("--per-category must be at least 1");
+    }
+    let footprint = Footprint::from_config(&config.robot);
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let test = match &args.scenarios {
+        Some(dir) => sets::load_set(dir, SetName::Test, &footprint)?,
+        None => {
+            let t = Instant::now();
+            let g = sets::generate_set(
+                SetName::Test,
+                &config.robot,
+                &config.actions,
+                &config.scenarios,
+                threads,
+                &|_| {},
+            );
+            eprintln!(
+                "generated the test set ({} scenarios, seed {}) in {:.1} s",
+                g.len(),
+                config.scenarios.seed,
+                t.elapsed().as_secs_f64()
+            );
+            g.into_iter().map(|g| g.scenario).collect()
+        }
+    };
+    if test.iter().all(|s| s.category.is_none()) {
+        bail!("the test set has no categorised scenarios");
+    }
+    let worlds: Vec<Arc<World>> = test
+        .iter()
+        .map(|s| s.world().map(Arc::new))
+        .collect::<Result<_, _>>()
+        .context("a test scenario's obstacles")?;
+    let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
+    let sim_config = config.sim();
+    let specs = Specs::new(&sim_config)?;
+    for dir in [&args.mcap, &args.render].into_iter().flatten() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+
+    let mut reports: Vec<MethodReport> = Vec::new();
+    let mut all_results = serde_json::Map::new();
+    for name in &names {
+        let bar = ProgressBar::new(eps.len() as u64).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>14} [{bar:30}] {pos}/{len} episodes {per_sec} eta {eta}  {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(name.clone());
+        let t = Instant::now();
+        let make = || -> Box<dyn Method> { Box::new(Baseline::parse(name).expect("checked above")) };
+        let every = args.mcap_every.max(1);
+        let traced = |i: usize| (args.mcap.is_some() || args.render.is_some()) && i.is_multiple_of(every);
+        let kept: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
+        let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
+        let successes = std::sync::atomic::AtomicUsize::new(0);
+        let on_done = |r: &escape_eval::run::EpisodeResult, trace: Option<EpisodeTrace>| {
+            if r.success() {
+                successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+            bar.inc(1);
+            bar.set_message(format!("success {}", successes.load(std::sync::atomic::Ordering::Relaxed)));
+            if let (Some(trace), Some(dir)) = (&trace, &args.render) {
+                let path = dir.join(format!("{}-episode-{:04}.png", name.replace('@', "-"), r.episode));
+                let mut s = test[r.scenario].clone();
+                s.start = trace.start;
+                s.target = trace.target;
+                let poses: Vec<_> =
+                    std::iter::once(trace.start).chain(trace.steps.iter().map(|st| st.pose)).collect();
+                if let Err(e) = crate::render::render_episode(
+                    &s,
+                    &footprint,
+                    &poses,
+                    trace.planned_path.as_deref(),
+                    &path,
+                ) {
+                    errors
+                        .lock()
+                        .expect("no panics under the lock")
+                        .push(format!("{}: {e:#}", path.display()));
+                }
+            }
+            if let (Some(trace), Some(dir)) = (trace, &args.mcap) {
+                if args.mcap_single {
+                    kept.lock().expect("no panics under the lock").push(trace);
+                } else {
+                    let path = dir.join(format!("{}-episode-{:04}.mcap", name.replace('@', "-"), r.episode));
+                    if let Err(e) =
+                        escape_eval::mcap_log::write_episodes(&path, &test, &[trace], &footprint, &sim_config)
+                    {
+                        errors
+                            .lock()
+                            .expect("no panics under the lock")
+                            .push(format!("{}: {e}", path.display()));
+                    }
+                }
+            }
+        };
+        let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
+        let results = evaluate(&make, &work, threads, &traced, &on_done);
+        bar.finish_and_clear();
+        if let Some(dir) = &args.mcap
+            && args.mcap_single
+        {
+            let mut traces = kept.into_inner().expect("threads joined");
+            traces.sort_by_key(|t| t.result.episode);
+            let path = dir.join(format!("{}.mcap", name.replace('@', "-")));
+            escape_eval::mcap_log::write_episodes(&path, &test, &traces, &footprint, &sim_config)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        for e in errors.into_inner().expect("threads joined") {
+            eprintln!("warning: not written: {e}");
+        }
+        let report = summarize(name, &results);
+        eprintln!(
+            "{name}: {} episodes in {:.1} s on {threads} thread(s), total success {:.3}",
+            results.len(),
+            t.elapsed().as_secs_f64(),
+            report.total
+        );
+        all_results.insert(name.clone(), serde_json::to_value(&results)?);
+        reports.push(report);
+    }
+
+    println!(
+        "## Table I — success rate per category ({per_category} episodes each, eval seed {})\n",
+        config.eval.seed
+    );
+    println!("{}", table_i(&reports));
+    println!("## Table II — planning, control and total success ({} episodes)\n", eps.len());
+    println!("{}", table_ii(&reports));
+    let json = serde_json::json!({
+        "format": "escape-eval",
+        "version": 1,
+        "eval_seed": config.eval.seed,
+        "scenario_seed": config.scenarios.seed,
+        "per_category": per_category,
+        "episodes": eps.len(),
+        "methods": reports,
+        "results": all_results,
+    });
+    escape_sim::scenario::write_atomic(&args.json, (serde_json::to_string_pretty(&json)? + "\n").as_bytes())
+        .with_context(|| format!("writing {}", args.json.display()))?;
+    eprintln!("wrote {}", args.json.display());
+    Ok(ExitCode::SUCCESS)
+}
