@@ -195,14 +195,8 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     /// A closed rectangular room [-hx, hx] x [-hy, hy] with 0.1 m thick walls.
-    pub(crate) fn room(hx: f32, hy: f32) -> Vec<Obstacle> {
-        let t = 0.05;
-        vec![
-            Obstacle::rect(Vec2::new(hx + t, 0.0), Vec2::new(t, hy + 2.0 * t), 0.0),
-            Obstacle::rect(Vec2::new(-hx - t, 0.0), Vec2::new(t, hy + 2.0 * t), 0.0),
-            Obstacle::rect(Vec2::new(0.0, hy + t), Vec2::new(hx + 2.0 * t, t), 0.0),
-            Obstacle::rect(Vec2::new(0.0, -hy - t), Vec2::new(hx + 2.0 * t, t), 0.0),
-        ]
+    fn room(hx: f32, hy: f32) -> Vec<Obstacle> {
+        crate::clutter::walls(Vec2::new(hx, hy))
     }
 
     #[test]
