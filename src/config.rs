@@ -26,6 +26,7 @@ pub struct Config {
     pub scenarios: sim::ScenarioConfig,
     pub guide: escape_sim::planning::guide::GuideConfig,
     pub eval: escape_eval::EvalConfig,
+    pub policy: escape_policy::PolicyConfig,
 }
 
 impl Config {
@@ -76,6 +77,7 @@ impl Config {
                 bail!("invalid config: {name} must be a finite number > 0 (got {v})");
             }
         }
+        self.policy.validate()?;
         if self.eval.per_category == 0 {
             bail!("invalid config: eval.per_category must be at least 1 (got 0)");
         }

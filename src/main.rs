@@ -6,6 +6,7 @@ mod config;
 mod eval;
 mod render;
 mod scenarios;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -33,9 +34,10 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Train on this machine: replay, learner, actors and evaluator in one command.
-    /// [not implemented yet: issue #6]
-    Train(Pending),
+    /// Train the policy on this machine, in one process: environments of the training set with
+    /// the A* guide, an in-memory replay and the SAC learner; progress, a learning-curve CSV
+    /// and checkpoints in --out. (The distributed service over gRPC is issue #6.)
+    Train(train::TrainArgs),
     /// Run the replay server (gRPC). [not implemented yet: issue #6]
     Replay(Pending),
     /// Run the learner (gRPC client of replay, server of weights). [not implemented yet: issue #6]
@@ -77,7 +79,7 @@ enum ConfigCommand {
 fn pending(name: &str, issue: u32, what: &str) -> Result<ExitCode> {
     eprintln!(
         "escape {name}: not implemented yet — {what} lands with issue #{issue}. \
-         What works today: `escape eval`, `escape scenarios`, `escape bench sim`, `escape config`; see the README's Status section."
+         What works today: `escape train`, `escape eval`, `escape scenarios`, `escape bench`, `escape config`; see the README's Status section."
     );
     Ok(ExitCode::from(2))
 }
@@ -85,9 +87,7 @@ fn pending(name: &str, issue: u32, what: &str) -> Result<ExitCode> {
 fn run(cli: Cli) -> Result<ExitCode> {
     let load = || config::Config::load(cli.config.as_deref(), &cli.overrides);
     match &cli.command {
-        Command::Train(_) => {
-            pending("train", 6, "single-machine training (replay, learner, actors, evaluator)")
-        }
+        Command::Train(a) => train::run(a, &load()?),
         Command::Replay(_) => pending("replay", 6, "the replay server"),
         Command::Learner(_) => pending("learner", 6, "the learner service"),
         Command::Actor(_) => pending("actor", 6, "the actor service"),

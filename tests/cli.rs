@@ -18,7 +18,7 @@ fn help_lists_every_role() {
 
 #[test]
 fn pending_subcommands_say_so_and_fail() {
-    let out = escape(&["train"]);
+    let out = escape(&["replay"]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("not implemented yet") && err.contains("#6"), "{err}");

@@ -1,0 +1,116 @@
+//! Acting with a trained actor: one observation or a batch, deterministic (argmax of the
+//! masked policy) or stochastic (a sample of it). Runs without autodiff.
+
+use crate::config::{ObservationShape, PolicyConfig};
+use crate::network::PolicyNet;
+use crate::sac::{ObsTensors, masked_policy};
+use burn::module::Module;
+use burn::tensor::Device;
+use rand::Rng;
+
+/// A wrong-sized observation.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("observation field `{field}` has {got} values, expected {expected}")]
+pub struct ShapeError {
+    pub field: &'static str,
+    pub got: usize,
+    pub expected: usize,
+}
+
+/// The actor, ready to act.
+pub struct Policy {
+    pub config: PolicyConfig,
+    pub shape: ObservationShape,
+    actor: PolicyNet,
+    device: Device,
+}
+
+/// One decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub action: usize,
+    /// pi(.|s) over all actions (0 for masked ones).
+    pub probs: Vec<f32>,
+}
+
+impl Policy {
+    /// A no-grad copy of `actor` on its inner device.
+    pub fn from_actor(actor: &PolicyNet, config: PolicyConfig, shape: ObservationShape) -> Self {
+        let actor = actor.valid();
+        let device = actor.devices().first().cloned().unwrap_or_else(Device::flex);
+        Self { config, shape, actor, device }
+    }
+
+    fn check(&self, lidar: &[f32], target: &[f32], mask: &[f32], rows: usize) -> Result<(), ShapeError> {
+        for (field, got, n) in [
+            ("lidar", lidar.len(), self.shape.beams),
+            ("target", target.len(), self.shape.target),
+            ("mask", mask.len(), self.shape.actions),
+        ] {
+            if got != n * rows {
+                return Err(ShapeError { field, got, expected: n * rows });
+            }
+        }
+        Ok(())
+    }
+
+    /// Decisions for `rows` observations given as flat row-major vectors. With an `rng` the
+    /// action is sampled from the policy; without, it is the most probable one.
+    pub fn act_batch<R: Rng + ?Sized>(
+        &self,
+        lidar: &[f32],
+        target: &[f32],
+        mask: &[f32],
+        rows: usize,
+        rng: Option<&mut R>,
+    ) -> Result<Vec<Decision>, ShapeError> {
+        self.check(lidar, target, mask, rows)?;
+        let obs = ObsTensors::new(lidar, target, mask, rows, &self.shape, &self.device);
+        let valid = self.config.masking.then(|| obs.valid());
+        let logits = self.actor.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone());
+        let (probs, _) = masked_policy(logits, valid);
+        let flat: Vec<f32> = probs.into_data().try_to_vec::<f32>().expect("f32 probabilities");
+        let a = self.shape.actions;
+        let mut rng = rng;
+        Ok(flat
+            .chunks_exact(a)
+            .map(|p| {
+                let action = match rng.as_deref_mut() {
+                    Some(r) => {
+                        let u: f32 = r.random();
+                        let mut acc = 0.0;
+                        p.iter()
+                            .position(|&x| {
+                                acc += x;
+                                u < acc
+                            })
+                            .unwrap_or_else(|| argmax(p))
+                    }
+                    None => argmax(p),
+                };
+                Decision { action, probs: p.to_vec() }
+            })
+            .collect())
+    }
+
+    /// One observation.
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        lidar: &[f32],
+        target: &[f32],
+        mask: &[f32],
+        rng: Option<&mut R>,
+    ) -> Result<Decision, ShapeError> {
+        Ok(self.act_batch(lidar, target, mask, 1, rng)?.remove(0))
+    }
+}
+
+fn argmax(p: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in p.iter().enumerate() {
+        if x > p[best] {
+            best = i;
+        }
+    }
+    best
+}

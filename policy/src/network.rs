@@ -1,0 +1,80 @@
+//! The network of the paper's "RL Network": each observation part (lidar, target, mask)
+//! through its own MLP to a token of width d_model, a learned token-type embedding, a
+//! pre-norm transformer encoder, mean pooling and an MLP head with one output per action.
+//! The actor reads the outputs as logits, each critic as Q-values.
+
+use crate::config::{ObservationShape, PolicyConfig};
+use burn::module::{Module, Param};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Distribution, Tensor};
+
+/// Two linear layers with a GELU between: one observation part to one token.
+#[derive(Module, Debug)]
+pub struct TokenMlp {
+    a: Linear,
+    b: Linear,
+}
+
+impl TokenMlp {
+    fn new(input: usize, hidden: usize, output: usize, device: &Device) -> Self {
+        Self {
+            a: LinearConfig::new(input, hidden).init(device),
+            b: LinearConfig::new(hidden, output).init(device),
+        }
+    }
+
+    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        self.b.forward(gelu(self.a.forward(x)))
+    }
+}
+
+/// Lidar, target and (optionally) mask -> one value per action.
+#[derive(Module, Debug)]
+pub struct PolicyNet {
+    lidar: TokenMlp,
+    target: TokenMlp,
+    mask: Option<TokenMlp>,
+    /// One learned embedding per token type, added to its token.
+    token_type: Param<Tensor<2>>,
+    encoder: TransformerEncoder,
+    head: TokenMlp,
+}
+
+impl PolicyNet {
+    pub fn new(config: &PolicyConfig, shape: &ObservationShape, device: &Device) -> Self {
+        let d = config.d_model;
+        let tokens = if config.mask_input { 3 } else { 2 };
+        let encoder = TransformerEncoderConfig::new(d, config.d_ff, config.heads, config.layers)
+            .with_norm_first(true)
+            .with_dropout(config.dropout)
+            .init(device);
+        Self {
+            lidar: TokenMlp::new(shape.beams, config.hidden, d, device),
+            target: TokenMlp::new(shape.target, config.hidden, d, device),
+            mask: config.mask_input.then(|| TokenMlp::new(shape.actions, config.hidden, d, device)),
+            token_type: Param::from_tensor(Tensor::random(
+                [tokens, d],
+                Distribution::Normal(0.0, 0.02),
+                device,
+            )),
+            encoder,
+            head: TokenMlp::new(d, config.hidden, shape.actions, device),
+        }
+    }
+
+    /// `lidar` [B, beams], `target` [B, 5], `mask` [B, actions] -> [B, actions].
+    pub fn forward(&self, lidar: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<2> {
+        let mut tokens = vec![self.lidar.forward(lidar), self.target.forward(target)];
+        if let Some(m) = &self.mask {
+            tokens.push(m.forward(mask));
+        }
+        let x: Tensor<3> = Tensor::stack(tokens, 1);
+        let x = x + self.token_type.val().unsqueeze_dim(0);
+        let y = self.encoder.forward(TransformerEncoderInput::new(x));
+        let [b, _, d] = y.dims();
+        let pooled: Tensor<2> = y.mean_dim(1).reshape([b, d]);
+        self.head.forward(pooled)
+    }
+}

@@ -1,0 +1,325 @@
+//! Discrete soft actor-critic with action masking (paper "RL Network", SPEC section 6),
+//! written top to bottom as the equations:
+//!
+//! - policy: pi(.|s) = softmax(logits(s)) over the valid actions (invalid ones get
+//!   probability 0 when `masking` is on);
+//! - soft value of the next state: V(s') = sum_a pi(a|s') (min(Q1', Q2')(s', a) - alpha log pi(a|s'))
+//!   — the expectation over the masked policy, no sampling;
+//! - target: y = r + gamma (1 - terminated) V(s') — a time-limit truncation still
+//!   bootstraps;
+//! - critics: 0.5 (Q_i(s, a) - y)^2 for both;
+//! - actor: sum_a pi(a|s) (alpha log pi(a|s) - min(Q1, Q2)(s, a)), against the critics as
+//!   they were before this update's critic step;
+//! - temperature: log_alpha (H(pi(.|s)) - H_target(s)) with H_target = ratio * ln(valid
+//!   actions), so alpha falls while the entropy is above its target;
+//! - Polyak averaging of the target critics.
+
+use crate::config::{ObservationShape, PolicyConfig};
+use crate::network::PolicyNet;
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::{log_softmax, softmax};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+
+/// Logits pushed this far down stand for "invalid": exp underflows to exactly 0, and, unlike
+/// -inf, a row with no valid action still gives a finite (uniform) softmax.
+pub const INVALID_LOGIT: f32 = -1e9;
+
+/// A batch of transitions, as flat host vectors (row-major).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Batch {
+    pub size: usize,
+    pub lidar: Vec<f32>,
+    pub target: Vec<f32>,
+    pub mask: Vec<f32>,
+    pub action: Vec<i64>,
+    pub reward: Vec<f32>,
+    /// 1 when the episode terminated at this transition (success, collision, stuck), else 0.
+    pub terminated: Vec<f32>,
+    pub next_lidar: Vec<f32>,
+    pub next_target: Vec<f32>,
+    pub next_mask: Vec<f32>,
+}
+
+/// Observation tensors.
+pub struct ObsTensors {
+    pub lidar: Tensor<2>,
+    pub target: Tensor<2>,
+    pub mask: Tensor<2>,
+}
+
+pub fn tensor2(data: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(data.to_vec(), [rows, cols]), device)
+}
+
+impl ObsTensors {
+    pub fn new(
+        lidar: &[f32],
+        target: &[f32],
+        mask: &[f32],
+        rows: usize,
+        shape: &ObservationShape,
+        device: &Device,
+    ) -> Self {
+        Self {
+            lidar: tensor2(lidar, rows, shape.beams, device),
+            target: tensor2(target, rows, shape.target, device),
+            mask: tensor2(mask, rows, shape.actions, device),
+        }
+    }
+
+    /// Which actions the mask allows.
+    pub fn valid(&self) -> Tensor<2, Bool> {
+        self.mask.clone().greater_elem(0.0)
+    }
+}
+
+/// (pi, log pi) of `logits`, invalid actions (where `valid` is false) at probability 0.
+pub fn masked_policy(logits: Tensor<2>, valid: Option<Tensor<2, Bool>>) -> (Tensor<2>, Tensor<2>) {
+    let l = match valid {
+        Some(v) => logits.mask_fill(v.bool_not(), INVALID_LOGIT),
+        None => logits,
+    };
+    (softmax(l.clone(), 1), log_softmax(l, 1))
+}
+
+/// V(s) = sum_a pi (q - alpha log pi), per row: [B].
+pub fn soft_value(probs: Tensor<2>, log_probs: Tensor<2>, q: Tensor<2>, alpha: f32) -> Tensor<1> {
+    let b = probs.dims()[0];
+    (probs * (q - log_probs.mul_scalar(alpha))).sum_dim(1).reshape([b])
+}
+
+/// y = r + gamma (1 - terminated) V(s').
+pub fn td_target(reward: Tensor<1>, terminated: Tensor<1>, next_value: Tensor<1>, gamma: f32) -> Tensor<1> {
+    reward + terminated.neg().add_scalar(1.0).mul(next_value).mul_scalar(gamma)
+}
+
+/// mean 0.5 (Q(s, a) - y)^2.
+pub fn critic_loss(q: Tensor<2>, actions: Tensor<1, Int>, y: Tensor<1>) -> Tensor<1> {
+    let b = q.dims()[0];
+    let qa: Tensor<1> = q.gather(1, actions.reshape([b, 1])).reshape([b]);
+    (qa - y).powi_scalar(2).mean().mul_scalar(0.5)
+}
+
+/// mean sum_a pi (alpha log pi - q).
+pub fn actor_loss(probs: Tensor<2>, log_probs: Tensor<2>, q: Tensor<2>, alpha: f32) -> Tensor<1> {
+    (probs * (log_probs.mul_scalar(alpha) - q)).sum_dim(1).mean()
+}
+
+/// H(pi) = -sum_a pi log pi, per row: [B].
+pub fn entropy(probs: Tensor<2>, log_probs: Tensor<2>) -> Tensor<1> {
+    let b = probs.dims()[0];
+    (probs * log_probs).sum_dim(1).neg().reshape([b])
+}
+
+/// Per-row target entropy: ratio * ln(max(valid actions, 1)) (all actions without masking).
+pub fn target_entropy(
+    valid: Option<Tensor<2, Bool>>,
+    rows: usize,
+    actions: usize,
+    ratio: f32,
+    device: &Device,
+) -> Tensor<1> {
+    let counts: Tensor<1> = match valid {
+        Some(v) => v.float().sum_dim(1).reshape([rows]),
+        None => Tensor::full([rows], actions as f32, device),
+    };
+    counts.clamp_min(1.0).log().mul_scalar(ratio)
+}
+
+/// The learned temperature, log alpha.
+#[derive(Module, Debug)]
+pub struct Temperature {
+    pub log_alpha: Param<Tensor<1>>,
+}
+
+impl Temperature {
+    fn new(alpha: f32, device: &Device) -> Self {
+        Self { log_alpha: Param::from_tensor(Tensor::full([1], alpha.ln(), device)) }
+    }
+
+    pub fn alpha(&self) -> f32 {
+        self.log_alpha.val().exp().into_scalar::<f32>()
+    }
+}
+
+/// The twin critics, trained by one optimizer.
+#[derive(Module, Debug)]
+pub struct Critics {
+    pub q1: PolicyNet,
+    pub q2: PolicyNet,
+}
+
+/// What one update did, for logs: a collapse of the entropy or a runaway Q shows here.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UpdateStats {
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+    pub alpha: f32,
+    pub entropy: f32,
+    pub q_mean: f32,
+}
+
+/// Copies `online` into `target` as target <- tau online + (1 - tau) target.
+struct Collect(Vec<Tensor<1>>);
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val().detach();
+        let n = t.shape().num_elements();
+        self.0.push(t.reshape([n]));
+    }
+}
+struct Polyak {
+    online: std::vec::IntoIter<Tensor<1>>,
+    tau: f32,
+}
+impl ModuleMapper for Polyak {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let online = self.online.next().expect("target and online have the same parameters");
+        let tau = self.tau;
+        param.map(|t| {
+            let dims = t.dims();
+            (t.mul_scalar(1.0 - tau) + online.reshape(dims).mul_scalar(tau)).detach()
+        })
+    }
+}
+
+/// Moves `target` a step `tau` towards `online`.
+pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
+    let mut c = Collect(Vec::new());
+    online.visit(&mut c);
+    target.map(&mut Polyak { online: c.0.into_iter(), tau }).no_grad()
+}
+
+/// The learner's whole state.
+pub struct Sac {
+    pub config: PolicyConfig,
+    pub shape: ObservationShape,
+    pub device: Device,
+    pub actor: PolicyNet,
+    pub critics: Critics,
+    pub targets: Critics,
+    pub temperature: Temperature,
+    pub actor_opt: ModuleOptimizer,
+    pub critic_opt: ModuleOptimizer,
+    pub alpha_opt: ModuleOptimizer,
+    /// Updates done.
+    pub updates: u64,
+}
+
+pub(crate) fn adam(config: &PolicyConfig) -> ModuleOptimizer {
+    let mut a = AdamConfig::new();
+    if config.grad_clip > 0.0 {
+        a = a.with_grad_clipping(Some(GradientClippingConfig::Norm(config.grad_clip)));
+    }
+    a.init()
+}
+
+impl Sac {
+    /// Fresh networks on the CPU (flex backend), with autodiff, initialised from seed 0.
+    pub fn new(config: PolicyConfig, shape: ObservationShape) -> Self {
+        Self::seeded(config, shape, 0)
+    }
+
+    /// Fresh networks initialised from `seed` (the same seed, the same initial weights).
+    pub fn seeded(config: PolicyConfig, shape: ObservationShape, seed: u64) -> Self {
+        let device = Device::flex().autodiff();
+        device.seed(seed);
+        Self::on_device(config, shape, device)
+    }
+
+    pub fn on_device(config: PolicyConfig, shape: ObservationShape, device: Device) -> Self {
+        let actor = PolicyNet::new(&config, &shape, &device);
+        let critics = Critics {
+            q1: PolicyNet::new(&config, &shape, &device),
+            q2: PolicyNet::new(&config, &shape, &device),
+        };
+        // The targets start as a copy of the critics' values in parameters of their own: a
+        // `clone().no_grad()` would share the critics' parameters and switch off their
+        // gradients too (burn parameters are shared handles).
+        let fresh = Critics {
+            q1: PolicyNet::new(&config, &shape, &device),
+            q2: PolicyNet::new(&config, &shape, &device),
+        };
+        let targets = polyak(fresh, &critics, 1.0);
+        let temperature = Temperature::new(config.initial_alpha, &device);
+        Self {
+            actor_opt: adam(&config),
+            critic_opt: adam(&config),
+            alpha_opt: AdamConfig::new().init(),
+            config,
+            shape,
+            device,
+            actor,
+            critics,
+            targets,
+            temperature,
+            updates: 0,
+        }
+    }
+
+    /// One SAC update on `batch`.
+    pub fn update(&mut self, batch: &Batch) -> UpdateStats {
+        let (b, shape, dev) = (batch.size, self.shape, self.device.clone());
+        let cfg = self.config.clone();
+        let obs = ObsTensors::new(&batch.lidar, &batch.target, &batch.mask, b, &shape, &dev);
+        let next = ObsTensors::new(&batch.next_lidar, &batch.next_target, &batch.next_mask, b, &shape, &dev);
+        let actions: Tensor<1, Int> = Tensor::from_data(TensorData::new(batch.action.clone(), [b]), &dev);
+        let reward: Tensor<1> = Tensor::from_data(TensorData::new(batch.reward.clone(), [b]), &dev);
+        let terminated: Tensor<1> = Tensor::from_data(TensorData::new(batch.terminated.clone(), [b]), &dev);
+        let alpha = self.temperature.alpha();
+        let valid = |o: &ObsTensors| cfg.masking.then(|| o.valid());
+
+        // Target: y = r + gamma (1 - terminated) V(s'), no gradient.
+        let logits_next =
+            self.actor.forward(next.lidar.clone(), next.target.clone(), next.mask.clone()).detach();
+        let (np, nlp) = masked_policy(logits_next, valid(&next));
+        let tq1 = self.targets.q1.forward(next.lidar.clone(), next.target.clone(), next.mask.clone());
+        let tq2 = self.targets.q2.forward(next.lidar, next.target, next.mask);
+        let v_next = soft_value(np, nlp, tq1.min_pair(tq2).detach(), alpha);
+        let y = td_target(reward, terminated, v_next, cfg.gamma).detach();
+
+        // Critics.
+        let q1 = self.critics.q1.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone());
+        let q2 = self.critics.q2.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone());
+        let q_mean = q1.clone().mean().into_scalar::<f32>();
+        // The actor is trained against these critics' values (held fixed), as they were
+        // before this step's critic update: two network passes fewer per update.
+        let q_min = q1.clone().min_pair(q2.clone()).detach();
+        let c_loss = critic_loss(q1, actions.clone(), y.clone()) + critic_loss(q2, actions, y);
+        let c_value = c_loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(c_loss.backward(), &self.critics);
+        self.critics = self.critic_opt.step(cfg.lr, self.critics.clone(), grads);
+
+        // Actor.
+        let logits_now = self.actor.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone());
+        let (p, lp) = masked_policy(logits_now, valid(&obs));
+        let a_loss = actor_loss(p.clone(), lp.clone(), q_min, alpha);
+        let a_value = a_loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(a_loss.backward(), &self.actor);
+        self.actor = self.actor_opt.step(cfg.lr, self.actor.clone(), grads);
+
+        // Temperature.
+        let h = entropy(p.detach(), lp.detach());
+        let h_mean = h.clone().mean().into_scalar::<f32>();
+        let h_target = target_entropy(valid(&obs), b, shape.actions, cfg.target_entropy_ratio, &dev);
+        let t_loss = (self.temperature.log_alpha.val() * (h - h_target).mean()).sum();
+        let grads = GradientsParams::from_grads(t_loss.backward(), &self.temperature);
+        self.temperature = self.alpha_opt.step(cfg.lr, self.temperature.clone(), grads);
+
+        self.targets = polyak(self.targets.clone(), &self.critics, cfg.tau);
+        self.updates += 1;
+        UpdateStats { critic_loss: c_value, actor_loss: a_value, alpha, entropy: h_mean, q_mean }
+    }
+}
+
+impl std::fmt::Debug for Sac {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sac")
+            .field("config", &self.config)
+            .field("shape", &self.shape)
+            .field("updates", &self.updates)
+            .finish_non_exhaustive()
+    }
+}

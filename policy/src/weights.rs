@@ -1,0 +1,235 @@
+//! Byte formats: actor weights (what the learner broadcasts and `serve` loads) and full
+//! learner checkpoints (weights, optimiser states, counters, config), both versioned and
+//! stamped with the config hash, so that a part built from another config refuses them
+//! with a clear error instead of loading garbage.
+//!
+//! Weights: `b"ESCW"`, format version (u32 LE), config hash (u64 LE), weights version
+//! (u64 LE: the learner's update count), then burn's record bytes.
+//!
+//! Checkpoint: `b"ESCK"`, format version (u32 LE), config hash (u64 LE), then named
+//! sections, each `name length (u16 LE), name, data length (u64 LE), data`.
+
+use crate::config::{ObservationShape, PolicyConfig, config_hash};
+use crate::network::PolicyNet;
+use crate::sac::{Critics, Sac, Temperature};
+use burn::module::Module;
+use burn::optim::AdamConfig;
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+pub const WEIGHTS_MAGIC: &[u8; 4] = b"ESCW";
+pub const CHECKPOINT_MAGIC: &[u8; 4] = b"ESCK";
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Why bytes were refused.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    #[error("not escape {what} (magic {found:?})")]
+    BadMagic { what: &'static str, found: Vec<u8> },
+    #[error("format version {0} is not supported (this build reads version {FORMAT_VERSION})")]
+    Version(u32),
+    #[error(
+        "made for a different network config (hash {found:016x}, this config is {expected:016x}): \
+         check [policy] (d_model, layers, heads, d_ff, hidden, mask_input) and the lidar beams / action count"
+    )]
+    ConfigMismatch { expected: u64, found: u64 },
+    #[error("truncated: {0}")]
+    Truncated(&'static str),
+    #[error("checkpoint section `{0}` is missing")]
+    Missing(String),
+    #[error("the weights do not fit the network: {0}")]
+    Record(String),
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("checkpoint config: {0}")]
+    Config(String),
+}
+
+fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
+    let bytes = m.clone().into_record().into_bytes().map_err(|e| WeightsError::Record(format!("{e:?}")))?;
+    Ok(bytes.to_vec())
+}
+
+fn load<M: Module>(m: M, data: &[u8]) -> Result<M, WeightsError> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(data.to_vec()))
+        .map_err(|e| WeightsError::Record(format!("{e:?}")))?;
+    m.try_load_record(record).map_err(|e| WeightsError::Record(format!("{e:?}")))
+}
+
+fn header(magic: &[u8; 4], hash: u64) -> Vec<u8> {
+    let mut v = Vec::with_capacity(16);
+    v.extend_from_slice(magic);
+    v.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    v.extend_from_slice(&hash.to_le_bytes());
+    v
+}
+
+/// Checks magic, version and hash; returns the rest.
+fn check_header<'a>(
+    bytes: &'a [u8],
+    magic: &[u8; 4],
+    what: &'static str,
+    expected: u64,
+) -> Result<&'a [u8], WeightsError> {
+    if bytes.len() < 16 {
+        return Err(WeightsError::Truncated("header"));
+    }
+    if &bytes[..4] != magic {
+        return Err(WeightsError::BadMagic { what, found: bytes[..4].to_vec() });
+    }
+    let version = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+    if version != FORMAT_VERSION {
+        return Err(WeightsError::Version(version));
+    }
+    let found = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
+    if found != expected {
+        return Err(WeightsError::ConfigMismatch { expected, found });
+    }
+    Ok(&bytes[16..])
+}
+
+/// Encodes the actor's weights, stamped with `version`.
+pub fn encode_actor(
+    actor: &PolicyNet,
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+    version: u64,
+) -> Result<Vec<u8>, WeightsError> {
+    let mut v = header(WEIGHTS_MAGIC, config_hash(config, shape));
+    v.extend_from_slice(&version.to_le_bytes());
+    v.extend(record_bytes(actor)?);
+    Ok(v)
+}
+
+/// Decodes actor weights for a network of `config` and `shape`: (actor, weights version).
+pub fn decode_actor(
+    bytes: &[u8],
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+    device: &Device,
+) -> Result<(PolicyNet, u64), WeightsError> {
+    let rest = check_header(bytes, WEIGHTS_MAGIC, "weights", config_hash(config, shape))?;
+    if rest.len() < 8 {
+        return Err(WeightsError::Truncated("weights version"));
+    }
+    let version = u64::from_le_bytes(rest[..8].try_into().expect("8 bytes"));
+    let actor = load(PolicyNet::new(config, shape, device), &rest[8..])?;
+    Ok((actor, version))
+}
+
+/// Extra counters a checkpoint carries besides the learner's own.
+pub type Counters = BTreeMap<String, u64>;
+
+/// Encodes the whole learner, with `counters` (environment steps, ...).
+pub fn encode_checkpoint(sac: &Sac, counters: &Counters) -> Result<Vec<u8>, WeightsError> {
+    let mut out = header(CHECKPOINT_MAGIC, config_hash(&sac.config, &sac.shape));
+    let mut section = |name: &str, data: &[u8]| {
+        out.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        out.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(&(data.len() as u64).to_le_bytes());
+        out.extend_from_slice(data);
+    };
+    let opt = |o: &burn::optim::ModuleOptimizer| {
+        o.clone().into_bytes().map(|b| b.to_vec()).map_err(|e| WeightsError::Record(format!("{e:?}")))
+    };
+    section(
+        "config",
+        toml::to_string(&sac.config).map_err(|e| WeightsError::Config(e.to_string()))?.as_bytes(),
+    );
+    section("shape", format!("{} {} {}", sac.shape.beams, sac.shape.target, sac.shape.actions).as_bytes());
+    section("actor", &record_bytes(&sac.actor)?);
+    section("critics", &record_bytes(&sac.critics)?);
+    section("targets", &record_bytes(&sac.targets)?);
+    section("temperature", &record_bytes(&sac.temperature)?);
+    section("actor_opt", &opt(&sac.actor_opt)?);
+    section("critic_opt", &opt(&sac.critic_opt)?);
+    section("alpha_opt", &opt(&sac.alpha_opt)?);
+    let mut all = counters.clone();
+    all.insert("updates".into(), sac.updates);
+    let text: String = all.iter().map(|(k, v)| format!("{k}={v}\n")).collect();
+    section("counters", text.as_bytes());
+    Ok(out)
+}
+
+/// Decodes a checkpoint made for `config` and `shape` (the config hash must match; the
+/// rest of `[policy]`, the learning rate say, may have changed and is taken from `config`).
+pub fn decode_checkpoint(
+    bytes: &[u8],
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+    device: &Device,
+) -> Result<(Sac, Counters), WeightsError> {
+    let mut rest = check_header(bytes, CHECKPOINT_MAGIC, "checkpoint", config_hash(config, shape))?;
+    let mut sections = BTreeMap::new();
+    while !rest.is_empty() {
+        if rest.len() < 2 {
+            return Err(WeightsError::Truncated("section name length"));
+        }
+        let n = u16::from_le_bytes([rest[0], rest[1]]) as usize;
+        let name = rest.get(2..2 + n).ok_or(WeightsError::Truncated("section name"))?;
+        let len_at = 2 + n;
+        let len = rest.get(len_at..len_at + 8).ok_or(WeightsError::Truncated("section length"))?;
+        let len = u64::from_le_bytes(len.try_into().expect("8 bytes")) as usize;
+        let data = rest.get(len_at + 8..len_at + 8 + len).ok_or(WeightsError::Truncated("section data"))?;
+        sections.insert(String::from_utf8_lossy(name).into_owned(), data);
+        rest = &rest[len_at + 8 + len..];
+    }
+    let get = |name: &str| sections.get(name).copied().ok_or_else(|| WeightsError::Missing(name.into()));
+    let mut sac = Sac::on_device(config.clone(), *shape, device.clone());
+    sac.actor = load(sac.actor, get("actor")?)?;
+    sac.critics = load::<Critics>(sac.critics, get("critics")?)?;
+    sac.targets = load::<Critics>(sac.targets, get("targets")?)?.no_grad();
+    sac.temperature = load::<Temperature>(sac.temperature, get("temperature")?)?;
+    // Each optimiser is built as `Sac` builds it (with this config's clipping), then given
+    // its saved state.
+    let opt = |fresh: burn::optim::ModuleOptimizer,
+               name: &str|
+     -> Result<burn::optim::ModuleOptimizer, WeightsError> {
+        fresh
+            .from_bytes(Bytes::from_bytes_vec(get(name)?.to_vec()))
+            .map_err(|e| WeightsError::Record(format!("{e:?}")))
+    };
+    sac.actor_opt = opt(crate::sac::adam(config), "actor_opt")?;
+    sac.critic_opt = opt(crate::sac::adam(config), "critic_opt")?;
+    sac.alpha_opt = opt(AdamConfig::new().init(), "alpha_opt")?;
+    let mut counters = Counters::new();
+    for line in String::from_utf8_lossy(get("counters")?).lines() {
+        if let Some((k, v)) = line.split_once('=') {
+            counters.insert(
+                k.to_string(),
+                v.parse().map_err(|_| WeightsError::Config(format!("counter {line:?}")))?,
+            );
+        }
+    }
+    sac.updates = counters.remove("updates").unwrap_or(0);
+    Ok((sac, counters))
+}
+
+/// Writes a checkpoint to `path` atomically (a temporary file, then a rename).
+pub fn save_checkpoint(path: &Path, sac: &Sac, counters: &Counters) -> Result<(), WeightsError> {
+    let bytes = encode_checkpoint(sac, counters)?;
+    let io = |source| WeightsError::Io { path: path.display().to_string(), source };
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Reads a checkpoint from `path`.
+pub fn load_checkpoint(
+    path: &Path,
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+    device: &Device,
+) -> Result<(Sac, Counters), WeightsError> {
+    let bytes = std::fs::read(path)
+        .map_err(|source| WeightsError::Io { path: path.display().to_string(), source })?;
+    decode_checkpoint(&bytes, config, shape, device)
+}

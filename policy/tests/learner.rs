@@ -1,0 +1,179 @@
+//! Weights, checkpoints and a learning sanity check of the SAC learner.
+
+use burn::tensor::Device;
+use escape_policy::inference::Policy;
+use escape_policy::weights::{
+    Counters, WeightsError, decode_actor, encode_actor, load_checkpoint, save_checkpoint,
+};
+use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const SHAPE: ObservationShape = ObservationShape { beams: 16, target: 5, actions: 6 };
+
+fn small() -> PolicyConfig {
+    PolicyConfig {
+        d_model: 16,
+        layers: 1,
+        heads: 2,
+        d_ff: 32,
+        hidden: 16,
+        batch: 32,
+        lr: 3e-3,
+        ..PolicyConfig::default()
+    }
+}
+
+/// A batch where action 3 pays 1 and ends the episode, every other action pays 0 and ends it;
+/// in half the states action 3 is masked out, and there action 1 pays 1.
+fn bandit_batch(rng: &mut ChaCha8Rng, n: usize, policy: Option<&Policy>) -> Batch {
+    let mut b = Batch { size: n, ..Batch::default() };
+    for _ in 0..n {
+        let lidar: Vec<f32> = (0..SHAPE.beams).map(|_| rng.random::<f32>()).collect();
+        let target: Vec<f32> = (0..5).map(|_| rng.random::<f32>()).collect();
+        let blocked = rng.random::<bool>();
+        let mask: Vec<f32> = (0..SHAPE.actions).map(|a| if blocked && a == 3 { 0.0 } else { 1.0 }).collect();
+        let action = match policy {
+            Some(p) if rng.random::<f32>() < 0.5 => p.act(&lidar, &target, &mask, Some(rng)).unwrap().action,
+            _ => loop {
+                let a = rng.random_range(0..SHAPE.actions);
+                if mask[a] > 0.0 {
+                    break a;
+                }
+            },
+        };
+        let good = if blocked { 1 } else { 3 };
+        b.reward.push(if action == good { 1.0 } else { 0.0 });
+        b.terminated.push(1.0);
+        b.action.push(action as i64);
+        b.next_lidar.extend(&lidar);
+        b.next_target.extend(&target);
+        b.next_mask.extend(&mask);
+        b.lidar.extend(lidar);
+        b.target.extend(target);
+        b.mask.extend(mask);
+    }
+    b
+}
+
+#[test]
+fn sac_learns_a_masked_bandit() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut sac = Sac::new(small(), SHAPE);
+    let mut stats = None;
+    for _ in 0..300 {
+        let policy = Policy::from_actor(&sac.actor, sac.config.clone(), SHAPE);
+        let batch = bandit_batch(&mut rng, 32, Some(&policy));
+        stats = Some(sac.update(&batch));
+    }
+    let s = stats.unwrap();
+    assert!(s.critic_loss.is_finite() && s.alpha > 0.0, "{s:?}");
+    let policy = Policy::from_actor(&sac.actor, sac.config.clone(), SHAPE);
+    let test = bandit_batch(&mut rng, 200, None);
+    let (mut right, mut masked_chosen) = (0, 0);
+    for i in 0..200 {
+        let m = &test.mask[i * 6..(i + 1) * 6];
+        let d = policy
+            .act::<ChaCha8Rng>(&test.lidar[i * 16..(i + 1) * 16], &test.target[i * 5..(i + 1) * 5], m, None)
+            .unwrap();
+        let good = if m[3] == 0.0 { 1 } else { 3 };
+        right += (d.action == good) as usize;
+        masked_chosen += (m[d.action] == 0.0) as usize;
+        assert_eq!(d.probs.iter().zip(m).filter(|(_, m)| **m == 0.0).map(|(p, _)| *p).sum::<f32>(), 0.0);
+    }
+    println!("bandit: {right}/200 greedy actions right after 300 updates; last update {s:?}");
+    assert_eq!(masked_chosen, 0, "a masked action was chosen");
+    assert!(right >= 180, "only {right}/200 right");
+}
+
+#[test]
+fn weights_round_trip_and_refuse_another_config() {
+    let sac = Sac::new(small(), SHAPE);
+    let bytes = encode_actor(&sac.actor, &sac.config, &SHAPE, 42).unwrap();
+    let dev = Device::flex();
+    let (actor, version) = decode_actor(&bytes, &small(), &SHAPE, &dev).unwrap();
+    assert_eq!(version, 42);
+    let a = Policy::from_actor(&sac.actor, small(), SHAPE);
+    let b = Policy::from_actor(&actor, small(), SHAPE);
+    let (l, t, m) = (vec![0.3f32; 16], vec![0.1f32; 5], vec![1.0f32; 6]);
+    assert_eq!(
+        a.act::<ChaCha8Rng>(&l, &t, &m, None).unwrap(),
+        b.act::<ChaCha8Rng>(&l, &t, &m, None).unwrap()
+    );
+
+    let other = PolicyConfig { d_model: 32, ..small() };
+    let e = decode_actor(&bytes, &other, &SHAPE, &dev).unwrap_err();
+    assert!(matches!(e, WeightsError::ConfigMismatch { .. }), "{e}");
+    assert!(e.to_string().contains("different network config"));
+    let e = decode_actor(&bytes, &small(), &ObservationShape { beams: 500, ..SHAPE }, &dev).unwrap_err();
+    assert!(matches!(e, WeightsError::ConfigMismatch { .. }));
+    assert!(matches!(decode_actor(&bytes[..10], &small(), &SHAPE, &dev), Err(WeightsError::Truncated(_))));
+    let mut bad = bytes.clone();
+    bad[0] = b'X';
+    assert!(matches!(decode_actor(&bad, &small(), &SHAPE, &dev), Err(WeightsError::BadMagic { .. })));
+    let mut v2 = bytes.clone();
+    v2[4] = 9;
+    assert!(matches!(decode_actor(&v2, &small(), &SHAPE, &dev), Err(WeightsError::Version(9))));
+    let e = decode_actor(&bytes[..bytes.len() - 100], &small(), &SHAPE, &dev).unwrap_err();
+    assert!(matches!(e, WeightsError::Record(_)), "{e}");
+    // A wrong-sized observation is an error, not a panic.
+    let e = a.act::<ChaCha8Rng>(&l[..3], &t, &m, None).unwrap_err();
+    assert_eq!((e.field, e.got, e.expected), ("lidar", 3, 16));
+}
+
+#[test]
+fn a_checkpoint_resumes_exactly() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut a = Sac::new(small(), SHAPE);
+    for _ in 0..3 {
+        a.update(&bandit_batch(&mut rng, 32, None));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("learner.ckpt");
+    let mut counters = Counters::new();
+    counters.insert("env_steps".into(), 1234);
+    save_checkpoint(&path, &a, &counters).unwrap();
+    let (mut b, back) = load_checkpoint(&path, &small(), &SHAPE, &a.device).unwrap();
+    assert_eq!(b.updates, 3);
+    assert_eq!(back.get("env_steps"), Some(&1234));
+    // The same next update on both: the same weights (optimiser moments included).
+    let batch = bandit_batch(&mut rng, 32, None);
+    let sa = a.update(&batch);
+    let sb = b.update(&batch);
+    assert!((sa.critic_loss - sb.critic_loss).abs() < 1e-5, "{sa:?} vs {sb:?}");
+    let pa = Policy::from_actor(&a.actor, small(), SHAPE);
+    let pb = Policy::from_actor(&b.actor, small(), SHAPE);
+    let (l, t, m) = (vec![0.7f32; 16], vec![0.2f32; 5], vec![1.0f32; 6]);
+    let (da, db) =
+        (pa.act::<ChaCha8Rng>(&l, &t, &m, None).unwrap(), pb.act::<ChaCha8Rng>(&l, &t, &m, None).unwrap());
+    for (x, y) in da.probs.iter().zip(&db.probs) {
+        assert!((x - y).abs() < 1e-6, "{:?} vs {:?}", da.probs, db.probs);
+    }
+    // Another config refuses the checkpoint.
+    let e = load_checkpoint(&path, &PolicyConfig { heads: 4, ..small() }, &SHAPE, &a.device).unwrap_err();
+    assert!(matches!(e, WeightsError::ConfigMismatch { .. }), "{e}");
+    let e = load_checkpoint(&dir.path().join("none.ckpt"), &small(), &SHAPE, &a.device).unwrap_err();
+    assert!(e.to_string().contains("none.ckpt"));
+}
+
+#[test]
+fn targets_follow_the_critics_by_tau() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut sac = Sac::new(PolicyConfig { tau: 1.0, ..small() }, SHAPE);
+    sac.update(&bandit_batch(&mut rng, 32, None));
+    // With tau = 1 the targets equal the critics after an update.
+    let (l, t, m) = (vec![0.5f32; 16], vec![0.5f32; 5], vec![1.0f32; 6]);
+    let dev = sac.device.clone();
+    let obs = escape_policy::sac::ObsTensors::new(&l, &t, &m, 1, &SHAPE, &dev);
+    let q = sac
+        .critics
+        .q1
+        .forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone())
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    let tq = sac.targets.q1.forward(obs.lidar, obs.target, obs.mask).into_data().try_to_vec::<f32>().unwrap();
+    for (a, b) in q.iter().zip(&tq) {
+        assert!((a - b).abs() < 1e-5, "{q:?} vs {tq:?}");
+    }
+}

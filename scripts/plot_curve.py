@@ -1,0 +1,42 @@
+"""Plots a learning curve written by `escape train` (runs/<name>/curve.csv) to PNG.
+
+usage: python3 scripts/plot_curve.py runs/NAME/curve.csv OUT.png [TITLE]
+Needs matplotlib (pip install matplotlib); a development tool, not part of the build.
+"""
+import csv
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def main() -> None:
+    path, out = sys.argv[1], sys.argv[2]
+    title = sys.argv[3] if len(sys.argv) > 3 else path
+    rows = list(csv.DictReader(open(path)))
+    t = [float(r["seconds"]) / 60 for r in rows]
+    steps = [int(r["env_steps"]) / 1000 for r in rows]
+    succ = [float(r["success_recent"]) for r in rows]
+    ent = [float(r["entropy"]) for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    axes[0].plot(t, succ)
+    axes[0].set_xlabel("wall clock (min)")
+    axes[0].set_ylabel("success, last 200 training episodes")
+    axes[0].set_ylim(0, 1)
+    axes[1].plot(steps, succ)
+    axes[1].set_xlabel("environment steps (thousands)")
+    axes[1].set_ylim(0, 1)
+    axes[2].plot(steps, ent, color="tab:orange")
+    axes[2].set_xlabel("environment steps (thousands)")
+    axes[2].set_ylabel("policy entropy (nats; ln 42 = 3.74)")
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+
+
+if __name__ == "__main__":
+    main()

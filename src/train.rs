@@ -1,0 +1,523 @@
+//! `escape train`: training in one process — environments on the training set with the
+//! hybrid A* guide, an in-memory replay buffer and the SAC learner, with a progress line, a
+//! learning-curve CSV and periodic checkpoints. The distributed service (replay, learner
+//! and actors over gRPC, issue #6) will wire the same parts over the network.
+
+use crate::config::Config;
+use anyhow::{Context, Result, bail};
+use escape_policy::inference::Policy;
+use escape_policy::weights::{Counters, encode_actor, save_checkpoint};
+use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
+use escape_sim::planning::guide::Guide;
+use escape_sim::scenario::sets::{SetName, generate_set};
+use escape_sim::scenario::{Category, Scenario};
+use escape_sim::{Env, EnvSpec, Observation, Outcome, Pose, World};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Method: ours (mask + guide), sac-am (mask only), sac-hy (guide only), sac (neither).
+    #[arg(long, default_value = "ours")]
+    pub method: String,
+    /// Stop after this many minutes of wall clock.
+    #[arg(long, default_value_t = 60.0)]
+    pub minutes: f64,
+    /// Stop after this many environment steps (0 = no limit).
+    #[arg(long, default_value_t = 0)]
+    pub env_steps: u64,
+    /// Environments stepped together (their actions come from one batched inference).
+    #[arg(long, default_value_t = 8)]
+    pub envs: usize,
+    /// Train on these categories of the training set (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "simple,N,N+C,N+C+S,N+C+S+L")]
+    pub categories: Vec<String>,
+    /// Output folder: learner.ckpt, actor.weights, curve.csv, config.toml.
+    #[arg(long, default_value = "runs/default")]
+    pub out: PathBuf,
+    /// Environment steps per SAC update (the inverse of the update ratio; SPEC's
+    /// samples-per-insert 16 at batch 256 is 16).
+    #[arg(long, default_value_t = 16)]
+    pub steps_per_update: u64,
+    /// Transitions collected before the first update.
+    #[arg(long, default_value_t = 5000)]
+    pub learning_starts: usize,
+    /// Replay capacity, transitions.
+    #[arg(long, default_value_t = 200_000)]
+    pub replay: usize,
+    /// Probability that an episode is guided by A* at the start of training, falling
+    /// linearly to `guide_end` at the end.
+    #[arg(long, default_value_t = 0.5)]
+    pub guide_start: f64,
+    #[arg(long, default_value_t = 0.1)]
+    pub guide_end: f64,
+    /// Seed of the run (environments, replay sampling, exploration).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// A compact in-memory replay buffer with FIFO eviction and uniform sampling.
+pub struct Replay {
+    capacity: usize,
+    len: usize,
+    next: usize,
+    beams: usize,
+    actions: usize,
+    /// lidar as u16 of range_max / 65535, obs and next obs.
+    lidar: Vec<u16>,
+    next_lidar: Vec<u16>,
+    target: Vec<f32>,
+    next_target: Vec<f32>,
+    mask: Vec<u8>,
+    next_mask: Vec<u8>,
+    action: Vec<u8>,
+    reward: Vec<f32>,
+    terminated: Vec<u8>,
+}
+
+fn q16(x: f32) -> u16 {
+    (x.clamp(0.0, 1.0) * 65535.0).round() as u16
+}
+fn q8(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 250.0).round() as u8
+}
+
+impl Replay {
+    pub fn new(capacity: usize, beams: usize, actions: usize) -> Self {
+        Self {
+            capacity,
+            len: 0,
+            next: 0,
+            beams,
+            actions,
+            lidar: vec![0; capacity * beams],
+            next_lidar: vec![0; capacity * beams],
+            target: vec![0.0; capacity * 5],
+            next_target: vec![0.0; capacity * 5],
+            mask: vec![0; capacity * actions],
+            next_mask: vec![0; capacity * actions],
+            action: vec![0; capacity],
+            reward: vec![0.0; capacity],
+            terminated: vec![0; capacity],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn push(
+        &mut self,
+        obs: &Observation,
+        action: usize,
+        reward: f32,
+        terminated: bool,
+        next: &Observation,
+    ) {
+        let i = self.next;
+        let (b, a) = (self.beams, self.actions);
+        for (d, s) in self.lidar[i * b..(i + 1) * b].iter_mut().zip(&obs.lidar) {
+            *d = q16(*s);
+        }
+        for (d, s) in self.next_lidar[i * b..(i + 1) * b].iter_mut().zip(&next.lidar) {
+            *d = q16(*s);
+        }
+        self.target[i * 5..(i + 1) * 5].copy_from_slice(&obs.target);
+        self.next_target[i * 5..(i + 1) * 5].copy_from_slice(&next.target);
+        for (d, s) in self.mask[i * a..(i + 1) * a].iter_mut().zip(&obs.mask) {
+            *d = q8(*s);
+        }
+        for (d, s) in self.next_mask[i * a..(i + 1) * a].iter_mut().zip(&next.mask) {
+            *d = q8(*s);
+        }
+        self.action[i] = action as u8;
+        self.reward[i] = reward;
+        self.terminated[i] = terminated as u8;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Batch {
+        let (b, a) = (self.beams, self.actions);
+        let mut out = Batch { size: n, ..Batch::default() };
+        for _ in 0..n {
+            let i = rng.random_range(0..self.len);
+            out.lidar.extend(self.lidar[i * b..(i + 1) * b].iter().map(|&x| x as f32 / 65535.0));
+            out.next_lidar.extend(self.next_lidar[i * b..(i + 1) * b].iter().map(|&x| x as f32 / 65535.0));
+            out.target.extend_from_slice(&self.target[i * 5..(i + 1) * 5]);
+            out.next_target.extend_from_slice(&self.next_target[i * 5..(i + 1) * 5]);
+            out.mask.extend(self.mask[i * a..(i + 1) * a].iter().map(|&x| x as f32 / 250.0));
+            out.next_mask.extend(self.next_mask[i * a..(i + 1) * a].iter().map(|&x| x as f32 / 250.0));
+            out.action.push(self.action[i] as i64);
+            out.reward.push(self.reward[i]);
+            out.terminated.push(self.terminated[i] as f32);
+        }
+        out
+    }
+}
+
+/// Where an episode starts and ends: a training scenario with its start on the walk and its
+/// target at the walk's end.
+pub struct Task {
+    pub world: Arc<World>,
+    pub start: Pose,
+    pub target: Pose,
+    pub bounds: (glam::Vec2, glam::Vec2),
+    pub category: Option<Category>,
+}
+
+/// One environment with its episode state.
+struct Slot {
+    env: Env,
+    obs: Observation,
+    guide: Option<Guide>,
+    category: Option<Category>,
+}
+
+/// The training loop's parts, so that tests can drive it on their own tasks.
+pub struct Trainer {
+    pub sac: Sac,
+    pub replay: Replay,
+    pub shape: ObservationShape,
+    spec: Arc<EnvSpec>,
+    slots: Vec<Slot>,
+    rng: ChaCha8Rng,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub guided_steps: u64,
+    /// Last outcomes, for the progress line and the curve.
+    pub recent: VecDeque<(Option<Category>, bool)>,
+    guide_config: escape_sim::planning::guide::GuideConfig,
+}
+
+impl Trainer {
+    pub fn new(config: &Config, policy: PolicyConfig, envs: usize, replay: usize, seed: u64) -> Result<Self> {
+        let mut sim = config.sim();
+        sim.mask.enforce = policy.masking;
+        let spec = EnvSpec::new(sim)?;
+        let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
+        let slots = (0..envs.max(1))
+            .map(|i| Slot {
+                env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
+                obs: Observation::default(),
+                guide: None,
+                category: None,
+            })
+            .collect();
+        Ok(Self {
+            sac: Sac::seeded(policy, shape, seed),
+            replay: Replay::new(replay.max(1000), shape.beams, shape.actions),
+            shape,
+            spec,
+            slots,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            env_steps: 0,
+            episodes: 0,
+            guided_steps: 0,
+            recent: VecDeque::new(),
+            guide_config: config.guide.clone(),
+        })
+    }
+
+    fn reset(&mut self, i: usize, task: &Task, guided: bool) {
+        let slot = &mut self.slots[i];
+        match slot.env.reset(Arc::clone(&task.world), task.start, task.target) {
+            Ok(obs) => slot.obs = obs,
+            Err(e) => panic!("a training task starts in collision: {e}"),
+        }
+        slot.category = task.category;
+        slot.guide = guided
+            .then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &self.guide_config));
+    }
+
+    /// Steps every environment once (new tasks from `next_task` where an episode ended),
+    /// and returns how many steps were taken.
+    pub fn step(
+        &mut self,
+        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+        guide_probability: f64,
+    ) -> usize {
+        for i in 0..self.slots.len() {
+            if self.slots[i].obs.lidar.is_empty() {
+                let task = next_task(&mut self.rng);
+                let guided = self.rng.random::<f64>() < guide_probability;
+                self.reset(i, &task, guided);
+            }
+        }
+        let n = self.slots.len();
+        let policy = Policy::from_actor(&self.sac.actor, self.sac.config.clone(), self.shape);
+        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
+        for s in &self.slots {
+            l.extend_from_slice(&s.obs.lidar);
+            t.extend_from_slice(&s.obs.target);
+            m.extend_from_slice(&s.obs.mask);
+        }
+        let decisions = policy
+            .act_batch(&l, &t, &m, n, Some(&mut self.rng))
+            .expect("observations have the policy's shape");
+        for (i, d) in decisions.into_iter().enumerate() {
+            let pose = self.slots[i].env.pose();
+            let guided = self.slots[i].guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions));
+            let action = guided.unwrap_or(d.action);
+            self.guided_steps += guided.is_some() as u64;
+            let slot = &mut self.slots[i];
+            let step = slot.env.step(action).expect("a valid action of a running episode");
+            self.replay.push(&slot.obs, action, step.reward.total(), step.terminated, &step.observation);
+            self.env_steps += 1;
+            if let Some(o) = step.outcome {
+                self.episodes += 1;
+                self.recent.push_back((slot.category, o == Outcome::Success));
+                if self.recent.len() > 200 {
+                    self.recent.pop_front();
+                }
+                slot.obs = Observation::default();
+            } else {
+                slot.obs = step.observation;
+            }
+        }
+        n
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        if self.recent.is_empty() {
+            0.0
+        } else {
+            self.recent.iter().filter(|r| r.1).count() as f64 / self.recent.len() as f64
+        }
+    }
+
+    pub fn update(&mut self) -> escape_policy::UpdateStats {
+        let batch = self.replay.sample(self.sac.config.batch, &mut self.rng);
+        self.sac.update(&batch)
+    }
+}
+
+/// A task from a training scenario: the start on the walk's first 0.1 m, the target at its end.
+pub fn task_from(s: &Scenario) -> Result<Task> {
+    Ok(Task {
+        world: Arc::new(s.world()?),
+        start: s.start,
+        target: s.target,
+        bounds: (s.bounds.min.into(), s.bounds.max.into()),
+        category: s.category,
+    })
+}
+
+pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
+    let policy = config
+        .policy
+        .clone()
+        .for_method(&args.method)
+        .with_context(|| format!("unknown method {:?}: one of ours, sac-am, sac-hy, sac", args.method))?;
+    let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
+    let cats: Vec<Category> = args
+        .categories
+        .iter()
+        .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
+        .collect::<Result<_>>()?;
+    if args.envs == 0 || args.steps_per_update == 0 {
+        bail!("--envs and --steps-per-update must be at least 1");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let t0 = Instant::now();
+    let train: Vec<Scenario> =
+        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, 2, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
+            .collect();
+    if train.is_empty() {
+        bail!("no training scenarios in the chosen categories");
+    }
+    let tasks: Vec<Task> = train.iter().map(task_from).collect::<Result<_>>()?;
+    eprintln!(
+        "escape train: method {}, {} training scenarios ({}), generated in {:.1} s; writing to {}",
+        args.method,
+        tasks.len(),
+        args.categories.join(","),
+        t0.elapsed().as_secs_f64(),
+        args.out.display()
+    );
+    std::fs::write(args.out.join("config.toml"), config.to_toml())?;
+    let mut trainer = Trainer::new(config, policy, args.envs, args.replay, args.seed)?;
+    let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
+    writeln!(
+        curve,
+        "seconds,env_steps,updates,episodes,success_recent,alpha,entropy,critic_loss,guided_fraction"
+    )?;
+    let start = Instant::now();
+    let limit = args.minutes * 60.0;
+    let (mut last_print, mut last_ckpt) = (0.0f64, 0.0f64);
+    let mut stats = escape_policy::UpdateStats::default();
+    let mut owed = 0.0f64;
+    let save = |trainer: &Trainer| -> Result<()> {
+        let mut counters = Counters::new();
+        counters.insert("env_steps".into(), trainer.env_steps);
+        counters.insert("episodes".into(), trainer.episodes);
+        save_checkpoint(&args.out.join("learner.ckpt"), &trainer.sac, &counters)?;
+        let w = encode_actor(&trainer.sac.actor, &trainer.sac.config, &trainer.shape, trainer.sac.updates)?;
+        escape_sim::scenario::write_atomic(&args.out.join("actor.weights"), &w)?;
+        Ok(())
+    };
+    loop {
+        let elapsed = start.elapsed().as_secs_f64();
+        if elapsed >= limit || (args.env_steps > 0 && trainer.env_steps >= args.env_steps) {
+            break;
+        }
+        let progress = (elapsed / limit).max(if args.env_steps > 0 {
+            trainer.env_steps as f64 / args.env_steps as f64
+        } else {
+            0.0
+        });
+        let p_guide = if guide_on {
+            args.guide_start + (args.guide_end - args.guide_start) * progress.min(1.0)
+        } else {
+            0.0
+        };
+        let mut next = |rng: &mut ChaCha8Rng| {
+            let t = &tasks[rng.random_range(0..tasks.len())];
+            Task {
+                world: Arc::clone(&t.world),
+                start: t.start,
+                target: t.target,
+                bounds: t.bounds,
+                category: t.category,
+            }
+        };
+        let n = trainer.step(&mut next, p_guide);
+        if trainer.replay.len() >= args.learning_starts {
+            owed += n as f64 / args.steps_per_update as f64;
+            while owed >= 1.0 {
+                stats = trainer.update();
+                owed -= 1.0;
+            }
+        }
+        let elapsed = start.elapsed().as_secs_f64();
+        if elapsed - last_print >= 5.0 {
+            last_print = elapsed;
+            let guided = trainer.guided_steps as f64 / trainer.env_steps.max(1) as f64;
+            eprintln!(
+                "[{:>6.0} s] env steps {:>8} ({:.0}/s)  updates {:>6} ({:.1}/s)  episodes {:>5}  success(last {}) {:.2}  alpha {:.3}  entropy {:.2}  guided {:.2}",
+                elapsed,
+                trainer.env_steps,
+                trainer.env_steps as f64 / elapsed,
+                trainer.sac.updates,
+                trainer.sac.updates as f64 / elapsed,
+                trainer.episodes,
+                trainer.recent.len(),
+                trainer.success_rate(),
+                stats.alpha,
+                stats.entropy,
+                guided
+            );
+            writeln!(
+                curve,
+                "{elapsed:.1},{},{},{},{:.4},{:.4},{:.4},{:.5},{guided:.4}",
+                trainer.env_steps,
+                trainer.sac.updates,
+                trainer.episodes,
+                trainer.success_rate(),
+                stats.alpha,
+                stats.entropy,
+                stats.critic_loss
+            )?;
+            curve.flush()?;
+        }
+        if elapsed - last_ckpt >= 300.0 {
+            last_ckpt = elapsed;
+            save(&trainer)?;
+        }
+    }
+    save(&trainer)?;
+    eprintln!(
+        "done: {} env steps, {} updates, {} episodes in {:.0} s; recent success {:.2}; checkpoint {}",
+        trainer.env_steps,
+        trainer.sac.updates,
+        trainer.episodes,
+        start.elapsed().as_secs_f64(),
+        trainer.success_rate(),
+        args.out.join("learner.ckpt").display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An open room and a target 0.45 m away in a random direction: SAC learns to turn and
+    /// drive there (greedy, on fresh directions), which a constant action cannot do.
+    #[test]
+    fn learns_to_reach_a_near_target_in_an_open_room() {
+        let config = Config::default();
+        let policy = PolicyConfig {
+            d_model: 32,
+            hidden: 32,
+            d_ff: 64,
+            batch: 64,
+            lr: 1e-3,
+            ..PolicyConfig::default()
+        };
+        let mut trainer = Trainer::new(&config, policy, 8, 50_000, 5).unwrap();
+        let world = Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap());
+        let bounds = (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1));
+        let make = |rng: &mut ChaCha8Rng| {
+            let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            let start = Pose::new(0.0, 0.0, 0.0);
+            let target = Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi);
+            Task { world: Arc::clone(&world), start, target, bounds, category: None }
+        };
+        // Greedy evaluation on fresh headings.
+        let spec = EnvSpec::new(config.sim()).unwrap();
+        let evaluate = |sac: &Sac| {
+            let policy = Policy::from_actor(
+                &sac.actor,
+                sac.config.clone(),
+                ObservationShape { beams: 500, target: 5, actions: 42 },
+            );
+            let mut rng = ChaCha8Rng::seed_from_u64(77);
+            let mut successes = 0;
+            for k in 0..20 {
+                let task = make(&mut rng);
+                let mut env = Env::new(Arc::clone(&spec), k);
+                let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
+                for _ in 0..60 {
+                    let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
+                    let s = env.step(d.action).unwrap();
+                    obs = s.observation;
+                    if let Some(o) = s.outcome {
+                        successes += (o == Outcome::Success) as usize;
+                        break;
+                    }
+                }
+            }
+            successes
+        };
+        let before = evaluate(&trainer.sac);
+        let mut next = make;
+        while trainer.env_steps < 12_000 {
+            let n = trainer.step(&mut next, 0.0);
+            if trainer.replay.len() >= 500 {
+                for _ in 0..(n / 4).max(1) {
+                    trainer.update();
+                }
+            }
+        }
+        let successes = evaluate(&trainer.sac);
+        println!(
+            "near-target task: {before}/20 greedy successes untrained, {successes}/20 after {} env steps, {} updates",
+            trainer.env_steps, trainer.sac.updates
+        );
+        assert!(
+            before <= 8,
+            "the untrained policy already reaches the target {before}/20 times: the task proves nothing"
+        );
+        assert!(successes >= 16, "only {successes}/20");
+    }
+}
