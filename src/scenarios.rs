@@ -45,12 +45,19 @@ pub enum Scenarios {
         files: Vec<PathBuf>,
     },
     /// Draw a scenario to PNG: obstacles, the start (red) and target (blue) footprints, and
-    /// the generator's walk (grey).
+    /// the generator's walk (grey); with --mcap, an episode's trajectory over it, footprints
+    /// graded from red (start) to blue (end) as in the paper's figures.
     Render {
         file: PathBuf,
         /// Output PNG (default: the scenario's path with .png).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// An MCAP log of `escape eval --mcap` whose episode ran in this scenario.
+        #[arg(long, value_name = "LOG")]
+        mcap: Option<PathBuf>,
+        /// Which episode of the log (0 = the first).
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
     },
     /// Import a ROS map_server / Nav2 map (YAML + PGM) with a start and a target as a
     /// scenario.
@@ -137,10 +144,25 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
             }
             Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
         }
-        Scenarios::Render { file, out } => {
-            let s = Scenario::load(file, &footprint)?;
+        Scenarios::Render { file, out, mcap, episode } => {
+            let mut s = Scenario::load(file, &footprint)?;
             let out = out.clone().unwrap_or_else(|| file.with_extension("png"));
-            crate::render::render(&s, &footprint, &out)?;
+            match mcap {
+                None => crate::render::render(&s, &footprint, &out)?,
+                Some(log) => {
+                    let episodes = escape_eval::mcap_log::read_episodes(log)?;
+                    let e = episodes.get(*episode).with_context(|| {
+                        format!("{} has {} episode(s), not {}", log.display(), episodes.len(), episode + 1)
+                    })?;
+                    if let Some(first) = e.poses.first() {
+                        s.start = *first;
+                    }
+                    if let Some(t) = e.target {
+                        s.target = t;
+                    }
+                    crate::render::render_episode(&s, &footprint, &e.poses, None, &out)?;
+                }
+            }
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }

@@ -136,8 +136,22 @@ fn eval_prints_tables_and_writes_json_mcap_and_pictures() {
     let json = dir.path().join("eval.json");
     let mcap = dir.path().join("mcap");
     let pngs = dir.path().join("png");
+    let sets = dir.path().join("sets");
+    let o = escape(&[
+        "scenarios",
+        "generate",
+        "--only",
+        "test",
+        "--out",
+        sets.to_str().unwrap(),
+        "--set",
+        "scenarios.test=10",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = escape(&[
         "eval",
+        "--scenarios",
+        sets.to_str().unwrap(),
         "--methods",
         "ros-nav@0.20,rrt@0.18",
         "--per-category",
@@ -163,6 +177,24 @@ fn eval_prints_tables_and_writes_json_mcap_and_pictures() {
     // Episodes 0 and 5 of each method are logged and drawn.
     assert_eq!(std::fs::read_dir(&mcap).unwrap().count(), 4);
     assert_eq!(std::fs::read_dir(&pngs).unwrap().count(), 4);
+    // An episode's trajectory drawn over its scenario, from the MCAP log.
+    let report_results = report["results"]["rrt@0.18"].as_array().unwrap();
+    let scenario_index = report_results[5]["scenario"].as_u64().unwrap() as usize;
+    let mut files: Vec<_> =
+        std::fs::read_dir(sets.join("test")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    let traj = dir.path().join("traj.png");
+    let o = escape(&[
+        "scenarios",
+        "render",
+        files[scenario_index].to_str().unwrap(),
+        "--mcap",
+        mcap.join("rrt-0.18-episode-0005.mcap").to_str().unwrap(),
+        "--out",
+        traj.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(&std::fs::read(&traj).unwrap()[..4], b"\x89PNG");
     let o = escape(&["eval", "--methods", "dwa@0.2", "--per-category", "1"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("unknown method \"dwa@0.2\""));
 }

@@ -273,3 +273,51 @@ pub fn write_episodes(
     writer.close().map_err(|e| err(e.to_string()))?;
     Ok(())
 }
+
+/// One episode read back from a log: the robot's poses (from `/tf`) and the target (from the
+/// `/scene` target entity).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoggedEpisode {
+    pub poses: Vec<Pose>,
+    pub target: Option<Pose>,
+}
+
+fn yaw(q: &Quaternion) -> f32 {
+    (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z)) as f32
+}
+
+/// Reads the episodes of a log written by [`write_episodes`], in order.
+pub fn read_episodes(path: &Path) -> Result<Vec<LoggedEpisode>, LogError> {
+    use foxglove::Decode;
+    let err = |problem: String| LogError { path: path.display().to_string(), problem };
+    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    let mut episodes = Vec::new();
+    let mut current = LoggedEpisode { poses: Vec::new(), target: None };
+    for message in mcap::MessageStream::new(&bytes).map_err(|e| err(e.to_string()))? {
+        let message = message.map_err(|e| err(e.to_string()))?;
+        match message.channel.topic.as_str() {
+            "/tf" => {
+                let tf = FrameTransform::decode(&message.data[..]).map_err(|e| err(format!("/tf: {e}")))?;
+                let (t, r) = (tf.translation.unwrap_or_default(), tf.rotation.unwrap_or_default());
+                current.poses.push(Pose::new(t.x as f32, t.y as f32, yaw(&r)));
+            }
+            "/scene" => {
+                let scene =
+                    SceneUpdate::decode(&message.data[..]).map_err(|e| err(format!("/scene: {e}")))?;
+                for e in scene.entities.iter().filter(|e| e.id == "target") {
+                    if let Some(p) = e.cubes.first().and_then(|c| c.pose) {
+                        let (t, r) = (p.position.unwrap_or_default(), p.orientation.unwrap_or_default());
+                        current.target = Some(Pose::new(t.x as f32, t.y as f32, yaw(&r)));
+                    }
+                }
+            }
+            "/episode" => episodes
+                .push(std::mem::replace(&mut current, LoggedEpisode { poses: Vec::new(), target: None })),
+            _ => {}
+        }
+    }
+    if !current.poses.is_empty() {
+        episodes.push(current);
+    }
+    Ok(episodes)
+}

@@ -52,4 +52,17 @@ fn python_mcap_reads_what_we_wrote() {
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     println!("python mcap summary: {summary}");
     assert_eq!(summary["schemas"]["/scan"], "foxglove.LaserScan");
+
+    // Our own reader gives the trajectories back (for `escape scenarios render --mcap`).
+    let back = escape_eval::mcap_log::read_episodes(&log).unwrap();
+    assert_eq!(back.len(), 3);
+    for (b, t) in back.iter().zip(&traces) {
+        assert_eq!(b.poses.len(), t.steps.len() + 1);
+        let last = t.steps.last().unwrap().pose;
+        let got = b.poses.last().unwrap();
+        assert!((got.x - last.x).abs() < 1e-5 && (got.y - last.y).abs() < 1e-5);
+        assert!(escape_sim::geometry::wrap_angle(got.theta - last.theta).abs() < 1e-4);
+        let tg = b.target.unwrap();
+        assert!((tg.x - t.target.x).abs() < 1e-5 && (tg.y - t.target.y).abs() < 1e-5);
+    }
 }
