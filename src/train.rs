@@ -23,7 +23,8 @@ use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// Method: ours (mask + guide), sac-am (mask only), sac-hy (guide only), sac (neither).
+    /// Method: ours (mask + guide), sac-am (mask only), sac-hy (guide only), sac (neither),
+    /// ppo (on-policy, the same network, mask on).
     #[arg(long, default_value = "ours")]
     pub method: String,
     /// Stop after this many minutes of wall clock.
@@ -298,6 +299,183 @@ impl Trainer {
     }
 }
 
+/// PPO's on-policy loop over the same environments.
+pub struct PpoRunner {
+    pub ppo: escape_policy::ppo::Ppo,
+    slots: Vec<Slot>,
+    rng: ChaCha8Rng,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub recent: VecDeque<(Option<Category>, bool)>,
+}
+
+impl PpoRunner {
+    pub fn new(config: &Config, policy: PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
+        let mut sim = config.sim();
+        sim.mask.enforce = policy.masking;
+        let spec = EnvSpec::new(sim)?;
+        let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
+        let slots = (0..envs.max(1))
+            .map(|i| Slot {
+                env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
+                obs: Observation::default(),
+                guide: None,
+                category: None,
+            })
+            .collect();
+        let ppo =
+            escape_policy::ppo::Ppo::seeded(policy, escape_policy::ppo::PpoConfig::default(), shape, seed);
+        Ok(Self {
+            ppo,
+            slots,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            env_steps: 0,
+            episodes: 0,
+            recent: VecDeque::new(),
+        })
+    }
+
+    fn flat(obs: &[&Observation]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
+        for o in obs {
+            l.extend_from_slice(&o.lidar);
+            t.extend_from_slice(&o.target);
+            m.extend_from_slice(&o.mask);
+        }
+        (l, t, m)
+    }
+
+    /// Collects `steps` steps of every environment with the current policy.
+    pub fn collect(
+        &mut self,
+        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+        steps: usize,
+    ) -> escape_policy::ppo::Rollout {
+        let n = self.slots.len();
+        let shape = self.ppo.shape;
+        let mut r = escape_policy::ppo::Rollout { envs: n, steps, ..Default::default() };
+        for _ in 0..steps {
+            for i in 0..n {
+                if self.slots[i].obs.lidar.is_empty() {
+                    let task = next_task(&mut self.rng);
+                    let slot = &mut self.slots[i];
+                    slot.obs = slot
+                        .env
+                        .reset(Arc::clone(&task.world), task.start, task.target)
+                        .expect("a free start");
+                    slot.category = task.category;
+                }
+            }
+            let policy = Policy::from_actor(&self.ppo.actor, self.ppo.config.clone(), shape);
+            let (l, t, m) = Self::flat(&self.slots.iter().map(|s| &s.obs).collect::<Vec<_>>());
+            let decisions =
+                policy.act_batch(&l, &t, &m, n, Some(&mut self.rng)).expect("policy-shaped observations");
+            let values = self.ppo.values(&l, &t, &m, n);
+            r.lidar.extend(l);
+            r.target.extend(t);
+            r.mask.extend(m);
+            let mut next_obs = Vec::with_capacity(n);
+            let mut terminated = Vec::with_capacity(n);
+            for (i, d) in decisions.iter().enumerate() {
+                let slot = &mut self.slots[i];
+                let step = slot.env.step(d.action).expect("a valid action");
+                self.env_steps += 1;
+                r.action.push(d.action as i64);
+                r.log_prob.push(d.probs[d.action].max(1e-12).ln());
+                r.value.push(values[i]);
+                r.reward.push(step.reward.total());
+                r.done.push(step.outcome.is_some());
+                terminated.push(step.terminated);
+                if let Some(o) = step.outcome {
+                    self.episodes += 1;
+                    self.recent.push_back((slot.category, o == Outcome::Success));
+                    if self.recent.len() > 200 {
+                        self.recent.pop_front();
+                    }
+                }
+                next_obs.push(step.observation);
+            }
+            let (l, t, m) = Self::flat(&next_obs.iter().collect::<Vec<_>>());
+            let next_values = self.ppo.values(&l, &t, &m, n);
+            let this_step = r.done.len() - n;
+            for (i, o) in next_obs.into_iter().enumerate() {
+                r.next_value.push(if terminated[i] { 0.0 } else { next_values[i] });
+                self.slots[i].obs = if r.done[this_step + i] { Observation::default() } else { o };
+            }
+        }
+        r
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        if self.recent.is_empty() {
+            0.0
+        } else {
+            self.recent.iter().filter(|r| r.1).count() as f64 / self.recent.len() as f64
+        }
+    }
+}
+
+/// `escape train --method ppo`: rollouts of 128 steps per environment, then PPO epochs.
+fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Task]) -> Result<ExitCode> {
+    let mut runner = PpoRunner::new(config, policy, args.envs, args.seed)?;
+    let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
+    writeln!(curve, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
+    let start = Instant::now();
+    let limit = args.minutes * 60.0;
+    loop {
+        let elapsed = start.elapsed().as_secs_f64();
+        if elapsed >= limit || (args.env_steps > 0 && runner.env_steps >= args.env_steps) {
+            break;
+        }
+        let mut next = |rng: &mut ChaCha8Rng| {
+            let t = &tasks[rng.random_range(0..tasks.len())];
+            Task {
+                world: Arc::clone(&t.world),
+                start: t.start,
+                target: t.target,
+                bounds: t.bounds,
+                category: t.category,
+            }
+        };
+        let rollout = runner.collect(&mut next, 128);
+        let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ runner.ppo.updates);
+        let stats = runner.ppo.update(&rollout, &mut rng);
+        let elapsed = start.elapsed().as_secs_f64();
+        eprintln!(
+            "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}",
+            runner.env_steps,
+            runner.env_steps as f64 / elapsed,
+            runner.ppo.updates,
+            runner.episodes,
+            runner.recent.len(),
+            runner.success_rate(),
+            stats.entropy,
+            stats.value_loss
+        );
+        writeln!(
+            curve,
+            "{elapsed:.1},{},{},{},{:.4},{:.5},{:.4},{:.5}",
+            runner.env_steps,
+            runner.ppo.updates,
+            runner.episodes,
+            runner.success_rate(),
+            stats.policy_loss,
+            stats.entropy,
+            stats.value_loss
+        )?;
+        curve.flush()?;
+    }
+    let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
+    escape_sim::scenario::write_atomic(&args.out.join("actor.weights"), &w)?;
+    eprintln!(
+        "done: {} env steps, {} PPO minibatch updates; weights {}",
+        runner.env_steps,
+        runner.ppo.updates,
+        args.out.join("actor.weights").display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 /// A task from a training scenario: the start on the walk's first 0.1 m, the target at its end.
 pub fn task_from(s: &Scenario) -> Result<Task> {
     Ok(Task {
@@ -310,11 +488,13 @@ pub fn task_from(s: &Scenario) -> Result<Task> {
 }
 
 pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
-    let policy = config
-        .policy
-        .clone()
-        .for_method(&args.method)
-        .with_context(|| format!("unknown method {:?}: one of ours, sac-am, sac-hy, sac", args.method))?;
+    let policy = if args.method == "ppo" {
+        config.policy.clone()
+    } else {
+        config.policy.clone().for_method(&args.method).with_context(|| {
+            format!("unknown method {:?}: one of ours, sac-am, sac-hy, sac, ppo", args.method)
+        })?
+    };
     let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
     let cats: Vec<Category> = args
         .categories
@@ -345,6 +525,9 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         args.out.display()
     );
     std::fs::write(args.out.join("config.toml"), config.to_toml())?;
+    if args.method == "ppo" {
+        return run_ppo(args, config, policy, &tasks);
+    }
     let mut trainer = Trainer::new(config, policy, args.envs, args.replay, args.seed)?;
     let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
     writeln!(
@@ -519,5 +702,54 @@ mod tests {
             "the untrained policy already reaches the target {before}/20 times: the task proves nothing"
         );
         assert!(successes >= 16, "only {successes}/20");
+    }
+
+    /// PPO on the same task: it learns too (more slowly per step, being on-policy).
+    #[test]
+    fn ppo_learns_the_near_target_task() {
+        let config = Config::default();
+        let policy = PolicyConfig { d_model: 32, hidden: 32, d_ff: 64, lr: 1e-3, ..PolicyConfig::default() };
+        let mut runner = PpoRunner::new(&config, policy, 8, 5).unwrap();
+        let world = Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap());
+        let bounds = (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1));
+        let make = |rng: &mut ChaCha8Rng| {
+            let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            Task {
+                world: Arc::clone(&world),
+                start: Pose::new(0.0, 0.0, 0.0),
+                target: Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi),
+                bounds,
+                category: None,
+            }
+        };
+        let mut next = make;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        while runner.env_steps < 40_000 {
+            let r = runner.collect(&mut next, 64);
+            runner.ppo.update(&r, &mut rng);
+        }
+        let spec = EnvSpec::new(config.sim()).unwrap();
+        let policy = Policy::from_actor(&runner.ppo.actor, runner.ppo.config.clone(), runner.ppo.shape);
+        let mut rng = ChaCha8Rng::seed_from_u64(77);
+        let mut successes = 0;
+        for k in 0..20 {
+            let task = make(&mut rng);
+            let mut env = Env::new(Arc::clone(&spec), k);
+            let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
+            for _ in 0..60 {
+                let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
+                let s = env.step(d.action).unwrap();
+                obs = s.observation;
+                if let Some(o) = s.outcome {
+                    successes += (o == Outcome::Success) as usize;
+                    break;
+                }
+            }
+        }
+        println!(
+            "ppo near-target task: {successes}/20 greedy successes after {} env steps",
+            runner.env_steps
+        );
+        assert!(successes >= 14, "only {successes}/20");
     }
 }

@@ -9,6 +9,7 @@
 pub mod config;
 pub mod inference;
 pub mod network;
+pub mod ppo;
 pub mod sac;
 pub mod weights;
 

@@ -43,7 +43,18 @@ pub struct PolicyNet {
 }
 
 impl PolicyNet {
+    /// One output per action (the actor's logits, a critic's Q-values).
     pub fn new(config: &PolicyConfig, shape: &ObservationShape, device: &Device) -> Self {
+        Self::with_outputs(config, shape, shape.actions, device)
+    }
+
+    /// `outputs` values per observation (1 for a state-value network).
+    pub fn with_outputs(
+        config: &PolicyConfig,
+        shape: &ObservationShape,
+        outputs: usize,
+        device: &Device,
+    ) -> Self {
         let d = config.d_model;
         let tokens = if config.mask_input { 3 } else { 2 };
         let encoder = TransformerEncoderConfig::new(d, config.d_ff, config.heads, config.layers)
@@ -60,11 +71,11 @@ impl PolicyNet {
                 device,
             )),
             encoder,
-            head: TokenMlp::new(d, config.hidden, shape.actions, device),
+            head: TokenMlp::new(d, config.hidden, outputs, device),
         }
     }
 
-    /// `lidar` [B, beams], `target` [B, 5], `mask` [B, actions] -> [B, actions].
+    /// `lidar` [B, beams], `target` [B, 5], `mask` [B, actions] -> [B, outputs].
     pub fn forward(&self, lidar: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<2> {
         let mut tokens = vec![self.lidar.forward(lidar), self.target.forward(target)];
         if let Some(m) = &self.mask {

@@ -1,0 +1,215 @@
+//! PPO with the same network, for the paper's on-policy comparison: a masked categorical
+//! actor and a state-value critic (the same architecture with one output), generalised
+//! advantage estimation, the clipped surrogate objective, a value loss and an entropy
+//! bonus, several epochs of minibatches per rollout.
+
+use crate::config::{ObservationShape, PolicyConfig};
+use crate::network::PolicyNet;
+use crate::sac::{ObsTensors, adam, entropy, masked_policy};
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+/// PPO's own knobs (the network's come from [`PolicyConfig`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PpoConfig {
+    /// GAE lambda.
+    pub lambda: f32,
+    /// Clip range of the probability ratio.
+    pub clip: f32,
+    /// Entropy bonus weight.
+    pub entropy_weight: f32,
+    /// Value loss weight.
+    pub value_weight: f32,
+    /// Passes over each rollout.
+    pub epochs: usize,
+    /// Minibatch size.
+    pub minibatch: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self { lambda: 0.95, clip: 0.2, entropy_weight: 0.01, value_weight: 0.5, epochs: 4, minibatch: 256 }
+    }
+}
+
+/// One rollout of `envs` environments over `steps` steps, time-major (row t * envs + e).
+#[derive(Debug, Clone, Default)]
+pub struct Rollout {
+    pub envs: usize,
+    pub steps: usize,
+    pub lidar: Vec<f32>,
+    pub target: Vec<f32>,
+    pub mask: Vec<f32>,
+    pub action: Vec<i64>,
+    pub log_prob: Vec<f32>,
+    pub value: Vec<f32>,
+    pub reward: Vec<f32>,
+    /// The episode ended after this step (terminated or truncated).
+    pub done: Vec<bool>,
+    /// Value to bootstrap from after this step: V(s') for a truncation or a running
+    /// episode, 0 after a termination (filled for every row).
+    pub next_value: Vec<f32>,
+}
+
+/// Advantages and returns by GAE over a time-major rollout.
+pub fn gae(r: &Rollout, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+    let n = r.envs * r.steps;
+    let mut adv = vec![0.0f32; n];
+    for e in 0..r.envs {
+        let mut running = 0.0f32;
+        for t in (0..r.steps).rev() {
+            let i = t * r.envs + e;
+            let delta = r.reward[i] + gamma * r.next_value[i] - r.value[i];
+            running = if r.done[i] { delta } else { delta + gamma * lambda * running };
+            adv[i] = running;
+        }
+    }
+    let ret = adv.iter().zip(&r.value).map(|(a, v)| a + v).collect();
+    (adv, ret)
+}
+
+/// What one PPO update did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PpoStats {
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    pub entropy: f32,
+}
+
+/// The PPO learner.
+pub struct Ppo {
+    pub config: PolicyConfig,
+    pub ppo: PpoConfig,
+    pub shape: ObservationShape,
+    pub device: Device,
+    pub actor: PolicyNet,
+    pub critic: PolicyNet,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    pub updates: u64,
+}
+
+impl Ppo {
+    pub fn seeded(config: PolicyConfig, ppo: PpoConfig, shape: ObservationShape, seed: u64) -> Self {
+        let device = Device::flex().autodiff();
+        device.seed(seed);
+        Self {
+            actor: PolicyNet::new(&config, &shape, &device),
+            critic: PolicyNet::with_outputs(&config, &shape, 1, &device),
+            actor_opt: adam(&config),
+            critic_opt: adam(&config),
+            config,
+            ppo,
+            shape,
+            device,
+            updates: 0,
+        }
+    }
+
+    /// V(s) for `rows` observations (no gradient).
+    pub fn values(&self, lidar: &[f32], target: &[f32], mask: &[f32], rows: usize) -> Vec<f32> {
+        let critic = burn::module::Module::valid(&self.critic);
+        let dev = Device::flex();
+        let o = ObsTensors::new(lidar, target, mask, rows, &self.shape, &dev);
+        critic.forward(o.lidar, o.target, o.mask).into_data().try_to_vec::<f32>().expect("f32 values")
+    }
+
+    /// Epochs of clipped-surrogate minibatch updates on `rollout`.
+    pub fn update(&mut self, rollout: &Rollout, rng: &mut ChaCha8Rng) -> PpoStats {
+        let (adv, ret) = gae(rollout, self.config.gamma, self.ppo.lambda);
+        let n = adv.len();
+        let mean = adv.iter().sum::<f32>() / n as f32;
+        let sd = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / n as f32).sqrt().max(1e-6);
+        let adv: Vec<f32> = adv.iter().map(|a| (a - mean) / sd).collect();
+        let (b, t, a) = (self.shape.beams, self.shape.target, self.shape.actions);
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut stats = PpoStats::default();
+        let dev = self.device.clone();
+        for _ in 0..self.ppo.epochs {
+            order.shuffle(rng);
+            for chunk in order.chunks(self.ppo.minibatch) {
+                let m = chunk.len();
+                let pick = |v: &[f32], w: usize| {
+                    chunk.iter().flat_map(|&i| v[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>()
+                };
+                let obs = ObsTensors::new(
+                    &pick(&rollout.lidar, b),
+                    &pick(&rollout.target, t),
+                    &pick(&rollout.mask, a),
+                    m,
+                    &self.shape,
+                    &dev,
+                );
+                let actions: Tensor<1, Int> = Tensor::from_data(
+                    TensorData::new(chunk.iter().map(|&i| rollout.action[i]).collect::<Vec<i64>>(), [m]),
+                    &dev,
+                );
+                let old: Tensor<1> =
+                    Tensor::from_data(TensorData::new(pick(&rollout.log_prob, 1), [m]), &dev);
+                let advantage: Tensor<1> = Tensor::from_data(
+                    TensorData::new(chunk.iter().map(|&i| adv[i]).collect::<Vec<f32>>(), [m]),
+                    &dev,
+                );
+                let returns: Tensor<1> = Tensor::from_data(
+                    TensorData::new(chunk.iter().map(|&i| ret[i]).collect::<Vec<f32>>(), [m]),
+                    &dev,
+                );
+
+                let valid = self.config.masking.then(|| obs.valid());
+                let (p, lp) = masked_policy(
+                    self.actor.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone()),
+                    valid,
+                );
+                let lp_a: Tensor<1> = lp.clone().gather(1, actions.reshape([m, 1])).reshape([m]);
+                let ratio = (lp_a - old).exp();
+                let clipped = ratio.clone().clamp(1.0 - self.ppo.clip, 1.0 + self.ppo.clip);
+                let surrogate = (ratio * advantage.clone()).min_pair(clipped * advantage);
+                let h = entropy(p, lp).mean();
+                let policy_loss = surrogate.mean().neg() - h.clone().mul_scalar(self.ppo.entropy_weight);
+                stats.policy_loss = policy_loss.clone().into_scalar::<f32>();
+                stats.entropy = h.into_scalar::<f32>();
+                let grads = GradientsParams::from_grads(policy_loss.backward(), &self.actor);
+                self.actor = self.actor_opt.step(self.config.lr, self.actor.clone(), grads);
+
+                let v: Tensor<1> = self.critic.forward(obs.lidar, obs.target, obs.mask).reshape([m]);
+                let value_loss = (v - returns).powi_scalar(2).mean().mul_scalar(self.ppo.value_weight);
+                stats.value_loss = value_loss.clone().into_scalar::<f32>();
+                let grads = GradientsParams::from_grads(value_loss.backward(), &self.critic);
+                self.critic = self.critic_opt.step(self.config.lr, self.critic.clone(), grads);
+                self.updates += 1;
+            }
+        }
+        stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gae_by_hand() {
+        // One env, three steps, the episode ends after step 1 (terminated: next value 0).
+        let r = Rollout {
+            envs: 1,
+            steps: 3,
+            value: vec![0.5, 0.2, 0.1],
+            reward: vec![1.0, 0.0, 2.0],
+            done: vec![false, true, false],
+            next_value: vec![0.2, 0.0, 0.3],
+            ..Rollout::default()
+        };
+        let (gamma, lambda) = (0.9f32, 0.8f32);
+        let d0 = 1.0 + 0.9 * 0.2 - 0.5;
+        let d1 = 0.0 + 0.0 - 0.2;
+        let d2 = 2.0 + 0.9 * 0.3 - 0.1;
+        let (adv, ret) = gae(&r, gamma, lambda);
+        let want = [d0 + gamma * lambda * d1, d1, d2];
+        for (a, w) in adv.iter().zip(want) {
+            assert!((a - w).abs() < 1e-6, "{adv:?} vs {want:?}");
+        }
+        assert!((ret[0] - (want[0] + 0.5)).abs() < 1e-6);
+    }
+}
