@@ -49,6 +49,51 @@ pub struct EvalArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Also evaluate trained actor weights (`actor.weights` of an `escape train` run; its
+    /// network config must be the one in effect: pass the run's config.toml with --config).
+    /// Evaluated greedily, without the map or the A* guide. Repeatable.
+    #[arg(long, value_name = "WEIGHTS")]
+    pub checkpoint: Vec<PathBuf>,
+}
+
+/// A trained actor as an evaluation method: greedy on the observation alone.
+struct PolicyMethod {
+    name: String,
+    policy: Arc<escape_policy::inference::Policy>,
+}
+
+impl Method for PolicyMethod {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn begin(&mut self, _ctx: &escape_eval::method::EpisodeContext<'_>) -> Option<bool> {
+        None
+    }
+
+    fn act(&mut self, _env: &escape_sim::Env, o: &escape_sim::Observation) -> usize {
+        self.policy
+            .act::<rand_chacha::ChaCha8Rng>(&o.lidar, &o.target, &o.mask, None)
+            .map(|d| d.action)
+            .unwrap_or(0)
+    }
+
+    fn enforce_mask(&self) -> bool {
+        self.policy.config.masking
+    }
+}
+
+fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy::inference::Policy> {
+    let shape = escape_policy::ObservationShape {
+        beams: config.lidar.beams,
+        target: escape_sim::observation::TARGET_LEN,
+        actions: ActionSet::new(&config.robot, &config.actions).len(),
+    };
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let device = burn::tensor::Device::flex();
+    let (actor, _version) = escape_policy::weights::decode_actor(&bytes, &config.policy, &shape, &device)
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(escape_policy::inference::Policy::from_actor(&actor, config.policy.clone(), shape))
 }
 
 fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
@@ -67,7 +112,16 @@ fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
 }
 
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
-    let names = method_names(args)?;
+    let mut names = method_names(args)?;
+    if args.methods == ["baselines"] && !args.checkpoint.is_empty() {
+        names.clear(); // --checkpoint alone evaluates just the policies
+    }
+    let mut policies = std::collections::BTreeMap::new();
+    for p in &args.checkpoint {
+        let name = format!("policy:{}", p.parent().and_then(|d| d.file_name()).map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned()));
+        policies.insert(name.clone(), Arc::new(load_policy(p, config)?));
+        names.push(name);
+    }
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
     } else {
@@ -127,7 +181,12 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         );
         bar.set_prefix(name.clone());
         let t = Instant::now();
-        let make = || -> Box<dyn Method> { Box::new(Baseline::parse(name).expect("checked above")) };
+        let make = || -> Box<dyn Method> {
+            match policies.get(name) {
+                Some(p) => Box::new(PolicyMethod { name: name.clone(), policy: Arc::clone(p) }),
+                None => Box::new(Baseline::parse(name).expect("checked above")),
+            }
+        };
         let every = args.mcap_every.max(1);
         let traced = |i: usize| (args.mcap.is_some() || args.render.is_some()) && i.is_multiple_of(every);
         let kept: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());

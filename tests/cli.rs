@@ -198,3 +198,50 @@ fn eval_prints_tables_and_writes_json_mcap_and_pictures() {
     let o = escape(&["eval", "--methods", "dwa@0.2", "--per-category", "1"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("unknown method \"dwa@0.2\""));
 }
+
+#[test]
+fn train_writes_a_run_that_eval_can_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let o = escape(&[
+        "train",
+        "--env-steps",
+        "400",
+        "--learning-starts",
+        "200",
+        "--envs",
+        "2",
+        "--categories",
+        "simple",
+        "--out",
+        run.to_str().unwrap(),
+        "--set",
+        "policy.batch=32",
+        "--set",
+        "scenarios.train=20",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["learner.ckpt", "actor.weights", "curve.csv", "config.toml"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("done:") && err.contains("env steps"), "{err}");
+    let o = escape(&[
+        "--config",
+        run.join("config.toml").to_str().unwrap(),
+        "eval",
+        "--checkpoint",
+        run.join("actor.weights").to_str().unwrap(),
+        "--per-category",
+        "1",
+        "--set",
+        "scenarios.test=10",
+        "--json",
+        dir.path().join("e.json").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("policy:run"));
+    // Weights of another network config are refused with a clear error.
+    let o = escape(&["eval", "--checkpoint", run.join("actor.weights").to_str().unwrap(), "--set", "policy.d_model=32", "--per-category", "1"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("different network config"));
+}
