@@ -118,7 +118,12 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     }
     let mut policies = std::collections::BTreeMap::new();
     for p in &args.checkpoint {
-        let name = format!("policy:{}", p.parent().and_then(|d| d.file_name()).map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned()));
+        let name = format!(
+            "policy:{}",
+            p.parent()
+                .and_then(|d| d.file_name())
+                .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned())
+        );
         policies.insert(name.clone(), Arc::new(load_policy(p, config)?));
         names.push(name);
     }

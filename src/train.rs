@@ -634,56 +634,64 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
 mod tests {
     use super::*;
 
-    /// An open room and a target 0.45 m away in a random direction: SAC learns to turn and
-    /// drive there (greedy, on fresh directions), which a constant action cannot do.
+    /// An open room and a target 0.45 m away in a random direction (a constant action
+    /// cannot solve it: the robot must turn towards the target, then drive).
+    fn near_target(world: &Arc<World>, rng: &mut ChaCha8Rng) -> Task {
+        let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        Task {
+            world: Arc::clone(world),
+            start: Pose::new(0.0, 0.0, 0.0),
+            target: Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi),
+            bounds: (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1)),
+            category: None,
+        }
+    }
+
+    fn open_room() -> Arc<World> {
+        Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap())
+    }
+
+    /// Greedy successes of `actor` in 20 fresh near-target episodes.
+    fn greedy_successes(
+        actor: &escape_policy::network::PolicyNet,
+        policy: &PolicyConfig,
+        config: &Config,
+    ) -> usize {
+        let spec = EnvSpec::new(config.sim()).unwrap();
+        let shape = ObservationShape { beams: 500, target: 5, actions: 42 };
+        let policy = Policy::from_actor(actor, policy.clone(), shape);
+        let world = open_room();
+        let mut rng = ChaCha8Rng::seed_from_u64(77);
+        let mut successes = 0;
+        for k in 0..20 {
+            let task = near_target(&world, &mut rng);
+            let mut env = Env::new(Arc::clone(&spec), k);
+            let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
+            for _ in 0..60 {
+                let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
+                let s = env.step(d.action).unwrap();
+                obs = s.observation;
+                if let Some(o) = s.outcome {
+                    successes += (o == Outcome::Success) as usize;
+                    break;
+                }
+            }
+        }
+        successes
+    }
+
+    fn small_policy() -> PolicyConfig {
+        PolicyConfig { d_model: 32, hidden: 32, d_ff: 64, batch: 64, lr: 1e-3, ..PolicyConfig::default() }
+    }
+
+    /// SAC learns the near-target task: greedy, on fresh directions.
     #[test]
     fn learns_to_reach_a_near_target_in_an_open_room() {
         let config = Config::default();
-        let policy = PolicyConfig {
-            d_model: 32,
-            hidden: 32,
-            d_ff: 64,
-            batch: 64,
-            lr: 1e-3,
-            ..PolicyConfig::default()
-        };
-        let mut trainer = Trainer::new(&config, policy, 8, 50_000, 5).unwrap();
-        let world = Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap());
-        let bounds = (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1));
-        let make = |rng: &mut ChaCha8Rng| {
-            let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-            let start = Pose::new(0.0, 0.0, 0.0);
-            let target = Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi);
-            Task { world: Arc::clone(&world), start, target, bounds, category: None }
-        };
-        // Greedy evaluation on fresh headings.
-        let spec = EnvSpec::new(config.sim()).unwrap();
-        let evaluate = |sac: &Sac| {
-            let policy = Policy::from_actor(
-                &sac.actor,
-                sac.config.clone(),
-                ObservationShape { beams: 500, target: 5, actions: 42 },
-            );
-            let mut rng = ChaCha8Rng::seed_from_u64(77);
-            let mut successes = 0;
-            for k in 0..20 {
-                let task = make(&mut rng);
-                let mut env = Env::new(Arc::clone(&spec), k);
-                let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
-                for _ in 0..60 {
-                    let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
-                    let s = env.step(d.action).unwrap();
-                    obs = s.observation;
-                    if let Some(o) = s.outcome {
-                        successes += (o == Outcome::Success) as usize;
-                        break;
-                    }
-                }
-            }
-            successes
-        };
-        let before = evaluate(&trainer.sac);
-        let mut next = make;
+        let mut trainer = Trainer::new(&config, small_policy(), 8, 50_000, 5).unwrap();
+        let before = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
+        let world = open_room();
+        let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
         while trainer.env_steps < 12_000 {
             let n = trainer.step(&mut next, 0.0);
             if trainer.replay.len() >= 500 {
@@ -692,7 +700,7 @@ mod tests {
                 }
             }
         }
-        let successes = evaluate(&trainer.sac);
+        let successes = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
         println!(
             "near-target task: {before}/20 greedy successes untrained, {successes}/20 after {} env steps, {} updates",
             trainer.env_steps, trainer.sac.updates
@@ -708,44 +716,15 @@ mod tests {
     #[test]
     fn ppo_learns_the_near_target_task() {
         let config = Config::default();
-        let policy = PolicyConfig { d_model: 32, hidden: 32, d_ff: 64, lr: 1e-3, ..PolicyConfig::default() };
-        let mut runner = PpoRunner::new(&config, policy, 8, 5).unwrap();
-        let world = Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap());
-        let bounds = (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1));
-        let make = |rng: &mut ChaCha8Rng| {
-            let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-            Task {
-                world: Arc::clone(&world),
-                start: Pose::new(0.0, 0.0, 0.0),
-                target: Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi),
-                bounds,
-                category: None,
-            }
-        };
-        let mut next = make;
+        let mut runner = PpoRunner::new(&config, small_policy(), 8, 5).unwrap();
+        let world = open_room();
+        let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         while runner.env_steps < 40_000 {
             let r = runner.collect(&mut next, 64);
             runner.ppo.update(&r, &mut rng);
         }
-        let spec = EnvSpec::new(config.sim()).unwrap();
-        let policy = Policy::from_actor(&runner.ppo.actor, runner.ppo.config.clone(), runner.ppo.shape);
-        let mut rng = ChaCha8Rng::seed_from_u64(77);
-        let mut successes = 0;
-        for k in 0..20 {
-            let task = make(&mut rng);
-            let mut env = Env::new(Arc::clone(&spec), k);
-            let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
-            for _ in 0..60 {
-                let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
-                let s = env.step(d.action).unwrap();
-                obs = s.observation;
-                if let Some(o) = s.outcome {
-                    successes += (o == Outcome::Success) as usize;
-                    break;
-                }
-            }
-        }
+        let successes = greedy_successes(&runner.ppo.actor, &runner.ppo.config, &config);
         println!(
             "ppo near-target task: {successes}/20 greedy successes after {} env steps",
             runner.env_steps

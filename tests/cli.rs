@@ -242,6 +242,14 @@ fn train_writes_a_run_that_eval_can_load() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("policy:run"));
     // Weights of another network config are refused with a clear error.
-    let o = escape(&["eval", "--checkpoint", run.join("actor.weights").to_str().unwrap(), "--set", "policy.d_model=32", "--per-category", "1"]);
+    let o = escape(&[
+        "eval",
+        "--checkpoint",
+        run.join("actor.weights").to_str().unwrap(),
+        "--set",
+        "policy.d_model=32",
+        "--per-category",
+        "1",
+    ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("different network config"));
 }
