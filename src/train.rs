@@ -634,6 +634,10 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
 mod tests {
     use super::*;
 
+    /// burn's device RNG is global: tests that build seeded networks take turns, so that
+    /// each starts from its own seed's weights whatever else runs.
+    static BURN_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     /// An open room and a target 0.45 m away in a random direction (a constant action
     /// cannot solve it: the robot must turn towards the target, then drive).
     fn near_target(world: &Arc<World>, rng: &mut ChaCha8Rng) -> Task {
@@ -687,6 +691,7 @@ mod tests {
     /// SAC learns the near-target task: greedy, on fresh directions.
     #[test]
     fn learns_to_reach_a_near_target_in_an_open_room() {
+        let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
         let config = Config::default();
         let mut trainer = Trainer::new(&config, small_policy(), 8, 50_000, 5).unwrap();
         let before = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
@@ -715,6 +720,7 @@ mod tests {
     /// PPO on the same task: it learns too (more slowly per step, being on-policy).
     #[test]
     fn ppo_learns_the_near_target_task() {
+        let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
         let config = Config::default();
         let mut runner = PpoRunner::new(&config, small_policy(), 8, 5).unwrap();
         let world = open_room();

@@ -9,6 +9,13 @@ use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// burn's device RNG is global: the tests that build seeded networks take turns.
+static BURN_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn turn() -> std::sync::MutexGuard<'static, ()> {
+    BURN_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 const SHAPE: ObservationShape = ObservationShape { beams: 16, target: 5, actions: 6 };
 
 fn small() -> PolicyConfig {
@@ -58,6 +65,7 @@ fn bandit_batch(rng: &mut ChaCha8Rng, n: usize, policy: Option<&Policy>) -> Batc
 
 #[test]
 fn sac_learns_a_masked_bandit() {
+    let _turn = turn();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut sac = Sac::new(small(), SHAPE);
     let mut stats = None;
@@ -88,6 +96,7 @@ fn sac_learns_a_masked_bandit() {
 
 #[test]
 fn weights_round_trip_and_refuse_another_config() {
+    let _turn = turn();
     let sac = Sac::new(small(), SHAPE);
     let bytes = encode_actor(&sac.actor, &sac.config, &SHAPE, 42).unwrap();
     let dev = Device::flex();
@@ -123,6 +132,7 @@ fn weights_round_trip_and_refuse_another_config() {
 
 #[test]
 fn a_checkpoint_resumes_exactly() {
+    let _turn = turn();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut a = Sac::new(small(), SHAPE);
     for _ in 0..3 {
@@ -158,6 +168,7 @@ fn a_checkpoint_resumes_exactly() {
 
 #[test]
 fn targets_follow_the_critics_by_tau() {
+    let _turn = turn();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut sac = Sac::new(PolicyConfig { tau: 1.0, ..small() }, SHAPE);
     sac.update(&bandit_batch(&mut rng, 32, None));
