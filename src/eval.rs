@@ -19,7 +19,7 @@ use std::time::Instant;
 pub struct EvalArgs {
     /// Methods, comma-separated: `ros-nav@R` (A* inflated by R m + the tracker), `rrt@R`
     /// (bidirectional RRT + the tracker), or `baselines` for the paper's eight (both at
-    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies (`--checkpoint`) come with issue #7.
+    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies are added with `--checkpoint`.
     #[arg(long, default_value = "baselines", value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Episodes per category (default: eval.per_category, 200).
