@@ -165,6 +165,7 @@ impl Replay {
 
 /// Where an episode starts and ends: a training scenario with its start on the walk and its
 /// target at the walk's end.
+#[derive(Clone)]
 pub struct Task {
     pub world: Arc<World>,
     pub start: Pose,
@@ -173,12 +174,62 @@ pub struct Task {
     pub category: Option<Category>,
 }
 
+/// The last 200 episode endings, for the progress line and the curve.
+#[derive(Debug, Default)]
+pub struct Outcomes(VecDeque<(Option<Category>, bool)>);
+
+impl Outcomes {
+    const KEEP: usize = 200;
+
+    pub fn record(&mut self, category: Option<Category>, outcome: Outcome) {
+        self.0.push_back((category, outcome == Outcome::Success));
+        if self.0.len() > Self::KEEP {
+            self.0.pop_front();
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        if self.0.is_empty() {
+            0.0
+        } else {
+            self.0.iter().filter(|r| r.1).count() as f64 / self.0.len() as f64
+        }
+    }
+}
+
 /// One environment with its episode state.
 struct Slot {
     env: Env,
     obs: Observation,
     guide: Option<Guide>,
     category: Option<Category>,
+}
+
+/// `envs` environments (at least one) on the simulator of `config`, executing actions as
+/// `policy` masks them, seeded from `seed`.
+fn environments(
+    config: &Config,
+    policy: &PolicyConfig,
+    envs: usize,
+    seed: u64,
+) -> Result<(Arc<EnvSpec>, ObservationShape, Vec<Slot>)> {
+    let mut sim = config.sim();
+    sim.mask.enforce = policy.masking;
+    let spec = EnvSpec::new(sim)?;
+    let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
+    let slots = (0..envs.max(1))
+        .map(|i| Slot {
+            env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
+            obs: Observation::default(),
+            guide: None,
+            category: None,
+        })
+        .collect();
+    Ok((spec, shape, slots))
 }
 
 /// The training loop's parts, so that tests can drive it on their own tasks.
@@ -192,25 +243,13 @@ pub struct Trainer {
     pub env_steps: u64,
     pub episodes: u64,
     pub guided_steps: u64,
-    /// Last outcomes, for the progress line and the curve.
-    pub recent: VecDeque<(Option<Category>, bool)>,
+    pub recent: Outcomes,
     guide_config: escape_sim::planning::guide::GuideConfig,
 }
 
 impl Trainer {
     pub fn new(config: &Config, policy: PolicyConfig, envs: usize, replay: usize, seed: u64) -> Result<Self> {
-        let mut sim = config.sim();
-        sim.mask.enforce = policy.masking;
-        let spec = EnvSpec::new(sim)?;
-        let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
-        let slots = (0..envs.max(1))
-            .map(|i| Slot {
-                env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
-                obs: Observation::default(),
-                guide: None,
-                category: None,
-            })
-            .collect();
+        let (spec, shape, slots) = environments(config, &policy, envs, seed)?;
         Ok(Self {
             sac: Sac::seeded(policy, shape, seed),
             replay: Replay::new(replay.max(1000), shape.beams, shape.actions),
@@ -221,7 +260,7 @@ impl Trainer {
             env_steps: 0,
             episodes: 0,
             guided_steps: 0,
-            recent: VecDeque::new(),
+            recent: Outcomes::default(),
             guide_config: config.guide.clone(),
         })
     }
@@ -273,24 +312,13 @@ impl Trainer {
             self.env_steps += 1;
             if let Some(o) = step.outcome {
                 self.episodes += 1;
-                self.recent.push_back((slot.category, o == Outcome::Success));
-                if self.recent.len() > 200 {
-                    self.recent.pop_front();
-                }
+                self.recent.record(slot.category, o);
                 slot.obs = Observation::default();
             } else {
                 slot.obs = step.observation;
             }
         }
         n
-    }
-
-    pub fn success_rate(&self) -> f64 {
-        if self.recent.is_empty() {
-            0.0
-        } else {
-            self.recent.iter().filter(|r| r.1).count() as f64 / self.recent.len() as f64
-        }
     }
 
     pub fn update(&mut self) -> escape_policy::UpdateStats {
@@ -306,23 +334,12 @@ pub struct PpoRunner {
     rng: ChaCha8Rng,
     pub env_steps: u64,
     pub episodes: u64,
-    pub recent: VecDeque<(Option<Category>, bool)>,
+    pub recent: Outcomes,
 }
 
 impl PpoRunner {
     pub fn new(config: &Config, policy: PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
-        let mut sim = config.sim();
-        sim.mask.enforce = policy.masking;
-        let spec = EnvSpec::new(sim)?;
-        let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
-        let slots = (0..envs.max(1))
-            .map(|i| Slot {
-                env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
-                obs: Observation::default(),
-                guide: None,
-                category: None,
-            })
-            .collect();
+        let (_spec, shape, slots) = environments(config, &policy, envs, seed)?;
         let ppo =
             escape_policy::ppo::Ppo::seeded(policy, escape_policy::ppo::PpoConfig::default(), shape, seed);
         Ok(Self {
@@ -331,7 +348,7 @@ impl PpoRunner {
             rng: ChaCha8Rng::seed_from_u64(seed),
             env_steps: 0,
             episodes: 0,
-            recent: VecDeque::new(),
+            recent: Outcomes::default(),
         })
     }
 
@@ -388,10 +405,7 @@ impl PpoRunner {
                 terminated.push(step.terminated);
                 if let Some(o) = step.outcome {
                     self.episodes += 1;
-                    self.recent.push_back((slot.category, o == Outcome::Success));
-                    if self.recent.len() > 200 {
-                        self.recent.pop_front();
-                    }
+                    self.recent.record(slot.category, o);
                 }
                 next_obs.push(step.observation);
             }
@@ -404,14 +418,6 @@ impl PpoRunner {
             }
         }
         r
-    }
-
-    pub fn success_rate(&self) -> f64 {
-        if self.recent.is_empty() {
-            0.0
-        } else {
-            self.recent.iter().filter(|r| r.1).count() as f64 / self.recent.len() as f64
-        }
     }
 }
 
@@ -427,16 +433,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Tas
         if elapsed >= limit || (args.env_steps > 0 && runner.env_steps >= args.env_steps) {
             break;
         }
-        let mut next = |rng: &mut ChaCha8Rng| {
-            let t = &tasks[rng.random_range(0..tasks.len())];
-            Task {
-                world: Arc::clone(&t.world),
-                start: t.start,
-                target: t.target,
-                bounds: t.bounds,
-                category: t.category,
-            }
-        };
+        let mut next = |rng: &mut ChaCha8Rng| tasks[rng.random_range(0..tasks.len())].clone();
         let rollout = runner.collect(&mut next, 128);
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ runner.ppo.updates);
         let stats = runner.ppo.update(&rollout, &mut rng);
@@ -448,7 +445,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Tas
             runner.ppo.updates,
             runner.episodes,
             runner.recent.len(),
-            runner.success_rate(),
+            runner.recent.success_rate(),
             stats.entropy,
             stats.value_loss
         );
@@ -458,7 +455,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Tas
             runner.env_steps,
             runner.ppo.updates,
             runner.episodes,
-            runner.success_rate(),
+            runner.recent.success_rate(),
             stats.policy_loss,
             stats.entropy,
             stats.value_loss
@@ -563,16 +560,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         } else {
             0.0
         };
-        let mut next = |rng: &mut ChaCha8Rng| {
-            let t = &tasks[rng.random_range(0..tasks.len())];
-            Task {
-                world: Arc::clone(&t.world),
-                start: t.start,
-                target: t.target,
-                bounds: t.bounds,
-                category: t.category,
-            }
-        };
+        let mut next = |rng: &mut ChaCha8Rng| tasks[rng.random_range(0..tasks.len())].clone();
         let n = trainer.step(&mut next, p_guide);
         if trainer.replay.len() >= args.learning_starts {
             owed += n as f64 / args.steps_per_update as f64;
@@ -594,7 +582,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
                 trainer.sac.updates as f64 / elapsed,
                 trainer.episodes,
                 trainer.recent.len(),
-                trainer.success_rate(),
+                trainer.recent.success_rate(),
                 stats.alpha,
                 stats.entropy,
                 guided
@@ -605,7 +593,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
                 trainer.env_steps,
                 trainer.sac.updates,
                 trainer.episodes,
-                trainer.success_rate(),
+                trainer.recent.success_rate(),
                 stats.alpha,
                 stats.entropy,
                 stats.critic_loss
@@ -624,7 +612,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         trainer.sac.updates,
         trainer.episodes,
         start.elapsed().as_secs_f64(),
-        trainer.success_rate(),
+        trainer.recent.success_rate(),
         args.out.join("learner.ckpt").display()
     );
     Ok(ExitCode::SUCCESS)
