@@ -48,8 +48,29 @@ pub enum Bench {
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
     },
-    /// Replay server insert and sample rates over loopback gRPC. [not implemented yet: issue #6]
-    Replay,
+    /// Replay server over loopback gRPC: transitions/s inserted from 1 and 4 clients, and
+    /// batches/s sampled, with transitions of the configured size (500 beams, 42 actions).
+    /// `escape serve`'s Act latency over loopback gRPC (p50/p99) at 1 and 16 concurrent
+    /// clients, and requests/s, with a 500-beam scan.
+    Serve {
+        /// Weights to serve.
+        #[arg(long, default_value = "checkpoints/simple-n-35min/actor.weights")]
+        checkpoint: std::path::PathBuf,
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+    },
+    Replay {
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Transitions per insert request.
+        #[arg(long, default_value_t = 64)]
+        insert_batch: usize,
+        /// Transitions per sampled batch.
+        #[arg(long, default_value_t = 256)]
+        sample_batch: u32,
+    },
 }
 
 pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
@@ -57,7 +78,10 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
         Bench::Sim { steps, boxes, discs, seed } => sim(config, *steps, *boxes, *discs, *seed),
         Bench::Astar { inflation, cell } => astar(config, inflation, *cell),
         Bench::Learner { seconds } => learner(config, *seconds),
-        Bench::Replay => crate::pending("bench replay", 6, "the replay benchmark"),
+        Bench::Serve { checkpoint, seconds } => crate::serve::bench(config, checkpoint, *seconds),
+        Bench::Replay { seconds, insert_batch, sample_batch } => {
+            crate::services::bench_replay(config, *seconds, *insert_batch, *sample_batch)
+        }
     }
 }
 

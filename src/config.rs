@@ -27,6 +27,90 @@ pub struct Config {
     pub guide: escape_sim::planning::guide::GuideConfig,
     pub eval: escape_eval::EvalConfig,
     pub policy: escape_policy::PolicyConfig,
+    pub replay: ReplayConfig,
+    pub learner: LearnerConfig,
+    pub actor: ActorConfig,
+}
+
+/// `[replay]`: the replay server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    pub capacity: usize,
+    pub min_size: u64,
+    pub samples_per_insert: f64,
+    pub error_buffer: f64,
+    pub prioritized: bool,
+    pub priority_exponent: f64,
+    pub checkpoint_every_s: u64,
+    pub max_insert_batch: usize,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 200_000,
+            min_size: 5000,
+            samples_per_insert: 16.0,
+            error_buffer: 40960.0,
+            prioritized: false,
+            priority_exponent: 0.6,
+            checkpoint_every_s: 300,
+            max_insert_batch: 4096,
+        }
+    }
+}
+
+/// `[learner]`: the learner service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    pub publish_every: u64,
+    pub checkpoint_every_s: u64,
+    pub prefetch: usize,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self { publish_every: 20, checkpoint_every_s: 300, prefetch: 4 }
+    }
+}
+
+/// `[actor]`: each actor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    pub envs: usize,
+    pub send_batch: usize,
+    pub max_unacked: usize,
+    pub guide_start: f64,
+    pub guide_end: f64,
+    pub guide_anneal_updates: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            envs: 8,
+            send_batch: 64,
+            max_unacked: 64,
+            guide_start: 0.5,
+            guide_end: 0.1,
+            guide_anneal_updates: 60_000,
+        }
+    }
+}
+
+impl ActorConfig {
+    /// Probability that an episode starts guided, at learner version `version`.
+    pub fn guide_probability(&self, version: u64) -> f64 {
+        let f = if self.guide_anneal_updates == 0 {
+            1.0
+        } else {
+            (version as f64 / self.guide_anneal_updates as f64).min(1.0)
+        };
+        self.guide_start + (self.guide_end - self.guide_start) * f
+    }
 }
 
 impl Config {
@@ -80,6 +164,53 @@ impl Config {
         self.policy.validate()?;
         if self.eval.per_category == 0 {
             bail!("invalid config: eval.per_category must be at least 1 (got 0)");
+        }
+        let r = &self.replay;
+        if r.capacity == 0 {
+            bail!("invalid config: replay.capacity must be at least 1 (got 0)");
+        }
+        if !(r.priority_exponent.is_finite() && r.priority_exponent >= 0.0) {
+            bail!(
+                "invalid config: replay.priority_exponent must be a finite number >= 0 (got {})",
+                r.priority_exponent
+            );
+        }
+        if !(r.error_buffer.is_finite() && r.error_buffer >= 0.0) {
+            bail!(
+                "invalid config: replay.error_buffer must be a finite number >= 0 (got {})",
+                r.error_buffer
+            );
+        }
+        if r.max_insert_batch == 0 {
+            bail!("invalid config: replay.max_insert_batch must be at least 1 (got 0)");
+        }
+        // The rate limiter checks itself (deadlock, min_size, ratio) with the learner's batch.
+        escape_replay::limiter::RateLimiter::new(
+            r.samples_per_insert,
+            r.min_size,
+            r.error_buffer,
+            r.capacity as u64,
+            self.policy.batch as u64,
+        )
+        .map_err(|e| anyhow!("invalid config: {e}"))?;
+        if self.learner.publish_every == 0 || self.learner.prefetch == 0 {
+            bail!("invalid config: learner.publish_every and learner.prefetch must be at least 1");
+        }
+        let a = &self.actor;
+        if a.envs == 0 || a.send_batch == 0 || a.max_unacked == 0 {
+            bail!("invalid config: actor.envs, actor.send_batch and actor.max_unacked must be at least 1");
+        }
+        if a.send_batch > r.max_insert_batch {
+            bail!(
+                "invalid config: actor.send_batch ({}) is more than replay.max_insert_batch ({})",
+                a.send_batch,
+                r.max_insert_batch
+            );
+        }
+        for (name, p) in [("actor.guide_start", a.guide_start), ("actor.guide_end", a.guide_end)] {
+            if !(0.0..=1.0).contains(&p) {
+                bail!("invalid config: {name} must be a probability in [0, 1] (got {p})");
+            }
         }
         Ok(())
     }
@@ -199,6 +330,16 @@ mod tests {
         assert!(chain(&e).contains("eval.per_category"), "{}", chain(&e));
         let e = Config::load(None, &["reward.success_iou=2".into()]).unwrap_err();
         assert!(chain(&e).contains("reward.success_iou"), "{}", chain(&e));
+        let e = Config::load(None, &["replay.error_buffer=10".into()]).unwrap_err();
+        assert!(
+            chain(&e).contains("replay.error_buffer") && chain(&e).contains("wait for ever"),
+            "{}",
+            chain(&e)
+        );
+        let e = Config::load(None, &["replay.min_size=300000".into()]).unwrap_err();
+        assert!(chain(&e).contains("replay.min_size"), "{}", chain(&e));
+        let e = Config::load(None, &["actor.guide_end=1.5".into()]).unwrap_err();
+        assert!(chain(&e).contains("actor.guide_end"), "{}", chain(&e));
         let e = Config::load(Some(Path::new("/nonexistent/escape.toml")), &[]).unwrap_err();
         assert!(chain(&e).contains("/nonexistent/escape.toml"), "{}", chain(&e));
     }

@@ -54,6 +54,17 @@ pub struct EvalArgs {
     /// Evaluated greedily, without the map or the A* guide. Repeatable.
     #[arg(long, value_name = "WEIGHTS")]
     pub checkpoint: Vec<PathBuf>,
+    /// Follow a running learner (its address, e.g. 127.0.0.1:50052): evaluate each newest
+    /// weights version as it arrives (skipping versions published while an evaluation ran),
+    /// print one Table I row per version and append it to `--follow-csv`, until Ctrl-C.
+    /// --per-category sets the size (default here 20).
+    #[arg(long, value_name = "ADDR")]
+    pub follow: Option<String>,
+    #[arg(long, default_value = "follow.csv")]
+    pub follow_csv: PathBuf,
+    /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
+    #[arg(long, default_value = "ours")]
+    pub method: String,
 }
 
 /// A trained actor as an evaluation method: greedy on the observation alone.
@@ -96,6 +107,59 @@ fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy:
     Ok(escape_policy::inference::Policy::from_actor(&actor, config.policy.clone(), shape))
 }
 
+/// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
+/// `per_category` episodes per category of the test set, on one thread: (weights version,
+/// success rate per category in Table I's order).
+pub fn quick_eval(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    path: &std::path::Path,
+    per_category: usize,
+) -> Result<(u64, Vec<f64>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    eval_weights(config, policy, &bytes, per_category, 1)
+}
+
+/// Greedy success per category (Table I's order) of actor weights `bytes`, and their version.
+pub fn eval_weights(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    per_category: usize,
+    threads: usize,
+) -> Result<(u64, Vec<f64>)> {
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let footprint = Footprint::from_config(&config.robot);
+    let shape = escape_policy::ObservationShape {
+        beams: config.lidar.beams,
+        target: escape_sim::observation::TARGET_LEN,
+        actions: actions.len(),
+    };
+    let (actor, version) =
+        escape_policy::weights::decode_actor(bytes, policy, &shape, &burn::tensor::Device::flex())?;
+    let p = Arc::new(escape_policy::inference::Policy::from_actor(&actor, policy.clone(), shape));
+    let test: Vec<_> =
+        sets::generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .collect();
+    let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
+    let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
+    let specs = Specs::new(&config.sim())?;
+    let make =
+        || -> Box<dyn Method> { Box::new(PolicyMethod { name: "policy".into(), policy: Arc::clone(&p) }) };
+    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
+    let results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
+    let rates = escape_sim::scenario::Category::ALL
+        .iter()
+        .map(|c| {
+            let of: Vec<_> = results.iter().filter(|r| test[r.scenario].category == Some(*c)).collect();
+            of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64
+        })
+        .collect();
+    Ok((version, rates))
+}
+
 fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
     let mut out = Vec::new();
     for m in &args.methods {
@@ -112,6 +176,9 @@ fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
 }
 
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
+    if let Some(addr) = &args.follow {
+        return follow(args, addr, config);
+    }
     let mut names = method_names(args)?;
     if args.methods == ["baselines"] && !args.checkpoint.is_empty() {
         names.clear(); // --checkpoint alone evaluates just the policies
@@ -286,4 +353,85 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         .with_context(|| format!("writing {}", args.json.display()))?;
     eprintln!("wrote {}", args.json.display());
     Ok(ExitCode::SUCCESS)
+}
+
+/// `escape eval --follow ADDR`: evaluates each newest version the learner publishes.
+fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
+    use std::io::Write;
+    use tokio_stream::StreamExt;
+    escape_proto::service::init_logs();
+    let policy = crate::learner::policy_for(config, &args.method)?;
+    let per = args.per_category.unwrap_or(20);
+    let threads = if args.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        args.threads
+    };
+    let new = !args.follow_csv.exists();
+    let mut csv = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&args.follow_csv)
+        .with_context(|| format!("opening {}", args.follow_csv.display()))?;
+    if new {
+        writeln!(csv, "unix_seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total")?;
+    }
+    println!(
+        "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total |\n|---|---|---|---|---|---|---|"
+    );
+    crate::services::runtime()?.block_on(async move {
+        let shutdown = escape_proto::service::Shutdown::new();
+        shutdown.on_signals();
+        let (tx, mut rx) = tokio::sync::watch::channel::<Option<escape_proto::v1::Weights>>(None);
+        let (url, stop) = (addr.to_string(), shutdown.clone());
+        tokio::spawn(async move {
+            let mut backoff = escape_proto::service::Backoff::default();
+            while !stop.is_triggered() {
+                let attempt = async {
+                    let ch = escape_proto::service::endpoint(&url)?.connect().await?;
+                    let mut c = escape_proto::v1::learner_client::LearnerClient::new(ch)
+                        .max_decoding_message_size(escape_proto::service::MAX_MESSAGE_BYTES);
+                    Ok::<_, anyhow::Error>(
+                        c.watch_weights(escape_proto::v1::WatchRequest { after_version: 0 })
+                            .await?
+                            .into_inner(),
+                    )
+                };
+                match attempt.await {
+                    Ok(mut s) => {
+                        backoff.reset();
+                        while let Some(Ok(w)) = s.next().await {
+                            let _ = tx.send(Some(w));
+                        }
+                    }
+                    Err(e) => tracing::warn!("learner {url}: {e:#}; retrying"),
+                }
+                tokio::time::sleep(backoff.next_delay()).await;
+            }
+        });
+        let mut last = None;
+        loop {
+            tokio::select! {
+                r = rx.changed() => if r.is_err() { break },
+                _ = shutdown.wait() => break,
+            }
+            let Some(w) = rx.borrow_and_update().clone() else { continue };
+            if last == Some(w.version) {
+                continue;
+            }
+            last = Some(w.version);
+            let (config, policy) = (config.clone(), policy.clone());
+            let (version, rates) =
+                tokio::task::spawn_blocking(move || eval_weights(&config, &policy, &w.data, per, threads))
+                    .await??;
+            let total = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
+            let cells: Vec<String> = rates.iter().map(|r| format!("{r:.3}")).collect();
+            println!("| {version} | {} | **{total:.3}** |", cells.join(" | "));
+            let now =
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+            writeln!(csv, "{now},{version},{},{total:.4}", cells.join(","))?;
+            csv.flush()?;
+        }
+        Ok(ExitCode::SUCCESS)
+    })
 }

@@ -1,12 +1,17 @@
 //! `escape`: train robot vacuum cleaners to escape dead zones. One binary, one subcommand per
 //! role; see `escape --help` and the README.
 
+mod actor;
 mod bench;
 mod config;
 mod eval;
+mod learner;
 mod render;
 mod scenarios;
+mod serve;
+mod services;
 mod train;
+mod wire;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -34,20 +39,27 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Train the policy on this machine, in one process: environments of the training set with
-    /// the A* guide, an in-memory replay and the SAC learner; progress, a learning-curve CSV
-    /// and checkpoints in --out. (The distributed service over gRPC is issue #6.)
+    /// Train the policy on this machine: a replay, a learner and --actors actors over loopback
+    /// gRPC in one process (the same parts as `escape replay | learner | actor`), with a
+    /// progress line, periodic evaluation, a learning-curve CSV and checkpoints in --out;
+    /// Ctrl-C stops it cleanly and running it again resumes.
     Train(train::TrainArgs),
-    /// Run the replay server (gRPC). [not implemented yet: issue #6]
-    Replay(Pending),
-    /// Run the learner (gRPC client of replay, server of weights). [not implemented yet: issue #6]
-    Learner(Pending),
-    /// Run an actor (simulated episodes streamed to replay). [not implemented yet: issue #6]
-    Actor(Pending),
+    /// Run the replay server (gRPC): a table with FIFO eviction, uniform or prioritised
+    /// sampling, a samples-per-insert rate limiter and checkpoints ([replay] in the config).
+    Replay(services::ReplayArgs),
+    /// Run the learner: samples from the replay, updates SAC, broadcasts versioned weights,
+    /// checkpoints and resumes ([learner] in the config).
+    Learner(learner::LearnerArgs),
+    /// Run an actor: environments with batched inference and A* guidance, streaming
+    /// transitions to the replay and following the learner's weights ([actor] in the config).
+    Actor(services::ActorCmd),
+    /// Print the counters of a running service (replay, learner, actor, serve).
+    Status(services::StatusArgs),
     /// Evaluate methods on the fixed test set: Tables I and II (Markdown and JSON), MCAP logs.
     Eval(eval::EvalArgs),
-    /// Serve a trained policy to robots over gRPC. [not implemented yet: issue #7]
-    Serve(Pending),
+    /// Serve a trained policy to robots over gRPC (escape.v1.Policy: Act and ActStream take a
+    /// LaserScan-like scan and the target in the robot frame); health, reflection, hot reload.
+    Serve(serve::ServeArgs),
     /// Generate the fixed scenario sets; show, render and import scenarios.
     #[command(subcommand)]
     Scenarios(scenarios::Scenarios),
@@ -57,13 +69,6 @@ enum Command {
     /// Show the configuration in effect, or check a file.
     #[command(subcommand)]
     Config(ConfigCommand),
-}
-
-/// Arguments of a subcommand that a later issue fills in.
-#[derive(clap::Args, Debug)]
-struct Pending {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    _args: Vec<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -76,23 +81,16 @@ enum ConfigCommand {
     Check,
 }
 
-fn pending(name: &str, issue: u32, what: &str) -> Result<ExitCode> {
-    eprintln!(
-        "escape {name}: not implemented yet — {what} lands with issue #{issue}. \
-         What works today: `escape train`, `escape eval`, `escape scenarios`, `escape bench`, `escape config`; see the README's Status section."
-    );
-    Ok(ExitCode::from(2))
-}
-
 fn run(cli: Cli) -> Result<ExitCode> {
     let load = || config::Config::load(cli.config.as_deref(), &cli.overrides);
     match &cli.command {
         Command::Train(a) => train::run(a, &load()?),
-        Command::Replay(_) => pending("replay", 6, "the replay server"),
-        Command::Learner(_) => pending("learner", 6, "the learner service"),
-        Command::Actor(_) => pending("actor", 6, "the actor service"),
+        Command::Replay(a) => services::replay(a, &load()?),
+        Command::Learner(a) => services::learner(a, &load()?),
+        Command::Actor(a) => services::actor(a, &load()?),
+        Command::Status(a) => services::status(a),
         Command::Eval(a) => eval::run(a, &load()?),
-        Command::Serve(_) => pending("serve", 7, "policy serving"),
+        Command::Serve(a) => serve::run(a, &load()?),
         Command::Scenarios(s) => scenarios::run(s, &load()?),
         Command::Bench(b) => bench::run(b, &load()?),
         Command::Config(c) => {

@@ -1,7 +1,8 @@
-//! `escape train`: training in one process — environments on the training set with the
-//! hybrid A* guide, an in-memory replay buffer and the SAC learner, with a progress line, a
-//! learning-curve CSV and periodic checkpoints. The distributed service (replay, learner
-//! and actors over gRPC, issue #6) will wire the same parts over the network.
+//! `escape train`: by default the services on one machine (a replay, a learner and actors
+//! over loopback gRPC, see `services.rs`); with `--in-process` (and for PPO) one loop in
+//! which environments on the training set with the hybrid A* guide, an in-memory replay
+//! buffer and the SAC learner take turns, with a progress line, a learning-curve CSV and
+//! periodic checkpoints.
 
 use crate::config::Config;
 use anyhow::{Context, Result, bail};
@@ -61,6 +62,25 @@ pub struct TrainArgs {
     /// Seed of the run (environments, replay sampling, exploration).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Actor processes' worth of environments (each an actor with --envs environments,
+    /// streaming to the replay over loopback gRPC).
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Stop after this many learner updates in all (0 = no limit).
+    #[arg(long, default_value_t = 0)]
+    pub max_updates: u64,
+    /// Evaluate the newest weights greedily every this many minutes (0 = never), on
+    /// --eval-per-category episodes per category of the test set; written to eval.csv.
+    #[arg(long, default_value_t = 10.0)]
+    pub eval_every: f64,
+    #[arg(long, default_value_t = 10)]
+    pub eval_per_category: usize,
+    /// Train in one loop without the services: environments, an in-memory replay and the
+    /// learner take turns on one thread (--steps-per-update, --learning-starts, --replay
+    /// and --guide-start/--guide-end apply here; the services read [replay] and [actor]).
+    /// PPO always trains this way.
+    #[arg(long)]
+    pub in_process: bool,
 }
 
 /// A compact in-memory replay buffer with FIFO eviction and uniform sampling.
@@ -202,16 +222,16 @@ impl Outcomes {
 }
 
 /// One environment with its episode state.
-struct Slot {
-    env: Env,
-    obs: Observation,
-    guide: Option<Guide>,
-    category: Option<Category>,
+pub(crate) struct Slot {
+    pub env: Env,
+    pub obs: Observation,
+    pub guide: Option<Guide>,
+    pub category: Option<Category>,
 }
 
 /// `envs` environments (at least one) on the simulator of `config`, executing actions as
 /// `policy` masks them, seeded from `seed`.
-fn environments(
+pub(crate) fn environments(
     config: &Config,
     policy: &PolicyConfig,
     envs: usize,
@@ -485,6 +505,25 @@ pub fn task_from(s: &Scenario) -> Result<Task> {
 }
 
 pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
+    if !args.in_process && args.method != "ppo" {
+        crate::learner::policy_for(config, &args.method)?;
+        return crate::services::train_cluster(
+            &crate::services::ClusterPlan {
+                method: args.method.clone(),
+                actors: args.actors,
+                envs: args.envs,
+                categories: args.categories.clone(),
+                out: args.out.clone(),
+                minutes: args.minutes,
+                env_steps: args.env_steps,
+                max_updates: args.max_updates,
+                seed: args.seed,
+                eval_every_minutes: args.eval_every,
+                eval_per_category: args.eval_per_category,
+            },
+            config,
+        );
+    }
     let policy = if args.method == "ppo" {
         config.policy.clone()
     } else {

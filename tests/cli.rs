@@ -11,19 +11,11 @@ fn help_lists_every_role() {
     let out = escape(&["--help"]);
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    for cmd in ["train", "replay", "learner", "actor", "eval", "serve", "scenarios", "bench", "config"] {
+    for cmd in
+        ["train", "replay", "learner", "actor", "status", "eval", "serve", "scenarios", "bench", "config"]
+    {
         assert!(text.contains(cmd), "--help lacks {cmd}:\n{text}");
     }
-}
-
-#[test]
-fn pending_subcommands_say_so_and_fail() {
-    let out = escape(&["replay"]);
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not implemented yet") && err.contains("#6"), "{err}");
-    let help = escape(&["serve", "--help"]);
-    assert!(String::from_utf8_lossy(&help.stdout).contains("not implemented yet"));
 }
 
 #[test]
@@ -207,8 +199,10 @@ fn train_writes_a_run_that_eval_can_load() {
         "train",
         "--env-steps",
         "400",
-        "--learning-starts",
-        "200",
+        "--eval-every",
+        "0",
+        "--set",
+        "replay.min_size=200",
         "--envs",
         "2",
         "--categories",
@@ -226,6 +220,29 @@ fn train_writes_a_run_that_eval_can_load() {
     }
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("done:") && err.contains("env steps"), "{err}");
+    let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
+    assert!(curve.lines().count() >= 2, "a header and at least one row:\n{curve}");
+    // The single-loop trainer (and PPO's) still runs with --in-process.
+    let o = escape(&[
+        "train",
+        "--in-process",
+        "--env-steps",
+        "200",
+        "--learning-starts",
+        "100",
+        "--envs",
+        "2",
+        "--categories",
+        "simple",
+        "--out",
+        dir.path().join("loop").to_str().unwrap(),
+        "--set",
+        "policy.batch=32",
+        "--set",
+        "scenarios.train=20",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(dir.path().join("loop/learner.ckpt").exists());
     let o = escape(&[
         "--config",
         run.join("config.toml").to_str().unwrap(),

@@ -1,0 +1,12 @@
+//! Compiles escape/v1/escape.proto with protox (pure Rust: no system protoc) and writes the
+//! file descriptor set beside the generated code, for gRPC server reflection.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let proto = "escape/v1/escape.proto";
+    println!("cargo:rerun-if-changed={proto}");
+    let fds = protox::compile([proto], ["."])?;
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(out.join("escape_v1_descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
+    tonic_prost_build::configure().bytes(".escape.v1").compile_fds(fds)?;
+    Ok(())
+}

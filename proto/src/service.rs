@@ -1,0 +1,276 @@
+//! What every escape service shares: logs, shutdown on SIGINT/SIGTERM, the status RPC,
+//! Prometheus text over HTTP, gRPC health, retry backoff and the message-size limits.
+
+use crate::v1::status_service_server::{StatusService, StatusServiceServer};
+use crate::v1::{Status, StatusRequest};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+
+/// Largest gRPC message a service accepts or sends (a 4,096-transition insert batch or a
+/// paper-sized weights message fit with room to spare).
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// Counters of a service, as (name, value) pairs: names are snake_case, Prometheus-ready.
+pub type Counters = Vec<(String, f64)>;
+pub type CounterFn = Arc<dyn Fn() -> Counters + Send + Sync>;
+
+/// Structured logs to stderr; `RUST_LOG` (e.g. `RUST_LOG=escape=debug`) picks the level,
+/// info by default. Safe to call more than once.
+pub fn init_logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .try_init();
+}
+
+/// A shutdown switch: `trigger` flips it, `wait` resolves once it has flipped.
+#[derive(Clone)]
+pub struct Shutdown {
+    tx: Arc<watch::Sender<bool>>,
+    rx: watch::Receiver<bool>,
+}
+
+impl Default for Shutdown {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Shutdown {
+    pub fn new() -> Self {
+        let (tx, rx) = watch::channel(false);
+        Self { tx: Arc::new(tx), rx }
+    }
+    pub fn trigger(&self) {
+        let _ = self.tx.send(true);
+    }
+    pub fn is_triggered(&self) -> bool {
+        *self.rx.borrow()
+    }
+    pub async fn wait(&self) {
+        let mut rx = self.rx.clone();
+        let _ = rx.wait_for(|&v| v).await;
+    }
+    /// Flips the switch on SIGINT (Ctrl-C) or SIGTERM.
+    pub fn on_signals(&self) {
+        let s = self.clone();
+        tokio::spawn(async move {
+            let ctrl_c = tokio::signal::ctrl_c();
+            #[cfg(unix)]
+            {
+                let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    .expect("installing a SIGTERM handler");
+                tokio::select! {
+                    _ = ctrl_c => tracing::info!("SIGINT: shutting down"),
+                    _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+                }
+            }
+            #[cfg(not(unix))]
+            {
+                let _ = ctrl_c.await;
+            }
+            s.trigger();
+        });
+    }
+}
+
+/// The status RPC of a service, from its counter function.
+pub struct StatusSvc {
+    role: String,
+    started: Instant,
+    counters: CounterFn,
+}
+
+impl StatusSvc {
+    pub fn server(role: &str, counters: CounterFn) -> StatusServiceServer<Self> {
+        StatusServiceServer::new(Self { role: role.into(), started: Instant::now(), counters })
+    }
+}
+
+#[tonic::async_trait]
+impl StatusService for StatusSvc {
+    async fn get_status(
+        &self,
+        _: tonic::Request<StatusRequest>,
+    ) -> Result<tonic::Response<Status>, tonic::Status> {
+        Ok(tonic::Response::new(Status {
+            role: self.role.clone(),
+            counters: (self.counters)().into_iter().collect(),
+            uptime_seconds: self.started.elapsed().as_secs_f64(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        }))
+    }
+}
+
+/// Counters in the Prometheus text exposition format, as `escape_<role>_<name>`.
+pub fn prometheus_text(role: &str, counters: &Counters) -> String {
+    let mut s = String::new();
+    for (name, v) in counters {
+        let n = format!("escape_{role}_{name}");
+        s.push_str(&format!("# TYPE {n} gauge\n{n} {v}\n"));
+    }
+    s
+}
+
+/// Serves `GET /metrics` (Prometheus text) and `GET /healthz` on `listener` until
+/// `shutdown`. A tiny HTTP/1.1 responder: one request per connection.
+pub async fn serve_metrics(listener: TcpListener, role: String, counters: CounterFn, shutdown: Shutdown) {
+    loop {
+        let (mut sock, _) = tokio::select! {
+            r = listener.accept() => match r {
+                Ok(c) => c,
+                Err(e) => {
+                    tracing::warn!("metrics: accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            },
+            _ = shutdown.wait() => return,
+        };
+        let (role, counters) = (role.clone(), counters.clone());
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 4096];
+            let n = match tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf)).await {
+                Ok(Ok(n)) => n,
+                _ => return,
+            };
+            let req = String::from_utf8_lossy(&buf[..n]);
+            let path = req.split_whitespace().nth(1).unwrap_or("/");
+            let (code, body) = match path {
+                "/metrics" => ("200 OK", prometheus_text(&role, &counters())),
+                "/healthz" => ("200 OK", "ok\n".to_string()),
+                _ => ("404 Not Found", "try /metrics or /healthz\n".to_string()),
+            };
+            let resp = format!(
+                "HTTP/1.1 {code}\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = sock.write_all(resp.as_bytes()).await;
+        });
+    }
+}
+
+/// Binds the metrics listener (if an address is given) and serves it in the background.
+pub async fn spawn_metrics(
+    addr: Option<SocketAddr>,
+    role: &str,
+    counters: CounterFn,
+    shutdown: Shutdown,
+) -> std::io::Result<Option<SocketAddr>> {
+    let Some(addr) = addr else { return Ok(None) };
+    let listener = TcpListener::bind(addr).await?;
+    let local = listener.local_addr()?;
+    tokio::spawn(serve_metrics(listener, role.to_string(), counters, shutdown));
+    tracing::info!("metrics on http://{local}/metrics");
+    Ok(Some(local))
+}
+
+/// Exponential backoff with a cap, for reconnecting to a server that is away.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    next: Duration,
+    first: Duration,
+    max: Duration,
+}
+
+impl Backoff {
+    pub fn new(first: Duration, max: Duration) -> Self {
+        Self { next: first, first, max }
+    }
+    /// The wait before the next try (doubling each time, up to the cap).
+    pub fn next_delay(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (self.next * 2).min(self.max);
+        d
+    }
+    pub fn reset(&mut self) {
+        self.next = self.first;
+    }
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Self::new(Duration::from_millis(100), Duration::from_secs(5))
+    }
+}
+
+/// `host:port` or a bare port (then 127.0.0.1) to a socket address, with a clear error.
+pub fn parse_listen(s: &str) -> Result<SocketAddr, String> {
+    if let Ok(port) = s.parse::<u16>() {
+        return Ok(SocketAddr::from(([127, 0, 0, 1], port)));
+    }
+    s.parse().map_err(|e| format!("{s:?} is not an address like 127.0.0.1:50051 ({e})"))
+}
+
+/// A client endpoint URL from `host:port` or a URL.
+pub fn endpoint_url(s: &str) -> String {
+    if s.starts_with("http://") || s.starts_with("https://") { s.to_string() } else { format!("http://{s}") }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_to_the_cap_and_resets() {
+        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_millis(350));
+        let d: Vec<u128> = (0..4).map(|_| b.next_delay().as_millis()).collect();
+        assert_eq!(d, vec![100, 200, 350, 350]);
+        b.reset();
+        assert_eq!(b.next_delay().as_millis(), 100);
+    }
+
+    #[test]
+    fn prometheus_names_and_addresses() {
+        let t = prometheus_text("replay", &vec![("size".into(), 3.0)]);
+        assert_eq!(t, "# TYPE escape_replay_size gauge\nescape_replay_size 3\n");
+        assert_eq!(parse_listen("9000").unwrap().to_string(), "127.0.0.1:9000");
+        assert_eq!(parse_listen("0.0.0.0:1").unwrap().to_string(), "0.0.0.0:1");
+        assert!(parse_listen("localhost").unwrap_err().contains("localhost"));
+        assert_eq!(endpoint_url("127.0.0.1:5"), "http://127.0.0.1:5");
+    }
+}
+
+/// HTTP/2 flow-control windows: a batch of 256 transitions is about 550 KB, far above
+/// HTTP/2's default 64 KB stream window, which would cost a round trip per window.
+pub const STREAM_WINDOW: u32 = 8 * 1024 * 1024;
+pub const CONNECTION_WINDOW: u32 = 16 * 1024 * 1024;
+
+/// A client endpoint for `addr` (host:port or URL) with escape's windows and timeouts.
+pub fn endpoint(addr: &str) -> Result<tonic::transport::Endpoint, tonic::transport::Error> {
+    Ok(tonic::transport::Endpoint::from_shared(endpoint_url(addr))?
+        .connect_timeout(Duration::from_secs(2))
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .tcp_nodelay(true))
+}
+
+/// A server builder with escape's windows.
+pub fn server() -> tonic::transport::Server {
+    tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .tcp_nodelay(true)
+}
+
+/// The connections of `listener`, with Nagle's algorithm off (with it, small responses
+/// wait for the peer's delayed ACK: 40 ms a call). A server's own `tcp_nodelay` setting
+/// does not reach connections handed to it this way.
+pub fn incoming(
+    listener: TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> + Send + 'static {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
+}

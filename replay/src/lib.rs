@@ -1,0 +1,67 @@
+//! escape-replay: the replay server of the distributed trainer (Reverb's model, one table).
+//!
+//! - [`table`]: fixed-size records in ring arrays, FIFO eviction, uniform or prioritised
+//!   sampling, a checkpoint byte format.
+//! - [`limiter`]: the samples-per-insert rate limiter, refusing configurations that could
+//!   deadlock.
+//! - [`server`]: validation on insert, waiting on the limiter, periodic and final
+//!   checkpoints, the escape.v1.Replay gRPC service.
+//!
+//! It knows nothing of burn or of the simulator: a transition is bytes and floats of a
+//! [`table::Layout`].
+
+pub mod limiter;
+pub mod server;
+pub mod table;
+
+use escape_proto::service::{MAX_MESSAGE_BYTES, Shutdown, StatusSvc};
+use escape_proto::v1::replay_server::ReplayServer;
+use std::sync::Arc;
+use tokio::net::TcpListener;
+
+pub use server::{ReplayCore, ReplayOptions, ReplayService, StartError};
+
+/// Serves `core` on `listener` (Replay, Status and gRPC health) until `shutdown`, then
+/// writes a final checkpoint (if the replay has a checkpoint path).
+pub async fn serve(
+    core: Arc<ReplayCore>,
+    listener: TcpListener,
+    shutdown: Shutdown,
+) -> Result<(), tonic::transport::Error> {
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health.set_serving::<ReplayServer<ReplayService>>().await;
+    let counters = {
+        let core = Arc::clone(&core);
+        Arc::new(move || core.counters()) as escape_proto::service::CounterFn
+    };
+    let svc = ReplayServer::new(ReplayService { core: Arc::clone(&core), shutdown: shutdown.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    tokio::spawn(Arc::clone(&core).tick(shutdown.clone()));
+    {
+        let (core, shutdown) = (Arc::clone(&core), shutdown.clone());
+        tokio::spawn(async move {
+            shutdown.wait().await;
+            core.close();
+        });
+    }
+    let s = shutdown.clone();
+    let result = escape_proto::service::server()
+        .add_service(health_svc)
+        .add_service(StatusSvc::server("replay", counters))
+        .add_service(svc)
+        .serve_with_incoming_shutdown(
+            escape_proto::service::incoming(listener),
+            async move { s.wait().await },
+        )
+        .await;
+    if core.options.checkpoint.is_some() {
+        let c = Arc::clone(&core);
+        match tokio::task::spawn_blocking(move || c.checkpoint()).await {
+            Ok(Ok((path, items, _))) => tracing::info!("final checkpoint: {items} transitions in {path}"),
+            Ok(Err(e)) => tracing::error!("final checkpoint failed: {e}"),
+            Err(e) => tracing::error!("final checkpoint task failed: {e}"),
+        }
+    }
+    result
+}

@@ -1,0 +1,157 @@
+//! Reverb's `SampleToInsertRatio` rate limiter. Counting each inserted transition as one
+//! insert and each sampled transition as one sample (a batch of 256 is 256 samples), it
+//! keeps `inserts x samples_per_insert - samples` inside `[min_diff, max_diff]`, where
+//! `min_diff = samples_per_insert x min_size - error_buffer` and
+//! `max_diff = samples_per_insert x min_size + error_buffer`: inserts wait when the
+//! learner is behind, samples wait when the actors are. Sampling also waits until the
+//! table holds `min_size` items. `samples_per_insert = 0` switches the ratio off (only the
+//! min-size gate remains).
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLimiter {
+    pub samples_per_insert: f64,
+    pub min_size: u64,
+    pub error_buffer: f64,
+    pub inserts: u64,
+    pub samples: u64,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LimiterError {
+    #[error("replay.min_size must be at least 1 and at most replay.capacity ({capacity}); got {min_size}")]
+    MinSize { min_size: u64, capacity: u64 },
+    #[error("replay.samples_per_insert must be a finite number >= 0; got {0}")]
+    Ratio(f64),
+    #[error(
+        "replay.error_buffer {error_buffer} is too small for batches of {batch} at samples_per_insert \
+         {spi}: inserts and samples could both wait for ever. The band (2 x error_buffer = {band}) must \
+         hold a whole batch plus one insert's worth: error_buffer >= {need}"
+    )]
+    Deadlock { error_buffer: f64, batch: u64, spi: f64, band: f64, need: f64 },
+}
+
+impl RateLimiter {
+    /// A limiter for sample requests of up to `batch` transitions, refused if it could
+    /// deadlock (neither an insert nor a sample of `batch` allowed).
+    pub fn new(
+        samples_per_insert: f64,
+        min_size: u64,
+        error_buffer: f64,
+        capacity: u64,
+        batch: u64,
+    ) -> Result<Self, LimiterError> {
+        if min_size < 1 || min_size > capacity {
+            return Err(LimiterError::MinSize { min_size, capacity });
+        }
+        if !(samples_per_insert.is_finite() && samples_per_insert >= 0.0) {
+            return Err(LimiterError::Ratio(samples_per_insert));
+        }
+        let need = (batch as f64 + samples_per_insert) / 2.0;
+        if samples_per_insert > 0.0 && (error_buffer.is_nan() || error_buffer < need) {
+            return Err(LimiterError::Deadlock {
+                error_buffer,
+                batch,
+                spi: samples_per_insert,
+                band: 2.0 * error_buffer,
+                need,
+            });
+        }
+        Ok(Self { samples_per_insert, min_size, error_buffer, inserts: 0, samples: 0 })
+    }
+
+    fn diff(&self, inserts: u64, samples: u64) -> f64 {
+        inserts as f64 * self.samples_per_insert - samples as f64
+    }
+
+    /// May one more transition be inserted?
+    pub fn can_insert(&self) -> bool {
+        if self.samples_per_insert == 0.0 || self.inserts < self.min_size {
+            return true;
+        }
+        self.diff(self.inserts + 1, self.samples)
+            <= self.samples_per_insert * self.min_size as f64 + self.error_buffer
+    }
+
+    /// May `n` transitions be sampled from a table of `size` items?
+    pub fn can_sample(&self, n: u64, size: u64) -> bool {
+        if size < self.min_size || size == 0 {
+            return false;
+        }
+        if self.samples_per_insert == 0.0 {
+            return true;
+        }
+        self.diff(self.inserts, self.samples + n)
+            >= self.samples_per_insert * self.min_size as f64 - self.error_buffer
+    }
+
+    /// The largest sample the band allows at all.
+    pub fn max_batch(&self) -> u64 {
+        if self.samples_per_insert == 0.0 {
+            u64::MAX
+        } else {
+            (2.0 * self.error_buffer - self.samples_per_insert).max(0.0) as u64
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keeps_the_ratio_within_the_band() {
+        let mut l = RateLimiter::new(4.0, 10, 40.0, 1000, 32).unwrap();
+        // Before min_size: inserts are free, samples wait.
+        for _ in 0..10 {
+            assert!(l.can_insert());
+            assert!(!l.can_sample(1, l.inserts));
+            l.inserts += 1;
+        }
+        // At min_size: 40 + 40 samples allowed; inserts allowed until diff > 80.
+        while l.can_insert() {
+            l.inserts += 1;
+        }
+        assert_eq!(l.inserts, 20, "inserts x 4 - 0 <= 40 + 40");
+        let mut sampled = 0;
+        while l.can_sample(8, 20) {
+            l.samples += 8;
+            sampled += 8;
+        }
+        assert_eq!(sampled, 80, "down to diff = 40 - 40 = 0");
+        assert!(l.can_insert(), "after the samples, inserts may go on");
+    }
+
+    #[test]
+    fn configurations_that_could_deadlock_are_refused() {
+        let e = RateLimiter::new(16.0, 5000, 100.0, 200_000, 256).unwrap_err();
+        assert!(e.to_string().contains("error_buffer >= 136"), "{e}");
+        assert!(RateLimiter::new(16.0, 5000, 136.0, 200_000, 256).is_ok());
+        let e = RateLimiter::new(16.0, 300_000, 1e5, 200_000, 256).unwrap_err();
+        assert!(e.to_string().contains("replay.min_size"), "{e}");
+        assert!(RateLimiter::new(f64::NAN, 10, 1e5, 200, 256).is_err());
+        // The ratio off: only the min-size gate.
+        let l = RateLimiter::new(0.0, 10, 0.0, 200, 256).unwrap();
+        assert!(l.can_insert() && !l.can_sample(256, 9) && l.can_sample(256, 10));
+    }
+
+    /// Alternating inserts and samples of a whole batch under the smallest allowed band
+    /// always makes progress.
+    #[test]
+    fn the_smallest_allowed_band_never_deadlocks() {
+        for (spi, batch) in [(16.0, 256u64), (1.0, 7), (0.5, 64), (300.0, 256)] {
+            let eb = (batch as f64 + spi) / 2.0;
+            let mut l = RateLimiter::new(spi, 50, eb, 10_000, batch).unwrap();
+            for _ in 0..10_000 {
+                let size = l.inserts.min(10_000);
+                if l.can_sample(batch, size) {
+                    l.samples += batch;
+                } else if l.can_insert() {
+                    l.inserts += 1;
+                } else {
+                    panic!("deadlock at spi {spi} batch {batch}: {l:?}");
+                }
+            }
+            assert!(l.samples > 0);
+        }
+    }
+}

@@ -1,0 +1,603 @@
+//! The replay service: one table behind a lock, the rate limiter, validation on insert,
+//! periodic checkpoints, and the escape.v1.Replay gRPC service over it.
+
+use crate::limiter::{LimiterError, RateLimiter};
+use crate::table::{Layout, Record, Sampler, TARGET_LEN, Table, TableError};
+use escape_proto::v1::replay_server::Replay;
+use escape_proto::v1::{
+    CheckpointRequest, CheckpointResponse, InfoRequest, InsertAck, InsertRequest, Observation, Rejected,
+    ReplayInfo, SampleBatch, SampleRequest, Transition, UpdatePrioritiesRequest, UpdatePrioritiesResponse,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use tokio::sync::{Notify, mpsc};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+/// The `[replay]` section of the config, plus what the server is told on its command line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayOptions {
+    pub layout: Layout,
+    pub capacity: usize,
+    pub min_size: u64,
+    pub samples_per_insert: f64,
+    pub error_buffer: f64,
+    /// The largest sample request the limiter must allow (the learner's batch).
+    pub batch: u64,
+    pub prioritized: bool,
+    pub priority_exponent: f64,
+    /// Where checkpoints go (and are restored from on start); None: no checkpoints.
+    pub checkpoint: Option<PathBuf>,
+    pub checkpoint_every: Duration,
+    pub seed: u64,
+    /// Most transitions in one insert request.
+    pub max_insert_batch: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error(transparent)]
+    Limiter(#[from] LimiterError),
+    #[error("restoring {path}: {source}")]
+    Restore { path: String, source: TableError },
+}
+
+struct State {
+    table: Table,
+    limiter: RateLimiter,
+    rng: ChaCha8Rng,
+    rejected: u64,
+    insert_blocked: Duration,
+    sample_blocked: Duration,
+    checkpoints: u64,
+    last_checkpoint: String,
+    /// (time, inserted, sampled) once a second, for recent rates.
+    history: VecDeque<(Instant, u64, u64)>,
+}
+
+/// The replay's shared state: what the gRPC service, the checkpointer and the metrics read.
+pub struct ReplayCore {
+    state: Mutex<State>,
+    changed: Notify,
+    /// Set on shutdown: no more inserts (and no more acknowledgements), so that the final
+    /// checkpoint holds everything that was acknowledged.
+    closing: std::sync::atomic::AtomicBool,
+    pub options: ReplayOptions,
+}
+
+fn lock(m: &Mutex<State>) -> MutexGuard<'_, State> {
+    // A panic elsewhere while holding the lock leaves a consistent table (every write is
+    // a plain copy), so keep serving.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl ReplayCore {
+    /// A fresh table, or the one in `options.checkpoint` if that file exists. Refuses a rate
+    /// limiter that could deadlock.
+    pub fn start(options: ReplayOptions) -> Result<Arc<Self>, StartError> {
+        let mut limiter = RateLimiter::new(
+            options.samples_per_insert,
+            options.min_size,
+            options.error_buffer,
+            options.capacity as u64,
+            options.batch,
+        )?;
+        let sampler = if options.prioritized {
+            Sampler::Prioritized { exponent: options.priority_exponent }
+        } else {
+            Sampler::Uniform
+        };
+        let mut rejected = 0;
+        let table = match options.checkpoint.as_deref().filter(|p| p.exists()) {
+            Some(path) => {
+                let restore = |source| StartError::Restore { path: path.display().to_string(), source };
+                let file = std::fs::File::open(path).map_err(|e| restore(e.into()))?;
+                let (table, extra) = Table::read_from(
+                    &mut std::io::BufReader::new(file),
+                    options.layout,
+                    options.capacity,
+                    sampler,
+                )
+                .map_err(restore)?;
+                for (k, v) in extra {
+                    match k.as_str() {
+                        "limiter_inserts" => limiter.inserts = v as u64,
+                        "limiter_samples" => limiter.samples = v as u64,
+                        "rejected" => rejected = v as u64,
+                        _ => {}
+                    }
+                }
+                tracing::info!(
+                    "restored {} transitions ({} inserted in all) from {}",
+                    table.len(),
+                    table.inserted(),
+                    path.display()
+                );
+                table
+            }
+            None => Table::new(options.layout, options.capacity, sampler),
+        };
+        Ok(Arc::new(Self {
+            state: Mutex::new(State {
+                table,
+                limiter,
+                rng: ChaCha8Rng::seed_from_u64(options.seed),
+                rejected,
+                insert_blocked: Duration::ZERO,
+                sample_blocked: Duration::ZERO,
+                checkpoints: 0,
+                last_checkpoint: String::new(),
+                history: VecDeque::new(),
+            }),
+            changed: Notify::new(),
+            closing: Default::default(),
+            options,
+        }))
+    }
+
+    /// Stops inserts (for shutdown): waiting inserts return unfinished.
+    pub fn close(&self) {
+        self.closing.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.changed.notify_waiters();
+    }
+
+    pub fn is_closing(&self) -> bool {
+        self.closing.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Inserts `records` in order, waiting for the rate limiter; returns how long it waited,
+    /// or None if the replay closed before all were in (they are then not acknowledged).
+    pub async fn insert(&self, records: &[Record<'_>]) -> Option<Duration> {
+        let mut done = 0;
+        let mut waited = Duration::ZERO;
+        loop {
+            let before = done;
+            {
+                let mut s = lock(&self.state);
+                if self.is_closing() {
+                    return None;
+                }
+                while done < records.len() && s.limiter.can_insert() {
+                    s.table.push(&records[done]);
+                    s.limiter.inserts += 1;
+                    done += 1;
+                }
+            }
+            if done > before {
+                self.changed.notify_waiters();
+            }
+            if done == records.len() {
+                break;
+            }
+            // Register for a wake-up, then look again, so that no sample is missed.
+            let notified = self.changed.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if lock(&self.state).limiter.can_insert() || self.is_closing() {
+                continue;
+            }
+            let t = Instant::now();
+            let _ = tokio::time::timeout(Duration::from_millis(100), notified).await;
+            waited += t.elapsed();
+        }
+        if !waited.is_zero() {
+            lock(&self.state).insert_blocked += waited;
+        }
+        Some(waited)
+    }
+
+    /// Samples `n` transitions once the limiter allows, or fails after `timeout`.
+    pub async fn sample(&self, n: usize, timeout: Duration) -> Result<(crate::table::Columns, u64), Status> {
+        let start = Instant::now();
+        let try_sample = || {
+            let mut s = lock(&self.state);
+            let size = s.table.len() as u64;
+            if s.limiter.can_sample(n as u64, size) {
+                let st = &mut *s;
+                let c = st.table.sample(n, &mut st.rng);
+                st.limiter.samples += n as u64;
+                st.sample_blocked += start.elapsed();
+                Ok((c, size))
+            } else {
+                Err((s.limiter, size))
+            }
+        };
+        loop {
+            if let Ok(r) = try_sample() {
+                self.changed.notify_waiters();
+                return Ok(r);
+            }
+            let notified = self.changed.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            match try_sample() {
+                Ok(r) => {
+                    self.changed.notify_waiters();
+                    return Ok(r);
+                }
+                Err((l, size)) if start.elapsed() >= timeout => {
+                    lock(&self.state).sample_blocked += start.elapsed();
+                    return Err(Status::deadline_exceeded(format!(
+                        "no batch of {n} within {:.1} s: the table holds {size} of min_size {} transitions; \
+                         inserted {}, sampled {} (samples_per_insert {}, error_buffer {}): the actors are behind",
+                        timeout.as_secs_f64(),
+                        l.min_size,
+                        l.inserts,
+                        l.samples,
+                        l.samples_per_insert,
+                        l.error_buffer
+                    )));
+                }
+                Err(_) => {}
+            }
+            let left = timeout.saturating_sub(start.elapsed()).min(Duration::from_millis(100));
+            let _ = tokio::time::timeout(left, notified).await;
+        }
+    }
+
+    pub fn update_priorities(&self, keys: &[u64], priorities: &[f32]) -> usize {
+        lock(&self.state).table.update_priorities(keys, priorities)
+    }
+
+    fn note_rejected(&self, n: u64) {
+        lock(&self.state).rejected += n;
+    }
+
+    /// Records the counters once; called every second by [`ReplayCore::tick`].
+    fn tick_once(&self) {
+        let mut s = lock(&self.state);
+        let entry = (Instant::now(), s.table.inserted(), s.limiter.samples);
+        s.history.push_back(entry);
+        while s.history.len() > 11 {
+            s.history.pop_front();
+        }
+    }
+
+    /// Every second: the counters for recent rates; every `checkpoint_every`: a checkpoint.
+    pub async fn tick(self: Arc<Self>, shutdown: escape_proto::service::Shutdown) {
+        let mut last_ckpt = Instant::now();
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                _ = shutdown.wait() => return,
+            }
+            self.tick_once();
+            if self.options.checkpoint.is_some() && last_ckpt.elapsed() >= self.options.checkpoint_every {
+                last_ckpt = Instant::now();
+                let me = Arc::clone(&self);
+                match tokio::task::spawn_blocking(move || me.checkpoint()).await {
+                    Ok(Ok((path, items, bytes))) => {
+                        tracing::info!("checkpoint: {items} transitions, {bytes} bytes, {path}")
+                    }
+                    Ok(Err(e)) => tracing::error!("checkpoint failed: {e}"),
+                    Err(e) => tracing::error!("checkpoint task failed: {e}"),
+                }
+            }
+        }
+    }
+
+    /// Writes the table to the checkpoint path atomically (a temporary file, fsync, rename).
+    /// Inserts and samples wait while it writes.
+    pub fn checkpoint(&self) -> Result<(String, u64, u64), String> {
+        let path = self.options.checkpoint.as_deref().ok_or("this replay has no --checkpoint path")?;
+        let mut s = lock(&self.state);
+        let (items, bytes) = write_checkpoint(path, &s).map_err(|e| format!("{}: {e}", path.display()))?;
+        s.checkpoints += 1;
+        s.last_checkpoint = path.display().to_string();
+        Ok((path.display().to_string(), items, bytes))
+    }
+
+    pub fn info(&self) -> ReplayInfo {
+        let s = lock(&self.state);
+        let (ips, sps) = match (s.history.front(), s.history.back()) {
+            (Some(a), Some(b)) if b.0 > a.0 => {
+                let dt = (b.0 - a.0).as_secs_f64();
+                ((b.1 - a.1) as f64 / dt, (b.2 - a.2) as f64 / dt)
+            }
+            _ => (0.0, 0.0),
+        };
+        let o = &self.options;
+        ReplayInfo {
+            capacity: s.table.capacity() as u64,
+            size: s.table.len() as u64,
+            inserted: s.table.inserted(),
+            sampled: s.limiter.samples,
+            evicted: s.table.evicted(),
+            rejected: s.rejected,
+            inserts_per_second: ips,
+            samples_per_second: sps,
+            insert_blocked_seconds: s.insert_blocked.as_secs_f64(),
+            sample_blocked_seconds: s.sample_blocked.as_secs_f64(),
+            samples_per_insert: o.samples_per_insert,
+            min_size: o.min_size,
+            error_buffer: o.error_buffer,
+            prioritized: o.prioritized,
+            beams: o.layout.beams as u64,
+            actions: o.layout.actions as u64,
+            checkpoints: s.checkpoints,
+            last_checkpoint: s.last_checkpoint.clone(),
+        }
+    }
+
+    /// The counters for the status RPC and Prometheus.
+    pub fn counters(&self) -> Vec<(String, f64)> {
+        let i = self.info();
+        vec![
+            ("capacity".into(), i.capacity as f64),
+            ("size".into(), i.size as f64),
+            ("inserted".into(), i.inserted as f64),
+            ("sampled".into(), i.sampled as f64),
+            ("evicted".into(), i.evicted as f64),
+            ("rejected".into(), i.rejected as f64),
+            ("inserts_per_second".into(), i.inserts_per_second),
+            ("samples_per_second".into(), i.samples_per_second),
+            ("insert_blocked_seconds".into(), i.insert_blocked_seconds),
+            ("sample_blocked_seconds".into(), i.sample_blocked_seconds),
+            ("checkpoints".into(), i.checkpoints as f64),
+        ]
+    }
+}
+
+fn write_checkpoint(path: &Path, s: &State) -> std::io::Result<(u64, u64)> {
+    use std::io::Write;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let file = std::fs::File::create(&tmp)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+    s.table.write_to(
+        &mut w,
+        &[
+            ("limiter_inserts", s.limiter.inserts as f64),
+            ("limiter_samples", s.limiter.samples as f64),
+            ("rejected", s.rejected as f64),
+        ],
+    )?;
+    w.flush()?;
+    let file = w.into_inner().map_err(|e| e.into_error())?;
+    file.sync_all()?;
+    let bytes = file.metadata()?.len();
+    std::fs::rename(&tmp, path)?;
+    Ok((s.table.len() as u64, bytes))
+}
+
+/// Checks one transition against the layout; the error names the field.
+pub fn validate(t: &Transition, index: usize, layout: Layout) -> Result<(), Rejected> {
+    let reject = |field: String, reason: String| Rejected { index: index as u32, field, reason };
+    let at = |f: &str| format!("transitions[{index}].{f}");
+    let obs = |o: &Option<Observation>, name: &str| -> Result<(), Rejected> {
+        let o = o.as_ref().ok_or_else(|| reject(at(name), "missing".into()))?;
+        if o.lidar_q16.len() != 2 * layout.beams {
+            return Err(reject(
+                at(&format!("{name}.lidar_q16")),
+                format!(
+                    "{} bytes, want {} ({} beams x 2)",
+                    o.lidar_q16.len(),
+                    2 * layout.beams,
+                    layout.beams
+                ),
+            ));
+        }
+        if o.target.len() != TARGET_LEN {
+            return Err(reject(
+                at(&format!("{name}.target")),
+                format!("{} values, want {TARGET_LEN}", o.target.len()),
+            ));
+        }
+        if let Some(j) = o.target.iter().position(|x| !x.is_finite()) {
+            return Err(reject(at(&format!("{name}.target[{j}]")), format!("{} is not finite", o.target[j])));
+        }
+        if o.mask_q8.len() != layout.actions {
+            return Err(reject(
+                at(&format!("{name}.mask_q8")),
+                format!("{} bytes, want {} (one per action)", o.mask_q8.len(), layout.actions),
+            ));
+        }
+        if let Some(j) = o.mask_q8.iter().position(|&m| m > 250) {
+            return Err(reject(
+                at(&format!("{name}.mask_q8[{j}]")),
+                format!("{} is above 250 (the fraction 1)", o.mask_q8[j]),
+            ));
+        }
+        Ok(())
+    };
+    obs(&t.observation, "observation")?;
+    obs(&t.next_observation, "next_observation")?;
+    if t.action as usize >= layout.actions {
+        return Err(reject(
+            at("action"),
+            format!("{} is not an action index (0..{})", t.action, layout.actions),
+        ));
+    }
+    if !t.reward.is_finite() {
+        return Err(reject(at("reward"), format!("{} is not finite", t.reward)));
+    }
+    if !(t.priority.is_finite() && t.priority >= 0.0) {
+        return Err(reject(at("priority"), format!("{} must be finite and >= 0", t.priority)));
+    }
+    Ok(())
+}
+
+fn record(t: &Transition) -> Record<'_> {
+    let o = t.observation.as_ref().expect("validated");
+    let n = t.next_observation.as_ref().expect("validated");
+    Record {
+        lidar_q16: &o.lidar_q16,
+        target: &o.target,
+        mask_q8: &o.mask_q8,
+        action: t.action as u8,
+        reward: t.reward,
+        terminated: t.terminated,
+        next_lidar_q16: &n.lidar_q16,
+        next_target: &n.target,
+        next_mask_q8: &n.mask_q8,
+        weights_version: t.weights_version,
+        priority: t.priority,
+    }
+}
+
+/// The gRPC service.
+#[derive(Clone)]
+pub struct ReplayService {
+    pub core: Arc<ReplayCore>,
+    /// Ends open insert streams when the server shuts down.
+    pub shutdown: escape_proto::service::Shutdown,
+}
+
+type AckStream = Pin<Box<dyn Stream<Item = Result<InsertAck, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Replay for ReplayService {
+    type InsertStream = AckStream;
+
+    async fn insert(&self, req: Request<Streaming<InsertRequest>>) -> Result<Response<AckStream>, Status> {
+        let mut inbound = req.into_inner();
+        let core = Arc::clone(&self.core);
+        let shutdown = self.shutdown.clone();
+        let (tx, rx) = mpsc::channel(64);
+        tokio::spawn(async move {
+            loop {
+                let next = tokio::select! {
+                    m = inbound.next() => m,
+                    _ = shutdown.wait() => {
+                        let _ = tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
+                        break;
+                    }
+                };
+                let msg = match next {
+                    None => break,
+                    Some(Ok(m)) => m,
+                    Some(Err(e)) => {
+                        tracing::debug!("insert stream ended: {e}");
+                        break;
+                    }
+                };
+                let layout = core.options.layout;
+                if msg.transitions.len() > core.options.max_insert_batch {
+                    let _ = tx
+                        .send(Err(Status::invalid_argument(format!(
+                            "transitions: {} in one request, at most {} (replay.max_insert_batch)",
+                            msg.transitions.len(),
+                            core.options.max_insert_batch
+                        ))))
+                        .await;
+                    break;
+                }
+                let mut rejected = Vec::new();
+                let mut records = Vec::with_capacity(msg.transitions.len());
+                for (i, t) in msg.transitions.iter().enumerate() {
+                    match validate(t, i, layout) {
+                        Ok(()) => records.push(record(t)),
+                        Err(r) => rejected.push(r),
+                    }
+                }
+                if !rejected.is_empty() {
+                    tracing::warn!(
+                        "insert batch {}: {} of {} transitions rejected, first: {}: {}",
+                        msg.seq,
+                        rejected.len(),
+                        msg.transitions.len(),
+                        rejected[0].field,
+                        rejected[0].reason
+                    );
+                    core.note_rejected(rejected.len() as u64);
+                }
+                if core.insert(&records).await.is_none() {
+                    let _ = tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
+                    break;
+                }
+                let ack = InsertAck {
+                    seq: msg.seq,
+                    accepted: records.len() as u32,
+                    rejected,
+                    table_size: lock(&core.state).table.len() as u64,
+                };
+                if tx.send(Ok(ack)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn sample(&self, req: Request<SampleRequest>) -> Result<Response<SampleBatch>, Status> {
+        let r = req.into_inner();
+        if r.batch_size == 0 {
+            return Err(Status::invalid_argument("batch_size: must be at least 1"));
+        }
+        let max = lock(&self.core.state).limiter.max_batch();
+        if r.batch_size as u64 > max {
+            return Err(Status::invalid_argument(format!(
+                "batch_size: {} is more than the rate limiter's band allows ({max}); raise replay.error_buffer",
+                r.batch_size
+            )));
+        }
+        let timeout = Duration::from_millis(if r.timeout_ms == 0 { 30_000 } else { r.timeout_ms as u64 });
+        let (c, size) = self.core.sample(r.batch_size as usize, timeout).await?;
+        let l = self.core.options.layout;
+        Ok(Response::new(SampleBatch {
+            size: c.size as u32,
+            beams: l.beams as u32,
+            actions: l.actions as u32,
+            lidar_q16: c.lidar_q16.into(),
+            target: c.target,
+            mask_q8: c.mask_q8.into(),
+            action: c.action.into(),
+            reward: c.reward,
+            terminated: c.terminated.into(),
+            next_lidar_q16: c.next_lidar_q16.into(),
+            next_target: c.next_target,
+            next_mask_q8: c.next_mask_q8.into(),
+            weights_version: c.weights_version,
+            keys: c.keys,
+            probability: c.probability,
+            table_size: size,
+        }))
+    }
+
+    async fn update_priorities(
+        &self,
+        req: Request<UpdatePrioritiesRequest>,
+    ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
+        let r = req.into_inner();
+        if r.keys.len() != r.priorities.len() {
+            return Err(Status::invalid_argument(format!(
+                "priorities: {} values for {} keys",
+                r.priorities.len(),
+                r.keys.len()
+            )));
+        }
+        if let Some(j) = r.priorities.iter().position(|p| !(p.is_finite() && *p > 0.0)) {
+            return Err(Status::invalid_argument(format!(
+                "priorities[{j}]: {} must be finite and > 0",
+                r.priorities[j]
+            )));
+        }
+        let missing = self.core.update_priorities(&r.keys, &r.priorities) as u32;
+        Ok(Response::new(UpdatePrioritiesResponse { missing }))
+    }
+
+    async fn info(&self, _: Request<InfoRequest>) -> Result<Response<ReplayInfo>, Status> {
+        Ok(Response::new(self.core.info()))
+    }
+
+    async fn checkpoint(
+        &self,
+        _: Request<CheckpointRequest>,
+    ) -> Result<Response<CheckpointResponse>, Status> {
+        let core = Arc::clone(&self.core);
+        let r = tokio::task::spawn_blocking(move || core.checkpoint())
+            .await
+            .map_err(|e| Status::internal(format!("checkpoint task: {e}")))?;
+        match r {
+            Ok((path, items, bytes)) => Ok(Response::new(CheckpointResponse { path, items, bytes })),
+            Err(e) => Err(Status::failed_precondition(e)),
+        }
+    }
+}

@@ -1,0 +1,564 @@
+//! The replay table: fixed-size records in flat ring arrays (FIFO eviction), uniform or
+//! prioritised sampling (a sum tree over p^exponent), and a byte format for checkpoints.
+//!
+//! A record is stored as it travels on the wire: lidar as u16 fractions of range_max, the
+//! mask as one byte per action (fraction x 250), so inserting and sampling copy bytes and
+//! never convert. Each item has a key, its insertion number; an item lives in slot
+//! `key % capacity` until `capacity` newer items have been inserted.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use std::io::{Read, Write};
+
+/// Length of the target encoding (escape-sim's TARGET_LEN).
+pub const TARGET_LEN: usize = 5;
+
+/// What every record holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    pub beams: usize,
+    pub actions: usize,
+}
+
+/// One transition, borrowed from wherever it was decoded.
+#[derive(Debug, Clone, Copy)]
+pub struct Record<'a> {
+    pub lidar_q16: &'a [u8],
+    pub target: &'a [f32],
+    pub mask_q8: &'a [u8],
+    pub action: u8,
+    pub reward: f32,
+    pub terminated: bool,
+    pub next_lidar_q16: &'a [u8],
+    pub next_target: &'a [f32],
+    pub next_mask_q8: &'a [u8],
+    pub weights_version: u64,
+    /// Initial priority (0 or less: the table's current maximum).
+    pub priority: f32,
+}
+
+/// A sampled batch, by column.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Columns {
+    pub size: usize,
+    pub lidar_q16: Vec<u8>,
+    pub target: Vec<f32>,
+    pub mask_q8: Vec<u8>,
+    pub action: Vec<u8>,
+    pub reward: Vec<f32>,
+    pub terminated: Vec<u8>,
+    pub next_lidar_q16: Vec<u8>,
+    pub next_target: Vec<f32>,
+    pub next_mask_q8: Vec<u8>,
+    pub weights_version: Vec<u64>,
+    pub keys: Vec<u64>,
+    pub probability: Vec<f64>,
+}
+
+/// A sum tree over `n` leaves: O(log n) update and proportional search.
+#[derive(Debug, Clone)]
+struct SumTree {
+    leaves: usize,
+    tree: Vec<f64>,
+}
+
+impl SumTree {
+    fn new(n: usize) -> Self {
+        let leaves = n.next_power_of_two();
+        Self { leaves, tree: vec![0.0; 2 * leaves] }
+    }
+    fn set(&mut self, i: usize, v: f64) {
+        let mut j = i + self.leaves;
+        self.tree[j] = v;
+        while j > 1 {
+            j /= 2;
+            self.tree[j] = self.tree[2 * j] + self.tree[2 * j + 1];
+        }
+    }
+    fn get(&self, i: usize) -> f64 {
+        self.tree[i + self.leaves]
+    }
+    fn total(&self) -> f64 {
+        self.tree[1]
+    }
+    /// The leaf where the running sum passes `u` (0 <= u < total).
+    fn find(&self, mut u: f64) -> usize {
+        let mut j = 1;
+        while j < self.leaves {
+            let left = self.tree[2 * j];
+            if u < left || self.tree[2 * j + 1] <= 0.0 {
+                j *= 2;
+            } else {
+                u -= left;
+                j = 2 * j + 1;
+            }
+        }
+        j - self.leaves
+    }
+}
+
+/// How items are drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampler {
+    Uniform,
+    /// Proportional to priority^exponent (Schaul et al. 2016).
+    Prioritized {
+        exponent: f64,
+    },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TableError {
+    #[error("checkpoint {0}")]
+    Format(String),
+    #[error("checkpoint was written for {what} {found}, this table has {want}")]
+    Mismatch { what: &'static str, found: u64, want: u64 },
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+pub struct Table {
+    layout: Layout,
+    capacity: usize,
+    sampler: Sampler,
+    /// Key of the next insert (= items ever inserted).
+    next_key: u64,
+    len: usize,
+    lidar: Vec<u8>,
+    next_lidar: Vec<u8>,
+    target: Vec<f32>,
+    next_target: Vec<f32>,
+    mask: Vec<u8>,
+    next_mask: Vec<u8>,
+    action: Vec<u8>,
+    reward: Vec<f32>,
+    terminated: Vec<u8>,
+    version: Vec<u64>,
+    priority: Vec<f32>,
+    tree: Option<SumTree>,
+    max_priority: f32,
+}
+
+impl Table {
+    pub fn new(layout: Layout, capacity: usize, sampler: Sampler) -> Self {
+        let capacity = capacity.max(1);
+        let (b, a) = (layout.beams, layout.actions);
+        Self {
+            layout,
+            capacity,
+            sampler,
+            next_key: 0,
+            len: 0,
+            lidar: vec![0; capacity * b * 2],
+            next_lidar: vec![0; capacity * b * 2],
+            target: vec![0.0; capacity * TARGET_LEN],
+            next_target: vec![0.0; capacity * TARGET_LEN],
+            mask: vec![0; capacity * a],
+            next_mask: vec![0; capacity * a],
+            action: vec![0; capacity],
+            reward: vec![0.0; capacity],
+            terminated: vec![0; capacity],
+            version: vec![0; capacity],
+            priority: vec![0.0; capacity],
+            tree: matches!(sampler, Sampler::Prioritized { .. }).then(|| SumTree::new(capacity)),
+            max_priority: 1.0,
+        }
+    }
+
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Items ever inserted (the next key).
+    pub fn inserted(&self) -> u64 {
+        self.next_key
+    }
+    /// Items evicted so far.
+    pub fn evicted(&self) -> u64 {
+        self.next_key - self.len as u64
+    }
+    /// Bytes one record takes in memory.
+    pub fn record_bytes(&self) -> usize {
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        2 * (2 * b + 4 * TARGET_LEN + a) + 1 + 4 + 1 + 8 + 4
+    }
+
+    /// Inserts one record (its lengths must match the layout: the server validates first),
+    /// evicting the oldest when full. Returns its key.
+    pub fn push(&mut self, r: &Record) -> u64 {
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        debug_assert_eq!(r.lidar_q16.len(), 2 * b);
+        debug_assert_eq!(r.mask_q8.len(), a);
+        let key = self.next_key;
+        let i = (key % self.capacity as u64) as usize;
+        self.lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(r.lidar_q16);
+        self.next_lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(r.next_lidar_q16);
+        self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(r.target);
+        self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(r.next_target);
+        self.mask[i * a..(i + 1) * a].copy_from_slice(r.mask_q8);
+        self.next_mask[i * a..(i + 1) * a].copy_from_slice(r.next_mask_q8);
+        self.action[i] = r.action;
+        self.reward[i] = r.reward;
+        self.terminated[i] = r.terminated as u8;
+        self.version[i] = r.weights_version;
+        let p = if r.priority > 0.0 && r.priority.is_finite() { r.priority } else { self.max_priority };
+        self.set_priority_slot(i, p);
+        self.next_key += 1;
+        self.len = (self.len + 1).min(self.capacity);
+        key
+    }
+
+    fn set_priority_slot(&mut self, i: usize, p: f32) {
+        self.priority[i] = p;
+        self.max_priority = self.max_priority.max(p);
+        if let (Some(tree), Sampler::Prioritized { exponent }) = (self.tree.as_mut(), self.sampler) {
+            tree.set(i, (p as f64).powf(exponent));
+        }
+    }
+
+    /// The slot of `key` if that item is still in the table.
+    fn slot(&self, key: u64) -> Option<usize> {
+        (key < self.next_key && key >= self.next_key - self.len as u64)
+            .then(|| (key % self.capacity as u64) as usize)
+    }
+
+    /// Sets the priorities of items still in the table; returns how many keys were gone.
+    pub fn update_priorities(&mut self, keys: &[u64], priorities: &[f32]) -> usize {
+        let mut missing = 0;
+        for (&k, &p) in keys.iter().zip(priorities) {
+            match self.slot(k) {
+                Some(i) if p.is_finite() && p > 0.0 => self.set_priority_slot(i, p),
+                Some(_) => {}
+                None => missing += 1,
+            }
+        }
+        missing
+    }
+
+    /// Draws `n` items (with replacement). The table must not be empty.
+    pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Columns {
+        assert!(self.len > 0, "sampling an empty table");
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        let mut c = Columns {
+            size: n,
+            lidar_q16: Vec::with_capacity(n * 2 * b),
+            next_lidar_q16: Vec::with_capacity(n * 2 * b),
+            mask_q8: Vec::with_capacity(n * a),
+            next_mask_q8: Vec::with_capacity(n * a),
+            target: Vec::with_capacity(n * TARGET_LEN),
+            next_target: Vec::with_capacity(n * TARGET_LEN),
+            ..Columns::default()
+        };
+        let oldest = self.next_key - self.len as u64;
+        for _ in 0..n {
+            let (i, prob) = match &self.tree {
+                Some(tree) if tree.total() > 0.0 => {
+                    let total = tree.total();
+                    let mut i = tree.find(rng.random::<f64>() * total).min(self.capacity - 1);
+                    if tree.get(i) <= 0.0 {
+                        // Rounding at a boundary: the newest item instead.
+                        i = ((self.next_key - 1) % self.capacity as u64) as usize;
+                    }
+                    (i, tree.get(i) / total)
+                }
+                _ => {
+                    let k = oldest + rng.random_range(0..self.len as u64);
+                    ((k % self.capacity as u64) as usize, 1.0 / self.len as f64)
+                }
+            };
+            c.lidar_q16.extend_from_slice(&self.lidar[i * 2 * b..(i + 1) * 2 * b]);
+            c.next_lidar_q16.extend_from_slice(&self.next_lidar[i * 2 * b..(i + 1) * 2 * b]);
+            c.target.extend_from_slice(&self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN]);
+            c.next_target.extend_from_slice(&self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN]);
+            c.mask_q8.extend_from_slice(&self.mask[i * a..(i + 1) * a]);
+            c.next_mask_q8.extend_from_slice(&self.next_mask[i * a..(i + 1) * a]);
+            c.action.push(self.action[i]);
+            c.reward.push(self.reward[i]);
+            c.terminated.push(self.terminated[i]);
+            c.weights_version.push(self.version[i]);
+            // The key of the item in slot i: the newest key congruent to i.
+            let newest = self.next_key - 1;
+            let back =
+                (newest % self.capacity as u64 + self.capacity as u64 - i as u64) % self.capacity as u64;
+            c.keys.push(newest - back);
+            c.probability.push(prob);
+        }
+        c
+    }
+
+    /// The items in key order (oldest first), as records, for checkpoints and tests.
+    fn for_each(&self, mut f: impl FnMut(u64, Record)) {
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        for k in self.next_key - self.len as u64..self.next_key {
+            let i = (k % self.capacity as u64) as usize;
+            f(
+                k,
+                Record {
+                    lidar_q16: &self.lidar[i * 2 * b..(i + 1) * 2 * b],
+                    target: &self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
+                    mask_q8: &self.mask[i * a..(i + 1) * a],
+                    action: self.action[i],
+                    reward: self.reward[i],
+                    terminated: self.terminated[i] != 0,
+                    next_lidar_q16: &self.next_lidar[i * 2 * b..(i + 1) * 2 * b],
+                    next_target: &self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
+                    next_mask_q8: &self.next_mask[i * a..(i + 1) * a],
+                    weights_version: self.version[i],
+                    priority: self.priority[i],
+                },
+            )
+        }
+    }
+
+    /// Writes the table, with `extra` counters (the rate limiter's), in the checkpoint
+    /// format: `b"ESCR"`, format 1 (u32), beams, actions, next key, items (u64 each), the
+    /// extra counters (count u32, then name length u16, name, value f64), then the items
+    /// oldest first, each field little-endian.
+    pub fn write_to(&self, w: &mut impl Write, extra: &[(&str, f64)]) -> std::io::Result<()> {
+        w.write_all(b"ESCR")?;
+        w.write_all(&1u32.to_le_bytes())?;
+        for v in [self.layout.beams as u64, self.layout.actions as u64, self.next_key, self.len as u64] {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        w.write_all(&(extra.len() as u32).to_le_bytes())?;
+        for (name, v) in extra {
+            w.write_all(&(name.len() as u16).to_le_bytes())?;
+            w.write_all(name.as_bytes())?;
+            w.write_all(&v.to_le_bytes())?;
+        }
+        let mut result = Ok(());
+        let mut buf = Vec::with_capacity(self.record_bytes());
+        self.for_each(|_, r| {
+            if result.is_err() {
+                return;
+            }
+            buf.clear();
+            buf.extend_from_slice(r.lidar_q16);
+            buf.extend_from_slice(r.next_lidar_q16);
+            for x in r.target.iter().chain(r.next_target) {
+                buf.extend_from_slice(&x.to_le_bytes());
+            }
+            buf.extend_from_slice(r.mask_q8);
+            buf.extend_from_slice(r.next_mask_q8);
+            buf.push(r.action);
+            buf.extend_from_slice(&r.reward.to_le_bytes());
+            buf.push(r.terminated as u8);
+            buf.extend_from_slice(&r.weights_version.to_le_bytes());
+            buf.extend_from_slice(&r.priority.to_le_bytes());
+            result = w.write_all(&buf);
+        });
+        result
+    }
+
+    /// Reads a checkpoint into a new table of `capacity` and `sampler` (the capacity may
+    /// differ from the writer's: the newest items that fit are kept). Returns the table and
+    /// the extra counters.
+    pub fn read_from(
+        r: &mut impl Read,
+        layout: Layout,
+        capacity: usize,
+        sampler: Sampler,
+    ) -> Result<(Self, Vec<(String, f64)>), TableError> {
+        let mut magic = [0u8; 4];
+        r.read_exact(&mut magic).map_err(|_| TableError::Format("is empty or truncated".into()))?;
+        if &magic != b"ESCR" {
+            return Err(TableError::Format("is not an escape replay checkpoint (no ESCR magic)".into()));
+        }
+        let u32_ = |r: &mut dyn Read| -> Result<u32, TableError> {
+            let mut b = [0u8; 4];
+            r.read_exact(&mut b).map_err(|_| TableError::Format("is truncated".into()))?;
+            Ok(u32::from_le_bytes(b))
+        };
+        let u64_ = |r: &mut dyn Read| -> Result<u64, TableError> {
+            let mut b = [0u8; 8];
+            r.read_exact(&mut b).map_err(|_| TableError::Format("is truncated".into()))?;
+            Ok(u64::from_le_bytes(b))
+        };
+        let format = u32_(r)?;
+        if format != 1 {
+            return Err(TableError::Format(format!("has format {format}; this build reads format 1")));
+        }
+        let (beams, actions) = (u64_(r)?, u64_(r)?);
+        if beams != layout.beams as u64 {
+            return Err(TableError::Mismatch {
+                what: "lidar beams",
+                found: beams,
+                want: layout.beams as u64,
+            });
+        }
+        if actions != layout.actions as u64 {
+            return Err(TableError::Mismatch {
+                what: "actions",
+                found: actions,
+                want: layout.actions as u64,
+            });
+        }
+        let (next_key, items) = (u64_(r)?, u64_(r)?);
+        if items > next_key {
+            return Err(TableError::Format(format!("holds {items} items but only {next_key} were inserted")));
+        }
+        let n_extra = u32_(r)?;
+        let mut extra = Vec::new();
+        for _ in 0..n_extra.min(1024) {
+            let mut l = [0u8; 2];
+            r.read_exact(&mut l).map_err(|_| TableError::Format("is truncated".into()))?;
+            let mut name = vec![0u8; u16::from_le_bytes(l) as usize];
+            r.read_exact(&mut name).map_err(|_| TableError::Format("is truncated".into()))?;
+            let v = f64::from_bits(u64_(r)?);
+            extra.push((String::from_utf8_lossy(&name).into_owned(), v));
+        }
+        let mut t = Table::new(layout, capacity, sampler);
+        // Keys continue from the writer's: the first item read gets key next_key - items.
+        t.next_key = next_key - items;
+        let (b, a) = (layout.beams, layout.actions);
+        let size = 2 * (2 * b + 4 * TARGET_LEN + a) + 1 + 4 + 1 + 8 + 4;
+        let mut buf = vec![0u8; size];
+        let f32s = |s: &[u8]| -> Vec<f32> {
+            s.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect()
+        };
+        for n in 0..items {
+            r.read_exact(&mut buf)
+                .map_err(|_| TableError::Format(format!("is truncated at item {n} of {items}")))?;
+            let mut at = 0;
+            let mut take = |len: usize| {
+                let s = &buf[at..at + len];
+                at += len;
+                s
+            };
+            let lidar = take(2 * b);
+            let next_lidar = take(2 * b);
+            let targets = f32s(take(8 * TARGET_LEN));
+            let mask = take(a);
+            let next_mask = take(a);
+            let action = take(1)[0];
+            let reward = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
+            let terminated = take(1)[0] != 0;
+            let version = u64::from_le_bytes(take(8).try_into().expect("8 bytes"));
+            let priority = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
+            t.push(&Record {
+                lidar_q16: lidar,
+                target: &targets[..TARGET_LEN],
+                mask_q8: mask,
+                action,
+                reward,
+                terminated,
+                next_lidar_q16: next_lidar,
+                next_target: &targets[TARGET_LEN..],
+                next_mask_q8: next_mask,
+                weights_version: version,
+                priority,
+            });
+        }
+        Ok((t, extra))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    const L: Layout = Layout { beams: 4, actions: 3 };
+
+    fn push(t: &mut Table, v: u8, priority: f32) -> u64 {
+        let lidar = [v; 8];
+        let target = [v as f32; 5];
+        let mask = [v; 3];
+        t.push(&Record {
+            lidar_q16: &lidar,
+            target: &target,
+            mask_q8: &mask,
+            action: v,
+            reward: v as f32,
+            terminated: v.is_multiple_of(2),
+            next_lidar_q16: &lidar,
+            next_target: &target,
+            next_mask_q8: &mask,
+            weights_version: v as u64 * 10,
+            priority,
+        })
+    }
+
+    #[test]
+    fn fifo_eviction_keeps_the_newest() {
+        let mut t = Table::new(L, 3, Sampler::Uniform);
+        for v in 0..5 {
+            assert_eq!(push(&mut t, v, 0.0), v as u64);
+        }
+        assert_eq!((t.len(), t.inserted(), t.evicted()), (3, 5, 2));
+        let c = t.sample(300, &mut ChaCha8Rng::seed_from_u64(1));
+        let mut seen: Vec<u8> = c.action.clone();
+        seen.sort();
+        seen.dedup();
+        assert_eq!(seen, vec![2, 3, 4], "only the three newest items are drawn");
+        for j in 0..c.size {
+            assert_eq!(c.keys[j], c.action[j] as u64, "each sample reports its item's key");
+            assert_eq!(c.lidar_q16[j * 8], c.action[j]);
+            assert_eq!(c.target[j * 5], c.action[j] as f32);
+            assert_eq!(c.weights_version[j], c.action[j] as u64 * 10);
+            assert!((c.probability[j] - 1.0 / 3.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn prioritised_sampling_follows_the_priorities() {
+        let mut t = Table::new(L, 8, Sampler::Prioritized { exponent: 1.0 });
+        push(&mut t, 0, 1.0);
+        push(&mut t, 1, 3.0);
+        let c = t.sample(20_000, &mut ChaCha8Rng::seed_from_u64(2));
+        let ones = c.action.iter().filter(|&&a| a == 1).count() as f64 / 20_000.0;
+        assert!((ones - 0.75).abs() < 0.02, "item 1 has 3/4 of the priority mass, drawn {ones}");
+        // Priority updates move the mass; evicted keys are reported missing.
+        assert_eq!(t.update_priorities(&[0, 1, 99], &[3.0, 1.0, 1.0]), 1);
+        let c = t.sample(20_000, &mut ChaCha8Rng::seed_from_u64(3));
+        let zeros = c.action.iter().filter(|&&a| a == 0).count() as f64 / 20_000.0;
+        assert!((zeros - 0.75).abs() < 0.02, "{zeros}");
+        let j = c.action.iter().position(|&a| a == 0).unwrap();
+        assert!((c.probability[j] - 0.75).abs() < 1e-9);
+        // New items take the maximum priority so far.
+        push(&mut t, 2, 0.0);
+        let c = t.sample(30_000, &mut ChaCha8Rng::seed_from_u64(4));
+        let twos = c.action.iter().filter(|&&a| a == 2).count() as f64 / 30_000.0;
+        assert!((twos - 3.0 / 7.0).abs() < 0.02, "{twos}");
+    }
+
+    #[test]
+    fn checkpoint_round_trip_keeps_items_keys_and_counters() {
+        let mut t = Table::new(L, 4, Sampler::Uniform);
+        for v in 0..6 {
+            push(&mut t, v, 0.0);
+        }
+        let mut bytes = Vec::new();
+        t.write_to(&mut bytes, &[("samples", 1234.0)]).unwrap();
+        let (r, extra) = Table::read_from(&mut bytes.as_slice(), L, 4, Sampler::Uniform).unwrap();
+        assert_eq!(extra, vec![("samples".to_string(), 1234.0)]);
+        assert_eq!((r.len(), r.inserted()), (4, 6));
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        t.for_each(|k, r| a.push((k, r.action, r.reward, r.lidar_q16.to_vec(), r.weights_version)));
+        r.for_each(|k, r| b.push((k, r.action, r.reward, r.lidar_q16.to_vec(), r.weights_version)));
+        assert_eq!(a, b);
+        // A smaller table keeps the newest items.
+        let (small, _) = Table::read_from(&mut bytes.as_slice(), L, 2, Sampler::Uniform).unwrap();
+        let mut c = Vec::new();
+        small.for_each(|k, r| c.push((k, r.action)));
+        assert_eq!(c, vec![(4, 4), (5, 5)]);
+        // Wrong layout, truncation and garbage are refused with what was wrong.
+        let e = Table::read_from(&mut bytes.as_slice(), Layout { beams: 5, actions: 3 }, 4, Sampler::Uniform)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("lidar beams 4"), "{e}");
+        let e = Table::read_from(&mut &bytes[..bytes.len() - 3], L, 4, Sampler::Uniform).err().unwrap();
+        assert!(e.to_string().contains("truncated at item 3 of 4"), "{e}");
+        let e = Table::read_from(&mut &b"nope"[..], L, 4, Sampler::Uniform).err().unwrap();
+        assert!(e.to_string().contains("ESCR"), "{e}");
+    }
+}

@@ -1,0 +1,477 @@
+//! `escape actor`: several environments on the training set, stepped together with one
+//! batched inference of the newest weights, with hybrid A* guidance on a schedule; the
+//! transitions stream to the replay, each tagged with the weights version that chose it.
+//! The actor follows new weights as the learner publishes them, and when the replay or
+//! the learner is away it retries with backoff and carries on: unacknowledged batches are
+//! sent again after a reconnect.
+
+use crate::config::Config;
+use crate::learner::{policy_for, shape_of};
+use crate::train::{Outcomes, Slot, Task, environments, task_from};
+use crate::wire;
+use anyhow::{Context, Result, bail};
+use escape_policy::inference::Policy;
+use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
+use escape_proto::v1::learner_client::LearnerClient;
+use escape_proto::v1::replay_client::ReplayClient;
+use escape_proto::v1::{InsertRequest, Transition, WatchRequest, Weights};
+use escape_sim::Observation;
+use escape_sim::planning::guide::Guide;
+use escape_sim::scenario::Category;
+use escape_sim::scenario::sets::{SetName, generate_set};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, watch};
+use tokio_stream::StreamExt;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ActorArgs {
+    /// Address of the replay server.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub replay: String,
+    /// Address of the learner (weights).
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub learner: String,
+    /// This actor's id: its seeds derive from --seed and the id, and it tags its transitions.
+    #[arg(long, default_value_t = 0)]
+    pub id: u32,
+    /// Method: ours, sac-am, sac-hy, sac (must match the learner's).
+    #[arg(long, default_value = "ours")]
+    pub method: String,
+    /// Train on these categories of the training set (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "simple,N,N+C,N+C+S,N+C+S+L")]
+    pub categories: Vec<String>,
+    /// Environments (overrides actor.envs).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Serve Prometheus metrics on this address (GET /metrics).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Stop after this many environment steps (0 = run until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0)]
+    pub max_steps: u64,
+    /// Seed of the run.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// The actor's live counters.
+#[derive(Default)]
+pub struct ActorStats {
+    pub env_steps: AtomicU64,
+    pub episodes: AtomicU64,
+    pub guided_steps: AtomicU64,
+    pub weights_version: AtomicU64,
+    pub weights_updates: AtomicU64,
+    pub sent: AtomicU64,
+    pub acked: AtomicU64,
+    pub rejected: AtomicU64,
+    pub reconnects: AtomicU64,
+    pub recent: Mutex<Outcomes>,
+}
+
+impl ActorStats {
+    pub fn success_rate(&self) -> (usize, f64) {
+        let r = self.recent.lock().unwrap_or_else(|p| p.into_inner());
+        (r.len(), r.success_rate())
+    }
+    pub fn counters(&self) -> Vec<(String, f64)> {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64;
+        let (n, rate) = self.success_rate();
+        vec![
+            ("env_steps".into(), g(&self.env_steps)),
+            ("episodes".into(), g(&self.episodes)),
+            ("guided_steps".into(), g(&self.guided_steps)),
+            ("weights_version".into(), g(&self.weights_version)),
+            ("weights_updates".into(), g(&self.weights_updates)),
+            ("transitions_sent".into(), g(&self.sent)),
+            ("transitions_acked".into(), g(&self.acked)),
+            ("transitions_rejected".into(), g(&self.rejected)),
+            ("reconnects".into(), g(&self.reconnects)),
+            ("recent_episodes".into(), n as f64),
+            ("recent_success_rate".into(), rate),
+        ]
+    }
+}
+
+/// The training tasks of `categories`.
+pub fn training_tasks(config: &Config, categories: &[String]) -> Result<Vec<Task>> {
+    let cats: Vec<Category> = categories
+        .iter()
+        .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
+        .collect::<Result<_>>()?;
+    let tasks: Vec<Task> =
+        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
+            .map(|s| task_from(&s))
+            .collect::<Result<_>>()?;
+    if tasks.is_empty() {
+        bail!("no training scenarios in the categories {}", categories.join(","));
+    }
+    Ok(tasks)
+}
+
+/// Follows the learner's weights into `tx`, reconnecting with backoff.
+async fn follow_weights(
+    url: String,
+    tx: watch::Sender<Option<Arc<Weights>>>,
+    stats: Arc<ActorStats>,
+    shutdown: Shutdown,
+) {
+    let mut backoff = Backoff::default();
+    let mut warned = Instant::now() - Duration::from_secs(60);
+    while !shutdown.is_triggered() {
+        let after = tx.borrow().as_ref().map_or(0, |w| w.version);
+        let attempt = async {
+            let ch = escape_proto::service::endpoint(&url)
+                .expect("a valid endpoint")
+                .connect_timeout(Duration::from_secs(2))
+                .connect()
+                .await?;
+            let mut client = LearnerClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
+            let stream = client.watch_weights(WatchRequest { after_version: after }).await?.into_inner();
+            Ok::<_, Box<dyn std::error::Error + Send + Sync>>(stream)
+        };
+        let mut stream = match attempt.await {
+            Ok(s) => s,
+            Err(e) => {
+                if warned.elapsed() > Duration::from_secs(10) {
+                    tracing::warn!(
+                        "learner {url} unreachable ({e}); retrying, acting with the weights it has"
+                    );
+                    warned = Instant::now();
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff.next_delay()) => {}
+                    _ = shutdown.wait() => return,
+                }
+                continue;
+            }
+        };
+        backoff.reset();
+        loop {
+            let m = tokio::select! {
+                m = stream.next() => m,
+                _ = shutdown.wait() => return,
+            };
+            match m {
+                Some(Ok(w)) => {
+                    stats.weights_updates.fetch_add(1, Ordering::Relaxed);
+                    let _ = tx.send(Some(Arc::new(w)));
+                }
+                Some(Err(e)) => {
+                    tracing::warn!("weights stream from {url}: {}; reconnecting", e.message());
+                    break;
+                }
+                None => {
+                    tracing::info!("weights stream from {url} ended; reconnecting");
+                    break;
+                }
+            }
+        }
+        stats.reconnects.fetch_add(1, Ordering::Relaxed);
+        tokio::time::sleep(backoff.next_delay()).await;
+    }
+}
+
+/// Streams batches from `rx` to the replay, keeping each until it is acknowledged and
+/// sending the unacknowledged ones again after a reconnect. Returns when `rx` closes and
+/// everything is acknowledged, or on shutdown (after a short flush).
+async fn send_transitions(
+    url: String,
+    mut rx: mpsc::Receiver<InsertRequest>,
+    max_unacked: usize,
+    stats: Arc<ActorStats>,
+    shutdown: Shutdown,
+) {
+    let mut unacked: VecDeque<InsertRequest> = VecDeque::new();
+    let mut backoff = Backoff::default();
+    let mut warned = Instant::now() - Duration::from_secs(60);
+    let mut input_open = true;
+    let mut flush_deadline: Option<tokio::time::Instant> = None;
+    loop {
+        if !input_open && unacked.is_empty() {
+            return;
+        }
+        if shutdown.is_triggered() && flush_deadline.is_none() {
+            flush_deadline = Some(tokio::time::Instant::now() + Duration::from_secs(5));
+        }
+        if flush_deadline.is_some_and(|d| tokio::time::Instant::now() >= d) {
+            if !unacked.is_empty() {
+                tracing::warn!("shutting down with {} unacknowledged insert batches", unacked.len());
+            }
+            return;
+        }
+        let connect = async {
+            let ch = escape_proto::service::endpoint(&url)
+                .expect("a valid endpoint")
+                .connect_timeout(Duration::from_secs(2))
+                .connect()
+                .await?;
+            Ok::<_, tonic::transport::Error>(
+                ReplayClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES),
+            )
+        };
+        let mut client = match connect.await {
+            Ok(c) => c,
+            Err(e) => {
+                if warned.elapsed() > Duration::from_secs(10) {
+                    tracing::warn!(
+                        "replay {url} unreachable ({e}); retrying, {} batches held",
+                        unacked.len()
+                    );
+                    warned = Instant::now();
+                }
+                // Keep taking batches while away, up to the limit (then the environments wait).
+                let delay = tokio::time::sleep(backoff.next_delay());
+                tokio::pin!(delay);
+                loop {
+                    tokio::select! {
+                        _ = &mut delay => break,
+                        m = rx.recv(), if input_open && unacked.len() < max_unacked => match m {
+                            Some(b) => unacked.push_back(b),
+                            None => input_open = false,
+                        },
+                    }
+                }
+                continue;
+            }
+        };
+        let (out_tx, out_rx) = mpsc::channel::<InsertRequest>(max_unacked + 1);
+        for b in &unacked {
+            let _ = out_tx.try_send(b.clone());
+        }
+        let mut acks = match client.insert(tokio_stream::wrappers::ReceiverStream::new(out_rx)).await {
+            Ok(r) => r.into_inner(),
+            Err(e) => {
+                tracing::warn!("replay {url} refused the insert stream: {}", e.message());
+                tokio::time::sleep(backoff.next_delay()).await;
+                continue;
+            }
+        };
+        backoff.reset();
+        if !unacked.is_empty() {
+            tracing::info!("connected to replay {url}; sending {} held batches again", unacked.len());
+        }
+        loop {
+            if !input_open && unacked.is_empty() {
+                return;
+            }
+            if flush_deadline.is_some_and(|d| tokio::time::Instant::now() >= d) {
+                break;
+            }
+            tokio::select! {
+                m = rx.recv(), if input_open && unacked.len() < max_unacked && flush_deadline.is_none() => match m {
+                    Some(b) => {
+                        stats.sent.fetch_add(b.transitions.len() as u64, Ordering::Relaxed);
+                        unacked.push_back(b.clone());
+                        if out_tx.send(b).await.is_err() {
+                            break;
+                        }
+                    }
+                    None => input_open = false,
+                },
+                a = acks.next() => match a {
+                    Some(Ok(ack)) => {
+                        while unacked.front().is_some_and(|b| b.seq <= ack.seq) {
+                            unacked.pop_front();
+                        }
+                        stats.acked.fetch_add(ack.accepted as u64, Ordering::Relaxed);
+                        if !ack.rejected.is_empty() {
+                            stats.rejected.fetch_add(ack.rejected.len() as u64, Ordering::Relaxed);
+                            tracing::error!(
+                                "replay rejected {} transitions of batch {}: {}: {}",
+                                ack.rejected.len(), ack.seq, ack.rejected[0].field, ack.rejected[0].reason
+                            );
+                        }
+                    }
+                    Some(Err(e)) => {
+                        tracing::warn!("insert stream to {url}: {}; reconnecting", e.message());
+                        break;
+                    }
+                    None => {
+                        tracing::warn!("insert stream to {url} ended; reconnecting");
+                        break;
+                    }
+                },
+                _ = tokio::time::sleep(Duration::from_millis(200)), if flush_deadline.is_some() => {}
+                _ = shutdown.wait(), if flush_deadline.is_none() => {
+                    flush_deadline = Some(tokio::time::Instant::now() + Duration::from_secs(5));
+                    input_open = false;
+                }
+            }
+        }
+        stats.reconnects.fetch_add(1, Ordering::Relaxed);
+        tokio::time::sleep(backoff.next_delay()).await;
+    }
+}
+
+/// Runs one actor until `shutdown` or `--max-steps`.
+pub async fn run(
+    args: ActorArgs,
+    config: Config,
+    tasks: Option<Arc<Vec<Task>>>,
+    shutdown: Shutdown,
+    stats: Arc<ActorStats>,
+) -> Result<()> {
+    let policy = policy_for(&config, &args.method)?;
+    let shape = shape_of(&config)?;
+    let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
+    let tasks = match tasks {
+        Some(t) => t,
+        None => {
+            let t = Instant::now();
+            let tasks = Arc::new(training_tasks(&config, &args.categories)?);
+            tracing::info!(
+                "actor {}: {} training scenarios in {:.1} s",
+                args.id,
+                tasks.len(),
+                t.elapsed().as_secs_f64()
+            );
+            tasks
+        }
+    };
+    let (wtx, mut wrx) = watch::channel::<Option<Arc<Weights>>>(None);
+    let (btx, brx) = mpsc::channel::<InsertRequest>(4);
+    let follower =
+        tokio::spawn(follow_weights(endpoint_url(&args.learner), wtx, Arc::clone(&stats), shutdown.clone()));
+    let sender = tokio::spawn(send_transitions(
+        endpoint_url(&args.replay),
+        brx,
+        config.actor.max_unacked,
+        Arc::clone(&stats),
+        shutdown.clone(),
+    ));
+    // Wait for the first weights.
+    let first = async { wrx.wait_for(|w| w.is_some()).await.is_ok() };
+    tokio::select! {
+        ok = first => if !ok { bail!("weights channel closed") },
+        _ = shutdown.wait() => {
+            let _ = follower.await;
+            drop(btx);
+            let _ = sender.await;
+            return Ok(());
+        }
+    }
+    let envs = args.envs.unwrap_or(config.actor.envs).max(1);
+    let seed = args.seed.wrapping_mul(1_000_003).wrapping_add(args.id as u64 * 7919);
+    let hash = escape_policy::config_hash(&policy, &shape);
+    let thread = {
+        let (stats, shutdown, config, args) =
+            (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
+        std::thread::Builder::new().name(format!("actor-{}", args.id)).spawn(move || -> Result<()> {
+            let (spec, _, mut slots) = environments(&config, &policy, envs, seed)?;
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let device = burn::tensor::Device::flex();
+            let mut version = u64::MAX;
+            let mut net: Option<Policy> = None;
+            let mut pending: Vec<Transition> = Vec::with_capacity(config.actor.send_batch);
+            let mut seq = 0u64;
+            let mut steps = 0u64;
+            while !shutdown.is_triggered() {
+                if let Some(w) = wrx.borrow_and_update().clone()
+                    && w.version != version
+                {
+                    if w.config_hash != hash {
+                        bail!(
+                            "the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
+                             start both with the same config and --method",
+                            w.config_hash
+                        );
+                    }
+                    let (actor, v) = escape_policy::weights::decode_actor(&w.data, &policy, &shape, &device)
+                        .context("decoding the learner's weights")?;
+                    net = Some(Policy::from_actor(&actor, policy.clone(), shape));
+                    version = v;
+                    stats.weights_version.store(v, Ordering::Relaxed);
+                }
+                let policy_net = net.as_ref().expect("weights before the first step");
+                let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
+                for s in slots.iter_mut() {
+                    if s.obs.lidar.is_empty() {
+                        reset(s, &tasks[rng.random_range(0..tasks.len())], rng.random::<f64>() < p_guide, &config)?;
+                    }
+                }
+                let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
+                for s in &slots {
+                    l.extend_from_slice(&s.obs.lidar);
+                    t.extend_from_slice(&s.obs.target);
+                    m.extend_from_slice(&s.obs.mask);
+                }
+                let decisions = policy_net.act_batch(&l, &t, &m, slots.len(), Some(&mut rng))?;
+                for (s, d) in slots.iter_mut().zip(decisions) {
+                    let pose = s.env.pose();
+                    let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &spec.actions));
+                    let action = guided.unwrap_or(d.action);
+                    let step = s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
+                    pending.push(Transition {
+                        observation: Some(wire::observation(&s.obs)),
+                        action: action as u32,
+                        reward: step.reward.total(),
+                        terminated: step.terminated,
+                        truncated: step.truncated,
+                        next_observation: Some(wire::observation(&step.observation)),
+                        weights_version: version,
+                        actor_id: args.id,
+                        guided: guided.is_some(),
+                        priority: 0.0,
+                    });
+                    steps += 1;
+                    stats.env_steps.fetch_add(1, Ordering::Relaxed);
+                    stats.guided_steps.fetch_add(guided.is_some() as u64, Ordering::Relaxed);
+                    if let Some(o) = step.outcome {
+                        stats.episodes.fetch_add(1, Ordering::Relaxed);
+                        stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(s.category, o);
+                        s.obs = Observation::default();
+                    } else {
+                        s.obs = step.observation;
+                    }
+                }
+                if pending.len() >= config.actor.send_batch {
+                    seq += 1;
+                    let b = InsertRequest { seq, transitions: std::mem::take(&mut pending) };
+                    // Waits while the replay holds the actor back (rate limiter, or away).
+                    if btx.blocking_send(b).is_err() {
+                        break;
+                    }
+                }
+                if args.max_steps > 0 && steps >= args.max_steps {
+                    tracing::info!("actor {}: reached --max-steps {}", args.id, args.max_steps);
+                    break;
+                }
+            }
+            if !pending.is_empty() {
+                let _ = btx.blocking_send(InsertRequest { seq: seq + 1, transitions: pending });
+            }
+            Ok(())
+        })?
+    };
+    let r = tokio::task::spawn_blocking(move || thread.join()).await?;
+    // The environment thread is done: the sender flushes what is left.
+    let _ = sender.await;
+    if args.max_steps > 0 {
+        // --max-steps ends this actor alone.
+        shutdown.trigger();
+    }
+    let _ = follower.await;
+    match r {
+        Ok(r) => r,
+        Err(_) => bail!("actor thread panicked"),
+    }
+}
+
+fn reset(s: &mut Slot, task: &Task, guided: bool, config: &Config) -> Result<()> {
+    s.obs = s
+        .env
+        .reset(Arc::clone(&task.world), task.start, task.target)
+        .map_err(|e| anyhow::anyhow!("a training task starts in collision: {e}"))?;
+    s.category = task.category;
+    s.guide = guided.then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &config.guide));
+    Ok(())
+}

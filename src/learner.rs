@@ -1,0 +1,349 @@
+//! `escape learner`: samples batches from the replay (prefetching while it computes), runs
+//! SAC updates on a thread of its own, broadcasts versioned actor weights to every watcher,
+//! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
+//! `--out` if there is one.
+
+use crate::config::Config;
+use crate::wire;
+use anyhow::{Context, Result};
+use escape_policy::weights::{Counters, encode_actor, load_checkpoint, save_checkpoint};
+use escape_policy::{ObservationShape, PolicyConfig, Sac, UpdateStats};
+use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
+use escape_proto::v1::learner_server::{Learner, LearnerServer};
+use escape_proto::v1::replay_client::ReplayClient;
+use escape_proto::v1::{GetWeightsRequest, SampleRequest, WatchRequest, Weights};
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct LearnerArgs {
+    /// Address of the replay server.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub replay: String,
+    /// Where to serve the weights (host:port, or a port on 127.0.0.1).
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub listen: String,
+    /// Serve Prometheus metrics on this address (GET /metrics).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Folder of learner.ckpt (resumed from if present) and actor.weights.
+    #[arg(long, default_value = "runs/default")]
+    pub out: PathBuf,
+    /// Method: ours, sac-am, sac-hy, sac (must match the actors').
+    #[arg(long, default_value = "ours")]
+    pub method: String,
+    /// Stop after this many updates in all (0 = run until SIGINT/SIGTERM).
+    #[arg(long, default_value_t = 0)]
+    pub max_updates: u64,
+    /// Seed of the initial weights (ignored when resuming).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// The learner's live counters.
+#[derive(Default)]
+pub struct LearnerStats {
+    pub updates: AtomicU64,
+    pub version: AtomicU64,
+    pub resumed_from: AtomicU64,
+    pub checkpoints: AtomicU64,
+    pub batches: AtomicU64,
+    pub sample_wait_us: AtomicU64,
+    pub last: Mutex<(UpdateStats, f64)>,
+    pub started: Mutex<Option<Instant>>,
+}
+
+impl LearnerStats {
+    pub fn counters(&self) -> Vec<(String, f64)> {
+        let (s, staleness) = *self.last.lock().unwrap_or_else(|p| p.into_inner());
+        let updates = self.updates.load(Ordering::Relaxed);
+        let resumed = self.resumed_from.load(Ordering::Relaxed);
+        let elapsed =
+            self.started.lock().unwrap_or_else(|p| p.into_inner()).map_or(0.0, |t| t.elapsed().as_secs_f64());
+        vec![
+            ("updates".into(), updates as f64),
+            ("weights_version".into(), self.version.load(Ordering::Relaxed) as f64),
+            ("resumed_from".into(), resumed as f64),
+            (
+                "updates_per_second".into(),
+                if elapsed > 0.0 { (updates - resumed) as f64 / elapsed } else { 0.0 },
+            ),
+            ("checkpoints".into(), self.checkpoints.load(Ordering::Relaxed) as f64),
+            ("sample_wait_seconds".into(), self.sample_wait_us.load(Ordering::Relaxed) as f64 * 1e-6),
+            ("staleness".into(), staleness),
+            ("critic_loss".into(), s.critic_loss as f64),
+            ("actor_loss".into(), s.actor_loss as f64),
+            ("alpha".into(), s.alpha as f64),
+            ("entropy".into(), s.entropy as f64),
+            ("q_mean".into(), s.q_mean as f64),
+        ]
+    }
+}
+
+/// The network shape of `config`'s simulator.
+pub fn shape_of(config: &Config) -> Result<ObservationShape> {
+    let spec = escape_sim::EnvSpec::new(config.sim())?;
+    Ok(ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() })
+}
+
+pub fn policy_for(config: &Config, method: &str) -> Result<PolicyConfig> {
+    config
+        .policy
+        .clone()
+        .for_method(method)
+        .with_context(|| format!("unknown method {method:?}: one of ours, sac-am, sac-hy, sac"))
+}
+
+struct WeightsSvc {
+    rx: watch::Receiver<Arc<Weights>>,
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for WeightsSvc {
+    type WatchWeightsStream = WeightsStream;
+
+    async fn watch_weights(&self, req: Request<WatchRequest>) -> Result<Response<WeightsStream>, Status> {
+        let after = req.into_inner().after_version;
+        let stream = tokio_stream::wrappers::WatchStream::new(self.rx.clone())
+            .filter(move |w| w.version > after || (after == 0 && w.version == 0))
+            .map(|w| Ok((*w).clone()));
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_weights(&self, _: Request<GetWeightsRequest>) -> Result<Response<Weights>, Status> {
+        Ok(Response::new((**self.rx.borrow()).clone()))
+    }
+}
+
+/// Runs the learner until `shutdown` (or `max_updates`), serving weights on `listener`.
+pub async fn run(
+    args: LearnerArgs,
+    config: Config,
+    listener: TcpListener,
+    shutdown: Shutdown,
+    stats: Arc<LearnerStats>,
+) -> Result<()> {
+    let policy = policy_for(&config, &args.method)?;
+    let shape = shape_of(&config)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let ckpt = args.out.join("learner.ckpt");
+    let weights_path = args.out.join("actor.weights");
+
+    // The learner state lives on its own thread (burn is synchronous); it reports its
+    // first weights before it starts.
+    let (first_tx, first_rx) = std::sync::mpsc::channel::<Result<Weights, String>>();
+    let (batch_tx, mut batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(config.learner.prefetch);
+    let (weights_tx, weights_rx) = watch::channel(Arc::new(Weights::default()));
+    let thread = {
+        let (stats, shutdown, config, args) =
+            (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
+        let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
+        std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
+            let hash = escape_policy::config_hash(&policy, &shape);
+            let (mut sac, _counters) = if ckpt.exists() {
+                let device = burn::tensor::Device::flex().autodiff();
+                match load_checkpoint(&ckpt, &policy, &shape, &device) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = first_tx.send(Err(format!("resuming from {}: {e}", ckpt.display())));
+                        return Ok(());
+                    }
+                }
+            } else {
+                (Sac::seeded(policy.clone(), shape, args.seed), Counters::new())
+            };
+            stats.resumed_from.store(sac.updates, Ordering::Relaxed);
+            stats.updates.store(sac.updates, Ordering::Relaxed);
+            let publish = |sac: &Sac| -> Result<Weights> {
+                let data = encode_actor(&sac.actor, &sac.config, &sac.shape, sac.updates)?;
+                Ok(Weights { version: sac.updates, config_hash: hash, data: data.into() })
+            };
+            let save = |sac: &Sac, w: &Weights| -> Result<()> {
+                save_checkpoint(&ckpt, sac, &Counters::new())?;
+                escape_sim::scenario::write_atomic(&weights_path, &w.data)?;
+                stats.checkpoints.fetch_add(1, Ordering::Relaxed);
+                Ok(())
+            };
+            let w = publish(&sac)?;
+            stats.version.store(w.version, Ordering::Relaxed);
+            // The weights first, then the go-ahead: the server starts on the go-ahead, and a
+            // watcher must never see the placeholder.
+            let _ = weights_tx.send(Arc::new(w.clone()));
+            let _ = first_tx.send(Ok(w));
+            *stats.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+            let mut last_ckpt = Instant::now();
+            let every = Duration::from_secs(config.learner.checkpoint_every_s.max(1));
+            while let Some((batch, staleness)) = batch_rx.blocking_recv() {
+                if shutdown.is_triggered() {
+                    break;
+                }
+                let s = sac.update(&batch);
+                stats.updates.store(sac.updates, Ordering::Relaxed);
+                *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (s, staleness);
+                if !(s.critic_loss.is_finite() && s.actor_loss.is_finite()) {
+                    tracing::error!("update {} gave a non-finite loss ({s:?})", sac.updates);
+                }
+                if sac.updates % config.learner.publish_every == 0 {
+                    let w = publish(&sac)?;
+                    stats.version.store(w.version, Ordering::Relaxed);
+                    let _ = weights_tx.send(Arc::new(w));
+                }
+                if last_ckpt.elapsed() >= every {
+                    last_ckpt = Instant::now();
+                    let w = publish(&sac)?;
+                    save(&sac, &w)?;
+                    tracing::info!("checkpoint at update {} in {}", sac.updates, ckpt.display());
+                }
+                if args.max_updates > 0 && sac.updates >= args.max_updates {
+                    tracing::info!("reached --max-updates {}", args.max_updates);
+                    shutdown.trigger();
+                    break;
+                }
+            }
+            let w = publish(&sac)?;
+            stats.version.store(w.version, Ordering::Relaxed);
+            let _ = weights_tx.send(Arc::new(w.clone()));
+            save(&sac, &w)?;
+            tracing::info!("final checkpoint at update {} in {}", sac.updates, ckpt.display());
+            Ok(())
+        })?
+    };
+    let first = tokio::task::spawn_blocking(move || first_rx.recv())
+        .await?
+        .map_err(|_| anyhow::anyhow!("the learner thread ended before it started"))?;
+    let first = match first {
+        Ok(w) => w,
+        Err(e) => {
+            let _ = thread.join();
+            anyhow::bail!(e);
+        }
+    };
+    tracing::info!(
+        "learner: weights version {} ({} network), serving on {}",
+        first.version,
+        if first.version > 0 { "resumed" } else { "fresh" },
+        listener.local_addr()?
+    );
+
+    // Prefetch: batches are sampled and decoded while the update thread computes.
+    let prefetch = {
+        let (shutdown, stats) = (shutdown.clone(), Arc::clone(&stats));
+        let (url, batch_size) = (endpoint_url(&args.replay), config.policy.batch as u32);
+        tokio::spawn(async move {
+            let mut backoff = Backoff::default();
+            let mut warned = Instant::now() - Duration::from_secs(60);
+            'connect: while !shutdown.is_triggered() {
+                let mut client = match escape_proto::service::endpoint(&url)
+                    .expect("a valid endpoint")
+                    .connect_timeout(Duration::from_secs(2))
+                    .connect()
+                    .await
+                {
+                    Ok(ch) => ReplayClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES),
+                    Err(e) => {
+                        if warned.elapsed() > Duration::from_secs(10) {
+                            tracing::warn!("replay {url} unreachable ({e}); retrying");
+                            warned = Instant::now();
+                        }
+                        tokio::select! {
+                            _ = tokio::time::sleep(backoff.next_delay()) => {}
+                            _ = shutdown.wait() => break,
+                        }
+                        continue;
+                    }
+                };
+                tracing::info!("connected to replay {url}");
+                backoff.reset();
+                loop {
+                    let t = Instant::now();
+                    let req = SampleRequest { batch_size, timeout_ms: 2000 };
+                    let r = tokio::select! {
+                        r = client.sample(req) => r,
+                        _ = shutdown.wait() => break 'connect,
+                    };
+                    stats.sample_wait_us.fetch_add(t.elapsed().as_micros() as u64, Ordering::Relaxed);
+                    match r {
+                        Ok(b) => {
+                            let b = b.into_inner();
+                            let batch = match wire::batch(&b, shape.beams, shape.actions) {
+                                Ok(x) => x,
+                                Err(e) => {
+                                    tracing::error!("{e}; stopping");
+                                    shutdown.trigger();
+                                    break 'connect;
+                                }
+                            };
+                            let version = stats.version.load(Ordering::Relaxed) as f64;
+                            let staleness = version
+                                - b.weights_version.iter().map(|&v| v as f64).sum::<f64>()
+                                    / b.weights_version.len().max(1) as f64;
+                            stats.batches.fetch_add(1, Ordering::Relaxed);
+                            if batch_tx.send((batch, staleness)).await.is_err() {
+                                break 'connect;
+                            }
+                        }
+                        Err(s) if s.code() == tonic::Code::DeadlineExceeded => {
+                            if warned.elapsed() > Duration::from_secs(10) {
+                                tracing::info!("waiting for transitions: {}", s.message());
+                                warned = Instant::now();
+                            }
+                        }
+                        Err(s) if s.code() == tonic::Code::InvalidArgument => {
+                            tracing::error!("replay refused the sample request: {}", s.message());
+                            shutdown.trigger();
+                            break 'connect;
+                        }
+                        Err(s) => {
+                            tracing::warn!("replay {url}: {}; reconnecting", s.message());
+                            tokio::time::sleep(backoff.next_delay()).await;
+                            continue 'connect;
+                        }
+                    }
+                }
+            }
+            drop(batch_tx);
+        })
+    };
+
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health.set_serving::<LearnerServer<WeightsSvc>>().await;
+    let counters = {
+        let stats = Arc::clone(&stats);
+        Arc::new(move || stats.counters()) as escape_proto::service::CounterFn
+    };
+    if let Some(m) = &args.metrics {
+        let addr = escape_proto::service::parse_listen(m).map_err(anyhow::Error::msg)?;
+        escape_proto::service::spawn_metrics(Some(addr), "learner", counters.clone(), shutdown.clone())
+            .await?;
+    }
+    let s = shutdown.clone();
+    let server = escape_proto::service::server()
+        .add_service(health_svc)
+        .add_service(StatusSvc::server("learner", counters))
+        .add_service(
+            LearnerServer::new(WeightsSvc { rx: weights_rx }).max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(
+            escape_proto::service::incoming(listener),
+            async move { s.wait().await },
+        );
+    let served = server.await;
+    shutdown.trigger();
+    let _ = prefetch.await;
+    let r = tokio::task::spawn_blocking(move || thread.join()).await?;
+    match r {
+        Ok(r) => r?,
+        Err(_) => anyhow::bail!("the learner thread panicked"),
+    }
+    served?;
+    Ok(())
+}

@@ -1,0 +1,473 @@
+//! `escape serve`: the trained policy as a gRPC endpoint for robots (escape.v1.Policy).
+//! A request carries what a robot has — a `sensor_msgs/LaserScan`-like scan (any beam count
+//! and start angle) and the target pose in its own frame; the server resamples the scan to
+//! the policy's beams (REP 117 for the special values), computes the action mask from it,
+//! runs the actor and answers with the action, its (angular.z, linear.x), the probabilities
+//! and the mask. Unary and bidirectional-streaming forms; gRPC health and reflection; the
+//! weights file is watched and reloaded when it changes, without dropping streams.
+
+use crate::config::Config;
+use anyhow::{Context, Result};
+use escape_policy::inference::Policy;
+use escape_policy::{ObservationShape, PolicyConfig};
+use escape_proto::service::{Shutdown, StatusSvc};
+use escape_proto::v1::policy_server::{Policy as PolicyRpc, PolicyServer};
+use escape_proto::v1::{ActRequest, ActResponse, LaserScan, PolicyInfo, PolicyInfoRequest};
+use escape_sim::{EnvSpec, Pose};
+use rand::SeedableRng;
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{Duration, SystemTime};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+/// Largest request the policy endpoint accepts: a 100,000-beam scan fits.
+pub const MAX_REQUEST_BYTES: usize = 1024 * 1024;
+/// Most beams a request may carry.
+pub const MAX_BEAMS: usize = 100_000;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one).
+    #[arg(long, default_value = "checkpoints/simple-n-35min/actor.weights")]
+    pub checkpoint: PathBuf,
+    /// Where to serve (host:port, or a port on 127.0.0.1).
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    pub listen: String,
+    /// Serve Prometheus metrics on this address (GET /metrics).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Method the weights were trained with (ours, sac-am, sac-hy, sac): picks the network
+    /// shape and whether invalid actions are masked.
+    #[arg(long, default_value = "ours")]
+    pub method: String,
+    /// Seconds between checks of the weights file for a newer version (0 = never reload).
+    #[arg(long, default_value_t = 2.0)]
+    pub reload_every: f64,
+}
+
+struct Loaded {
+    policy: Policy,
+    version: u64,
+}
+
+/// The serving state: the simulator's sensor and mask model, and the current weights.
+pub struct Server {
+    spec: Arc<EnvSpec>,
+    config: PolicyConfig,
+    shape: ObservationShape,
+    path: PathBuf,
+    loaded: RwLock<Arc<Loaded>>,
+    stamp: Mutex<Option<SystemTime>>,
+    rng: Mutex<rand_chacha::ChaCha8Rng>,
+    pub requests: AtomicU64,
+    pub invalid: AtomicU64,
+    pub reloads: AtomicU64,
+}
+
+fn weights_path(p: &Path) -> PathBuf {
+    if p.is_dir() { p.join("actor.weights") } else { p.to_path_buf() }
+}
+
+fn bad(field: &str, why: impl std::fmt::Display) -> Status {
+    Status::invalid_argument(format!("{field}: {why}"))
+}
+
+impl Server {
+    pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
+        let policy = crate::learner::policy_for(config, method)?;
+        let shape = crate::learner::shape_of(config)?;
+        let spec = EnvSpec::new(config.sim())?;
+        let path = weights_path(checkpoint);
+        let (loaded, stamp) = load_weights(&path, &policy, &shape)?;
+        Ok(Arc::new(Self {
+            spec,
+            config: policy,
+            shape,
+            path,
+            loaded: RwLock::new(Arc::new(loaded)),
+            stamp: Mutex::new(stamp),
+            rng: Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(1)),
+            requests: AtomicU64::new(0),
+            invalid: AtomicU64::new(0),
+            reloads: AtomicU64::new(0),
+        }))
+    }
+
+    fn load(&self) -> Result<u64> {
+        let (loaded, stamp) = load_weights(&self.path, &self.config, &self.shape)?;
+        let version = loaded.version;
+        *self.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
+        *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) = stamp;
+        Ok(version)
+    }
+
+    /// Reloads the weights if the file changed; a bad file is logged and the old weights stay.
+    pub fn reload_if_changed(&self) {
+        let stamp = std::fs::metadata(&self.path).and_then(|m| m.modified()).ok();
+        if stamp.is_none() || stamp == *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) {
+            return;
+        }
+        let old = self.version();
+        match self.load() {
+            Ok(v) => {
+                self.reloads.fetch_add(1, Ordering::Relaxed);
+                tracing::info!("reloaded {}: weights version {old} -> {v}", self.path.display());
+            }
+            Err(e) => {
+                // Remember the stamp so that a half-written file is retried only once it changes.
+                *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) = stamp;
+                tracing::warn!("not reloading: {e:#}; still serving version {old}");
+            }
+        }
+    }
+
+    pub fn version(&self) -> u64 {
+        self.loaded.read().unwrap_or_else(|p| p.into_inner()).version
+    }
+
+    /// The scan in the policy's beams and units (ranges / range_max, beam 0 ahead,
+    /// counter-clockwise), following REP 117; errors name the field.
+    pub fn resample(&self, scan: &LaserScan) -> Result<Vec<f32>, Status> {
+        let n = scan.ranges.len();
+        if n == 0 {
+            return Err(bad("scan.ranges", "empty"));
+        }
+        if n > MAX_BEAMS {
+            return Err(bad("scan.ranges", format!("{n} beams, at most {MAX_BEAMS}")));
+        }
+        if !(scan.angle_min.is_finite()) {
+            return Err(bad("scan.angle_min", format!("{} is not finite", scan.angle_min)));
+        }
+        let inc = scan.angle_increment;
+        if !(inc.is_finite() && inc != 0.0) || (n as f32 * inc.abs()) > std::f32::consts::TAU * 1.01 {
+            return Err(bad(
+                "scan.angle_increment",
+                format!("{inc} must be finite, non-zero, and the scan at most one turn"),
+            ));
+        }
+        if !(scan.range_min.is_finite() && scan.range_min >= 0.0) {
+            return Err(bad("scan.range_min", format!("{} must be finite and >= 0", scan.range_min)));
+        }
+        if !(scan.range_max.is_finite() && scan.range_max > scan.range_min) {
+            return Err(bad(
+                "scan.range_max",
+                format!("{} must be finite and above range_min", scan.range_max),
+            ));
+        }
+        let beams = self.shape.beams;
+        let max = self.spec.config.lidar.range_max;
+        let step = std::f32::consts::TAU / beams as f32;
+        // Each reading into the policy beam nearest its angle, keeping the nearest return.
+        // REP 117: +Inf = no return (free to range_max), -Inf = too close (0), NaN and
+        // out-of-range values carry no information (like a dropout in training: no return).
+        let mut bins = vec![f32::NAN; beams];
+        for (j, &r) in scan.ranges.iter().enumerate() {
+            let d = if r == f32::INFINITY {
+                max
+            } else if r == f32::NEG_INFINITY {
+                0.0
+            } else if r.is_nan() || r < scan.range_min || r > scan.range_max {
+                continue;
+            } else {
+                r.min(max)
+            };
+            let a = (scan.angle_min + j as f32 * inc).rem_euclid(std::f32::consts::TAU);
+            let k = ((a / step).round() as usize) % beams;
+            bins[k] = if bins[k].is_nan() { d } else { bins[k].min(d) };
+        }
+        // Beams between coarser readings take the nearest reading within one source step;
+        // the rest (outside the field of view, or invalid) read as no return.
+        let reach = ((inc.abs() / step).ceil() as usize).max(1);
+        let filled: Vec<f32> = (0..beams)
+            .map(|k| {
+                if !bins[k].is_nan() {
+                    return bins[k];
+                }
+                for off in 1..=reach {
+                    for kk in [(k + off) % beams, (k + beams - off % beams) % beams] {
+                        if !bins[kk].is_nan() {
+                            return bins[kk];
+                        }
+                    }
+                }
+                max
+            })
+            .collect();
+        Ok(filled.iter().map(|d| d / max).collect())
+    }
+
+    pub fn act(&self, req: &ActRequest) -> Result<ActResponse, Status> {
+        self.requests.fetch_add(1, Ordering::Relaxed);
+        let r = self.act_inner(req);
+        if r.is_err() {
+            self.invalid.fetch_add(1, Ordering::Relaxed);
+        }
+        r
+    }
+
+    fn act_inner(&self, req: &ActRequest) -> Result<ActResponse, Status> {
+        let scan = req.scan.as_ref().ok_or_else(|| bad("scan", "missing"))?;
+        let t = req.target.as_ref().ok_or_else(|| bad("target", "missing"))?;
+        for (name, v) in [("target.x", t.x), ("target.y", t.y), ("target.theta", t.theta)] {
+            if !v.is_finite() {
+                return Err(bad(name, format!("{v} is not finite")));
+            }
+        }
+        let lidar = self.resample(scan)?;
+        let max = self.spec.config.lidar.range_max;
+        let ranges = escape_sim::lidar::Scan { ranges: lidar.iter().map(|x| x * max).collect() };
+        let mask = self.spec.mask_table.mask(&ranges);
+        let mask_f: Vec<f32> = mask.fractions().collect();
+        let target = escape_sim::observation::encode_target(
+            &Pose::new(0.0, 0.0, 0.0),
+            &Pose::new(t.x, t.y, t.theta),
+            self.spec.config.observation.distance_scale,
+        );
+        let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
+        let d = if req.stochastic {
+            let mut rng = self.rng.lock().unwrap_or_else(|p| p.into_inner());
+            loaded.policy.act(&lidar, &target, &mask_f, Some(&mut *rng))
+        } else {
+            loaded.policy.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask_f, None)
+        }
+        .map_err(|e| Status::internal(format!("the policy refused the observation: {e}")))?;
+        let all_masked = mask.all_invalid();
+        let a = self.spec.actions.get(d.action).expect("the policy chooses among the actions");
+        let (w, v) = if all_masked { (0.0, 0.0) } else { (a.w, a.v) };
+        Ok(ActResponse {
+            action: d.action as u32,
+            angular_z: w,
+            linear_x: v,
+            duration_s: self.spec.actions.dt(),
+            probabilities: d.probs,
+            mask: mask_f,
+            weights_version: loaded.version,
+            seq: req.seq,
+            all_masked,
+            error: String::new(),
+        })
+    }
+
+    pub fn info(&self) -> PolicyInfo {
+        let acts = self.spec.actions.actions();
+        PolicyInfo {
+            weights_version: self.version(),
+            config_hash: escape_policy::config_hash(&self.config, &self.shape),
+            checkpoint: self.path.display().to_string(),
+            beams: self.shape.beams as u32,
+            actions: self.shape.actions as u32,
+            range_max: self.spec.config.lidar.range_max,
+            action_angular_z: acts.iter().map(|a| a.w).collect(),
+            action_linear_x: acts.iter().map(|a| a.v).collect(),
+            duration_s: self.spec.actions.dt(),
+        }
+    }
+
+    pub fn counters(&self) -> Vec<(String, f64)> {
+        vec![
+            ("requests".into(), self.requests.load(Ordering::Relaxed) as f64),
+            ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
+            ("reloads".into(), self.reloads.load(Ordering::Relaxed) as f64),
+            ("weights_version".into(), self.version() as f64),
+        ]
+    }
+}
+
+fn load_weights(
+    path: &Path,
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+) -> Result<(Loaded, Option<SystemTime>)> {
+    let stamp = std::fs::metadata(path).and_then(|m| m.modified()).ok();
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (actor, version) =
+        escape_policy::weights::decode_actor(&bytes, config, shape, &burn::tensor::Device::flex())
+            .with_context(|| format!("{}", path.display()))?;
+    Ok((Loaded { policy: Policy::from_actor(&actor, config.clone(), *shape), version }, stamp))
+}
+
+#[derive(Clone)]
+pub struct PolicySvc(pub Arc<Server>);
+
+type ActStream = Pin<Box<dyn Stream<Item = Result<ActResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyRpc for PolicySvc {
+    type ActStreamStream = ActStream;
+
+    async fn act(&self, req: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        self.0.act(req.get_ref()).map(Response::new)
+    }
+
+    async fn act_stream(&self, req: Request<Streaming<ActRequest>>) -> Result<Response<ActStream>, Status> {
+        let server = Arc::clone(&self.0);
+        // A bad request is answered in the stream (ActResponse.error) and the stream goes
+        // on: a robot's stream is not dropped for one bad scan. A transport error ends it.
+        let out = req.into_inner().map(move |r| match r {
+            Ok(r) => Ok(server.act(&r).unwrap_or_else(|e| ActResponse {
+                seq: r.seq,
+                error: format!("{:?}: {}", e.code(), e.message()),
+                ..ActResponse::default()
+            })),
+            Err(e) => Err(e),
+        });
+        Ok(Response::new(Box::pin(out)))
+    }
+
+    async fn info(&self, _: Request<PolicyInfoRequest>) -> Result<Response<PolicyInfo>, Status> {
+        Ok(Response::new(self.0.info()))
+    }
+}
+
+/// Serves `server` on `listener` until `shutdown`.
+pub async fn serve(
+    server: Arc<Server>,
+    listener: tokio::net::TcpListener,
+    shutdown: Shutdown,
+    reload_every: f64,
+) -> Result<()> {
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health.set_serving::<PolicyServer<PolicySvc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(escape_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    if reload_every > 0.0 {
+        let (s, stop) = (Arc::clone(&server), shutdown.clone());
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs_f64(reload_every)) => {}
+                    _ = stop.wait() => return,
+                }
+                let s = Arc::clone(&s);
+                let _ = tokio::task::spawn_blocking(move || s.reload_if_changed()).await;
+            }
+        });
+    }
+    let counters = {
+        let s = Arc::clone(&server);
+        Arc::new(move || s.counters()) as escape_proto::service::CounterFn
+    };
+    let s = shutdown.clone();
+    escape_proto::service::server()
+        .add_service(health_svc)
+        .add_service(reflection)
+        .add_service(StatusSvc::server("serve", counters))
+        .add_service(
+            PolicyServer::new(PolicySvc(server))
+                .max_decoding_message_size(MAX_REQUEST_BYTES)
+                .max_encoding_message_size(MAX_REQUEST_BYTES),
+        )
+        .serve_with_incoming_shutdown(
+            escape_proto::service::incoming(listener),
+            async move { s.wait().await },
+        )
+        .await?;
+    Ok(())
+}
+
+pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> {
+    escape_proto::service::init_logs();
+    let server = Server::new(config, &args.method, &args.checkpoint)?;
+    crate::services::runtime()?.block_on(async {
+        let addr = escape_proto::service::parse_listen(&args.listen)
+            .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .with_context(|| format!("escape serve: binding {addr}"))?;
+        let shutdown = Shutdown::new();
+        shutdown.on_signals();
+        if let Some(m) = &args.metrics {
+            let a = escape_proto::service::parse_listen(m).map_err(anyhow::Error::msg)?;
+            let s = Arc::clone(&server);
+            escape_proto::service::spawn_metrics(
+                Some(a),
+                "serve",
+                Arc::new(move || s.counters()),
+                shutdown.clone(),
+            )
+            .await?;
+        }
+        tracing::info!(
+            "serving {} (weights version {}) on {}",
+            server.path.display(),
+            server.version(),
+            listener.local_addr()?
+        );
+        serve(server, listener, shutdown, args.reload_every).await?;
+        Ok(std::process::ExitCode::SUCCESS)
+    })
+}
+
+/// `escape bench serve`: the server and its clients in this process, over loopback gRPC.
+pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::process::ExitCode> {
+    use escape_proto::v1::Pose2D;
+    use escape_proto::v1::policy_client::PolicyClient;
+    use rand::Rng;
+    let server = Server::new(config, "ours", checkpoint)?;
+    let beams = config.lidar.beams;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let scan = LaserScan {
+        angle_min: 0.0,
+        angle_max: std::f32::consts::TAU * (beams - 1) as f32 / beams as f32,
+        angle_increment: std::f32::consts::TAU / beams as f32,
+        range_min: config.lidar.range_min,
+        range_max: config.lidar.range_max,
+        ranges: (0..beams).map(|_| rng.random_range(0.3..4.0)).collect(),
+    };
+    let req = ActRequest {
+        scan: Some(scan),
+        target: Some(Pose2D { x: 1.0, y: 0.5, theta: 0.3 }),
+        stochastic: false,
+        seq: 0,
+    };
+    println!(
+        "escape bench serve: {} (weights version {}), unary Act with a {beams}-beam scan over loopback gRPC, {seconds} s per row",
+        server.path.display(),
+        server.version()
+    );
+    crate::services::runtime()?.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let url = format!("http://{}", listener.local_addr()?);
+        let shutdown = Shutdown::new();
+        let task = tokio::spawn(serve(Arc::clone(&server), listener, shutdown.clone(), 0.0));
+        for clients in [1usize, 16] {
+            let t = std::time::Instant::now();
+            let mut tasks = Vec::new();
+            for _ in 0..clients {
+                let ch = escape_proto::service::endpoint(&url)?.connect().await?;
+                let mut c = PolicyClient::new(ch);
+                let req = req.clone();
+                tasks.push(tokio::spawn(async move {
+                    let mut lat = Vec::new();
+                    while t.elapsed().as_secs_f64() < seconds {
+                        let s = std::time::Instant::now();
+                        c.act(req.clone()).await?;
+                        lat.push(s.elapsed().as_secs_f64() * 1e3);
+                    }
+                    Ok::<_, anyhow::Error>(lat)
+                }));
+            }
+            let mut lat = Vec::new();
+            for task in tasks {
+                lat.extend(task.await??);
+            }
+            let wall = t.elapsed().as_secs_f64();
+            lat.sort_by(|a, b| a.total_cmp(b));
+            let q = |p: f64| lat[((lat.len() as f64 * p) as usize).min(lat.len() - 1)];
+            println!(
+                "{clients:>2} client(s): p50 {:.3} ms  p99 {:.3} ms  {:.0} requests/s",
+                q(0.5),
+                q(0.99),
+                lat.len() as f64 / wall
+            );
+        }
+        shutdown.trigger();
+        task.await??;
+        Ok(std::process::ExitCode::SUCCESS)
+    })
+}

@@ -1,0 +1,93 @@
+//! Between the simulator's observations and the wire: lidar as u16 fractions of range_max,
+//! the mask as bytes (fraction x 250), exactly as the replay stores them.
+
+use escape_policy::Batch;
+use escape_proto::v1;
+use escape_sim::Observation;
+
+pub fn q16(x: f32) -> u16 {
+    (x.clamp(0.0, 1.0) * 65535.0).round() as u16
+}
+pub fn q8(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 250.0).round() as u8
+}
+
+/// An observation in wire form.
+pub fn observation(o: &Observation) -> v1::Observation {
+    let mut lidar = Vec::with_capacity(o.lidar.len() * 2);
+    for &x in &o.lidar {
+        lidar.extend_from_slice(&q16(x).to_le_bytes());
+    }
+    v1::Observation {
+        lidar_q16: lidar.into(),
+        target: o.target.to_vec(),
+        mask_q8: o.mask.iter().map(|&m| q8(m)).collect::<Vec<u8>>().into(),
+    }
+}
+
+fn lidar_f32(bytes: &[u8], out: &mut Vec<f32>) {
+    out.extend(bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f32 / 65535.0));
+}
+
+/// A sampled batch as the learner's host vectors; checks the shape against `beams` and
+/// `actions` (a replay configured for another sensor is refused, not misread).
+pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch, String> {
+    let n = b.size as usize;
+    if b.beams as usize != beams || b.actions as usize != actions {
+        return Err(format!(
+            "the replay holds {} beams and {} actions, this learner's config has {beams} and {actions}",
+            b.beams, b.actions
+        ));
+    }
+    let lens = [
+        ("lidar_q16", b.lidar_q16.len(), n * beams * 2),
+        ("next_lidar_q16", b.next_lidar_q16.len(), n * beams * 2),
+        ("target", b.target.len(), n * 5),
+        ("next_target", b.next_target.len(), n * 5),
+        ("mask_q8", b.mask_q8.len(), n * actions),
+        ("next_mask_q8", b.next_mask_q8.len(), n * actions),
+        ("action", b.action.len(), n),
+        ("reward", b.reward.len(), n),
+        ("terminated", b.terminated.len(), n),
+    ];
+    for (name, got, want) in lens {
+        if got != want {
+            return Err(format!("sample batch field {name} has {got} values, want {want}"));
+        }
+    }
+    let mut out = Batch { size: n, ..Batch::default() };
+    out.lidar.reserve(n * beams);
+    out.next_lidar.reserve(n * beams);
+    lidar_f32(&b.lidar_q16, &mut out.lidar);
+    lidar_f32(&b.next_lidar_q16, &mut out.next_lidar);
+    out.target = b.target.clone();
+    out.next_target = b.next_target.clone();
+    out.mask = b.mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
+    out.next_mask = b.next_mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
+    out.action = b.action.iter().map(|&a| a as i64).collect();
+    out.reward = b.reward.clone();
+    out.terminated = b.terminated.iter().map(|&t| t as f32).collect();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantisation_round_trips_within_its_step() {
+        let o = Observation {
+            lidar: vec![0.0, 0.25, 1.0, 0.123456],
+            target: [0.5, 1.0, 0.0, -1.0, 0.0],
+            mask: vec![0.0, 0.5, 1.0],
+        };
+        let w = observation(&o);
+        assert_eq!(w.lidar_q16.len(), 8);
+        let mut l = Vec::new();
+        lidar_f32(&w.lidar_q16, &mut l);
+        for (a, b) in l.iter().zip(&o.lidar) {
+            assert!((a - b).abs() <= 0.5 / 65535.0 + 1e-7, "{a} {b}");
+        }
+        assert_eq!(&w.mask_q8[..], &[0, 125, 250]);
+    }
+}

@@ -1,0 +1,265 @@
+//! The distributed trainer as real processes on loopback: `escape replay`, `escape learner`
+//! and two `escape actor`s. Transitions flow, the learner updates, weights reach the actors
+//! with rising versions, checkpoints are written; then the faults: an actor killed with
+//! SIGKILL (the other goes on), the replay restarted (it comes back from its checkpoint with
+//! everything it acknowledged, actors reconnect), the learner killed with SIGKILL and
+//! restarted (it resumes at its checkpointed step, not zero).
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SMALL: &[&str] = &[
+    "--set",
+    "replay.min_size=300",
+    "--set",
+    "policy.batch=64",
+    "--set",
+    "replay.checkpoint_every_s=2",
+    "--set",
+    "learner.checkpoint_every_s=2",
+    "--set",
+    "learner.publish_every=5",
+    "--set",
+    "actor.envs=4",
+    "--set",
+    "actor.send_batch=32",
+];
+
+struct Proc {
+    name: String,
+    child: Child,
+}
+
+impl Proc {
+    fn start(name: &str, args: &[String], log: &Path) -> Self {
+        let file = std::fs::File::create(log.join(format!("{name}.log"))).unwrap();
+        let child = Command::new(env!("CARGO_BIN_EXE_escape"))
+            .args(SMALL)
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(file)
+            .spawn()
+            .unwrap();
+        Self { name: name.into(), child }
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill").args([sig, &self.child.id().to_string()]).status().unwrap().success();
+        assert!(ok, "kill {sig} {}", self.name);
+    }
+
+    /// SIGTERM, then the exit status (must be a clean exit within `secs`).
+    fn stop(mut self, secs: u64, log: &Path) {
+        self.signal("-TERM");
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                assert!(s.success(), "{} exited with {s}:\n{}", self.name, tail(log, &self.name));
+                return;
+            }
+            assert!(t.elapsed().as_secs() < secs, "{} did not stop within {secs} s", self.name);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn kill9(mut self) {
+        self.signal("-KILL");
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn tail(log: &Path, name: &str) -> String {
+    let s = std::fs::read_to_string(log.join(format!("{name}.log"))).unwrap_or_default();
+    s.lines().rev().take(20).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n")
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// The counters of the service at `port`, or None if it does not answer.
+fn status(port: u16) -> Option<serde_json::Value> {
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["status", "--json", &format!("127.0.0.1:{port}")])
+        .stderr(Stdio::null())
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
+    Some(v["counters"].clone())
+}
+
+fn counter(port: u16, name: &str) -> Option<f64> {
+    status(port).and_then(|c| c[name].as_f64())
+}
+
+/// Polls `f` until it gives Some, for at most `secs`.
+fn wait_for<T>(secs: u64, what: &str, logs: &Path, mut f: impl FnMut() -> Option<T>) -> T {
+    let t = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        if t.elapsed().as_secs() >= secs {
+            let logs: Vec<String> = ["replay", "learner", "learner2", "actor0", "actor1"]
+                .iter()
+                .map(|n| format!("--- {n}:\n{}", tail(logs, n)))
+                .collect();
+            panic!("timed out after {secs} s waiting for {what}\n{}", logs.join("\n"));
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+fn s(v: &[&str]) -> Vec<String> {
+    v.iter().map(|x| x.to_string()).collect()
+}
+
+#[test]
+fn replay_learner_and_actors_train_and_survive_faults() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path();
+    let (rp, lp, a0p, a1p) = (free_port(), free_port(), free_port(), free_port());
+    let run = dir.path().join("run");
+    let replay_args = s(&[
+        "replay",
+        "--listen",
+        &rp.to_string(),
+        "--checkpoint",
+        run.join("replay.ckpt").to_str().unwrap(),
+    ]);
+    let learner_args = s(&[
+        "learner",
+        "--replay",
+        &format!("127.0.0.1:{rp}"),
+        "--listen",
+        &lp.to_string(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    let actor_args = |id: u32, port: u16| {
+        s(&[
+            "actor",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--learner",
+            &format!("127.0.0.1:{lp}"),
+            "--id",
+            &id.to_string(),
+            "--listen",
+            &port.to_string(),
+        ])
+    };
+    // Actors first: they wait for the servers with backoff.
+    let a0 = Proc::start("actor0", &actor_args(0, a0p), logs);
+    let a1 = Proc::start("actor1", &actor_args(1, a1p), logs);
+    let replay = Proc::start("replay", &replay_args, logs);
+    let learner = Proc::start("learner", &learner_args, logs);
+
+    // 1. Transitions flow, the learner updates, new weights reach both actors.
+    wait_for(180, "learner updates and new weights at both actors", logs, || {
+        let updates = counter(lp, "updates")?;
+        let v0 = counter(a0p, "weights_version")?;
+        let v1 = counter(a1p, "weights_version")?;
+        (updates >= 20.0 && v0 >= 5.0 && v1 >= 5.0).then_some(())
+    });
+    let acked0 = counter(a0p, "transitions_acked").unwrap();
+    assert!(acked0 > 0.0);
+    wait_for(30, "learner and replay checkpoints", logs, || {
+        (run.join("learner.ckpt").exists()
+            && run.join("actor.weights").exists()
+            && run.join("replay.ckpt").exists())
+        .then_some(())
+    });
+
+    // 1b. `escape eval --follow` evaluates the learner's weights as they come.
+    let csv = dir.path().join("follow.csv");
+    let follow = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--follow", &format!("127.0.0.1:{lp}"), "--per-category", "1", "--threads", "1"])
+        .args(["--follow-csv", csv.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let follow = Proc { name: "follow".into(), child: follow };
+    wait_for(120, "a row of eval --follow", logs, || {
+        let text = std::fs::read_to_string(&csv).ok()?;
+        (text.lines().count() >= 2).then_some(())
+    });
+    let pid = follow.child.id();
+    follow.signal("-TERM");
+    let mut f = follow;
+    let out =
+        std::mem::replace(&mut f.child, Command::new("true").spawn().unwrap()).wait_with_output().unwrap();
+    assert!(out.status.success(), "eval --follow (pid {pid}) exited with {}", out.status);
+    let table = String::from_utf8_lossy(&out.stdout);
+    let row = table.lines().nth(2).expect("a Table I row");
+    let version: u64 = row.trim_start_matches("| ").split(' ').next().unwrap().parse().unwrap();
+    assert!(version > 0, "{table}");
+    assert_eq!(row.matches('|').count(), 8, "version, five categories and total: {row}");
+
+    // 2. SIGKILL actor 0: actor 1 goes on.
+    let acked0 = counter(a0p, "transitions_acked").unwrap();
+    a0.kill9();
+    let before = counter(a1p, "transitions_acked").unwrap();
+    wait_for(60, "actor 1 going on after actor 0 died", logs, || {
+        (counter(a1p, "transitions_acked")? > before + 64.0).then_some(())
+    });
+
+    // 3. Restart the replay: everything acknowledged before it stopped is back.
+    replay.stop(30, logs);
+    let acked1 = counter(a1p, "transitions_acked").unwrap();
+    let replay = Proc::start("replay", &replay_args, logs);
+    let size = wait_for(60, "the replay back", logs, || counter(rp, "size"));
+    assert!(
+        size >= acked0 + acked1,
+        "restored {size} transitions, but {acked0} + {acked1} were acknowledged"
+    );
+    wait_for(60, "actor 1 reconnecting to the new replay", logs, || {
+        (counter(a1p, "transitions_acked")? > acked1 + 64.0).then_some(())
+    });
+
+    // 4. SIGKILL the learner after a checkpoint, start it again: it resumes, not from zero.
+    wait_for(30, "a learner checkpoint", logs, || (counter(lp, "checkpoints")? >= 2.0).then_some(()));
+    let updates = counter(lp, "updates").unwrap();
+    learner.kill9();
+    let learner = Proc::start("learner2", &learner_args, logs);
+    let resumed = wait_for(120, "the learner back", logs, || counter(lp, "resumed_from"));
+    assert!(resumed > 0.0 && resumed <= updates, "resumed from update {resumed}, it had done {updates}");
+    wait_for(120, "the resumed learner's weights at actor 1", logs, || {
+        (counter(a1p, "weights_version")? > resumed).then_some(())
+    });
+
+    // 5. Clean shutdown on SIGTERM, each with a final checkpoint.
+    let a1_steps = counter(a1p, "env_steps").unwrap();
+    assert!(a1_steps > 0.0);
+    a1.stop(30, logs);
+    learner.stop(60, logs);
+    replay.stop(30, logs);
+    let replay_log = std::fs::read_to_string(logs.join("replay.log")).unwrap();
+    assert!(replay_log.contains("final checkpoint"), "{replay_log}");
+    let learner_log = std::fs::read_to_string(logs.join("learner2.log")).unwrap();
+    assert!(learner_log.contains("final checkpoint"), "{learner_log}");
+}
+
+#[test]
+fn a_deadlocking_rate_limiter_is_refused_at_start() {
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["replay", "--set", "replay.error_buffer=50", "--checkpoint", "none", "--listen", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("replay.error_buffer") && err.contains("error_buffer >= 136"), "{err}");
+}

@@ -1,0 +1,238 @@
+//! `escape serve` as a robot meets it: the real binary on loopback, driven by the example
+//! client (examples/serve_client.rs) through whole episodes, with bad requests on the same
+//! stream, a hot reload under an open stream, health and reflection.
+
+#[path = "../examples/serve_client.rs"]
+#[allow(dead_code)]
+mod client;
+
+use escape_proto::v1::policy_client::PolicyClient;
+use escape_proto::v1::{ActRequest, LaserScan, PolicyInfoRequest, Pose2D};
+use escape_sim::scenario::sets::{SetName, generate_set};
+use escape_sim::scenario::{Category, Scenario};
+use escape_sim::{EnvSpec, Outcome, SimConfig};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/simple-n-35min/actor.weights");
+
+struct Serve(Child);
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<tonic::transport::Channel>, u16) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let child = Serve(
+        Command::new(env!("CARGO_BIN_EXE_escape"))
+            .args(["serve", "--checkpoint", weights.to_str().unwrap(), "--listen", &port.to_string()])
+            .args(["--reload-every", "0.2"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let t = Instant::now();
+    loop {
+        if let Ok(c) = PolicyClient::connect(format!("http://127.0.0.1:{port}")).await {
+            return (child, c, port);
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "escape serve did not come up");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn test_scenarios(category: Category, n: usize) -> Vec<Scenario> {
+    let c = SimConfig::default();
+    generate_set(SetName::Test, &c.robot, &c.actions, &escape_sim::ScenarioConfig::default(), 2, &|_| {})
+        .into_iter()
+        .map(|g| g.scenario)
+        .filter(|s| s.category == Some(category))
+        .take(n)
+        .collect()
+}
+
+fn scan(ranges: Vec<f32>) -> LaserScan {
+    let n = ranges.len().max(1) as f32;
+    LaserScan {
+        angle_min: 0.0,
+        angle_max: std::f32::consts::TAU * (n - 1.0) / n,
+        angle_increment: std::f32::consts::TAU / n,
+        range_min: 0.05,
+        range_max: 6.0,
+        ranges,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("actor.weights");
+    std::fs::copy(SHIPPED, &weights).unwrap();
+    let (_serve, mut c, port) = start(&weights).await;
+
+    // The served decision equals the local policy's on the simulator's own observation:
+    // a 500-beam scan from angle 0 resamples to itself, the mask is the simulator's.
+    let spec = EnvSpec::new(SimConfig::default()).unwrap();
+    let policy_config = escape_policy::PolicyConfig::default();
+    let shape = escape_policy::ObservationShape { beams: 500, target: 5, actions: 42 };
+    let (actor, version) = escape_policy::weights::decode_actor(
+        &std::fs::read(&weights).unwrap(),
+        &policy_config,
+        &shape,
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    let local = escape_policy::inference::Policy::from_actor(&actor, policy_config, shape);
+    let mut successes = 0;
+    let mut steps_checked = 0;
+    for s in test_scenarios(Category::Simple, 3) {
+        let (outcome, _) = client::drive(&mut c, &spec, &s, |env, req, resp| {
+            let mut env_obs_mask: Vec<f32> = env.mask().fractions().collect();
+            assert_eq!(resp.mask, env_obs_mask, "served mask = simulator mask at step {}", req.seq);
+            let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
+            let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
+            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &env_obs_mask, None).unwrap();
+            assert_eq!(resp.action as usize, d.action, "step {}", req.seq);
+            assert_eq!(resp.weights_version, version);
+            let a = spec.actions.get(d.action).unwrap();
+            assert_eq!((resp.angular_z, resp.linear_x), (a.w, a.v));
+            env_obs_mask.clear();
+            steps_checked += 1;
+        })
+        .await
+        .unwrap();
+        successes += (outcome == Outcome::Success) as usize;
+    }
+    assert!(successes >= 2, "the shipped policy escapes simple scenarios through serve: {successes}/3");
+    assert!(steps_checked > 20);
+
+    // Bad requests get INVALID_ARGUMENT naming the field; the stream goes on.
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let mut out = c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let good = ActRequest {
+        scan: Some(scan(vec![2.0; 360])),
+        target: Some(Pose2D { x: 1.0, y: 0.0, theta: 0.0 }),
+        stochastic: false,
+        seq: 1,
+    };
+    let mut nan = good.clone();
+    nan.target.as_mut().unwrap().y = f32::NAN;
+    let mut empty = good.clone();
+    empty.scan.as_mut().unwrap().ranges.clear();
+    let mut inc = good.clone();
+    inc.scan.as_mut().unwrap().angle_increment = 0.0;
+    for (req, field) in [(nan, "target.y"), (empty, "scan.ranges"), (inc, "scan.angle_increment")] {
+        // Unary: the INVALID_ARGUMENT status naming the field.
+        let e = c.act(req.clone()).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with(field), "{}", e.message());
+        // Stream: the error in the response, and the same stream answers the next request.
+        tx.send(req).await.unwrap();
+        let r = out.message().await.unwrap().unwrap();
+        assert!(r.error.starts_with("InvalidArgument: ") && r.error.contains(field), "{}", r.error);
+        tx.send(good.clone()).await.unwrap();
+        let r = out.message().await.unwrap().unwrap();
+        assert!(r.error.is_empty() && r.probabilities.len() == 42);
+    }
+    let r = c.act(good.clone()).await.unwrap().into_inner();
+    assert_eq!(r.probabilities.len(), 42);
+    assert!((r.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    assert!(!r.all_masked);
+
+    // REP 117 and resampling: 360 beams of +Inf are open space; -Inf right ahead masks the
+    // forward actions; a scan from -pi/2 covering only the front half is accepted.
+    let mut open = good.clone();
+    open.scan = Some(scan(vec![f32::INFINITY; 360]));
+    let r = c.act(open).await.unwrap().into_inner();
+    assert!(r.mask.iter().all(|&m| m == 1.0), "{:?}", r.mask);
+    let mut blocked = good.clone();
+    let mut ranges = vec![f32::INFINITY; 360];
+    for i in (0..10).chain(350..360) {
+        ranges[i] = f32::NEG_INFINITY;
+    }
+    blocked.scan = Some(scan(ranges));
+    let r = c.act(blocked).await.unwrap().into_inner();
+    let info = c.info(PolicyInfoRequest {}).await.unwrap().into_inner();
+    for a in 0..42 {
+        if info.action_linear_x[a] > 0.0 {
+            assert_eq!(r.mask[a], 0.0, "forward action {a} masked by an obstacle at the bumper");
+        }
+    }
+    let mut half = good.clone();
+    half.scan = Some(LaserScan {
+        angle_min: -std::f32::consts::FRAC_PI_2,
+        angle_max: std::f32::consts::FRAC_PI_2,
+        angle_increment: std::f32::consts::PI / 719.0,
+        range_min: 0.05,
+        range_max: 12.0,
+        ranges: vec![3.0; 720],
+    });
+    assert!(c.act(half).await.is_ok());
+    // Oversized messages are refused, and the server keeps serving.
+    let mut huge = good.clone();
+    huge.scan.as_mut().unwrap().ranges = vec![1.0; 400_000];
+    assert!(c.act(huge).await.is_err());
+    assert!(c.act(good.clone()).await.is_ok());
+
+    // Hot reload: a newer weights file replaces the old one under an open stream.
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let mut out = c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(good.clone()).await.unwrap();
+    assert_eq!(out.message().await.unwrap().unwrap().weights_version, version);
+    let newer = escape_policy::weights::encode_actor(
+        &actor,
+        &escape_policy::PolicyConfig::default(),
+        &shape,
+        version + 1000,
+    )
+    .unwrap();
+    escape_sim::scenario::write_atomic(&weights, &newer).unwrap();
+    let t = Instant::now();
+    loop {
+        tx.send(good.clone()).await.unwrap();
+        let v = out.message().await.unwrap().unwrap().weights_version;
+        if v == version + 1000 {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "no reload");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // A broken file is not loaded: the server keeps the weights it has.
+    std::fs::write(&weights, b"not weights").unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    tx.send(good.clone()).await.unwrap();
+    assert_eq!(out.message().await.unwrap().unwrap().weights_version, version + 1000);
+
+    // Standard health and reflection, as grpcurl and Kubernetes probes use them.
+    let url = format!("http://127.0.0.1:{port}");
+    let ch = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
+    let mut h = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+    let st = h
+        .check(tonic_health::pb::HealthCheckRequest { service: "escape.v1.Policy".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(st.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let mut r = ServerReflectionClient::new(ch);
+    let req = tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut resp = r.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) =
+        resp.message().await.unwrap().unwrap().message_response
+    else {
+        panic!("no service list")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    for want in ["escape.v1.Policy", "grpc.health.v1.Health", "escape.v1.StatusService"] {
+        assert!(names.iter().any(|n| n == want), "{want} not listed: {names:?}");
+    }
+}
