@@ -67,6 +67,10 @@ pub struct ReplayCore {
     /// Set on shutdown: no more inserts (and no more acknowledgements), so that the final
     /// checkpoint holds everything that was acknowledged.
     closing: std::sync::atomic::AtomicBool,
+    /// Insert batches take turns (tokio's mutex is first come, first served), so that when
+    /// the rate limiter holds inserts back, every actor's batches go in in arrival order
+    /// rather than one actor winning every wake-up and the others starving.
+    insert_turn: tokio::sync::Mutex<()>,
     pub options: ReplayOptions,
 }
 
@@ -136,6 +140,7 @@ impl ReplayCore {
             }),
             changed: Notify::new(),
             closing: Default::default(),
+            insert_turn: tokio::sync::Mutex::new(()),
             options,
         }))
     }
@@ -153,6 +158,7 @@ impl ReplayCore {
     /// Inserts `records` in order, waiting for the rate limiter; returns how long it waited,
     /// or None if the replay closed before all were in (they are then not acknowledged).
     pub async fn insert(&self, records: &[Record<'_>]) -> Option<Duration> {
+        let _turn = self.insert_turn.lock().await;
         let mut done = 0;
         let mut waited = Duration::ZERO;
         loop {
