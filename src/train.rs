@@ -83,54 +83,22 @@ pub struct TrainArgs {
     pub in_process: bool,
 }
 
-/// A compact in-memory replay buffer with FIFO eviction and uniform sampling.
+/// The in-process trainer's replay: the replay server's table (escape-replay), in memory,
+/// with uniform sampling, fed and read in the same quantised form as over the wire.
 pub struct Replay {
-    capacity: usize,
-    len: usize,
-    next: usize,
-    beams: usize,
-    actions: usize,
-    /// lidar as u16 of range_max / 65535, obs and next obs.
-    lidar: Vec<u16>,
-    next_lidar: Vec<u16>,
-    target: Vec<f32>,
-    next_target: Vec<f32>,
-    mask: Vec<u8>,
-    next_mask: Vec<u8>,
-    action: Vec<u8>,
-    reward: Vec<f32>,
-    terminated: Vec<u8>,
-}
-
-fn q16(x: f32) -> u16 {
-    (x.clamp(0.0, 1.0) * 65535.0).round() as u16
-}
-fn q8(x: f32) -> u8 {
-    (x.clamp(0.0, 1.0) * 250.0).round() as u8
+    table: escape_replay::table::Table,
 }
 
 impl Replay {
     pub fn new(capacity: usize, beams: usize, actions: usize) -> Self {
+        let layout = escape_replay::table::Layout { beams, actions };
         Self {
-            capacity,
-            len: 0,
-            next: 0,
-            beams,
-            actions,
-            lidar: vec![0; capacity * beams],
-            next_lidar: vec![0; capacity * beams],
-            target: vec![0.0; capacity * 5],
-            next_target: vec![0.0; capacity * 5],
-            mask: vec![0; capacity * actions],
-            next_mask: vec![0; capacity * actions],
-            action: vec![0; capacity],
-            reward: vec![0.0; capacity],
-            terminated: vec![0; capacity],
+            table: escape_replay::table::Table::new(layout, capacity, escape_replay::table::Sampler::Uniform),
         }
     }
 
     pub fn len(&self) -> usize {
-        self.len
+        self.table.len()
     }
 
     pub fn push(
@@ -141,45 +109,24 @@ impl Replay {
         terminated: bool,
         next: &Observation,
     ) {
-        let i = self.next;
-        let (b, a) = (self.beams, self.actions);
-        for (d, s) in self.lidar[i * b..(i + 1) * b].iter_mut().zip(&obs.lidar) {
-            *d = q16(*s);
-        }
-        for (d, s) in self.next_lidar[i * b..(i + 1) * b].iter_mut().zip(&next.lidar) {
-            *d = q16(*s);
-        }
-        self.target[i * 5..(i + 1) * 5].copy_from_slice(&obs.target);
-        self.next_target[i * 5..(i + 1) * 5].copy_from_slice(&next.target);
-        for (d, s) in self.mask[i * a..(i + 1) * a].iter_mut().zip(&obs.mask) {
-            *d = q8(*s);
-        }
-        for (d, s) in self.next_mask[i * a..(i + 1) * a].iter_mut().zip(&next.mask) {
-            *d = q8(*s);
-        }
-        self.action[i] = action as u8;
-        self.reward[i] = reward;
-        self.terminated[i] = terminated as u8;
-        self.next = (i + 1) % self.capacity;
-        self.len = (self.len + 1).min(self.capacity);
+        let (o, n) = (crate::wire::observation(obs), crate::wire::observation(next));
+        self.table.push(&escape_replay::table::Record {
+            lidar_q16: &o.lidar_q16,
+            target: &o.target,
+            mask_q8: &o.mask_q8,
+            action: action as u8,
+            reward,
+            terminated,
+            next_lidar_q16: &n.lidar_q16,
+            next_target: &n.target,
+            next_mask_q8: &n.mask_q8,
+            weights_version: 0,
+            priority: 0.0,
+        });
     }
 
     pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Batch {
-        let (b, a) = (self.beams, self.actions);
-        let mut out = Batch { size: n, ..Batch::default() };
-        for _ in 0..n {
-            let i = rng.random_range(0..self.len);
-            out.lidar.extend(self.lidar[i * b..(i + 1) * b].iter().map(|&x| x as f32 / 65535.0));
-            out.next_lidar.extend(self.next_lidar[i * b..(i + 1) * b].iter().map(|&x| x as f32 / 65535.0));
-            out.target.extend_from_slice(&self.target[i * 5..(i + 1) * 5]);
-            out.next_target.extend_from_slice(&self.next_target[i * 5..(i + 1) * 5]);
-            out.mask.extend(self.mask[i * a..(i + 1) * a].iter().map(|&x| x as f32 / 250.0));
-            out.next_mask.extend(self.next_mask[i * a..(i + 1) * a].iter().map(|&x| x as f32 / 250.0));
-            out.action.push(self.action[i] as i64);
-            out.reward.push(self.reward[i]);
-            out.terminated.push(self.terminated[i] as f32);
-        }
-        out
+        crate::wire::columns(&self.table.sample(n, rng))
     }
 }
 

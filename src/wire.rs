@@ -55,19 +55,64 @@ pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch,
             return Err(format!("sample batch field {name} has {got} values, want {want}"));
         }
     }
-    let mut out = Batch { size: n, ..Batch::default() };
-    out.lidar.reserve(n * beams);
-    out.next_lidar.reserve(n * beams);
-    lidar_f32(&b.lidar_q16, &mut out.lidar);
-    lidar_f32(&b.next_lidar_q16, &mut out.next_lidar);
-    out.target = b.target.clone();
-    out.next_target = b.next_target.clone();
-    out.mask = b.mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
-    out.next_mask = b.next_mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
-    out.action = b.action.iter().map(|&a| a as i64).collect();
-    out.reward = b.reward.clone();
-    out.terminated = b.terminated.iter().map(|&t| t as f32).collect();
-    Ok(out)
+    Ok(decode(Parts {
+        size: n,
+        lidar_q16: &b.lidar_q16,
+        next_lidar_q16: &b.next_lidar_q16,
+        target: &b.target,
+        next_target: &b.next_target,
+        mask_q8: &b.mask_q8,
+        next_mask_q8: &b.next_mask_q8,
+        action: &b.action,
+        reward: &b.reward,
+        terminated: &b.terminated,
+    }))
+}
+
+/// A batch sampled from a table in this process.
+pub fn columns(c: &escape_replay::table::Columns) -> Batch {
+    decode(Parts {
+        size: c.size,
+        lidar_q16: &c.lidar_q16,
+        next_lidar_q16: &c.next_lidar_q16,
+        target: &c.target,
+        next_target: &c.next_target,
+        mask_q8: &c.mask_q8,
+        next_mask_q8: &c.next_mask_q8,
+        action: &c.action,
+        reward: &c.reward,
+        terminated: &c.terminated,
+    })
+}
+
+/// A batch's columns in their stored form.
+struct Parts<'a> {
+    size: usize,
+    lidar_q16: &'a [u8],
+    next_lidar_q16: &'a [u8],
+    target: &'a [f32],
+    next_target: &'a [f32],
+    mask_q8: &'a [u8],
+    next_mask_q8: &'a [u8],
+    action: &'a [u8],
+    reward: &'a [f32],
+    terminated: &'a [u8],
+}
+
+fn decode(p: Parts<'_>) -> Batch {
+    let mut out = Batch { size: p.size, ..Batch::default() };
+    out.lidar.reserve(p.lidar_q16.len() / 2);
+    out.next_lidar.reserve(p.next_lidar_q16.len() / 2);
+    lidar_f32(p.lidar_q16, &mut out.lidar);
+    lidar_f32(p.next_lidar_q16, &mut out.next_lidar);
+    out.target = p.target.to_vec();
+    out.next_target = p.next_target.to_vec();
+    out.mask = p.mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
+    out.next_mask = p.next_mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
+    out.action = p.action.iter().map(|&a| a as i64).collect();
+    out.reward = p.reward.to_vec();
+    out.terminated = p.terminated.iter().map(|&t| t as f32).collect();
+    out
 }
 
 #[cfg(test)]
