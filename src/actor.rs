@@ -368,7 +368,6 @@ pub async fn run(
         std::thread::Builder::new().name(format!("actor-{}", args.id)).spawn(move || -> Result<()> {
             let (spec, _, mut slots) = environments(&config, &policy, envs, seed)?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let device = burn::tensor::Device::flex();
             let mut version = u64::MAX;
             let mut net: Option<Policy> = None;
             let mut pending: Vec<Transition> = Vec::with_capacity(config.actor.send_batch);
@@ -385,9 +384,9 @@ pub async fn run(
                             w.config_hash
                         );
                     }
-                    let (actor, v) = escape_policy::weights::decode_actor(&w.data, &policy, &shape, &device)
+                    let (p, v) = Policy::from_weights(&w.data, policy.clone(), shape)
                         .context("decoding the learner's weights")?;
-                    net = Some(Policy::from_actor(&actor, policy.clone(), shape));
+                    net = Some(p);
                     version = v;
                     stats.weights_version.store(v, Ordering::Relaxed);
                 }

@@ -101,10 +101,10 @@ fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy:
         actions: ActionSet::new(&config.robot, &config.actions).len(),
     };
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let device = burn::tensor::Device::flex();
-    let (actor, _version) = escape_policy::weights::decode_actor(&bytes, &config.policy, &shape, &device)
-        .with_context(|| format!("{}", path.display()))?;
-    Ok(escape_policy::inference::Policy::from_actor(&actor, config.policy.clone(), shape))
+    let (policy, _version) =
+        escape_policy::inference::Policy::from_weights(&bytes, config.policy.clone(), shape)
+            .with_context(|| format!("{}", path.display()))?;
+    Ok(policy)
 }
 
 /// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
@@ -135,9 +135,8 @@ pub fn eval_weights(
         target: escape_sim::observation::TARGET_LEN,
         actions: actions.len(),
     };
-    let (actor, version) =
-        escape_policy::weights::decode_actor(bytes, policy, &shape, &burn::tensor::Device::flex())?;
-    let p = Arc::new(escape_policy::inference::Policy::from_actor(&actor, policy.clone(), shape));
+    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
+    let p = Arc::new(p);
     let test: Vec<_> =
         sets::generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
             .into_iter()

@@ -31,7 +31,7 @@ pub const MAX_BEAMS: usize = 100_000;
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
     /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one).
-    #[arg(long, default_value = "checkpoints/simple-n-35min/actor.weights")]
+    #[arg(long, default_value = "checkpoints/ours-30min/actor.weights")]
     pub checkpoint: PathBuf,
     /// Where to serve (host:port, or a port on 127.0.0.1).
     #[arg(long, default_value = "127.0.0.1:50061")]
@@ -283,10 +283,9 @@ fn load_weights(
 ) -> Result<(Loaded, Option<SystemTime>)> {
     let stamp = std::fs::metadata(path).and_then(|m| m.modified()).ok();
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (actor, version) =
-        escape_policy::weights::decode_actor(&bytes, config, shape, &burn::tensor::Device::flex())
-            .with_context(|| format!("{}", path.display()))?;
-    Ok((Loaded { policy: Policy::from_actor(&actor, config.clone(), *shape), version }, stamp))
+    let (policy, version) = Policy::from_weights(&bytes, config.clone(), *shape)
+        .with_context(|| format!("{}", path.display()))?;
+    Ok((Loaded { policy, version }, stamp))
 }
 
 #[derive(Clone)]

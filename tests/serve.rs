@@ -14,7 +14,7 @@ use escape_sim::{EnvSpec, Outcome, SimConfig};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/simple-n-35min/actor.weights");
+const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-30min/actor.weights");
 
 struct Serve(Child);
 impl Drop for Serve {
@@ -89,7 +89,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let local = escape_policy::inference::Policy::from_actor(&actor, policy_config, shape);
     let mut successes = 0;
     let mut steps_checked = 0;
-    for s in test_scenarios(Category::Simple, 3) {
+    for s in test_scenarios(Category::Simple, 10) {
         let (outcome, _) = client::drive(&mut c, &spec, &s, |env, req, resp| {
             let mut env_obs_mask: Vec<f32> = env.mask().fractions().collect();
             assert_eq!(resp.mask, env_obs_mask, "served mask = simulator mask at step {}", req.seq);
@@ -107,7 +107,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
         .unwrap();
         successes += (outcome == Outcome::Success) as usize;
     }
-    assert!(successes >= 2, "the shipped policy escapes simple scenarios through serve: {successes}/3");
+    assert!(successes >= 6, "the shipped policy escapes simple scenarios through serve: {successes}/10");
     assert!(steps_checked > 20);
 
     // Bad requests get INVALID_ARGUMENT naming the field; the stream goes on.

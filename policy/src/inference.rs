@@ -41,6 +41,17 @@ impl Policy {
         Self { config, shape, actor, device }
     }
 
+    /// Actor weights (the `ESCW` bytes of `weights::encode_actor`) as a policy on the CPU:
+    /// (policy, weights version). Weights of another network config are refused.
+    pub fn from_weights(
+        bytes: &[u8],
+        config: PolicyConfig,
+        shape: ObservationShape,
+    ) -> Result<(Self, u64), crate::weights::WeightsError> {
+        let (actor, version) = crate::weights::decode_actor(bytes, &config, &shape, &Device::flex())?;
+        Ok((Self::from_actor(&actor, config, shape), version))
+    }
+
     fn check(&self, lidar: &[f32], target: &[f32], mask: &[f32], rows: usize) -> Result<(), ShapeError> {
         for (field, got, n) in [
             ("lidar", lidar.len(), self.shape.beams),
