@@ -111,14 +111,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn main() -> ExitCode {
-    // `escape ... | head` should end quietly, as other command-line tools do, rather than
-    // panic on a closed pipe.
-    #[cfg(unix)]
-    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
     let cli = Cli::parse();
+    // `escape config show | head` should end quietly, as other command-line tools do, rather
+    // than panic on a closed pipe. Only for the commands that just print: with the default
+    // SIGPIPE disposition, a write to a TCP peer that went away kills the whole process
+    // silently (a learner died that way when a watcher was killed mid-stream), so every
+    // command that serves or talks gRPC keeps Rust's default (SIGPIPE ignored, EPIPE errors).
+    if matches!(cli.command, Command::Config(_) | Command::Scenarios(_)) {
+        #[cfg(unix)]
+        // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
