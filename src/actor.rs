@@ -98,14 +98,14 @@ impl ActorStats {
     }
 }
 
-/// The training tasks of `categories`.
-pub fn training_tasks(config: &Config, categories: &[String]) -> Result<Vec<Task>> {
+/// The training tasks of `categories`, the training set generated on `threads` threads.
+pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<Vec<Task>> {
     let cats: Vec<Category> = categories
         .iter()
         .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
         .collect::<Result<_>>()?;
     let tasks: Vec<Task> =
-        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
+        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
             .into_iter()
             .map(|g| g.scenario)
             .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
@@ -321,13 +321,13 @@ pub async fn run(
     stats: Arc<ActorStats>,
 ) -> Result<()> {
     let policy = policy_for(&config, &args.method)?;
-    let shape = shape_of(&config)?;
+    let shape = shape_of(&config);
     let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
     let tasks = match tasks {
         Some(t) => t,
         None => {
             let t = Instant::now();
-            let tasks = Arc::new(training_tasks(&config, &args.categories)?);
+            let tasks = Arc::new(training_tasks(&config, &args.categories, 1)?);
             tracing::info!(
                 "actor {}: {} training scenarios in {:.1} s",
                 args.id,

@@ -95,11 +95,7 @@ impl Method for PolicyMethod {
 }
 
 fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy::inference::Policy> {
-    let shape = escape_policy::ObservationShape {
-        beams: config.lidar.beams,
-        target: escape_sim::observation::TARGET_LEN,
-        actions: ActionSet::new(&config.robot, &config.actions).len(),
-    };
+    let shape = crate::learner::shape_of(config);
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (policy, _version) =
         escape_policy::inference::Policy::from_weights(&bytes, config.policy.clone(), shape)
@@ -130,11 +126,7 @@ pub fn eval_weights(
 ) -> Result<(u64, Vec<f64>)> {
     let actions = ActionSet::new(&config.robot, &config.actions);
     let footprint = Footprint::from_config(&config.robot);
-    let shape = escape_policy::ObservationShape {
-        beams: config.lidar.beams,
-        target: escape_sim::observation::TARGET_LEN,
-        actions: actions.len(),
-    };
+    let shape = crate::learner::shape_of(config);
     let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
     let p = Arc::new(p);
     let test: Vec<_> =

@@ -87,10 +87,13 @@ impl LearnerStats {
     }
 }
 
-/// The network shape of `config`'s simulator.
-pub fn shape_of(config: &Config) -> Result<ObservationShape> {
-    let spec = escape_sim::EnvSpec::new(config.sim())?;
-    Ok(ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() })
+/// The network shape of `config`'s simulator: its beams, the target encoding, its actions.
+pub fn shape_of(config: &Config) -> ObservationShape {
+    ObservationShape {
+        beams: config.lidar.beams,
+        target: escape_sim::observation::TARGET_LEN,
+        actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
+    }
 }
 
 pub fn policy_for(config: &Config, method: &str) -> Result<PolicyConfig> {
@@ -133,7 +136,7 @@ pub async fn run(
     stats: Arc<LearnerStats>,
 ) -> Result<()> {
     let policy = policy_for(&config, &args.method)?;
-    let shape = shape_of(&config)?;
+    let shape = shape_of(&config);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let ckpt = args.out.join("learner.ckpt");
     let weights_path = args.out.join("actor.weights");

@@ -78,7 +78,7 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 impl Server {
     pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
         let policy = crate::learner::policy_for(config, method)?;
-        let shape = crate::learner::shape_of(config)?;
+        let shape = crate::learner::shape_of(config);
         let spec = EnvSpec::new(config.sim())?;
         let path = weights_path(checkpoint);
         let (loaded, stamp) = load_weights(&path, &policy, &shape)?;

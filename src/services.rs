@@ -53,7 +53,7 @@ async fn bind(addr: &str, what: &str) -> Result<TcpListener> {
 }
 
 pub fn replay_options(config: &Config, checkpoint: Option<PathBuf>, seed: u64) -> Result<ReplayOptions> {
-    let shape = crate::learner::shape_of(config)?;
+    let shape = crate::learner::shape_of(config);
     let r = &config.replay;
     Ok(ReplayOptions {
         layout: Layout { beams: shape.beams, actions: shape.actions },
@@ -224,7 +224,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
     std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
     std::fs::write(plan.out.join("config.toml"), config.to_toml())?;
     let t0 = Instant::now();
-    let tasks = Arc::new(crate::actor::training_tasks(config, &plan.categories)?);
+    let tasks = Arc::new(crate::actor::training_tasks(config, &plan.categories, 2)?);
     eprintln!(
         "escape train: method {}, {} training scenarios ({}) in {:.1} s; 1 replay, 1 learner, {} actor(s) x {} envs on loopback; writing to {}",
         plan.method,
@@ -427,7 +427,7 @@ pub fn bench_replay(
     options.samples_per_insert = 0.0;
     options.min_size = 1;
     options.max_insert_batch = options.max_insert_batch.max(insert_batch);
-    let shape = crate::learner::shape_of(config)?;
+    let shape = crate::learner::shape_of(config);
     // Realistic transitions: a scan of random ranges, the real target and mask lengths.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut obs = || escape_sim::Observation {

@@ -10,7 +10,6 @@ use escape_policy::inference::Policy;
 use escape_policy::weights::{Counters, encode_actor, save_checkpoint};
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
 use escape_sim::planning::guide::Guide;
-use escape_sim::scenario::sets::{SetName, generate_set};
 use escape_sim::scenario::{Category, Scenario};
 use escape_sim::{Env, EnvSpec, Observation, Outcome, Pose, World};
 use rand::{Rng, SeedableRng};
@@ -479,26 +478,12 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         })?
     };
     let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
-    let cats: Vec<Category> = args
-        .categories
-        .iter()
-        .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
-        .collect::<Result<_>>()?;
     if args.envs == 0 || args.steps_per_update == 0 {
         bail!("--envs and --steps-per-update must be at least 1");
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
-    let train: Vec<Scenario> =
-        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, 2, &|_| {})
-            .into_iter()
-            .map(|g| g.scenario)
-            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
-            .collect();
-    if train.is_empty() {
-        bail!("no training scenarios in the chosen categories");
-    }
-    let tasks: Vec<Task> = train.iter().map(task_from).collect::<Result<_>>()?;
+    let tasks = crate::actor::training_tasks(config, &args.categories, 2)?;
     eprintln!(
         "escape train: method {}, {} training scenarios ({}), generated in {:.1} s; writing to {}",
         args.method,
