@@ -232,6 +232,17 @@ impl Config {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("the config serialises")
     }
+
+    /// A training run's `config.toml`: this config with `policy` (the network the method
+    /// trains, e.g. without the mask token for `sac`) in `[policy]`, so that `escape eval` and
+    /// `escape serve` rebuild that network from the file alone.
+    pub fn run_toml(&self, method: &str, policy: escape_policy::PolicyConfig) -> String {
+        let run = Config { policy, ..self.clone() };
+        format!(
+            "# written by `escape train --method {method}`; [policy] is the network it trains\n{}",
+            run.to_toml()
+        )
+    }
 }
 
 /// Overlays `top` onto `base`, table by table.

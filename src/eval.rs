@@ -49,9 +49,10 @@ pub struct EvalArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Also evaluate trained actor weights (`actor.weights` of an `escape train` run; its
-    /// network config must be the one in effect: pass the run's config.toml with --config).
-    /// Evaluated greedily, without the map or the A* guide. Repeatable.
+    /// Also evaluate trained actor weights (`actor.weights` of an `escape train` run). The
+    /// network config is read from the `config.toml` beside the weights (the run's), else it
+    /// is the config in effect. Evaluated greedily, without the map or the A* guide.
+    /// Repeatable: one column per run.
     #[arg(long, value_name = "WEIGHTS")]
     pub checkpoint: Vec<PathBuf>,
     /// Follow a running learner (its address, e.g. 127.0.0.1:50052): evaluate each newest
@@ -94,12 +95,22 @@ impl Method for PolicyMethod {
     }
 }
 
+/// The actor weights at `path` as a policy, its network config from the run's `config.toml`
+/// beside the weights when there is one (see [`crate::learner::policy_beside`]), so that runs
+/// of different methods are evaluated in one table; otherwise from the config in effect.
 fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy::inference::Policy> {
+    let sidecar = crate::learner::policy_beside(path, config)?;
     let shape = crate::learner::shape_of(config);
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (policy, _version) =
-        escape_policy::inference::Policy::from_weights(&bytes, config.policy.clone(), shape)
-            .with_context(|| format!("{}", path.display()))?;
+    let policy_config = sidecar.as_ref().map_or_else(|| config.policy.clone(), |(p, _)| p.clone());
+    let (policy, _version) = escape_policy::inference::Policy::from_weights(&bytes, policy_config, shape)
+        .with_context(|| match &sidecar {
+            Some((_, file)) => format!("{} (network config from {})", path.display(), file.display()),
+            None => format!(
+                "{} (network config from the config in effect; no config.toml beside it)",
+                path.display()
+            ),
+        })?;
     Ok(policy)
 }
 

@@ -5,7 +5,7 @@
 
 use crate::config::Config;
 use crate::wire;
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use escape_policy::weights::{Counters, encode_actor, load_checkpoint, save_checkpoint};
 use escape_policy::{ObservationShape, PolicyConfig, Sac, UpdateStats};
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
@@ -94,6 +94,42 @@ pub fn shape_of(config: &Config) -> ObservationShape {
         target: escape_sim::observation::TARGET_LEN,
         actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
     }
+}
+
+/// The network config of the actor weights at `weights`, from the `config.toml` beside them
+/// (as `escape train --out` writes it: `[policy]` is the network the run trained), with that
+/// file's path; None when there is no such file. A run whose robot, lidar, actions, mask or
+/// observation differ from `config` is refused: its policy would see other observations than
+/// it was trained on.
+pub fn policy_beside(
+    weights: &std::path::Path,
+    config: &Config,
+) -> Result<Option<(PolicyConfig, std::path::PathBuf)>> {
+    let Some(file) = weights.parent().map(|d| d.join("config.toml")).filter(|p| p.is_file()) else {
+        return Ok(None);
+    };
+    let run = Config::load(Some(&file), &[])
+        .with_context(|| format!("{} (the run config beside {})", file.display(), weights.display()))?;
+    let differ: Vec<&str> = [
+        ("robot", run.robot != config.robot),
+        ("lidar", run.lidar != config.lidar),
+        ("actions", run.actions != config.actions),
+        ("mask", run.mask != config.mask),
+        ("observation", run.observation != config.observation),
+    ]
+    .into_iter()
+    .filter_map(|(name, d)| d.then_some(name))
+    .collect();
+    if !differ.is_empty() {
+        bail!(
+            "{}: the run config beside it, {}, differs from the config in effect in [{}]; pass --config {}",
+            weights.display(),
+            file.display(),
+            differ.join("], ["),
+            file.display()
+        );
+    }
+    Ok(Some((run.policy, file)))
 }
 
 pub fn policy_for(config: &Config, method: &str) -> Result<PolicyConfig> {

@@ -40,7 +40,8 @@ pub struct ServeArgs {
     #[arg(long)]
     pub metrics: Option<String>,
     /// Method the weights were trained with (ours, sac-am, sac-hy, sac): picks the network
-    /// shape and whether invalid actions are masked.
+    /// shape and whether invalid actions are masked. Only used when there is no run
+    /// `config.toml` beside the weights (`escape train --out` writes one; it names the network).
     #[arg(long, default_value = "ours")]
     pub method: String,
     /// Seconds between checks of the weights file for a newer version (0 = never reload).
@@ -77,10 +78,18 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 
 impl Server {
     pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
-        let policy = crate::learner::policy_for(config, method)?;
+        let path = weights_path(checkpoint);
+        // A run's config.toml beside the weights names its network (method included);
+        // without one, --method picks it from the config in effect.
+        let policy = match crate::learner::policy_beside(&path, config)? {
+            Some((policy, file)) => {
+                tracing::info!("network config from {}", file.display());
+                policy
+            }
+            None => crate::learner::policy_for(config, method)?,
+        };
         let shape = crate::learner::shape_of(config);
         let spec = EnvSpec::new(config.sim())?;
-        let path = weights_path(checkpoint);
         let (loaded, stamp) = load_weights(&path, &policy, &shape)?;
         Ok(Arc::new(Self {
             spec,

@@ -222,7 +222,8 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
         bail!("--actors must be at least 1");
     }
     std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
-    std::fs::write(plan.out.join("config.toml"), config.to_toml())?;
+    let policy = crate::learner::policy_for(config, &plan.method)?;
+    std::fs::write(plan.out.join("config.toml"), config.run_toml(&plan.method, policy))?;
     let t0 = Instant::now();
     let tasks = Arc::new(crate::actor::training_tasks(config, &plan.categories, 2)?);
     eprintln!(

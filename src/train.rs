@@ -492,7 +492,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         t0.elapsed().as_secs_f64(),
         args.out.display()
     );
-    std::fs::write(args.out.join("config.toml"), config.to_toml())?;
+    std::fs::write(args.out.join("config.toml"), config.run_toml(&args.method, policy.clone()))?;
     if args.method == "ppo" {
         return run_ppo(args, config, policy, &tasks);
     }
@@ -652,7 +652,9 @@ mod tests {
     fn learns_to_reach_a_near_target_in_an_open_room() {
         let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
         let config = Config::default();
-        let mut trainer = Trainer::new(&config, small_policy(), 8, 50_000, 5).unwrap();
+        // Seed 2: 0/20 untrained. (Seed 5's untrained ReLU network happens to solve 19/20,
+        // which the check below would refuse as proving nothing.)
+        let mut trainer = Trainer::new(&config, small_policy(), 8, 50_000, 2).unwrap();
         let before = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
         let world = open_room();
         let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);

@@ -222,10 +222,13 @@ fn train_writes_a_run_that_eval_can_load() {
     assert!(err.contains("done:") && err.contains("env steps"), "{err}");
     let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
     assert!(curve.lines().count() >= 2, "a header and at least one row:\n{curve}");
-    // The single-loop trainer (and PPO's) still runs with --in-process.
+    // The single-loop trainer (and PPO's) still runs with --in-process; this one trains the
+    // SAC ablation (no mask token: another network).
     let o = escape(&[
         "train",
         "--in-process",
+        "--method",
+        "sac",
         "--env-steps",
         "200",
         "--learning-starts",
@@ -258,11 +261,46 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("policy:run"));
-    // Weights of another network config are refused with a clear error.
+    // Runs of different networks in one table: each network's config comes from the
+    // config.toml beside its weights.
     let o = escape(&[
         "eval",
         "--checkpoint",
         run.join("actor.weights").to_str().unwrap(),
+        "--checkpoint",
+        dir.path().join("loop/actor.weights").to_str().unwrap(),
+        "--per-category",
+        "1",
+        "--set",
+        "scenarios.test=10",
+        "--json",
+        dir.path().join("e2.json").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("policy:run") && table.contains("policy:loop"), "{table}");
+    // A run whose observations differ from the config in effect is refused, naming the section.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::copy(run.join("actor.weights"), other.join("actor.weights")).unwrap();
+    let sidecar = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    std::fs::write(other.join("config.toml"), sidecar.replace("beams = 500", "beams = 400")).unwrap();
+    let o = escape(&[
+        "eval",
+        "--checkpoint",
+        other.join("actor.weights").to_str().unwrap(),
+        "--per-category",
+        "1",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("[lidar]"), "{err}");
+    // Weights without a config.toml are read with the config in effect; another network
+    // config is refused with a clear error.
+    std::fs::remove_file(other.join("config.toml")).unwrap();
+    let o = escape(&[
+        "eval",
+        "--checkpoint",
+        other.join("actor.weights").to_str().unwrap(),
         "--set",
         "policy.d_model=32",
         "--per-category",

@@ -15,6 +15,14 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-30min/actor.weights");
+const SHIPPED_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-30min/config.toml");
+
+/// The shipped run's network, from its config.toml.
+fn shipped_policy() -> escape_policy::PolicyConfig {
+    let text = std::fs::read_to_string(SHIPPED_CONFIG).unwrap();
+    let table: toml::Table = toml::from_str(&text).unwrap();
+    table["policy"].clone().try_into().unwrap()
+}
 
 struct Serve(Child);
 impl Drop for Serve {
@@ -72,12 +80,14 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("actor.weights");
     std::fs::copy(SHIPPED, &weights).unwrap();
+    // The run's config beside the weights tells serve which network they are.
+    std::fs::copy(SHIPPED_CONFIG, dir.path().join("config.toml")).unwrap();
     let (_serve, mut c, port) = start(&weights).await;
 
     // The served decision equals the local policy's on the simulator's own observation:
     // a 500-beam scan from angle 0 resamples to itself, the mask is the simulator's.
     let spec = EnvSpec::new(SimConfig::default()).unwrap();
-    let policy_config = escape_policy::PolicyConfig::default();
+    let policy_config = shipped_policy();
     let shape = escape_policy::ObservationShape { beams: 500, target: 5, actions: 42 };
     let (actor, version) = escape_policy::weights::decode_actor(
         &std::fs::read(&weights).unwrap(),
@@ -183,13 +193,8 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let mut out = c.act_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     tx.send(good.clone()).await.unwrap();
     assert_eq!(out.message().await.unwrap().unwrap().weights_version, version);
-    let newer = escape_policy::weights::encode_actor(
-        &actor,
-        &escape_policy::PolicyConfig::default(),
-        &shape,
-        version + 1000,
-    )
-    .unwrap();
+    let newer =
+        escape_policy::weights::encode_actor(&actor, &shipped_policy(), &shape, version + 1000).unwrap();
     escape_sim::scenario::write_atomic(&weights, &newer).unwrap();
     let t = Instant::now();
     loop {

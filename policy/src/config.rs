@@ -25,6 +25,9 @@ pub struct PolicyConfig {
     pub d_ff: usize,
     /// Hidden width of the per-part token MLPs and of the head.
     pub hidden: usize,
+    /// The nonlinearity of the token MLPs, the head and the transformer's feed-forward
+    /// layers.
+    pub activation: Activation,
     /// Dropout inside the transformer (0 for RL: the targets are noisy enough).
     pub dropout: f64,
     /// Feed the action mask to the network as a token (off for the SAC and SAC-HY ablations).
@@ -56,6 +59,7 @@ impl Default for PolicyConfig {
             heads: 4,
             d_ff: 128,
             hidden: 64,
+            activation: Activation::Relu,
             dropout: 0.0,
             mask_input: true,
             masking: true,
@@ -134,6 +138,16 @@ impl PolicyConfig {
     }
 }
 
+/// A network nonlinearity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// max(0, x): the cheapest on the CPU (no erf per element, forward or backward).
+    Relu,
+    /// x Phi(x), exact (erf), burn's transformer default.
+    Gelu,
+}
+
 /// The shape of an observation, which the network's input layers depend on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct ObservationShape {
@@ -145,8 +159,14 @@ pub struct ObservationShape {
 /// FNV-1a over the network's architecture and the observation shape: weights carry it, and
 /// a network built from a different config refuses them.
 pub fn config_hash(config: &PolicyConfig, shape: &ObservationShape) -> u64 {
+    // GELU was the only nonlinearity before `activation` existed: it adds nothing to the
+    // text, so weights written then keep their hash.
+    let activation = match config.activation {
+        Activation::Gelu => "",
+        Activation::Relu => " activation=relu",
+    };
     let text = format!(
-        "d_model={} layers={} heads={} d_ff={} hidden={} mask_input={} beams={} target={} actions={}",
+        "d_model={} layers={} heads={} d_ff={} hidden={} mask_input={} beams={} target={} actions={}{activation}",
         config.d_model,
         config.layers,
         config.heads,

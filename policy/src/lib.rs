@@ -13,5 +13,5 @@ pub mod ppo;
 pub mod sac;
 pub mod weights;
 
-pub use config::{ObservationShape, PolicyConfig, config_hash};
+pub use config::{Activation, ObservationShape, PolicyConfig, config_hash};
 pub use sac::{Batch, Sac, UpdateStats};

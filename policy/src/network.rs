@@ -3,11 +3,13 @@
 //! pre-norm transformer encoder, mean pooling and an MLP head with one output per action.
 //! The actor reads the outputs as logits, each critic as Q-values.
 
+use crate::config::Activation;
 use crate::config::{ObservationShape, PolicyConfig};
 use burn::module::{Module, Param};
+use burn::nn::activation::ActivationConfig;
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::gelu;
+use burn::tensor::activation::{gelu, relu};
 use burn::tensor::{Device, Distribution, Tensor};
 
 /// Two linear layers with a GELU between: one observation part to one token.
@@ -15,18 +17,22 @@ use burn::tensor::{Device, Distribution, Tensor};
 pub struct TokenMlp {
     a: Linear,
     b: Linear,
+    #[module(skip)]
+    relu: bool,
 }
 
 impl TokenMlp {
-    fn new(input: usize, hidden: usize, output: usize, device: &Device) -> Self {
+    fn new(input: usize, hidden: usize, output: usize, activation: Activation, device: &Device) -> Self {
         Self {
             a: LinearConfig::new(input, hidden).init(device),
             b: LinearConfig::new(hidden, output).init(device),
+            relu: activation == Activation::Relu,
         }
     }
 
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.b.forward(gelu(self.a.forward(x)))
+        let h = self.a.forward(x);
+        self.b.forward(if self.relu { relu(h) } else { gelu(h) })
     }
 }
 
@@ -60,18 +66,23 @@ impl PolicyNet {
         let encoder = TransformerEncoderConfig::new(d, config.d_ff, config.heads, config.layers)
             .with_norm_first(true)
             .with_dropout(config.dropout)
+            .with_activation(match config.activation {
+                Activation::Relu => ActivationConfig::Relu,
+                Activation::Gelu => ActivationConfig::Gelu,
+            })
             .init(device);
+        let act = config.activation;
         Self {
-            lidar: TokenMlp::new(shape.beams, config.hidden, d, device),
-            target: TokenMlp::new(shape.target, config.hidden, d, device),
-            mask: config.mask_input.then(|| TokenMlp::new(shape.actions, config.hidden, d, device)),
+            lidar: TokenMlp::new(shape.beams, config.hidden, d, act, device),
+            target: TokenMlp::new(shape.target, config.hidden, d, act, device),
+            mask: config.mask_input.then(|| TokenMlp::new(shape.actions, config.hidden, d, act, device)),
             token_type: Param::from_tensor(Tensor::random(
                 [tokens, d],
                 Distribution::Normal(0.0, 0.02),
                 device,
             )),
             encoder,
-            head: TokenMlp::new(d, config.hidden, outputs, device),
+            head: TokenMlp::new(d, config.hidden, outputs, act, device),
         }
     }
 
