@@ -188,3 +188,40 @@ fn targets_follow_the_critics_by_tau() {
         assert!((a - b).abs() < 1e-5, "{q:?} vs {tq:?}");
     }
 }
+
+/// The update runs its two halves on two threads: the same seed and batches give the same
+/// losses and the same weights, bit for bit, whatever the threads' timing.
+#[test]
+fn the_two_threaded_update_is_deterministic() {
+    let run = || {
+        let _t = turn();
+        let mut sac = Sac::seeded(small(), SHAPE, 11);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut stats = Vec::new();
+        for _ in 0..20 {
+            let mut b = bandit_batch(&mut rng, 32, None);
+            // Bootstrapped targets too: half the transitions do not end the episode.
+            for (i, t) in b.terminated.iter_mut().enumerate() {
+                *t = (i % 2) as f32;
+            }
+            stats.push(sac.update(&b));
+        }
+        // The actor's outputs on fresh observations (its weights' bytes carry random
+        // parameter ids, so compare what the weights compute).
+        let probe = bandit_batch(&mut rng, 16, None);
+        let policy = Policy::from_actor(&sac.actor, sac.config.clone(), SHAPE);
+        let probs: Vec<Vec<f32>> = policy
+            .act_batch::<ChaCha8Rng>(&probe.lidar, &probe.target, &probe.mask, 16, None)
+            .unwrap()
+            .into_iter()
+            .map(|d| d.probs)
+            .collect();
+        (stats, probs)
+    };
+    let (a, wa) = run();
+    let (b, wb) = run();
+    assert_eq!(a, b);
+    assert_eq!(wa, wb, "the actor computes differently after two identical runs");
+    assert!(a.iter().all(|s| s.critic_loss.is_finite() && s.actor_loss.is_finite()));
+    assert_ne!(a.first(), a.last(), "the updates changed nothing");
+}
