@@ -19,8 +19,10 @@ use std::time::Instant;
 pub struct EvalArgs {
     /// Methods, comma-separated: `ros-nav@R` (A* inflated by R m + the tracker), `rrt@R`
     /// (bidirectional RRT + the tracker), or `baselines` for the paper's eight (both at
-    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies are added with `--checkpoint`.
-    #[arg(long, default_value = "baselines", value_delimiter = ',')]
+    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies are added with `--checkpoint`. Default:
+    /// `baselines`, or none when `--checkpoint` is given (then name them to have both, e.g.
+    /// `--methods baselines --checkpoint runs/a/actor.weights`: Table I with every method).
+    #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Episodes per category (default: eval.per_category, 200).
     #[arg(long)]
@@ -181,10 +183,12 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     if let Some(addr) = &args.follow {
         return follow(args, addr, config);
     }
-    let mut names = method_names(args)?;
-    if args.methods == ["baselines"] && !args.checkpoint.is_empty() {
-        names.clear(); // --checkpoint alone evaluates just the policies
-    }
+    // No --methods: the baselines, or with --checkpoint just the policies.
+    let mut names = if args.methods.is_empty() {
+        if args.checkpoint.is_empty() { Baseline::paper_set() } else { Vec::new() }
+    } else {
+        method_names(args)?
+    };
     let mut policies = std::collections::BTreeMap::new();
     for p in &args.checkpoint {
         let name = format!(

@@ -261,10 +261,12 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("policy:run"));
-    // Runs of different networks in one table: each network's config comes from the
-    // config.toml beside its weights.
+    // Runs of different networks in one table with a baseline: each network's config comes
+    // from the config.toml beside its weights.
     let o = escape(&[
         "eval",
+        "--methods",
+        "ros-nav@0.20",
         "--checkpoint",
         run.join("actor.weights").to_str().unwrap(),
         "--checkpoint",
@@ -278,7 +280,10 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(table.contains("policy:run") && table.contains("policy:loop"), "{table}");
+    assert!(
+        table.contains("policy:run") && table.contains("policy:loop") && table.contains("ros-nav@0.20"),
+        "{table}"
+    );
     // A run whose observations differ from the config in effect is refused, naming the section.
     let other = dir.path().join("other");
     std::fs::create_dir_all(&other).unwrap();
