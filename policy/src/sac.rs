@@ -265,8 +265,8 @@ impl Sac {
     /// against the critics' values from before this update's critic step, and the TD target
     /// needs only the pre-update actor and the target critics, so the two halves meet only
     /// to swap two small tensors (min Q on the batch's states one way, the TD target the
-    /// other). The numbers are the same as the sequential order's; on two cores an update
-    /// takes about half as long.
+    /// other). The numbers are the same as in the sequential order; on two cores an update
+    /// takes 56% as long (BENCHMARKS.md).
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
         let (b, shape, dev) = (batch.size, self.shape, self.device.clone());
         let cfg = self.config.clone();
