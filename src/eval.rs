@@ -65,15 +65,37 @@ pub struct EvalArgs {
     pub follow: Option<String>,
     #[arg(long, default_value = "follow.csv")]
     pub follow_csv: PathBuf,
+    /// How trained policies act: `greedy` (the most likely action; column `policy:RUN`),
+    /// `sample` (drawn from the policy's distribution, as SAC trains it, with an RNG seeded
+    /// per episode so the numbers repeat; column `sampled:RUN`), or `both` (two columns).
+    #[arg(long, value_enum, default_value_t = PolicyMode::Greedy)]
+    pub policy_mode: PolicyMode,
     /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
     #[arg(long, default_value = "ours")]
     pub method: String,
 }
 
-/// A trained actor as an evaluation method: greedy on the observation alone.
+/// How `escape eval` runs trained policies.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyMode {
+    Greedy,
+    Sample,
+    Both,
+}
+
+/// A trained actor as an evaluation method, on the observation alone: greedy, or (with
+/// `sample`) drawing from its distribution with an RNG seeded by the episode.
 struct PolicyMethod {
     name: String,
     policy: Arc<escape_policy::inference::Policy>,
+    sample: bool,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl PolicyMethod {
+    fn new(name: String, policy: Arc<escape_policy::inference::Policy>, sample: bool) -> Self {
+        Self { name, policy, sample, rng: rand::SeedableRng::seed_from_u64(0) }
+    }
 }
 
 impl Method for PolicyMethod {
@@ -81,15 +103,15 @@ impl Method for PolicyMethod {
         self.name.clone()
     }
 
-    fn begin(&mut self, _ctx: &escape_eval::method::EpisodeContext<'_>) -> Option<bool> {
+    fn begin(&mut self, ctx: &escape_eval::method::EpisodeContext<'_>) -> Option<bool> {
+        use rand::SeedableRng;
+        self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(ctx.seed ^ 0x5a3d_1e2f);
         None
     }
 
     fn act(&mut self, _env: &escape_sim::Env, o: &escape_sim::Observation) -> usize {
-        self.policy
-            .act::<rand_chacha::ChaCha8Rng>(&o.lidar, &o.target, &o.mask, None)
-            .map(|d| d.action)
-            .unwrap_or(0)
+        let rng = self.sample.then_some(&mut self.rng);
+        self.policy.act(&o.lidar, &o.target, &o.mask, rng).map(|d| d.action).unwrap_or(0)
     }
 
     fn enforce_mask(&self) -> bool {
@@ -150,8 +172,7 @@ pub fn eval_weights(
     let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
     let specs = Specs::new(&config.sim())?;
-    let make =
-        || -> Box<dyn Method> { Box::new(PolicyMethod { name: "policy".into(), policy: Arc::clone(&p) }) };
+    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), false)) };
     let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
     let results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
     let rates = escape_sim::scenario::Category::ALL
@@ -189,16 +210,24 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     } else {
         method_names(args)?
     };
+    // Column name -> (policy, sampled).
     let mut policies = std::collections::BTreeMap::new();
     for p in &args.checkpoint {
-        let name = format!(
-            "policy:{}",
-            p.parent()
-                .and_then(|d| d.file_name())
-                .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned())
-        );
-        policies.insert(name.clone(), Arc::new(load_policy(p, config)?));
-        names.push(name);
+        let run = p
+            .parent()
+            .and_then(|d| d.file_name())
+            .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned());
+        let policy = Arc::new(load_policy(p, config)?);
+        let modes: &[bool] = match args.policy_mode {
+            PolicyMode::Greedy => &[false],
+            PolicyMode::Sample => &[true],
+            PolicyMode::Both => &[false, true],
+        };
+        for &sampled in modes {
+            let name = format!("{}:{run}", if sampled { "sampled" } else { "policy" });
+            policies.insert(name.clone(), (Arc::clone(&policy), sampled));
+            names.push(name);
+        }
     }
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -261,7 +290,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         let t = Instant::now();
         let make = || -> Box<dyn Method> {
             match policies.get(name) {
-                Some(p) => Box::new(PolicyMethod { name: name.clone(), policy: Arc::clone(p) }),
+                Some((p, sampled)) => Box::new(PolicyMethod::new(name.clone(), Arc::clone(p), *sampled)),
                 None => Box::new(Baseline::parse(name).expect("checked above")),
             }
         };

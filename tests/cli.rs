@@ -267,6 +267,8 @@ fn train_writes_a_run_that_eval_can_load() {
         "eval",
         "--methods",
         "ros-nav@0.20",
+        "--policy-mode",
+        "both",
         "--checkpoint",
         run.join("actor.weights").to_str().unwrap(),
         "--checkpoint",
@@ -280,10 +282,28 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        table.contains("policy:run") && table.contains("policy:loop") && table.contains("ros-nav@0.20"),
-        "{table}"
-    );
+    for column in ["policy:run", "sampled:run", "policy:loop", "sampled:loop", "ros-nav@0.20"] {
+        assert!(table.contains(column), "no {column} column:\n{table}");
+    }
+    // Sampled actions are seeded per episode: the same numbers again.
+    let sampled = |json: &str| {
+        let o = escape(&[
+            "eval",
+            "--policy-mode",
+            "sample",
+            "--checkpoint",
+            run.join("actor.weights").to_str().unwrap(),
+            "--per-category",
+            "2",
+            "--set",
+            "scenarios.test=10",
+            "--json",
+            dir.path().join(json).to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(dir.path().join(json)).unwrap()
+    };
+    assert_eq!(sampled("s1.json"), sampled("s2.json"));
     // A run whose observations differ from the config in effect is refused, naming the section.
     let other = dir.path().join("other");
     std::fs::create_dir_all(&other).unwrap();
