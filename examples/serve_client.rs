@@ -6,8 +6,9 @@
 //! ```sh
 //! cargo run --release -- serve &                           # the shipped checkpoint on 127.0.0.1:50061
 //! cargo run --release --example serve_client -- 127.0.0.1:50061 simple 3
+//! cargo run --release --example serve_client -- 127.0.0.1:50061 N+C 5 greedy
 //! ```
-//! (address, category, episodes). `tests/serve.rs` runs the same code against a real server.
+//! (address, category, episodes, `sample` (the default) or `greedy`). `tests/serve.rs` runs the same code against a real server.
 
 use escape_proto::v1::policy_client::PolicyClient;
 use escape_proto::v1::{ActRequest, ActResponse, LaserScan, Pose2D};
@@ -39,12 +40,15 @@ pub fn target_in_robot_frame(env: &Env) -> Pose2D {
     Pose2D { x: p.x, y: p.y, theta: wrap_angle(target.theta - pose.theta) }
 }
 
-/// One episode of `scenario` driven by the server at `client`; calls `each` with the
-/// request and the response of every step. Returns the outcome and the steps taken.
+/// One episode of `scenario` driven by the server at `client`, the action drawn from the
+/// policy (`stochastic`, as SAC trains it: it escapes far more often than the greedy choice,
+/// see docs/EVALUATION.md) or the most likely one; calls `each` with the request and the
+/// response of every step. Returns the outcome and the steps taken.
 pub async fn drive(
     client: &mut PolicyClient<tonic::transport::Channel>,
     spec: &Arc<EnvSpec>,
     scenario: &Scenario,
+    stochastic: bool,
     mut each: impl FnMut(&Env, &ActRequest, &ActResponse),
 ) -> Result<(Outcome, u32), Box<dyn std::error::Error>> {
     let mut env = Env::new(Arc::clone(spec), 1);
@@ -58,7 +62,7 @@ pub async fn drive(
         let req = ActRequest {
             scan: Some(laser_scan(&env)),
             target: Some(target_in_robot_frame(&env)),
-            stochastic: false,
+            stochastic,
             seq,
         };
         tx.send(req.clone()).await?;
@@ -78,6 +82,11 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let addr = args.first().map_or("127.0.0.1:50061", |s| s.as_str());
     let category = Category::parse(args.get(1).map_or("simple", |s| s.as_str())).ok_or("unknown category")?;
     let episodes: usize = args.get(2).map_or(Ok(3), |s| s.parse())?;
+    let stochastic = match args.get(3).map_or("sample", |s| s.as_str()) {
+        "sample" => true,
+        "greedy" => false,
+        other => return Err(format!("mode {other:?}: sample or greedy").into()),
+    };
     let config = SimConfig::default();
     let spec = EnvSpec::new(config)?;
     let test: Vec<Scenario> = generate_set(
@@ -95,7 +104,7 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     .collect();
     let mut client = PolicyClient::connect(format!("http://{addr}")).await?;
     for s in &test {
-        let (outcome, steps) = drive(&mut client, &spec, s, |_, _, _| {}).await?;
+        let (outcome, steps) = drive(&mut client, &spec, s, stochastic, |_, _, _| {}).await?;
         println!("{}: {outcome:?} after {steps} steps", s.name);
     }
     Ok(())

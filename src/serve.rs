@@ -31,7 +31,7 @@ pub const MAX_BEAMS: usize = 100_000;
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
     /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one).
-    #[arg(long, default_value = "checkpoints/ours-30min/actor.weights")]
+    #[arg(long, default_value = "checkpoints/ours-80k/actor.weights")]
     pub checkpoint: PathBuf,
     /// Where to serve (host:port, or a port on 127.0.0.1).
     #[arg(long, default_value = "127.0.0.1:50061")]

@@ -14,8 +14,8 @@ use escape_sim::{EnvSpec, Outcome, SimConfig};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-30min/actor.weights");
-const SHIPPED_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-30min/config.toml");
+const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-80k/actor.weights");
+const SHIPPED_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-80k/config.toml");
 
 /// The shipped run's network, from its config.toml.
 fn shipped_policy() -> escape_policy::PolicyConfig {
@@ -97,27 +97,42 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     )
     .unwrap();
     let local = escape_policy::inference::Policy::from_actor(&actor, policy_config, shape);
-    let mut successes = 0;
+    // Greedy: every served action is the local policy's most likely one.
     let mut steps_checked = 0;
-    for s in test_scenarios(Category::Simple, 10) {
-        let (outcome, _) = client::drive(&mut c, &spec, &s, |env, req, resp| {
-            let mut env_obs_mask: Vec<f32> = env.mask().fractions().collect();
-            assert_eq!(resp.mask, env_obs_mask, "served mask = simulator mask at step {}", req.seq);
+    for s in test_scenarios(Category::Simple, 3) {
+        client::drive(&mut c, &spec, &s, false, |env, req, resp| {
+            let mask: Vec<f32> = env.mask().fractions().collect();
+            assert_eq!(resp.mask, mask, "served mask = simulator mask at step {}", req.seq);
             let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
             let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
-            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &env_obs_mask, None).unwrap();
+            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap();
             assert_eq!(resp.action as usize, d.action, "step {}", req.seq);
             assert_eq!(resp.weights_version, version);
             let a = spec.actions.get(d.action).unwrap();
             assert_eq!((resp.angular_z, resp.linear_x), (a.w, a.v));
-            env_obs_mask.clear();
+            steps_checked += 1;
+        })
+        .await
+        .unwrap();
+    }
+    // Sampled, as SAC trains: the served distribution is the local one, the action is one it
+    // allows, and the robot escapes.
+    let mut successes = 0;
+    for s in test_scenarios(Category::Simple, 10) {
+        let (outcome, _) = client::drive(&mut c, &spec, &s, true, |env, req, resp| {
+            let mask: Vec<f32> = env.mask().fractions().collect();
+            let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
+            let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
+            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap();
+            assert_eq!(resp.probabilities, d.probs, "step {}", req.seq);
+            assert!(d.probs[resp.action as usize] > 0.0, "a masked action was drawn at step {}", req.seq);
             steps_checked += 1;
         })
         .await
         .unwrap();
         successes += (outcome == Outcome::Success) as usize;
     }
-    assert!(successes >= 6, "the shipped policy escapes simple scenarios through serve: {successes}/10");
+    assert!(successes >= 8, "the shipped policy escapes simple scenarios through serve: {successes}/10");
     assert!(steps_checked > 20);
 
     // Bad requests get INVALID_ARGUMENT naming the field; the stream goes on.
