@@ -53,8 +53,8 @@ pub struct EvalArgs {
     pub threads: usize,
     /// Also evaluate trained actor weights (`actor.weights` of an `escape train` run). The
     /// network config is read from the `config.toml` beside the weights (the run's), else it
-    /// is the config in effect. Evaluated greedily, without the map or the A* guide.
-    /// Repeatable: one column per run.
+    /// is the config in effect. Evaluated without the map or the A* guide, as
+    /// `--policy-mode` says. Repeatable: one column per run (two with `both`).
     #[arg(long, value_name = "WEIGHTS")]
     pub checkpoint: Vec<PathBuf>,
     /// Follow a running learner (its address, e.g. 127.0.0.1:50052): evaluate each newest

@@ -3,22 +3,31 @@
 //! pre-norm transformer encoder, mean pooling and an MLP head with one output per action.
 //! The actor reads the outputs as logits, each critic as Q-values.
 
-use crate::config::Activation;
-use crate::config::{ObservationShape, PolicyConfig};
+use crate::config::{Activation, ObservationShape, PolicyConfig};
 use burn::module::{Module, Param};
-use burn::nn::activation::ActivationConfig;
+use burn::nn::activation::{self, ActivationConfig};
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{gelu, relu};
 use burn::tensor::{Device, Distribution, Tensor};
 
-/// Two linear layers with a GELU between: one observation part to one token.
+/// Two linear layers with the configured nonlinearity between: one observation part to one
+/// token.
 #[derive(Module, Debug)]
 pub struct TokenMlp {
     a: Linear,
     b: Linear,
+    /// Stateless, so not in the record (as in burn's own feed-forward layer): weights
+    /// written before `activation` existed load unchanged.
     #[module(skip)]
-    relu: bool,
+    activation: activation::Activation,
+}
+
+/// burn's config of `activation`, for the token MLPs and the transformer alike.
+fn burn_activation(activation: Activation) -> ActivationConfig {
+    match activation {
+        Activation::Relu => ActivationConfig::Relu,
+        Activation::Gelu => ActivationConfig::Gelu,
+    }
 }
 
 impl TokenMlp {
@@ -26,13 +35,12 @@ impl TokenMlp {
         Self {
             a: LinearConfig::new(input, hidden).init(device),
             b: LinearConfig::new(hidden, output).init(device),
-            relu: activation == Activation::Relu,
+            activation: burn_activation(activation).init(device),
         }
     }
 
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        let h = self.a.forward(x);
-        self.b.forward(if self.relu { relu(h) } else { gelu(h) })
+        self.b.forward(self.activation.forward(self.a.forward(x)))
     }
 }
 
@@ -66,10 +74,7 @@ impl PolicyNet {
         let encoder = TransformerEncoderConfig::new(d, config.d_ff, config.heads, config.layers)
             .with_norm_first(true)
             .with_dropout(config.dropout)
-            .with_activation(match config.activation {
-                Activation::Relu => ActivationConfig::Relu,
-                Activation::Gelu => ActivationConfig::Gelu,
-            })
+            .with_activation(burn_activation(config.activation))
             .init(device);
         let act = config.activation;
         Self {
