@@ -406,7 +406,7 @@ pub async fn run(
                 let decisions = policy_net.act_batch(&l, &t, &m, slots.len(), Some(&mut rng))?;
                 for (s, d) in slots.iter_mut().zip(decisions) {
                     let pose = s.env.pose();
-                    let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &spec.actions));
+                    let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &spec.actions, &s.obs.mask));
                     let action = guided.unwrap_or(d.action);
                     let step = s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
                     pending.push(Transition {

@@ -4,7 +4,7 @@
 use crate::config::Config;
 use anyhow::{Context, Result, bail};
 use escape_eval::episodes::episodes;
-use escape_eval::method::{Baseline, Method};
+use escape_eval::method::{Baseline, GuideMethod, Method};
 use escape_eval::report::{MethodReport, summarize, table_i, table_ii};
 use escape_eval::run::{EpisodeTrace, Specs, Workload, evaluate};
 use escape_sim::scenario::sets::{self, SetName};
@@ -19,7 +19,8 @@ use std::time::Instant;
 pub struct EvalArgs {
     /// Methods, comma-separated: `ros-nav@R` (A* inflated by R m + the tracker), `rrt@R`
     /// (bidirectional RRT + the tracker), or `baselines` for the paper's eight (both at
-    /// 0.18, 0.20, 0.23, 0.25 m). Trained policies are added with `--checkpoint`. Default:
+    /// 0.18, 0.20, 0.23, 0.25 m), or `guide` for the hybrid training guide alone (`[guide]`;
+    /// it knows the map: the teacher, measured). Trained policies are added with `--checkpoint`. Default:
     /// `baselines`, or none when `--checkpoint` is given (then name them to have both, e.g.
     /// `--methods baselines --checkpoint runs/a/actor.weights`: Table I with every method).
     #[arg(long, value_delimiter = ',')]
@@ -191,10 +192,12 @@ fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
         let m = m.trim();
         if m == "baselines" {
             out.extend(Baseline::paper_set());
-        } else if Baseline::parse(m).is_some() {
+        } else if m == "guide" || Baseline::parse(m).is_some() {
             out.push(m.to_string());
         } else {
-            bail!("unknown method {m:?}: use ros-nav@R, rrt@R (R in metres, e.g. ros-nav@0.20) or baselines");
+            bail!(
+                "unknown method {m:?}: use ros-nav@R, rrt@R (R in metres, e.g. ros-nav@0.20), baselines or guide"
+            );
         }
     }
     Ok(out)
@@ -291,6 +294,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         let make = || -> Box<dyn Method> {
             match policies.get(name) {
                 Some((p, sampled)) => Box::new(PolicyMethod::new(name.clone(), Arc::clone(p), *sampled)),
+                None if name == "guide" => Box::new(GuideMethod::new(config.guide.clone())),
                 None => Box::new(Baseline::parse(name).expect("checked above")),
             }
         };

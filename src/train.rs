@@ -269,7 +269,8 @@ impl Trainer {
             .expect("observations have the policy's shape");
         for (i, d) in decisions.into_iter().enumerate() {
             let pose = self.slots[i].env.pose();
-            let guided = self.slots[i].guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions));
+            let slot = &mut self.slots[i];
+            let guided = slot.guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions, &slot.obs.mask));
             let action = guided.unwrap_or(d.action);
             self.guided_steps += guided.is_some() as u64;
             let slot = &mut self.slots[i];

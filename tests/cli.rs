@@ -192,6 +192,33 @@ fn eval_prints_tables_and_writes_json_mcap_and_pictures() {
 }
 
 #[test]
+fn eval_measures_the_training_guide_and_its_narrow_fallback() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let json = dir.path().join(name);
+        let mut args = extra.to_vec();
+        args.extend(["eval", "--methods", "guide", "--per-category", "10", "--json", json.to_str().unwrap()]);
+        let o = escape(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let episodes = r["results"]["guide"].as_array().unwrap().clone();
+        assert_eq!(episodes.len(), 50);
+        // (planned, succeeded) over the four narrow categories.
+        let narrow: Vec<_> = episodes.iter().filter(|e| e["category"] != "simple").collect();
+        let planned = narrow.iter().filter(|e| e["planned"] == true).count();
+        let escaped = narrow.iter().filter(|e| e["outcome"] == "success").count();
+        (planned, escaped)
+    };
+    // SPEC's guide (the circumscribed inflation alone) finds no way out of a narrow exit.
+    let (planned, escaped) = run(&["--set", "guide.min_inflation=0"], "spec.json");
+    assert_eq!((planned, escaped), (0, 0));
+    // The widest-path fallback plans every one, and drives most of them out.
+    let (planned, escaped) = run(&[], "default.json");
+    assert_eq!(planned, 40);
+    assert!(escaped >= 24, "the fallback guide escaped only {escaped} of 40 narrow episodes");
+}
+
+#[test]
 fn train_writes_a_run_that_eval_can_load() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");

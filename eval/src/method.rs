@@ -5,6 +5,7 @@
 
 use escape_sim::grid::ClearanceGrid;
 use escape_sim::planning::controller::{Tracker, TrackerConfig};
+use escape_sim::planning::guide::{Guide, GuideConfig};
 use escape_sim::planning::rrt::{RrtConfig, plan_rrt};
 use escape_sim::planning::{Path, plan_astar};
 use escape_sim::{Env, Observation, Pose, World};
@@ -146,5 +147,52 @@ impl Method for Baseline {
 
     fn planned_path(&self) -> Option<&Path> {
         self.tracker.as_ref().map(|t| t.path())
+    }
+}
+
+/// The hybrid training guide run alone ([`escape_sim::planning::guide::Guide`]): the
+/// teacher the policy learns beside, here measured like a baseline. It knows the map; where
+/// it has no path the episode is a planning failure, and where it declines a step (the mask
+/// would cut its action short) it takes the first action the mask lets run in full. It runs
+/// under the mask, as in "Ours" training: an action stops at its last safe sub-step, and a
+/// robot no action can move is stuck.
+pub struct GuideMethod {
+    pub config: GuideConfig,
+    guide: Option<Guide>,
+}
+
+impl GuideMethod {
+    pub fn new(config: GuideConfig) -> Self {
+        Self { config, guide: None }
+    }
+}
+
+impl Method for GuideMethod {
+    fn name(&self) -> String {
+        "guide".into()
+    }
+
+    fn begin(&mut self, ctx: &EpisodeContext<'_>) -> Option<bool> {
+        let g = Guide::plan(ctx.world, ctx.bounds, &ctx.start, &ctx.target, &self.config);
+        let found = g.has_path();
+        self.guide = Some(g);
+        Some(found)
+    }
+
+    fn act(&mut self, env: &Env, observation: &Observation) -> usize {
+        let mask = &observation.mask;
+        self.guide
+            .as_mut()
+            .and_then(|g| g.act(&env.pose(), &env.spec().actions, mask))
+            .or_else(|| mask.iter().position(|&m| m >= 1.0))
+            .unwrap_or(0)
+    }
+
+    fn enforce_mask(&self) -> bool {
+        true
+    }
+
+    fn planned_path(&self) -> Option<&Path> {
+        self.guide.as_ref().and_then(|g| g.path())
     }
 }

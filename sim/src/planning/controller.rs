@@ -91,13 +91,44 @@ impl Tracker {
         *pts.last().expect("len >= 2")
     }
 
-    /// The action to drive from `pose`.
+    /// The action to drive from `pose`: the best of those whose predicted sub-step poses
+    /// keep the inflation on `grid`, or a turn towards the path when none does.
     pub fn act(
         &mut self,
         pose: &Pose,
         actions: &ActionSet,
         grid: &mut ClearanceGrid<impl Deref<Target = World>>,
     ) -> usize {
+        let k = actions.substeps();
+        let inflation = self.inflation;
+        let mut free = |a: &crate::actions::Action| {
+            // Stay in the inflated free space at every sub-step.
+            (1..=k).step_by(3).chain([k]).all(|s| {
+                let q = actions.substep_pose(pose, *a, s);
+                grid.cell_of(q.position()).is_some_and(|(x, y)| grid.clearance(x, y) >= inflation)
+            })
+        };
+        match self.act_among(pose, actions, |_, a| free(a)) {
+            Some(i) => i,
+            None => {
+                // Nothing keeps the inflation: turn towards the path, as a recovery would.
+                let goal = self.goal.position();
+                let near_goal = pose.position().distance(goal) < self.config.final_approach;
+                let aim = if near_goal { goal } else { self.lookahead_point(pose.position()) };
+                let to = aim - pose.position();
+                if wrap_angle(to.y.atan2(to.x) - pose.theta) >= 0.0 { 0 } else { 1 }
+            }
+        }
+    }
+
+    /// The best action from `pose` among those `allowed(index, action)` accepts (the
+    /// training guide passes the lidar mask), or None when it accepts none.
+    pub fn act_among(
+        &mut self,
+        pose: &Pose,
+        actions: &ActionSet,
+        mut allowed: impl FnMut(usize, &crate::actions::Action) -> bool,
+    ) -> Option<usize> {
         let cfg = self.config;
         let goal = self.goal.position();
         let near_goal = pose.position().distance(goal) < cfg.final_approach;
@@ -105,12 +136,7 @@ impl Tracker {
         let k = actions.substeps();
         let mut best = (f32::INFINITY, 0usize);
         for (i, a) in actions.actions().iter().enumerate() {
-            // Stay in the inflated free space at every sub-step.
-            let free = (1..=k).step_by(3).chain([k]).all(|s| {
-                let q = actions.substep_pose(pose, *a, s);
-                grid.cell_of(q.position()).is_some_and(|(x, y)| grid.clearance(x, y) >= self.inflation)
-            });
-            if !free {
+            if !allowed(i, a) {
                 continue;
             }
             let q = actions.substep_pose(pose, *a, k);
@@ -134,12 +160,6 @@ impl Tracker {
                 best = (score, i);
             }
         }
-        if best.0.is_finite() {
-            best.1
-        } else {
-            // Nothing keeps the inflation: turn towards the path, as a recovery would.
-            let to = aim - pose.position();
-            if wrap_angle(to.y.atan2(to.x) - pose.theta) >= 0.0 { 0 } else { 1 }
-        }
+        best.0.is_finite().then_some(best.1)
     }
 }

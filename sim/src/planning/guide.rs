@@ -2,11 +2,21 @@
 //! scenario's grid with obstacles inflated by the robot's circumscribed radius (so the robot
 //! may turn anywhere on the path), simplified to straight segments; each step it rotates in
 //! place towards the next waypoint when the heading error is large, else drives the
-//! straightest forward action, bending towards the waypoint. Where A* finds no path the
-//! guide has no opinion and the policy acts. Training only: evaluation and serving never
-//! use it.
+//! straightest forward action, bending towards the waypoint. Training only: evaluation and
+//! serving never use it.
+//!
+//! The narrow fallback (our addition, `guide.min_inflation`): by definition a narrow exit
+//! (category N) is narrower than the circumscribed diameter, and a constrained start (C)
+//! has an obstacle closer than the circumscribed radius, so SPEC's A* finds no path out of
+//! exactly the dead zones the guide is for. There the guide plans the widest path instead —
+//! A* at the largest inflation, down to `min_inflation`, that has a path — and follows it
+//! with the baselines' tracker ([`Tracker`]) over the actions that the lidar mask lets run
+//! their whole interval, since turning in place is no longer safe everywhere on it. Either
+//! way an action the mask cuts short is never the guide's: the policy acts instead, as it
+//! does where no path exists at all.
 
-use super::{Path, plan_astar};
+use super::controller::{Tracker, TrackerConfig};
+use super::{Path, plan_astar, plan_widest};
 use crate::actions::ActionSet;
 use crate::geometry::{Pose, wrap_angle};
 use crate::world::World;
@@ -19,6 +29,10 @@ use serde::{Deserialize, Serialize};
 pub struct GuideConfig {
     /// A* inflation radius, metres (default: the circumscribed radius of the default robot).
     pub inflation: f32,
+    /// Where A* at `inflation` finds no path, plan the widest path that keeps at least this
+    /// much clearance and follow it within the mask, metres (default: the robot's half
+    /// width plus 5 mm); 0 turns the fallback off (SPEC's guide alone).
+    pub min_inflation: f32,
     /// A* grid cell, metres.
     pub cell: f32,
     /// Rotate in place when the bearing of the next waypoint is off by more than this, rad.
@@ -29,15 +43,22 @@ pub struct GuideConfig {
 
 impl Default for GuideConfig {
     fn default() -> Self {
-        Self { inflation: 0.2475, cell: 0.02, rotate_threshold: 0.3, reach: 0.08 }
+        Self { inflation: 0.2475, min_inflation: 0.18, cell: 0.02, rotate_threshold: 0.3, reach: 0.08 }
     }
+}
+
+/// How the guide follows its path.
+enum Follow {
+    /// A path at the full inflation: rotate in place, then drive.
+    Wide { path: Path, next: usize },
+    /// The widest path at a smaller inflation: the tracker, within the mask.
+    Narrow { tracker: Tracker, inflation: f32 },
 }
 
 /// The guide for one episode.
 pub struct Guide {
     config: GuideConfig,
-    path: Option<Path>,
-    next: usize,
+    follow: Option<Follow>,
 }
 
 impl Guide {
@@ -49,39 +70,78 @@ impl Guide {
         target: &Pose,
         config: &GuideConfig,
     ) -> Self {
-        let path =
-            plan_astar(world, bounds, start.position(), target.position(), config.inflation, config.cell);
-        Self { config: config.clone(), path, next: 1 }
+        let (s, g) = (start.position(), target.position());
+        let follow = match plan_astar(world, bounds, s, g, config.inflation, config.cell) {
+            Some(path) => Some(Follow::Wide { path, next: 1 }),
+            None if config.min_inflation > 0.0 && config.min_inflation < config.inflation => {
+                plan_widest(world, bounds, s, g, config.inflation, config.min_inflation, config.cell).map(
+                    |(path, inflation)| Follow::Narrow {
+                        tracker: Tracker::new(path, *target, inflation, TrackerConfig::default()),
+                        inflation,
+                    },
+                )
+            }
+            None => None,
+        };
+        Self { config: config.clone(), follow }
     }
 
     pub fn has_path(&self) -> bool {
-        self.path.is_some()
+        self.follow.is_some()
     }
 
     pub fn path(&self) -> Option<&Path> {
-        self.path.as_ref()
+        match self.follow.as_ref()? {
+            Follow::Wide { path, .. } => Some(path),
+            Follow::Narrow { tracker, .. } => Some(tracker.path()),
+        }
     }
 
-    /// The guide's action from `pose`, or None when it has no path or has run it to the end.
-    pub fn act(&mut self, pose: &Pose, actions: &ActionSet) -> Option<usize> {
-        let path = self.path.as_ref()?;
+    /// The inflation the path keeps: `inflation`, or less on the narrow fallback.
+    pub fn path_inflation(&self) -> Option<f32> {
+        match self.follow.as_ref()? {
+            Follow::Wide { .. } => Some(self.config.inflation),
+            Follow::Narrow { inflation, .. } => Some(*inflation),
+        }
+    }
+
+    /// The guide's action from `pose`, given the observation's action `mask` (the fraction
+    /// of the interval each action may run), or None when it has no path, has run it to the
+    /// end, or would take an action the mask cuts short: then the policy acts.
+    pub fn act(&mut self, pose: &Pose, actions: &ActionSet, mask: &[f32]) -> Option<usize> {
+        let whole = |i: usize| mask.get(i).is_some_and(|&m| m >= 1.0);
+        match self.follow.as_mut()? {
+            Follow::Wide { path, next } => {
+                Self::act_wide(&self.config, path, next, pose, actions).filter(|&i| whole(i))
+            }
+            Follow::Narrow { tracker, .. } => tracker.act_among(pose, actions, |i, _| whole(i)),
+        }
+    }
+
+    fn act_wide(
+        config: &GuideConfig,
+        path: &Path,
+        next: &mut usize,
+        pose: &Pose,
+        actions: &ActionSet,
+    ) -> Option<usize> {
         let p = pose.position();
         // Advance past waypoints reached or passed (projected beyond their segment's end).
-        while self.next < path.points.len() {
-            let w = path.points[self.next];
-            let prev = path.points[self.next - 1];
+        while *next < path.points.len() {
+            let w = path.points[*next];
+            let prev = path.points[*next - 1];
             let seg = w - prev;
             let passed = seg.length_squared() > 0.0 && (p - prev).dot(seg) >= seg.length_squared();
-            if p.distance(w) < self.config.reach || (passed && self.next + 1 < path.points.len()) {
-                self.next += 1;
+            if p.distance(w) < config.reach || (passed && *next + 1 < path.points.len()) {
+                *next += 1;
             } else {
                 break;
             }
         }
-        let w = *path.points.get(self.next)?;
+        let w = *path.points.get(*next)?;
         let to = w - p;
         let bearing = wrap_angle(to.y.atan2(to.x) - pose.theta);
-        if bearing.abs() > self.config.rotate_threshold {
+        if bearing.abs() > config.rotate_threshold {
             return Some(if bearing > 0.0 { 0 } else { 1 });
         }
         let d = to.length();
@@ -128,17 +188,58 @@ mod tests {
         );
         assert!(guide.has_path());
         assert!(guide.path().unwrap().length() > 4.0, "round the wall, not through it");
+        assert_eq!(guide.path_inflation(), Some(0.2475), "the wide path, not the fallback");
+        assert_eq!(drive(&spec, &mut guide, world, start, target), Some(Outcome::Success));
+    }
+
+    /// Drives the guide alone, within the mask, for up to 300 steps.
+    fn drive(
+        spec: &Arc<EnvSpec>,
+        guide: &mut Guide,
+        world: Arc<World>,
+        start: Pose,
+        target: Pose,
+    ) -> Option<Outcome> {
         let mut env = Env::new(spec.clone(), 1);
-        env.reset(world, start, target).unwrap();
-        let mut outcome = None;
-        for _ in 0..200 {
-            let a = guide.act(&env.pose(), &spec.actions).expect("the guide has a path");
+        let mut obs = env.reset(world, start, target).unwrap();
+        for _ in 0..300 {
+            let a = guide.act(&env.pose(), &spec.actions, &obs.mask).expect("the guide has an action");
+            assert!(obs.mask[a] >= 1.0, "the guide took action {a}, which the mask cuts short");
             let step = env.step(a).unwrap();
             if step.outcome.is_some() {
-                outcome = step.outcome;
-                break;
+                return step.outcome;
             }
+            obs = step.observation;
         }
-        assert_eq!(outcome, Some(Outcome::Success));
+        None
+    }
+
+    #[test]
+    fn through_a_narrow_gap_the_guide_falls_back_to_the_widest_path() {
+        // A wall across the room with a 0.42 m gap: narrower than the circumscribed
+        // diameter (0.495 m), wider than the robot (0.35 m).
+        let spec = EnvSpec::new(SimConfig::default()).unwrap();
+        let mut o = crate::clutter::walls(Vec2::new(2.0, 2.0));
+        o.push(Obstacle::rect(Vec2::new(0.0, 1.105), Vec2::new(0.05, 0.895), 0.0));
+        o.push(Obstacle::rect(Vec2::new(0.0, -1.105), Vec2::new(0.05, 0.895), 0.0));
+        let world = Arc::new(World::new(o).unwrap());
+        let bounds = (Vec2::splat(-2.1), Vec2::splat(2.1));
+        let (start, target) = (Pose::new(-1.0, 0.3, 0.0), Pose::new(1.0, -0.3, 0.0));
+        let spec_only = GuideConfig { min_inflation: 0.0, ..GuideConfig::default() };
+        assert!(
+            !Guide::plan(&world, bounds, &start, &target, &spec_only).has_path(),
+            "SPEC's A* has no path"
+        );
+        let mut guide = Guide::plan(&world, bounds, &start, &target, &GuideConfig::default());
+        let r = guide.path_inflation().expect("the fallback finds the gap");
+        assert!((0.18..0.2475).contains(&r), "plans at the gap's clearance (0.21 m), got {r}");
+        assert!((r - 0.21).abs() < 0.02, "plans at the gap's clearance (0.21 m), got {r}");
+        assert_eq!(drive(&spec, &mut guide, world.clone(), start, target), Some(Outcome::Success));
+        // A gap narrower than the robot: no path at all, and the policy acts.
+        let mut o = crate::clutter::walls(Vec2::new(2.0, 2.0));
+        o.push(Obstacle::rect(Vec2::new(0.0, 1.07), Vec2::new(0.05, 0.93), 0.0));
+        o.push(Obstacle::rect(Vec2::new(0.0, -1.07), Vec2::new(0.05, 0.93), 0.0));
+        let closed = World::new(o).unwrap();
+        assert!(!Guide::plan(&closed, bounds, &start, &target, &GuideConfig::default()).has_path());
     }
 }

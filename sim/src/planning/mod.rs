@@ -9,9 +9,12 @@
 //!   "FastBKRRT"-style planner for narrow passages.
 //! - [`controller::Tracker`]: a DWA-style path follower over the robot's own discrete
 //!   actions (same limits, same execution as the policy).
+//! - [`plan_widest`]: A* at the largest inflation that still has a path (the widest
+//!   route's narrowest clearance), for the guide's narrow fallback.
 //! - [`guide::Guide`]: the hybrid training guide — A* inflated by the circumscribed radius,
 //!   followed by rotating in place towards the next waypoint or driving the straightest
-//!   forward action.
+//!   forward action; where that finds no path, the widest path followed by the tracker
+//!   over the actions the lidar mask allows.
 
 pub mod controller;
 pub mod guide;
@@ -90,4 +93,27 @@ pub fn plan_astar(
     points[0] = start;
     *points.last_mut().expect("a path has cells") = goal;
     Some(Path { points }.shortcut(&mut grid, inflation))
+}
+
+/// The path with the most room: A* at the largest inflation, at most `max_inflation` and at
+/// least `min_inflation`, for which a path exists — the narrowest clearance along the widest
+/// route from `start` to `goal` — shortcut to straight segments. Returns the path and the
+/// inflation it keeps, or None when even `min_inflation` leaves no path.
+pub fn plan_widest(
+    world: &World,
+    bounds: (Vec2, Vec2),
+    start: Vec2,
+    goal: Vec2,
+    max_inflation: f32,
+    min_inflation: f32,
+    cell: f32,
+) -> Option<(Path, f32)> {
+    let mut grid = ClearanceGrid::new(world, bounds.0, bounds.1, cell, max_inflation.max(0.3) + 0.05);
+    let (widest, _) = grid.widest_path(start, goal, 0.0, min_inflation)?;
+    let inflation = widest.min(max_inflation);
+    let raw = grid.astar(start, goal, inflation)?;
+    let mut points = raw.points;
+    points[0] = start;
+    *points.last_mut().expect("a path has cells") = goal;
+    Some((Path { points }.shortcut(&mut grid, inflation), inflation))
 }
