@@ -1,9 +1,11 @@
 """Plots a learning curve written by `escape train` (runs/<name>/curve.csv) to PNG.
 
 usage: python3 scripts/plot_curve.py runs/NAME/curve.csv OUT.png [TITLE]
+The periodic test-set evaluations in runs/NAME/eval.csv, when present, are drawn too.
 Needs matplotlib (pip install matplotlib); a development tool, not part of the build.
 """
 import csv
+import os
 import sys
 
 import matplotlib
@@ -21,7 +23,16 @@ def main() -> None:
     succ = [float(r["success_recent"]) for r in rows]
     ent = [float(r["entropy"]) for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    axes[0].plot(t, succ)
+    axes[0].plot(t, succ, label="training episodes (last 200)")
+    # The periodic test-set evaluations (greedy), when eval.csv sits beside the curve.
+    evals = os.path.join(os.path.dirname(path), "eval.csv")
+    if os.path.exists(evals):
+        rows_e = list(csv.DictReader(open(evals)))
+        te = [float(r["seconds"]) / 60 for r in rows_e]
+        for key, style in [("simple", "^"), ("N", "s"), ("total", "o")]:
+            if rows_e and key in rows_e[0]:
+                axes[0].plot(te, [float(r[key]) for r in rows_e], style + "--", label=f"test set {key}, greedy")
+        axes[0].legend(fontsize=7, loc="lower right")
     axes[0].set_xlabel("wall clock (min)")
     axes[0].set_ylabel("success, last 200 training episodes")
     axes[0].set_ylim(0, 1)

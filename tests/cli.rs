@@ -209,11 +209,12 @@ fn eval_measures_the_training_guide_and_its_narrow_fallback() {
         let escaped = narrow.iter().filter(|e| e["outcome"] == "success").count();
         (planned, escaped)
     };
-    // SPEC's guide (the circumscribed inflation alone) finds no way out of a narrow exit.
-    let (planned, escaped) = run(&["--set", "guide.min_inflation=0"], "spec.json");
+    // SPEC's guide (the default: the circumscribed inflation alone) finds no way out of a
+    // narrow exit.
+    let (planned, escaped) = run(&[], "spec.json");
     assert_eq!((planned, escaped), (0, 0));
     // The widest-path fallback plans every one, and drives most of them out.
-    let (planned, escaped) = run(&[], "default.json");
+    let (planned, escaped) = run(&["--set", "guide.min_inflation=0.18"], "narrow.json");
     assert_eq!(planned, 40);
     assert!(escaped >= 24, "the fallback guide escaped only {escaped} of 40 narrow episodes");
 }

@@ -5,7 +5,7 @@
 //! straightest forward action, bending towards the waypoint. Training only: evaluation and
 //! serving never use it.
 //!
-//! The narrow fallback (our addition, `guide.min_inflation`): by definition a narrow exit
+//! The narrow fallback (our addition, off by default, `guide.min_inflation`): by definition a narrow exit
 //! (category N) is narrower than the circumscribed diameter, and a constrained start (C)
 //! has an obstacle closer than the circumscribed radius, so SPEC's A* finds no path out of
 //! exactly the dead zones the guide is for. There the guide plans the widest path instead —
@@ -30,8 +30,9 @@ pub struct GuideConfig {
     /// A* inflation radius, metres (default: the circumscribed radius of the default robot).
     pub inflation: f32,
     /// Where A* at `inflation` finds no path, plan the widest path that keeps at least this
-    /// much clearance and follow it within the mask, metres (default: the robot's half
-    /// width plus 5 mm); 0 turns the fallback off (SPEC's guide alone).
+    /// much clearance and follow it within the mask, metres (0.18 = the default robot's
+    /// half width plus 5 mm); 0, the default, turns the fallback off: SPEC's guide alone,
+    /// which trained the better "Ours" (docs/TRAINING.md).
     pub min_inflation: f32,
     /// A* grid cell, metres.
     pub cell: f32,
@@ -43,7 +44,7 @@ pub struct GuideConfig {
 
 impl Default for GuideConfig {
     fn default() -> Self {
-        Self { inflation: 0.2475, min_inflation: 0.18, cell: 0.02, rotate_threshold: 0.3, reach: 0.08 }
+        Self { inflation: 0.2475, min_inflation: 0.0, cell: 0.02, rotate_threshold: 0.3, reach: 0.08 }
     }
 }
 
@@ -225,12 +226,14 @@ mod tests {
         let world = Arc::new(World::new(o).unwrap());
         let bounds = (Vec2::splat(-2.1), Vec2::splat(2.1));
         let (start, target) = (Pose::new(-1.0, 0.3, 0.0), Pose::new(1.0, -0.3, 0.0));
-        let spec_only = GuideConfig { min_inflation: 0.0, ..GuideConfig::default() };
+        let spec_only = GuideConfig::default();
+        assert_eq!(spec_only.min_inflation, 0.0, "the fallback is off by default");
         assert!(
             !Guide::plan(&world, bounds, &start, &target, &spec_only).has_path(),
             "SPEC's A* has no path"
         );
-        let mut guide = Guide::plan(&world, bounds, &start, &target, &GuideConfig::default());
+        let narrow = GuideConfig { min_inflation: 0.18, ..GuideConfig::default() };
+        let mut guide = Guide::plan(&world, bounds, &start, &target, &narrow);
         let r = guide.path_inflation().expect("the fallback finds the gap");
         assert!((0.18..0.2475).contains(&r), "plans at the gap's clearance (0.21 m), got {r}");
         assert!((r - 0.21).abs() < 0.02, "plans at the gap's clearance (0.21 m), got {r}");
@@ -240,6 +243,6 @@ mod tests {
         o.push(Obstacle::rect(Vec2::new(0.0, 1.07), Vec2::new(0.05, 0.93), 0.0));
         o.push(Obstacle::rect(Vec2::new(0.0, -1.07), Vec2::new(0.05, 0.93), 0.0));
         let closed = World::new(o).unwrap();
-        assert!(!Guide::plan(&closed, bounds, &start, &target, &GuideConfig::default()).has_path());
+        assert!(!Guide::plan(&closed, bounds, &start, &target, &narrow).has_path());
     }
 }
