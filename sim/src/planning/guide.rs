@@ -5,15 +5,16 @@
 //! straightest forward action, bending towards the waypoint. Training only: evaluation and
 //! serving never use it.
 //!
-//! The narrow fallback (our addition, off by default, `guide.min_inflation`): by definition a narrow exit
-//! (category N) is narrower than the circumscribed diameter, and a constrained start (C)
-//! has an obstacle closer than the circumscribed radius, so SPEC's A* finds no path out of
-//! exactly the dead zones the guide is for. There the guide plans the widest path instead —
-//! A* at the largest inflation, down to `min_inflation`, that has a path — and follows it
-//! with the baselines' tracker ([`Tracker`]) over the actions that the lidar mask lets run
-//! their whole interval, since turning in place is no longer safe everywhere on it. Either
-//! way an action the mask cuts short is never the guide's: the policy acts instead, as it
-//! does where no path exists at all.
+//! The narrow fallback (our addition, off by default, `guide.min_inflation`): by definition
+//! a narrow exit (category N) is narrower than the circumscribed diameter, and a
+//! constrained start (C) has an obstacle closer than the circumscribed radius, so SPEC's A*
+//! finds no path out of exactly the dead zones the guide is for. With the fallback on, the
+//! guide plans the widest path there instead — A* at the largest inflation, down to
+//! `min_inflation`, that has a path — and follows it with the baselines' tracker
+//! ([`Tracker`]) over the actions that the lidar mask lets run their whole interval, since
+//! turning in place is no longer safe everywhere on it. It made the trained policies worse
+//! (docs/TRAINING.md), hence off. Either way an action the mask cuts short is never the
+//! guide's: the policy acts instead, as it does where no path exists at all.
 
 use super::controller::{Tracker, TrackerConfig};
 use super::{Path, plan_astar, plan_widest};
