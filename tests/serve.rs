@@ -97,15 +97,20 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     )
     .unwrap();
     let local = escape_policy::inference::Policy::from_actor(&actor, policy_config, shape);
+    // The local policy's greedy decision on the simulator's own observation of `env`.
+    let local_decision = |env: &escape_sim::Env| {
+        let mask: Vec<f32> = env.mask().fractions().collect();
+        let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
+        let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
+        local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap()
+    };
     // Greedy: every served action is the local policy's most likely one.
     let mut steps_checked = 0;
     for s in test_scenarios(Category::Simple, 3) {
         client::drive(&mut c, &spec, &s, false, |env, req, resp| {
             let mask: Vec<f32> = env.mask().fractions().collect();
             assert_eq!(resp.mask, mask, "served mask = simulator mask at step {}", req.seq);
-            let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
-            let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
-            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap();
+            let d = local_decision(env);
             assert_eq!(resp.action as usize, d.action, "step {}", req.seq);
             assert_eq!(resp.weights_version, version);
             let a = spec.actions.get(d.action).unwrap();
@@ -120,10 +125,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let mut successes = 0;
     for s in test_scenarios(Category::Simple, 10) {
         let (outcome, _) = client::drive(&mut c, &spec, &s, true, |env, req, resp| {
-            let mask: Vec<f32> = env.mask().fractions().collect();
-            let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
-            let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
-            let d = local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap();
+            let d = local_decision(env);
             assert_eq!(resp.probabilities, d.probs, "step {}", req.seq);
             assert!(d.probs[resp.action as usize] > 0.0, "a masked action was drawn at step {}", req.seq);
             steps_checked += 1;

@@ -91,6 +91,19 @@ impl Tracker {
         *pts.last().expect("len >= 2")
     }
 
+    /// Where to steer from `p`: the goal itself on the final approach (first: whether it is),
+    /// else the lookahead point on the path.
+    fn aim(&mut self, p: Vec2) -> (bool, Vec2) {
+        let goal = self.goal.position();
+        let near_goal = p.distance(goal) < self.config.final_approach;
+        (near_goal, if near_goal { goal } else { self.lookahead_point(p) })
+    }
+
+    /// The inflation the followed path keeps, metres.
+    pub fn inflation(&self) -> f32 {
+        self.inflation
+    }
+
     /// The action to drive from `pose`: the best of those whose predicted sub-step poses
     /// keep the inflation on `grid`, or a turn towards the path when none does.
     pub fn act(
@@ -112,10 +125,7 @@ impl Tracker {
             Some(i) => i,
             None => {
                 // Nothing keeps the inflation: turn towards the path, as a recovery would.
-                let goal = self.goal.position();
-                let near_goal = pose.position().distance(goal) < self.config.final_approach;
-                let aim = if near_goal { goal } else { self.lookahead_point(pose.position()) };
-                let to = aim - pose.position();
+                let to = self.aim(pose.position()).1 - pose.position();
                 if wrap_angle(to.y.atan2(to.x) - pose.theta) >= 0.0 { 0 } else { 1 }
             }
         }
@@ -130,9 +140,7 @@ impl Tracker {
         mut allowed: impl FnMut(usize, &crate::actions::Action) -> bool,
     ) -> Option<usize> {
         let cfg = self.config;
-        let goal = self.goal.position();
-        let near_goal = pose.position().distance(goal) < cfg.final_approach;
-        let aim = if near_goal { goal } else { self.lookahead_point(pose.position()) };
+        let (near_goal, aim) = self.aim(pose.position());
         let k = actions.substeps();
         let mut best = (f32::INFINITY, 0usize);
         for (i, a) in actions.actions().iter().enumerate() {

@@ -54,7 +54,7 @@ enum Follow {
     /// A path at the full inflation: rotate in place, then drive.
     Wide { path: Path, next: usize },
     /// The widest path at a smaller inflation: the tracker, within the mask.
-    Narrow { tracker: Tracker, inflation: f32 },
+    Narrow(Tracker),
 }
 
 /// The guide for one episode.
@@ -77,9 +77,8 @@ impl Guide {
             Some(path) => Some(Follow::Wide { path, next: 1 }),
             None if config.min_inflation > 0.0 && config.min_inflation < config.inflation => {
                 plan_widest(world, bounds, s, g, config.inflation, config.min_inflation, config.cell).map(
-                    |(path, inflation)| Follow::Narrow {
-                        tracker: Tracker::new(path, *target, inflation, TrackerConfig::default()),
-                        inflation,
+                    |(path, inflation)| {
+                        Follow::Narrow(Tracker::new(path, *target, inflation, TrackerConfig::default()))
                     },
                 )
             }
@@ -95,7 +94,7 @@ impl Guide {
     pub fn path(&self) -> Option<&Path> {
         match self.follow.as_ref()? {
             Follow::Wide { path, .. } => Some(path),
-            Follow::Narrow { tracker, .. } => Some(tracker.path()),
+            Follow::Narrow(tracker) => Some(tracker.path()),
         }
     }
 
@@ -103,7 +102,7 @@ impl Guide {
     pub fn path_inflation(&self) -> Option<f32> {
         match self.follow.as_ref()? {
             Follow::Wide { .. } => Some(self.config.inflation),
-            Follow::Narrow { inflation, .. } => Some(*inflation),
+            Follow::Narrow(tracker) => Some(tracker.inflation()),
         }
     }
 
@@ -116,7 +115,7 @@ impl Guide {
             Follow::Wide { path, next } => {
                 Self::act_wide(&self.config, path, next, pose, actions).filter(|&i| whole(i))
             }
-            Follow::Narrow { tracker, .. } => tracker.act_among(pose, actions, |i, _| whole(i)),
+            Follow::Narrow(tracker) => tracker.act_among(pose, actions, |i, _| whole(i)),
         }
     }
 

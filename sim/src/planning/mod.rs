@@ -87,12 +87,21 @@ pub fn plan_astar(
     cell: f32,
 ) -> Option<Path> {
     let mut grid = ClearanceGrid::new(world, bounds.0, bounds.1, cell, inflation.max(0.3) + 0.05);
-    let raw = grid.astar(start, goal, inflation)?;
-    let mut points = raw.points;
-    // The exact ends rather than their cell centres.
+    astar_shortcut(&mut grid, start, goal, inflation)
+}
+
+/// A* on `grid` at `inflation`, from the exact ends rather than their cell centres, shortcut
+/// to straight segments.
+fn astar_shortcut(
+    grid: &mut ClearanceGrid<impl Deref<Target = World>>,
+    start: Vec2,
+    goal: Vec2,
+    inflation: f32,
+) -> Option<Path> {
+    let mut points = grid.astar(start, goal, inflation)?.points;
     points[0] = start;
     *points.last_mut().expect("a path has cells") = goal;
-    Some(Path { points }.shortcut(&mut grid, inflation))
+    Some(Path { points }.shortcut(grid, inflation))
 }
 
 /// The path with the most room: A* at the largest inflation, at most `max_inflation` and at
@@ -111,9 +120,5 @@ pub fn plan_widest(
     let mut grid = ClearanceGrid::new(world, bounds.0, bounds.1, cell, max_inflation.max(0.3) + 0.05);
     let (widest, _) = grid.widest_path(start, goal, 0.0, min_inflation)?;
     let inflation = widest.min(max_inflation);
-    let raw = grid.astar(start, goal, inflation)?;
-    let mut points = raw.points;
-    points[0] = start;
-    *points.last_mut().expect("a path has cells") = goal;
-    Some((Path { points }.shortcut(&mut grid, inflation), inflation))
+    Some((astar_shortcut(&mut grid, start, goal, inflation)?, inflation))
 }
