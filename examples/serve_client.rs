@@ -11,7 +11,7 @@
 //! (address, category, episodes, `sample` (the default) or `greedy`). `tests/serve.rs` runs the same code against a real server.
 
 use escape_proto::v1::policy_client::PolicyClient;
-use escape_proto::v1::{ActRequest, ActResponse, LaserScan, Pose2D};
+use escape_proto::v1::{ActMode, ActRequest, ActResponse, LaserScan, Pose2D};
 use escape_sim::geometry::wrap_angle;
 use escape_sim::scenario::sets::{SetName, generate_set};
 use escape_sim::scenario::{Category, Scenario};
@@ -64,6 +64,7 @@ pub async fn drive(
             target: Some(target_in_robot_frame(&env)),
             stochastic,
             seq,
+            mode: if stochastic { ActMode::Sample } else { ActMode::Greedy } as i32,
         };
         tx.send(req.clone()).await?;
         let resp = responses.message().await?.ok_or("the server closed the stream")?;

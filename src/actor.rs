@@ -7,7 +7,7 @@
 
 use crate::config::Config;
 use crate::learner::{policy_for, shape_of};
-use crate::train::{Outcomes, Slot, Task, environments, task_from};
+use crate::train::{Outcomes, Slot, Task, TaskPool, environments, task_from};
 use crate::wire;
 use anyhow::{Context, Result, bail};
 use escape_policy::inference::Policy;
@@ -98,23 +98,61 @@ impl ActorStats {
     }
 }
 
-/// The training tasks of `categories`, the training set generated on `threads` threads.
-pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<Vec<Task>> {
+/// The training tasks: the corridors of the fixed training set in `categories` (the
+/// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
+/// generated on `threads` threads.
+pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
+    use escape_sim::scenario::families::{Family, TRAIN_SALT, family_set};
     let cats: Vec<Category> = categories
         .iter()
         .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
         .collect::<Result<_>>()?;
-    let tasks: Vec<Task> =
+    let fam = &config.families;
+    let corridors = || -> Result<Vec<Task>> {
         generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
             .into_iter()
             .map(|g| g.scenario)
             .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
             .map(|s| task_from(&s))
-            .collect::<Result<_>>()?;
-    if tasks.is_empty() {
-        bail!("no training scenarios in the categories {}", categories.join(","));
+            .collect()
+    };
+    let only_corridors = fam.weights().iter().all(|(f, w)| *f == Family::Corridor || *w == 0.0);
+    let pool = if only_corridors {
+        TaskPool::uniform("corridor", corridors()?)
+    } else {
+        let mut pool = TaskPool::empty();
+        for (f, w) in fam.weights() {
+            if w == 0.0 || cats.is_empty() && f == Family::Corridor {
+                continue;
+            }
+            let tasks = if f == Family::Corridor {
+                corridors()?
+            } else {
+                family_set(
+                    f,
+                    fam.seed,
+                    TRAIN_SALT,
+                    fam.per_family,
+                    &config.robot,
+                    &config.actions,
+                    &config.scenarios,
+                    threads,
+                )
+                .iter()
+                .map(task_from)
+                .collect::<Result<_>>()?
+            };
+            pool.push(f.as_str(), w, tasks);
+        }
+        pool
+    };
+    if pool.is_empty() {
+        bail!(
+            "no training scenarios in the categories {} and the families of [families]",
+            categories.join(",")
+        );
     }
-    Ok(tasks)
+    Ok(pool)
 }
 
 /// Follows the learner's weights into `tx`, reconnecting with backoff.
@@ -316,7 +354,7 @@ async fn send_transitions(
 pub async fn run(
     args: ActorArgs,
     config: Config,
-    tasks: Option<Arc<Vec<Task>>>,
+    tasks: Option<Arc<TaskPool>>,
     shutdown: Shutdown,
     stats: Arc<ActorStats>,
 ) -> Result<()> {
@@ -329,9 +367,10 @@ pub async fn run(
             let t = Instant::now();
             let tasks = Arc::new(training_tasks(&config, &args.categories, 1)?);
             tracing::info!(
-                "actor {}: {} training scenarios in {:.1} s",
+                "actor {}: {} training scenarios ({}) in {:.1} s",
                 args.id,
                 tasks.len(),
+                tasks.describe(),
                 t.elapsed().as_secs_f64()
             );
             tasks
@@ -394,7 +433,7 @@ pub async fn run(
                 let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
                 for s in slots.iter_mut() {
                     if s.obs.lidar.is_empty() {
-                        reset(s, &tasks[rng.random_range(0..tasks.len())], rng.random::<f64>() < p_guide, &config)?;
+                        reset(s, tasks.pick(&mut rng), rng.random::<f64>() < p_guide, &config)?;
                     }
                 }
                 let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());

@@ -24,6 +24,7 @@ pub struct Config {
     pub reward: sim::RewardConfig,
     pub episode: sim::EpisodeConfig,
     pub scenarios: sim::ScenarioConfig,
+    pub families: sim::FamiliesConfig,
     pub guide: escape_sim::planning::guide::GuideConfig,
     pub eval: escape_eval::EvalConfig,
     pub policy: escape_policy::PolicyConfig,
@@ -145,6 +146,7 @@ impl Config {
         let context = || format!("in {source} with {} --set override(s)", overrides.len());
         config.sim().validate().with_context(context)?;
         config.scenarios.validate().with_context(context)?;
+        config.families.validate().with_context(context)?;
         config.validate_rest().with_context(context)?;
         Ok(config)
     }

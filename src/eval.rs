@@ -25,11 +25,14 @@ pub struct EvalArgs {
     /// `--methods baselines --checkpoint runs/a/actor.weights`: Table I with every method).
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
-    /// Episodes per category (default: eval.per_category, 200).
+    /// Episodes per category, or per family with --scenarios (default: eval.per_category, 200).
     #[arg(long)]
     pub per_category: Option<usize>,
-    /// Read the test set from this folder (as `escape scenarios generate` writes it) instead
-    /// of generating it from `[scenarios]`.
+    /// Evaluate the scenario files in this folder (and its sub-folders) instead of the
+    /// generated test set: a row per family — a file's `family` field, else its category,
+    /// else its sub-folder (hand-made and imported scenes need neither). A folder written by
+    /// `escape scenarios generate` reads as its test set; `escape scenarios suite` writes the
+    /// out-of-distribution suite.
     #[arg(long, value_name = "DIR")]
     pub scenarios: Option<PathBuf>,
     /// Write the tables and every episode's result as JSON here.
@@ -71,6 +74,11 @@ pub struct EvalArgs {
     /// per episode so the numbers repeat; column `sampled:RUN`), or `both` (two columns).
     #[arg(long, value_enum, default_value_t = PolicyMode::Greedy)]
     pub policy_mode: PolicyMode,
+    /// Sampling temperatures (comma-separated) for `sample` / `both`: each samples from
+    /// p^(1/T) renormalised, one column `sampled@T:RUN` each (T = 1, the default, is the
+    /// policy itself, column `sampled:RUN`). `escape serve` samples at `--temperature`.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub temperature: Vec<f32>,
     /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
     #[arg(long, default_value = "ours")]
     pub method: String,
@@ -89,12 +97,13 @@ pub enum PolicyMode {
 struct PolicyMethod {
     name: String,
     policy: Arc<escape_policy::inference::Policy>,
-    sample: bool,
+    /// Sampling temperature; None: greedy.
+    sample: Option<f32>,
     rng: rand_chacha::ChaCha8Rng,
 }
 
 impl PolicyMethod {
-    fn new(name: String, policy: Arc<escape_policy::inference::Policy>, sample: bool) -> Self {
+    fn new(name: String, policy: Arc<escape_policy::inference::Policy>, sample: Option<f32>) -> Self {
         Self { name, policy, sample, rng: rand::SeedableRng::seed_from_u64(0) }
     }
 }
@@ -111,8 +120,12 @@ impl Method for PolicyMethod {
     }
 
     fn act(&mut self, _env: &escape_sim::Env, o: &escape_sim::Observation) -> usize {
-        let rng = self.sample.then_some(&mut self.rng);
-        self.policy.act(&o.lidar, &o.target, &o.mask, rng).map(|d| d.action).unwrap_or(0)
+        let t = self.sample.unwrap_or(1.0);
+        let rng = self.sample.is_some().then_some(&mut self.rng);
+        self.policy
+            .act_batch_tempered(&o.lidar, &o.target, &o.mask, 1, rng, t)
+            .map(|d| d[0].action)
+            .unwrap_or(0)
     }
 
     fn enforce_mask(&self) -> bool {
@@ -173,7 +186,7 @@ pub fn eval_weights(
     let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
     let specs = Specs::new(&config.sim())?;
-    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), false)) };
+    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };
     let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
     let results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
     let rates = escape_sim::scenario::Category::ALL
@@ -221,13 +234,24 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             .and_then(|d| d.file_name())
             .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned());
         let policy = Arc::new(load_policy(p, config)?);
-        let modes: &[bool] = match args.policy_mode {
-            PolicyMode::Greedy => &[false],
-            PolicyMode::Sample => &[true],
-            PolicyMode::Both => &[false, true],
-        };
-        for &sampled in modes {
-            let name = format!("{}:{run}", if sampled { "sampled" } else { "policy" });
+        let mut modes: Vec<Option<f32>> = Vec::new();
+        if matches!(args.policy_mode, PolicyMode::Greedy | PolicyMode::Both) {
+            modes.push(None);
+        }
+        if matches!(args.policy_mode, PolicyMode::Sample | PolicyMode::Both) {
+            for &t in &args.temperature {
+                if !(t.is_finite() && t > 0.0) {
+                    bail!("--temperature {t}: each temperature must be finite and above 0");
+                }
+                modes.push(Some(t));
+            }
+        }
+        for sampled in modes {
+            let name = match sampled {
+                None => format!("policy:{run}"),
+                Some(t) if t == 1.0 => format!("sampled:{run}"),
+                Some(t) => format!("sampled@{t}:{run}"),
+            };
             policies.insert(name.clone(), (Arc::clone(&policy), sampled));
             names.push(name);
         }
@@ -244,7 +268,13 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     let footprint = Footprint::from_config(&config.robot);
     let actions = ActionSet::new(&config.robot, &config.actions);
     let test = match &args.scenarios {
-        Some(dir) => sets::load_set(dir, SetName::Test, &footprint)?,
+        Some(dir) => {
+            let s = sets::load_dir(dir, &footprint)?;
+            if s.is_empty() {
+                bail!("{}: no scenario files (*.json) in this folder or its sub-folders", dir.display());
+            }
+            s
+        }
         None => {
             let t = Instant::now();
             let g = sets::generate_set(
@@ -264,9 +294,6 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             g.into_iter().map(|g| g.scenario).collect()
         }
     };
-    if test.iter().all(|s| s.category.is_none()) {
-        bail!("the test set has no categorised scenarios");
-    }
     let worlds: Vec<Arc<World>> = test
         .iter()
         .map(|s| s.world().map(Arc::new))

@@ -27,6 +27,35 @@ pub enum Scenarios {
         #[arg(long, default_value_t = 0)]
         threads: usize,
     },
+    /// Generate scenes of the walk-first families (room, clutter, pocket, deadend, ring,
+    /// mix; the held-out doorway, bed, dense) into `<out>/<family>/`, one JSON file each,
+    /// from `[families] seed` (the training pool's salt unless --suite).
+    Families {
+        /// Comma-separated families (default: every walk-first family).
+        #[arg(long, value_delimiter = ',')]
+        family: Vec<String>,
+        /// Scenes per family.
+        #[arg(long, default_value_t = 20)]
+        count: usize,
+        /// Draw from the suite's seeds (what `scenarios suite` writes) instead of the
+        /// training pool's.
+        #[arg(long)]
+        suite: bool,
+        #[arg(long, default_value = "families")]
+        out: PathBuf,
+    },
+    /// Write the out-of-distribution suite: `[families] suite_per_family` scenes of every
+    /// family from seeds the training pool never uses, the held-out families (doorway, bed,
+    /// dense) among them, into `<out>/<family>/`. `escape eval --scenarios <out>` reports a
+    /// row per family. The hand-drawn rooms shipped in `scenarios/rooms/` are a separate
+    /// folder of the same kind.
+    Suite {
+        #[arg(long, default_value = "suite")]
+        out: PathBuf,
+        /// Worker threads (0 = one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
     /// Generate one scenario of a category from a seed.
     Sample {
         /// simple, N, N+C, N+C+S or N+C+S+L.
@@ -70,6 +99,10 @@ pub enum Scenarios {
         /// Target pose in the map frame: x,y,theta.
         #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
         target: Pose,
+        /// The scene's family: its row in `escape eval --scenarios` (default: none, so the
+        /// row is its folder's name).
+        #[arg(long)]
+        family: Option<String>,
         /// Output JSON file.
         #[arg(long)]
         out: PathBuf,
@@ -81,6 +114,53 @@ pub enum Which {
     Train,
     Test,
     Both,
+}
+
+/// Writes `count` scenes of each family under `out/<family>/`.
+fn write_families(
+    config: &Config,
+    families: &[escape_sim::scenario::families::Family],
+    count: usize,
+    suite: bool,
+    out: &Path,
+    threads: usize,
+) -> Result<ExitCode> {
+    use escape_sim::scenario::families::{SUITE_SALT, TRAIN_SALT, family_set};
+    if count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let threads =
+        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let salt = if suite { SUITE_SALT } else { TRAIN_SALT };
+    let t = Instant::now();
+    for f in families {
+        let dir = out.join(f.as_str());
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let scenes = family_set(
+            *f,
+            config.families.seed,
+            salt,
+            count,
+            &config.robot,
+            &config.actions,
+            &config.scenarios,
+            threads,
+        );
+        for s in &scenes {
+            s.save(&dir.join(format!("{}.json", s.name)))?;
+        }
+        let held = if f.held_out() { " (held out: never trained on)" } else { "" };
+        eprintln!("{:>8}: {} scenes in {}{held}", f.as_str(), scenes.len(), dir.display());
+        if scenes.len() < count {
+            eprintln!(
+                "warning: {}: {} of {count} scenes could not be generated",
+                f.as_str(),
+                count - scenes.len()
+            );
+        }
+    }
+    eprintln!("done in {:.1} s (families seed {})", t.elapsed().as_secs_f64(), config.families.seed);
+    Ok(ExitCode::SUCCESS)
 }
 
 fn parse_pose(s: &str) -> Result<Pose, String> {
@@ -98,6 +178,37 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
     let footprint = Footprint::from_config(&config.robot);
     match cmd {
         Scenarios::Generate { out, only, threads } => generate(config, out, *only, *threads),
+        Scenarios::Families { family, count, suite, out } => {
+            use escape_sim::scenario::families::Family;
+            let families: Vec<Family> = if family.is_empty() {
+                Family::TRAINING
+                    .into_iter()
+                    .chain(Family::HELD_OUT)
+                    .filter(|f| *f != Family::Corridor)
+                    .collect()
+            } else {
+                family
+                    .iter()
+                    .map(|f| {
+                        Family::parse(f).filter(|f| *f != Family::Corridor).with_context(|| {
+                            format!(
+                                "unknown family {f:?}: one of room, clutter, pocket, deadend, ring, mix, doorway, bed, dense (the corridors are `scenarios generate`)"
+                            )
+                        })
+                    })
+                    .collect::<Result<_>>()?
+            };
+            write_families(config, &families, *count, *suite, out, 0)
+        }
+        Scenarios::Suite { out, threads } => {
+            use escape_sim::scenario::families::Family;
+            let families: Vec<Family> = Family::TRAINING
+                .into_iter()
+                .chain(Family::HELD_OUT)
+                .filter(|f| *f != Family::Corridor)
+                .collect();
+            write_families(config, &families, config.families.suite_per_family, true, out, *threads)
+        }
         Scenarios::Sample { category, seed, out } => {
             let c = Category::parse(category).with_context(|| {
                 format!("unknown category {category:?}: one of simple, N, N+C, N+C+S, N+C+S+L")
@@ -166,8 +277,9 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Scenarios::ImportMap { map, start, target, out } => {
-            let s = rosmap::import(map, *start, *target, &config.robot, &config.scenarios)?;
+        Scenarios::ImportMap { map, start, target, family, out } => {
+            let mut s = rosmap::import(map, *start, *target, &config.robot, &config.scenarios)?;
+            s.family = family.clone();
             s.save(out)?;
             print_scenario(&s, out);
             Ok(ExitCode::SUCCESS)

@@ -7,12 +7,12 @@
 //! weights file is watched and reloaded when it changes, without dropping streams.
 
 use crate::config::Config;
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use escape_policy::inference::Policy;
 use escape_policy::{ObservationShape, PolicyConfig};
 use escape_proto::service::{Shutdown, StatusSvc};
 use escape_proto::v1::policy_server::{Policy as PolicyRpc, PolicyServer};
-use escape_proto::v1::{ActRequest, ActResponse, LaserScan, PolicyInfo, PolicyInfoRequest};
+use escape_proto::v1::{ActMode, ActRequest, ActResponse, LaserScan, PolicyInfo, PolicyInfoRequest};
 use escape_sim::{EnvSpec, Pose};
 use rand::SeedableRng;
 use std::path::{Path, PathBuf};
@@ -22,6 +22,14 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, SystemTime};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
+
+/// Largest target distance along either axis the policy endpoint accepts, metres: the
+/// network divides it by `observation.distance_scale`, and far beyond the lidar's range
+/// the float arithmetic of its features runs out (1e20 m gave NaN probabilities).
+pub const MAX_TARGET_M: f32 = 1.0e4;
+/// Largest angle (target heading, scan start) accepted, radians: any real one is within
+/// a few turns; beyond, f32 loses the fraction of a turn that sets the beam.
+pub const MAX_ANGLE: f32 = 100.0;
 
 /// Largest request the policy endpoint accepts: a 100,000-beam scan fits.
 pub const MAX_REQUEST_BYTES: usize = 1024 * 1024;
@@ -47,6 +55,21 @@ pub struct ServeArgs {
     /// Seconds between checks of the weights file for a newer version (0 = never reload).
     #[arg(long, default_value_t = 2.0)]
     pub reload_every: f64,
+    /// How a request that does not say (`mode` unset, `stochastic` false) is answered:
+    /// `sample` draws from the policy (the mode that evaluates best, docs/SERVING.md),
+    /// `greedy` takes its most probable action (memoryless: it can cycle in place).
+    #[arg(long, value_enum, default_value_t = ServeMode::Sample)]
+    pub mode: ServeMode,
+    /// Sampling temperature: draws from p^(1/T) renormalised (1 = the policy itself).
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f32,
+}
+
+/// The default action choice of `escape serve`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ServeMode {
+    Sample,
+    Greedy,
 }
 
 struct Loaded {
@@ -63,7 +86,12 @@ pub struct Server {
     loaded: RwLock<Arc<Loaded>>,
     stamp: Mutex<Option<SystemTime>>,
     rng: Mutex<rand_chacha::ChaCha8Rng>,
+    /// Requests that do not choose are sampled (else greedy).
+    sample_by_default: bool,
+    temperature: f32,
     pub requests: AtomicU64,
+    /// Answers refused because the network's output was not finite.
+    pub nonfinite: AtomicU64,
     pub invalid: AtomicU64,
     pub reloads: AtomicU64,
 }
@@ -77,7 +105,21 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 }
 
 impl Server {
+    /// A server that samples by default at temperature 1.
     pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
+        Self::with_mode(config, method, checkpoint, ServeMode::Sample, 1.0)
+    }
+
+    pub fn with_mode(
+        config: &Config,
+        method: &str,
+        checkpoint: &Path,
+        mode: ServeMode,
+        temperature: f32,
+    ) -> Result<Arc<Self>> {
+        if !(temperature.is_finite() && temperature > 0.0) {
+            bail!("--temperature {temperature}: must be finite and above 0");
+        }
         let path = weights_path(checkpoint);
         // A run's config.toml beside the weights names its network (method included);
         // without one, --method picks it from the config in effect.
@@ -99,7 +141,10 @@ impl Server {
             loaded: RwLock::new(Arc::new(loaded)),
             stamp: Mutex::new(stamp),
             rng: Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(1)),
+            sample_by_default: mode == ServeMode::Sample,
+            temperature,
             requests: AtomicU64::new(0),
+            nonfinite: AtomicU64::new(0),
             invalid: AtomicU64::new(0),
             reloads: AtomicU64::new(0),
         }))
@@ -147,8 +192,11 @@ impl Server {
         if n > MAX_BEAMS {
             return Err(bad("scan.ranges", format!("{n} beams, at most {MAX_BEAMS}")));
         }
-        if !(scan.angle_min.is_finite()) {
-            return Err(bad("scan.angle_min", format!("{} is not finite", scan.angle_min)));
+        if !(scan.angle_min.is_finite() && scan.angle_min.abs() <= MAX_ANGLE) {
+            return Err(bad(
+                "scan.angle_min",
+                format!("{} must be finite and within +-{MAX_ANGLE} rad", scan.angle_min),
+            ));
         }
         let inc = scan.angle_increment;
         if !(inc.is_finite() && inc != 0.0) || (n as f32 * inc.abs()) > std::f32::consts::TAU * 1.01 {
@@ -220,9 +268,16 @@ impl Server {
     fn act_inner(&self, req: &ActRequest) -> Result<ActResponse, Status> {
         let scan = req.scan.as_ref().ok_or_else(|| bad("scan", "missing"))?;
         let t = req.target.as_ref().ok_or_else(|| bad("target", "missing"))?;
-        for (name, v) in [("target.x", t.x), ("target.y", t.y), ("target.theta", t.theta)] {
+        for (name, v, limit) in [
+            ("target.x", t.x, MAX_TARGET_M),
+            ("target.y", t.y, MAX_TARGET_M),
+            ("target.theta", t.theta, MAX_ANGLE),
+        ] {
             if !v.is_finite() {
                 return Err(bad(name, format!("{v} is not finite")));
+            }
+            if v.abs() > limit {
+                return Err(bad(name, format!("{v} is beyond +-{limit} (no real target is that far)")));
             }
         }
         let lidar = self.resample(scan)?;
@@ -236,14 +291,31 @@ impl Server {
             self.spec.config.observation.distance_scale,
         );
         let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
-        let d = if req.stochastic {
+        let sample = match ActMode::try_from(req.mode) {
+            Ok(ActMode::Greedy) => false,
+            Ok(ActMode::Sample) => true,
+            Ok(ActMode::Default) => req.stochastic || self.sample_by_default,
+            Err(_) => return Err(bad("mode", format!("{} is not an ActMode (0, 1 or 2)", req.mode))),
+        };
+        let mut d = if sample {
             let mut rng = self.rng.lock().unwrap_or_else(|p| p.into_inner());
-            loaded.policy.act(&lidar, &target, &mask_f, Some(&mut *rng))
+            loaded.policy.act_batch_tempered(&lidar, &target, &mask_f, 1, Some(&mut *rng), self.temperature)
         } else {
-            loaded.policy.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask_f, None)
+            loaded
+                .policy
+                .act_batch_tempered::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask_f, 1, None, 1.0)
         }
-        .map_err(|e| Status::internal(format!("the policy refused the observation: {e}")))?;
+        .map_err(|e| Status::internal(format!("the policy refused the observation: {e}")))?
+        .remove(0);
+        if d.probs.iter().any(|p| !p.is_finite()) {
+            self.nonfinite.fetch_add(1, Ordering::Relaxed);
+            return Err(Status::internal("the policy's output is not finite for this observation (counted)"));
+        }
         let all_masked = mask.all_invalid();
+        if all_masked {
+            // Nothing may run: every action has probability 0, as the proto says.
+            d.probs.iter_mut().for_each(|p| *p = 0.0);
+        }
         let a = self.spec.actions.get(d.action).expect("the policy chooses among the actions");
         let (w, v) = if all_masked { (0.0, 0.0) } else { (a.w, a.v) };
         Ok(ActResponse {
@@ -280,6 +352,7 @@ impl Server {
             ("requests".into(), self.requests.load(Ordering::Relaxed) as f64),
             ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
             ("reloads".into(), self.reloads.load(Ordering::Relaxed) as f64),
+            ("nonfinite_outputs".into(), self.nonfinite.load(Ordering::Relaxed) as f64),
             ("weights_version".into(), self.version() as f64),
         ]
     }
@@ -380,7 +453,7 @@ pub async fn serve(
 
 pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> {
     escape_proto::service::init_logs();
-    let server = Server::new(config, &args.method, &args.checkpoint)?;
+    let server = Server::with_mode(config, &args.method, &args.checkpoint, args.mode, args.temperature)?;
     crate::services::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
@@ -432,6 +505,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         target: Some(Pose2D { x: 1.0, y: 0.5, theta: 0.3 }),
         stochastic: false,
         seq: 0,
+        mode: ActMode::Greedy as i32,
     };
     println!(
         "escape bench serve: {} (weights version {}), unary Act with a {beams}-beam scan over loopback gRPC, {seconds} s per row",

@@ -230,7 +230,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
         "escape train: method {}, {} training scenarios ({}) in {:.1} s; 1 replay, 1 learner, {} actor(s) x {} envs on loopback; writing to {}",
         plan.method,
         tasks.len(),
-        plan.categories.join(","),
+        tasks.describe(),
         t0.elapsed().as_secs_f64(),
         plan.actors,
         plan.envs,

@@ -140,6 +140,73 @@ pub struct Task {
     pub category: Option<Category>,
 }
 
+/// The training tasks, in groups (the corridors of the fixed set, then each scene family)
+/// drawn by weight: an episode picks a group by its weight, then a task of it uniformly.
+pub struct TaskPool {
+    tasks: Vec<Task>,
+    /// (name, weight, the group's range in `tasks`), groups with weight > 0 and tasks only.
+    groups: Vec<(String, f64, std::ops::Range<usize>)>,
+}
+
+impl TaskPool {
+    /// One group of equal tasks.
+    pub fn uniform(name: &str, tasks: Vec<Task>) -> Self {
+        let n = tasks.len();
+        Self { tasks, groups: vec![(name.into(), 1.0, 0..n)] }
+    }
+
+    /// Adds a group (ignored when empty or of weight 0).
+    pub fn push(&mut self, name: &str, weight: f64, tasks: Vec<Task>) {
+        if tasks.is_empty() || weight <= 0.0 {
+            return;
+        }
+        let from = self.tasks.len();
+        self.tasks.extend(tasks);
+        self.groups.push((name.into(), weight, from..self.tasks.len()));
+    }
+
+    pub fn empty() -> Self {
+        Self { tasks: Vec::new(), groups: Vec::new() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.tasks.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tasks.is_empty()
+    }
+
+    /// A task: with one group, uniformly over it (one draw, as a plain list would);
+    /// otherwise a group by weight, then a task of it.
+    pub fn pick(&self, rng: &mut ChaCha8Rng) -> &Task {
+        if self.groups.len() == 1 {
+            let r = &self.groups[0].2;
+            return &self.tasks[rng.random_range(r.clone())];
+        }
+        let total: f64 = self.groups.iter().map(|g| g.1).sum();
+        let mut x = rng.random::<f64>() * total;
+        for (_, w, r) in &self.groups {
+            if x < *w {
+                return &self.tasks[rng.random_range(r.clone())];
+            }
+            x -= w;
+        }
+        let r = &self.groups[self.groups.len() - 1].2;
+        &self.tasks[rng.random_range(r.clone())]
+    }
+
+    /// `room 300 x 0.15, ...`: what the pool holds and how it is drawn.
+    pub fn describe(&self) -> String {
+        let total: f64 = self.groups.iter().map(|g| g.1).sum();
+        self.groups
+            .iter()
+            .map(|(n, w, r)| format!("{n} {} ({:.0}%)", r.len(), 100.0 * w / total))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
 /// The last 200 episode endings, for the progress line and the curve.
 #[derive(Debug, Default)]
 pub struct Outcomes(VecDeque<(Option<Category>, bool)>);
@@ -389,7 +456,7 @@ impl PpoRunner {
 }
 
 /// `escape train --method ppo`: rollouts of 128 steps per environment, then PPO epochs.
-fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Task]) -> Result<ExitCode> {
+fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &TaskPool) -> Result<ExitCode> {
     let mut runner = PpoRunner::new(config, policy, args.envs, args.seed)?;
     let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
     writeln!(curve, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
@@ -400,7 +467,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &[Tas
         if elapsed >= limit || (args.env_steps > 0 && runner.env_steps >= args.env_steps) {
             break;
         }
-        let mut next = |rng: &mut ChaCha8Rng| tasks[rng.random_range(0..tasks.len())].clone();
+        let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         let rollout = runner.collect(&mut next, 128);
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ runner.ppo.updates);
         let stats = runner.ppo.update(&rollout, &mut rng);
@@ -489,7 +556,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         "escape train: method {}, {} training scenarios ({}), generated in {:.1} s; writing to {}",
         args.method,
         tasks.len(),
-        args.categories.join(","),
+        tasks.describe(),
         t0.elapsed().as_secs_f64(),
         args.out.display()
     );
@@ -532,7 +599,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         } else {
             0.0
         };
-        let mut next = |rng: &mut ChaCha8Rng| tasks[rng.random_range(0..tasks.len())].clone();
+        let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         let n = trainer.step(&mut next, p_guide);
         if trainer.replay.len() >= args.learning_starts {
             owed += n as f64 / args.steps_per_update as f64;

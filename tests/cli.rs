@@ -361,3 +361,106 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("different network config"));
 }
+
+#[test]
+fn eval_scenarios_reports_a_row_per_family_of_any_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("mine");
+    // Generated families (a `family` field each) ...
+    let o = escape(&[
+        "scenarios",
+        "families",
+        "--family",
+        "pocket,doorway",
+        "--count",
+        "2",
+        "--suite",
+        "--out",
+        root.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // ... and a hand-made scene with neither family nor category, in a sub-folder of its own.
+    let pocket = std::fs::read_to_string(root.join("pocket/pocket-0000.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&pocket).unwrap();
+    v.as_object_mut().unwrap().remove("family");
+    v["name"] = "by-hand".into();
+    std::fs::create_dir_all(root.join("handmade")).unwrap();
+    std::fs::write(root.join("handmade/by-hand.json"), serde_json::to_string(&v).unwrap()).unwrap();
+    let json = dir.path().join("eval.json");
+    let o = escape(&[
+        "eval",
+        "--scenarios",
+        root.to_str().unwrap(),
+        "--methods",
+        "rrt@0.18",
+        "--per-category",
+        "3",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for row in ["| pocket |", "| doorway |", "| handmade |"] {
+        assert!(text.contains(row), "no row {row}:\n{text}");
+    }
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows: Vec<&str> = report["methods"][0]["per_category"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["category"].as_str().unwrap())
+        .collect();
+    assert_eq!(rows, ["doorway", "handmade", "pocket"]); // files in path order
+    assert_eq!(report["episodes"], 9);
+    // The same folder twice: the same numbers.
+    let again = escape(&[
+        "eval",
+        "--scenarios",
+        root.to_str().unwrap(),
+        "--methods",
+        "rrt@0.18",
+        "--per-category",
+        "3",
+        "--json",
+        dir.path().join("b.json").to_str().unwrap(),
+    ]);
+    assert_eq!(String::from_utf8_lossy(&again.stdout), text);
+    // An empty folder is refused by name.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = escape(&["eval", "--scenarios", empty.to_str().unwrap(), "--methods", "rrt@0.18"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no scenario files"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn the_shipped_hand_drawn_rooms_load_and_every_one_has_an_escape() {
+    // scenarios/rooms: ROS maps drawn by hand (scripts/draw_rooms.py), imported. The map
+    // planner with the whole map escapes in every room: no room is sealed.
+    let rooms = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/rooms");
+    let json = tempfile::tempdir().unwrap();
+    let out = json.path().join("rooms.json");
+    let o = escape(&[
+        "eval",
+        "--scenarios",
+        rooms,
+        "--methods",
+        "rrt@0.18",
+        "--per-category",
+        "30",
+        "--json",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let rows = report["methods"][0]["per_category"].as_array().unwrap();
+    assert_eq!(rows.len(), 5, "{rows:?}");
+    for r in rows {
+        assert!(r["category"].as_str().unwrap().starts_with("map:"), "{r}");
+        assert!(r["success"].as_f64().unwrap() > 0.0, "rrt@0.18 never escapes {r}");
+    }
+}

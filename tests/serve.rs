@@ -7,7 +7,7 @@
 mod client;
 
 use escape_proto::v1::policy_client::PolicyClient;
-use escape_proto::v1::{ActRequest, LaserScan, PolicyInfoRequest, Pose2D};
+use escape_proto::v1::{ActMode, ActRequest, LaserScan, PolicyInfoRequest, Pose2D};
 use escape_sim::scenario::sets::{SetName, generate_set};
 use escape_sim::scenario::{Category, Scenario};
 use escape_sim::{EnvSpec, Outcome, SimConfig};
@@ -145,6 +145,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
         target: Some(Pose2D { x: 1.0, y: 0.0, theta: 0.0 }),
         stochastic: false,
         seq: 1,
+        mode: ActMode::Greedy as i32,
     };
     let mut nan = good.clone();
     nan.target.as_mut().unwrap().y = f32::NAN;
@@ -152,7 +153,25 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     empty.scan.as_mut().unwrap().ranges.clear();
     let mut inc = good.clone();
     inc.scan.as_mut().unwrap().angle_increment = 0.0;
-    for (req, field) in [(nan, "target.y"), (empty, "scan.ranges"), (inc, "scan.angle_increment")] {
+    // Finite but absurd: a target 1e20 m away (once NaN probabilities), a scan starting at
+    // 1e30 rad (once accepted, changing the mask), an unknown mode.
+    let mut far = good.clone();
+    far.target.as_mut().unwrap().x = 1e20;
+    let mut spun = good.clone();
+    spun.scan.as_mut().unwrap().angle_min = 1e30;
+    let mut heading = good.clone();
+    heading.target.as_mut().unwrap().theta = 6.28e5;
+    let mut mode = good.clone();
+    mode.mode = 7;
+    for (req, field) in [
+        (nan, "target.y"),
+        (empty, "scan.ranges"),
+        (inc, "scan.angle_increment"),
+        (far, "target.x"),
+        (spun, "scan.angle_min"),
+        (heading, "target.theta"),
+        (mode, "mode"),
+    ] {
         // Unary: the INVALID_ARGUMENT status naming the field.
         let e = c.act(req.clone()).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -169,6 +188,24 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     assert_eq!(r.probabilities.len(), 42);
     assert!((r.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-4);
     assert!(!r.all_masked);
+
+    // The largest accepted target still gives a finite distribution.
+    let mut edge = good.clone();
+    edge.target.as_mut().unwrap().x = 1e4;
+    edge.target.as_mut().unwrap().y = -1e4;
+    let r = c.act(edge).await.unwrap().into_inner();
+    assert!(
+        r.probabilities.iter().all(|p| p.is_finite())
+            && (r.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-4
+    );
+    // Every action masked (an obstacle all round at 1 cm): probabilities all 0, as the
+    // proto says, and the command is a stop.
+    let mut boxed = good.clone();
+    boxed.scan = Some(scan(vec![0.06; 360]));
+    let r = c.act(boxed).await.unwrap().into_inner();
+    assert!(r.all_masked);
+    assert!(r.probabilities.iter().all(|&p| p == 0.0), "{:?}", r.probabilities);
+    assert_eq!((r.angular_z, r.linear_x), (0.0, 0.0));
 
     // REP 117 and resampling: 360 beams of +Inf are open space; -Inf right ahead masks the
     // forward actions; a scan from -pi/2 covering only the front half is accepted.

@@ -15,7 +15,9 @@ pub struct EvalEpisode {
     pub index: usize,
     /// Index of its scenario in the test set.
     pub scenario: usize,
-    pub category: Category,
+    /// The row it counts in: the scenario's family, else its category, else
+    /// "uncategorised" (see [`group_of`]).
+    pub category: String,
     pub start: Pose,
     pub target: Pose,
     /// Seed of everything random in the episode (sensor noise, a planner's sampling).
@@ -36,7 +38,45 @@ fn walk_substeps(s: &Scenario, actions: &ActionSet) -> Vec<Pose> {
     poses
 }
 
-/// `per_category` episodes for each category present in `test`, in Table I order.
+/// The row of Table I a scenario counts in: its `family` (a generated family, a hand-made
+/// set's sub-folder), else its category, else "uncategorised".
+pub fn group_of(s: &Scenario) -> String {
+    s.family
+        .clone()
+        .or_else(|| s.category.map(|c| c.as_str().to_string()))
+        .unwrap_or_else(|| "uncategorised".into())
+}
+
+/// The groups of `test` in report order: Table I's categories first (in the paper's
+/// order), then the other groups in order of first appearance.
+pub fn groups(test: &[Scenario]) -> Vec<String> {
+    let mut out: Vec<String> = Category::ALL
+        .iter()
+        .map(|c| c.as_str().to_string())
+        .filter(|c| test.iter().any(|s| group_of(s) == *c))
+        .collect();
+    for s in test {
+        let g = group_of(s);
+        if !out.contains(&g) {
+            out.push(g);
+        }
+    }
+    out
+}
+
+/// The salt of a group's episode seeds: a category's index (as before families existed,
+/// so Table I's numbers stay), or a hash of the group's name.
+fn group_salt(group: &str) -> u64 {
+    match Category::parse(group) {
+        Some(c) if Category::ALL.iter().any(|x| x.as_str() == group) => c as u64,
+        _ => {
+            group.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+        }
+    }
+}
+
+/// `per_category` episodes for each group of `test` ([`groups`]), the episodes of a group
+/// round-robin over its scenarios.
 pub fn episodes(
     test: &[Scenario],
     per_category: usize,
@@ -45,21 +85,19 @@ pub fn episodes(
     footprint: &Footprint,
 ) -> Vec<EvalEpisode> {
     let mut out = Vec::new();
-    for c in Category::ALL {
-        let members: Vec<usize> = (0..test.len()).filter(|&i| test[i].category == Some(c)).collect();
-        if members.is_empty() {
-            continue;
-        }
+    for g in groups(test) {
+        let members: Vec<usize> = (0..test.len()).filter(|&i| group_of(&test[i]) == g).collect();
+        let salt = group_salt(&g);
         for j in 0..per_category {
             let si = members[j % members.len()];
             let s = &test[si];
-            let ep_seed = mix(mix(seed ^ (c as u64) << 32) ^ j as u64);
+            let ep_seed = mix(mix(seed ^ salt << 32) ^ j as u64);
             let mut rng = ChaCha8Rng::seed_from_u64(ep_seed);
             let (start, target) = perturb(s, actions, footprint, &mut rng);
             out.push(EvalEpisode {
                 index: out.len(),
                 scenario: si,
-                category: c,
+                category: g.clone(),
                 start,
                 target,
                 seed: ep_seed,
@@ -77,8 +115,14 @@ fn perturb(s: &Scenario, actions: &ActionSet, footprint: &Footprint, rng: &mut C
     if poses.len() < 2 {
         return (s.start, s.target);
     }
-    let per = actions
-        .get(s.walk.actions[0] as usize)
+    // The distance per sub-step of the first action that drives (a walk may begin by
+    // rotating in place).
+    let per = s
+        .walk
+        .actions
+        .iter()
+        .filter_map(|&a| actions.get(a as usize))
+        .find(|a| a.v != 0.0)
         .map_or(0.015, |a| a.v.abs() * actions.dt() / actions.substeps() as f32);
     let head = ((0.1 / per) as usize).min(poses.len() / 4);
     let tail = ((0.3 / per) as usize).min(poses.len() / 4);

@@ -262,7 +262,7 @@ pub fn write_episodes(
         let ep = serde_json::json!({
             "episode": tr.result.episode,
             "scenario": tr.scenario_name,
-            "category": tr.result.category.as_str(),
+            "category": tr.result.category,
             "outcome": tr.result.outcome.map_or("no_path", |o| o.as_str()),
             "steps": tr.result.steps,
             "path_length": tr.result.path_length,

@@ -39,15 +39,15 @@ pub struct MethodReport {
 pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
     let n = results.len().max(1) as f64;
     let frac = |f: &dyn Fn(&EpisodeResult) -> bool| results.iter().filter(|r| f(r)).count() as f64 / n;
-    let per_category = Category::ALL
-        .iter()
-        .filter_map(|c| {
-            let rs: Vec<_> = results.iter().filter(|r| r.category == *c).collect();
-            (!rs.is_empty()).then(|| CategoryStats {
-                category: c.as_str().into(),
+    let per_category = group_order(std::iter::once(results.iter().map(|r| r.category.as_str())))
+        .into_iter()
+        .map(|g| {
+            let rs: Vec<_> = results.iter().filter(|r| r.category == g).collect();
+            CategoryStats {
+                category: g,
                 episodes: rs.len(),
                 success: rs.iter().filter(|r| r.success()).count() as f64 / rs.len() as f64,
-            })
+            }
         })
         .collect();
     let planners = results.iter().any(|r| r.planned.is_some());
@@ -92,6 +92,23 @@ pub fn paper_total(name: &str) -> Option<f64> {
     })
 }
 
+/// The groups named by `names` in report order: Table I's categories first, in the
+/// paper's order, then the others (families, folders) in order of first appearance.
+fn group_order<'a>(names: impl Iterator<Item = impl Iterator<Item = &'a str>>) -> Vec<String> {
+    let mut seen: Vec<String> = Vec::new();
+    for list in names {
+        for n in list {
+            if !seen.iter().any(|s| s == n) {
+                seen.push(n.to_string());
+            }
+        }
+    }
+    let mut out: Vec<String> =
+        Category::ALL.iter().map(|c| c.as_str().to_string()).filter(|c| seen.contains(c)).collect();
+    out.extend(seen.into_iter().filter(|s| Category::ALL.iter().all(|c| c.as_str() != s)));
+    out
+}
+
 /// Table I: success per category (rows) for every method (columns).
 pub fn table_i(reports: &[MethodReport]) -> String {
     let mut s = String::from("| category |");
@@ -101,11 +118,12 @@ pub fn table_i(reports: &[MethodReport]) -> String {
     s += "\n|---|";
     s += &"---|".repeat(reports.len());
     s += "\n";
-    for c in Category::ALL {
-        let mut row = format!("| {} |", c.as_str());
+    let rows = group_order(reports.iter().map(|r| r.per_category.iter().map(|x| x.category.as_str())));
+    for c in rows {
+        let mut row = format!("| {c} |");
         let mut any = false;
         for r in reports {
-            match r.per_category.iter().find(|x| x.category == c.as_str()) {
+            match r.per_category.iter().find(|x| x.category == c) {
                 Some(x) => {
                     any = true;
                     row += &format!(" {:.3} |", x.success);
@@ -159,7 +177,7 @@ mod tests {
         EpisodeResult {
             episode: 0,
             scenario: 0,
-            category,
+            category: category.as_str().into(),
             outcome,
             planned,
             steps: 10,

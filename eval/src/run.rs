@@ -3,7 +3,7 @@
 
 use crate::episodes::EvalEpisode;
 use crate::method::{EpisodeContext, Method};
-use escape_sim::scenario::{Category, Scenario};
+use escape_sim::scenario::Scenario;
 use escape_sim::{Env, EnvSpec, Outcome, Pose, RewardParts, SimConfig, World};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -14,7 +14,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 pub struct EpisodeResult {
     pub episode: usize,
     pub scenario: usize,
-    pub category: Category,
+    /// The episode's group: its family or category ([`crate::episodes::group_of`]).
+    pub category: String,
     /// None when the method's planner found no path (the robot never moved).
     pub outcome: Option<Outcome>,
     /// Some(found) for planners, None for methods without a planning stage.
@@ -92,7 +93,7 @@ pub fn run_episode(
     let mut result = EpisodeResult {
         episode: episode.index,
         scenario: episode.scenario,
-        category: episode.category,
+        category: episode.category.clone(),
         outcome: None,
         planned,
         steps: 0,

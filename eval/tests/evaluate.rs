@@ -31,11 +31,11 @@ fn episodes_start_and_end_on_the_walk_and_are_seeded() {
     assert_ne!(a, c);
     assert_eq!(a.len(), 60);
     for c in Category::ALL {
-        assert_eq!(a.iter().filter(|e| e.category == c).count(), 12);
+        assert_eq!(a.iter().filter(|e| e.category == c.as_str()).count(), 12);
     }
     for e in &a {
         let s = &test[e.scenario];
-        assert_eq!(s.category, Some(e.category));
+        assert_eq!(s.category.map(|c| c.as_str()), Some(e.category.as_str()));
         let world = s.world().unwrap();
         assert!(!world.collides(&f, &e.start), "episode {} starts in collision", e.index);
         assert!(!world.collides(&f, &e.target), "episode {} targets a collision", e.index);

@@ -75,6 +75,23 @@ impl Policy {
         rows: usize,
         rng: Option<&mut R>,
     ) -> Result<Vec<Decision>, ShapeError> {
+        self.act_batch_tempered(lidar, target, mask, rows, rng, 1.0)
+    }
+
+    /// As [`Policy::act_batch`], sampling (with an `rng`) from the policy sharpened by
+    /// `temperature`: p_i^(1/T), renormalised (T = 1 is the policy itself; T -> 0 tends to
+    /// greedy). `Decision::probs` is always the policy's own distribution. A temperature
+    /// that is not finite and positive samples at 1.
+    pub fn act_batch_tempered<R: Rng + ?Sized>(
+        &self,
+        lidar: &[f32],
+        target: &[f32],
+        mask: &[f32],
+        rows: usize,
+        rng: Option<&mut R>,
+        temperature: f32,
+    ) -> Result<Vec<Decision>, ShapeError> {
+        let inv_t = if temperature.is_finite() && temperature > 0.0 { 1.0 / temperature } else { 1.0 };
         self.check(lidar, target, mask, rows)?;
         let obs = ObsTensors::new(lidar, target, mask, rows, &self.shape, &self.device);
         let valid = self.config.masking.then(|| obs.valid());
@@ -87,16 +104,17 @@ impl Policy {
             .chunks_exact(a)
             .map(|p| {
                 let action = match rng.as_deref_mut() {
-                    Some(r) => {
-                        let u: f32 = r.random();
-                        let mut acc = 0.0;
-                        p.iter()
-                            .position(|&x| {
-                                acc += x;
-                                u < acc
-                            })
-                            .unwrap_or_else(|| argmax(p))
+                    Some(r) if inv_t != 1.0 => {
+                        let q: Vec<f32> =
+                            p.iter().map(|&x| if x > 0.0 { x.powf(inv_t) } else { 0.0 }).collect();
+                        let total: f32 = q.iter().sum();
+                        if total.is_finite() && total > 0.0 {
+                            sample(&q, r.random::<f32>() * total)
+                        } else {
+                            argmax(p)
+                        }
                     }
+                    Some(r) => sample(p, r.random()),
                     None => argmax(p),
                 };
                 Decision { action, probs: p.to_vec() }
@@ -114,6 +132,18 @@ impl Policy {
     ) -> Result<Decision, ShapeError> {
         Ok(self.act_batch(lidar, target, mask, 1, rng)?.remove(0))
     }
+}
+
+/// The first index whose cumulative weight exceeds `u` (the most probable one if rounding
+/// leaves `u` beyond the total).
+fn sample(p: &[f32], u: f32) -> usize {
+    let mut acc = 0.0;
+    p.iter()
+        .position(|&x| {
+            acc += x;
+            u < acc
+        })
+        .unwrap_or_else(|| argmax(p))
 }
 
 fn argmax(p: &[f32]) -> usize {

@@ -288,6 +288,83 @@ impl ScenarioConfig {
     }
 }
 
+/// `[families]`: the scene families `escape train` draws from besides the corridors of the
+/// fixed training set, and the out-of-distribution suite (see
+/// [`crate::scenario::families`]). A weight is the share of training episodes drawn from
+/// that family (weights need not sum to 1; 0 leaves a family out).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FamiliesConfig {
+    /// Seed of the training pool and of the suite (they never share a scene).
+    pub seed: u64,
+    /// Scenes generated for each walk-first training family with a weight above 0.
+    pub per_family: usize,
+    /// Scenes per family in the out-of-distribution suite (`escape scenarios suite`).
+    pub suite_per_family: usize,
+    pub corridor: f64,
+    pub room: f64,
+    pub clutter: f64,
+    pub pocket: f64,
+    pub deadend: f64,
+    pub ring: f64,
+    pub mix: f64,
+}
+
+impl Default for FamiliesConfig {
+    fn default() -> Self {
+        Self {
+            seed: 2026,
+            per_family: 300,
+            suite_per_family: 40,
+            corridor: 0.3,
+            room: 0.15,
+            clutter: 0.1,
+            pocket: 0.15,
+            deadend: 0.1,
+            ring: 0.1,
+            mix: 0.1,
+        }
+    }
+}
+
+impl FamiliesConfig {
+    /// The weight of each training family, in [`crate::scenario::families::Family::TRAINING`] order.
+    pub fn weights(&self) -> [(crate::scenario::families::Family, f64); 7] {
+        use crate::scenario::families::Family::*;
+        [
+            (Corridor, self.corridor),
+            (Room, self.room),
+            (Clutter, self.clutter),
+            (Pocket, self.pocket),
+            (DeadEnd, self.deadend),
+            (Ring, self.ring),
+            (Mix, self.mix),
+        ]
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        for (f, w) in self.weights() {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(err(
+                    &format!("families.{}", f.as_str()),
+                    format!("must be a finite weight >= 0 (got {w})"),
+                ));
+            }
+        }
+        if self.weights().iter().all(|(_, w)| *w == 0.0) {
+            return Err(err("families", "every weight is 0: nothing to train on"));
+        }
+        for (name, n) in
+            [("families.per_family", self.per_family), ("families.suite_per_family", self.suite_per_family)]
+        {
+            if n == 0 || n > 100_000 {
+                return Err(err(name, format!("must be between 1 and 100,000 (got {n})")));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// More beams than this is certainly a typo (a real 2D lidar has at most a few thousand).
 pub const MAX_BEAMS: usize = 16_384;
 /// More sub-steps than this makes the mask table needlessly large.

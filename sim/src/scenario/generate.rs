@@ -517,6 +517,7 @@ pub fn generate(
         name: format!("{}-{seed:016x}", category.as_str()),
         seed,
         category: Some(category),
+        family: None,
         labels,
         measures,
         bounds: Bounds { min: lo.into(), max: hi.into() },

@@ -15,6 +15,7 @@
 //!   "name": "test-N+C-0003",
 //!   "seed": 1234,
 //!   "category": "N+C",            // requested category, null for imported / hand-made
+//!   "family": "pocket",            // optional: the scene family (absent for the corridors)
 //!   "labels": ["N", "C"],          // the classifier's labels
 //!   "measures": { "exit_width": 0.43, "exit_at": [1.2, 0.4], "start_clearance": 0.03, "route_length": 2.1, "false_gaps": 0 },
 //!   "bounds": { "min": [-3.0, -2.0], "max": [4.0, 3.5] },
@@ -33,6 +34,7 @@
 //! other formats and versions, unknown fields and bad values with the file and the field.
 
 pub mod classify;
+pub mod families;
 pub mod generate;
 pub mod rosmap;
 pub mod sets;
@@ -164,6 +166,11 @@ pub struct Scenario {
     pub seed: u64,
     /// The category it was generated for (null when imported or hand-made).
     pub category: Option<Category>,
+    /// The scene family it was generated from (`room`, `pocket`, ...; see [`families`]),
+    /// or a name given by hand; absent for the path-first corridors of the fixed sets.
+    /// `escape eval` reports one row per family.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub family: Option<String>,
     /// The classifier's labels.
     pub labels: Vec<Feature>,
     pub measures: Measures,

@@ -254,6 +254,7 @@ pub fn import(
         name,
         seed: 0,
         category: None,
+        family: None,
         labels,
         measures,
         bounds: Bounds { min: lo.into(), max: hi.into() },

@@ -166,6 +166,48 @@ pub fn load_set(dir: &Path, set: SetName, footprint: &Footprint) -> Result<Vec<S
     paths.iter().map(|p| Scenario::load(p, footprint)).collect()
 }
 
+/// Reads every scenario file (`*.json`) under `dir`, in sub-folders too, sorted by path.
+/// A scenario with neither a family nor a category (hand-made, imported) gets the name of
+/// its sub-folder as its family, so that a folder of folders evaluates as one row each.
+/// A folder laid out as `escape scenarios generate` writes it (`dir/test/`) reads as the
+/// test set.
+pub fn load_dir(dir: &Path, footprint: &Footprint) -> Result<Vec<Scenario>, ScenarioError> {
+    if dir.join(SetName::Test.as_str()).is_dir() && dir.join("manifest.json").is_file() {
+        return load_set(dir, SetName::Test, footprint);
+    }
+    let mut paths = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = std::fs::read_dir(&d)
+            .map_err(|source| ScenarioError::Io { path: d.display().to_string(), source })?;
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "json")
+                && p.file_name().is_some_and(|n| n != "manifest.json")
+            {
+                paths.push(p);
+            }
+        }
+    }
+    paths.sort();
+    paths
+        .iter()
+        .map(|p| {
+            let mut s = Scenario::load(p, footprint)?;
+            if s.family.is_none() && s.category.is_none() {
+                s.family = p
+                    .parent()
+                    .filter(|parent| *parent != dir)
+                    .and_then(|parent| parent.strip_prefix(dir).ok())
+                    .map(|rel| rel.display().to_string());
+            }
+            Ok(s)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

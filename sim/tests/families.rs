@@ -1,0 +1,93 @@
+//! The scene families: every generated scene has a collision-free escape — its walk,
+//! replayed in the simulator with the action mask enforced, reaches the target with every
+//! action running its whole interval — and generation is deterministic.
+
+use escape_sim::config::{ActionsConfig, RobotConfig};
+use escape_sim::scenario::Scenario;
+use escape_sim::scenario::families::{Family, SUITE_SALT, TRAIN_SALT, family_set};
+use escape_sim::{Env, EnvSpec, Footprint, Outcome, ScenarioConfig, SimConfig};
+use std::sync::Arc;
+
+fn set(f: Family, salt: u64, n: usize) -> Vec<Scenario> {
+    family_set(
+        f,
+        11,
+        salt,
+        n,
+        &RobotConfig::default(),
+        &ActionsConfig::default(),
+        &ScenarioConfig::default(),
+        2,
+    )
+}
+
+/// Replays the walk: the episode ends in success, no action is cut short by the mask.
+fn replay(s: &Scenario, spec: &Arc<EnvSpec>) -> Result<usize, String> {
+    let mut env = Env::new(Arc::clone(spec), 1);
+    env.reset(Arc::new(s.world().unwrap()), s.start, s.target).map_err(|e| format!("reset: {e}"))?;
+    for (i, &a) in s.walk.actions.iter().enumerate() {
+        let mask = env.mask().fraction(a as usize);
+        if mask < 1.0 {
+            return Err(format!("step {i}: action {a} masked to {mask}"));
+        }
+        let step = env.step(a as usize).map_err(|e| format!("step {i}: {e}"))?;
+        match step.outcome {
+            Some(Outcome::Success) => return Ok(i + 1),
+            Some(o) => return Err(format!("step {i}: ended {o:?}")),
+            None => {}
+        }
+    }
+    Err(format!("the walk of {} actions ended without reaching the target", s.walk.actions.len()))
+}
+
+#[test]
+fn every_family_scene_escapes_along_its_walk_in_the_simulator() {
+    let spec = EnvSpec::new(SimConfig::default()).unwrap();
+    let footprint = Footprint::from_config(&RobotConfig::default());
+    for f in Family::TRAINING.into_iter().chain(Family::HELD_OUT).filter(|f| *f != Family::Corridor) {
+        let t = std::time::Instant::now();
+        let scenes = set(f, TRAIN_SALT, 16);
+        assert_eq!(scenes.len(), 16, "{}: some members could not be generated", f.as_str());
+        let mut far = 0;
+        for s in &scenes {
+            assert_eq!(s.family.as_deref(), Some(f.as_str()));
+            replay(s, &spec).unwrap_or_else(|e| panic!("{} {}: {e}", f.as_str(), s.name));
+            let d = s.start.position().distance(s.target.position());
+            assert!((0.3..=12.0).contains(&d), "{}: target {d} m away", s.name);
+            far += (d > 2.0) as usize;
+            // The file round-trips, family included.
+            let back = Scenario::from_json(&s.to_json(), &s.name, &footprint).unwrap();
+            assert_eq!(&back, s);
+        }
+        eprintln!(
+            "{:>8}: 16 scenes in {:.2} s, {far} with the target beyond 2 m",
+            f.as_str(),
+            t.elapsed().as_secs_f64()
+        );
+    }
+}
+
+#[test]
+fn families_are_deterministic_and_the_suite_differs_from_training() {
+    for f in [Family::Pocket, Family::Ring, Family::Room] {
+        let a = set(f, TRAIN_SALT, 4);
+        let b = set(f, TRAIN_SALT, 4);
+        let c = set(f, SUITE_SALT, 4);
+        assert_eq!(
+            a.iter().map(Scenario::to_json).collect::<Vec<_>>(),
+            b.iter().map(Scenario::to_json).collect::<Vec<_>>()
+        );
+        assert!(a.iter().zip(&c).all(|(x, y)| x.seed != y.seed));
+    }
+}
+
+#[test]
+fn traps_are_narrow_where_they_should_be() {
+    // Pockets and dead ends have a mouth narrower than the circumscribed diameter: the
+    // classifier (the same one as for the corridors) labels most of them N.
+    for f in [Family::Pocket, Family::DeadEnd] {
+        let scenes = set(f, TRAIN_SALT, 12);
+        let narrow = scenes.iter().filter(|s| s.labels.contains(&escape_sim::scenario::Feature::N)).count();
+        assert!(narrow >= 8, "{}: only {narrow} of 12 labelled N", f.as_str());
+    }
+}
