@@ -38,7 +38,8 @@ pub struct EvalArgs {
     /// Write the tables and every episode's result as JSON here.
     #[arg(long, default_value = "eval.json")]
     pub json: PathBuf,
-    /// Write MCAP episode logs (Foxglove) into this folder.
+    /// Write MCAP episode logs (Foxglove) into this folder (with --follow: `v<VERSION>.mcap`,
+    /// the first episode of each category, per evaluated version).
     #[arg(long, value_name = "DIR")]
     pub mcap: Option<PathBuf>,
     /// Log every K-th episode to MCAP (1 = all; each is ~0.5-2 MB).
@@ -162,16 +163,19 @@ pub fn quick_eval(
     per_category: usize,
 ) -> Result<(u64, Vec<f64>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    eval_weights(config, policy, &bytes, per_category, 1)
+    eval_weights(config, policy, &bytes, per_category, 1, None)
 }
 
 /// Greedy success per category (Table I's order) of actor weights `bytes`, and their version.
+/// With `mcap`, the first episode of each category is logged to `<mcap>/v<version>.mcap`
+/// (Foxglove), so that a follower leaves a log per evaluated version.
 pub fn eval_weights(
     config: &Config,
     policy: &escape_policy::PolicyConfig,
     bytes: &[u8],
     per_category: usize,
     threads: usize,
+    mcap: Option<&std::path::Path>,
 ) -> Result<(u64, Vec<f64>)> {
     let actions = ActionSet::new(&config.robot, &config.actions);
     let footprint = Footprint::from_config(&config.robot);
@@ -188,7 +192,22 @@ pub fn eval_weights(
     let specs = Specs::new(&config.sim())?;
     let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };
     let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
-    let results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
+    let traces: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
+    let traced = |i: usize| mcap.is_some() && i.is_multiple_of(per_category.max(1));
+    let keep = |_: &escape_eval::run::EpisodeResult, t: Option<EpisodeTrace>| {
+        if let Some(t) = t {
+            traces.lock().unwrap_or_else(|p| p.into_inner()).push(t);
+        }
+    };
+    let results = evaluate(&make, &work, threads, &traced, &keep);
+    if let Some(dir) = mcap {
+        let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
+        traces.sort_by_key(|t| t.result.episode);
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(format!("v{version}.mcap"));
+        escape_eval::mcap_log::write_episodes(&path, &test, &traces, &footprint, &config.sim())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     let rates = escape_sim::scenario::Category::ALL
         .iter()
         .map(|c| {
@@ -486,9 +505,9 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
                 continue;
             }
             last = Some(w.version);
-            let (config, policy) = (config.clone(), policy.clone());
+            let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
             let (version, rates) =
-                tokio::task::spawn_blocking(move || eval_weights(&config, &policy, &w.data, per, threads))
+                tokio::task::spawn_blocking(move || eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref()))
                     .await??;
             let total = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
             let cells: Vec<String> = rates.iter().map(|r| format!("{r:.3}")).collect();

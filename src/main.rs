@@ -55,6 +55,9 @@ enum Command {
     Actor(services::ActorCmd),
     /// Print the counters of a running service (replay, learner, actor, serve).
     Status(services::StatusArgs),
+    /// Ask a service's gRPC health service (grpc.health.v1) whether it is serving: exit 0
+    /// if SERVING, 1 otherwise, with the answer on stdout (container health checks, probes).
+    Health(services::HealthArgs),
     /// Evaluate methods on the fixed test set: Tables I and II (Markdown and JSON), MCAP logs.
     Eval(eval::EvalArgs),
     /// Serve a trained policy to robots over gRPC (escape.v1.Policy: Act and ActStream take a
@@ -89,6 +92,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Learner(a) => services::learner(a, &load()?),
         Command::Actor(a) => services::actor(a, &load()?),
         Command::Status(a) => services::status(a),
+        Command::Health(a) => services::health(a),
         Command::Eval(a) => eval::run(a, &load()?),
         Command::Serve(a) => serve::run(a, &load()?),
         Command::Scenarios(s) => scenarios::run(s, &load()?),

@@ -63,6 +63,10 @@ pub struct ServeArgs {
     /// Sampling temperature: draws from p^(1/T) renormalised (1 = the policy itself).
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
+    /// Wait for the weights file to appear (a learner that has not written its first
+    /// weights yet, as in `docker compose up`) instead of exiting.
+    #[arg(long)]
+    pub wait: bool,
 }
 
 /// The default action choice of `escape serve`.
@@ -453,6 +457,19 @@ pub async fn serve(
 
 pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> {
     escape_proto::service::init_logs();
+    if args.wait {
+        let path = weights_path(&args.checkpoint);
+        let t = std::time::Instant::now();
+        let mut said = None::<u64>;
+        while !path.is_file() {
+            let waited = t.elapsed().as_secs();
+            if said.is_none_or(|s| waited >= s + 10) {
+                tracing::info!("waiting for {} to appear ({waited} s)", path.display());
+                said = Some(waited);
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    }
     let server = Server::with_mode(config, &args.method, &args.checkpoint, args.mode, args.temperature)?;
     crate::services::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)

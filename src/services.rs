@@ -43,6 +43,57 @@ pub struct StatusArgs {
     pub json: bool,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct HealthArgs {
+    /// Address of the service (host:port).
+    #[arg(default_value = "127.0.0.1:50051")]
+    pub addr: String,
+    /// The service name to ask about ("" = the server as a whole).
+    #[arg(long, default_value = "")]
+    pub service: String,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+}
+
+/// `escape health ADDR`: the grpc.health.v1 Check of one service.
+pub fn health(args: &HealthArgs) -> Result<ExitCode> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let timeout = Duration::from_secs_f64(args.timeout.clamp(0.1, 600.0));
+    let url = escape_proto::service::endpoint_url(&args.addr);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let answer = rt.block_on(async {
+        let ch = escape_proto::service::endpoint(&url)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", args.addr))?
+            .connect_timeout(timeout)
+            .timeout(timeout)
+            .connect()
+            .await
+            .with_context(|| format!("{}: not reachable", args.addr))?;
+        let r = HealthClient::new(ch)
+            .check(HealthCheckRequest { service: args.service.clone() })
+            .await
+            .with_context(|| format!("{}: health check", args.addr))?;
+        Ok::<_, anyhow::Error>(r.into_inner().status)
+    });
+    match answer {
+        Ok(s) if s == ServingStatus::Serving as i32 => {
+            println!("{}: SERVING", args.addr);
+            Ok(ExitCode::SUCCESS)
+        }
+        Ok(s) => {
+            let name = ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().into());
+            println!("{}: {name}", args.addr);
+            Ok(ExitCode::FAILURE)
+        }
+        Err(e) => {
+            println!("{e:#}");
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
+
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
 }
@@ -132,10 +183,29 @@ pub struct ActorCmd {
     /// Serve gRPC health and status on this address (none by default).
     #[arg(long)]
     pub listen: Option<String>,
+    /// Take the actor id from a hash of the host name instead of --id: replicas of one
+    /// container spec (`docker compose up --scale actor=N`, a Deployment) then draw different
+    /// seeds without being told apart by hand. The id is logged.
+    #[arg(long, conflicts_with = "id")]
+    pub id_from_host: bool,
+}
+
+/// A stable id in 0..2^31 from the host name (FNV-1a).
+fn host_id() -> Result<u32> {
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .context("--id-from-host: the host name is unknown (no /proc/sys/kernel/hostname or $HOSTNAME)")?;
+    let h = name.trim().bytes().fold(0x811c_9dc5u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193));
+    Ok(h & 0x7fff_ffff)
 }
 
 pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
     escape_proto::service::init_logs();
+    let mut actor_args = args.actor.clone();
+    if args.id_from_host {
+        actor_args.id = host_id()?;
+        tracing::info!("actor id {} from the host name", actor_args.id);
+    }
     runtime()?.block_on(async {
         let shutdown = Shutdown::new();
         shutdown.on_signals();
@@ -160,7 +230,7 @@ pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
                     }),
             );
         }
-        crate::actor::run(args.actor.clone(), config.clone(), None, shutdown, stats).await?;
+        crate::actor::run(actor_args, config.clone(), None, shutdown, stats).await?;
         Ok(ExitCode::SUCCESS)
     })
 }

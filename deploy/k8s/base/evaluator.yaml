@@ -1,0 +1,42 @@
+# The evaluator: follows the learner's weights; a Table I row (follow.csv) and an MCAP log
+# per evaluated version on its volume claim.
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata:
+  name: logs
+spec:
+  accessModes: [ReadWriteOnce]
+  resources:
+    requests: {storage: 10Gi}
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: evaluator
+spec:
+  replicas: 1
+  strategy: {type: Recreate}
+  selector:
+    matchLabels: {app.kubernetes.io/name: evaluator}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: evaluator}
+    spec:
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, runAsNonRoot: true}
+      containers:
+        - name: evaluator
+          image: escape
+          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1"]
+          env:
+            - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
+          resources:
+            requests: {cpu: "1", memory: 1Gi}
+            limits: {cpu: "1", memory: 2Gi}
+          volumeMounts:
+            - {name: logs, mountPath: /data/logs}
+            - {name: config, mountPath: /etc/escape, readOnly: true}
+      volumes:
+        - name: logs
+          persistentVolumeClaim: {claimName: logs}
+        - name: config
+          configMap: {name: escape-config}

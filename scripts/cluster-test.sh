@@ -1,0 +1,127 @@
+#!/usr/bin/env bash
+# The training cluster for real: the image built FROM scratch from the host's binary,
+# `docker compose up` with 2 actors (deploy/ci.toml: small and fast), then faults across
+# containers, each with its figure:
+#   1. transitions flow, learner updates rise, both actors' weights versions rise, a
+#      checkpoint and an MCAP log appear on the volumes, the policy server answers Act;
+#   2. `kill` the replay and start it again: it restores its snapshot, the actors reconnect
+#      and training goes on;
+#   3. `docker network disconnect` one actor for 20 s: it catches up after reconnecting;
+#   4. `restart` the learner: it resumes from its checkpoint;
+# then `down -v`. Every wait is bounded; the whole run stops by itself.
+# Usage: scripts/cluster-test.sh [ESCAPE_BINARY] [SERVE_CLIENT_BINARY]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${1:-target/release/escape}
+CLIENT=${2:-$(dirname "$BIN")/examples/serve_client}
+export ESCAPE_CLUSTER_CONFIG=./deploy/ci.toml ESCAPE_IMAGE=escape:ci
+PROJECT=escape-ci
+if docker compose version >/dev/null 2>&1; then DC=(docker compose -p $PROJECT); else DC=(docker-compose -p $PROJECT); fi
+NET=${PROJECT}_escape
+t0=$SECONDS
+say() { echo "cluster [$((SECONDS - t0)) s]: $*"; }
+fail() {
+  say "FAILED: $*"
+  "${DC[@]}" ps || true
+  "${DC[@]}" logs --tail 30 || true
+  "${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
+  exit 1
+}
+trap '"${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true' EXIT
+
+deploy/build-image.sh "$BIN" "$ESCAPE_IMAGE"
+"${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
+"${DC[@]}" up -d --scale actor=2 2>&1 | grep -v -i deprecat || true
+say "up: $("${DC[@]}" ps -q | wc -l) containers"
+
+cid() { "${DC[@]}" ps -q "$1" | sed -n "${2:-1}p"; }
+# counter CONTAINER PORT NAME: one counter of the escape service in that container (0 if unknown).
+counter() {
+  docker exec "$1" /usr/local/bin/escape status --json "127.0.0.1:$2" 2>/dev/null |
+    python3 -c "import json,sys; print(int(json.load(sys.stdin)['counters']['$3']))" 2>/dev/null || echo 0
+}
+# wait_for SECONDS WHAT COMMAND...: run COMMAND every 2 s until it succeeds.
+wait_for() {
+  local limit=$1 what=$2
+  shift 2
+  local until=$((SECONDS + limit))
+  until "$@"; do
+    [ $SECONDS -lt $until ] || fail "timed out after $limit s waiting for $what"
+    sleep 2
+  done
+}
+learner() { cid learner; }
+replay() { cid replay; }
+a1=$(cid actor 1); a2=$(cid actor 2)
+[ -n "$a1" ] && [ -n "$a2" ] || fail "two actor containers expected"
+
+# 1. Training flows.
+flowing() {
+  [ "$(counter "$(learner)" 50052 updates)" -ge 50 ] &&
+    [ "$(counter "$a1" 50053 weights_version)" -ge 20 ] && [ "$(counter "$a2" 50053 weights_version)" -ge 20 ] &&
+    [ "$(counter "$(learner)" 50052 checkpoints)" -ge 1 ]
+}
+wait_for 420 "updates, both actors' weights and a learner checkpoint" flowing
+say "training: replay inserted $(counter "$(replay)" 50051 inserted), learner updates $(counter "$(learner)" 50052 updates), actor weights versions $(counter "$a1" 50053 weights_version) and $(counter "$a2" 50053 weights_version), learner checkpoints $(counter "$(learner)" 50052 checkpoints)"
+tmp=$(mktemp -d)
+has_files() {
+  rm -rf "$tmp/run" "$tmp/logs"
+  docker cp "$(learner):/data/run" "$tmp/run" 2>/dev/null && docker cp "$(cid evaluator):/data/logs" "$tmp/logs" 2>/dev/null &&
+    [ -s "$tmp/run/learner.ckpt" ] && [ -s "$tmp/run/actor.weights" ] && ls "$tmp"/logs/*.mcap >/dev/null 2>&1
+}
+wait_for 300 "learner.ckpt and actor.weights on the run volume and an MCAP log on the logs volume" has_files
+mcap=$(ls "$tmp"/logs/*.mcap | head -1)
+say "volumes: learner.ckpt $(stat -c %s "$tmp/run/learner.ckpt") B, actor.weights $(stat -c %s "$tmp/run/actor.weights") B, $(ls "$tmp"/logs/*.mcap | wc -l) MCAP log(s), $(basename "$mcap") $(stat -c %s "$mcap") B"
+if python3 -c "import mcap" 2>/dev/null; then
+  python3 - "$mcap" <<'PY' || fail "the evaluator's MCAP log does not read back"
+import sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    topics = {}
+    for _, channel, _ in make_reader(f).iter_messages():
+        topics[channel.topic] = topics.get(channel.topic, 0) + 1
+assert "/scan" in topics, topics
+print("cluster: MCAP read back by the mcap package:", ", ".join(f"{t} {n}" for t, n in sorted(topics.items())))
+PY
+fi
+served() { "$CLIENT" 127.0.0.1:50061 simple 1 >"$tmp/act.txt" 2>&1; }
+wait_for 120 "an Act answer from the policy server on 127.0.0.1:50061" served
+say "serve: $(tail -1 "$tmp/act.txt")"
+
+# 2. Kill the replay, start it again.
+before=$(counter "$(replay)" 50051 size)
+acked_before=$(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) ))
+"${DC[@]}" kill replay >/dev/null 2>&1
+sleep 3
+"${DC[@]}" start replay >/dev/null 2>&1
+t_start=$SECONDS
+restored() { "${DC[@]}" logs replay 2>/dev/null | grep -q "restored"; }
+wait_for 60 "the replay to restore its snapshot" restored
+restored_line=$("${DC[@]}" logs replay 2>/dev/null | grep "restored" | tail -1 | sed 's/.*restored/restored/')
+resumed_acks() { [ $(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) )) -gt "$acked_before" ]; }
+wait_for 90 "the actors to reconnect to the restarted replay" resumed_acks
+say "replay killed with $before transitions and restarted: $restored_line; actors acknowledged again $((SECONDS - t_start)) s after the start (reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
+
+# 3. Cut one actor off the network for 20 s.
+v_cut=$(counter "$a2" 50053 weights_version)
+docker network disconnect "$NET" "$a2"
+sleep 20
+lv=$(counter "$(learner)" 50052 weights_version)
+docker network connect "$NET" "$a2"
+t_con=$SECONDS
+caught_up() { [ "$(counter "$a2" 50053 weights_version)" -ge "$lv" ]; }
+wait_for 120 "the reconnected actor to catch up with the learner's weights" caught_up
+say "actor cut off for 20 s at weights v$v_cut (learner at v$lv when reconnected): caught up to v$(counter "$a2" 50053 weights_version) in $((SECONDS - t_con)) s"
+
+# 4. Restart the learner: it resumes from its checkpoint.
+u_before=$(counter "$(learner)" 50052 updates)
+"${DC[@]}" restart learner >/dev/null 2>&1
+t_re=$SECONDS
+resumed() { [ "$(counter "$(learner)" 50052 resumed_from)" -gt 0 ] && [ "$(counter "$(learner)" 50052 updates)" -gt "$(counter "$(learner)" 50052 resumed_from)" ]; }
+wait_for 120 "the restarted learner to resume and update" resumed
+say "learner restarted at $u_before updates: resumed from update $(counter "$(learner)" 50052 resumed_from), updating again $((SECONDS - t_re)) s later (now $(counter "$(learner)" 50052 updates))"
+
+"${DC[@]}" down -v --remove-orphans >/dev/null 2>&1
+trap - EXIT
+rm -rf "$tmp"
+say "passed: 4 checks, down -v"
