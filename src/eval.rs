@@ -506,9 +506,10 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
             }
             last = Some(w.version);
             let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
-            let (version, rates) =
-                tokio::task::spawn_blocking(move || eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref()))
-                    .await??;
+            let (version, rates) = tokio::task::spawn_blocking(move || {
+                eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref())
+            })
+            .await??;
             let total = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
             let cells: Vec<String> = rates.iter().map(|r| format!("{r:.3}")).collect();
             println!("| {version} | {} | **{total:.3}** |", cells.join(" | "));

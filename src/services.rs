@@ -83,7 +83,8 @@ pub fn health(args: &HealthArgs) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Ok(s) => {
-            let name = ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().into());
+            let name =
+                ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().into());
             println!("{}: {name}", args.addr);
             Ok(ExitCode::FAILURE)
         }
@@ -310,12 +311,16 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
     rt.block_on(async {
         let shutdown = Shutdown::new();
         shutdown.on_signals();
+        // The parts stop in order, each on its own signal: the actors first (their held
+        // batches are acknowledged by the still-running replay), then the learner (its final
+        // checkpoint), then the replay (its final checkpoint holds everything acknowledged).
+        let (actors_sd, learner_sd, replay_sd) = (Shutdown::new(), Shutdown::new(), Shutdown::new());
         let core = ReplayCore::start(replay_options(config, Some(plan.out.join("replay.ckpt")), plan.seed)?)?;
         let replay_listener = TcpListener::bind("127.0.0.1:0").await?;
         let replay_addr = replay_listener.local_addr()?.to_string();
         let learner_listener = TcpListener::bind("127.0.0.1:0").await?;
         let learner_addr = learner_listener.local_addr()?.to_string();
-        let replay_task = tokio::spawn(escape_replay::serve(Arc::clone(&core), replay_listener, shutdown.clone()));
+        let replay_task = tokio::spawn(escape_replay::serve(Arc::clone(&core), replay_listener, replay_sd.clone()));
         let lstats = Arc::new(LearnerStats::default());
         let learner_task = tokio::spawn(crate::learner::run(
             LearnerArgs {
@@ -329,7 +334,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
             },
             config.clone(),
             learner_listener,
-            shutdown.clone(),
+            learner_sd.clone(),
             Arc::clone(&lstats),
         ));
         let mut actor_tasks = Vec::new();
@@ -351,7 +356,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
                 },
                 config.clone(),
                 Some(Arc::clone(&tasks)),
-                shutdown.clone(),
+                actors_sd.clone(),
                 stats,
             )));
         }
@@ -452,17 +457,25 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
                 break;
             }
         }
-        eprintln!("escape train: stopping (checkpoints are written as each part stops)");
-        shutdown.trigger();
+        eprintln!("escape train: stopping the actors, then the learner, then the replay (checkpoints are written as each stops)");
+        core.admit_all();
+        actors_sd.trigger();
         let mut failed = Vec::new();
         for (i, t) in actor_tasks.into_iter().enumerate() {
             if let Err(e) = t.await? {
                 failed.push(format!("actor {i}: {e:#}"));
             }
         }
+        let (sent, acked): (u64, u64) = astats
+            .iter()
+            .map(|s| (s.sent.load(Ordering::Relaxed), s.acked.load(Ordering::Relaxed)))
+            .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        eprintln!("escape train: actors stopped ({acked} of {sent} transitions sent acknowledged)");
+        learner_sd.trigger();
         if let Err(e) = learner_task.await? {
             failed.push(format!("learner: {e:#}"));
         }
+        replay_sd.trigger();
         if let Err(e) = replay_task.await? {
             failed.push(format!("replay: {e:#}"));
         }

@@ -241,6 +241,8 @@ fn train_writes_a_run_that_eval_can_load() {
         "policy.batch=32",
         "--set",
         "scenarios.train=20",
+        "--set",
+        "families.per_family=5",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in ["learner.ckpt", "actor.weights", "curve.csv", "config.toml"] {
@@ -248,6 +250,10 @@ fn train_writes_a_run_that_eval_can_load() {
     }
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("done:") && err.contains("env steps"), "{err}");
+    // The actors stop first, while the replay still runs: everything they sent is acknowledged.
+    let line = err.lines().find(|l| l.contains("actors stopped (")).unwrap_or_else(|| panic!("{err}"));
+    let nums: Vec<u64> = line.split(['(', ' ']).filter_map(|w| w.parse().ok()).collect();
+    assert!(nums.len() == 2 && nums[0] == nums[1] && nums[1] > 0, "{line}");
     let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
     assert!(curve.lines().count() >= 2, "a header and at least one row:\n{curve}");
     // The single-loop trainer (and PPO's) still runs with --in-process; this one trains the

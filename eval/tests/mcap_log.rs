@@ -1,5 +1,8 @@
 //! MCAP episode logs read back by an independent reader: the Python `mcap` package with
-//! `mcap-protobuf-support` (installed by .ci/run). The test fails, not skips, without them.
+//! `mcap-protobuf-support` (installed by .ci/run). Where they are missing the Python half is
+//! skipped with a message saying how to enable it (`pip install -r eval/tests/requirements.txt`),
+//! so that the README's test command passes with only the Rust toolchain; under CI
+//! (`CI` set, as .ci/run runs) it is required and fails without them.
 
 use escape_eval::episodes::episodes;
 use escape_eval::method::{Baseline, Method};
@@ -42,6 +45,18 @@ fn python_mcap_reads_what_we_wrote() {
     let exp = dir.path().join("expected.json");
     std::fs::write(&exp, expected.to_string()).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_mcap.py");
+    let have_reader = Command::new("python3")
+        .args(["-c", "import mcap, mcap_protobuf"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have_reader && std::env::var_os("CI").is_none() {
+        eprintln!(
+            "SKIPPED the independent read-back: the Python packages `mcap` and `mcap-protobuf-support` \
+             are not installed (pip install -r eval/tests/requirements.txt); CI requires them"
+        );
+        own_reader_reads_back(&log, &traces);
+        return;
+    }
     let out = Command::new("python3").arg(script).arg(&log).arg(&exp).output().expect("python3 runs");
     assert!(
         out.status.success(),
@@ -53,10 +68,14 @@ fn python_mcap_reads_what_we_wrote() {
     println!("python mcap summary: {summary}");
     assert_eq!(summary["schemas"]["/scan"], "foxglove.LaserScan");
 
-    // Our own reader gives the trajectories back (for `escape scenarios render --mcap`).
-    let back = escape_eval::mcap_log::read_episodes(&log).unwrap();
+    own_reader_reads_back(&log, &traces);
+}
+
+/// Our own reader gives the trajectories back (for `escape scenarios render --mcap`).
+fn own_reader_reads_back(log: &std::path::Path, traces: &[escape_eval::run::EpisodeTrace]) {
+    let back = escape_eval::mcap_log::read_episodes(log).unwrap();
     assert_eq!(back.len(), 3);
-    for (b, t) in back.iter().zip(&traces) {
+    for (b, t) in back.iter().zip(traces) {
         assert_eq!(b.poses.len(), t.steps.len() + 1);
         let last = t.steps.last().unwrap().pose;
         let got = b.poses.last().unwrap();

@@ -67,6 +67,9 @@ pub struct ReplayCore {
     /// Set on shutdown: no more inserts (and no more acknowledgements), so that the final
     /// checkpoint holds everything that was acknowledged.
     closing: std::sync::atomic::AtomicBool,
+    /// Set while the actors of a composed trainer drain before shutdown (see
+    /// [`ReplayCore::admit_all`]): inserts no longer wait for the rate limiter.
+    unlimited: std::sync::atomic::AtomicBool,
     /// Insert batches take turns (tokio's mutex is first come, first served), so that when
     /// the rate limiter holds inserts back, every actor's batches go in in arrival order
     /// rather than one actor winning every wake-up and the others starving.
@@ -140,6 +143,7 @@ impl ReplayCore {
             }),
             changed: Notify::new(),
             closing: Default::default(),
+            unlimited: Default::default(),
             insert_turn: tokio::sync::Mutex::new(()),
             options,
         }))
@@ -149,6 +153,18 @@ impl ReplayCore {
     pub fn close(&self) {
         self.closing.store(true, std::sync::atomic::Ordering::SeqCst);
         self.changed.notify_waiters();
+    }
+
+    /// From now on inserts go in without waiting for the rate limiter (still counted by
+    /// it): a composed trainer calls this before stopping its actors, so that the batches
+    /// they hold are acknowledged rather than dropped at the flush deadline.
+    pub fn admit_all(&self) {
+        self.unlimited.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.changed.notify_waiters();
+    }
+
+    fn unlimited(&self) -> bool {
+        self.unlimited.load(std::sync::atomic::Ordering::SeqCst)
     }
 
     pub fn is_closing(&self) -> bool {
@@ -168,7 +184,8 @@ impl ReplayCore {
                 if self.is_closing() {
                     return None;
                 }
-                while done < records.len() && s.limiter.can_insert() {
+                let free = self.unlimited();
+                while done < records.len() && (free || s.limiter.can_insert()) {
                     s.table.push(&records[done]);
                     s.limiter.inserts += 1;
                     done += 1;
@@ -184,7 +201,7 @@ impl ReplayCore {
             let notified = self.changed.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            if lock(&self.state).limiter.can_insert() || self.is_closing() {
+            if lock(&self.state).limiter.can_insert() || self.is_closing() || self.unlimited() {
                 continue;
             }
             let t = Instant::now();
