@@ -119,17 +119,27 @@ impl Config {
     /// (`section.key=value`, the value in TOML syntax; a bare word is a string), then
     /// validated. Errors name the file, the key and what was wrong.
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let text = path
+            .map(|p| {
+                std::fs::read_to_string(p).with_context(|| format!("reading config file {}", p.display()))
+            })
+            .transpose()?;
+        let name = path.map(|p| p.display().to_string());
+        Self::load_text(name.as_deref().zip(text.as_deref()), overrides)
+    }
+
+    /// As [`Config::load`], the file given as (name, text): a run config embedded in the
+    /// binary reads the same way as one on disk.
+    pub fn load_text(file: Option<(&str, &str)>, overrides: &[String]) -> Result<Self> {
         let mut table: toml::Table = DEFAULT_TOML.parse().expect("the embedded default config parses");
-        if let Some(path) = path {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading config file {}", path.display()))?;
+        if let Some((name, text)) = file {
             // Parsed on its own first, so that a wrong key or type is reported at its line in
             // the user's file (every field has a default, so a partial file is complete).
-            toml::from_str::<Config>(&text).map_err(|e| anyhow!("config file {}: {e}", path.display()))?;
-            let user: toml::Table =
-                text.parse().map_err(|e| anyhow!("config file {}: {e}", path.display()))?;
+            toml::from_str::<Config>(text).map_err(|e| anyhow!("config file {name}: {e}"))?;
+            let user: toml::Table = text.parse().map_err(|e| anyhow!("config file {name}: {e}"))?;
             merge(&mut table, user);
         }
+        let path = file.map(|(name, _)| name);
         for o in overrides {
             let (key, value) = o.split_once('=').ok_or_else(|| {
                 anyhow!("--set {o:?}: expected section.key=value, e.g. --set robot.v_max=0.25")
@@ -137,8 +147,7 @@ impl Config {
             set_path(&mut table, key.trim(), parse_value(value.trim()))
                 .with_context(|| format!("--set {o:?}"))?;
         }
-        let source =
-            path.map_or_else(|| "the default config".to_string(), |p| format!("config file {}", p.display()));
+        let source = path.map_or_else(|| "the default config".to_string(), |p| format!("config file {p}"));
         let merged = toml::to_string(&table).expect("a table serialises");
         let config: Config = toml::from_str(&merged)
             .map_err(|e| anyhow!("{e}"))

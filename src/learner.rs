@@ -110,6 +110,13 @@ pub fn policy_beside(
     };
     let run = Config::load(Some(&file), &[])
         .with_context(|| format!("{} (the run config beside {})", file.display(), weights.display()))?;
+    let policy = run_policy(&run, config, &weights.display().to_string(), &file.display().to_string())?;
+    Ok(Some((policy, file)))
+}
+
+/// The network of run config `run` (read from `file`, for the weights `weights`), refused
+/// when its simulator sections differ from the config in effect.
+pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> Result<PolicyConfig> {
     let differ: Vec<&str> = [
         ("robot", run.robot != config.robot),
         ("lidar", run.lidar != config.lidar),
@@ -122,14 +129,11 @@ pub fn policy_beside(
     .collect();
     if !differ.is_empty() {
         bail!(
-            "{}: the run config beside it, {}, differs from the config in effect in [{}]; pass --config {}",
-            weights.display(),
-            file.display(),
-            differ.join("], ["),
-            file.display()
+            "{weights}: the run config beside it, {file}, differs from the config in effect in [{}]; pass --config {file}",
+            differ.join("], [")
         );
     }
-    Ok(Some((run.policy, file)))
+    Ok(run.policy.clone())
 }
 
 pub fn policy_for(config: &Config, method: &str) -> Result<PolicyConfig> {

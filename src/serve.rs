@@ -38,9 +38,12 @@ pub const MAX_BEAMS: usize = 100_000;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
-    /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one).
-    #[arg(long, default_value = "checkpoints/ours-80k/actor.weights")]
-    pub checkpoint: PathBuf,
+    /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one),
+    /// reloaded when the file changes. Default: the shipped checkpoint embedded in the
+    /// binary (checkpoints/ours-families, with its config.toml), so `escape serve` works
+    /// from any folder.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Where to serve (host:port, or a port on 127.0.0.1).
     #[arg(long, default_value = "127.0.0.1:50061")]
     pub listen: String,
@@ -100,6 +103,13 @@ pub struct Server {
     pub reloads: AtomicU64,
 }
 
+/// The shipped checkpoint, embedded: what `escape serve` answers with by default.
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../checkpoints/ours-families/actor.weights");
+/// Its run config (the network it trains).
+pub const EMBEDDED_CONFIG: &str = include_str!("../checkpoints/ours-families/config.toml");
+/// How the embedded checkpoint is named in logs and status (no such file exists).
+pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ours-families/actor.weights";
+
 fn weights_path(p: &Path) -> PathBuf {
     if p.is_dir() { p.join("actor.weights") } else { p.to_path_buf() }
 }
@@ -111,32 +121,46 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 impl Server {
     /// A server that samples by default at temperature 1.
     pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
-        Self::with_mode(config, method, checkpoint, ServeMode::Sample, 1.0)
+        Self::with_mode(config, method, Some(checkpoint), ServeMode::Sample, 1.0)
     }
 
+    /// `checkpoint` None: the embedded checkpoint ([`EMBEDDED_WEIGHTS`]), never reloaded.
     pub fn with_mode(
         config: &Config,
         method: &str,
-        checkpoint: &Path,
+        checkpoint: Option<&Path>,
         mode: ServeMode,
         temperature: f32,
     ) -> Result<Arc<Self>> {
         if !(temperature.is_finite() && temperature > 0.0) {
             bail!("--temperature {temperature}: must be finite and above 0");
         }
-        let path = weights_path(checkpoint);
-        // A run's config.toml beside the weights names its network (method included);
-        // without one, --method picks it from the config in effect.
-        let policy = match crate::learner::policy_beside(&path, config)? {
-            Some((policy, file)) => {
-                tracing::info!("network config from {}", file.display());
-                policy
-            }
-            None => crate::learner::policy_for(config, method)?,
-        };
         let shape = crate::learner::shape_of(config);
         let spec = EnvSpec::new(config.sim())?;
-        let (loaded, stamp) = load_weights(&path, &policy, &shape)?;
+        let (path, policy, loaded, stamp) = match checkpoint {
+            Some(checkpoint) => {
+                let path = weights_path(checkpoint);
+                // A run's config.toml beside the weights names its network (method included);
+                // without one, --method picks it from the config in effect.
+                let policy = match crate::learner::policy_beside(&path, config)? {
+                    Some((policy, file)) => {
+                        tracing::info!("network config from {}", file.display());
+                        policy
+                    }
+                    None => crate::learner::policy_for(config, method)?,
+                };
+                let (loaded, stamp) = load_weights(&path, &policy, &shape)?;
+                (path, policy, loaded, stamp)
+            }
+            None => {
+                let run = Config::load_text(Some((EMBEDDED_NAME, EMBEDDED_CONFIG)), &[])?;
+                let policy =
+                    crate::learner::run_policy(&run, config, EMBEDDED_NAME, "its embedded config.toml")?;
+                let (p, version) = Policy::from_weights(EMBEDDED_WEIGHTS, policy.clone(), shape)
+                    .with_context(|| EMBEDDED_NAME.to_string())?;
+                (PathBuf::from(EMBEDDED_NAME), policy, Loaded { policy: p, version }, None)
+            }
+        };
         Ok(Arc::new(Self {
             spec,
             config: policy,
@@ -457,8 +481,8 @@ pub async fn serve(
 
 pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> {
     escape_proto::service::init_logs();
-    if args.wait {
-        let path = weights_path(&args.checkpoint);
+    if let (true, Some(checkpoint)) = (args.wait, &args.checkpoint) {
+        let path = weights_path(checkpoint);
         let t = std::time::Instant::now();
         let mut said = None::<u64>;
         while !path.is_file() {
@@ -470,7 +494,8 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
             std::thread::sleep(Duration::from_millis(500));
         }
     }
-    let server = Server::with_mode(config, &args.method, &args.checkpoint, args.mode, args.temperature)?;
+    let server =
+        Server::with_mode(config, &args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
     crate::services::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;

@@ -470,3 +470,39 @@ fn the_shipped_hand_drawn_rooms_load_and_every_one_has_an_escape() {
         assert!(r["success"].as_f64().unwrap() > 0.0, "rrt@0.18 never escapes {r}");
     }
 }
+
+#[test]
+fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
+    // No --checkpoint, and a working directory without checkpoints/: the shipped weights are
+    // in the binary. `escape health` says SERVING; a wrong address says why and exits 1.
+    let dir = tempfile::tempdir().unwrap();
+    let port = 47000 + (std::process::id() % 1000) as u16;
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["serve", "--listen", &addr])
+        .current_dir(dir.path())
+        .env_remove("ESCAPE_CONFIG")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let mut ok = false;
+    while std::time::Instant::now() < deadline {
+        let o = escape(&["health", &addr]);
+        if o.status.success() {
+            assert!(String::from_utf8_lossy(&o.stdout).contains("SERVING"));
+            ok = true;
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(300));
+    }
+    let status = escape(&["status", "--json", &addr]);
+    child.kill().unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(ok, "serve never became healthy: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("embedded:checkpoints/ours-families"));
+    assert!(String::from_utf8_lossy(&status.stdout).contains("weights_version"));
+    let o = escape(&["health", "127.0.0.1:1", "--timeout", "1"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("not reachable"));
+}

@@ -308,6 +308,7 @@ pub struct FamiliesConfig {
     pub deadend: f64,
     pub ring: f64,
     pub mix: f64,
+    pub partition: f64,
 }
 
 impl Default for FamiliesConfig {
@@ -323,13 +324,14 @@ impl Default for FamiliesConfig {
             deadend: 0.1,
             ring: 0.1,
             mix: 0.1,
+            partition: 0.1,
         }
     }
 }
 
 impl FamiliesConfig {
     /// The weight of each training family, in [`crate::scenario::families::Family::TRAINING`] order.
-    pub fn weights(&self) -> [(crate::scenario::families::Family, f64); 7] {
+    pub fn weights(&self) -> [(crate::scenario::families::Family, f64); 8] {
         use crate::scenario::families::Family::*;
         [
             (Corridor, self.corridor),
@@ -339,6 +341,7 @@ impl FamiliesConfig {
             (DeadEnd, self.deadend),
             (Ring, self.ring),
             (Mix, self.mix),
+            (Partition, self.partition),
         ]
     }
 

@@ -1,6 +1,6 @@
 # The policy server for robots, behind a ClusterIP Service. It serves the shipped weights
-# in the image; point --checkpoint at a volume holding a learner's actor.weights (a
-# ReadWriteMany claim, or a copy) to serve and hot-reload a run of your own.
+# embedded in the binary; add `--checkpoint PATH` on a volume holding a learner's
+# actor.weights (a ReadWriteMany claim, or a copy) to serve and hot-reload a run of your own.
 apiVersion: v1
 kind: Service
 metadata:
@@ -28,7 +28,7 @@ spec:
       containers:
         - name: serve
           image: escape
-          args: [serve, --checkpoint, /usr/share/escape/checkpoints/ours-80k/actor.weights, --listen, "0.0.0.0:50061", --metrics, "0.0.0.0:9105"]
+          args: [serve, --listen, "0.0.0.0:50061", --metrics, "0.0.0.0:9105"]
           env:
             - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
           ports:

@@ -35,7 +35,7 @@ use parry2d::query::intersection_test;
 use parry2d::shape::{Ball, Cuboid, Shape};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::f32::consts::PI;
+use std::f32::consts::{FRAC_PI_2, PI};
 
 /// Every sub-step pose of a kept scene's walk is at least this far from every obstacle,
 /// metres (the action mask's default margin is 0.01 m).
@@ -54,11 +54,13 @@ pub enum Family {
     Doorway,
     Bed,
     Dense,
+    /// Added after the others: the discriminants (which seed each family) stay as they were.
+    Partition,
 }
 
 impl Family {
     /// The families `escape train` draws from.
-    pub const TRAINING: [Family; 7] = [
+    pub const TRAINING: [Family; 8] = [
         Family::Corridor,
         Family::Room,
         Family::Clutter,
@@ -66,6 +68,7 @@ impl Family {
         Family::DeadEnd,
         Family::Ring,
         Family::Mix,
+        Family::Partition,
     ];
     /// The out-of-distribution families: never in training.
     pub const HELD_OUT: [Family; 3] = [Family::Doorway, Family::Bed, Family::Dense];
@@ -79,6 +82,7 @@ impl Family {
             Family::DeadEnd => "deadend",
             Family::Ring => "ring",
             Family::Mix => "mix",
+            Family::Partition => "partition",
             Family::Doorway => "doorway",
             Family::Bed => "bed",
             Family::Dense => "dense",
@@ -488,6 +492,67 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             scatter(rng, &keep, w.substeps(), 1.0, n, &[2, 3, 4], &mut obstacles);
             let (walk, substeps) = w.into_walk();
             Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.2)) }
+        }
+        Family::Partition => {
+            // Rooms split by partition walls at any angle to the route, each with one to
+            // three openings 0.45-1.2 m wide (the route takes one of them), and furniture.
+            let walls = rng.random_range(1..=2);
+            let mut crossings = Vec::new();
+            for _ in 0..walls {
+                let run = uniform(rng, (0.5, 2.0));
+                w.straight(run, true);
+                crossings.push(w.pose());
+                w.straight(half.x + 0.3, true);
+                if rng.random_bool(0.6) {
+                    let away = w.pose().theta;
+                    w.face(away + uniform(rng, (-0.8, 0.8)));
+                }
+            }
+            let away = w.pose().theta;
+            let len = uniform(rng, (0.3, 2.5));
+            w.wander(rng, len, away);
+            end_turn(rng, &mut w);
+            for c in &crossings {
+                // The wall through the crossing, at up to 35 degrees off square to the route.
+                let tilt = uniform(rng, (-0.6, 0.6));
+                let along = c.theta + FRAC_PI_2 + tilt;
+                let dir = Vec2::new(along.cos(), along.sin());
+                let t = uniform(rng, (0.04, 0.1));
+                // The route's opening, widened for the tilt, and a few others along the wall.
+                let mut openings = vec![(0.0f32, uniform(rng, (0.45, 1.2)) / tilt.cos())];
+                for _ in 0..rng.random_range(0..=2) {
+                    let at = uniform(rng, (0.8, 3.0)) * if rng.random::<bool>() { 1.0 } else { -1.0 };
+                    openings.push((at, uniform(rng, (0.2, 1.0))));
+                }
+                openings.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let (lo, hi) = (-4.0f32, 4.0f32);
+                let mut from = lo;
+                for (at, width) in openings.iter().copied() {
+                    let to = at - 0.5 * width;
+                    if to - from > 0.05 {
+                        let mid = 0.5 * (from + to);
+                        obstacles.push(Obstacle::rect(
+                            c.position() + dir * mid,
+                            Vec2::new(0.5 * (to - from), t),
+                            along,
+                        ));
+                    }
+                    from = from.max(at + 0.5 * width);
+                }
+                if hi - from > 0.05 {
+                    let mid = 0.5 * (from + hi);
+                    obstacles.push(Obstacle::rect(
+                        c.position() + dir * mid,
+                        Vec2::new(0.5 * (hi - from), t),
+                        along,
+                    ));
+                }
+            }
+            let keep = KeepOut::new(w.substeps(), half, uniform(rng, (0.05, 0.25)));
+            let n = rng.random_range(2..12);
+            scatter(rng, &keep, w.substeps(), 1.0, n, &[0, 1, 2, 3, 4], &mut obstacles);
+            let (walk, substeps) = w.into_walk();
+            Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.0)) }
         }
         Family::Doorway => {
             // Cross a long wall through a door, from one room into the next.
