@@ -70,6 +70,10 @@ pub enum Bench {
         /// Transitions per sampled batch.
         #[arg(long, default_value_t = 256)]
         sample_batch: u32,
+        /// Run the replay with its write-ahead log in this folder (inserts acknowledged once
+        /// synced to disk, as `escape replay --checkpoint` does by default); default: no log.
+        #[arg(long, value_name = "DIR")]
+        wal: Option<std::path::PathBuf>,
     },
 }
 
@@ -79,8 +83,8 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
         Bench::Astar { inflation, cell } => astar(config, inflation, *cell),
         Bench::Learner { seconds } => learner(config, *seconds),
         Bench::Serve { checkpoint, seconds } => crate::serve::bench(config, checkpoint, *seconds),
-        Bench::Replay { seconds, insert_batch, sample_batch } => {
-            crate::services::bench_replay(config, *seconds, *insert_batch, *sample_batch)
+        Bench::Replay { seconds, insert_batch, sample_batch, wal } => {
+            crate::services::bench_replay(config, *seconds, *insert_batch, *sample_batch, wal.as_deref())
         }
     }
 }

@@ -45,6 +45,7 @@ pub struct ReplayConfig {
     pub priority_exponent: f64,
     pub checkpoint_every_s: u64,
     pub max_insert_batch: usize,
+    pub wal: bool,
 }
 
 impl Default for ReplayConfig {
@@ -58,6 +59,7 @@ impl Default for ReplayConfig {
             priority_exponent: 0.6,
             checkpoint_every_s: 300,
             max_insert_batch: 4096,
+            wal: true,
         }
     }
 }

@@ -120,6 +120,7 @@ pub fn replay_options(config: &Config, checkpoint: Option<PathBuf>, seed: u64) -
         checkpoint_every: Duration::from_secs(r.checkpoint_every_s.max(1)),
         seed,
         max_insert_batch: r.max_insert_batch,
+        wal: r.wal,
     })
 }
 
@@ -501,6 +502,7 @@ pub fn bench_replay(
     seconds: f64,
     insert_batch: usize,
     sample_batch: u32,
+    wal: Option<&std::path::Path>,
 ) -> Result<ExitCode> {
     use escape_proto::service::MAX_MESSAGE_BYTES;
     use escape_proto::v1::replay_client::ReplayClient;
@@ -508,6 +510,18 @@ pub fn bench_replay(
     use rand::{Rng, SeedableRng};
     use tokio_stream::StreamExt;
     let mut options = replay_options(config, None, 1)?;
+    if let Some(dir) = wal {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let ckpt = dir.join("bench-replay.ckpt");
+        for f in [ckpt.clone(), escape_replay::server::wal_path(&ckpt)] {
+            let _ = std::fs::remove_file(f);
+        }
+        options.checkpoint = Some(ckpt);
+        options.checkpoint_every = Duration::from_secs(24 * 3600);
+        options.wal = true;
+    } else {
+        options.wal = false;
+    }
     options.samples_per_insert = 0.0;
     options.min_size = 1;
     options.max_insert_batch = options.max_insert_batch.max(insert_batch);
@@ -535,12 +549,16 @@ pub fn bench_replay(
         .collect();
     let bytes = prost::Message::encoded_len(&InsertRequest { seq: 0, transitions: batch.clone() });
     println!(
-        "escape bench replay: {} beams, {} actions: {} bytes per transition on the wire, {} in the table; insert requests of {insert_batch}, samples of {sample_batch}",
+        "escape bench replay: {} beams, {} actions: {} bytes per transition on the wire, {} in the table; insert requests of {insert_batch}, samples of {sample_batch}; write-ahead log {}",
         shape.beams,
         shape.actions,
         bytes / insert_batch.max(1),
         escape_replay::table::Table::new(options.layout, 1, escape_replay::table::Sampler::Uniform)
-            .record_bytes()
+            .record_bytes(),
+        wal.map_or_else(
+            || "off".to_string(),
+            |d| format!("on, in {} (acknowledged once synced)", d.display())
+        )
     );
     runtime()?.block_on(async move {
         let core = ReplayCore::start(options)?;
@@ -556,8 +574,11 @@ pub fn bench_replay(
                     .max_encoding_message_size(MAX_MESSAGE_BYTES),
             )
         };
+        let syncs =
+            |core: &ReplayCore| core.counters().iter().find(|c| c.0 == "wal_syncs").map_or(0.0, |c| c.1);
         for clients in [1usize, 4] {
             let start_inserted = core.info().inserted;
+            let start_syncs = syncs(&core);
             let t = Instant::now();
             let mut tasks = Vec::new();
             for _ in 0..clients {
@@ -588,10 +609,19 @@ pub fn bench_replay(
             }
             let n = core.info().inserted - start_inserted;
             let dt = t.elapsed().as_secs_f64();
+            let synced = syncs(&core) - start_syncs;
             println!(
-                "insert, {clients} client(s): {:>9.0} transitions/s ({:.0} MB/s on the wire)",
+                "insert, {clients} client(s): {:>9.0} transitions/s ({:.0} MB/s on the wire){}",
                 n as f64 / dt,
-                n as f64 * (bytes / insert_batch.max(1)) as f64 / dt / 1e6
+                n as f64 * (bytes / insert_batch.max(1)) as f64 / dt / 1e6,
+                if wal.is_some() {
+                    format!(
+                        ", {synced:.0} log syncs ({:.1} requests per sync)",
+                        n as f64 / insert_batch.max(1) as f64 / synced.max(1.0)
+                    )
+                } else {
+                    String::new()
+                }
             );
         }
         for clients in [1usize, 2] {

@@ -6,6 +6,8 @@
 //!   deadlock.
 //! - [`server`]: validation on insert, waiting on the limiter, periodic and final
 //!   checkpoints, the escape.v1.Replay gRPC service.
+//! - [`wal`]: the write-ahead log: an insert is acknowledged once it is on disk (group
+//!   commit), and a restart replays the log after the last checkpoint.
 //!
 //! It knows nothing of burn or of the simulator: a transition is bytes and floats of a
 //! [`table::Layout`].
@@ -13,6 +15,7 @@
 pub mod limiter;
 pub mod server;
 pub mod table;
+pub mod wal;
 
 use escape_proto::service::{MAX_MESSAGE_BYTES, Shutdown, StatusSvc};
 use escape_proto::v1::replay_server::ReplayServer;

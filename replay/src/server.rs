@@ -37,6 +37,9 @@ pub struct ReplayOptions {
     pub seed: u64,
     /// Most transitions in one insert request.
     pub max_insert_batch: usize,
+    /// With a checkpoint path: keep a write-ahead log beside it (`<checkpoint>.wal`) and
+    /// acknowledge an insert only once it is on disk (see [`crate::wal`]).
+    pub wal: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -56,6 +59,8 @@ struct State {
     sample_blocked: Duration,
     checkpoints: u64,
     last_checkpoint: String,
+    /// Write-ahead log appends or syncs that failed (their batches not acknowledged).
+    wal_errors: u64,
     /// (time, inserted, sampled) once a second, for recent rates.
     history: VecDeque<(Instant, u64, u64)>,
 }
@@ -74,6 +79,8 @@ pub struct ReplayCore {
     /// the rate limiter holds inserts back, every actor's batches go in in arrival order
     /// rather than one actor winning every wake-up and the others starving.
     insert_turn: tokio::sync::Mutex<()>,
+    /// The write-ahead log (with a checkpoint path and `options.wal`).
+    wal: Option<crate::wal::Wal>,
     pub options: ReplayOptions,
 }
 
@@ -129,6 +136,40 @@ impl ReplayCore {
             }
             None => Table::new(options.layout, options.capacity, sampler),
         };
+        let mut table = table;
+        let wal = match options.checkpoint.as_deref().filter(|_| options.wal) {
+            Some(ckpt) => {
+                let path = wal_path(ckpt);
+                let restore = |source| StartError::Restore { path: path.display().to_string(), source };
+                let (layout, mut replayed, mut skipped) = (options.layout, 0u64, 0u64);
+                let size = crate::table::record_size(layout);
+                let found = crate::wal::read(&path, layout, |first, count, bytes| {
+                    for j in 0..count {
+                        // Keys the checkpoint already holds are skipped.
+                        if first + (j as u64) < table.inserted() {
+                            skipped += 1;
+                            continue;
+                        }
+                        crate::table::decode_record(&bytes[j * size..(j + 1) * size], layout, |r| {
+                            table.push(r);
+                        });
+                        replayed += 1;
+                    }
+                })
+                .map_err(|e| restore(e.into()))?;
+                limiter.inserts += replayed;
+                if found.entries > 0 || found.dropped_bytes > 0 {
+                    tracing::info!(
+                        "write-ahead log {}: {} entries, {replayed} transitions replayed after the checkpoint ({skipped} already in it), {} torn or corrupt bytes at the end dropped",
+                        path.display(),
+                        found.entries,
+                        found.dropped_bytes
+                    );
+                }
+                Some(crate::wal::Wal::open(&path, found.valid_bytes).map_err(|e| restore(e.into()))?)
+            }
+            None => None,
+        };
         Ok(Arc::new(Self {
             state: Mutex::new(State {
                 table,
@@ -139,12 +180,14 @@ impl ReplayCore {
                 sample_blocked: Duration::ZERO,
                 checkpoints: 0,
                 last_checkpoint: String::new(),
+                wal_errors: 0,
                 history: VecDeque::new(),
             }),
             changed: Notify::new(),
             closing: Default::default(),
             unlimited: Default::default(),
             insert_turn: tokio::sync::Mutex::new(()),
+            wal,
             options,
         }))
     }
@@ -171,12 +214,38 @@ impl ReplayCore {
         self.closing.load(std::sync::atomic::Ordering::SeqCst)
     }
 
-    /// Inserts `records` in order, waiting for the rate limiter; returns how long it waited,
-    /// or None if the replay closed before all were in (they are then not acknowledged).
+    /// Inserts `records` in order and makes them durable (the write-ahead log synced, when
+    /// there is one): returns how long it waited for the rate limiter, or None if the replay
+    /// closed (or the log failed) before all were in (they are then not acknowledged).
     pub async fn insert(&self, records: &[Record<'_>]) -> Option<Duration> {
+        let (waited, position) = self.insert_unsynced(records).await?;
+        self.sync(position).await.then_some(waited)
+    }
+
+    /// Makes everything the log holds up to `position` durable (group commit). False if
+    /// the log failed (logged and counted).
+    pub async fn sync(&self, position: u64) -> bool {
+        let Some(wal) = &self.wal else { return true };
+        match wal.sync_through(position).await {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::error!(
+                    "write-ahead log {}: sync failed: {e}; not acknowledging",
+                    wal.path().display()
+                );
+                lock(&self.state).wal_errors += 1;
+                false
+            }
+        }
+    }
+
+    /// As [`ReplayCore::insert`], without waiting for the log's sync: returns the wait and
+    /// the log position to pass to [`ReplayCore::sync`] before acknowledging.
+    pub async fn insert_unsynced(&self, records: &[Record<'_>]) -> Option<(Duration, u64)> {
         let _turn = self.insert_turn.lock().await;
         let mut done = 0;
         let mut waited = Duration::ZERO;
+        let mut position = 0;
         loop {
             let before = done;
             {
@@ -185,10 +254,26 @@ impl ReplayCore {
                     return None;
                 }
                 let free = self.unlimited();
+                let first_key = s.table.inserted();
                 while done < records.len() && (free || s.limiter.can_insert()) {
                     s.table.push(&records[done]);
                     s.limiter.inserts += 1;
                     done += 1;
+                }
+                if let Some(wal) = &self.wal
+                    && done > before
+                {
+                    match wal.append(first_key, &records[before..done]) {
+                        Ok(p) => position = p,
+                        Err(e) => {
+                            tracing::error!(
+                                "write-ahead log {}: append failed: {e}; not acknowledging",
+                                wal.path().display()
+                            );
+                            s.wal_errors += 1;
+                            return None;
+                        }
+                    }
                 }
             }
             if done > before {
@@ -211,7 +296,7 @@ impl ReplayCore {
         if !waited.is_zero() {
             lock(&self.state).insert_blocked += waited;
         }
-        Some(waited)
+        Some((waited, position))
     }
 
     /// Samples `n` transitions once the limiter allows, or fails after `timeout`.
@@ -310,6 +395,12 @@ impl ReplayCore {
         let path = self.options.checkpoint.as_deref().ok_or("this replay has no --checkpoint path")?;
         let mut s = lock(&self.state);
         let (items, bytes) = write_checkpoint(path, &s).map_err(|e| format!("{}: {e}", path.display()))?;
+        // The checkpoint (synced, renamed) holds everything the log does: empty it, with
+        // the lock still held so that no insert lands in between.
+        if let Some(wal) = &self.wal {
+            wal.truncate()
+                .map_err(|e| format!("{}: emptying after the checkpoint: {e}", wal.path().display()))?;
+        }
         s.checkpoints += 1;
         s.last_checkpoint = path.display().to_string();
         Ok((path.display().to_string(), items, bytes))
@@ -362,8 +453,26 @@ impl ReplayCore {
             ("insert_blocked_seconds".into(), i.insert_blocked_seconds),
             ("sample_blocked_seconds".into(), i.sample_blocked_seconds),
             ("checkpoints".into(), i.checkpoints as f64),
+            ("wal_enabled".into(), self.wal.is_some() as u8 as f64),
+            (
+                "wal_syncs".into(),
+                self.wal.as_ref().map_or(0, |w| w.syncs.load(std::sync::atomic::Ordering::Relaxed)) as f64,
+            ),
+            (
+                "wal_entries".into(),
+                self.wal.as_ref().map_or(0, |w| w.entries.load(std::sync::atomic::Ordering::Relaxed)) as f64,
+            ),
+            ("wal_bytes".into(), self.wal.as_ref().map_or(0, |w| w.len()) as f64),
+            ("wal_errors".into(), lock(&self.state).wal_errors as f64),
         ]
     }
+}
+
+/// The write-ahead log beside a checkpoint: `<checkpoint>.wal`.
+pub fn wal_path(checkpoint: &Path) -> PathBuf {
+    let mut name = checkpoint.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".wal");
+    checkpoint.with_file_name(name)
 }
 
 fn write_checkpoint(path: &Path, s: &State) -> std::io::Result<(u64, u64)> {
@@ -484,12 +593,13 @@ impl Replay for ReplayService {
         let core = Arc::clone(&self.core);
         let shutdown = self.shutdown.clone();
         let (tx, rx) = mpsc::channel(64);
+        let (acks_tx, mut acks_rx) = mpsc::channel::<Result<(InsertAck, u64), Status>>(64);
         tokio::spawn(async move {
             loop {
                 let next = tokio::select! {
                     m = inbound.next() => m,
                     _ = shutdown.wait() => {
-                        let _ = tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
+                        let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
                         break;
                     }
                 };
@@ -503,7 +613,7 @@ impl Replay for ReplayService {
                 };
                 let layout = core.options.layout;
                 if msg.transitions.len() > core.options.max_insert_batch {
-                    let _ = tx
+                    let _ = acks_tx
                         .send(Err(Status::invalid_argument(format!(
                             "transitions: {} in one request, at most {} (replay.max_insert_batch)",
                             msg.transitions.len(),
@@ -531,17 +641,40 @@ impl Replay for ReplayService {
                     );
                     core.note_rejected(rejected.len() as u64);
                 }
-                if core.insert(&records).await.is_none() {
-                    let _ = tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
+                let Some((_, position)) = core.insert_unsynced(&records).await else {
+                    let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
                     break;
-                }
+                };
                 let ack = InsertAck {
                     seq: msg.seq,
                     accepted: records.len() as u32,
                     rejected,
                     table_size: lock(&core.state).table.len() as u64,
                 };
-                if tx.send(Ok(ack)).await.is_err() {
+                // Acknowledged once durable, in order, while the next batch goes in: batches
+                // in flight share the log's syncs.
+                if acks_tx.send(Ok((ack, position))).await.is_err() {
+                    break;
+                }
+            }
+        });
+        let core = Arc::clone(&self.core);
+        tokio::spawn(async move {
+            while let Some(item) = acks_rx.recv().await {
+                let msg = match item {
+                    Ok((ack, position)) => {
+                        if core.sync(position).await {
+                            Ok(ack)
+                        } else {
+                            Err(Status::unavailable(
+                                "the replay could not make the batch durable (write-ahead log)",
+                            ))
+                        }
+                    }
+                    Err(e) => Err(e),
+                };
+                let stop = msg.is_err();
+                if tx.send(msg).await.is_err() || stop {
                     break;
                 }
             }

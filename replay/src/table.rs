@@ -319,12 +319,20 @@ impl Table {
     }
 
     /// Writes the table, with `extra` counters (the rate limiter's), in the checkpoint
-    /// format: `b"ESCR"`, format 1 (u32), beams, actions, next key, items (u64 each), the
+    /// format: `b"ESCR"`, format 2 (u32), beams, actions, next key, items (u64 each), the
     /// extra counters (count u32, then name length u16, name, value f64), then the items
-    /// oldest first, each field little-endian.
+    /// oldest first, each field little-endian ([`encode_record`]), then the CRC32C of every
+    /// byte before it (u32). Format 1 (round 1) had no checksum.
     pub fn write_to(&self, w: &mut impl Write, extra: &[(&str, f64)]) -> std::io::Result<()> {
+        let mut w = Crc32cWriter { inner: w, crc: 0 };
+        self.write_body(&mut w, extra)?;
+        let crc = w.crc;
+        w.inner.write_all(&crc.to_le_bytes())
+    }
+
+    fn write_body(&self, w: &mut impl Write, extra: &[(&str, f64)]) -> std::io::Result<()> {
         w.write_all(b"ESCR")?;
-        w.write_all(&1u32.to_le_bytes())?;
+        w.write_all(&CHECKPOINT_FORMAT.to_le_bytes())?;
         for v in [self.layout.beams as u64, self.layout.actions as u64, self.next_key, self.len as u64] {
             w.write_all(&v.to_le_bytes())?;
         }
@@ -341,18 +349,7 @@ impl Table {
                 return;
             }
             buf.clear();
-            buf.extend_from_slice(r.lidar_q16);
-            buf.extend_from_slice(r.next_lidar_q16);
-            for x in r.target.iter().chain(r.next_target) {
-                buf.extend_from_slice(&x.to_le_bytes());
-            }
-            buf.extend_from_slice(r.mask_q8);
-            buf.extend_from_slice(r.next_mask_q8);
-            buf.push(r.action);
-            buf.extend_from_slice(&r.reward.to_le_bytes());
-            buf.push(r.terminated as u8);
-            buf.extend_from_slice(&r.weights_version.to_le_bytes());
-            buf.extend_from_slice(&r.priority.to_le_bytes());
+            encode_record(&r, &mut buf);
             result = w.write_all(&buf);
         });
         result
@@ -367,6 +364,30 @@ impl Table {
         capacity: usize,
         sampler: Sampler,
     ) -> Result<(Self, Vec<(String, f64)>), TableError> {
+        let mut r = Crc32cReader { inner: r, crc: 0 };
+        let (t, extra, format) = Self::read_body(&mut r, layout, capacity, sampler)?;
+        if format >= 2 {
+            let computed = r.crc;
+            let mut b = [0u8; 4];
+            r.inner
+                .read_exact(&mut b)
+                .map_err(|_| TableError::Format("is truncated (no checksum at the end)".into()))?;
+            let stored = u32::from_le_bytes(b);
+            if stored != computed {
+                return Err(TableError::Format(format!(
+                    "is corrupt: the CRC32C of its items is {computed:08x}, the file says {stored:08x}; refusing to load it"
+                )));
+            }
+        }
+        Ok((t, extra))
+    }
+
+    fn read_body(
+        r: &mut impl Read,
+        layout: Layout,
+        capacity: usize,
+        sampler: Sampler,
+    ) -> Result<(Self, Vec<(String, f64)>, u32), TableError> {
         let mut magic = [0u8; 4];
         r.read_exact(&mut magic).map_err(|_| TableError::Format("is empty or truncated".into()))?;
         if &magic != b"ESCR" {
@@ -383,8 +404,10 @@ impl Table {
             Ok(u64::from_le_bytes(b))
         };
         let format = u32_(r)?;
-        if format != 1 {
-            return Err(TableError::Format(format!("has format {format}; this build reads format 1")));
+        if format != 1 && format != CHECKPOINT_FORMAT {
+            return Err(TableError::Format(format!(
+                "has format {format}; this build reads formats 1 and {CHECKPOINT_FORMAT}"
+            )));
         }
         let (beams, actions) = (u64_(r)?, u64_(r)?);
         if beams != layout.beams as u64 {
@@ -418,46 +441,109 @@ impl Table {
         let mut t = Table::new(layout, capacity, sampler);
         // Keys continue from the writer's: the first item read gets key next_key - items.
         t.next_key = next_key - items;
-        let (b, a) = (layout.beams, layout.actions);
-        let size = 2 * (2 * b + 4 * TARGET_LEN + a) + 1 + 4 + 1 + 8 + 4;
-        let mut buf = vec![0u8; size];
-        let f32s = |s: &[u8]| -> Vec<f32> {
-            s.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect()
-        };
+        let mut buf = vec![0u8; record_size(layout)];
         for n in 0..items {
             r.read_exact(&mut buf)
                 .map_err(|_| TableError::Format(format!("is truncated at item {n} of {items}")))?;
-            let mut at = 0;
-            let mut take = |len: usize| {
-                let s = &buf[at..at + len];
-                at += len;
-                s
-            };
-            let lidar = take(2 * b);
-            let next_lidar = take(2 * b);
-            let targets = f32s(take(8 * TARGET_LEN));
-            let mask = take(a);
-            let next_mask = take(a);
-            let action = take(1)[0];
-            let reward = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
-            let terminated = take(1)[0] != 0;
-            let version = u64::from_le_bytes(take(8).try_into().expect("8 bytes"));
-            let priority = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
-            t.push(&Record {
-                lidar_q16: lidar,
-                target: &targets[..TARGET_LEN],
-                mask_q8: mask,
-                action,
-                reward,
-                terminated,
-                next_lidar_q16: next_lidar,
-                next_target: &targets[TARGET_LEN..],
-                next_mask_q8: next_mask,
-                weights_version: version,
-                priority,
+            decode_record(&buf, layout, |rec| {
+                t.push(rec);
             });
         }
-        Ok((t, extra))
+        Ok((t, extra, format))
+    }
+}
+
+/// The checkpoint format this build writes.
+pub const CHECKPOINT_FORMAT: u32 = 2;
+
+/// Bytes of one record in checkpoints and the write-ahead log.
+pub fn record_size(layout: Layout) -> usize {
+    2 * (2 * layout.beams + 4 * TARGET_LEN + layout.actions) + 1 + 4 + 1 + 8 + 4
+}
+
+/// One record, little-endian: lidar, next lidar (u16 each), target and next target (f32),
+/// mask and next mask (u8), action (u8), reward (f32), terminated (u8), weights version
+/// (u64), priority (f32).
+pub fn encode_record(r: &Record, buf: &mut Vec<u8>) {
+    buf.extend_from_slice(r.lidar_q16);
+    buf.extend_from_slice(r.next_lidar_q16);
+    for x in r.target.iter().chain(r.next_target) {
+        buf.extend_from_slice(&x.to_le_bytes());
+    }
+    buf.extend_from_slice(r.mask_q8);
+    buf.extend_from_slice(r.next_mask_q8);
+    buf.push(r.action);
+    buf.extend_from_slice(&r.reward.to_le_bytes());
+    buf.push(r.terminated as u8);
+    buf.extend_from_slice(&r.weights_version.to_le_bytes());
+    buf.extend_from_slice(&r.priority.to_le_bytes());
+}
+
+/// Decodes one record of [`record_size`] bytes and hands it to `f`.
+pub fn decode_record(buf: &[u8], layout: Layout, f: impl FnOnce(&Record)) {
+    let (b, a) = (layout.beams, layout.actions);
+    let mut at = 0;
+    let mut take = |len: usize| {
+        let s = &buf[at..at + len];
+        at += len;
+        s
+    };
+    let lidar = take(2 * b);
+    let next_lidar = take(2 * b);
+    let targets: Vec<f32> = take(8 * TARGET_LEN)
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect();
+    let mask = take(a);
+    let next_mask = take(a);
+    let action = take(1)[0];
+    let reward = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
+    let terminated = take(1)[0] != 0;
+    let version = u64::from_le_bytes(take(8).try_into().expect("8 bytes"));
+    let priority = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
+    f(&Record {
+        lidar_q16: lidar,
+        target: &targets[..TARGET_LEN],
+        mask_q8: mask,
+        action,
+        reward,
+        terminated,
+        next_lidar_q16: next_lidar,
+        next_target: &targets[TARGET_LEN..],
+        next_mask_q8: next_mask,
+        weights_version: version,
+        priority,
+    });
+}
+
+/// A writer that keeps the CRC32C of what went through it.
+struct Crc32cWriter<'a, W: Write> {
+    inner: &'a mut W,
+    crc: u32,
+}
+
+impl<W: Write> Write for Crc32cWriter<'_, W> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(b)?;
+        self.crc = crc32c::crc32c_append(self.crc, &b[..n]);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// A reader that keeps the CRC32C of what went through it.
+struct Crc32cReader<'a, R: Read> {
+    inner: &'a mut R,
+    crc: u32,
+}
+
+impl<R: Read> Read for Crc32cReader<'_, R> {
+    fn read(&mut self, b: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(b)?;
+        self.crc = crc32c::crc32c_append(self.crc, &b[..n]);
+        Ok(n)
     }
 }
 

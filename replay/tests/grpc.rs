@@ -28,6 +28,7 @@ fn options(dir: &std::path::Path) -> ReplayOptions {
         checkpoint_every: Duration::from_secs(3600),
         seed: 1,
         max_insert_batch: 16,
+        wal: true,
     }
 }
 
