@@ -28,7 +28,7 @@ until ge "$(counter $LP updates)" 100 && ge "$(counter $AP weights_version)" 60 
 done
 inserted=$(counter $RP inserted); updates=$(counter $LP updates); version=$(counter $AP weights_version)
 acked=$(counter $AP transitions_acked)
-curl -sf "127.0.0.1:$((RP + 100))/metrics" | grep -q '^escape_replay_inserted ' || { echo "smoke: no Prometheus metrics"; exit 1; }
+curl -sf "127.0.0.1:$((RP + 100))/metrics" | grep -q '^escape_replay_inserted_total ' || { echo "smoke: no Prometheus metrics"; exit 1; }
 echo "smoke: replay inserted $inserted, actor acked $acked, learner updates $updates, actor weights version $version, checkpoints written"
 for p in "${pids[@]}"; do kill -TERM "$p"; done
 for p in "${pids[@]}"; do wait "$p" || { echo "smoke: a process exited non-zero on SIGTERM"; tail -n 20 "$DIR"/*.log; exit 1; }; done

@@ -71,6 +71,8 @@ pub struct ActorStats {
     pub acked: AtomicU64,
     pub rejected: AtomicU64,
     pub reconnects: AtomicU64,
+    /// Weights versions refused (another network config): the actor then stops.
+    pub weights_refused: AtomicU64,
     pub recent: Mutex<Outcomes>,
 }
 
@@ -92,6 +94,7 @@ impl ActorStats {
             ("transitions_acked".into(), g(&self.acked)),
             ("transitions_rejected".into(), g(&self.rejected)),
             ("reconnects".into(), g(&self.reconnects)),
+            ("weights_refused".into(), g(&self.weights_refused)),
             ("recent_episodes".into(), n as f64),
             ("recent_success_rate".into(), rate),
         ]
@@ -417,6 +420,7 @@ pub async fn run(
                     && w.version != version
                 {
                     if w.config_hash != hash {
+                        stats.weights_refused.fetch_add(1, Ordering::Relaxed);
                         bail!(
                             "the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
                              start both with the same config and --method",
@@ -491,6 +495,12 @@ pub async fn run(
         })?
     };
     let r = tokio::task::spawn_blocking(move || thread.join()).await?;
+    if let Ok(Err(e)) = &r {
+        // Say so at once and stop (the sender flushes, the follower ends), rather than
+        // keep answering health checks with nothing stepping.
+        tracing::error!("actor {}: {e:#}; stopping", args.id);
+        shutdown.trigger();
+    }
     // The environment thread is done: the sender flushes what is left.
     let _ = sender.await;
     if args.max_steps > 0 {

@@ -101,6 +101,8 @@ pub struct Server {
     pub nonfinite: AtomicU64,
     pub invalid: AtomicU64,
     pub reloads: AtomicU64,
+    /// Weights files that changed (or went away) and could not be loaded.
+    pub reload_failures: AtomicU64,
 }
 
 /// The shipped checkpoint, embedded: what `escape serve` answers with by default.
@@ -175,6 +177,7 @@ impl Server {
             nonfinite: AtomicU64::new(0),
             invalid: AtomicU64::new(0),
             reloads: AtomicU64::new(0),
+            reload_failures: AtomicU64::new(0),
         }))
     }
 
@@ -189,9 +192,23 @@ impl Server {
     /// Reloads the weights if the file changed; a bad file is logged and the old weights stay.
     pub fn reload_if_changed(&self) {
         let stamp = std::fs::metadata(&self.path).and_then(|m| m.modified()).ok();
-        if stamp.is_none() || stamp == *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) {
+        let mut last = self.stamp.lock().unwrap_or_else(|p| p.into_inner());
+        if stamp.is_none() {
+            // The file went away (or never was: the embedded checkpoint): say so once.
+            if last.take().is_some() {
+                self.reload_failures.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "{} is gone; still serving weights version {}",
+                    self.path.display(),
+                    self.version()
+                );
+            }
             return;
         }
+        if stamp == *last {
+            return;
+        }
+        drop(last);
         let old = self.version();
         match self.load() {
             Ok(v) => {
@@ -199,6 +216,7 @@ impl Server {
                 tracing::info!("reloaded {}: weights version {old} -> {v}", self.path.display());
             }
             Err(e) => {
+                self.reload_failures.fetch_add(1, Ordering::Relaxed);
                 // Remember the stamp so that a half-written file is retried only once it changes.
                 *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) = stamp;
                 tracing::warn!("not reloading: {e:#}; still serving version {old}");
@@ -381,6 +399,7 @@ impl Server {
             ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
             ("reloads".into(), self.reloads.load(Ordering::Relaxed) as f64),
             ("nonfinite_outputs".into(), self.nonfinite.load(Ordering::Relaxed) as f64),
+            ("reload_failures".into(), self.reload_failures.load(Ordering::Relaxed) as f64),
             ("weights_version".into(), self.version() as f64),
         ]
     }
@@ -440,10 +459,20 @@ pub async fn serve(
 ) -> Result<()> {
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_serving::<PolicyServer<PolicySvc>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(escape_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection lists what this port serves (not the Replay and Learner services that
+    // share the proto file), in both versions clients use: v1 and v1alpha (grpcurl, and
+    // grpcio-reflection's own client, ask v1alpha).
+    let reflection = || {
+        let mut b = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(escape_proto::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
+        for name in ["escape.v1.Policy", "escape.v1.StatusService", "grpc.health.v1.Health"] {
+            b = b.with_service_name(name);
+        }
+        b
+    };
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+    let reflection = reflection().build_v1()?;
     if reload_every > 0.0 {
         let (s, stop) = (Arc::clone(&server), shutdown.clone());
         tokio::spawn(async move {
@@ -465,6 +494,7 @@ pub async fn serve(
     escape_proto::service::server()
         .add_service(health_svc)
         .add_service(reflection)
+        .add_service(reflection_v1alpha)
         .add_service(StatusSvc::server("serve", counters))
         .add_service(
             PolicyServer::new(PolicySvc(server))

@@ -478,8 +478,9 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let port = 47000 + (std::process::id() % 1000) as u16;
     let addr = format!("127.0.0.1:{port}");
+    let metrics = format!("127.0.0.1:{}", port + 1);
     let mut child = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["serve", "--listen", &addr])
+        .args(["serve", "--listen", &addr, "--metrics", &metrics])
         .current_dir(dir.path())
         .env_remove("ESCAPE_CONFIG")
         .stderr(std::process::Stdio::piped())
@@ -497,6 +498,28 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
         std::thread::sleep(std::time::Duration::from_millis(300));
     }
     let status = escape(&["status", "--json", &addr]);
+    // Its metrics, read by the Prometheus client's own parser: monotonic counts are
+    // counters (`_total`), the rest gauges, each with a HELP line.
+    let have = Command::new("python3")
+        .args(["-c", "import prometheus_client"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if have || std::env::var_os("CI").is_some() {
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/read_metrics.py");
+        let o = Command::new("python3").arg(script).arg(&metrics).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        // The parser strips `_total` from a counter family's name.
+        for c in ["escape_serve_requests", "escape_serve_reload_failures", "escape_serve_invalid_requests"] {
+            assert_eq!(m[c][0], "counter", "{c}: {m}");
+            assert_eq!(m[c][2], true, "{c} has no HELP: {m}");
+        }
+        assert_eq!(m["escape_serve_weights_version"][0], "gauge", "{m}");
+    } else {
+        eprintln!(
+            "SKIPPED the Prometheus parser check: pip install -r eval/tests/requirements.txt (CI requires it)"
+        );
+    }
     child.kill().unwrap();
     let out = child.wait_with_output().unwrap();
     assert!(ok, "serve never became healthy: {}", String::from_utf8_lossy(&out.stderr));

@@ -263,3 +263,54 @@ fn a_deadlocking_rate_limiter_is_refused_at_start() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("replay.error_buffer") && err.contains("error_buffer >= 136"), "{err}");
 }
+
+#[test]
+fn an_actor_given_weights_of_another_network_says_so_and_stops() {
+    // The learner trains a smaller network (policy.d_model=32) than the actor's config: the
+    // actor must not freeze quietly. It logs the two config hashes and exits non-zero.
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path();
+    let (rp, lp) = (free_port(), free_port());
+    let _replay =
+        Proc::start("replay", &s(&["replay", "--listen", &rp.to_string(), "--checkpoint", "none"]), logs);
+    let _learner = Proc::start(
+        "learner",
+        &s(&[
+            "learner",
+            "--set",
+            "policy.d_model=32",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--listen",
+            &lp.to_string(),
+            "--out",
+            dir.path().join("run").to_str().unwrap(),
+        ]),
+        logs,
+    );
+    let mut actor = Proc::start(
+        "actor0",
+        &s(&["actor", "--replay", &format!("127.0.0.1:{rp}"), "--learner", &format!("127.0.0.1:{lp}")]),
+        logs,
+    );
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = actor.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t.elapsed().as_secs() < 60,
+            "the actor kept running on weights it cannot use:\n{}",
+            tail(logs, "actor0")
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(!status.success());
+    let log = tail(logs, "actor0");
+    assert!(log.contains("config hash") && log.contains("same config"), "{log}");
+    eprintln!(
+        "the actor stopped after {:.1} s: {}",
+        t.elapsed().as_secs_f64(),
+        log.lines().rev().find(|l| l.contains("config hash")).unwrap_or("")
+    );
+}

@@ -279,7 +279,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    let mut r = ServerReflectionClient::new(ch);
+    let mut r = ServerReflectionClient::new(ch.clone());
     let req = tonic_reflection::pb::v1::ServerReflectionRequest {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
@@ -294,4 +294,25 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     for want in ["escape.v1.Policy", "grpc.health.v1.Health", "escape.v1.StatusService"] {
         assert!(names.iter().any(|n| n == want), "{want} not listed: {names:?}");
     }
+    // Only what this port serves: not the Replay and Learner services of the same proto.
+    for not in ["escape.v1.Replay", "escape.v1.Learner"] {
+        assert!(!names.iter().any(|n| n == not), "{not} listed on the policy port: {names:?}");
+    }
+    // The v1alpha protocol answers the same (grpcurl and grpcio-reflection's client ask it).
+    use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient as AlphaClient;
+    use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest as AlphaRequest;
+    use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse as AlphaResponse;
+    let mut r = AlphaClient::new(ch);
+    let req = tonic_reflection::pb::v1alpha::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(AlphaRequest::ListServices(String::new())),
+    };
+    let mut resp = r.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+    let Some(AlphaResponse::ListServicesResponse(list)) =
+        resp.message().await.unwrap().unwrap().message_response
+    else {
+        panic!("no v1alpha service list")
+    };
+    let alpha: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(alpha.iter().any(|n| n == "escape.v1.Policy"), "{alpha:?}");
 }

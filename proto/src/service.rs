@@ -110,12 +110,52 @@ impl StatusService for StatusSvc {
     }
 }
 
-/// Counters in the Prometheus text exposition format, as `escape_<role>_<name>`.
+/// The status counters that only ever grow (Prometheus counters, exported with `_total`);
+/// every other one is a gauge. With the help line of each.
+const MONOTONIC: &[(&str, &str)] = &[
+    ("requests", "Act requests answered or refused"),
+    ("invalid_requests", "requests refused as invalid (INVALID_ARGUMENT)"),
+    ("reloads", "weights files reloaded"),
+    ("reload_failures", "weights files that changed but could not be loaded (the old weights stay)"),
+    ("nonfinite_outputs", "answers refused because the network's output was not finite"),
+    ("inserted", "transitions inserted into the table"),
+    ("sampled", "transitions sampled from the table"),
+    ("evicted", "transitions evicted (FIFO)"),
+    ("rejected", "transitions rejected by validation"),
+    ("checkpoints", "checkpoints written"),
+    ("wal_syncs", "write-ahead log syncs (fdatasync)"),
+    ("wal_entries", "write-ahead log entries appended"),
+    ("wal_errors", "write-ahead log appends or syncs that failed"),
+    ("updates", "SAC updates"),
+    ("env_steps", "environment steps"),
+    ("episodes", "episodes finished"),
+    ("guided_steps", "steps taken by the A* guide"),
+    ("weights_updates", "weights versions received"),
+    ("transitions_sent", "transitions sent to the replay"),
+    ("transitions_acked", "transitions acknowledged by the replay"),
+    ("transitions_rejected", "transitions the replay rejected"),
+    ("reconnects", "reconnections after a lost connection"),
+    ("weights_refused", "weights versions refused (another network config)"),
+];
+
+/// Counters in the Prometheus text exposition format, as `escape_<role>_<name>`: a HELP
+/// and a TYPE line each, monotonic counts as counters named `..._total`, the rest gauges.
 pub fn prometheus_text(role: &str, counters: &Counters) -> String {
     let mut s = String::new();
     for (name, v) in counters {
-        let n = format!("escape_{role}_{name}");
-        s.push_str(&format!("# TYPE {n} gauge\n{n} {v}\n"));
+        match MONOTONIC.iter().find(|(m, _)| m == name) {
+            Some((_, help)) => {
+                let n = format!("escape_{role}_{name}_total");
+                s.push_str(&format!("# HELP {n} {help}.\n# TYPE {n} counter\n{n} {v}\n"));
+            }
+            None => {
+                let n = format!("escape_{role}_{name}");
+                let help = name.replace('_', " ");
+                s.push_str(&format!(
+                    "# HELP {n} {role} {help} (as `escape status` shows it).\n# TYPE {n} gauge\n{n} {v}\n"
+                ));
+            }
+        }
     }
     s
 }
@@ -230,8 +270,12 @@ mod tests {
 
     #[test]
     fn prometheus_names_and_addresses() {
-        let t = prometheus_text("replay", &vec![("size".into(), 3.0)]);
-        assert_eq!(t, "# TYPE escape_replay_size gauge\nescape_replay_size 3\n");
+        let t = prometheus_text("replay", &vec![("size".into(), 3.0), ("inserted".into(), 7.0)]);
+        assert_eq!(
+            t,
+            "# HELP escape_replay_size replay size (as `escape status` shows it).\n# TYPE escape_replay_size gauge\nescape_replay_size 3\n\
+             # HELP escape_replay_inserted_total transitions inserted into the table.\n# TYPE escape_replay_inserted_total counter\nescape_replay_inserted_total 7\n"
+        );
         assert_eq!(parse_listen("9000").unwrap().to_string(), "127.0.0.1:9000");
         assert_eq!(parse_listen("0.0.0.0:1").unwrap().to_string(), "0.0.0.0:1");
         assert!(parse_listen("localhost").unwrap_err().contains("localhost"));

@@ -642,8 +642,16 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("lidar beams 4"), "{e}");
-        let e = Table::read_from(&mut &bytes[..bytes.len() - 3], L, 4, Sampler::Uniform).err().unwrap();
+        let e = Table::read_from(&mut &bytes[..bytes.len() - 7], L, 4, Sampler::Uniform).err().unwrap();
         assert!(e.to_string().contains("truncated at item 3 of 4"), "{e}");
+        let e = Table::read_from(&mut &bytes[..bytes.len() - 2], L, 4, Sampler::Uniform).err().unwrap();
+        assert!(e.to_string().contains("no checksum"), "{e}");
+        // One flipped bit anywhere in the items is caught by the checksum.
+        let mut flipped = bytes.clone();
+        let at = flipped.len() - 20;
+        flipped[at] ^= 0x10;
+        let e = Table::read_from(&mut flipped.as_slice(), L, 4, Sampler::Uniform).err().unwrap();
+        assert!(e.to_string().contains("corrupt") && e.to_string().contains("CRC32C"), "{e}");
         let e = Table::read_from(&mut &b"nope"[..], L, 4, Sampler::Uniform).err().unwrap();
         assert!(e.to_string().contains("ESCR"), "{e}");
     }

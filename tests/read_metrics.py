@@ -1,0 +1,16 @@
+#!/usr/bin/env python3
+"""Fetches http://ADDR/metrics and parses it with the Prometheus client's own text parser
+(an independent reader). Prints JSON: {name: [type, value]} per metric family; exits
+non-zero if the text does not parse. Usage: read_metrics.py ADDR"""
+import json
+import sys
+import urllib.request
+
+from prometheus_client.parser import text_string_to_metric_families
+
+text = urllib.request.urlopen("http://%s/metrics" % sys.argv[1], timeout=5).read().decode()
+out = {}
+for fam in text_string_to_metric_families(text):
+    samples = list(fam.samples)
+    out[fam.name] = [fam.type, samples[0].value if samples else None, bool(fam.documentation)]
+print(json.dumps(out))
