@@ -105,7 +105,7 @@ impl ActorStats {
 /// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
 /// generated on `threads` threads.
 pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
-    use escape_sim::scenario::families::{Family, TRAIN_SALT, family_set};
+    use escape_sim::scenario::families::{Configs, Family, TRAIN_SALT, family_set};
     let cats: Vec<Category> = categories
         .iter()
         .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
@@ -136,9 +136,7 @@ pub fn training_tasks(config: &Config, categories: &[String], threads: usize) ->
                     fam.seed,
                     TRAIN_SALT,
                     fam.per_family,
-                    &config.robot,
-                    &config.actions,
-                    &config.scenarios,
+                    Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
                     threads,
                 )
                 .iter()

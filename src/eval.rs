@@ -268,7 +268,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         for sampled in modes {
             let name = match sampled {
                 None => format!("policy:{run}"),
-                Some(t) if t == 1.0 => format!("sampled:{run}"),
+                Some(1.0) => format!("sampled:{run}"),
                 Some(t) => format!("sampled@{t}:{run}"),
             };
             policies.insert(name.clone(), (Arc::clone(&policy), sampled));

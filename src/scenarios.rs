@@ -125,7 +125,7 @@ fn write_families(
     out: &Path,
     threads: usize,
 ) -> Result<ExitCode> {
-    use escape_sim::scenario::families::{SUITE_SALT, TRAIN_SALT, family_set};
+    use escape_sim::scenario::families::{Configs, SUITE_SALT, TRAIN_SALT, family_set};
     if count == 0 {
         bail!("--count must be at least 1");
     }
@@ -136,16 +136,9 @@ fn write_families(
     for f in families {
         let dir = out.join(f.as_str());
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let scenes = family_set(
-            *f,
-            config.families.seed,
-            salt,
-            count,
-            &config.robot,
-            &config.actions,
-            &config.scenarios,
-            threads,
-        );
+        let configs =
+            Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios };
+        let scenes = family_set(*f, config.families.seed, salt, count, configs, threads);
         for s in &scenes {
             s.save(&dir.join(format!("{}.json", s.name)))?;
         }

@@ -387,7 +387,7 @@ impl Table {
         layout: Layout,
         capacity: usize,
         sampler: Sampler,
-    ) -> Result<(Self, Vec<(String, f64)>, u32), TableError> {
+    ) -> Result<(Self, Extra, u32), TableError> {
         let mut magic = [0u8; 4];
         r.read_exact(&mut magic).map_err(|_| TableError::Format("is empty or truncated".into()))?;
         if &magic != b"ESCR" {
@@ -452,6 +452,9 @@ impl Table {
         Ok((t, extra, format))
     }
 }
+
+/// The extra counters of a checkpoint, by name.
+pub type Extra = Vec<(String, f64)>;
 
 /// The checkpoint format this build writes.
 pub const CHECKPOINT_FORMAT: u32 = 2;

@@ -4,21 +4,14 @@
 
 use escape_sim::config::{ActionsConfig, RobotConfig};
 use escape_sim::scenario::Scenario;
-use escape_sim::scenario::families::{Family, SUITE_SALT, TRAIN_SALT, family_set};
+use escape_sim::scenario::families::{Configs, Family, SUITE_SALT, TRAIN_SALT, family_set};
 use escape_sim::{Env, EnvSpec, Footprint, Outcome, ScenarioConfig, SimConfig};
 use std::sync::Arc;
 
 fn set(f: Family, salt: u64, n: usize) -> Vec<Scenario> {
-    family_set(
-        f,
-        11,
-        salt,
-        n,
-        &RobotConfig::default(),
-        &ActionsConfig::default(),
-        &ScenarioConfig::default(),
-        2,
-    )
+    let (robot, actions, scenarios) =
+        (RobotConfig::default(), ActionsConfig::default(), ScenarioConfig::default());
+    family_set(f, 11, salt, n, Configs { robot: &robot, actions: &actions, scenarios: &scenarios }, 2)
 }
 
 /// Replays the walk: the episode ends in success, no action is cut short by the mask.

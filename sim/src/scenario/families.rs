@@ -808,6 +808,14 @@ pub fn family_member(
     })
 }
 
+/// The configs a scene is generated from.
+#[derive(Debug, Clone, Copy)]
+pub struct Configs<'a> {
+    pub robot: &'a RobotConfig,
+    pub actions: &'a ActionsConfig,
+    pub scenarios: &'a ScenarioConfig,
+}
+
 /// `count` scenes of `family` on `threads` threads, in index order (independent of the
 /// thread count).
 pub fn family_set(
@@ -815,11 +823,10 @@ pub fn family_set(
     set_seed: u64,
     salt: u64,
     count: usize,
-    robot: &RobotConfig,
-    actions: &ActionsConfig,
-    cfg: &ScenarioConfig,
+    configs: Configs<'_>,
     threads: usize,
 ) -> Vec<Scenario> {
+    let Configs { robot, actions, scenarios: cfg } = configs;
     let next = std::sync::atomic::AtomicUsize::new(0);
     let slots = std::sync::Mutex::new(vec![None; count]);
     std::thread::scope(|scope| {
