@@ -98,9 +98,14 @@ t_start=$SECONDS
 restored() { "${DC[@]}" logs replay 2>/dev/null | grep -q "restored"; }
 wait_for 60 "the replay to restore its snapshot" restored
 restored_line=$("${DC[@]}" logs replay 2>/dev/null | grep "restored" | tail -1 | sed 's/.*restored/restored/')
+wal_line=$("${DC[@]}" logs replay 2>/dev/null | grep "write-ahead log" | tail -1 | sed 's/.*write-ahead log [^:]*: //')
+# Nothing acknowledged before the kill is lost: the restarted replay's insert count (its
+# checkpoint plus its write-ahead log) is at least what the actors had been acknowledged.
+inserted_after=$(counter "$(replay)" 50051 inserted)
+[ "$inserted_after" -ge "$acked_before" ] || fail "the restarted replay holds $inserted_after inserted transitions; the actors had $acked_before acknowledged before the kill"
 resumed_acks() { [ $(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) )) -gt "$acked_before" ]; }
 wait_for 90 "the actors to reconnect to the restarted replay" resumed_acks
-say "replay killed with $before transitions and restarted: $restored_line; actors acknowledged again $((SECONDS - t_start)) s after the start (reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
+say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; $inserted_after inserted after the restart, 0 acknowledged lost; actors acknowledged again $((SECONDS - t_start)) s after the start (reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
 
 # 3. Cut one actor off the network for 20 s.
 v_cut=$(counter "$a2" 50053 weights_version)
