@@ -45,6 +45,40 @@ pub fn walls(h: Vec2) -> Vec<Obstacle> {
     ]
 }
 
+/// The four walls (0.1 m thick) around the box `[lo, hi]`.
+pub fn walls_around(lo: Vec2, hi: Vec2) -> Vec<Obstacle> {
+    let centre = 0.5 * (lo + hi);
+    walls(0.5 * (hi - lo))
+        .into_iter()
+        .map(|w| match w {
+            Obstacle::Box { center, half_extents, angle } => {
+                Obstacle::Box { center: (Vec2::from(center) + centre).into(), half_extents, angle }
+            }
+            other => other,
+        })
+        .collect()
+}
+
+/// `(lo, hi)` grown to take in every obstacle of `world` (discs by their radius, the
+/// others by their outline).
+pub fn grow_to_obstacles(world: &World, mut lo: Vec2, mut hi: Vec2) -> (Vec2, Vec2) {
+    for o in world.obstacles() {
+        match o {
+            Obstacle::Disc { center, radius } => {
+                lo = lo.min(Vec2::from(*center) - Vec2::splat(*radius));
+                hi = hi.max(Vec2::from(*center) + Vec2::splat(*radius));
+            }
+            _ => {
+                for v in o.outline().unwrap_or_default() {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+        }
+    }
+    (lo, hi)
+}
+
 impl Clutter {
     /// A walled room with the clutter scattered uniformly (obstacles may overlap).
     pub fn world<R: Rng + ?Sized>(&self, rng: &mut R) -> World {

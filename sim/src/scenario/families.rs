@@ -724,23 +724,9 @@ pub fn generate_family(
     }
     // The room: everything, plus a margin.
     let circ = half.length();
-    let (mut lo, mut hi) = extent(substeps.iter().map(|p| p.position()));
-    lo -= Vec2::splat(circ);
-    hi += Vec2::splat(circ);
-    for o in world.obstacles() {
-        match o {
-            Obstacle::Disc { center, radius } => {
-                lo = lo.min(Vec2::from(*center) - Vec2::splat(*radius));
-                hi = hi.max(Vec2::from(*center) + Vec2::splat(*radius));
-            }
-            _ => {
-                for v in o.outline().unwrap_or_default() {
-                    lo = lo.min(v);
-                    hi = hi.max(v);
-                }
-            }
-        }
-    }
+    let (lo, hi) = extent(substeps.iter().map(|p| p.position()));
+    let (mut lo, mut hi) =
+        crate::clutter::grow_to_obstacles(&world, lo - Vec2::splat(circ), hi + Vec2::splat(circ));
     // Long walls (the doorway's) are cut to the room: the room is the walk's surroundings.
     let (wlo, whi) = extent(substeps.iter().map(|p| p.position()));
     let cap = 2.5;
@@ -748,16 +734,7 @@ pub fn generate_family(
     hi = hi.min(whi + Vec2::splat(cap));
     lo -= Vec2::splat(margin);
     hi += Vec2::splat(margin);
-    let centre = 0.5 * (lo + hi);
-    for wall in crate::clutter::walls(0.5 * (hi - lo)) {
-        if let Obstacle::Box { center, half_extents, angle } = wall {
-            obstacles.push(Obstacle::Box {
-                center: (Vec2::from(center) + centre).into(),
-                half_extents,
-                angle,
-            });
-        }
-    }
+    obstacles.extend(crate::clutter::walls_around(lo, hi));
     lo -= Vec2::splat(0.1);
     hi += Vec2::splat(0.1);
     let world = World::new(obstacles.clone()).ok()?;

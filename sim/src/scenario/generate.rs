@@ -479,32 +479,10 @@ pub fn generate(
         hi = hi.max(st.pose.position() + Vec2::splat(r));
     }
     let world_so_far = World::new(obstacles.clone()).expect("generated obstacles are valid");
-    for o in world_so_far.obstacles() {
-        match o {
-            Obstacle::Disc { center, radius } => {
-                lo = lo.min(Vec2::from(*center) - Vec2::splat(*radius));
-                hi = hi.max(Vec2::from(*center) + Vec2::splat(*radius));
-            }
-            _ => {
-                for v in o.outline().unwrap_or_default() {
-                    lo = lo.min(v);
-                    hi = hi.max(v);
-                }
-            }
-        }
-    }
+    let (mut lo, mut hi) = crate::clutter::grow_to_obstacles(&world_so_far, lo, hi);
     lo -= Vec2::splat(ROOM_MARGIN);
     hi += Vec2::splat(ROOM_MARGIN);
-    let centre = 0.5 * (lo + hi);
-    for w in crate::clutter::walls(0.5 * (hi - lo)) {
-        if let Obstacle::Box { center, half_extents, angle } = w {
-            obstacles.push(Obstacle::Box {
-                center: (Vec2::from(center) + centre).into(),
-                half_extents,
-                angle,
-            });
-        }
-    }
+    obstacles.extend(crate::clutter::walls_around(lo, hi));
 
     // The bounds take in the room walls (0.1 m thick).
     lo -= Vec2::splat(0.1);
