@@ -8,6 +8,11 @@
 //!
 //! Checkpoint: `b"ESCK"`, format version (u32 LE), config hash (u64 LE), then named
 //! sections, each `name length (u16 LE), name, data length (u64 LE), data`.
+//!
+//! Format 2 (this build writes it) ends both with the CRC32C (u32 LE) of every byte before
+//! it: a file or a broadcast corrupted on the way is refused ("corrupt: ... checksum"),
+//! never loaded. Format 1 (round 1's files, the shipped `ours-80k`) has no checksum and
+//! still reads.
 
 use crate::config::{ObservationShape, PolicyConfig, config_hash};
 use crate::network::PolicyNet;
@@ -21,15 +26,21 @@ use std::path::Path;
 
 pub const WEIGHTS_MAGIC: &[u8; 4] = b"ESCW";
 pub const CHECKPOINT_MAGIC: &[u8; 4] = b"ESCK";
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Why bytes were refused.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
     #[error("not escape {what} (magic {found:?})")]
     BadMagic { what: &'static str, found: Vec<u8> },
-    #[error("format version {0} is not supported (this build reads version {FORMAT_VERSION})")]
+    #[error("format version {0} is not supported (this build reads versions 1 and {FORMAT_VERSION})")]
     Version(u32),
+    #[error(
+        "corrupt {what}: the CRC32C of its bytes is {computed:08x}, the file says {stored:08x}; refusing to load it"
+    )]
+    Corrupt { what: &'static str, computed: u32, stored: u32 },
+    #[error("{path}: {source}")]
+    InFile { path: String, source: Box<WeightsError> },
     #[error(
         "made for a different network config (hash {found:016x}, this config is {expected:016x}): \
          check [policy] (d_model, layers, heads, d_ff, hidden, mask_input) and the lidar beams / action count"
@@ -66,7 +77,15 @@ fn header(magic: &[u8; 4], hash: u64) -> Vec<u8> {
     v
 }
 
-/// Checks magic, version and hash; returns the rest.
+/// Appends the CRC32C of everything in `v` (format 2's trailer).
+fn seal(mut v: Vec<u8>) -> Vec<u8> {
+    let crc = crc32c::crc32c(&v);
+    v.extend_from_slice(&crc.to_le_bytes());
+    v
+}
+
+/// Checks magic, version, checksum (format 2) and hash; returns the rest (without the
+/// checksum).
 fn check_header<'a>(
     bytes: &'a [u8],
     magic: &[u8; 4],
@@ -80,9 +99,22 @@ fn check_header<'a>(
         return Err(WeightsError::BadMagic { what, found: bytes[..4].to_vec() });
     }
     let version = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
-    if version != FORMAT_VERSION {
-        return Err(WeightsError::Version(version));
-    }
+    let bytes = match version {
+        1 => bytes,
+        FORMAT_VERSION => {
+            if bytes.len() < 20 {
+                return Err(WeightsError::Truncated("checksum"));
+            }
+            let (body, tail) = bytes.split_at(bytes.len() - 4);
+            let stored = u32::from_le_bytes(tail.try_into().expect("4 bytes"));
+            let computed = crc32c::crc32c(body);
+            if computed != stored {
+                return Err(WeightsError::Corrupt { what, computed, stored });
+            }
+            body
+        }
+        v => return Err(WeightsError::Version(v)),
+    };
     let found = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
     if found != expected {
         return Err(WeightsError::ConfigMismatch { expected, found });
@@ -100,7 +132,7 @@ pub fn encode_actor(
     let mut v = header(WEIGHTS_MAGIC, config_hash(config, shape));
     v.extend_from_slice(&version.to_le_bytes());
     v.extend(record_bytes(actor)?);
-    Ok(v)
+    Ok(seal(v))
 }
 
 /// Decodes actor weights for a network of `config` and `shape`: (actor, weights version).
@@ -150,7 +182,7 @@ pub fn encode_checkpoint(sac: &Sac, counters: &Counters) -> Result<Vec<u8>, Weig
     all.insert("updates".into(), sac.updates);
     let text: String = all.iter().map(|(k, v)| format!("{k}={v}\n")).collect();
     section("counters", text.as_bytes());
-    Ok(out)
+    Ok(seal(out))
 }
 
 /// Decodes a checkpoint made for `config` and `shape` (the config hash must match; the
@@ -232,4 +264,31 @@ pub fn load_checkpoint(
     let bytes = std::fs::read(path)
         .map_err(|source| WeightsError::Io { path: path.display().to_string(), source })?;
     decode_checkpoint(&bytes, config, shape, device)
+        .map_err(|e| WeightsError::InFile { path: path.display().to_string(), source: Box::new(e) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn corrupt_weights_are_refused_and_format_1_still_reads() {
+        let (config, shape) =
+            (PolicyConfig::default(), ObservationShape { beams: 16, target: 5, actions: 42 });
+        let device = Device::flex();
+        let actor = PolicyNet::new(&config, &shape, &device);
+        let bytes = encode_actor(&actor, &config, &shape, 7).unwrap();
+        assert_eq!(decode_actor(&bytes, &config, &shape, &device).unwrap().1, 7);
+        // One flipped byte anywhere: refused by its checksum, never loaded.
+        for at in [20, bytes.len() / 2, bytes.len() - 5] {
+            let mut bad = bytes.clone();
+            bad[at] ^= 0x20;
+            let e = decode_actor(&bad, &config, &shape, &device).err().unwrap();
+            assert!(e.to_string().contains("corrupt weights") && e.to_string().contains("CRC32C"), "{e}");
+        }
+        // Round 1's format (no checksum) still reads.
+        let mut v1 = bytes[..bytes.len() - 4].to_vec();
+        v1[4..8].copy_from_slice(&1u32.to_le_bytes());
+        assert_eq!(decode_actor(&v1, &config, &shape, &device).unwrap().1, 7);
+    }
 }
