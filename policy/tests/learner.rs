@@ -123,8 +123,9 @@ fn weights_round_trip_and_refuse_another_config() {
     let mut v2 = bytes.clone();
     v2[4] = 9;
     assert!(matches!(decode_actor(&v2, &small(), &SHAPE, &dev), Err(WeightsError::Version(9))));
+    // Cut short or changed anywhere: the checksum refuses it before anything is loaded.
     let e = decode_actor(&bytes[..bytes.len() - 100], &small(), &SHAPE, &dev).unwrap_err();
-    assert!(matches!(e, WeightsError::Record(_)), "{e}");
+    assert!(matches!(e, WeightsError::Corrupt { .. }), "{e}");
     // A wrong-sized observation is an error, not a panic.
     let e = a.act::<ChaCha8Rng>(&l[..3], &t, &m, None).unwrap_err();
     assert_eq!((e.field, e.got, e.expected), ("lidar", 3, 16));
@@ -161,7 +162,18 @@ fn a_checkpoint_resumes_exactly() {
     }
     // Another config refuses the checkpoint.
     let e = load_checkpoint(&path, &PolicyConfig { heads: 4, ..small() }, &SHAPE, &a.device).unwrap_err();
-    assert!(matches!(e, WeightsError::ConfigMismatch { .. }), "{e}");
+    assert!(
+        matches!(&e, WeightsError::InFile { source, .. } if matches!(**source, WeightsError::ConfigMismatch { .. })),
+        "{e}"
+    );
+    assert!(e.to_string().contains("learner.ckpt"), "the error names the file: {e}");
+    // A flipped byte: refused, naming the file, never loaded.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x40;
+    std::fs::write(&path, &bytes).unwrap();
+    let e = load_checkpoint(&path, &small(), &SHAPE, &a.device).unwrap_err();
+    assert!(e.to_string().contains("learner.ckpt") && e.to_string().contains("corrupt checkpoint"), "{e}");
     let e = load_checkpoint(&dir.path().join("none.ckpt"), &small(), &SHAPE, &a.device).unwrap_err();
     assert!(e.to_string().contains("none.ckpt"));
 }
