@@ -119,34 +119,29 @@ pub fn training_tasks(config: &Config, categories: &[String], threads: usize) ->
             .map(|s| task_from(&s))
             .collect()
     };
-    let only_corridors = fam.weights().iter().all(|(f, w)| *f == Family::Corridor || *w == 0.0);
-    let pool = if only_corridors {
-        TaskPool::uniform("corridor", corridors()?)
-    } else {
-        let mut pool = TaskPool::empty();
-        for (f, w) in fam.weights() {
-            if w == 0.0 || cats.is_empty() && f == Family::Corridor {
-                continue;
-            }
-            let tasks = if f == Family::Corridor {
-                corridors()?
-            } else {
-                family_set(
-                    f,
-                    fam.seed,
-                    TRAIN_SALT,
-                    fam.per_family,
-                    Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
-                    threads,
-                )
-                .iter()
-                .map(task_from)
-                .collect::<Result<_>>()?
-            };
-            pool.push(f.as_str(), w, tasks);
+    let mut pool = TaskPool::empty();
+    for (f, w) in fam.weights() {
+        // A family of weight 0, or the corridors with no category asked for, is not generated.
+        if w == 0.0 || cats.is_empty() && f == Family::Corridor {
+            continue;
         }
-        pool
-    };
+        let tasks = if f == Family::Corridor {
+            corridors()?
+        } else {
+            family_set(
+                f,
+                fam.seed,
+                TRAIN_SALT,
+                fam.per_family,
+                Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
+                threads,
+            )
+            .iter()
+            .map(task_from)
+            .collect::<Result<_>>()?
+        };
+        pool.push(f.as_str(), w, tasks);
+    }
     if pool.is_empty() {
         bail!(
             "no training scenarios in the categories {} and the families of [families]",

@@ -149,12 +149,6 @@ pub struct TaskPool {
 }
 
 impl TaskPool {
-    /// One group of equal tasks.
-    pub fn uniform(name: &str, tasks: Vec<Task>) -> Self {
-        let n = tasks.len();
-        Self { tasks, groups: vec![(name.into(), 1.0, 0..n)] }
-    }
-
     /// Adds a group (ignored when empty or of weight 0).
     pub fn push(&mut self, name: &str, weight: f64, tasks: Vec<Task>) {
         if tasks.is_empty() || weight <= 0.0 {

@@ -166,7 +166,7 @@ impl ReplayCore {
                         found.dropped_bytes
                     );
                 }
-                Some(crate::wal::Wal::open(&path, found.valid_bytes).map_err(|e| restore(e.into()))?)
+                Some(crate::wal::Wal::open(&path, found.valid_bytes, layout).map_err(|e| restore(e.into()))?)
             }
             None => None,
         };

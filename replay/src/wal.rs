@@ -37,6 +37,8 @@ const HEADER: usize = 12;
 /// The open log.
 pub struct Wal {
     path: PathBuf,
+    /// Bytes of one record ([`record_size`] of the table's layout).
+    record: usize,
     file: Mutex<File>,
     /// Bytes ever appended (monotonic: not reset when the log is emptied).
     appended: AtomicU64,
@@ -104,9 +106,9 @@ pub fn read(path: &Path, layout: Layout, mut f: impl FnMut(u64, usize, &[u8])) -
 }
 
 impl Wal {
-    /// Opens the log for appending after its first `valid_bytes` (what [`read`] found
-    /// good; the rest is cut off).
-    pub fn open(path: &Path, valid_bytes: u64) -> std::io::Result<Self> {
+    /// Opens the log of a table of `layout` for appending after its first `valid_bytes`
+    /// (what [`read`] found good; the rest is cut off).
+    pub fn open(path: &Path, valid_bytes: u64, layout: Layout) -> std::io::Result<Self> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
         }
@@ -116,6 +118,7 @@ impl Wal {
         file.sync_all()?;
         Ok(Self {
             path: path.to_path_buf(),
+            record: record_size(layout),
             file: Mutex::new(file),
             appended: AtomicU64::new(0),
             durable: AtomicU64::new(0),
@@ -132,7 +135,7 @@ impl Wal {
     /// Appends one entry (the transitions whose keys start at `first_key`); returns the
     /// position to pass to [`Wal::sync_through`]. Not yet durable.
     pub fn append(&self, first_key: u64, records: &[Record]) -> std::io::Result<u64> {
-        let mut payload = Vec::with_capacity(12 + records.len() * records.first().map_or(0, record_len));
+        let mut payload = Vec::with_capacity(12 + records.len() * self.record);
         payload.extend_from_slice(&first_key.to_le_bytes());
         payload.extend_from_slice(&(records.len() as u32).to_le_bytes());
         for r in records {
@@ -189,8 +192,4 @@ impl Wal {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
-}
-
-fn record_len(r: &Record) -> usize {
-    2 * r.lidar_q16.len() + 8 * r.target.len() + 2 * r.mask_q8.len() + 18
 }

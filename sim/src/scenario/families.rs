@@ -349,6 +349,27 @@ fn extent(points: impl Iterator<Item = Vec2>) -> (Vec2, Vec2) {
     })
 }
 
+/// Ends a family's draft: free furniture (`count` pieces of `kinds`, kept out of the walk's
+/// sweep grown by a clearance drawn from `clear`) around the walk, and the room's margin
+/// drawn from `margin`.
+#[allow(clippy::too_many_arguments)]
+fn furnish(
+    rng: &mut ChaCha8Rng,
+    w: Walker,
+    half: Vec2,
+    mut obstacles: Vec<Obstacle>,
+    clear: (f32, f32),
+    count: std::ops::Range<usize>,
+    kinds: &[u32],
+    margin: (f32, f32),
+) -> Draft {
+    let keep = KeepOut::new(w.substeps(), half, uniform(rng, clear));
+    let n = rng.random_range(count);
+    scatter(rng, &keep, w.substeps(), 1.0, n, kinds, &mut obstacles);
+    let (walk, substeps) = w.into_walk();
+    Draft { walk, substeps, obstacles, margin: uniform(rng, margin) }
+}
+
 /// A U-shaped pocket around the start whose mouth of `width` faces `heading`; `inner` is the
 /// half size of its inside (square), `depth` the thickness of the mouth's jaws.
 fn pocket_walls(centre: Vec2, heading: f32, inner: f32, width: f32, jaw: f32) -> Vec<Obstacle> {
@@ -487,11 +508,7 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                 Vec2::new(t, 0.5 * width + 2.0 * t),
                 f.theta,
             ));
-            let keep = KeepOut::new(w.substeps(), half, uniform(rng, (0.05, 0.2)));
-            let n = rng.random_range(0..8);
-            scatter(rng, &keep, w.substeps(), 1.0, n, &[2, 3, 4], &mut obstacles);
-            let (walk, substeps) = w.into_walk();
-            Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.2)) }
+            furnish(rng, w, half, obstacles, (0.05, 0.2), 0..8, &[2, 3, 4], (0.3, 1.2))
         }
         Family::Partition => {
             // Rooms split by partition walls at any angle to the route, each with one to
@@ -525,10 +542,8 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                     openings.push((at, uniform(rng, (0.2, 1.0))));
                 }
                 openings.sort_by(|a, b| a.0.total_cmp(&b.0));
-                let (lo, hi) = (-4.0f32, 4.0f32);
-                let mut from = lo;
-                for (at, width) in openings.iter().copied() {
-                    let to = at - 0.5 * width;
+                // Wall pieces between the openings, along [-4, 4] m of the wall's line.
+                let mut piece = |from: f32, to: f32| {
                     if to - from > 0.05 {
                         let mid = 0.5 * (from + to);
                         obstacles.push(Obstacle::rect(
@@ -537,22 +552,15 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                             along,
                         ));
                     }
+                };
+                let mut from = -4.0f32;
+                for (at, width) in openings.iter().copied() {
+                    piece(from, at - 0.5 * width);
                     from = from.max(at + 0.5 * width);
                 }
-                if hi - from > 0.05 {
-                    let mid = 0.5 * (from + hi);
-                    obstacles.push(Obstacle::rect(
-                        c.position() + dir * mid,
-                        Vec2::new(0.5 * (hi - from), t),
-                        along,
-                    ));
-                }
+                piece(from, 4.0);
             }
-            let keep = KeepOut::new(w.substeps(), half, uniform(rng, (0.05, 0.25)));
-            let n = rng.random_range(2..12);
-            scatter(rng, &keep, w.substeps(), 1.0, n, &[0, 1, 2, 3, 4], &mut obstacles);
-            let (walk, substeps) = w.into_walk();
-            Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.0)) }
+            furnish(rng, w, half, obstacles, (0.05, 0.25), 2..12, &[0, 1, 2, 3, 4], (0.3, 1.0))
         }
         Family::Doorway => {
             // Cross a long wall through a door, from one room into the next.
@@ -574,11 +582,7 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                     door.theta,
                 ));
             }
-            let keep = KeepOut::new(w.substeps(), half, uniform(rng, (0.05, 0.25)));
-            let n = rng.random_range(2..10);
-            scatter(rng, &keep, w.substeps(), 1.0, n, &[0, 1, 2, 3, 4], &mut obstacles);
-            let (walk, substeps) = w.into_walk();
-            Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.0)) }
+            furnish(rng, w, half, obstacles, (0.05, 0.25), 2..10, &[0, 1, 2, 3, 4], (0.3, 1.0))
         }
         Family::Bed => {
             // Under a bed: legs at the corners, slats (false gaps) along one long side, the
@@ -617,11 +621,7 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                 ));
                 x += 2.0 * hw + uniform(rng, (0.12, 0.3));
             }
-            let keep = KeepOut::new(w.substeps(), half, uniform(rng, (0.05, 0.2)));
-            let n = rng.random_range(1..6);
-            scatter(rng, &keep, w.substeps(), 1.0, n, &[0, 2, 3], &mut obstacles);
-            let (walk, substeps) = w.into_walk();
-            Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.0)) }
+            furnish(rng, w, half, obstacles, (0.05, 0.2), 1..6, &[0, 2, 3], (0.3, 1.0))
         }
         Family::Corridor => unreachable!("the corridor family is the path-first generator"),
     }
