@@ -7,19 +7,15 @@
 
 use crate::config::Config;
 use crate::learner::{policy_for, shape_of};
-use crate::train::{Outcomes, Slot, Task, TaskPool, environments, task_from};
 use crate::wire;
 use anyhow::{Context, Result, bail};
+use escape_actor::{EnvPool, Outcomes, TaskPool, training_tasks};
 use escape_policy::inference::Policy;
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
 use escape_proto::v1::learner_client::LearnerClient;
 use escape_proto::v1::replay_client::ReplayClient;
 use escape_proto::v1::{InsertRequest, Transition, WatchRequest, Weights};
-use escape_sim::Observation;
-use escape_sim::planning::guide::Guide;
-use escape_sim::scenario::Category;
-use escape_sim::scenario::sets::{SetName, generate_set};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -41,7 +37,7 @@ pub struct ActorArgs {
     pub id: u32,
     /// Method: ours, sac-am, sac-hy, sac (must match the learner's).
     #[arg(long, default_value = "ours")]
-    pub method: String,
+    pub method: escape_policy::Method,
     /// Train on these categories of the training set (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "simple,N,N+C,N+C+S,N+C+S+L")]
     pub categories: Vec<String>,
@@ -73,10 +69,21 @@ pub struct ActorStats {
     pub reconnects: AtomicU64,
     /// Weights versions refused (another network config): the actor then stops.
     pub weights_refused: AtomicU64,
+    /// Why this actor refuses the learner's weights, once it does (it then stops).
+    pub refusal: Mutex<Option<String>>,
     pub recent: Mutex<Outcomes>,
 }
 
 impl ActorStats {
+    /// Records that this actor cannot use the learner's weights (logged, counted).
+    fn refuse(&self, why: String) {
+        tracing::error!("{why}");
+        self.weights_refused.fetch_add(1, Ordering::Relaxed);
+        *self.refusal.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
+    }
+    pub fn refusal(&self) -> Option<String> {
+        self.refusal.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
     pub fn success_rate(&self) -> (usize, f64) {
         let r = self.recent.lock().unwrap_or_else(|p| p.into_inner());
         (r.len(), r.success_rate())
@@ -101,60 +108,13 @@ impl ActorStats {
     }
 }
 
-/// The training tasks: the corridors of the fixed training set in `categories` (the
-/// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
-/// generated on `threads` threads.
-pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
-    use escape_sim::scenario::families::{Configs, Family, TRAIN_SALT, family_set};
-    let cats: Vec<Category> = categories
-        .iter()
-        .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
-        .collect::<Result<_>>()?;
-    let fam = &config.families;
-    let corridors = || -> Result<Vec<Task>> {
-        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
-            .into_iter()
-            .map(|g| g.scenario)
-            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
-            .map(|s| task_from(&s))
-            .collect()
-    };
-    let mut pool = TaskPool::empty();
-    for (f, w) in fam.weights() {
-        // A family of weight 0, or the corridors with no category asked for, is not generated.
-        if w == 0.0 || cats.is_empty() && f == Family::Corridor {
-            continue;
-        }
-        let tasks = if f == Family::Corridor {
-            corridors()?
-        } else {
-            family_set(
-                f,
-                fam.seed,
-                TRAIN_SALT,
-                fam.per_family,
-                Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
-                threads,
-            )
-            .iter()
-            .map(task_from)
-            .collect::<Result<_>>()?
-        };
-        pool.push(f.as_str(), w, tasks);
-    }
-    if pool.is_empty() {
-        bail!(
-            "no training scenarios in the categories {} and the families of [families]",
-            categories.join(",")
-        );
-    }
-    Ok(pool)
-}
-
-/// Follows the learner's weights into `tx`, reconnecting with backoff.
+/// Follows the learner's weights into `tx`, reconnecting with backoff. Asks for the
+/// network of config hash `hash`; a learner that trains another one says so
+/// (FAILED_PRECONDITION), and the follower records the refusal and ends (dropping `tx`).
 async fn follow_weights(
     url: String,
     tx: watch::Sender<Option<Arc<Weights>>>,
+    (hash, id): (u64, u32),
     stats: Arc<ActorStats>,
     shutdown: Shutdown,
 ) {
@@ -169,12 +129,19 @@ async fn follow_weights(
                 .connect()
                 .await?;
             let mut client = LearnerClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
-            let stream = client.watch_weights(WatchRequest { after_version: after }).await?.into_inner();
+            let req = WatchRequest { after_version: after, config_hash: hash, actor_id: id };
+            let stream = client.watch_weights(req).await?.into_inner();
             Ok::<_, Box<dyn std::error::Error + Send + Sync>>(stream)
         };
         let mut stream = match attempt.await {
             Ok(s) => s,
             Err(e) => {
+                if let Some(s) = e.downcast_ref::<tonic::Status>()
+                    && s.code() == tonic::Code::FailedPrecondition
+                {
+                    stats.refuse(format!("actor {id}: the learner at {url} refuses: {}", s.message()));
+                    return;
+                }
                 if warned.elapsed() > Duration::from_secs(10) {
                     tracing::warn!(
                         "learner {url} unreachable ({e}); retrying, acting with the weights it has"
@@ -354,28 +321,19 @@ pub async fn run(
     shutdown: Shutdown,
     stats: Arc<ActorStats>,
 ) -> Result<()> {
-    let policy = policy_for(&config, &args.method)?;
+    let policy = policy_for(&config, args.method)?;
     let shape = shape_of(&config);
-    let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
-    let tasks = match tasks {
-        Some(t) => t,
-        None => {
-            let t = Instant::now();
-            let tasks = Arc::new(training_tasks(&config, &args.categories, 1)?);
-            tracing::info!(
-                "actor {}: {} training scenarios ({}) in {:.1} s",
-                args.id,
-                tasks.len(),
-                tasks.describe(),
-                t.elapsed().as_secs_f64()
-            );
-            tasks
-        }
-    };
+    let guide_on = args.method.guided();
     let (wtx, mut wrx) = watch::channel::<Option<Arc<Weights>>>(None);
     let (btx, brx) = mpsc::channel::<InsertRequest>(4);
-    let follower =
-        tokio::spawn(follow_weights(endpoint_url(&args.learner), wtx, Arc::clone(&stats), shutdown.clone()));
+    let hash = escape_policy::config_hash(&policy, &shape);
+    let follower = tokio::spawn(follow_weights(
+        endpoint_url(&args.learner),
+        wtx,
+        (hash, args.id),
+        Arc::clone(&stats),
+        shutdown.clone(),
+    ));
     let sender = tokio::spawn(send_transitions(
         endpoint_url(&args.replay),
         brx,
@@ -383,10 +341,38 @@ pub async fn run(
         Arc::clone(&stats),
         shutdown.clone(),
     ));
+    // The training scenes are made while the first weights come (a learner that trains
+    // another network is heard of at once, not after the scenes).
+    let tasks = match tasks {
+        Some(t) => tokio::task::spawn_blocking(move || Ok(t)),
+        None => {
+            let (config, args) = (config.clone(), args.clone());
+            tokio::task::spawn_blocking(move || {
+                let t = Instant::now();
+                let tasks = Arc::new(training_tasks(&config, &args.categories, 1)?);
+                tracing::info!(
+                    "actor {}: {} training scenarios ({}) in {:.1} s",
+                    args.id,
+                    tasks.len(),
+                    tasks.describe(),
+                    t.elapsed().as_secs_f64()
+                );
+                Ok::<_, anyhow::Error>(tasks)
+            })
+        }
+    };
     // Wait for the first weights.
     let first = async { wrx.wait_for(|w| w.is_some()).await.is_ok() };
     tokio::select! {
-        ok = first => if !ok { bail!("weights channel closed") },
+        ok = first => if !ok {
+            let why = stats.refusal().unwrap_or_else(|| "the weights follower ended".into());
+            // Tell the replay too (its status shows the actor as refusing), then stop.
+            let refusal = InsertRequest { seq: 1, actor_id: args.id, refusing: why.clone(), ..Default::default() };
+            let _ = btx.send(refusal).await;
+            drop(btx);
+            let _ = tokio::time::timeout(Duration::from_secs(5), sender).await;
+            bail!("{why}");
+        },
         _ = shutdown.wait() => {
             let _ = follower.await;
             drop(btx);
@@ -394,14 +380,14 @@ pub async fn run(
             return Ok(());
         }
     }
+    let tasks = tasks.await??;
     let envs = args.envs.unwrap_or(config.actor.envs).max(1);
     let seed = args.seed.wrapping_mul(1_000_003).wrapping_add(args.id as u64 * 7919);
-    let hash = escape_policy::config_hash(&policy, &shape);
     let thread = {
         let (stats, shutdown, config, args) =
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         std::thread::Builder::new().name(format!("actor-{}", args.id)).spawn(move || -> Result<()> {
-            let (spec, _, mut slots) = environments(&config, &policy, envs, seed)?;
+            let mut pool = EnvPool::new(&config, &policy, envs, seed)?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut version = u64::MAX;
             let mut net: Option<Policy> = None;
@@ -411,15 +397,27 @@ pub async fn run(
             while !shutdown.is_triggered() {
                 if let Some(w) = wrx.borrow_and_update().clone()
                     && w.version != version
+                    && w.config_hash != hash
                 {
-                    if w.config_hash != hash {
-                        stats.weights_refused.fetch_add(1, Ordering::Relaxed);
-                        bail!(
-                            "the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
-                             start both with the same config and --method",
-                            w.config_hash
-                        );
+                    // A learner that does not check the hash itself (an older one).
+                    stats.refuse(format!(
+                        "actor {}: the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
+                         start both with the same config and --method",
+                        args.id, w.config_hash
+                    ));
+                }
+                if let Some(why) = stats.refusal() {
+                    // What was stepped with the old weights goes in, then the replay hears why.
+                    for transitions in [std::mem::take(&mut pending), Vec::new()] {
+                        seq += 1;
+                        let refusing = if transitions.is_empty() { why.clone() } else { String::new() };
+                        let _ = btx.blocking_send(InsertRequest { seq, transitions, actor_id: args.id, refusing });
                     }
+                    bail!("{why}");
+                }
+                if let Some(w) = wrx.borrow_and_update().clone()
+                    && w.version != version
+                {
                     let (p, v) = Policy::from_weights(&w.data, policy.clone(), shape)
                         .context("decoding the learner's weights")?;
                     net = Some(p);
@@ -428,49 +426,36 @@ pub async fn run(
                 }
                 let policy_net = net.as_ref().expect("weights before the first step");
                 let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
-                for s in slots.iter_mut() {
-                    if s.obs.lidar.is_empty() {
-                        reset(s, tasks.pick(&mut rng), rng.random::<f64>() < p_guide, &config)?;
-                    }
-                }
-                let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
-                for s in &slots {
-                    l.extend_from_slice(&s.obs.lidar);
-                    t.extend_from_slice(&s.obs.target);
-                    m.extend_from_slice(&s.obs.mask);
-                }
-                let decisions = policy_net.act_batch(&l, &t, &m, slots.len(), Some(&mut rng))?;
-                for (s, d) in slots.iter_mut().zip(decisions) {
-                    let pose = s.env.pose();
-                    let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &spec.actions, &s.obs.mask));
-                    let action = guided.unwrap_or(d.action);
-                    let step = s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
+                pool.reset_finished(&mut rng, &mut |rng| tasks.pick(rng).clone(), Some(p_guide))?;
+                for st in pool.step(policy_net, &mut rng)? {
                     pending.push(Transition {
-                        observation: Some(wire::observation(&s.obs)),
-                        action: action as u32,
-                        reward: step.reward.total(),
-                        terminated: step.terminated,
-                        truncated: step.truncated,
-                        next_observation: Some(wire::observation(&step.observation)),
+                        observation: Some(wire::observation(&st.obs)),
+                        action: st.action as u32,
+                        reward: st.reward,
+                        terminated: st.terminated,
+                        truncated: st.truncated,
+                        next_observation: Some(wire::observation(&st.next)),
                         weights_version: version,
                         actor_id: args.id,
-                        guided: guided.is_some(),
+                        guided: st.guided,
                         priority: 0.0,
                     });
                     steps += 1;
                     stats.env_steps.fetch_add(1, Ordering::Relaxed);
-                    stats.guided_steps.fetch_add(guided.is_some() as u64, Ordering::Relaxed);
-                    if let Some(o) = step.outcome {
+                    stats.guided_steps.fetch_add(st.guided as u64, Ordering::Relaxed);
+                    if let Some(o) = st.outcome {
                         stats.episodes.fetch_add(1, Ordering::Relaxed);
-                        stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(s.category, o);
-                        s.obs = Observation::default();
-                    } else {
-                        s.obs = step.observation;
+                        stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(st.category, o);
                     }
                 }
                 if pending.len() >= config.actor.send_batch {
                     seq += 1;
-                    let b = InsertRequest { seq, transitions: std::mem::take(&mut pending) };
+                    let b = InsertRequest {
+                        seq,
+                        transitions: std::mem::take(&mut pending),
+                        actor_id: args.id,
+                        ..Default::default()
+                    };
                     // Waits while the replay holds the actor back (rate limiter, or away).
                     if btx.blocking_send(b).is_err() {
                         break;
@@ -482,7 +467,8 @@ pub async fn run(
                 }
             }
             if !pending.is_empty() {
-                let _ = btx.blocking_send(InsertRequest { seq: seq + 1, transitions: pending });
+                let b = InsertRequest { seq: seq + 1, transitions: pending, actor_id: args.id, ..Default::default() };
+                let _ = btx.blocking_send(b);
             }
             Ok(())
         })?
@@ -505,14 +491,4 @@ pub async fn run(
         Ok(r) => r,
         Err(_) => bail!("actor thread panicked"),
     }
-}
-
-fn reset(s: &mut Slot, task: &Task, guided: bool, config: &Config) -> Result<()> {
-    s.obs = s
-        .env
-        .reset(Arc::clone(&task.world), task.start, task.target)
-        .map_err(|e| anyhow::anyhow!("a training task starts in collision: {e}"))?;
-    s.category = task.category;
-    s.guide = guided.then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &config.guide));
-    Ok(())
 }

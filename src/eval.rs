@@ -82,7 +82,7 @@ pub struct EvalArgs {
     pub temperature: Vec<f32>,
     /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
     #[arg(long, default_value = "ours")]
-    pub method: String,
+    pub method: escape_policy::Method,
 }
 
 /// How `escape eval` runs trained policies.
@@ -445,7 +445,7 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     use std::io::Write;
     use tokio_stream::StreamExt;
     escape_proto::service::init_logs();
-    let policy = crate::learner::policy_for(config, &args.method)?;
+    let policy = crate::learner::policy_for(config, args.method)?;
     let per = args.per_category.unwrap_or(20);
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -477,9 +477,12 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
                     let mut c = escape_proto::v1::learner_client::LearnerClient::new(ch)
                         .max_decoding_message_size(escape_proto::service::MAX_MESSAGE_BYTES);
                     Ok::<_, anyhow::Error>(
-                        c.watch_weights(escape_proto::v1::WatchRequest { after_version: 0 })
-                            .await?
-                            .into_inner(),
+                        c.watch_weights(escape_proto::v1::WatchRequest {
+                            after_version: 0,
+                            ..Default::default()
+                        })
+                        .await?
+                        .into_inner(),
                     )
                 };
                 match attempt.await {

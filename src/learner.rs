@@ -5,9 +5,9 @@
 
 use crate::config::Config;
 use crate::wire;
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use escape_policy::weights::{Counters, encode_actor, load_checkpoint, save_checkpoint};
-use escape_policy::{ObservationShape, PolicyConfig, Sac, UpdateStats};
+use escape_policy::{Sac, UpdateStats};
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
 use escape_proto::v1::learner_server::{Learner, LearnerServer};
 use escape_proto::v1::replay_client::ReplayClient;
@@ -38,7 +38,7 @@ pub struct LearnerArgs {
     pub out: PathBuf,
     /// Method: ours, sac-am, sac-hy, sac (must match the actors').
     #[arg(long, default_value = "ours")]
-    pub method: String,
+    pub method: escape_policy::Method,
     /// Stop after this many updates in all (0 = run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0)]
     pub max_updates: u64,
@@ -58,6 +58,8 @@ pub struct LearnerStats {
     pub sample_wait_us: AtomicU64,
     pub last: Mutex<(UpdateStats, f64)>,
     pub started: Mutex<Option<Instant>>,
+    /// Actors that asked for another network's weights: id -> their config hash.
+    pub refusing: Mutex<std::collections::BTreeMap<u32, u64>>,
 }
 
 impl LearnerStats {
@@ -76,6 +78,11 @@ impl LearnerStats {
                 if elapsed > 0.0 { (updates - resumed) as f64 / elapsed } else { 0.0 },
             ),
             ("checkpoints".into(), self.checkpoints.load(Ordering::Relaxed) as f64),
+            ("actors_refusing".into(), self.refusing.lock().unwrap_or_else(|p| p.into_inner()).len() as f64),
+            (
+                "update_seconds_p50".into(),
+                escape_proto::service::LEARNER_UPDATE_SECONDS.quantile(0.5).unwrap_or(0.0),
+            ),
             ("sample_wait_seconds".into(), self.sample_wait_us.load(Ordering::Relaxed) as f64 * 1e-6),
             ("staleness".into(), staleness),
             ("critic_loss".into(), s.critic_loss as f64),
@@ -87,65 +94,13 @@ impl LearnerStats {
     }
 }
 
-/// The network shape of `config`'s simulator: its beams, the target encoding, its actions.
-pub fn shape_of(config: &Config) -> ObservationShape {
-    ObservationShape {
-        beams: config.lidar.beams,
-        target: escape_sim::observation::TARGET_LEN,
-        actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
-    }
-}
-
-/// The network config of the actor weights at `weights`, from the `config.toml` beside them
-/// (as `escape train --out` writes it: `[policy]` is the network the run trained), with that
-/// file's path; None when there is no such file. A run whose robot, lidar, actions, mask or
-/// observation differ from `config` is refused: its policy would see other observations than
-/// it was trained on.
-pub fn policy_beside(
-    weights: &std::path::Path,
-    config: &Config,
-) -> Result<Option<(PolicyConfig, std::path::PathBuf)>> {
-    let Some(file) = weights.parent().map(|d| d.join("config.toml")).filter(|p| p.is_file()) else {
-        return Ok(None);
-    };
-    let run = Config::load(Some(&file), &[])
-        .with_context(|| format!("{} (the run config beside {})", file.display(), weights.display()))?;
-    let policy = run_policy(&run, config, &weights.display().to_string(), &file.display().to_string())?;
-    Ok(Some((policy, file)))
-}
-
-/// The network of run config `run` (read from `file`, for the weights `weights`), refused
-/// when its simulator sections differ from the config in effect.
-pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> Result<PolicyConfig> {
-    let differ: Vec<&str> = [
-        ("robot", run.robot != config.robot),
-        ("lidar", run.lidar != config.lidar),
-        ("actions", run.actions != config.actions),
-        ("mask", run.mask != config.mask),
-        ("observation", run.observation != config.observation),
-    ]
-    .into_iter()
-    .filter_map(|(name, d)| d.then_some(name))
-    .collect();
-    if !differ.is_empty() {
-        bail!(
-            "{weights}: the run config beside it, {file}, differs from the config in effect in [{}]; pass --config {file}",
-            differ.join("], [")
-        );
-    }
-    Ok(run.policy.clone())
-}
-
-pub fn policy_for(config: &Config, method: &str) -> Result<PolicyConfig> {
-    config
-        .policy
-        .clone()
-        .for_method(method)
-        .with_context(|| format!("unknown method {method:?}: one of ours, sac-am, sac-hy, sac"))
-}
+pub use escape_config::{policy_beside, policy_for, run_policy, shape_of};
 
 struct WeightsSvc {
     rx: watch::Receiver<Arc<Weights>>,
+    /// The config hash of the network this learner trains.
+    hash: u64,
+    stats: Arc<LearnerStats>,
 }
 
 type WeightsStream = Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>>;
@@ -155,7 +110,29 @@ impl Learner for WeightsSvc {
     type WatchWeightsStream = WeightsStream;
 
     async fn watch_weights(&self, req: Request<WatchRequest>) -> Result<Response<WeightsStream>, Status> {
-        let after = req.into_inner().after_version;
+        let req = req.into_inner();
+        let after = req.after_version;
+        {
+            let mut refusing = self.stats.refusing.lock().unwrap_or_else(|p| p.into_inner());
+            if req.config_hash != 0 && req.config_hash != self.hash {
+                if refusing.insert(req.actor_id, req.config_hash) != Some(req.config_hash) {
+                    tracing::error!(
+                        "actor {} runs network config {:016x}, this learner trains {:016x}: it cannot use these weights \
+                         (start both with the same config and --method)",
+                        req.actor_id,
+                        req.config_hash,
+                        self.hash
+                    );
+                }
+                return Err(Status::failed_precondition(format!(
+                    "this learner trains network config {:016x}, the actor runs {:016x}: start both with the same config and --method",
+                    self.hash, req.config_hash
+                )));
+            }
+            if req.config_hash != 0 && refusing.remove(&req.actor_id).is_some() {
+                tracing::info!("actor {} now runs this learner's network", req.actor_id);
+            }
+        }
         let stream = tokio_stream::wrappers::WatchStream::new(self.rx.clone())
             .filter(move |w| w.version > after || (after == 0 && w.version == 0))
             .map(|w| Ok((*w).clone()));
@@ -175,8 +152,9 @@ pub async fn run(
     shutdown: Shutdown,
     stats: Arc<LearnerStats>,
 ) -> Result<()> {
-    let policy = policy_for(&config, &args.method)?;
+    let policy = policy_for(&config, args.method)?;
     let shape = shape_of(&config);
+    let hash = escape_policy::config_hash(&policy, &shape);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let ckpt = args.out.join("learner.ckpt");
     let weights_path = args.out.join("actor.weights");
@@ -229,7 +207,9 @@ pub async fn run(
                 if shutdown.is_triggered() {
                     break;
                 }
+                let t = Instant::now();
                 let s = sac.update(&batch);
+                escape_proto::service::LEARNER_UPDATE_SECONDS.observe(t.elapsed());
                 stats.updates.store(sac.updates, Ordering::Relaxed);
                 *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (s, staleness);
                 if !(s.critic_loss.is_finite() && s.actor_loss.is_finite()) {
@@ -373,7 +353,8 @@ pub async fn run(
         .add_service(health_svc)
         .add_service(StatusSvc::server("learner", counters))
         .add_service(
-            LearnerServer::new(WeightsSvc { rx: weights_rx }).max_encoding_message_size(MAX_MESSAGE_BYTES),
+            LearnerServer::new(WeightsSvc { rx: weights_rx, hash, stats: Arc::clone(&stats) })
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
         )
         .serve_with_incoming_shutdown(
             escape_proto::service::incoming(listener),

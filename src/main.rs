@@ -1,17 +1,7 @@
 //! `escape`: train robot vacuum cleaners to escape dead zones. One binary, one subcommand per
 //! role; see `escape --help` and the README.
 
-mod actor;
-mod bench;
-mod config;
-mod eval;
-mod learner;
-mod render;
-mod scenarios;
-mod serve;
-mod services;
-mod train;
-mod wire;
+use escape::{bench, config, eval, learner, scenarios, serve, services, train};
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

@@ -29,12 +29,7 @@ use tonic::{Request, Response, Status, Streaming};
 pub const MAX_TARGET_M: f32 = 1.0e4;
 /// Largest angle (target heading, scan start) accepted, radians: any real one is within
 /// a few turns; beyond, f32 loses the fraction of a turn that sets the beam.
-pub const MAX_ANGLE: f32 = 100.0;
-
-/// Largest request the policy endpoint accepts: a 100,000-beam scan fits.
-pub const MAX_REQUEST_BYTES: usize = 1024 * 1024;
-/// Most beams a request may carry.
-pub const MAX_BEAMS: usize = 100_000;
+pub const MAX_ANGLE: f32 = escape_sim::laserscan::MAX_ANGLE;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -54,7 +49,7 @@ pub struct ServeArgs {
     /// shape and whether invalid actions are masked. Only used when there is no run
     /// `config.toml` beside the weights (`escape train --out` writes one; it names the network).
     #[arg(long, default_value = "ours")]
-    pub method: String,
+    pub method: escape_policy::Method,
     /// Seconds between checks of the weights file for a newer version (0 = never reload).
     #[arg(long, default_value_t = 2.0)]
     pub reload_every: f64,
@@ -127,14 +122,14 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 
 impl Server {
     /// A server that samples by default, at [`DEFAULT_TEMPERATURE`].
-    pub fn new(config: &Config, method: &str, checkpoint: &Path) -> Result<Arc<Self>> {
+    pub fn new(config: &Config, method: escape_policy::Method, checkpoint: &Path) -> Result<Arc<Self>> {
         Self::with_mode(config, method, Some(checkpoint), ServeMode::Sample, DEFAULT_TEMPERATURE)
     }
 
     /// `checkpoint` None: the embedded checkpoint ([`EMBEDDED_WEIGHTS`]), never reloaded.
     pub fn with_mode(
         config: &Config,
-        method: &str,
+        method: escape_policy::Method,
         checkpoint: Option<&Path>,
         mode: ServeMode,
         temperature: f32,
@@ -236,80 +231,22 @@ impl Server {
     /// The scan in the policy's beams and units (ranges / range_max, beam 0 ahead,
     /// counter-clockwise), following REP 117; errors name the field.
     pub fn resample(&self, scan: &LaserScan) -> Result<Vec<f32>, Status> {
-        let n = scan.ranges.len();
-        if n == 0 {
-            return Err(bad("scan.ranges", "empty"));
-        }
-        if n > MAX_BEAMS {
-            return Err(bad("scan.ranges", format!("{n} beams, at most {MAX_BEAMS}")));
-        }
-        if !(scan.angle_min.is_finite() && scan.angle_min.abs() <= MAX_ANGLE) {
-            return Err(bad(
-                "scan.angle_min",
-                format!("{} must be finite and within +-{MAX_ANGLE} rad", scan.angle_min),
-            ));
-        }
-        let inc = scan.angle_increment;
-        if !(inc.is_finite() && inc != 0.0) || (n as f32 * inc.abs()) > std::f32::consts::TAU * 1.01 {
-            return Err(bad(
-                "scan.angle_increment",
-                format!("{inc} must be finite, non-zero, and the scan at most one turn"),
-            ));
-        }
-        if !(scan.range_min.is_finite() && scan.range_min >= 0.0) {
-            return Err(bad("scan.range_min", format!("{} must be finite and >= 0", scan.range_min)));
-        }
-        if !(scan.range_max.is_finite() && scan.range_max > scan.range_min) {
-            return Err(bad(
-                "scan.range_max",
-                format!("{} must be finite and above range_min", scan.range_max),
-            ));
-        }
-        let beams = self.shape.beams;
-        let max = self.spec.config.lidar.range_max;
-        let step = std::f32::consts::TAU / beams as f32;
-        // Each reading into the policy beam nearest its angle, keeping the nearest return.
-        // REP 117: +Inf = no return (free to range_max), -Inf = too close (0), NaN and
-        // out-of-range values carry no information (like a dropout in training: no return).
-        let mut bins = vec![f32::NAN; beams];
-        for (j, &r) in scan.ranges.iter().enumerate() {
-            let d = if r == f32::INFINITY {
-                max
-            } else if r == f32::NEG_INFINITY {
-                0.0
-            } else if r.is_nan() || r < scan.range_min || r > scan.range_max {
-                continue;
-            } else {
-                r.min(max)
-            };
-            let a = (scan.angle_min + j as f32 * inc).rem_euclid(std::f32::consts::TAU);
-            let k = ((a / step).round() as usize) % beams;
-            bins[k] = if bins[k].is_nan() { d } else { bins[k].min(d) };
-        }
-        // Beams between coarser readings take the nearest reading within one source step;
-        // the rest (outside the field of view, or invalid) read as no return.
-        let reach = ((inc.abs() / step).ceil() as usize).max(1);
-        let filled: Vec<f32> = (0..beams)
-            .map(|k| {
-                if !bins[k].is_nan() {
-                    return bins[k];
-                }
-                for off in 1..=reach {
-                    for kk in [(k + off) % beams, (k + beams - off % beams) % beams] {
-                        if !bins[kk].is_nan() {
-                            return bins[kk];
-                        }
-                    }
-                }
-                max
-            })
-            .collect();
-        Ok(filled.iter().map(|d| d / max).collect())
+        let s = escape_sim::laserscan::LaserScan {
+            angle_min: scan.angle_min,
+            angle_increment: scan.angle_increment,
+            range_min: scan.range_min,
+            range_max: scan.range_max,
+            ranges: &scan.ranges,
+        };
+        escape_sim::laserscan::resample(&s, self.shape.beams, self.spec.config.lidar.range_max)
+            .map_err(|e| bad(e.field, e.why))
     }
 
     pub fn act(&self, req: &ActRequest) -> Result<ActResponse, Status> {
         self.requests.fetch_add(1, Ordering::Relaxed);
+        let start = std::time::Instant::now();
         let r = self.act_inner(req);
+        escape_proto::service::SERVE_ACT_SECONDS.observe(start.elapsed());
         if r.is_err() {
             self.invalid.fetch_add(1, Ordering::Relaxed);
         }
@@ -317,6 +254,9 @@ impl Server {
     }
 
     fn act_inner(&self, req: &ActRequest) -> Result<ActResponse, Status> {
+        if let Some(why) = escape_proto::codec::unusable_act_request(req) {
+            return Err(Status::invalid_argument(why));
+        }
         let scan = req.scan.as_ref().ok_or_else(|| bad("scan", "missing"))?;
         let t = req.target.as_ref().ok_or_else(|| bad("target", "missing"))?;
         for (name, v, limit) in [
@@ -402,6 +342,12 @@ impl Server {
         vec![
             ("requests".into(), self.requests.load(Ordering::Relaxed) as f64),
             ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
+            ("undecodable_requests".into(), escape_proto::codec::undecodable_total() as f64),
+            ("act_seconds_p50".into(), escape_proto::service::SERVE_ACT_SECONDS.quantile(0.5).unwrap_or(0.0)),
+            (
+                "act_seconds_p99".into(),
+                escape_proto::service::SERVE_ACT_SECONDS.quantile(0.99).unwrap_or(0.0),
+            ),
             ("reloads".into(), self.reloads.load(Ordering::Relaxed) as f64),
             ("nonfinite_outputs".into(), self.nonfinite.load(Ordering::Relaxed) as f64),
             ("reload_failures".into(), self.reload_failures.load(Ordering::Relaxed) as f64),
@@ -441,7 +387,8 @@ impl PolicyRpc for PolicySvc {
         // on: a robot's stream is not dropped for one bad scan. A transport error ends it.
         let out = req.into_inner().map(move |r| match r {
             Ok(r) => Ok(server.act(&r).unwrap_or_else(|e| ActResponse {
-                seq: r.seq,
+                // A request the codec marked as unusable has no seq of its own.
+                seq: if escape_proto::codec::unusable_act_request(&r).is_some() { 0 } else { r.seq },
                 error: format!("{:?}: {}", e.code(), e.message()),
                 ..ActResponse::default()
             })),
@@ -503,8 +450,11 @@ pub async fn serve(
         .add_service(StatusSvc::server("serve", counters))
         .add_service(
             PolicyServer::new(PolicySvc(server))
-                .max_decoding_message_size(MAX_REQUEST_BYTES)
-                .max_encoding_message_size(MAX_REQUEST_BYTES),
+                // Frames up to the transport's limit are read whole, so that one over
+                // MAX_ACT_REQUEST_BYTES is answered as a bad request and a stream goes on
+                // (escape_proto::codec); only a frame over this limit ends the stream.
+                .max_decoding_message_size(escape_proto::service::MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(escape_proto::codec::MAX_ACT_REQUEST_BYTES),
         )
         .serve_with_incoming_shutdown(
             escape_proto::service::incoming(listener),
@@ -530,7 +480,7 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
         }
     }
     let server =
-        Server::with_mode(config, &args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
+        Server::with_mode(config, args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
     crate::services::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
@@ -566,7 +516,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
     use escape_proto::v1::Pose2D;
     use escape_proto::v1::policy_client::PolicyClient;
     use rand::Rng;
-    let server = Server::new(config, "ours", checkpoint)?;
+    let server = Server::new(config, escape_policy::Method::Ours, checkpoint)?;
     let beams = config.lidar.beams;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let scan = LaserScan {
@@ -629,4 +579,121 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         task.await??;
         Ok(std::process::ExitCode::SUCCESS)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use escape_proto::v1::Pose2D;
+    use proptest::prelude::*;
+    use std::sync::OnceLock;
+
+    fn server() -> &'static Arc<Server> {
+        static S: OnceLock<Arc<Server>> = OnceLock::new();
+        S.get_or_init(|| {
+            let config = Config::load(None, &[]).unwrap();
+            Server::with_mode(
+                &config,
+                escape_policy::Method::Ours,
+                None,
+                ServeMode::Sample,
+                DEFAULT_TEMPERATURE,
+            )
+            .unwrap()
+        })
+    }
+
+    /// A reading as REP 117 allows it: any f32, the infinities and NaN included.
+    fn reading() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            6 => 0.0f32..12.0,
+            1 => any::<f32>(),
+            1 => Just(f32::INFINITY),
+            1 => Just(f32::NEG_INFINITY),
+            1 => Just(f32::NAN),
+        ]
+    }
+
+    fn request() -> impl Strategy<Value = ActRequest> {
+        (1usize..1500)
+            .prop_flat_map(|n| {
+                (
+                    proptest::collection::vec(reading(), n),
+                    -MAX_ANGLE..MAX_ANGLE,
+                    // Any increment whose scan is at most one turn, either way round.
+                    0.001f32..1.0,
+                    any::<bool>(),
+                    0.0f32..2.0,
+                    0.01f32..1e6,
+                    (-MAX_TARGET_M..MAX_TARGET_M, -MAX_TARGET_M..MAX_TARGET_M, -MAX_ANGLE..MAX_ANGLE),
+                    0i32..3,
+                )
+            })
+            .prop_map(|(ranges, angle_min, frac, ccw, range_min, span, (x, y, theta), mode)| {
+                let n = ranges.len() as f32;
+                let inc = std::f32::consts::TAU / n * frac * if ccw { 1.0 } else { -1.0 };
+                ActRequest {
+                    scan: Some(LaserScan {
+                        angle_min,
+                        angle_max: angle_min + inc * (n - 1.0),
+                        angle_increment: inc,
+                        range_min,
+                        range_max: range_min + span,
+                        ranges,
+                    }),
+                    target: Some(Pose2D { x, y, theta }),
+                    mode,
+                    ..ActRequest::default()
+                }
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+        /// Finite in, finite out: any scan REP 117 allows and any target within the limits
+        /// gets an answer whose probabilities are finite, sum to 1 and are 0 on masked
+        /// actions (all 0, and a stop, when every action is masked).
+        #[test]
+        fn any_valid_request_gets_a_finite_distribution(req in request()) {
+            let r = server().act(&req).map_err(|e| TestCaseError::fail(format!("{e:?}")))?;
+            prop_assert_eq!(r.probabilities.len(), 42);
+            prop_assert_eq!(r.mask.len(), 42);
+            prop_assert!(r.probabilities.iter().all(|p| p.is_finite() && (0.0..=1.0).contains(p)), "{:?}", r.probabilities);
+            for (p, m) in r.probabilities.iter().zip(&r.mask) {
+                prop_assert!(*m > 0.0 || *p == 0.0, "masked action with probability {p}");
+            }
+            let sum: f32 = r.probabilities.iter().sum();
+            if r.all_masked {
+                prop_assert_eq!(sum, 0.0);
+                prop_assert_eq!((r.angular_z, r.linear_x), (0.0, 0.0));
+            } else {
+                prop_assert!((sum - 1.0).abs() < 1e-4, "probabilities sum to {sum}");
+                prop_assert!(r.mask[r.action as usize] > 0.0, "chose masked action {}", r.action);
+            }
+            prop_assert!(r.angular_z.is_finite() && r.linear_x.is_finite());
+        }
+
+        /// A finite target beyond the limits is refused naming the field, never answered
+        /// with NaN (1e20 m gave 42 NaN probabilities before the limits).
+        #[test]
+        fn targets_beyond_the_limits_are_invalid_arguments(x in prop_oneof![1.0e4f32..f32::MAX, -f32::MAX..-1.0e4f32]) {
+            prop_assume!(x.abs() > MAX_TARGET_M);
+            let req = ActRequest {
+                scan: Some(LaserScan {
+                    angle_min: 0.0,
+                    angle_max: std::f32::consts::TAU,
+                    angle_increment: std::f32::consts::TAU / 500.0,
+                    range_min: 0.0,
+                    range_max: 12.0,
+                    ranges: vec![3.0; 500],
+                }),
+                target: Some(Pose2D { x, y: 0.0, theta: 0.0 }),
+                ..ActRequest::default()
+            };
+            let e = server().act(&req).expect_err("refused");
+            prop_assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            prop_assert!(e.message().starts_with("target.x"), "{}", e.message());
+        }
+    }
 }

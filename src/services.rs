@@ -208,7 +208,8 @@ pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
         actor_args.id = host_id()?;
         tracing::info!("actor id {} from the host name", actor_args.id);
     }
-    runtime()?.block_on(async {
+    let rt = runtime()?;
+    let r = rt.block_on(async {
         let shutdown = Shutdown::new();
         shutdown.on_signals();
         let stats = Arc::new(ActorStats::default());
@@ -234,7 +235,10 @@ pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
         }
         crate::actor::run(actor_args, config.clone(), None, shutdown, stats).await?;
         Ok(ExitCode::SUCCESS)
-    })
+    });
+    // An actor that stops early (refused weights) does not wait for its scenes to be made.
+    rt.shutdown_timeout(Duration::from_secs(1));
+    r
 }
 
 /// `escape status ADDR`: the counters of any escape service.
@@ -273,7 +277,7 @@ pub fn status(args: &StatusArgs) -> Result<ExitCode> {
 
 /// What `escape train` needs of its arguments for the cluster.
 pub struct ClusterPlan {
-    pub method: String,
+    pub method: escape_policy::Method,
     pub actors: usize,
     pub envs: usize,
     pub categories: Vec<String>,
@@ -294,10 +298,10 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
         bail!("--actors must be at least 1");
     }
     std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
-    let policy = crate::learner::policy_for(config, &plan.method)?;
-    std::fs::write(plan.out.join("config.toml"), config.run_toml(&plan.method, policy))?;
+    let policy = crate::learner::policy_for(config, plan.method)?;
+    std::fs::write(plan.out.join("config.toml"), config.run_toml(plan.method.name(), policy))?;
     let t0 = Instant::now();
-    let tasks = Arc::new(crate::actor::training_tasks(config, &plan.categories, 2)?);
+    let tasks = Arc::new(escape_actor::training_tasks(config, &plan.categories, 2)?);
     eprintln!(
         "escape train: method {}, {} training scenarios ({}) in {:.1} s; 1 replay, 1 learner, {} actor(s) x {} envs on loopback; writing to {}",
         plan.method,
@@ -329,7 +333,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
                 listen: learner_addr.clone(),
                 metrics: None,
                 out: plan.out.clone(),
-                method: plan.method.clone(),
+                method: plan.method,
                 max_updates: plan.max_updates,
                 seed: plan.seed,
             },
@@ -348,7 +352,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
                     replay: replay_addr.clone(),
                     learner: learner_addr.clone(),
                     id: id as u32,
-                    method: plan.method.clone(),
+                    method: plan.method,
                     categories: plan.categories.clone(),
                     envs: Some(plan.envs),
                     metrics: None,
@@ -420,7 +424,7 @@ pub fn train_cluster(plan: &ClusterPlan, config: &Config) -> Result<ExitCode> {
                 let weights = plan.out.join("actor.weights");
                 if weights.exists() {
                     let (config, per) = (config.clone(), plan.eval_per_category);
-                    let policy = crate::learner::policy_for(&config, &plan.method)?;
+                    let policy = crate::learner::policy_for(&config, plan.method)?;
                     let r = tokio::task::spawn_blocking(move || crate::eval::quick_eval(&config, &policy, &weights, per))
                         .await?;
                     match r {
@@ -547,7 +551,11 @@ pub fn bench_replay(
             priority: 0.0,
         })
         .collect();
-    let bytes = prost::Message::encoded_len(&InsertRequest { seq: 0, transitions: batch.clone() });
+    let bytes = prost::Message::encoded_len(&InsertRequest {
+        seq: 0,
+        transitions: batch.clone(),
+        ..Default::default()
+    });
     println!(
         "escape bench replay: {} beams, {} actions: {} bytes per transition on the wire, {} in the table; insert requests of {insert_batch}, samples of {sample_batch}; write-ahead log {}",
         shape.beams,
@@ -592,7 +600,11 @@ pub fn bench_replay(
                         let mut seq = 0;
                         while t.elapsed().as_secs_f64() < seconds {
                             seq += 1;
-                            if tx.send(InsertRequest { seq, transitions: batch.clone() }).await.is_err() {
+                            if tx
+                                .send(InsertRequest { seq, transitions: batch.clone(), ..Default::default() })
+                                .await
+                                .is_err()
+                            {
                                 break;
                             }
                         }

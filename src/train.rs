@@ -6,19 +6,16 @@
 
 use crate::config::Config;
 use anyhow::{Context, Result, bail};
+use escape_actor::{EnvPool, Task, TaskPool};
 use escape_policy::inference::Policy;
 use escape_policy::weights::{Counters, encode_actor, save_checkpoint};
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
-use escape_sim::planning::guide::Guide;
-use escape_sim::scenario::{Category, Scenario};
-use escape_sim::{Env, EnvSpec, Observation, Outcome, Pose, World};
-use rand::{Rng, SeedableRng};
+use escape_sim::Observation;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::collections::VecDeque;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
@@ -26,7 +23,7 @@ pub struct TrainArgs {
     /// Method: ours (mask + guide), sac-am (mask only), sac-hy (guide only), sac (neither),
     /// ppo (on-policy, the same network, mask on).
     #[arg(long, default_value = "ours")]
-    pub method: String,
+    pub method: escape_policy::Method,
     /// Stop after this many minutes of wall clock.
     #[arg(long, default_value_t = 60.0)]
     pub minutes: f64,
@@ -100,6 +97,10 @@ impl Replay {
         self.table.len()
     }
 
+    pub fn is_empty(&self) -> bool {
+        self.table.len() == 0
+    }
+
     pub fn push(
         &mut self,
         obs: &Observation,
@@ -129,178 +130,26 @@ impl Replay {
     }
 }
 
-/// Where an episode starts and ends: a training scenario with its start on the walk and its
-/// target at the walk's end.
-#[derive(Clone)]
-pub struct Task {
-    pub world: Arc<World>,
-    pub start: Pose,
-    pub target: Pose,
-    pub bounds: (glam::Vec2, glam::Vec2),
-    pub category: Option<Category>,
-}
-
-/// The training tasks, in groups (the corridors of the fixed set, then each scene family)
-/// drawn by weight: an episode picks a group by its weight, then a task of it uniformly.
-pub struct TaskPool {
-    tasks: Vec<Task>,
-    /// (name, weight, the group's range in `tasks`), groups with weight > 0 and tasks only.
-    groups: Vec<(String, f64, std::ops::Range<usize>)>,
-}
-
-impl TaskPool {
-    /// Adds a group (ignored when empty or of weight 0).
-    pub fn push(&mut self, name: &str, weight: f64, tasks: Vec<Task>) {
-        if tasks.is_empty() || weight <= 0.0 {
-            return;
-        }
-        let from = self.tasks.len();
-        self.tasks.extend(tasks);
-        self.groups.push((name.into(), weight, from..self.tasks.len()));
-    }
-
-    pub fn empty() -> Self {
-        Self { tasks: Vec::new(), groups: Vec::new() }
-    }
-
-    pub fn len(&self) -> usize {
-        self.tasks.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.tasks.is_empty()
-    }
-
-    /// A task: with one group, uniformly over it (one draw, as a plain list would);
-    /// otherwise a group by weight, then a task of it.
-    pub fn pick(&self, rng: &mut ChaCha8Rng) -> &Task {
-        if self.groups.len() == 1 {
-            let r = &self.groups[0].2;
-            return &self.tasks[rng.random_range(r.clone())];
-        }
-        let total: f64 = self.groups.iter().map(|g| g.1).sum();
-        let mut x = rng.random::<f64>() * total;
-        for (_, w, r) in &self.groups {
-            if x < *w {
-                return &self.tasks[rng.random_range(r.clone())];
-            }
-            x -= w;
-        }
-        let r = &self.groups[self.groups.len() - 1].2;
-        &self.tasks[rng.random_range(r.clone())]
-    }
-
-    /// `room 300 x 0.15, ...`: what the pool holds and how it is drawn.
-    pub fn describe(&self) -> String {
-        let total: f64 = self.groups.iter().map(|g| g.1).sum();
-        self.groups
-            .iter()
-            .map(|(n, w, r)| format!("{n} {} ({:.0}%)", r.len(), 100.0 * w / total))
-            .collect::<Vec<_>>()
-            .join(", ")
-    }
-}
-
-/// The last 200 episode endings, for the progress line and the curve.
-#[derive(Debug, Default)]
-pub struct Outcomes(VecDeque<(Option<Category>, bool)>);
-
-impl Outcomes {
-    const KEEP: usize = 200;
-
-    pub fn record(&mut self, category: Option<Category>, outcome: Outcome) {
-        self.0.push_back((category, outcome == Outcome::Success));
-        if self.0.len() > Self::KEEP {
-            self.0.pop_front();
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.0.len()
-    }
-
-    pub fn success_rate(&self) -> f64 {
-        if self.0.is_empty() {
-            0.0
-        } else {
-            self.0.iter().filter(|r| r.1).count() as f64 / self.0.len() as f64
-        }
-    }
-}
-
-/// One environment with its episode state.
-pub(crate) struct Slot {
-    pub env: Env,
-    pub obs: Observation,
-    pub guide: Option<Guide>,
-    pub category: Option<Category>,
-}
-
-/// `envs` environments (at least one) on the simulator of `config`, executing actions as
-/// `policy` masks them, seeded from `seed`.
-pub(crate) fn environments(
-    config: &Config,
-    policy: &PolicyConfig,
-    envs: usize,
-    seed: u64,
-) -> Result<(Arc<EnvSpec>, ObservationShape, Vec<Slot>)> {
-    let mut sim = config.sim();
-    sim.mask.enforce = policy.masking;
-    let spec = EnvSpec::new(sim)?;
-    let shape = ObservationShape { beams: spec.lidar.beams(), target: 5, actions: spec.actions.len() };
-    let slots = (0..envs.max(1))
-        .map(|i| Slot {
-            env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
-            obs: Observation::default(),
-            guide: None,
-            category: None,
-        })
-        .collect();
-    Ok((spec, shape, slots))
-}
-
 /// The training loop's parts, so that tests can drive it on their own tasks.
 pub struct Trainer {
     pub sac: Sac,
     pub replay: Replay,
     pub shape: ObservationShape,
-    spec: Arc<EnvSpec>,
-    slots: Vec<Slot>,
+    pub pool: EnvPool,
     rng: ChaCha8Rng,
-    pub env_steps: u64,
-    pub episodes: u64,
-    pub guided_steps: u64,
-    pub recent: Outcomes,
-    guide_config: escape_sim::planning::guide::GuideConfig,
 }
 
 impl Trainer {
     pub fn new(config: &Config, policy: PolicyConfig, envs: usize, replay: usize, seed: u64) -> Result<Self> {
-        let (spec, shape, slots) = environments(config, &policy, envs, seed)?;
+        let pool = EnvPool::new(config, &policy, envs, seed)?;
+        let shape = pool.shape();
         Ok(Self {
             sac: Sac::seeded(policy, shape, seed),
             replay: Replay::new(replay.max(1000), shape.beams, shape.actions),
             shape,
-            spec,
-            slots,
+            pool,
             rng: ChaCha8Rng::seed_from_u64(seed),
-            env_steps: 0,
-            episodes: 0,
-            guided_steps: 0,
-            recent: Outcomes::default(),
-            guide_config: config.guide.clone(),
         })
-    }
-
-    fn reset(&mut self, i: usize, task: &Task, guided: bool) {
-        let slot = &mut self.slots[i];
-        match slot.env.reset(Arc::clone(&task.world), task.start, task.target) {
-            Ok(obs) => slot.obs = obs,
-            Err(e) => panic!("a training task starts in collision: {e}"),
-        }
-        slot.category = task.category;
-        slot.guide = guided
-            .then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &self.guide_config));
     }
 
     /// Steps every environment once (new tasks from `next_task` where an episode ended),
@@ -310,43 +159,15 @@ impl Trainer {
         next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
         guide_probability: f64,
     ) -> usize {
-        for i in 0..self.slots.len() {
-            if self.slots[i].obs.lidar.is_empty() {
-                let task = next_task(&mut self.rng);
-                let guided = self.rng.random::<f64>() < guide_probability;
-                self.reset(i, &task, guided);
-            }
-        }
-        let n = self.slots.len();
+        self.pool
+            .reset_finished(&mut self.rng, next_task, Some(guide_probability))
+            .expect("training tasks start free");
         let policy = Policy::from_actor(&self.sac.actor, self.sac.config.clone(), self.shape);
-        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
-        for s in &self.slots {
-            l.extend_from_slice(&s.obs.lidar);
-            t.extend_from_slice(&s.obs.target);
-            m.extend_from_slice(&s.obs.mask);
+        let steps = self.pool.step(&policy, &mut self.rng).expect("observations have the policy's shape");
+        for s in &steps {
+            self.replay.push(&s.obs, s.action, s.reward, s.terminated, &s.next);
         }
-        let decisions = policy
-            .act_batch(&l, &t, &m, n, Some(&mut self.rng))
-            .expect("observations have the policy's shape");
-        for (i, d) in decisions.into_iter().enumerate() {
-            let pose = self.slots[i].env.pose();
-            let slot = &mut self.slots[i];
-            let guided = slot.guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions, &slot.obs.mask));
-            let action = guided.unwrap_or(d.action);
-            self.guided_steps += guided.is_some() as u64;
-            let slot = &mut self.slots[i];
-            let step = slot.env.step(action).expect("a valid action of a running episode");
-            self.replay.push(&slot.obs, action, step.reward.total(), step.terminated, &step.observation);
-            self.env_steps += 1;
-            if let Some(o) = step.outcome {
-                self.episodes += 1;
-                self.recent.record(slot.category, o);
-                slot.obs = Observation::default();
-            } else {
-                slot.obs = step.observation;
-            }
-        }
-        n
+        steps.len()
     }
 
     pub fn update(&mut self) -> escape_policy::UpdateStats {
@@ -358,26 +179,20 @@ impl Trainer {
 /// PPO's on-policy loop over the same environments.
 pub struct PpoRunner {
     pub ppo: escape_policy::ppo::Ppo,
-    slots: Vec<Slot>,
+    pub pool: EnvPool,
     rng: ChaCha8Rng,
-    pub env_steps: u64,
-    pub episodes: u64,
-    pub recent: Outcomes,
 }
 
 impl PpoRunner {
     pub fn new(config: &Config, policy: PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
-        let (_spec, shape, slots) = environments(config, &policy, envs, seed)?;
-        let ppo =
-            escape_policy::ppo::Ppo::seeded(policy, escape_policy::ppo::PpoConfig::default(), shape, seed);
-        Ok(Self {
-            ppo,
-            slots,
-            rng: ChaCha8Rng::seed_from_u64(seed),
-            env_steps: 0,
-            episodes: 0,
-            recent: Outcomes::default(),
-        })
+        let pool = EnvPool::new(config, &policy, envs, seed)?;
+        let ppo = escape_policy::ppo::Ppo::seeded(
+            policy,
+            escape_policy::ppo::PpoConfig::default(),
+            pool.shape(),
+            seed,
+        );
+        Ok(Self { ppo, pool, rng: ChaCha8Rng::seed_from_u64(seed) })
     }
 
     fn flat(obs: &[&Observation]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
@@ -396,53 +211,29 @@ impl PpoRunner {
         next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
         steps: usize,
     ) -> escape_policy::ppo::Rollout {
-        let n = self.slots.len();
+        let n = self.pool.len();
         let shape = self.ppo.shape;
         let mut r = escape_policy::ppo::Rollout { envs: n, steps, ..Default::default() };
         for _ in 0..steps {
-            for i in 0..n {
-                if self.slots[i].obs.lidar.is_empty() {
-                    let task = next_task(&mut self.rng);
-                    let slot = &mut self.slots[i];
-                    slot.obs = slot
-                        .env
-                        .reset(Arc::clone(&task.world), task.start, task.target)
-                        .expect("a free start");
-                    slot.category = task.category;
-                }
-            }
+            self.pool.reset_finished(&mut self.rng, next_task, None).expect("training tasks start free");
             let policy = Policy::from_actor(&self.ppo.actor, self.ppo.config.clone(), shape);
-            let (l, t, m) = Self::flat(&self.slots.iter().map(|s| &s.obs).collect::<Vec<_>>());
-            let decisions =
-                policy.act_batch(&l, &t, &m, n, Some(&mut self.rng)).expect("policy-shaped observations");
+            let (l, t, m) = self.pool.observations();
             let values = self.ppo.values(&l, &t, &m, n);
             r.lidar.extend(l);
             r.target.extend(t);
             r.mask.extend(m);
-            let mut next_obs = Vec::with_capacity(n);
-            let mut terminated = Vec::with_capacity(n);
-            for (i, d) in decisions.iter().enumerate() {
-                let slot = &mut self.slots[i];
-                let step = slot.env.step(d.action).expect("a valid action");
-                self.env_steps += 1;
-                r.action.push(d.action as i64);
-                r.log_prob.push(d.probs[d.action].max(1e-12).ln());
+            let stepped = self.pool.step(&policy, &mut self.rng).expect("policy-shaped observations");
+            for (i, s) in stepped.iter().enumerate() {
+                r.action.push(s.action as i64);
+                r.log_prob.push(s.prob.max(1e-12).ln());
                 r.value.push(values[i]);
-                r.reward.push(step.reward.total());
-                r.done.push(step.outcome.is_some());
-                terminated.push(step.terminated);
-                if let Some(o) = step.outcome {
-                    self.episodes += 1;
-                    self.recent.record(slot.category, o);
-                }
-                next_obs.push(step.observation);
+                r.reward.push(s.reward);
+                r.done.push(s.outcome.is_some());
             }
-            let (l, t, m) = Self::flat(&next_obs.iter().collect::<Vec<_>>());
+            let (l, t, m) = Self::flat(&stepped.iter().map(|s| &s.next).collect::<Vec<_>>());
             let next_values = self.ppo.values(&l, &t, &m, n);
-            let this_step = r.done.len() - n;
-            for (i, o) in next_obs.into_iter().enumerate() {
-                r.next_value.push(if terminated[i] { 0.0 } else { next_values[i] });
-                self.slots[i].obs = if r.done[this_step + i] { Observation::default() } else { o };
+            for (i, s) in stepped.iter().enumerate() {
+                r.next_value.push(if s.terminated { 0.0 } else { next_values[i] });
             }
         }
         r
@@ -458,7 +249,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     let limit = args.minutes * 60.0;
     loop {
         let elapsed = start.elapsed().as_secs_f64();
-        if elapsed >= limit || (args.env_steps > 0 && runner.env_steps >= args.env_steps) {
+        if elapsed >= limit || (args.env_steps > 0 && runner.pool.env_steps >= args.env_steps) {
             break;
         }
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
@@ -468,22 +259,22 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         let elapsed = start.elapsed().as_secs_f64();
         eprintln!(
             "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}",
-            runner.env_steps,
-            runner.env_steps as f64 / elapsed,
+            runner.pool.env_steps,
+            runner.pool.env_steps as f64 / elapsed,
             runner.ppo.updates,
-            runner.episodes,
-            runner.recent.len(),
-            runner.recent.success_rate(),
+            runner.pool.episodes,
+            runner.pool.recent.len(),
+            runner.pool.recent.success_rate(),
             stats.entropy,
             stats.value_loss
         );
         writeln!(
             curve,
             "{elapsed:.1},{},{},{},{:.4},{:.5},{:.4},{:.5}",
-            runner.env_steps,
+            runner.pool.env_steps,
             runner.ppo.updates,
-            runner.episodes,
-            runner.recent.success_rate(),
+            runner.pool.episodes,
+            runner.pool.recent.success_rate(),
             stats.policy_loss,
             stats.entropy,
             stats.value_loss
@@ -494,30 +285,19 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     escape_sim::scenario::write_atomic(&args.out.join("actor.weights"), &w)?;
     eprintln!(
         "done: {} env steps, {} PPO minibatch updates; weights {}",
-        runner.env_steps,
+        runner.pool.env_steps,
         runner.ppo.updates,
         args.out.join("actor.weights").display()
     );
     Ok(ExitCode::SUCCESS)
 }
 
-/// A task from a training scenario: the start on the walk's first 0.1 m, the target at its end.
-pub fn task_from(s: &Scenario) -> Result<Task> {
-    Ok(Task {
-        world: Arc::new(s.world()?),
-        start: s.start,
-        target: s.target,
-        bounds: (s.bounds.min.into(), s.bounds.max.into()),
-        category: s.category,
-    })
-}
-
 pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
-    if !args.in_process && args.method != "ppo" {
-        crate::learner::policy_for(config, &args.method)?;
+    if !args.in_process && !args.method.on_policy() {
+        crate::learner::policy_for(config, args.method)?;
         return crate::services::train_cluster(
             &crate::services::ClusterPlan {
-                method: args.method.clone(),
+                method: args.method,
                 actors: args.actors,
                 envs: args.envs,
                 categories: args.categories.clone(),
@@ -532,20 +312,14 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             config,
         );
     }
-    let policy = if args.method == "ppo" {
-        config.policy.clone()
-    } else {
-        config.policy.clone().for_method(&args.method).with_context(|| {
-            format!("unknown method {:?}: one of ours, sac-am, sac-hy, sac, ppo", args.method)
-        })?
-    };
-    let guide_on = matches!(args.method.as_str(), "ours" | "sac-hy");
+    let policy = args.method.policy(config.policy.clone());
+    let guide_on = args.method.guided();
     if args.envs == 0 || args.steps_per_update == 0 {
         bail!("--envs and --steps-per-update must be at least 1");
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
-    let tasks = crate::actor::training_tasks(config, &args.categories, 2)?;
+    let tasks = escape_actor::training_tasks(config, &args.categories, 2)?;
     eprintln!(
         "escape train: method {}, {} training scenarios ({}), generated in {:.1} s; writing to {}",
         args.method,
@@ -554,8 +328,8 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         t0.elapsed().as_secs_f64(),
         args.out.display()
     );
-    std::fs::write(args.out.join("config.toml"), config.run_toml(&args.method, policy.clone()))?;
-    if args.method == "ppo" {
+    std::fs::write(args.out.join("config.toml"), config.run_toml(args.method.name(), policy.clone()))?;
+    if args.method.on_policy() {
         return run_ppo(args, config, policy, &tasks);
     }
     let mut trainer = Trainer::new(config, policy, args.envs, args.replay, args.seed)?;
@@ -571,8 +345,8 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     let mut owed = 0.0f64;
     let save = |trainer: &Trainer| -> Result<()> {
         let mut counters = Counters::new();
-        counters.insert("env_steps".into(), trainer.env_steps);
-        counters.insert("episodes".into(), trainer.episodes);
+        counters.insert("env_steps".into(), trainer.pool.env_steps);
+        counters.insert("episodes".into(), trainer.pool.episodes);
         save_checkpoint(&args.out.join("learner.ckpt"), &trainer.sac, &counters)?;
         let w = encode_actor(&trainer.sac.actor, &trainer.sac.config, &trainer.shape, trainer.sac.updates)?;
         escape_sim::scenario::write_atomic(&args.out.join("actor.weights"), &w)?;
@@ -580,11 +354,11 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     };
     loop {
         let elapsed = start.elapsed().as_secs_f64();
-        if elapsed >= limit || (args.env_steps > 0 && trainer.env_steps >= args.env_steps) {
+        if elapsed >= limit || (args.env_steps > 0 && trainer.pool.env_steps >= args.env_steps) {
             break;
         }
         let progress = (elapsed / limit).max(if args.env_steps > 0 {
-            trainer.env_steps as f64 / args.env_steps as f64
+            trainer.pool.env_steps as f64 / args.env_steps as f64
         } else {
             0.0
         });
@@ -605,17 +379,17 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         let elapsed = start.elapsed().as_secs_f64();
         if elapsed - last_print >= 5.0 {
             last_print = elapsed;
-            let guided = trainer.guided_steps as f64 / trainer.env_steps.max(1) as f64;
+            let guided = trainer.pool.guided_steps as f64 / trainer.pool.env_steps.max(1) as f64;
             eprintln!(
                 "[{:>6.0} s] env steps {:>8} ({:.0}/s)  updates {:>6} ({:.1}/s)  episodes {:>5}  success(last {}) {:.2}  alpha {:.3}  entropy {:.2}  guided {:.2}",
                 elapsed,
-                trainer.env_steps,
-                trainer.env_steps as f64 / elapsed,
+                trainer.pool.env_steps,
+                trainer.pool.env_steps as f64 / elapsed,
                 trainer.sac.updates,
                 trainer.sac.updates as f64 / elapsed,
-                trainer.episodes,
-                trainer.recent.len(),
-                trainer.recent.success_rate(),
+                trainer.pool.episodes,
+                trainer.pool.recent.len(),
+                trainer.pool.recent.success_rate(),
                 stats.alpha,
                 stats.entropy,
                 guided
@@ -623,10 +397,10 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             writeln!(
                 curve,
                 "{elapsed:.1},{},{},{},{:.4},{:.4},{:.4},{:.5},{guided:.4}",
-                trainer.env_steps,
+                trainer.pool.env_steps,
                 trainer.sac.updates,
-                trainer.episodes,
-                trainer.recent.success_rate(),
+                trainer.pool.episodes,
+                trainer.pool.recent.success_rate(),
                 stats.alpha,
                 stats.entropy,
                 stats.critic_loss
@@ -641,11 +415,11 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     save(&trainer)?;
     eprintln!(
         "done: {} env steps, {} updates, {} episodes in {:.0} s; recent success {:.2}; checkpoint {}",
-        trainer.env_steps,
+        trainer.pool.env_steps,
         trainer.sac.updates,
-        trainer.episodes,
+        trainer.pool.episodes,
         start.elapsed().as_secs_f64(),
-        trainer.recent.success_rate(),
+        trainer.pool.recent.success_rate(),
         args.out.join("learner.ckpt").display()
     );
     Ok(ExitCode::SUCCESS)
@@ -654,6 +428,9 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use escape_sim::{Env, EnvSpec, Outcome, Pose, World};
+    use rand::Rng;
+    use std::sync::Arc;
 
     /// burn's device RNG is global: tests that build seeded networks take turns, so that
     /// each starts from its own seed's weights whatever else runs.
@@ -720,7 +497,7 @@ mod tests {
         let before = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
         let world = open_room();
         let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
-        while trainer.env_steps < 12_000 {
+        while trainer.pool.env_steps < 12_000 {
             let n = trainer.step(&mut next, 0.0);
             if trainer.replay.len() >= 500 {
                 for _ in 0..(n / 4).max(1) {
@@ -731,7 +508,7 @@ mod tests {
         let successes = greedy_successes(&trainer.sac.actor, &trainer.sac.config, &config);
         println!(
             "near-target task: {before}/20 greedy successes untrained, {successes}/20 after {} env steps, {} updates",
-            trainer.env_steps, trainer.sac.updates
+            trainer.pool.env_steps, trainer.sac.updates
         );
         assert!(
             before <= 8,
@@ -749,14 +526,14 @@ mod tests {
         let world = open_room();
         let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        while runner.env_steps < 40_000 {
+        while runner.pool.env_steps < 40_000 {
             let r = runner.collect(&mut next, 64);
             runner.ppo.update(&r, &mut rng);
         }
         let successes = greedy_successes(&runner.ppo.actor, &runner.ppo.config, &config);
         println!(
             "ppo near-target task: {successes}/20 greedy successes after {} env steps",
-            runner.env_steps
+            runner.pool.env_steps
         );
         assert!(successes >= 14, "only {successes}/20");
     }

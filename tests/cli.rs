@@ -510,11 +510,18 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         // The parser strips `_total` from a counter family's name.
-        for c in ["escape_serve_requests", "escape_serve_reload_failures", "escape_serve_invalid_requests"] {
+        for c in [
+            "escape_serve_requests",
+            "escape_serve_reload_failures",
+            "escape_serve_invalid_requests",
+            "escape_serve_undecodable_requests",
+        ] {
             assert_eq!(m[c][0], "counter", "{c}: {m}");
             assert_eq!(m[c][2], true, "{c} has no HELP: {m}");
         }
         assert_eq!(m["escape_serve_weights_version"][0], "gauge", "{m}");
+        assert_eq!(m["escape_serve_act_seconds"][0], "histogram", "{m}");
+        assert_eq!(m["escape_serve_act_seconds"][2], true, "{m}");
     } else {
         eprintln!(
             "SKIPPED the Prometheus parser check: pip install -r eval/tests/requirements.txt (CI requires it)"

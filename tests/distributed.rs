@@ -267,7 +267,8 @@ fn a_deadlocking_rate_limiter_is_refused_at_start() {
 #[test]
 fn an_actor_given_weights_of_another_network_says_so_and_stops() {
     // The learner trains a smaller network (policy.d_model=32) than the actor's config: the
-    // actor must not freeze quietly. It logs the two config hashes and exits non-zero.
+    // actor must not freeze quietly. It logs the two config hashes and exits non-zero, and
+    // the learner's and the replay's status show it as refusing.
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path();
     let (rp, lp) = (free_port(), free_port());
@@ -307,10 +308,19 @@ fn an_actor_given_weights_of_another_network_says_so_and_stops() {
     };
     assert!(!status.success());
     let log = tail(logs, "actor0");
-    assert!(log.contains("config hash") && log.contains("same config"), "{log}");
+    assert!(log.contains("network config") && log.contains("same config"), "{log}");
     eprintln!(
         "the actor stopped after {:.1} s: {}",
         t.elapsed().as_secs_f64(),
-        log.lines().rev().find(|l| l.contains("config hash")).unwrap_or("")
+        log.lines().rev().find(|l| l.contains("network config")).unwrap_or("")
+    );
+    assert_eq!(counter(lp, "actors_refusing"), Some(1.0), "learner:\n{}", tail(logs, "learner"));
+    assert!(tail(logs, "learner").contains("actor 0 runs network config"), "{}", tail(logs, "learner"));
+    assert_eq!(counter(rp, "actors_refusing"), Some(1.0), "replay:\n{}", tail(logs, "replay"));
+    assert_eq!(counter(rp, "refusals_reported"), Some(1.0));
+    assert!(
+        tail(logs, "replay").contains("actor 0 refuses the learner's weights"),
+        "{}",
+        tail(logs, "replay")
     );
 }

@@ -78,7 +78,7 @@ async fn kill_9_at_random_moments_loses_no_acknowledged_transition() {
         let sender = tokio::spawn(async move {
             for seq in 1..u64::MAX {
                 let batch = (0..64).map(|i| transition((seq * 7 + i) as u8)).collect();
-                if tx.send(InsertRequest { seq, transitions: batch }).await.is_err() {
+                if tx.send(InsertRequest { seq, transitions: batch, ..Default::default() }).await.is_err() {
                     break;
                 }
             }

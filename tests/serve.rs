@@ -316,3 +316,133 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let alpha: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
     assert!(alpha.iter().any(|n| n == "escape.v1.Policy"), "{alpha:?}");
 }
+
+/// Raw request bytes out, `ActResponse` in: what a broken or hostile client sends.
+#[derive(Clone, Default)]
+struct RawCodec;
+struct RawEncoder;
+struct RawDecoder;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = escape_proto::v1::ActResponse;
+    type Encoder = RawEncoder;
+    type Decoder = RawDecoder;
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+    fn decoder(&mut self) -> RawDecoder {
+        RawDecoder
+    }
+}
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        use prost::bytes::BufMut;
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+impl tonic::codec::Decoder for RawDecoder {
+    type Item = escape_proto::v1::ActResponse;
+    type Error = tonic::Status;
+    fn decode(&mut self, src: &mut tonic::codec::DecodeBuf<'_>) -> Result<Option<Self::Item>, tonic::Status> {
+        prost::Message::decode(src).map(Some).map_err(|e| tonic::Status::internal(e.to_string()))
+    }
+}
+
+fn counters(port: u16) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["status", "--json", &format!("127.0.0.1:{port}")])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()["counters"].clone()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn undecodable_and_oversize_bodies_are_invalid_arguments_and_a_stream_goes_on() {
+    use tonic::codegen::http::uri::PathAndQuery;
+    let (_serve, _client, port) = start(std::path::Path::new(SHIPPED)).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    let good = |seq: u64| {
+        prost::Message::encode_to_vec(&ActRequest {
+            scan: Some(scan(vec![2.0; 500])),
+            target: Some(Pose2D { x: 1.0, y: 0.5, theta: 0.0 }),
+            seq,
+            ..ActRequest::default()
+        })
+    };
+    // Field 1 (scan) as a length-delimited field whose length runs past the end.
+    let garbage = vec![0x0a, 0xff, 0xff, 0x03, 0x00];
+    // A well-formed request far over the 1 MiB the policy uses: 300,000 beams of padding.
+    let oversize = {
+        let mut b = good(0);
+        b.extend(prost::Message::encode_to_vec(&ActRequest {
+            scan: Some(scan(vec![1.0; 300_000])),
+            ..ActRequest::default()
+        }));
+        b
+    };
+
+    // Unary: each is INVALID_ARGUMENT naming what was wrong (tonic's own codec said INTERNAL).
+    for (body, want) in [(&garbage, "not a valid escape.v1.ActRequest"), (&oversize, "at most 1048576")] {
+        grpc.ready().await.unwrap();
+        let e = grpc
+            .unary(
+                tonic::Request::new(body.clone()),
+                PathAndQuery::from_static("/escape.v1.Policy/Act"),
+                RawCodec,
+            )
+            .await
+            .expect_err("an unusable body must be refused");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains(want), "{e:?}");
+    }
+    grpc.ready().await.unwrap();
+    let ok = grpc
+        .unary(tonic::Request::new(good(5)), PathAndQuery::from_static("/escape.v1.Policy/Act"), RawCodec)
+        .await
+        .expect("the server keeps serving")
+        .into_inner();
+    assert_eq!(ok.seq, 5);
+
+    // A stream: good, garbage, oversize, good. Each is answered, in order; the stream goes on.
+    let reqs = vec![good(1), garbage.clone(), oversize.clone(), good(2)];
+    grpc.ready().await.unwrap();
+    let mut answers = grpc
+        .streaming(
+            tonic::Request::new(tokio_stream::iter(reqs)),
+            PathAndQuery::from_static("/escape.v1.Policy/ActStream"),
+            RawCodec,
+        )
+        .await
+        .unwrap()
+        .into_inner();
+    let mut got = Vec::new();
+    while let Some(a) = answers.message().await.expect("the stream must not end on a bad message") {
+        got.push(a);
+    }
+    assert_eq!(got.len(), 4, "{got:?}");
+    assert!(got[0].error.is_empty() && got[0].seq == 1 && got[0].probabilities.len() == 42);
+    assert!(
+        got[1].error.starts_with("InvalidArgument") && got[1].error.contains("not a valid"),
+        "{:?}",
+        got[1]
+    );
+    assert!(got[2].error.contains("at most"), "{:?}", got[2]);
+    assert!(got[3].error.is_empty() && got[3].seq == 2, "{:?}", got[3]);
+
+    // Counted: 4 unusable bodies, each also an invalid request; Act latency recorded.
+    let c = counters(port);
+    assert_eq!(c["undecodable_requests"].as_f64(), Some(4.0), "{c}");
+    assert_eq!(c["invalid_requests"].as_f64(), Some(4.0), "{c}");
+    assert_eq!(c["requests"].as_f64(), Some(7.0), "{c}");
+    assert!(c["act_seconds_p50"].as_f64().unwrap() > 0.0, "{c}");
+}

@@ -80,20 +80,6 @@ impl PolicyConfig {
         Self { d_model: 128, layers: 2, heads: 4, d_ff: 256, hidden: 128, ..Self::default() }
     }
 
-    /// The paper's methods as configurations of one code path: `ours` (mask input and
-    /// masking; hybrid guidance is the actor's), `sac-am` (mask only), `sac-hy` and `sac`
-    /// (neither).
-    pub fn for_method(mut self, method: &str) -> Option<Self> {
-        let (mask_input, masking) = match method {
-            "ours" | "sac-am" => (true, true),
-            "sac" | "sac-hy" => (false, false),
-            _ => return None,
-        };
-        self.mask_input = mask_input;
-        self.masking = masking;
-        Some(self)
-    }
-
     pub fn validate(&self) -> Result<(), PolicyConfigError> {
         let bad = |field: &str, problem: String| {
             Err(PolicyConfigError { field: format!("policy.{field}"), problem })

@@ -5,13 +5,27 @@
 //! ([`inference`]), and the byte formats of weights and checkpoints ([`weights`]). Built on
 //! burn with the CPU `flex` backend; GPU backends are features. It knows nothing of gRPC or
 //! of the simulator: observations come in as flat vectors.
+//!
+//! Without its default feature `net` the crate is only what needs no burn: the network's
+//! config ([`PolicyConfig`], [`config_hash`]), the [`Method`]s and the [`Batch`] layout (what
+//! the config loader and the transition codec use; the fuzz targets build that alone).
 
+pub mod batch;
 pub mod config;
+#[cfg(feature = "net")]
 pub mod inference;
+pub mod method;
+#[cfg(feature = "net")]
 pub mod network;
+#[cfg(feature = "net")]
 pub mod ppo;
+#[cfg(feature = "net")]
 pub mod sac;
+#[cfg(feature = "net")]
 pub mod weights;
 
+pub use batch::Batch;
 pub use config::{Activation, ObservationShape, PolicyConfig, config_hash};
-pub use sac::{Batch, Sac, UpdateStats};
+pub use method::Method;
+#[cfg(feature = "net")]
+pub use sac::{Sac, UpdateStats};

@@ -26,21 +26,7 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 /// -inf, a row with no valid action still gives a finite (uniform) softmax.
 pub const INVALID_LOGIT: f32 = -1e9;
 
-/// A batch of transitions, as flat host vectors (row-major).
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Batch {
-    pub size: usize,
-    pub lidar: Vec<f32>,
-    pub target: Vec<f32>,
-    pub mask: Vec<f32>,
-    pub action: Vec<i64>,
-    pub reward: Vec<f32>,
-    /// 1 when the episode terminated at this transition (success, collision, stuck), else 0.
-    pub terminated: Vec<f32>,
-    pub next_lidar: Vec<f32>,
-    pub next_target: Vec<f32>,
-    pub next_mask: Vec<f32>,
-}
+pub use crate::batch::Batch;
 
 /// Observation tensors.
 pub struct ObsTensors {

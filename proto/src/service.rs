@@ -5,6 +5,7 @@ use crate::v1::status_service_server::{StatusService, StatusServiceServer};
 use crate::v1::{Status, StatusRequest};
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
@@ -136,7 +137,109 @@ const MONOTONIC: &[(&str, &str)] = &[
     ("transitions_rejected", "transitions the replay rejected"),
     ("reconnects", "reconnections after a lost connection"),
     ("weights_refused", "weights versions refused (another network config)"),
+    (
+        "undecodable_requests",
+        "request bodies that were not a valid protobuf message of their type, or too large (INVALID_ARGUMENT)",
+    ),
+    ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
 ];
+
+/// A latency histogram in seconds, exported as a Prometheus histogram (`_bucket{le=..}`,
+/// `_sum`, `_count`). Lock-free: an observation is two atomic adds.
+pub struct Histogram {
+    /// The full metric name, `escape_<role>_<what>_seconds`.
+    pub name: &'static str,
+    pub help: &'static str,
+    counts: [AtomicU64; BOUNDS.len()],
+    count: AtomicU64,
+    sum_ns: AtomicU64,
+}
+
+/// Bucket upper bounds in seconds, 100 us to 10 s: one set for every histogram, so that
+/// dashboards can compare them.
+pub const BOUNDS: [f64; 16] =
+    [0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+impl Histogram {
+    pub const fn new(name: &'static str, help: &'static str) -> Self {
+        Self {
+            name,
+            help,
+            counts: [const { AtomicU64::new(0) }; BOUNDS.len()],
+            count: AtomicU64::new(0),
+            sum_ns: AtomicU64::new(0),
+        }
+    }
+
+    pub fn observe(&self, d: Duration) {
+        let s = d.as_secs_f64();
+        if let Some(i) = BOUNDS.iter().position(|&b| s <= b) {
+            self.counts[i].fetch_add(1, Ordering::Relaxed);
+        }
+        self.sum_ns.fetch_add(d.as_nanos().min(u64::MAX as u128) as u64, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+
+    /// The upper bound of the bucket holding quantile `q` (0..1), or None if empty.
+    pub fn quantile(&self, q: f64) -> Option<f64> {
+        let n = self.count();
+        if n == 0 {
+            return None;
+        }
+        let want = (q * n as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (i, c) in self.counts.iter().enumerate() {
+            seen += c.load(Ordering::Relaxed);
+            if seen >= want {
+                return Some(BOUNDS[i]);
+            }
+        }
+        Some(f64::INFINITY)
+    }
+
+    /// The Prometheus text of this histogram.
+    pub fn text(&self) -> String {
+        let n = self.name;
+        let mut s = format!("# HELP {n} {}.\n# TYPE {n} histogram\n", self.help);
+        let mut cum = 0;
+        for (b, c) in BOUNDS.iter().zip(&self.counts) {
+            cum += c.load(Ordering::Relaxed);
+            s.push_str(&format!("{n}_bucket{{le=\"{b}\"}} {cum}\n"));
+        }
+        let count = self.count();
+        s.push_str(&format!("{n}_bucket{{le=\"+Inf\"}} {count}\n"));
+        s.push_str(&format!("{n}_sum {}\n", self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9));
+        s.push_str(&format!("{n}_count {count}\n"));
+        s
+    }
+}
+
+/// Time to answer one `Act` request (or one request of an `ActStream`), scan resampling,
+/// mask and network included.
+pub static SERVE_ACT_SECONDS: Histogram =
+    Histogram::new("escape_serve_act_seconds", "Time to answer one Act request, in seconds");
+/// Time of one learner update (a SAC gradient step on one batch).
+pub static LEARNER_UPDATE_SECONDS: Histogram =
+    Histogram::new("escape_learner_update_seconds", "Time of one SAC update, in seconds");
+/// Time from an insert batch's arrival to its acknowledgement (rate limiter waits and the
+/// write-ahead log's sync included).
+pub static REPLAY_INSERT_SECONDS: Histogram = Histogram::new(
+    "escape_replay_insert_seconds",
+    "Time from an insert batch's arrival to its acknowledgement (limiter and log sync included), in seconds",
+);
+/// Time to answer one Sample request (rate limiter waits included).
+pub static REPLAY_SAMPLE_SECONDS: Histogram = Histogram::new(
+    "escape_replay_sample_seconds",
+    "Time to answer one Sample request (limiter waits included), in seconds",
+);
+
+/// Every histogram; a role's metrics page shows those named `escape_<role>_...`.
+pub static HISTOGRAMS: [&Histogram; 4] =
+    [&SERVE_ACT_SECONDS, &LEARNER_UPDATE_SECONDS, &REPLAY_INSERT_SECONDS, &REPLAY_SAMPLE_SECONDS];
 
 /// Counters in the Prometheus text exposition format, as `escape_<role>_<name>`: a HELP
 /// and a TYPE line each, monotonic counts as counters named `..._total`, the rest gauges.
@@ -156,6 +259,10 @@ pub fn prometheus_text(role: &str, counters: &Counters) -> String {
                 ));
             }
         }
+    }
+    let prefix = format!("escape_{role}_");
+    for h in HISTOGRAMS.iter().filter(|h| h.name.starts_with(&prefix)) {
+        s.push_str(&h.text());
     }
     s
 }
@@ -269,8 +376,31 @@ mod tests {
     }
 
     #[test]
+    fn histogram_buckets_are_cumulative_and_quantiles_read_them() {
+        let h = Histogram::new("escape_test_seconds", "a test");
+        assert_eq!(h.quantile(0.5), None);
+        for ms in [0.05, 0.3, 0.3, 2.0, 20_000.0] {
+            h.observe(Duration::from_secs_f64(ms * 1e-3));
+        }
+        let t = h.text();
+        assert!(t.contains("escape_test_seconds_bucket{le=\"0.0001\"} 1\n"), "{t}");
+        assert!(t.contains("escape_test_seconds_bucket{le=\"0.0005\"} 3\n"), "{t}");
+        assert!(t.contains("escape_test_seconds_bucket{le=\"10\"} 4\n"), "{t}");
+        assert!(t.contains("escape_test_seconds_bucket{le=\"+Inf\"} 5\n"), "{t}");
+        assert!(t.contains("escape_test_seconds_count 5\n"), "{t}");
+        assert_eq!(h.quantile(0.5), Some(0.0005));
+        assert_eq!(h.quantile(0.8), Some(0.0025));
+        assert_eq!(h.quantile(1.0), Some(f64::INFINITY));
+    }
+
+    #[test]
     fn prometheus_names_and_addresses() {
         let t = prometheus_text("replay", &vec![("size".into(), 3.0), ("inserted".into(), 7.0)]);
+        // The replay's two histograms follow its counters; the other roles' do not.
+        let (t, hist) =
+            t.split_at(t.find("# HELP escape_replay_insert_seconds").expect("the insert histogram"));
+        assert!(hist.contains("# TYPE escape_replay_sample_seconds histogram"));
+        assert!(!hist.contains("escape_serve_act_seconds"));
         assert_eq!(
             t,
             "# HELP escape_replay_size replay size (as `escape status` shows it).\n# TYPE escape_replay_size gauge\nescape_replay_size 3\n\

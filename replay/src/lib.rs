@@ -16,6 +16,7 @@ pub mod limiter;
 pub mod server;
 pub mod table;
 pub mod wal;
+pub mod wire;
 
 use escape_proto::service::{MAX_MESSAGE_BYTES, Shutdown, StatusSvc};
 use escape_proto::v1::replay_server::ReplayServer;

@@ -61,6 +61,10 @@ struct State {
     last_checkpoint: String,
     /// Write-ahead log appends or syncs that failed (their batches not acknowledged).
     wal_errors: u64,
+    /// Actors that said they refuse the learner's weights: id -> why.
+    refusing: std::collections::BTreeMap<u32, String>,
+    /// Refusal reports received.
+    refusals: u64,
     /// (time, inserted, sampled) once a second, for recent rates.
     history: VecDeque<(Instant, u64, u64)>,
 }
@@ -181,6 +185,8 @@ impl ReplayCore {
                 checkpoints: 0,
                 last_checkpoint: String::new(),
                 wal_errors: 0,
+                refusing: Default::default(),
+                refusals: 0,
                 history: VecDeque::new(),
             }),
             changed: Notify::new(),
@@ -220,6 +226,20 @@ impl ReplayCore {
     pub async fn insert(&self, records: &[Record<'_>]) -> Option<Duration> {
         let (waited, position) = self.insert_unsynced(records).await?;
         self.sync(position).await.then_some(waited)
+    }
+
+    /// Notes what an insert request says of its actor: `refusing` non-empty, that it refuses
+    /// the learner's weights (logged once, shown as `actors_refusing`); an actor that sends
+    /// transitions again is no longer refusing.
+    pub fn note_actor(&self, actor: u32, refusing: &str) {
+        let mut s = lock(&self.state);
+        if !refusing.is_empty() {
+            s.refusals += 1;
+            tracing::warn!("actor {actor} refuses the learner's weights and stops: {refusing}");
+            s.refusing.insert(actor, refusing.to_string());
+        } else if !s.refusing.is_empty() && s.refusing.remove(&actor).is_some() {
+            tracing::info!("actor {actor} is inserting again");
+        }
     }
 
     /// Makes everything the log holds up to `position` durable (group commit). False if
@@ -441,6 +461,11 @@ impl ReplayCore {
     /// The counters for the status RPC and Prometheus.
     pub fn counters(&self) -> Vec<(String, f64)> {
         let i = self.info();
+        // One lock, taken and released here (a guard in the vec! below would live to its end).
+        let (wal_errors, refusing, refusals) = {
+            let s = lock(&self.state);
+            (s.wal_errors, s.refusing.len(), s.refusals)
+        };
         vec![
             ("capacity".into(), i.capacity as f64),
             ("size".into(), i.size as f64),
@@ -463,7 +488,18 @@ impl ReplayCore {
                 self.wal.as_ref().map_or(0, |w| w.entries.load(std::sync::atomic::Ordering::Relaxed)) as f64,
             ),
             ("wal_bytes".into(), self.wal.as_ref().map_or(0, |w| w.len()) as f64),
-            ("wal_errors".into(), lock(&self.state).wal_errors as f64),
+            ("wal_errors".into(), wal_errors as f64),
+            ("actors_refusing".into(), refusing as f64),
+            ("refusals_reported".into(), refusals as f64),
+            ("undecodable_requests".into(), escape_proto::codec::undecodable_total() as f64),
+            (
+                "insert_seconds_p50".into(),
+                escape_proto::service::REPLAY_INSERT_SECONDS.quantile(0.5).unwrap_or(0.0),
+            ),
+            (
+                "sample_seconds_p50".into(),
+                escape_proto::service::REPLAY_SAMPLE_SECONDS.quantile(0.5).unwrap_or(0.0),
+            ),
         ]
     }
 }
@@ -531,7 +567,7 @@ pub fn validate(t: &Transition, index: usize, layout: Layout) -> Result<(), Reje
                 format!("{} bytes, want {} (one per action)", o.mask_q8.len(), layout.actions),
             ));
         }
-        if let Some(j) = o.mask_q8.iter().position(|&m| m > 250) {
+        if let Some(j) = o.mask_q8.iter().position(|&m| m as f32 > crate::wire::MASK_SCALE) {
             return Err(reject(
                 at(&format!("{name}.mask_q8[{j}]")),
                 format!("{} is above 250 (the fraction 1)", o.mask_q8[j]),
@@ -593,7 +629,7 @@ impl Replay for ReplayService {
         let core = Arc::clone(&self.core);
         let shutdown = self.shutdown.clone();
         let (tx, rx) = mpsc::channel(64);
-        let (acks_tx, mut acks_rx) = mpsc::channel::<Result<(InsertAck, u64), Status>>(64);
+        let (acks_tx, mut acks_rx) = mpsc::channel::<Result<(InsertAck, u64, Instant), Status>>(64);
         tokio::spawn(async move {
             loop {
                 let next = tokio::select! {
@@ -603,6 +639,7 @@ impl Replay for ReplayService {
                         break;
                     }
                 };
+                let arrived = Instant::now();
                 let msg = match next {
                     None => break,
                     Some(Ok(m)) => m,
@@ -611,6 +648,7 @@ impl Replay for ReplayService {
                         break;
                     }
                 };
+                core.note_actor(msg.actor_id, &msg.refusing);
                 let layout = core.options.layout;
                 if msg.transitions.len() > core.options.max_insert_batch {
                     let _ = acks_tx
@@ -653,7 +691,7 @@ impl Replay for ReplayService {
                 };
                 // Acknowledged once durable, in order, while the next batch goes in: batches
                 // in flight share the log's syncs.
-                if acks_tx.send(Ok((ack, position))).await.is_err() {
+                if acks_tx.send(Ok((ack, position, arrived))).await.is_err() {
                     break;
                 }
             }
@@ -662,8 +700,9 @@ impl Replay for ReplayService {
         tokio::spawn(async move {
             while let Some(item) = acks_rx.recv().await {
                 let msg = match item {
-                    Ok((ack, position)) => {
+                    Ok((ack, position, arrived)) => {
                         if core.sync(position).await {
+                            escape_proto::service::REPLAY_INSERT_SECONDS.observe(arrived.elapsed());
                             Ok(ack)
                         } else {
                             Err(Status::unavailable(
@@ -695,7 +734,9 @@ impl Replay for ReplayService {
             )));
         }
         let timeout = Duration::from_millis(if r.timeout_ms == 0 { 30_000 } else { r.timeout_ms as u64 });
+        let start = Instant::now();
         let (c, size) = self.core.sample(r.batch_size as usize, timeout).await?;
+        escape_proto::service::REPLAY_SAMPLE_SECONDS.observe(start.elapsed());
         let l = self.core.options.layout;
         Ok(Response::new(SampleBatch {
             size: c.size as u32,

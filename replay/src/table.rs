@@ -10,8 +10,8 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::io::{Read, Write};
 
-/// Length of the target encoding (escape-sim's TARGET_LEN).
-pub const TARGET_LEN: usize = 5;
+/// Length of the target encoding.
+pub const TARGET_LEN: usize = escape_sim::observation::TARGET_LEN;
 
 /// What every record holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -85,7 +85,7 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
     missing.observation = None;
     let batch = vec![good(1), short, nan, action, reward, missing, good(2)];
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(InsertRequest { seq: 11, transitions: batch }).await.unwrap();
+    tx.send(InsertRequest { seq: 11, transitions: batch, ..Default::default() }).await.unwrap();
     let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     let ack = acks.next().await.unwrap().unwrap();
     assert_eq!((ack.seq, ack.accepted, ack.table_size), (11, 2, 2));
@@ -103,13 +103,15 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
     assert!(ack.rejected[0].reason.contains("19 bytes, want 20"), "{}", ack.rejected[0].reason);
 
     // A second batch on the same stream goes on being served.
-    tx.send(InsertRequest { seq: 12, transitions: vec![good(8)] }).await.unwrap();
+    tx.send(InsertRequest { seq: 12, transitions: vec![good(8)], ..Default::default() }).await.unwrap();
     let ack = acks.next().await.unwrap().unwrap();
     assert_eq!((ack.seq, ack.accepted, ack.table_size), (12, 1, 3));
 
     // Too many transitions in one request: INVALID_ARGUMENT naming the limit; the server lives.
     let (tx2, rx2) = tokio::sync::mpsc::channel(1);
-    tx2.send(InsertRequest { seq: 1, transitions: (0..17).map(good).collect() }).await.unwrap();
+    tx2.send(InsertRequest { seq: 1, transitions: (0..17).map(good).collect(), ..Default::default() })
+        .await
+        .unwrap();
     let mut acks2 = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx2)).await.unwrap().into_inner();
     let e = acks2.next().await.unwrap().unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -144,6 +146,11 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
     let mut c = ReplayClient::connect(addr).await.unwrap();
     let info = c.info(InfoRequest {}).await.unwrap().into_inner();
     assert_eq!((info.size, info.inserted, info.sampled), (3, 3, 8), "restored with the limiter's counters");
+    // Each acknowledged batch and each answered sample was timed (the histograms of /metrics).
+    use escape_proto::service::{REPLAY_INSERT_SECONDS, REPLAY_SAMPLE_SECONDS, prometheus_text};
+    assert!(REPLAY_INSERT_SECONDS.count() >= 2 && REPLAY_SAMPLE_SECONDS.count() >= 1);
+    let text = prometheus_text("replay", &vec![]);
+    assert!(text.contains("# TYPE escape_replay_insert_seconds histogram"), "{text}");
     shutdown.trigger();
     task.await.unwrap();
 }
@@ -170,14 +177,18 @@ async fn the_rate_limiter_holds_samples_until_inserts_come() {
         tokio::spawn(async move { c2.sample(SampleRequest { batch_size: 4, timeout_ms: 5000 }).await });
     tokio::time::sleep(Duration::from_millis(200)).await;
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(InsertRequest { seq: 1, transitions: (0..4).map(good).collect() }).await.unwrap();
+    tx.send(InsertRequest { seq: 1, transitions: (0..4).map(good).collect(), ..Default::default() })
+        .await
+        .unwrap();
     let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     assert_eq!(acks.next().await.unwrap().unwrap().accepted, 4);
     let b = waiting.await.unwrap().unwrap().into_inner();
     assert_eq!(b.size, 4);
     // Inserts wait when the learner is behind: 4 x 2 - 4 = 4; each insert adds 2 up to
     // 2 x 2 + 8 = 12, so 4 more inserts go in and the 5th waits.
-    tx.send(InsertRequest { seq: 2, transitions: (0..5).map(good).collect() }).await.unwrap();
+    tx.send(InsertRequest { seq: 2, transitions: (0..5).map(good).collect(), ..Default::default() })
+        .await
+        .unwrap();
     let blocked = tokio::time::timeout(Duration::from_millis(400), acks.next()).await;
     assert!(blocked.is_err(), "the insert waits for samples");
     c.sample(SampleRequest { batch_size: 4, timeout_ms: 1000 }).await.unwrap();

@@ -29,6 +29,7 @@ pub mod config;
 pub mod episode;
 pub mod geometry;
 pub mod grid;
+pub mod laserscan;
 pub mod lidar;
 pub mod mask;
 pub mod observation;

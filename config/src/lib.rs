@@ -3,13 +3,14 @@
 //! subcommand reads it the same way.
 
 use anyhow::{Context, Result, anyhow, bail};
+use escape_policy::{ObservationShape, PolicyConfig};
 use escape_sim::SimConfig;
 use escape_sim::config as sim;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// The default configuration, as shipped. `escape config show` prints it.
-pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+pub const DEFAULT_TOML: &str = include_str!("../default.toml");
 
 /// The whole configuration: one field per section of the file. The simulator's sections
 /// are those of [`SimConfig`]; the crates that come later add theirs here.
@@ -294,6 +295,66 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
     }
     t.insert(last.to_string(), value);
     Ok(())
+}
+
+/// The network shape of `config`'s simulator: its beams, the target encoding, its actions.
+pub fn shape_of(config: &Config) -> ObservationShape {
+    ObservationShape {
+        beams: config.lidar.beams,
+        target: escape_sim::observation::TARGET_LEN,
+        actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
+    }
+}
+
+/// The network config of the actor weights at `weights`, from the `config.toml` beside them
+/// (as `escape train --out` writes it: `[policy]` is the network the run trained), with that
+/// file's path; None when there is no such file. A run whose robot, lidar, actions, mask or
+/// observation differ from `config` is refused: its policy would see other observations than
+/// it was trained on.
+pub fn policy_beside(
+    weights: &std::path::Path,
+    config: &Config,
+) -> Result<Option<(PolicyConfig, std::path::PathBuf)>> {
+    let Some(file) = weights.parent().map(|d| d.join("config.toml")).filter(|p| p.is_file()) else {
+        return Ok(None);
+    };
+    let run = Config::load(Some(&file), &[])
+        .with_context(|| format!("{} (the run config beside {})", file.display(), weights.display()))?;
+    let policy = run_policy(&run, config, &weights.display().to_string(), &file.display().to_string())?;
+    Ok(Some((policy, file)))
+}
+
+/// The network of run config `run` (read from `file`, for the weights `weights`), refused
+/// when its simulator sections differ from the config in effect.
+pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> Result<PolicyConfig> {
+    let differ: Vec<&str> = [
+        ("robot", run.robot != config.robot),
+        ("lidar", run.lidar != config.lidar),
+        ("actions", run.actions != config.actions),
+        ("mask", run.mask != config.mask),
+        ("observation", run.observation != config.observation),
+    ]
+    .into_iter()
+    .filter_map(|(name, d)| d.then_some(name))
+    .collect();
+    if !differ.is_empty() {
+        bail!(
+            "{weights}: the run config beside it, {file}, differs from the config in effect in [{}]; pass --config {file}",
+            differ.join("], [")
+        );
+    }
+    Ok(run.policy.clone())
+}
+
+/// The network off-policy `method` trains as services (learner, actors, serve), from
+/// `[policy]` with the method's mask preset applied.
+pub fn policy_for(config: &Config, m: escape_policy::Method) -> Result<PolicyConfig> {
+    if m.on_policy() {
+        bail!(
+            "method {m} trains in one process (`escape train --method {m}`), not as replay, learner and actors"
+        );
+    }
+    Ok(m.policy(config.policy.clone()))
 }
 
 #[cfg(test)]

@@ -1,15 +1,20 @@
-//! Between the simulator's observations and the wire: lidar as u16 fractions of range_max,
-//! the mask as bytes (fraction x 250), exactly as the replay stores them.
+//! The transition schema's quantisation, both ways: the simulator's observations into the
+//! wire and table form (lidar as u16 fractions of range_max, the mask as bytes, fraction x
+//! [`MASK_SCALE`]), and sampled columns back into the learner's [`Batch`].
 
+use crate::table::TARGET_LEN;
 use escape_policy::Batch;
 use escape_proto::v1;
 use escape_sim::Observation;
+
+/// A mask byte is the fraction of the interval x this (so 250 = the whole interval).
+pub const MASK_SCALE: f32 = 250.0;
 
 pub fn q16(x: f32) -> u16 {
     (x.clamp(0.0, 1.0) * 65535.0).round() as u16
 }
 pub fn q8(x: f32) -> u8 {
-    (x.clamp(0.0, 1.0) * 250.0).round() as u8
+    (x.clamp(0.0, 1.0) * MASK_SCALE).round() as u8
 }
 
 /// An observation in wire form.
@@ -42,8 +47,8 @@ pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch,
     let lens = [
         ("lidar_q16", b.lidar_q16.len(), n * beams * 2),
         ("next_lidar_q16", b.next_lidar_q16.len(), n * beams * 2),
-        ("target", b.target.len(), n * 5),
-        ("next_target", b.next_target.len(), n * 5),
+        ("target", b.target.len(), n * TARGET_LEN),
+        ("next_target", b.next_target.len(), n * TARGET_LEN),
         ("mask_q8", b.mask_q8.len(), n * actions),
         ("next_mask_q8", b.next_mask_q8.len(), n * actions),
         ("action", b.action.len(), n),
@@ -70,7 +75,7 @@ pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch,
 }
 
 /// A batch sampled from a table in this process.
-pub fn columns(c: &escape_replay::table::Columns) -> Batch {
+pub fn columns(c: &crate::table::Columns) -> Batch {
     decode(Parts {
         size: c.size,
         lidar_q16: &c.lidar_q16,
@@ -107,8 +112,8 @@ fn decode(p: Parts<'_>) -> Batch {
     lidar_f32(p.next_lidar_q16, &mut out.next_lidar);
     out.target = p.target.to_vec();
     out.next_target = p.next_target.to_vec();
-    out.mask = p.mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
-    out.next_mask = p.next_mask_q8.iter().map(|&m| m as f32 / 250.0).collect();
+    out.mask = p.mask_q8.iter().map(|&m| m as f32 / MASK_SCALE).collect();
+    out.next_mask = p.next_mask_q8.iter().map(|&m| m as f32 / MASK_SCALE).collect();
     out.action = p.action.iter().map(|&a| a as i64).collect();
     out.reward = p.reward.to_vec();
     out.terminated = p.terminated.iter().map(|&t| t as f32).collect();

@@ -1,0 +1,351 @@
+//! The environments of a training task, stepped together: one reset, one step with batched
+//! inference and the A* guide, one place that keeps the episode bookkeeping. The distributed
+//! actor, the in-process SAC trainer and PPO all step their environments through
+//! [`EnvPool`], so that they cannot drift apart.
+
+use anyhow::{Context, Result, bail};
+use escape_config::Config;
+use escape_policy::inference::Policy;
+use escape_policy::{ObservationShape, PolicyConfig};
+use escape_sim::planning::guide::{Guide, GuideConfig};
+use escape_sim::scenario::sets::{SetName, generate_set};
+use escape_sim::scenario::{Category, Scenario};
+use escape_sim::{Env, EnvSpec, Observation, Outcome, Pose, World};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// Where an episode starts and ends: a training scenario with its start on the walk and its
+/// target at the walk's end.
+#[derive(Clone)]
+pub struct Task {
+    pub world: Arc<World>,
+    pub start: Pose,
+    pub target: Pose,
+    pub bounds: (glam::Vec2, glam::Vec2),
+    pub category: Option<Category>,
+}
+
+/// The training tasks, in groups (the corridors of the fixed set, then each scene family)
+/// drawn by weight: an episode picks a group by its weight, then a task of it uniformly.
+pub struct TaskPool {
+    tasks: Vec<Task>,
+    /// (name, weight, the group's range in `tasks`), groups with weight > 0 and tasks only.
+    groups: Vec<(String, f64, std::ops::Range<usize>)>,
+}
+
+impl TaskPool {
+    /// Adds a group (ignored when empty or of weight 0).
+    pub fn push(&mut self, name: &str, weight: f64, tasks: Vec<Task>) {
+        if tasks.is_empty() || weight <= 0.0 {
+            return;
+        }
+        let from = self.tasks.len();
+        self.tasks.extend(tasks);
+        self.groups.push((name.into(), weight, from..self.tasks.len()));
+    }
+
+    pub fn empty() -> Self {
+        Self { tasks: Vec::new(), groups: Vec::new() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.tasks.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tasks.is_empty()
+    }
+
+    /// A task: with one group, uniformly over it (one draw, as a plain list would);
+    /// otherwise a group by weight, then a task of it.
+    pub fn pick(&self, rng: &mut ChaCha8Rng) -> &Task {
+        if self.groups.len() == 1 {
+            let r = &self.groups[0].2;
+            return &self.tasks[rng.random_range(r.clone())];
+        }
+        let total: f64 = self.groups.iter().map(|g| g.1).sum();
+        let mut x = rng.random::<f64>() * total;
+        for (_, w, r) in &self.groups {
+            if x < *w {
+                return &self.tasks[rng.random_range(r.clone())];
+            }
+            x -= w;
+        }
+        let r = &self.groups[self.groups.len() - 1].2;
+        &self.tasks[rng.random_range(r.clone())]
+    }
+
+    /// `room 300 x 0.15, ...`: what the pool holds and how it is drawn.
+    pub fn describe(&self) -> String {
+        let total: f64 = self.groups.iter().map(|g| g.1).sum();
+        self.groups
+            .iter()
+            .map(|(n, w, r)| format!("{n} {} ({:.0}%)", r.len(), 100.0 * w / total))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
+/// The last 200 episode endings, for the progress line and the curve.
+#[derive(Debug, Default)]
+pub struct Outcomes(VecDeque<(Option<Category>, bool)>);
+
+impl Outcomes {
+    const KEEP: usize = 200;
+
+    pub fn record(&mut self, category: Option<Category>, outcome: Outcome) {
+        self.0.push_back((category, outcome == Outcome::Success));
+        if self.0.len() > Self::KEEP {
+            self.0.pop_front();
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        if self.0.is_empty() {
+            0.0
+        } else {
+            self.0.iter().filter(|r| r.1).count() as f64 / self.0.len() as f64
+        }
+    }
+}
+
+/// A task from a training scenario: the start on the walk's first 0.1 m, the target at its end.
+pub fn task_from(s: &Scenario) -> Result<Task> {
+    Ok(Task {
+        world: Arc::new(s.world()?),
+        start: s.start,
+        target: s.target,
+        bounds: (s.bounds.min.into(), s.bounds.max.into()),
+        category: s.category,
+    })
+}
+
+/// The training tasks: the corridors of the fixed training set in `categories` (the
+/// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
+/// generated on `threads` threads.
+pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
+    use escape_sim::scenario::families::{Configs, Family, TRAIN_SALT, family_set};
+    let cats: Vec<Category> = categories
+        .iter()
+        .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
+        .collect::<Result<_>>()?;
+    let fam = &config.families;
+    let corridors = || -> Result<Vec<Task>> {
+        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
+            .map(|s| task_from(&s))
+            .collect()
+    };
+    let mut pool = TaskPool::empty();
+    for (f, w) in fam.weights() {
+        // A family of weight 0, or the corridors with no category asked for, is not generated.
+        if w == 0.0 || cats.is_empty() && f == Family::Corridor {
+            continue;
+        }
+        let tasks = if f == Family::Corridor {
+            corridors()?
+        } else {
+            family_set(
+                f,
+                fam.seed,
+                TRAIN_SALT,
+                fam.per_family,
+                Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
+                threads,
+            )
+            .iter()
+            .map(task_from)
+            .collect::<Result<_>>()?
+        };
+        pool.push(f.as_str(), w, tasks);
+    }
+    if pool.is_empty() {
+        bail!(
+            "no training scenarios in the categories {} and the families of [families]",
+            categories.join(",")
+        );
+    }
+    Ok(pool)
+}
+
+/// One environment with its episode state.
+struct Slot {
+    env: Env,
+    /// The observation to act on; empty when the episode has ended (reset before the next step).
+    obs: Observation,
+    guide: Option<Guide>,
+    category: Option<Category>,
+}
+
+/// One environment step, as the learners want it.
+#[derive(Debug, Clone)]
+pub struct Stepped {
+    /// The observation acted on.
+    pub obs: Observation,
+    pub action: usize,
+    /// pi(action | obs) of the policy for the action taken (PPO's log-probability).
+    pub prob: f32,
+    pub reward: f32,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// The next observation (the last one of the episode when it ended).
+    pub next: Observation,
+    /// The A* guide chose the action.
+    pub guided: bool,
+    /// How the episode ended, if it did at this step.
+    pub outcome: Option<Outcome>,
+    /// The training category of the episode's scenario (corridors only).
+    pub category: Option<Category>,
+}
+
+/// `envs` environments on the simulator of a config, executing actions as the network
+/// masks them; seeded, so the same seed and the same actions give the same episodes.
+pub struct EnvPool {
+    spec: Arc<EnvSpec>,
+    shape: ObservationShape,
+    slots: Vec<Slot>,
+    guide: GuideConfig,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub guided_steps: u64,
+    /// The last episode endings.
+    pub recent: Outcomes,
+}
+
+impl EnvPool {
+    /// `envs` (at least one) environments of `config`'s simulator for the network `policy`
+    /// (its masking decides whether the mask is enforced), seeded from `seed`.
+    pub fn new(config: &Config, policy: &PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
+        let mut sim = config.sim();
+        sim.mask.enforce = policy.masking;
+        let spec = EnvSpec::new(sim)?;
+        let shape = ObservationShape {
+            beams: spec.lidar.beams(),
+            target: escape_sim::observation::TARGET_LEN,
+            actions: spec.actions.len(),
+        };
+        let slots = (0..envs.max(1))
+            .map(|i| Slot {
+                env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
+                obs: Observation::default(),
+                guide: None,
+                category: None,
+            })
+            .collect();
+        Ok(Self {
+            spec,
+            shape,
+            slots,
+            guide: config.guide.clone(),
+            env_steps: 0,
+            episodes: 0,
+            guided_steps: 0,
+            recent: Outcomes::default(),
+        })
+    }
+
+    pub fn shape(&self) -> ObservationShape {
+        self.shape
+    }
+
+    pub fn spec(&self) -> &Arc<EnvSpec> {
+        &self.spec
+    }
+
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// Starts a new episode in every environment whose episode ended, on the task
+    /// `next_task` draws; with `guide` Some(p), it is guided by A* with probability p (one
+    /// draw per episode; None: no guide, no draw).
+    pub fn reset_finished(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+        guide: Option<f64>,
+    ) -> Result<()> {
+        for s in self.slots.iter_mut() {
+            if !s.obs.lidar.is_empty() {
+                continue;
+            }
+            let task = next_task(rng);
+            let guided = guide.is_some_and(|p| rng.random::<f64>() < p);
+            s.obs = s
+                .env
+                .reset(Arc::clone(&task.world), task.start, task.target)
+                .map_err(|e| anyhow::anyhow!("a training task starts in collision: {e}"))?;
+            s.category = task.category;
+            s.guide =
+                guided.then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &self.guide));
+        }
+        Ok(())
+    }
+
+    /// The observations the next step acts on, flattened row by row (lidar, target, mask).
+    pub fn observations(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
+        for s in &self.slots {
+            l.extend_from_slice(&s.obs.lidar);
+            t.extend_from_slice(&s.obs.target);
+            m.extend_from_slice(&s.obs.mask);
+        }
+        (l, t, m)
+    }
+
+    /// Steps every environment once: the network's actions from one batched inference
+    /// (sampled with `rng`), the guide's where an episode is guided. Call
+    /// [`EnvPool::reset_finished`] first.
+    pub fn step(&mut self, policy: &Policy, rng: &mut ChaCha8Rng) -> Result<Vec<Stepped>> {
+        if self.slots.iter().any(|s| s.obs.lidar.is_empty()) {
+            bail!("an environment has no episode running: reset_finished first");
+        }
+        let (l, t, m) = self.observations();
+        let decisions = policy.act_batch(&l, &t, &m, self.slots.len(), Some(rng))?;
+        let mut out = Vec::with_capacity(self.slots.len());
+        for (s, d) in self.slots.iter_mut().zip(decisions) {
+            let pose = s.env.pose();
+            let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions, &s.obs.mask));
+            let action = guided.unwrap_or(d.action);
+            let step = s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
+            self.env_steps += 1;
+            self.guided_steps += guided.is_some() as u64;
+            let obs = std::mem::take(&mut s.obs);
+            if let Some(o) = step.outcome {
+                self.episodes += 1;
+                self.recent.record(s.category, o);
+            } else {
+                s.obs = step.observation.clone();
+            }
+            out.push(Stepped {
+                obs,
+                action,
+                prob: d.probs[action],
+                reward: step.reward.total(),
+                terminated: step.terminated,
+                truncated: step.truncated,
+                next: step.observation,
+                guided: guided.is_some(),
+                outcome: step.outcome,
+                category: s.category,
+            });
+        }
+        Ok(out)
+    }
+}
