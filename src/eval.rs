@@ -464,7 +464,7 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     println!(
         "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total |\n|---|---|---|---|---|---|---|"
     );
-    crate::services::runtime()?.block_on(async move {
+    escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
         shutdown.on_signals();
         let (tx, mut rx) = tokio::sync::watch::channel::<Option<escape_proto::v1::Weights>>(None);

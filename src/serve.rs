@@ -481,7 +481,7 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
     }
     let server =
         Server::with_mode(config, args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
-    crate::services::runtime()?.block_on(async {
+    escape_proto::service::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
         let listener = tokio::net::TcpListener::bind(addr)
@@ -539,7 +539,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         server.path.display(),
         server.version()
     );
-    crate::services::runtime()?.block_on(async move {
+    escape_proto::service::runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let url = format!("http://{}", listener.local_addr()?);
         let shutdown = Shutdown::new();

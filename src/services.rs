@@ -95,8 +95,8 @@ pub fn health(args: &HealthArgs) -> Result<ExitCode> {
     }
 }
 
-pub fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?)
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(escape_proto::service::runtime()?)
 }
 
 async fn bind(addr: &str, what: &str) -> Result<TcpListener> {

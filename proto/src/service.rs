@@ -32,6 +32,12 @@ pub fn init_logs() {
         .try_init();
 }
 
+/// The tokio runtime of every escape service: two worker threads (this project's machines
+/// have two cores; the learner's and the actors' work runs on threads of their own).
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()
+}
+
 /// A shutdown switch: `trigger` flips it, `wait` resolves once it has flipped.
 #[derive(Clone)]
 pub struct Shutdown {
