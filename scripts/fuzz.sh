@@ -21,13 +21,18 @@ start=$SECONDS
 cargo fuzz build -O 2>&1 | tail -n 3
 echo "fuzz targets built in $((SECONDS - start)) s"
 for t in "${targets[@]}"; do
-  mkdir -p "corpus/$t"
+  # Targets without committed seeds start from nothing (git keeps no empty folder).
+  mkdir -p "corpus/$t" "seeds/$t"
   echo "== $t: ${secs} s"
   log="$(mktemp)"
   if ! cargo fuzz run -O "$t" "corpus/$t" "seeds/$t" -- \
     -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 >"$log" 2>&1; then
     tail -n 40 "$log"
-    echo "fuzz target $t found a crash: its input is in fuzz/artifacts/$t/"
+    if [ -n "$(ls -A "artifacts/$t" 2>/dev/null)" ]; then
+      echo "fuzz target $t found a crash: its input is in fuzz/artifacts/$t/"
+    else
+      echo "fuzz target $t did not run (the log above says why)"
+    fi
     exit 1
   fi
   grep -E "^(#[0-9]+ *DONE|stat::number_of_executed_units|stat::peak_rss_mb)" "$log" || tail -n 5 "$log"
