@@ -195,16 +195,6 @@ impl PpoRunner {
         Ok(Self { ppo, pool, rng: ChaCha8Rng::seed_from_u64(seed) })
     }
 
-    fn flat(obs: &[&Observation]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
-        for o in obs {
-            l.extend_from_slice(&o.lidar);
-            t.extend_from_slice(&o.target);
-            m.extend_from_slice(&o.mask);
-        }
-        (l, t, m)
-    }
-
     /// Collects `steps` steps of every environment with the current policy.
     pub fn collect(
         &mut self,
@@ -230,7 +220,7 @@ impl PpoRunner {
                 r.reward.push(s.reward);
                 r.done.push(s.outcome.is_some());
             }
-            let (l, t, m) = Self::flat(&stepped.iter().map(|s| &s.next).collect::<Vec<_>>());
+            let (l, t, m) = escape_actor::pool::flatten(stepped.iter().map(|s| &s.next));
             let next_values = self.ppo.values(&l, &t, &m, n);
             for (i, s) in stepped.iter().enumerate() {
                 r.next_value.push(if s.terminated { 0.0 } else { next_values[i] });

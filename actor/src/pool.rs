@@ -180,6 +180,17 @@ pub fn training_tasks(config: &Config, categories: &[String], threads: usize) ->
     Ok(pool)
 }
 
+/// Observations flattened row by row (lidar, target, mask), as the network takes them.
+pub fn flatten<'a>(obs: impl IntoIterator<Item = &'a Observation>) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
+    for o in obs {
+        l.extend_from_slice(&o.lidar);
+        t.extend_from_slice(&o.target);
+        m.extend_from_slice(&o.mask);
+    }
+    (l, t, m)
+}
+
 /// One environment with its episode state.
 struct Slot {
     env: Env,
@@ -300,13 +311,7 @@ impl EnvPool {
 
     /// The observations the next step acts on, flattened row by row (lidar, target, mask).
     pub fn observations(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let (mut l, mut t, mut m) = (Vec::new(), Vec::new(), Vec::new());
-        for s in &self.slots {
-            l.extend_from_slice(&s.obs.lidar);
-            t.extend_from_slice(&s.obs.target);
-            m.extend_from_slice(&s.obs.mask);
-        }
-        (l, t, m)
+        flatten(self.slots.iter().map(|s| &s.obs))
     }
 
     /// Steps every environment once: the network's actions from one batched inference
