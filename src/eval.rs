@@ -4,15 +4,16 @@
 use crate::config::Config;
 use anyhow::{Context, Result, bail};
 use escape_eval::episodes::episodes;
+use escape_eval::files::EpisodeFiles;
 use escape_eval::method::{Baseline, GuideMethod, Method};
+use escape_eval::policy::{PolicyMethod, eval_weights};
 use escape_eval::report::{MethodReport, summarize, table_i, table_ii};
 use escape_eval::run::{EpisodeTrace, Specs, Workload, evaluate};
-use escape_sim::scenario::sets::{self, SetName};
-use escape_sim::{ActionSet, Footprint, World};
+use escape_sim::{ActionSet, Footprint};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
@@ -93,148 +94,6 @@ pub enum PolicyMode {
     Both,
 }
 
-/// A trained actor as an evaluation method, on the observation alone: greedy, or (with
-/// `sample`) drawing from its distribution with an RNG seeded by the episode.
-struct PolicyMethod {
-    name: String,
-    policy: Arc<escape_policy::inference::Policy>,
-    /// Sampling temperature; None: greedy.
-    sample: Option<f32>,
-    rng: rand_chacha::ChaCha8Rng,
-}
-
-impl PolicyMethod {
-    fn new(name: String, policy: Arc<escape_policy::inference::Policy>, sample: Option<f32>) -> Self {
-        Self { name, policy, sample, rng: rand::SeedableRng::seed_from_u64(0) }
-    }
-}
-
-impl Method for PolicyMethod {
-    fn name(&self) -> String {
-        self.name.clone()
-    }
-
-    fn begin(&mut self, ctx: &escape_eval::method::EpisodeContext<'_>) -> Option<bool> {
-        use rand::SeedableRng;
-        self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(ctx.seed ^ 0x5a3d_1e2f);
-        None
-    }
-
-    fn act(&mut self, _env: &escape_sim::Env, o: &escape_sim::Observation) -> usize {
-        let t = self.sample.unwrap_or(1.0);
-        let rng = self.sample.is_some().then_some(&mut self.rng);
-        self.policy
-            .act_batch_tempered(&o.lidar, &o.target, &o.mask, 1, rng, t)
-            .map(|d| d[0].action)
-            .unwrap_or(0)
-    }
-
-    fn enforce_mask(&self) -> bool {
-        self.policy.config.masking
-    }
-}
-
-/// The actor weights at `path` as a policy, its network config from the run's `config.toml`
-/// beside the weights when there is one (see [`crate::learner::policy_beside`]), so that runs
-/// of different methods are evaluated in one table; otherwise from the config in effect.
-fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy::inference::Policy> {
-    let sidecar = crate::learner::policy_beside(path, config)?;
-    let shape = crate::learner::shape_of(config);
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let policy_config = sidecar.as_ref().map_or_else(|| config.policy.clone(), |(p, _)| p.clone());
-    let (policy, _version) = escape_policy::inference::Policy::from_weights(&bytes, policy_config, shape)
-        .with_context(|| match &sidecar {
-            Some((_, file)) => format!("{} (network config from {})", path.display(), file.display()),
-            None => format!(
-                "{} (network config from the config in effect; no config.toml beside it)",
-                path.display()
-            ),
-        })?;
-    Ok(policy)
-}
-
-/// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
-/// `per_category` episodes per category of the test set, on one thread: (weights version,
-/// success rate per category in Table I's order).
-pub fn quick_eval(
-    config: &Config,
-    policy: &escape_policy::PolicyConfig,
-    path: &std::path::Path,
-    per_category: usize,
-) -> Result<(u64, Vec<f64>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    eval_weights(config, policy, &bytes, per_category, 1, None)
-}
-
-/// Greedy success per category (Table I's order) of actor weights `bytes`, and their version.
-/// With `mcap`, the first episode of each category is logged to `<mcap>/v<version>.mcap`
-/// (Foxglove), so that a follower leaves a log per evaluated version.
-pub fn eval_weights(
-    config: &Config,
-    policy: &escape_policy::PolicyConfig,
-    bytes: &[u8],
-    per_category: usize,
-    threads: usize,
-    mcap: Option<&std::path::Path>,
-) -> Result<(u64, Vec<f64>)> {
-    let actions = ActionSet::new(&config.robot, &config.actions);
-    let footprint = Footprint::from_config(&config.robot);
-    let shape = crate::learner::shape_of(config);
-    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
-    let p = Arc::new(p);
-    let test: Vec<_> =
-        sets::generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
-            .into_iter()
-            .map(|g| g.scenario)
-            .collect();
-    let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
-    let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
-    let specs = Specs::new(&config.sim())?;
-    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };
-    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
-    let traces: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
-    let traced = |i: usize| mcap.is_some() && i.is_multiple_of(per_category.max(1));
-    let keep = |_: &escape_eval::run::EpisodeResult, t: Option<EpisodeTrace>| {
-        if let Some(t) = t {
-            traces.lock().unwrap_or_else(|p| p.into_inner()).push(t);
-        }
-    };
-    let results = evaluate(&make, &work, threads, &traced, &keep);
-    if let Some(dir) = mcap {
-        let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
-        traces.sort_by_key(|t| t.result.episode);
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let path = dir.join(format!("v{version}.mcap"));
-        escape_eval::mcap_log::write_episodes(&path, &test, &traces, &footprint, &config.sim())
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    let rates = escape_sim::scenario::Category::ALL
-        .iter()
-        .map(|c| {
-            let of: Vec<_> = results.iter().filter(|r| test[r.scenario].category == Some(*c)).collect();
-            of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64
-        })
-        .collect();
-    Ok((version, rates))
-}
-
-fn method_names(args: &EvalArgs) -> Result<Vec<String>> {
-    let mut out = Vec::new();
-    for m in &args.methods {
-        let m = m.trim();
-        if m == "baselines" {
-            out.extend(Baseline::paper_set());
-        } else if m == "guide" || Baseline::parse(m).is_some() {
-            out.push(m.to_string());
-        } else {
-            bail!(
-                "unknown method {m:?}: use ros-nav@R, rrt@R (R in metres, e.g. ros-nav@0.20), baselines or guide"
-            );
-        }
-    }
-    Ok(out)
-}
-
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     if let Some(addr) = &args.follow {
         return follow(args, addr, config);
@@ -243,37 +102,16 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     let mut names = if args.methods.is_empty() {
         if args.checkpoint.is_empty() { Baseline::paper_set() } else { Vec::new() }
     } else {
-        method_names(args)?
+        escape_eval::method::expand_names(&args.methods).map_err(anyhow::Error::msg)?
     };
     // Column name -> (policy, sampled).
     let mut policies = std::collections::BTreeMap::new();
-    for p in &args.checkpoint {
-        let run = p
-            .parent()
-            .and_then(|d| d.file_name())
-            .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned());
-        let policy = Arc::new(load_policy(p, config)?);
-        let mut modes: Vec<Option<f32>> = Vec::new();
-        if matches!(args.policy_mode, PolicyMode::Greedy | PolicyMode::Both) {
-            modes.push(None);
-        }
-        if matches!(args.policy_mode, PolicyMode::Sample | PolicyMode::Both) {
-            for &t in &args.temperature {
-                if !(t.is_finite() && t > 0.0) {
-                    bail!("--temperature {t}: each temperature must be finite and above 0");
-                }
-                modes.push(Some(t));
-            }
-        }
-        for sampled in modes {
-            let name = match sampled {
-                None => format!("policy:{run}"),
-                Some(1.0) => format!("sampled:{run}"),
-                Some(t) => format!("sampled@{t}:{run}"),
-            };
-            policies.insert(name.clone(), (Arc::clone(&policy), sampled));
-            names.push(name);
-        }
+    let greedy = matches!(args.policy_mode, PolicyMode::Greedy | PolicyMode::Both);
+    let sampled =
+        matches!(args.policy_mode, PolicyMode::Sample | PolicyMode::Both).then_some(&args.temperature[..]);
+    for (name, policy, t) in escape_eval::policy::columns(config, &args.checkpoint, greedy, sampled)? {
+        names.push(name.clone());
+        policies.insert(name, (policy, t));
     }
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -286,38 +124,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     }
     let footprint = Footprint::from_config(&config.robot);
     let actions = ActionSet::new(&config.robot, &config.actions);
-    let test = match &args.scenarios {
-        Some(dir) => {
-            let s = sets::load_dir(dir, &footprint)?;
-            if s.is_empty() {
-                bail!("{}: no scenario files (*.json) in this folder or its sub-folders", dir.display());
-            }
-            s
-        }
-        None => {
-            let t = Instant::now();
-            let g = sets::generate_set(
-                SetName::Test,
-                &config.robot,
-                &config.actions,
-                &config.scenarios,
-                threads,
-                &|_| {},
-            );
-            eprintln!(
-                "generated the test set ({} scenarios, seed {}) in {:.1} s",
-                g.len(),
-                config.scenarios.seed,
-                t.elapsed().as_secs_f64()
-            );
-            g.into_iter().map(|g| g.scenario).collect()
-        }
-    };
-    let worlds: Vec<Arc<World>> = test
-        .iter()
-        .map(|s| s.world().map(Arc::new))
-        .collect::<Result<_, _>>()
-        .context("a test scenario's obstacles")?;
+    let (test, worlds) = escape_eval::episodes::test_set(config, args.scenarios.as_deref(), threads)?;
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
     let sim_config = config.sim();
     let specs = Specs::new(&sim_config)?;
@@ -345,9 +152,9 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             }
         };
         let every = args.mcap_every.max(1);
-        let traced = |i: usize| (args.mcap.is_some() || args.render.is_some()) && i.is_multiple_of(every);
-        let kept: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
-        let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
+        let outputs = (args.mcap.as_deref(), args.render.as_deref(), args.mcap_single);
+        let files = EpisodeFiles::new(name, outputs, &test, &footprint, &sim_config);
+        let traced = |i: usize| files.wanted() && i.is_multiple_of(every);
         let successes = std::sync::atomic::AtomicUsize::new(0);
         let on_done = |r: &escape_eval::run::EpisodeResult, trace: Option<EpisodeTrace>| {
             if r.success() {
@@ -355,55 +162,14 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             }
             bar.inc(1);
             bar.set_message(format!("success {}", successes.load(std::sync::atomic::Ordering::Relaxed)));
-            if let (Some(trace), Some(dir)) = (&trace, &args.render) {
-                let path = dir.join(format!("{}-episode-{:04}.png", name.replace('@', "-"), r.episode));
-                let mut s = test[r.scenario].clone();
-                s.start = trace.start;
-                s.target = trace.target;
-                let poses: Vec<_> =
-                    std::iter::once(trace.start).chain(trace.steps.iter().map(|st| st.pose)).collect();
-                if let Err(e) = crate::render::render_episode(
-                    &s,
-                    &footprint,
-                    &poses,
-                    trace.planned_path.as_deref(),
-                    &path,
-                ) {
-                    errors
-                        .lock()
-                        .expect("no panics under the lock")
-                        .push(format!("{}: {e:#}", path.display()));
-                }
-            }
-            if let (Some(trace), Some(dir)) = (trace, &args.mcap) {
-                if args.mcap_single {
-                    kept.lock().expect("no panics under the lock").push(trace);
-                } else {
-                    let path = dir.join(format!("{}-episode-{:04}.mcap", name.replace('@', "-"), r.episode));
-                    if let Err(e) =
-                        escape_eval::mcap_log::write_episodes(&path, &test, &[trace], &footprint, &sim_config)
-                    {
-                        errors
-                            .lock()
-                            .expect("no panics under the lock")
-                            .push(format!("{}: {e}", path.display()));
-                    }
-                }
+            if let Some(trace) = trace {
+                files.episode(r, trace);
             }
         };
         let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
         let results = evaluate(&make, &work, threads, &traced, &on_done);
         bar.finish_and_clear();
-        if let Some(dir) = &args.mcap
-            && args.mcap_single
-        {
-            let mut traces = kept.into_inner().expect("threads joined");
-            traces.sort_by_key(|t| t.result.episode);
-            let path = dir.join(format!("{}.mcap", name.replace('@', "-")));
-            escape_eval::mcap_log::write_episodes(&path, &test, &traces, &footprint, &sim_config)
-                .with_context(|| format!("writing {}", path.display()))?;
-        }
-        for e in errors.into_inner().expect("threads joined") {
+        for e in files.finish()? {
             eprintln!("warning: not written: {e}");
         }
         let report = summarize(name, &results);
@@ -424,16 +190,13 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     println!("{}", table_i(&reports));
     println!("## Table II — planning, control and total success ({} episodes)\n", eps.len());
     println!("{}", table_ii(&reports));
-    let json = serde_json::json!({
-        "format": "escape-eval",
-        "version": 1,
-        "eval_seed": config.eval.seed,
-        "scenario_seed": config.scenarios.seed,
-        "per_category": per_category,
-        "episodes": eps.len(),
-        "methods": reports,
-        "results": all_results,
-    });
+    let json = escape_eval::report::to_json(
+        &reports,
+        all_results,
+        config.eval.seed,
+        config.scenarios.seed,
+        (per_category, eps.len()),
+    );
     escape_sim::scenario::write_atomic(&args.json, (serde_json::to_string_pretty(&json)? + "\n").as_bytes())
         .with_context(|| format!("writing {}", args.json.display()))?;
     eprintln!("wrote {}", args.json.display());
@@ -443,9 +206,8 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
 /// `escape eval --follow ADDR`: evaluates each newest version the learner publishes.
 fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     use std::io::Write;
-    use tokio_stream::StreamExt;
     escape_proto::service::init_logs();
-    let policy = crate::learner::policy_for(config, args.method)?;
+    let policy = escape_config::policy_for(config, args.method)?;
     let per = args.per_category.unwrap_or(20);
     let threads = if args.threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -467,34 +229,12 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
         shutdown.on_signals();
-        let (tx, mut rx) = tokio::sync::watch::channel::<Option<escape_proto::v1::Weights>>(None);
-        let (url, stop) = (addr.to_string(), shutdown.clone());
+        let (tx, mut rx) = tokio::sync::watch::channel(None);
+        let (url, stop) = (escape_proto::service::endpoint_url(addr), shutdown.clone());
         tokio::spawn(async move {
-            let mut backoff = escape_proto::service::Backoff::default();
-            while !stop.is_triggered() {
-                let attempt = async {
-                    let ch = escape_proto::service::endpoint(&url)?.connect().await?;
-                    let mut c = escape_proto::v1::learner_client::LearnerClient::new(ch)
-                        .max_decoding_message_size(escape_proto::service::MAX_MESSAGE_BYTES);
-                    Ok::<_, anyhow::Error>(
-                        c.watch_weights(escape_proto::v1::WatchRequest {
-                            after_version: 0,
-                            ..Default::default()
-                        })
-                        .await?
-                        .into_inner(),
-                    )
-                };
-                match attempt.await {
-                    Ok(mut s) => {
-                        backoff.reset();
-                        while let Some(Ok(w)) = s.next().await {
-                            let _ = tx.send(Some(w));
-                        }
-                    }
-                    Err(e) => tracing::warn!("learner {url}: {e:#}; retrying"),
-                }
-                tokio::time::sleep(backoff.next_delay()).await;
+            if let Some(why) = escape_proto::service::follow_weights(&url, (0, 0), &tx, &stop, |_| {}).await {
+                tracing::error!("{why}");
+                stop.trigger();
             }
         });
         let mut last = None;

@@ -1,7 +1,9 @@
 //! `escape`: train robot vacuum cleaners to escape dead zones. One binary, one subcommand per
 //! role; see `escape --help` and the README.
 
-use escape::{bench, config, eval, learner, scenarios, serve, services, train};
+use escape::{bench, config, eval, scenarios, services, train};
+use escape_learner::service as learner;
+use escape_serve as serve;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

@@ -6,7 +6,6 @@ use escape_sim::scenario::sets::{self, SetName};
 use escape_sim::scenario::{Category, Scenario, rosmap};
 use escape_sim::{Footprint, Pose};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -235,8 +234,8 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
                         if labels != s.labels || measures != s.measures {
                             println!(
                                 "  re-measured now: labels {} {}",
-                                label_str(&labels),
-                                measures_str(&measures)
+                                escape_sim::scenario::labels_string(&labels),
+                                measures
                             );
                         }
                     }
@@ -252,7 +251,7 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
             let mut s = Scenario::load(file, &footprint)?;
             let out = out.clone().unwrap_or_else(|| file.with_extension("png"));
             match mcap {
-                None => crate::render::render(&s, &footprint, &out)?,
+                None => escape_eval::render::render(&s, &footprint, &out)?,
                 Some(log) => {
                     let episodes = escape_eval::mcap_log::read_episodes(log)?;
                     let e = episodes.get(*episode).with_context(|| {
@@ -264,7 +263,7 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
                     if let Some(t) = e.target {
                         s.target = t;
                     }
-                    crate::render::render_episode(&s, &footprint, &e.poses, None, &out)?;
+                    escape_eval::render::render_episode(&s, &footprint, &e.poses, None, &out)?;
                 }
             }
             println!("{}", out.display());
@@ -280,37 +279,8 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
     }
 }
 
-fn label_str(labels: &[escape_sim::scenario::Feature]) -> String {
-    if labels.is_empty() {
-        "[]".into()
-    } else {
-        format!("[{}]", labels.iter().map(|f| format!("{f:?}")).collect::<Vec<_>>().join("+"))
-    }
-}
-
-fn measures_str(m: &escape_sim::scenario::Measures) -> String {
-    let opt = |v: Option<f32>| v.map_or("none".to_string(), |v| format!("{v:.3} m"));
-    let at = m.exit_at.map_or(String::new(), |p| format!(" at ({:.2}, {:.2})", p[0], p[1]));
-    format!(
-        "exit width {}{at}, start clearance {:.3} m, route length {}, false gaps {}",
-        opt(m.exit_width),
-        m.start_clearance,
-        opt(m.route_length),
-        m.false_gaps
-    )
-}
-
 fn print_scenario(s: &Scenario, path: &Path) {
-    println!(
-        "{}: {} (category {}, seed {}), {} obstacles, walk {} actions",
-        path.display(),
-        label_str(&s.labels),
-        s.category.map_or("none", |c| c.as_str()),
-        s.seed,
-        s.obstacles.len(),
-        s.walk.actions.len()
-    );
-    println!("  {}", measures_str(&s.measures));
+    println!("{}: {}", path.display(), s.summary());
 }
 
 fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result<ExitCode> {
@@ -344,25 +314,12 @@ fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result
         let secs = t.elapsed().as_secs_f64();
         sets::write_set(out, set, &members)?;
 
-        let mut per: BTreeMap<&str, (usize, usize, u64)> = BTreeMap::new(); // first-try ok, total, attempts
-        for g in &members {
-            let c = g.scenario.category.expect("generated");
-            let e = per.entry(c.as_str()).or_default();
-            e.0 += (g.attempts == 1) as usize;
-            e.1 += 1;
-            e.2 += g.attempts as u64;
-            if Category::from_labels(&g.scenario.labels) != Some(c) {
-                failures += 1;
-                eprintln!(
-                    "warning: {} still has labels {} after {} attempts",
-                    g.scenario.name,
-                    label_str(&g.scenario.labels),
-                    g.attempts
-                );
-            }
+        let st = sets::SetStats::of(&members);
+        for (name, labels, attempts) in &st.mismatched {
+            eprintln!("warning: {name} still has labels {labels} after {attempts} attempts");
         }
-        let first: usize = per.values().map(|v| v.0).sum();
-        let attempts: u64 = per.values().map(|v| v.2).sum();
+        failures += st.mismatched.len();
+        let (first, attempts) = st.totals();
         println!(
             "{}: {count} scenarios in {secs:.1} s on {threads} thread(s) ({:.1} ms each, {attempts} generated), \
              written to {}",
@@ -374,15 +331,14 @@ fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result
             "  first-attempt agreement of requested category and classifier labels: {first}/{count} ({:.1}%)",
             100.0 * first as f64 / count as f64
         );
-        let mut cats = serde_json::Map::new();
-        for (c, (ok, n, a)) in Category::ALL.iter().filter_map(|c| per.get_key_value(c.as_str())) {
-            println!("    {c:8} {ok:4}/{n:<4} first try, {:.2} attempts on average", *a as f64 / *n as f64);
-            cats.insert(c.to_string(), serde_json::json!({ "count": n, "first_try": ok, "attempts": a }));
+        for (c, ok, n, a) in &st.per {
+            println!(
+                "    {:8} {ok:4}/{n:<4} first try, {:.2} attempts on average",
+                c.as_str(),
+                *a as f64 / *n as f64
+            );
         }
-        manifest.insert(
-            set.as_str().into(),
-            serde_json::json!({ "count": count, "first_try_agreement": first as f64 / count as f64, "categories": cats }),
-        );
+        manifest.insert(set.as_str().into(), st.manifest(count));
     }
     let text = serde_json::to_string_pretty(&serde_json::Value::Object(manifest))? + "\n";
     escape_sim::scenario::write_atomic(&out.join("manifest.json"), text.as_bytes())?;

@@ -168,11 +168,14 @@ fn replay_learner_and_actors_train_and_survive_faults() {
     let learner = Proc::start("learner", &learner_args, logs);
 
     // 1. Transitions flow, the learner updates, new weights reach both actors.
-    wait_for(180, "learner updates and new weights at both actors", logs, || {
+    // (Both actors' transitions acknowledged too: under load the learner may reach 20
+    // updates on one actor's data while the rate limiter still holds the other's first batch.)
+    wait_for(180, "learner updates, new weights and acknowledged transitions at both actors", logs, || {
         let updates = counter(lp, "updates")?;
         let v0 = counter(a0p, "weights_version")?;
         let v1 = counter(a1p, "weights_version")?;
-        (updates >= 20.0 && v0 >= 5.0 && v1 >= 5.0).then_some(())
+        let acked = counter(a0p, "transitions_acked")?.min(counter(a1p, "transitions_acked")?);
+        (updates >= 20.0 && v0 >= 5.0 && v1 >= 5.0 && acked > 0.0).then_some(())
     });
     let acked0 = counter(a0p, "transitions_acked").unwrap();
     assert!(acked0 > 0.0);

@@ -2,13 +2,30 @@
 //!
 //! What an actor does, as a library: [`pool::EnvPool`] steps the environments of the
 //! training tasks ([`pool::TaskPool`]: the corridors of the fixed set and the scene families,
-//! drawn by weight) with one batched inference and the A* guide. `escape actor` streams what
-//! it yields to the replay over gRPC; `escape train --in-process` and PPO feed their own
-//! learners from the same pool.
+//! drawn by weight) with one batched inference and the A* guide. [`remote`] is the
+//! distributed actor (`escape actor`): it follows the learner's weights
+//! (`escape.v1.Learner/WatchWeights`) and streams what the pool yields to the replay
+//! (`escape.v1.Replay/Insert`), holding each batch until it is acknowledged and sending it
+//! again after a reconnect; `escape train --in-process` and PPO feed their own learners
+//! (escape-learner) from the same pool.
 //!
 //! Invariant: an environment is only stepped through [`pool::EnvPool::step`], after
 //! [`pool::EnvPool::reset_finished`]; the same seed, tasks and policy give the same steps.
+//! A batch is dropped by the remote actor only once the replay has acknowledged it (or, on
+//! shutdown, after a logged 5 s flush).
 
 pub mod pool;
+pub mod remote;
 
 pub use pool::{EnvPool, Outcomes, Stepped, Task, TaskPool, task_from, training_tasks};
+
+/// Where an actor's transitions go: the replay over gRPC ([`remote::GrpcAdder`]: insert
+/// requests held until acknowledged) or a table in the same process (escape-learner's
+/// `LocalReplay`). An actor steps its [`EnvPool`] and adds what it yields, whichever it is.
+pub trait Adder {
+    /// Adds one stepped transition, chosen by weights `version`; may wait (backpressure).
+    /// An error means the destination is gone.
+    fn add(&mut self, s: &Stepped, version: u64) -> anyhow::Result<()>;
+    /// Hands over whatever is held back (the end of a run).
+    fn flush(&mut self) -> anyhow::Result<()>;
+}

@@ -27,11 +27,28 @@ pub struct Config {
     pub scenarios: sim::ScenarioConfig,
     pub families: sim::FamiliesConfig,
     pub guide: escape_sim::planning::guide::GuideConfig,
-    pub eval: escape_eval::EvalConfig,
+    pub eval: EvalConfig,
     pub policy: escape_policy::PolicyConfig,
     pub replay: ReplayConfig,
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
+    pub ppo: escape_policy::PpoConfig,
+}
+
+/// `[eval]`: the evaluator's knobs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Seed of the evaluation episodes (start/target perturbations, sensor noise, planners).
+    pub seed: u64,
+    /// Episodes per category (Table I uses 200; Table II is all of them, 1,000).
+    pub per_category: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { seed: 7, per_category: 200 }
+    }
 }
 
 /// `[replay]`: the replay server.
@@ -176,6 +193,7 @@ impl Config {
             }
         }
         self.policy.validate()?;
+        self.ppo.validate()?;
         if self.eval.per_category == 0 {
             bail!("invalid config: eval.per_category must be at least 1 (got 0)");
         }
@@ -295,6 +313,32 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
     }
     t.insert(last.to_string(), value);
     Ok(())
+}
+
+/// The replay server's options from `[replay]` (the table's layout from the simulator's
+/// shape, the limiter's batch from `[policy]`), with its checkpoint path and seed.
+pub fn replay_options(
+    config: &Config,
+    checkpoint: Option<std::path::PathBuf>,
+    seed: u64,
+) -> Result<escape_replay::ReplayOptions> {
+    let shape = shape_of(config);
+    let r = &config.replay;
+    Ok(escape_replay::ReplayOptions {
+        layout: escape_replay::table::Layout { beams: shape.beams, actions: shape.actions },
+        capacity: r.capacity,
+        min_size: r.min_size,
+        samples_per_insert: r.samples_per_insert,
+        error_buffer: r.error_buffer,
+        batch: config.policy.batch as u64,
+        prioritized: r.prioritized,
+        priority_exponent: r.priority_exponent,
+        checkpoint,
+        checkpoint_every: std::time::Duration::from_secs(r.checkpoint_every_s.max(1)),
+        seed,
+        max_insert_batch: r.max_insert_batch,
+        wal: r.wal,
+    })
 }
 
 /// The network shape of `config`'s simulator: its beams, the target encoding, its actions.
@@ -425,6 +469,12 @@ mod tests {
         assert!(chain(&e).contains("replay.min_size"), "{}", chain(&e));
         let e = Config::load(None, &["actor.guide_end=1.5".into()]).unwrap_err();
         assert!(chain(&e).contains("actor.guide_end"), "{}", chain(&e));
+        let e = Config::load(None, &["ppo.clip=2".into()]).unwrap_err();
+        assert!(chain(&e).contains("ppo.clip"), "{}", chain(&e));
+        let e = Config::load(None, &["ppo.rollout=0".into()]).unwrap_err();
+        assert!(chain(&e).contains("ppo.rollout"), "{}", chain(&e));
+        let e = Config::load(None, &["ppo.rolout=64".into()]).unwrap_err();
+        assert!(chain(&e).contains("rolout"), "{}", chain(&e));
         let e = Config::load(Some(Path::new("/nonexistent/escape.toml")), &[]).unwrap_err();
         assert!(chain(&e).contains("/nonexistent/escape.toml"), "{}", chain(&e));
     }

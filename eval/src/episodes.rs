@@ -136,3 +136,44 @@ fn perturb(s: &Scenario, actions: &ActionSet, footprint: &Footprint, rng: &mut C
     }
     (start, target)
 }
+
+/// The scenes an evaluation runs, with their worlds: the scenario files under `dir` (and its
+/// sub-folders), or the fixed test set generated from `config` on `threads` threads.
+pub fn test_set(
+    config: &escape_config::Config,
+    dir: Option<&std::path::Path>,
+    threads: usize,
+) -> anyhow::Result<(Vec<Scenario>, Vec<std::sync::Arc<World>>)> {
+    use anyhow::Context;
+    use escape_sim::scenario::sets::{self, SetName};
+    let test = match dir {
+        Some(dir) => {
+            let s = sets::load_dir(dir, &Footprint::from_config(&config.robot))?;
+            if s.is_empty() {
+                anyhow::bail!(
+                    "{}: no scenario files (*.json) in this folder or its sub-folders",
+                    dir.display()
+                );
+            }
+            s
+        }
+        None => {
+            let t = std::time::Instant::now();
+            let (r, a, sc) = (&config.robot, &config.actions, &config.scenarios);
+            let g = sets::generate_set(SetName::Test, r, a, sc, threads, &|_| {});
+            eprintln!(
+                "generated the test set ({} scenarios, seed {}) in {:.1} s",
+                g.len(),
+                sc.seed,
+                t.elapsed().as_secs_f64()
+            );
+            g.into_iter().map(|g| g.scenario).collect()
+        }
+    };
+    let worlds = test
+        .iter()
+        .map(|s| s.world().map(std::sync::Arc::new))
+        .collect::<Result<_, _>>()
+        .context("a test scenario's obstacles")?;
+    Ok((test, worlds))
+}

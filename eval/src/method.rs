@@ -196,3 +196,22 @@ impl Method for GuideMethod {
         self.guide.as_ref().and_then(|g| g.path())
     }
 }
+
+/// Expands `escape eval --methods` names: `baselines` is the paper's eight, `guide` and
+/// every `ros-nav@R` / `rrt@R` stand for themselves; anything else is refused by name.
+pub fn expand_names(names: &[String]) -> Result<Vec<String>, String> {
+    let mut out = Vec::new();
+    for m in names {
+        let m = m.trim();
+        if m == "baselines" {
+            out.extend(Baseline::paper_set());
+        } else if m == "guide" || Baseline::parse(m).is_some() {
+            out.push(m.to_string());
+        } else {
+            return Err(format!(
+                "unknown method {m:?}: use ros-nav@R, rrt@R (R in metres, e.g. ros-nav@0.20), baselines or guide"
+            ));
+        }
+    }
+    Ok(out)
+}

@@ -169,6 +169,27 @@ pub fn table_ii(reports: &[MethodReport]) -> String {
     s
 }
 
+/// `escape eval --json`: the tables' reports and every episode's result (`results`: method
+/// name -> its results), with the seeds and sizes that make them repeatable.
+pub fn to_json(
+    reports: &[MethodReport],
+    results: serde_json::Map<String, serde_json::Value>,
+    eval_seed: u64,
+    scenario_seed: u64,
+    (per_category, episodes): (usize, usize),
+) -> serde_json::Value {
+    serde_json::json!({
+        "format": "escape-eval",
+        "version": 1,
+        "eval_seed": eval_seed,
+        "scenario_seed": scenario_seed,
+        "per_category": per_category,
+        "episodes": episodes,
+        "methods": reports,
+        "results": results,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,6 +11,68 @@ pub struct PolicyConfigError {
     pub problem: String,
 }
 
+/// `[ppo]`: PPO's own knobs, for the on-policy comparison (the network's and the discount
+/// come from [`PolicyConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Steps of every environment per rollout (a rollout is `rollout x envs` transitions).
+    pub rollout: usize,
+    /// GAE lambda.
+    pub lambda: f32,
+    /// Clip range of the probability ratio.
+    pub clip: f32,
+    /// Entropy bonus weight.
+    pub entropy_weight: f32,
+    /// Value loss weight.
+    pub value_weight: f32,
+    /// Passes over each rollout.
+    pub epochs: usize,
+    /// Minibatch size.
+    pub minibatch: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            rollout: 128,
+            lambda: 0.95,
+            clip: 0.2,
+            entropy_weight: 0.01,
+            value_weight: 0.5,
+            epochs: 4,
+            minibatch: 256,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks every field; the error names the first wrong one.
+    pub fn validate(&self) -> Result<(), PolicyConfigError> {
+        let bad = |field: &str, problem: String| PolicyConfigError { field: format!("ppo.{field}"), problem };
+        if self.rollout == 0 || self.epochs == 0 || self.minibatch == 0 {
+            return Err(bad(
+                "rollout/epochs/minibatch",
+                format!(
+                    "must each be at least 1 (got {}, {}, {})",
+                    self.rollout, self.epochs, self.minibatch
+                ),
+            ));
+        }
+        for (name, v) in [("lambda", self.lambda), ("clip", self.clip)] {
+            if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+                return Err(bad(name, format!("must be in (0, 1] (got {v})")));
+            }
+        }
+        for (name, v) in [("entropy_weight", self.entropy_weight), ("value_weight", self.value_weight)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(name, format!("must be a finite number >= 0 (got {v})")));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The network and the algorithm.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

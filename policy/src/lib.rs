@@ -25,7 +25,7 @@ pub mod sac;
 pub mod weights;
 
 pub use batch::Batch;
-pub use config::{Activation, ObservationShape, PolicyConfig, config_hash};
+pub use config::{Activation, ObservationShape, PolicyConfig, PpoConfig, config_hash};
 pub use method::Method;
 #[cfg(feature = "net")]
 pub use sac::{Sac, UpdateStats};

@@ -11,28 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-/// PPO's own knobs (the network's come from [`PolicyConfig`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct PpoConfig {
-    /// GAE lambda.
-    pub lambda: f32,
-    /// Clip range of the probability ratio.
-    pub clip: f32,
-    /// Entropy bonus weight.
-    pub entropy_weight: f32,
-    /// Value loss weight.
-    pub value_weight: f32,
-    /// Passes over each rollout.
-    pub epochs: usize,
-    /// Minibatch size.
-    pub minibatch: usize,
-}
-
-impl Default for PpoConfig {
-    fn default() -> Self {
-        Self { lambda: 0.95, clip: 0.2, entropy_weight: 0.01, value_weight: 0.5, epochs: 4, minibatch: 256 }
-    }
-}
+pub use crate::config::PpoConfig;
 
 /// One rollout of `envs` environments over `steps` steps, time-major (row t * envs + e).
 #[derive(Debug, Clone, Default)]

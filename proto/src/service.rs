@@ -128,6 +128,11 @@ const MONOTONIC: &[(&str, &str)] = &[
     ("inserted", "transitions inserted into the table"),
     ("sampled", "transitions sampled from the table"),
     ("evicted", "transitions evicted (FIFO)"),
+    (
+        "evicted_early",
+        "transitions evicted before capacity newer ones came (observation ring full: observations not shared)",
+    ),
+    ("observations_stored", "observations written into the observation ring"),
     ("rejected", "transitions rejected by validation"),
     ("checkpoints", "checkpoints written"),
     ("wal_syncs", "write-ahead log syncs (fdatasync)"),
@@ -453,4 +458,153 @@ pub fn incoming(
         s.set_nodelay(true)?;
         Ok(s)
     })
+}
+
+/// Why a client call to a service gave no answer: the address, and what failed.
+#[derive(Debug, thiserror::Error)]
+#[error("{addr}: {what}")]
+pub struct ClientError {
+    pub addr: String,
+    pub what: String,
+}
+
+async fn connect_for(addr: &str, timeout: Duration) -> Result<tonic::transport::Channel, ClientError> {
+    let err = |what: String| ClientError { addr: addr.to_string(), what };
+    endpoint(&endpoint_url(addr))
+        .map_err(|e| err(e.to_string()))?
+        .connect_timeout(timeout)
+        .timeout(timeout)
+        .connect()
+        .await
+        .map_err(|e| err(format!("not reachable ({e})")))
+}
+
+/// The grpc.health.v1 `Check` of `service` ("" = the server as a whole) at `addr`: the
+/// answer's name (`SERVING`, `NOT_SERVING`, ...).
+pub async fn check_health(addr: &str, service: &str, timeout: Duration) -> Result<String, ClientError> {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let ch = connect_for(addr, timeout).await?;
+    let r = HealthClient::new(ch).check(HealthCheckRequest { service: service.to_string() }).await.map_err(
+        |e| ClientError { addr: addr.to_string(), what: format!("health check: {}", e.message()) },
+    )?;
+    let s = r.into_inner().status;
+    Ok(ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().to_string()))
+}
+
+/// The counters of any escape service at `addr` (`escape.v1.StatusService/GetStatus`).
+pub async fn fetch_status(addr: &str, timeout: Duration) -> Result<Status, ClientError> {
+    let ch = connect_for(addr, timeout).await?;
+    Ok(crate::v1::status_service_client::StatusServiceClient::new(ch)
+        .get_status(StatusRequest {})
+        .await
+        .map_err(|e| ClientError { addr: addr.to_string(), what: e.message().to_string() })?
+        .into_inner())
+}
+
+/// What [`follow_weights`] saw, for the follower's counters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FollowEvent {
+    /// A weights message arrived (and was sent on).
+    Weights,
+    /// The stream broke or ended; reconnecting.
+    Reconnect,
+}
+
+/// Follows the learner's weights at `url` into `tx` until `shutdown`: `WatchWeights` from
+/// the newest version `tx` holds, reconnecting with backoff while the learner is away
+/// (a warning at most every 10 s). It asks for network config `hash` as actor `id` (0 and 0:
+/// any network, e.g. an evaluator). A learner that trains another network answers
+/// FAILED_PRECONDITION: that ends the follow, and its message is returned.
+pub async fn follow_weights(
+    url: &str,
+    (hash, id): (u64, u32),
+    tx: &watch::Sender<Option<Arc<crate::v1::Weights>>>,
+    shutdown: &Shutdown,
+    mut on: impl FnMut(FollowEvent),
+) -> Option<String> {
+    use crate::v1::WatchRequest;
+    use crate::v1::learner_client::LearnerClient;
+    use tokio_stream::StreamExt;
+    let mut backoff = Backoff::default();
+    let mut warned = Instant::now() - Duration::from_secs(60);
+    while !shutdown.is_triggered() {
+        let after = tx.borrow().as_ref().map_or(0, |w| w.version);
+        let attempt = async {
+            let ch = endpoint(url)?.connect_timeout(Duration::from_secs(2)).connect().await?;
+            let mut client = LearnerClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
+            let req = WatchRequest { after_version: after, config_hash: hash, actor_id: id };
+            Ok::<_, Box<dyn std::error::Error + Send + Sync>>(client.watch_weights(req).await?.into_inner())
+        };
+        let mut stream = match attempt.await {
+            Ok(s) => s,
+            Err(e) => {
+                if let Some(s) = e.downcast_ref::<tonic::Status>()
+                    && s.code() == tonic::Code::FailedPrecondition
+                {
+                    return Some(format!("the learner at {url} refuses: {}", s.message()));
+                }
+                if warned.elapsed() > Duration::from_secs(10) {
+                    tracing::warn!(
+                        "learner {url} unreachable ({e}); retrying, acting with the weights it has"
+                    );
+                    warned = Instant::now();
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff.next_delay()) => {}
+                    _ = shutdown.wait() => return None,
+                }
+                continue;
+            }
+        };
+        backoff.reset();
+        loop {
+            let m = tokio::select! {
+                m = stream.next() => m,
+                _ = shutdown.wait() => return None,
+            };
+            match m {
+                Some(Ok(w)) => {
+                    on(FollowEvent::Weights);
+                    let _ = tx.send(Some(Arc::new(w)));
+                }
+                Some(Err(e)) => {
+                    tracing::warn!("weights stream from {url}: {}; reconnecting", e.message());
+                    break;
+                }
+                None => {
+                    tracing::info!("weights stream from {url} ended; reconnecting");
+                    break;
+                }
+            }
+        }
+        on(FollowEvent::Reconnect);
+        tokio::time::sleep(backoff.next_delay()).await;
+    }
+    None
+}
+
+/// `--metrics ADDR` of a role: Prometheus text on `addr` (host:port, or a port on
+/// 127.0.0.1), if given; the error names the flag and the address.
+pub async fn metrics_flag(
+    addr: Option<&str>,
+    role: &str,
+    counters: CounterFn,
+    shutdown: Shutdown,
+) -> Result<Option<SocketAddr>, String> {
+    let Some(m) = addr else { return Ok(None) };
+    let a = parse_listen(m).map_err(|e| format!("--metrics {m}: {e}"))?;
+    spawn_metrics(Some(a), role, counters, shutdown).await.map_err(|e| format!("--metrics {m}: binding: {e}"))
+}
+
+/// gRPC health (the server as a whole SERVING) and the status RPC of `role` on `listener`,
+/// until `shutdown`: for a role that serves nothing else (an actor with `--listen`).
+pub async fn spawn_health_status(listener: TcpListener, role: &str, counters: CounterFn, shutdown: Shutdown) {
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    let service = server()
+        .add_service(health_svc)
+        .add_service(StatusSvc::server(role, counters))
+        .serve_with_incoming_shutdown(incoming(listener), async move { shutdown.wait().await });
+    tokio::spawn(service);
 }

@@ -12,6 +12,7 @@
 //! It knows nothing of burn or of the simulator: a transition is bytes and floats of a
 //! [`table::Layout`].
 
+pub mod bench;
 pub mod limiter;
 pub mod server;
 pub mod table;

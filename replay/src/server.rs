@@ -455,6 +455,8 @@ impl ReplayCore {
             actions: o.layout.actions as u64,
             checkpoints: s.checkpoints,
             last_checkpoint: s.last_checkpoint.clone(),
+            evicted_early: s.table.evicted_early(),
+            observations_stored: s.table.observations().0,
         }
     }
 
@@ -472,6 +474,8 @@ impl ReplayCore {
             ("inserted".into(), i.inserted as f64),
             ("sampled".into(), i.sampled as f64),
             ("evicted".into(), i.evicted as f64),
+            ("evicted_early".into(), i.evicted_early as f64),
+            ("observations_stored".into(), i.observations_stored as f64),
             ("rejected".into(), i.rejected as f64),
             ("inserts_per_second".into(), i.inserts_per_second),
             ("samples_per_second".into(), i.samples_per_second),

@@ -5,6 +5,19 @@
 //! mask as one byte per action (fraction x 250), so inserting and sampling copy bytes and
 //! never convert. Each item has a key, its insertion number; an item lives in slot
 //! `key % capacity` until `capacity` newer items have been inserted.
+//!
+//! Each observation is stored once. The observations live in a ring of their own
+//! ([`ObservationStore`]); a transition holds the indices of its observation and of its
+//! next one. An episode's transitions arrive one after another (from each environment of
+//! each actor, interleaved), and the observation of step t+1 is the next observation of
+//! step t: an arriving observation whose bytes equal a recently stored next observation
+//! takes that slot instead of a new one (found by CRC32C, confirmed byte for byte). So a
+//! transition costs one observation, not two, plus its scalars: about half the memory, as
+//! Reverb's trajectories share their steps. The ring has `capacity + capacity/16 + 1024`
+//! slots, enough for episodes of 16 steps or more; when observations are not shared (short
+//! episodes, unrelated transitions) the ring fills first and the oldest transitions are
+//! evicted early, counted in [`Table::evicted_early`]. Checkpoints and the write-ahead log
+//! keep whole records, so their formats do not depend on the sharing.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -117,6 +130,126 @@ pub enum TableError {
     Io(#[from] std::io::Error),
 }
 
+/// No transition references this observation slot.
+const NO_OWNER: u64 = u64::MAX;
+
+/// How many recent next observations are remembered as candidates for sharing (a few
+/// batches of every environment of every actor).
+const RECENT: usize = 65_536;
+
+/// Observations, each stored once, in a ring of slots.
+struct ObservationStore {
+    layout: Layout,
+    slots: usize,
+    lidar: Vec<u8>,
+    target: Vec<f32>,
+    mask: Vec<u8>,
+    /// Allocations ever made; allocation `n` is in slot `n % slots`.
+    allocated: u64,
+    /// Per slot: the newest key of a transition that refers to it.
+    owner: Vec<u64>,
+    /// Recently stored next observations: checksum -> allocation.
+    recent: std::collections::HashMap<u32, u64>,
+    order: std::collections::VecDeque<(u32, u64)>,
+}
+
+/// An observation as a transition carries it.
+#[derive(Clone, Copy)]
+struct Obs<'a> {
+    lidar: &'a [u8],
+    target: &'a [f32],
+    mask: &'a [u8],
+}
+
+impl Obs<'_> {
+    fn checksum(&self) -> u32 {
+        let mut c = crc32c::crc32c(self.lidar);
+        for x in self.target {
+            c = crc32c::crc32c_append(c, &x.to_le_bytes());
+        }
+        crc32c::crc32c_append(c, self.mask)
+    }
+    fn same(&self, o: &Obs) -> bool {
+        self.lidar == o.lidar
+            && self.mask == o.mask
+            && self.target.iter().zip(o.target).all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+}
+
+impl ObservationStore {
+    /// Slots for a table of `capacity` transitions: two per transition for small tables
+    /// (sharing never needed), else capacity + 1/16 + 1024.
+    fn slots_for(capacity: usize) -> usize {
+        (2 * capacity).min(capacity + capacity / 16 + 1024)
+    }
+
+    fn new(layout: Layout, capacity: usize) -> Self {
+        let slots = Self::slots_for(capacity);
+        Self {
+            layout,
+            slots,
+            lidar: vec![0; slots * 2 * layout.beams],
+            target: vec![0.0; slots * TARGET_LEN],
+            mask: vec![0; slots * layout.actions],
+            allocated: 0,
+            owner: vec![NO_OWNER; slots],
+            recent: std::collections::HashMap::new(),
+            order: std::collections::VecDeque::new(),
+        }
+    }
+
+    fn get(&self, i: usize) -> Obs<'_> {
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        Obs {
+            lidar: &self.lidar[i * 2 * b..(i + 1) * 2 * b],
+            target: &self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
+            mask: &self.mask[i * a..(i + 1) * a],
+        }
+    }
+
+    /// The slot of a recently stored next observation equal to `o`, if it is still there
+    /// and survives the allocation after it.
+    fn find(&self, o: &Obs, sum: u32) -> Option<usize> {
+        let &n = self.recent.get(&sum)?;
+        if n + self.slots as u64 <= self.allocated {
+            return None;
+        }
+        let i = (n % self.slots as u64) as usize;
+        self.get(i).same(o).then_some(i)
+    }
+
+    /// Remembers slot allocation `n` (a next observation) as a candidate for sharing.
+    fn remember(&mut self, sum: u32, n: u64) {
+        self.recent.insert(sum, n);
+        self.order.push_back((sum, n));
+        if self.order.len() > RECENT
+            && let Some((s, old)) = self.order.pop_front()
+            && self.recent.get(&s) == Some(&old)
+        {
+            self.recent.remove(&s);
+        }
+    }
+
+    /// The slot the next allocation overwrites, and the newest key that still refers to it.
+    fn next_slot(&self) -> (usize, u64) {
+        let i = (self.allocated % self.slots as u64) as usize;
+        (i, self.owner[i])
+    }
+
+    /// Writes `o` into the next slot (its old transitions must be gone) for `key`.
+    fn write(&mut self, o: &Obs, key: u64) -> (usize, u64) {
+        let (b, a) = (self.layout.beams, self.layout.actions);
+        let (i, _) = self.next_slot();
+        self.lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(o.lidar);
+        self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(o.target);
+        self.mask[i * a..(i + 1) * a].copy_from_slice(o.mask);
+        self.owner[i] = key;
+        let n = self.allocated;
+        self.allocated += 1;
+        (i, n)
+    }
+}
+
 pub struct Table {
     layout: Layout,
     capacity: usize,
@@ -124,12 +257,10 @@ pub struct Table {
     /// Key of the next insert (= items ever inserted).
     next_key: u64,
     len: usize,
-    lidar: Vec<u8>,
-    next_lidar: Vec<u8>,
-    target: Vec<f32>,
-    next_target: Vec<f32>,
-    mask: Vec<u8>,
-    next_mask: Vec<u8>,
+    obs: ObservationStore,
+    /// Per transition slot: the observation slots of its observation and next observation.
+    obs_at: Vec<u32>,
+    next_at: Vec<u32>,
     action: Vec<u8>,
     reward: Vec<f32>,
     terminated: Vec<u8>,
@@ -137,24 +268,23 @@ pub struct Table {
     priority: Vec<f32>,
     tree: Option<SumTree>,
     max_priority: f32,
+    /// Transitions evicted before `capacity` newer ones came (their observations' slots
+    /// were needed: observations not shared).
+    evicted_early: u64,
 }
 
 impl Table {
     pub fn new(layout: Layout, capacity: usize, sampler: Sampler) -> Self {
         let capacity = capacity.max(1);
-        let (b, a) = (layout.beams, layout.actions);
         Self {
             layout,
             capacity,
             sampler,
             next_key: 0,
             len: 0,
-            lidar: vec![0; capacity * b * 2],
-            next_lidar: vec![0; capacity * b * 2],
-            target: vec![0.0; capacity * TARGET_LEN],
-            next_target: vec![0.0; capacity * TARGET_LEN],
-            mask: vec![0; capacity * a],
-            next_mask: vec![0; capacity * a],
+            obs: ObservationStore::new(layout, capacity),
+            obs_at: vec![0; capacity],
+            next_at: vec![0; capacity],
             action: vec![0; capacity],
             reward: vec![0.0; capacity],
             terminated: vec![0; capacity],
@@ -162,6 +292,7 @@ impl Table {
             priority: vec![0.0; capacity],
             tree: matches!(sampler, Sampler::Prioritized { .. }).then(|| SumTree::new(capacity)),
             max_priority: 1.0,
+            evicted_early: 0,
         }
     }
 
@@ -185,10 +316,46 @@ impl Table {
     pub fn evicted(&self) -> u64 {
         self.next_key - self.len as u64
     }
-    /// Bytes one record takes in memory.
+    /// Transitions evicted before `capacity` newer ones were inserted, to free the slots of
+    /// their observations (observations not shared by consecutive transitions).
+    pub fn evicted_early(&self) -> u64 {
+        self.evicted_early
+    }
+    /// Observations stored (slots written) so far, and the observation slots of the ring.
+    pub fn observations(&self) -> (u64, usize) {
+        (self.obs.allocated, self.obs.slots)
+    }
+    /// Bytes the table takes in memory per transition of its capacity (observations and
+    /// scalars; the prioritised sampler's tree not counted).
     pub fn record_bytes(&self) -> usize {
-        let (b, a) = (self.layout.beams, self.layout.actions);
-        2 * (2 * b + 4 * TARGET_LEN + a) + 1 + 4 + 1 + 8 + 4
+        table_bytes(self.layout, self.capacity).div_ceil(self.capacity)
+    }
+
+    /// Evicts the oldest items through key `through`.
+    fn evict_through(&mut self, through: u64) {
+        while self.len > 0 {
+            let oldest = self.next_key - self.len as u64;
+            if oldest > through {
+                break;
+            }
+            if oldest + (self.capacity as u64) > self.next_key {
+                self.evicted_early += 1;
+            }
+            let i = (oldest % self.capacity as u64) as usize;
+            if let Some(tree) = self.tree.as_mut() {
+                tree.set(i, 0.0);
+            }
+            self.len -= 1;
+        }
+    }
+
+    /// Stores `o` for transition `key` in a new slot, evicting what still refers to that slot.
+    fn store(&mut self, o: &Obs, key: u64) -> (usize, u64) {
+        let (_, owner) = self.obs.next_slot();
+        if owner != NO_OWNER {
+            self.evict_through(owner);
+        }
+        self.obs.write(o, key)
     }
 
     /// Inserts one record (its lengths must match the layout: the server validates first),
@@ -199,12 +366,31 @@ impl Table {
         debug_assert_eq!(r.mask_q8.len(), a);
         let key = self.next_key;
         let i = (key % self.capacity as u64) as usize;
-        self.lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(r.lidar_q16);
-        self.next_lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(r.next_lidar_q16);
-        self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(r.target);
-        self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(r.next_target);
-        self.mask[i * a..(i + 1) * a].copy_from_slice(r.mask_q8);
-        self.next_mask[i * a..(i + 1) * a].copy_from_slice(r.next_mask_q8);
+        if self.len == self.capacity {
+            // The item in slot i goes (and with it what it held of the observation ring).
+            self.evict_through(key - self.capacity as u64);
+        }
+        let o = Obs { lidar: r.lidar_q16, target: r.target, mask: r.mask_q8 };
+        let next = Obs { lidar: r.next_lidar_q16, target: r.next_target, mask: r.next_mask_q8 };
+        let at = match self.obs.find(&o, o.checksum()) {
+            Some(j) => {
+                self.obs.owner[j] = key;
+                j
+            }
+            None => self.store(&o, key).0,
+        };
+        let next_at = if next.same(&o) {
+            at
+        } else {
+            let sum = next.checksum();
+            let (j, n) = self.store(&next, key);
+            self.obs.remember(sum, n);
+            j
+        };
+        // Storing the next observation may have evicted what referred to `at`'s old
+        // contents, never `at` itself (find refuses a slot the next allocation overwrites).
+        self.obs_at[i] = at as u32;
+        self.next_at[i] = next_at as u32;
         self.action[i] = r.action;
         self.reward[i] = r.reward;
         self.terminated[i] = r.terminated as u8;
@@ -212,7 +398,7 @@ impl Table {
         let p = if r.priority > 0.0 && r.priority.is_finite() { r.priority } else { self.max_priority };
         self.set_priority_slot(i, p);
         self.next_key += 1;
-        self.len = (self.len + 1).min(self.capacity);
+        self.len += 1;
         key
     }
 
@@ -274,12 +460,13 @@ impl Table {
                     ((k % self.capacity as u64) as usize, 1.0 / self.len as f64)
                 }
             };
-            c.lidar_q16.extend_from_slice(&self.lidar[i * 2 * b..(i + 1) * 2 * b]);
-            c.next_lidar_q16.extend_from_slice(&self.next_lidar[i * 2 * b..(i + 1) * 2 * b]);
-            c.target.extend_from_slice(&self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN]);
-            c.next_target.extend_from_slice(&self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN]);
-            c.mask_q8.extend_from_slice(&self.mask[i * a..(i + 1) * a]);
-            c.next_mask_q8.extend_from_slice(&self.next_mask[i * a..(i + 1) * a]);
+            let (o, n) = (self.obs.get(self.obs_at[i] as usize), self.obs.get(self.next_at[i] as usize));
+            c.lidar_q16.extend_from_slice(o.lidar);
+            c.next_lidar_q16.extend_from_slice(n.lidar);
+            c.target.extend_from_slice(o.target);
+            c.next_target.extend_from_slice(n.target);
+            c.mask_q8.extend_from_slice(o.mask);
+            c.next_mask_q8.extend_from_slice(n.mask);
             c.action.push(self.action[i]);
             c.reward.push(self.reward[i]);
             c.terminated.push(self.terminated[i]);
@@ -296,21 +483,21 @@ impl Table {
 
     /// The items in key order (oldest first), as records, for checkpoints and tests.
     fn for_each(&self, mut f: impl FnMut(u64, Record)) {
-        let (b, a) = (self.layout.beams, self.layout.actions);
         for k in self.next_key - self.len as u64..self.next_key {
             let i = (k % self.capacity as u64) as usize;
+            let (o, n) = (self.obs.get(self.obs_at[i] as usize), self.obs.get(self.next_at[i] as usize));
             f(
                 k,
                 Record {
-                    lidar_q16: &self.lidar[i * 2 * b..(i + 1) * 2 * b],
-                    target: &self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
-                    mask_q8: &self.mask[i * a..(i + 1) * a],
+                    lidar_q16: o.lidar,
+                    target: o.target,
+                    mask_q8: o.mask,
                     action: self.action[i],
                     reward: self.reward[i],
                     terminated: self.terminated[i] != 0,
-                    next_lidar_q16: &self.next_lidar[i * 2 * b..(i + 1) * 2 * b],
-                    next_target: &self.next_target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
-                    next_mask_q8: &self.next_mask[i * a..(i + 1) * a],
+                    next_lidar_q16: n.lidar,
+                    next_target: n.target,
+                    next_mask_q8: n.mask,
                     weights_version: self.version[i],
                     priority: self.priority[i],
                 },
@@ -343,7 +530,7 @@ impl Table {
             w.write_all(&v.to_le_bytes())?;
         }
         let mut result = Ok(());
-        let mut buf = Vec::with_capacity(self.record_bytes());
+        let mut buf = Vec::with_capacity(record_size(self.layout));
         self.for_each(|_, r| {
             if result.is_err() {
                 return;
@@ -455,6 +642,15 @@ impl Table {
 
 /// The extra counters of a checkpoint, by name.
 pub type Extra = Vec<(String, f64)>;
+
+/// Bytes a table of `capacity` transitions of `layout` takes in memory: its observation
+/// ring and its per-transition scalars (the prioritised sampler's tree not counted).
+pub fn table_bytes(layout: Layout, capacity: usize) -> usize {
+    let capacity = capacity.max(1);
+    let obs =
+        ObservationStore::slots_for(capacity) * (2 * layout.beams + 4 * TARGET_LEN + layout.actions + 8);
+    obs + capacity * (4 + 4 + 1 + 4 + 1 + 8 + 4)
+}
 
 /// The checkpoint format this build writes.
 pub const CHECKPOINT_FORMAT: u32 = 2;
@@ -657,5 +853,93 @@ mod tests {
         assert!(e.to_string().contains("corrupt") && e.to_string().contains("CRC32C"), "{e}");
         let e = Table::read_from(&mut &b"nope"[..], L, 4, Sampler::Uniform).err().unwrap();
         assert!(e.to_string().contains("ESCR"), "{e}");
+    }
+
+    /// Transitions of `envs` interleaved episodes: observation (e, t), next (e, t + 1),
+    /// each tagged in its lidar bytes.
+    fn tagged(e: u8, t: u32) -> [u8; 8] {
+        let b = t.to_le_bytes();
+        [e, b[0], b[1], b[2], b[3], 7, 7, 7]
+    }
+
+    fn push_step(t: &mut Table, e: u8, step: u32, next: [u8; 8]) -> u64 {
+        let (obs, target, mask) = (tagged(e, step), [e as f32, 0.0, 0.0, 1.0, 0.0], [1u8, 2, 3]);
+        t.push(&Record {
+            lidar_q16: &obs,
+            target: &target,
+            mask_q8: &mask,
+            action: e,
+            reward: step as f32,
+            terminated: false,
+            next_lidar_q16: &next,
+            next_target: &target,
+            next_mask_q8: &mask,
+            weights_version: step as u64,
+            priority: 0.0,
+        })
+    }
+
+    #[test]
+    fn consecutive_transitions_share_their_observations() {
+        let (cap, envs) = (20_000usize, 8u8);
+        let mut t = Table::new(L, cap, Sampler::Uniform);
+        let steps = 3 * cap as u32 / envs as u32;
+        for step in 0..steps {
+            for e in 0..envs {
+                push_step(&mut t, e, step, tagged(e, step + 1));
+            }
+        }
+        // One observation per transition (plus each episode's first): the capacity holds.
+        let (stored, slots) = t.observations();
+        assert_eq!(stored, steps as u64 * envs as u64 + envs as u64);
+        assert!(slots < cap + cap / 8, "{slots} slots");
+        assert_eq!((t.len(), t.evicted_early()), (cap, 0));
+        // At SPEC's layout and capacity: one observation a transition, under 600 MB (two
+        // copies each took 1,071 MB).
+        let spec = table_bytes(Layout { beams: 500, actions: 42 }, 500_000);
+        assert!(spec < 600_000_000 && spec / 500_000 < 1_200, "{spec} bytes");
+        // Every live item still has its own observation and next observation.
+        let mut n = 0;
+        t.for_each(|_, r| {
+            let step = r.weights_version as u32;
+            assert_eq!(r.lidar_q16, tagged(r.action, step), "observation of item {step}");
+            assert_eq!(r.next_lidar_q16, tagged(r.action, step + 1), "next observation of item {step}");
+            n += 1;
+        });
+        assert_eq!(n, cap);
+        let c = t.sample(1000, &mut ChaCha8Rng::seed_from_u64(5));
+        for j in 0..c.size {
+            let step = c.weights_version[j] as u32;
+            assert_eq!(&c.lidar_q16[j * 8..(j + 1) * 8], tagged(c.action[j], step));
+            assert_eq!(&c.next_lidar_q16[j * 8..(j + 1) * 8], tagged(c.action[j], step + 1));
+        }
+        // The checkpoint keeps whole records and reads back into the same sharing.
+        let mut bytes = Vec::new();
+        t.write_to(&mut bytes, &[]).unwrap();
+        let (r, _) = Table::read_from(&mut bytes.as_slice(), L, cap, Sampler::Uniform).unwrap();
+        assert_eq!((r.len(), r.observations().0), (cap, cap as u64 + envs as u64));
+    }
+
+    #[test]
+    fn unshared_observations_evict_early_and_say_so() {
+        let cap = 4000usize;
+        let mut t = Table::new(L, cap, Sampler::Prioritized { exponent: 1.0 });
+        // Every observation new: two slots a transition.
+        for step in 0..3 * cap as u32 {
+            push_step(&mut t, 1, 2 * step, tagged(1, 2 * step + 1));
+        }
+        let (_, slots) = t.observations();
+        assert!(t.len() <= slots / 2 + 1 && t.len() >= slots / 2 - 1, "{} items in {slots} slots", t.len());
+        assert!(t.evicted_early() > 0);
+        assert_eq!(t.evicted(), t.inserted() - t.len() as u64);
+        // What is left is whole and the newest; evicted items are never drawn.
+        let oldest = t.inserted() - t.len() as u64;
+        let c = t.sample(2000, &mut ChaCha8Rng::seed_from_u64(6));
+        for j in 0..c.size {
+            assert!(c.keys[j] >= oldest, "drew evicted item {}", c.keys[j]);
+            let step = c.weights_version[j] as u32;
+            assert_eq!(&c.lidar_q16[j * 8..(j + 1) * 8], tagged(1, step));
+            assert_eq!(&c.next_lidar_q16[j * 8..(j + 1) * 8], tagged(1, step + 1));
+        }
     }
 }

@@ -195,7 +195,40 @@ pub enum ScenarioError {
     Field { path: String, field: String, problem: String },
 }
 
+/// Labels as `[N+C]` (`[]` for none).
+pub fn labels_string(labels: &[Feature]) -> String {
+    format!("[{}]", labels.iter().map(|f| format!("{f:?}")).collect::<Vec<_>>().join("+"))
+}
+
+impl std::fmt::Display for Measures {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let opt = |v: Option<f32>| v.map_or("none".to_string(), |v| format!("{v:.3} m"));
+        let at = self.exit_at.map_or(String::new(), |p| format!(" at ({:.2}, {:.2})", p[0], p[1]));
+        write!(
+            f,
+            "exit width {}{at}, start clearance {:.3} m, route length {}, false gaps {}",
+            opt(self.exit_width),
+            self.start_clearance,
+            opt(self.route_length),
+            self.false_gaps
+        )
+    }
+}
+
 impl Scenario {
+    /// Labels, category, seed, obstacle and walk sizes on one line, the measures on the next.
+    pub fn summary(&self) -> String {
+        format!(
+            "{} (category {}, seed {}), {} obstacles, walk {} actions\n  {}",
+            labels_string(&self.labels),
+            self.category.map_or("none", |c| c.as_str()),
+            self.seed,
+            self.obstacles.len(),
+            self.walk.actions.len(),
+            self.measures
+        )
+    }
+
     /// The world of this scenario (its obstacles checked).
     pub fn world(&self) -> Result<World, crate::world::ObstacleError> {
         World::new(self.obstacles.clone())

@@ -140,6 +140,53 @@ pub fn member_path(dir: &Path, set: SetName, s: &Scenario) -> PathBuf {
     dir.join(set.as_str()).join(format!("{}.json", s.name))
 }
 
+/// How a generated set went, per category (in `Category::ALL` order).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SetStats {
+    /// Category -> (scenarios labelled as asked on the first attempt, scenarios, attempts).
+    pub per: Vec<(Category, usize, usize, u64)>,
+    /// Scenarios whose labels still differ from their category: (name, labels, attempts).
+    pub mismatched: Vec<(String, String, u32)>,
+}
+
+impl SetStats {
+    pub fn of(members: &[Generated]) -> Self {
+        let mut st = SetStats::default();
+        for c in Category::ALL {
+            let of: Vec<_> = members.iter().filter(|g| g.scenario.category == Some(c)).collect();
+            if !of.is_empty() {
+                let first = of.iter().filter(|g| g.attempts == 1).count();
+                st.per.push((c, first, of.len(), of.iter().map(|g| g.attempts as u64).sum()));
+            }
+        }
+        for g in members {
+            if g.scenario.category.is_some()
+                && Category::from_labels(&g.scenario.labels) != g.scenario.category
+            {
+                let labels = crate::scenario::labels_string(&g.scenario.labels);
+                st.mismatched.push((g.scenario.name.clone(), labels, g.attempts));
+            }
+        }
+        st
+    }
+    /// Scenarios labelled as asked on the first attempt, and attempts in all.
+    pub fn totals(&self) -> (usize, u64) {
+        (self.per.iter().map(|p| p.1).sum(), self.per.iter().map(|p| p.3).sum())
+    }
+    /// The set's entry in `manifest.json`.
+    pub fn manifest(&self, count: usize) -> serde_json::Value {
+        let cats: serde_json::Map<String, serde_json::Value> = self
+            .per
+            .iter()
+            .map(|(c, ok, n, a)| {
+                (c.as_str().to_string(), serde_json::json!({ "count": n, "first_try": ok, "attempts": a }))
+            })
+            .collect();
+        let first = self.totals().0 as f64 / count.max(1) as f64;
+        serde_json::json!({ "count": count, "first_try_agreement": first, "categories": cats })
+    }
+}
+
 /// Writes a set under `dir/<set>/`, one file per scenario.
 pub fn write_set(dir: &Path, set: SetName, members: &[Generated]) -> Result<(), ScenarioError> {
     let sub = dir.join(set.as_str());

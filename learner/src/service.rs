@@ -1,17 +1,18 @@
-//! `escape learner`: samples batches from the replay (prefetching while it computes), runs
+//! The distributed learner (`escape learner`): samples batches from the replay (prefetching while it computes), runs
 //! SAC updates on a thread of its own, broadcasts versioned actor weights to every watcher,
 //! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
 //! `--out` if there is one.
 
-use crate::config::Config;
-use crate::wire;
+use crate::SacLearner;
 use anyhow::{Context, Result};
-use escape_policy::weights::{Counters, encode_actor, load_checkpoint, save_checkpoint};
+use escape_config::{Config, policy_for, shape_of};
+use escape_policy::weights::{Counters, load_checkpoint};
 use escape_policy::{Sac, UpdateStats};
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
 use escape_proto::v1::learner_server::{Learner, LearnerServer};
 use escape_proto::v1::replay_client::ReplayClient;
 use escape_proto::v1::{GetWeightsRequest, SampleRequest, WatchRequest, Weights};
+use escape_replay::wire;
 use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -94,8 +95,6 @@ impl LearnerStats {
     }
 }
 
-pub use escape_config::{policy_beside, policy_for, run_policy, shape_of};
-
 struct WeightsSvc {
     rx: watch::Receiver<Arc<Weights>>,
     /// The config hash of the network this learner trains.
@@ -169,8 +168,7 @@ pub async fn run(
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let hash = escape_policy::config_hash(&policy, &shape);
-            let (mut sac, _counters) = if ckpt.exists() {
+            let (sac, _counters) = if ckpt.exists() {
                 let device = burn::tensor::Device::flex().autodiff();
                 match load_checkpoint(&ckpt, &policy, &shape, &device) {
                     Ok(r) => r,
@@ -182,19 +180,16 @@ pub async fn run(
             } else {
                 (Sac::seeded(policy.clone(), shape, args.seed), Counters::new())
             };
-            stats.resumed_from.store(sac.updates, Ordering::Relaxed);
-            stats.updates.store(sac.updates, Ordering::Relaxed);
-            let publish = |sac: &Sac| -> Result<Weights> {
-                let data = encode_actor(&sac.actor, &sac.config, &sac.shape, sac.updates)?;
-                Ok(Weights { version: sac.updates, config_hash: hash, data: data.into() })
-            };
-            let save = |sac: &Sac, w: &Weights| -> Result<()> {
-                save_checkpoint(&ckpt, sac, &Counters::new())?;
-                escape_sim::scenario::write_atomic(&weights_path, &w.data)?;
+            let mut learner = SacLearner::new(sac);
+            let updates = |l: &SacLearner| l.sac.updates;
+            stats.resumed_from.store(updates(&learner), Ordering::Relaxed);
+            stats.updates.store(updates(&learner), Ordering::Relaxed);
+            let save = |l: &SacLearner, w: &Weights| -> Result<()> {
+                l.save(&ckpt, &weights_path, &Counters::new(), w)?;
                 stats.checkpoints.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             };
-            let w = publish(&sac)?;
+            let w = learner.weights()?;
             stats.version.store(w.version, Ordering::Relaxed);
             // The weights first, then the go-ahead: the server starts on the go-ahead, and a
             // watcher must never see the placeholder.
@@ -207,36 +202,30 @@ pub async fn run(
                 if shutdown.is_triggered() {
                     break;
                 }
-                let t = Instant::now();
-                let s = sac.update(&batch);
-                escape_proto::service::LEARNER_UPDATE_SECONDS.observe(t.elapsed());
-                stats.updates.store(sac.updates, Ordering::Relaxed);
+                let s = learner.update(&batch);
+                stats.updates.store(updates(&learner), Ordering::Relaxed);
                 *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (s, staleness);
-                if !(s.critic_loss.is_finite() && s.actor_loss.is_finite()) {
-                    tracing::error!("update {} gave a non-finite loss ({s:?})", sac.updates);
-                }
-                if sac.updates % config.learner.publish_every == 0 {
-                    let w = publish(&sac)?;
+                if updates(&learner) % config.learner.publish_every == 0 {
+                    let w = learner.weights()?;
                     stats.version.store(w.version, Ordering::Relaxed);
                     let _ = weights_tx.send(Arc::new(w));
                 }
                 if last_ckpt.elapsed() >= every {
                     last_ckpt = Instant::now();
-                    let w = publish(&sac)?;
-                    save(&sac, &w)?;
-                    tracing::info!("checkpoint at update {} in {}", sac.updates, ckpt.display());
+                    save(&learner, &learner.weights()?)?;
+                    tracing::info!("checkpoint at update {} in {}", updates(&learner), ckpt.display());
                 }
-                if args.max_updates > 0 && sac.updates >= args.max_updates {
+                if args.max_updates > 0 && updates(&learner) >= args.max_updates {
                     tracing::info!("reached --max-updates {}", args.max_updates);
                     shutdown.trigger();
                     break;
                 }
             }
-            let w = publish(&sac)?;
+            let w = learner.weights()?;
             stats.version.store(w.version, Ordering::Relaxed);
             let _ = weights_tx.send(Arc::new(w.clone()));
-            save(&sac, &w)?;
-            tracing::info!("final checkpoint at update {} in {}", sac.updates, ckpt.display());
+            save(&learner, &w)?;
+            tracing::info!("final checkpoint at update {} in {}", updates(&learner), ckpt.display());
             Ok(())
         })?
     };
@@ -343,11 +332,14 @@ pub async fn run(
         let stats = Arc::clone(&stats);
         Arc::new(move || stats.counters()) as escape_proto::service::CounterFn
     };
-    if let Some(m) = &args.metrics {
-        let addr = escape_proto::service::parse_listen(m).map_err(anyhow::Error::msg)?;
-        escape_proto::service::spawn_metrics(Some(addr), "learner", counters.clone(), shutdown.clone())
-            .await?;
-    }
+    escape_proto::service::metrics_flag(
+        args.metrics.as_deref(),
+        "learner",
+        counters.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .map_err(anyhow::Error::msg)?;
     let s = shutdown.clone();
     let server = escape_proto::service::server()
         .add_service(health_svc)

@@ -1,20 +1,18 @@
-//! `escape actor`: several environments on the training set, stepped together with one
+//! The distributed actor (`escape actor`): several environments on the training set, stepped together with one
 //! batched inference of the newest weights, with hybrid A* guidance on a schedule; the
 //! transitions stream to the replay, each tagged with the weights version that chose it.
 //! The actor follows new weights as the learner publishes them, and when the replay or
 //! the learner is away it retries with backoff and carries on: unacknowledged batches are
 //! sent again after a reconnect.
 
-use crate::config::Config;
-use crate::learner::{policy_for, shape_of};
-use crate::wire;
+use crate::{Adder, EnvPool, Outcomes, Stepped, TaskPool, training_tasks};
 use anyhow::{Context, Result, bail};
-use escape_actor::{EnvPool, Outcomes, TaskPool, training_tasks};
+use escape_config::{Config, policy_for, shape_of};
 use escape_policy::inference::Policy;
-use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
-use escape_proto::v1::learner_client::LearnerClient;
+use escape_proto::service::{Backoff, FollowEvent, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
 use escape_proto::v1::replay_client::ReplayClient;
-use escape_proto::v1::{InsertRequest, Transition, WatchRequest, Weights};
+use escape_proto::v1::{InsertRequest, Transition, Weights};
+use escape_replay::wire;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -108,9 +106,20 @@ impl ActorStats {
     }
 }
 
-/// Follows the learner's weights into `tx`, reconnecting with backoff. Asks for the
-/// network of config hash `hash`; a learner that trains another one says so
-/// (FAILED_PRECONDITION), and the follower records the refusal and ends (dropping `tx`).
+/// A stable id in 0..2^31 from the host name (FNV-1a), for `escape actor --id-from-host`:
+/// replicas of one container spec draw different seeds.
+pub fn host_id() -> Result<u32> {
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .context("--id-from-host: the host name is unknown (no /proc/sys/kernel/hostname or $HOSTNAME)")?;
+    let h = name.trim().bytes().fold(0x811c_9dc5u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193));
+    Ok(h & 0x7fff_ffff)
+}
+
+/// Follows the learner's weights into `tx` (escape_proto's follower, counting updates and
+/// reconnects). Asks for the network of config hash `hash`; a learner that trains another
+/// one says so (FAILED_PRECONDITION), and the follower records the refusal and ends
+/// (dropping `tx`).
 async fn follow_weights(
     url: String,
     tx: watch::Sender<Option<Arc<Weights>>>,
@@ -118,66 +127,12 @@ async fn follow_weights(
     stats: Arc<ActorStats>,
     shutdown: Shutdown,
 ) {
-    let mut backoff = Backoff::default();
-    let mut warned = Instant::now() - Duration::from_secs(60);
-    while !shutdown.is_triggered() {
-        let after = tx.borrow().as_ref().map_or(0, |w| w.version);
-        let attempt = async {
-            let ch = escape_proto::service::endpoint(&url)
-                .expect("a valid endpoint")
-                .connect_timeout(Duration::from_secs(2))
-                .connect()
-                .await?;
-            let mut client = LearnerClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
-            let req = WatchRequest { after_version: after, config_hash: hash, actor_id: id };
-            let stream = client.watch_weights(req).await?.into_inner();
-            Ok::<_, Box<dyn std::error::Error + Send + Sync>>(stream)
-        };
-        let mut stream = match attempt.await {
-            Ok(s) => s,
-            Err(e) => {
-                if let Some(s) = e.downcast_ref::<tonic::Status>()
-                    && s.code() == tonic::Code::FailedPrecondition
-                {
-                    stats.refuse(format!("actor {id}: the learner at {url} refuses: {}", s.message()));
-                    return;
-                }
-                if warned.elapsed() > Duration::from_secs(10) {
-                    tracing::warn!(
-                        "learner {url} unreachable ({e}); retrying, acting with the weights it has"
-                    );
-                    warned = Instant::now();
-                }
-                tokio::select! {
-                    _ = tokio::time::sleep(backoff.next_delay()) => {}
-                    _ = shutdown.wait() => return,
-                }
-                continue;
-            }
-        };
-        backoff.reset();
-        loop {
-            let m = tokio::select! {
-                m = stream.next() => m,
-                _ = shutdown.wait() => return,
-            };
-            match m {
-                Some(Ok(w)) => {
-                    stats.weights_updates.fetch_add(1, Ordering::Relaxed);
-                    let _ = tx.send(Some(Arc::new(w)));
-                }
-                Some(Err(e)) => {
-                    tracing::warn!("weights stream from {url}: {}; reconnecting", e.message());
-                    break;
-                }
-                None => {
-                    tracing::info!("weights stream from {url} ended; reconnecting");
-                    break;
-                }
-            }
-        }
-        stats.reconnects.fetch_add(1, Ordering::Relaxed);
-        tokio::time::sleep(backoff.next_delay()).await;
+    let count = |e: FollowEvent| {
+        let c = if e == FollowEvent::Weights { &stats.weights_updates } else { &stats.reconnects };
+        c.fetch_add(1, Ordering::Relaxed);
+    };
+    if let Some(why) = escape_proto::service::follow_weights(&url, (hash, id), &tx, &shutdown, count).await {
+        stats.refuse(format!("actor {id}: {why}"));
     }
 }
 
@@ -313,6 +268,67 @@ async fn send_transitions(
     }
 }
 
+/// The gRPC adder: transitions gathered into insert requests of `send_batch` and handed to
+/// the insert stream ([`send_transitions`]: held until acknowledged, resent after a
+/// reconnect). `add` waits while the stream holds `max_unacked` requests (the replay's rate
+/// limiter, or the replay away): that is the actor's backpressure.
+pub struct GrpcAdder {
+    tx: mpsc::Sender<InsertRequest>,
+    pending: Vec<Transition>,
+    send_batch: usize,
+    seq: u64,
+    actor_id: u32,
+}
+
+impl GrpcAdder {
+    fn new(tx: mpsc::Sender<InsertRequest>, send_batch: usize, actor_id: u32) -> Self {
+        Self { tx, pending: Vec::with_capacity(send_batch), send_batch, seq: 0, actor_id }
+    }
+
+    fn send(&mut self, transitions: Vec<Transition>, refusing: String) -> Result<()> {
+        self.seq += 1;
+        let b = InsertRequest { seq: self.seq, transitions, actor_id: self.actor_id, refusing };
+        self.tx.blocking_send(b).map_err(|_| anyhow::anyhow!("the insert stream has ended"))
+    }
+
+    /// Hands over what is held, then tells the replay why this actor stops (its status
+    /// shows the actor as refusing).
+    fn refuse(&mut self, why: &str) {
+        let _ = self.flush();
+        let _ = self.send(Vec::new(), why.to_string());
+    }
+}
+
+impl Adder for GrpcAdder {
+    fn add(&mut self, s: &Stepped, version: u64) -> Result<()> {
+        self.pending.push(Transition {
+            observation: Some(wire::observation(&s.obs)),
+            action: s.action as u32,
+            reward: s.reward,
+            terminated: s.terminated,
+            truncated: s.truncated,
+            next_observation: Some(wire::observation(&s.next)),
+            weights_version: version,
+            actor_id: self.actor_id,
+            guided: s.guided,
+            priority: 0.0,
+        });
+        if self.pending.len() >= self.send_batch {
+            let t = std::mem::replace(&mut self.pending, Vec::with_capacity(self.send_batch));
+            self.send(t, String::new())?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let t = std::mem::take(&mut self.pending);
+        self.send(t, String::new())
+    }
+}
+
 /// Runs one actor until `shutdown` or `--max-steps`.
 pub async fn run(
     args: ActorArgs,
@@ -391,10 +407,9 @@ pub async fn run(
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut version = u64::MAX;
             let mut net: Option<Policy> = None;
-            let mut pending: Vec<Transition> = Vec::with_capacity(config.actor.send_batch);
-            let mut seq = 0u64;
+            let mut adder = GrpcAdder::new(btx, config.actor.send_batch, args.id);
             let mut steps = 0u64;
-            while !shutdown.is_triggered() {
+            'run: while !shutdown.is_triggered() {
                 if let Some(w) = wrx.borrow_and_update().clone()
                     && w.version != version
                     && w.config_hash != hash
@@ -408,11 +423,7 @@ pub async fn run(
                 }
                 if let Some(why) = stats.refusal() {
                     // What was stepped with the old weights goes in, then the replay hears why.
-                    for transitions in [std::mem::take(&mut pending), Vec::new()] {
-                        seq += 1;
-                        let refusing = if transitions.is_empty() { why.clone() } else { String::new() };
-                        let _ = btx.blocking_send(InsertRequest { seq, transitions, actor_id: args.id, refusing });
-                    }
+                    adder.refuse(&why);
                     bail!("{why}");
                 }
                 if let Some(w) = wrx.borrow_and_update().clone()
@@ -428,18 +439,9 @@ pub async fn run(
                 let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
                 pool.reset_finished(&mut rng, &mut |rng| tasks.pick(rng).clone(), Some(p_guide))?;
                 for st in pool.step(policy_net, &mut rng)? {
-                    pending.push(Transition {
-                        observation: Some(wire::observation(&st.obs)),
-                        action: st.action as u32,
-                        reward: st.reward,
-                        terminated: st.terminated,
-                        truncated: st.truncated,
-                        next_observation: Some(wire::observation(&st.next)),
-                        weights_version: version,
-                        actor_id: args.id,
-                        guided: st.guided,
-                        priority: 0.0,
-                    });
+                    if adder.add(&st, version).is_err() {
+                        break 'run;
+                    }
                     steps += 1;
                     stats.env_steps.fetch_add(1, Ordering::Relaxed);
                     stats.guided_steps.fetch_add(st.guided as u64, Ordering::Relaxed);
@@ -448,28 +450,13 @@ pub async fn run(
                         stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(st.category, o);
                     }
                 }
-                if pending.len() >= config.actor.send_batch {
-                    seq += 1;
-                    let b = InsertRequest {
-                        seq,
-                        transitions: std::mem::take(&mut pending),
-                        actor_id: args.id,
-                        ..Default::default()
-                    };
-                    // Waits while the replay holds the actor back (rate limiter, or away).
-                    if btx.blocking_send(b).is_err() {
-                        break;
-                    }
-                }
                 if args.max_steps > 0 && steps >= args.max_steps {
                     tracing::info!("actor {}: reached --max-steps {}", args.id, args.max_steps);
                     break;
                 }
             }
-            if !pending.is_empty() {
-                let b = InsertRequest { seq: seq + 1, transitions: pending, actor_id: args.id, ..Default::default() };
-                let _ = btx.blocking_send(b);
-            }
+            // Waits while the replay holds the actor back (rate limiter, or away).
+            let _ = adder.flush();
             Ok(())
         })?
     };

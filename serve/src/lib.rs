@@ -1,3 +1,5 @@
+//! # escape-serve
+//!
 //! `escape serve`: the trained policy as a gRPC endpoint for robots (escape.v1.Policy).
 //! A request carries what a robot has — a `sensor_msgs/LaserScan`-like scan (any beam count
 //! and start angle) and the target pose in its own frame; the server resamples the scan to
@@ -5,9 +7,13 @@
 //! runs the actor and answers with the action, its (angular.z, linear.x), the probabilities
 //! and the mask. Unary and bidirectional-streaming forms; gRPC health and reflection; the
 //! weights file is watched and reloaded when it changes, without dropping streams.
+//!
+//! Invariants: no request makes the server panic or stop serving; a request it cannot use
+//! is answered `INVALID_ARGUMENT` naming the field; a reload that fails keeps the weights
+//! in use and is logged and counted (`reload_failures`).
 
-use crate::config::Config;
 use anyhow::{Context, Result, bail};
+use escape_config::Config;
 use escape_policy::inference::Policy;
 use escape_policy::{ObservationShape, PolicyConfig};
 use escape_proto::service::{Shutdown, StatusSvc};
@@ -106,9 +112,9 @@ pub struct Server {
 pub const DEFAULT_TEMPERATURE: f32 = 1.5;
 
 /// The shipped checkpoint, embedded: what `escape serve` answers with by default.
-pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../checkpoints/ours-families/actor.weights");
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ours-families/actor.weights");
 /// Its run config (the network it trains).
-pub const EMBEDDED_CONFIG: &str = include_str!("../checkpoints/ours-families/config.toml");
+pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ours-families/config.toml");
 /// How the embedded checkpoint is named in logs and status (no such file exists).
 pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ours-families/actor.weights";
 
@@ -137,19 +143,19 @@ impl Server {
         if !(temperature.is_finite() && temperature > 0.0) {
             bail!("--temperature {temperature}: must be finite and above 0");
         }
-        let shape = crate::learner::shape_of(config);
+        let shape = escape_config::shape_of(config);
         let spec = EnvSpec::new(config.sim())?;
         let (path, policy, loaded, stamp) = match checkpoint {
             Some(checkpoint) => {
                 let path = weights_path(checkpoint);
                 // A run's config.toml beside the weights names its network (method included);
                 // without one, --method picks it from the config in effect.
-                let policy = match crate::learner::policy_beside(&path, config)? {
+                let policy = match escape_config::policy_beside(&path, config)? {
                     Some((policy, file)) => {
                         tracing::info!("network config from {}", file.display());
                         policy
                     }
-                    None => crate::learner::policy_for(config, method)?,
+                    None => escape_config::policy_for(config, method)?,
                 };
                 let (loaded, stamp) = load_weights(&path, &policy, &shape)?;
                 (path, policy, loaded, stamp)
@@ -157,7 +163,7 @@ impl Server {
             None => {
                 let run = Config::load_text(Some((EMBEDDED_NAME, EMBEDDED_CONFIG)), &[])?;
                 let policy =
-                    crate::learner::run_policy(&run, config, EMBEDDED_NAME, "its embedded config.toml")?;
+                    escape_config::run_policy(&run, config, EMBEDDED_NAME, "its embedded config.toml")?;
                 let (p, version) = Policy::from_weights(EMBEDDED_WEIGHTS, policy.clone(), shape)
                     .with_context(|| EMBEDDED_NAME.to_string())?;
                 (PathBuf::from(EMBEDDED_NAME), policy, Loaded { policy: p, version }, None)

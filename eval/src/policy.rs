@@ -1,0 +1,179 @@
+//! Trained policies as evaluation methods: [`PolicyMethod`] (greedy or sampled), the
+//! weights file with the network config beside it ([`load_policy`]), and the evaluation of
+//! one set of weights on the test set that training and `escape eval --follow` run
+//! ([`eval_weights`], [`quick_eval`]).
+
+use crate::episodes::episodes;
+use crate::method::Method;
+use crate::run::{EpisodeTrace, Specs, Workload, evaluate};
+use anyhow::{Context, Result};
+use escape_config::Config;
+use escape_sim::scenario::sets::{self, SetName};
+use escape_sim::{ActionSet, Footprint, World};
+use std::sync::{Arc, Mutex};
+
+/// A trained actor as an evaluation method, on the observation alone: greedy, or (with
+/// `sample`) drawing from its distribution with an RNG seeded by the episode.
+pub struct PolicyMethod {
+    name: String,
+    policy: Arc<escape_policy::inference::Policy>,
+    /// Sampling temperature; None: greedy.
+    sample: Option<f32>,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl PolicyMethod {
+    pub fn new(name: String, policy: Arc<escape_policy::inference::Policy>, sample: Option<f32>) -> Self {
+        Self { name, policy, sample, rng: rand::SeedableRng::seed_from_u64(0) }
+    }
+}
+
+impl Method for PolicyMethod {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn begin(&mut self, ctx: &crate::method::EpisodeContext<'_>) -> Option<bool> {
+        use rand::SeedableRng;
+        self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(ctx.seed ^ 0x5a3d_1e2f);
+        None
+    }
+
+    fn act(&mut self, _env: &escape_sim::Env, o: &escape_sim::Observation) -> usize {
+        let t = self.sample.unwrap_or(1.0);
+        let rng = self.sample.is_some().then_some(&mut self.rng);
+        self.policy
+            .act_batch_tempered(&o.lidar, &o.target, &o.mask, 1, rng, t)
+            .map(|d| d[0].action)
+            .unwrap_or(0)
+    }
+
+    fn enforce_mask(&self) -> bool {
+        self.policy.config.masking
+    }
+}
+
+/// The actor weights at `path` as a policy, its network config from the run's `config.toml`
+/// beside the weights when there is one (see [`escape_config::policy_beside`]), so that runs
+/// of different methods are evaluated in one table; otherwise from the config in effect.
+pub fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_policy::inference::Policy> {
+    let sidecar = escape_config::policy_beside(path, config)?;
+    let shape = escape_config::shape_of(config);
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let policy_config = sidecar.as_ref().map_or_else(|| config.policy.clone(), |(p, _)| p.clone());
+    let (policy, _version) = escape_policy::inference::Policy::from_weights(&bytes, policy_config, shape)
+        .with_context(|| match &sidecar {
+            Some((_, file)) => format!("{} (network config from {})", path.display(), file.display()),
+            None => format!(
+                "{} (network config from the config in effect; no config.toml beside it)",
+                path.display()
+            ),
+        })?;
+    Ok(policy)
+}
+
+/// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
+/// `per_category` episodes per category of the test set, on one thread: (weights version,
+/// success rate per category in Table I's order).
+pub fn quick_eval(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    path: &std::path::Path,
+    per_category: usize,
+) -> Result<(u64, Vec<f64>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    eval_weights(config, policy, &bytes, per_category, 1, None)
+}
+
+/// Greedy success per category (Table I's order) of actor weights `bytes`, and their version.
+/// With `mcap`, the first episode of each category is logged to `<mcap>/v<version>.mcap`
+/// (Foxglove), so that a follower leaves a log per evaluated version.
+pub fn eval_weights(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    per_category: usize,
+    threads: usize,
+    mcap: Option<&std::path::Path>,
+) -> Result<(u64, Vec<f64>)> {
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let footprint = Footprint::from_config(&config.robot);
+    let shape = escape_config::shape_of(config);
+    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
+    let p = Arc::new(p);
+    let test: Vec<_> =
+        sets::generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
+            .into_iter()
+            .map(|g| g.scenario)
+            .collect();
+    let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
+    let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
+    let specs = Specs::new(&config.sim())?;
+    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };
+    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
+    let traces: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
+    let traced = |i: usize| mcap.is_some() && i.is_multiple_of(per_category.max(1));
+    let keep = |_: &crate::run::EpisodeResult, t: Option<EpisodeTrace>| {
+        if let Some(t) = t {
+            traces.lock().unwrap_or_else(|p| p.into_inner()).push(t);
+        }
+    };
+    let results = evaluate(&make, &work, threads, &traced, &keep);
+    if let Some(dir) = mcap {
+        let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
+        traces.sort_by_key(|t| t.result.episode);
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(format!("v{version}.mcap"));
+        crate::mcap_log::write_episodes(&path, &test, &traces, &footprint, &config.sim())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let rates = escape_sim::scenario::Category::ALL
+        .iter()
+        .map(|c| {
+            let of: Vec<_> = results.iter().filter(|r| test[r.scenario].category == Some(*c)).collect();
+            of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64
+        })
+        .collect();
+    Ok((version, rates))
+}
+
+/// A table column of a trained policy: its name, the policy, its temperature (None = greedy).
+pub type Column = (String, Arc<escape_policy::inference::Policy>, Option<f32>);
+
+/// The columns of trained policies in a table: for each weights file (named by its run's
+/// folder), `policy:RUN` when `greedy`, and `sampled:RUN` / `sampled@T:RUN` for each
+/// temperature of `sampled`; each with the policy and its temperature (None = greedy).
+pub fn columns(
+    config: &Config,
+    checkpoints: &[std::path::PathBuf],
+    greedy: bool,
+    sampled: Option<&[f32]>,
+) -> Result<Vec<Column>> {
+    let mut out = Vec::new();
+    for p in checkpoints {
+        let run = p
+            .parent()
+            .and_then(|d| d.file_name())
+            .map_or_else(|| p.display().to_string(), |d| d.to_string_lossy().into_owned());
+        let policy = Arc::new(load_policy(p, config)?);
+        let mut modes: Vec<Option<f32>> = Vec::new();
+        if greedy {
+            modes.push(None);
+        }
+        for &t in sampled.unwrap_or(&[]) {
+            if !(t.is_finite() && t > 0.0) {
+                anyhow::bail!("--temperature {t}: each temperature must be finite and above 0");
+            }
+            modes.push(Some(t));
+        }
+        for t in modes {
+            let name = match t {
+                None => format!("policy:{run}"),
+                Some(1.0) => format!("sampled:{run}"),
+                Some(t) => format!("sampled@{t}:{run}"),
+            };
+            out.push((name, Arc::clone(&policy), t));
+        }
+    }
+    Ok(out)
+}

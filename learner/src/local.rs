@@ -1,0 +1,210 @@
+//! The learner fed from memory (`escape train --in-process`, and PPO): the environments of
+//! an [`EnvPool`], a local replay table and the learner take turns on one thread.
+//!
+//! [`LocalReplay`] is the local batch source: the replay server's table, filled and read in
+//! the same quantised form as over the wire, behind the same [`RateLimiter`] as the server,
+//! built from the same `[replay]` section (capacity, min_size, samples_per_insert,
+//! error_buffer). So the in-process trainer and the services update at one ratio: with
+//! SPEC's samples-per-insert 16 at batch 256, one update per 16 environment steps once
+//! `min_size` transitions are in, after a first run of updates as wide as the band
+//! (`error_buffer`) allows — as a learner does that finds a full enough server table.
+
+use crate::SacLearner;
+use anyhow::{Context, Result};
+use escape_actor::{Adder, EnvPool, Stepped, Task};
+use escape_config::{Config, ReplayConfig};
+use escape_policy::inference::Policy;
+use escape_policy::{Batch, ObservationShape, PolicyConfig, UpdateStats};
+use escape_replay::limiter::RateLimiter;
+use escape_replay::table::{Layout, Record, Sampler, Table};
+use escape_replay::wire;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// A replay table in memory, fed and sampled through the server's rate limiter.
+pub struct LocalReplay {
+    table: Table,
+    limiter: RateLimiter,
+    batch: usize,
+}
+
+impl LocalReplay {
+    /// The table and limiter of `[replay]` for batches of `batch` (the limiter refuses a
+    /// band that could deadlock, as the server does).
+    pub fn new(replay: &ReplayConfig, batch: usize, shape: ObservationShape) -> Result<Self> {
+        let limiter = RateLimiter::new(
+            replay.samples_per_insert,
+            replay.min_size,
+            replay.error_buffer,
+            replay.capacity as u64,
+            batch as u64,
+        )
+        .context("the in-process replay")?;
+        let sampler = if replay.prioritized {
+            Sampler::Prioritized { exponent: replay.priority_exponent }
+        } else {
+            Sampler::Uniform
+        };
+        let layout = Layout { beams: shape.beams, actions: shape.actions };
+        Ok(Self { table: Table::new(layout, replay.capacity, sampler), limiter, batch })
+    }
+
+    pub fn len(&self) -> usize {
+        self.table.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.table.len() == 0
+    }
+
+    /// The limiter's insert and sample counts (transitions).
+    pub fn counts(&self) -> (u64, u64) {
+        (self.limiter.inserts, self.limiter.samples)
+    }
+
+    /// The next batch, if the limiter allows a sample now (the table holds `min_size` and
+    /// the learner is not ahead of the ratio); `None` means: step the environments.
+    pub fn next_batch(&mut self, rng: &mut ChaCha8Rng) -> Option<Batch> {
+        if !self.limiter.can_sample(self.batch as u64, self.table.len() as u64) {
+            return None;
+        }
+        self.limiter.samples += self.batch as u64;
+        Some(wire::columns(&self.table.sample(self.batch, rng)))
+    }
+}
+
+/// The local adder: straight into the table (the in-process loop never waits here: it
+/// updates until the limiter allows no more samples before it steps again).
+impl Adder for LocalReplay {
+    fn add(&mut self, s: &Stepped, version: u64) -> Result<()> {
+        let (o, n) = (wire::observation(&s.obs), wire::observation(&s.next));
+        self.table.push(&Record {
+            lidar_q16: &o.lidar_q16,
+            target: &o.target,
+            mask_q8: &o.mask_q8,
+            action: s.action as u8,
+            reward: s.reward,
+            terminated: s.terminated,
+            next_lidar_q16: &n.lidar_q16,
+            next_target: &n.target,
+            next_mask_q8: &n.mask_q8,
+            weights_version: version,
+            priority: 0.0,
+        });
+        self.limiter.inserts += 1;
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// SAC trained in one loop: the pool steps, its transitions go into the local replay, and
+/// the learner takes every batch the limiter allows.
+pub struct SacTrainer {
+    pub learner: SacLearner,
+    pub replay: LocalReplay,
+    pub shape: ObservationShape,
+    pub pool: EnvPool,
+    guided: bool,
+    actor: escape_config::ActorConfig,
+    rng: ChaCha8Rng,
+}
+
+impl SacTrainer {
+    /// A fresh network of `policy` (seeded), `envs` environments, the `[replay]` table; A*
+    /// guidance on the `[actor]` schedule (by update count) when `guided`.
+    pub fn new(config: &Config, policy: PolicyConfig, guided: bool, envs: usize, seed: u64) -> Result<Self> {
+        let pool = EnvPool::new(config, &policy, envs, seed)?;
+        let shape = pool.shape();
+        let replay = LocalReplay::new(&config.replay, policy.batch, shape)?;
+        Ok(Self {
+            learner: SacLearner::new(escape_policy::Sac::seeded(policy, shape, seed)),
+            replay,
+            shape,
+            pool,
+            guided,
+            actor: config.actor.clone(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    /// The probability that an episode starting now is guided.
+    pub fn guide_probability(&self) -> f64 {
+        if self.guided { self.actor.guide_probability(self.learner.sac.updates) } else { 0.0 }
+    }
+
+    /// Steps every environment once (new tasks from `next_task` where an episode ended)
+    /// into the replay; returns how many steps were taken.
+    pub fn step(&mut self, next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task) -> Result<usize> {
+        let p = self.guide_probability();
+        self.pool.reset_finished(&mut self.rng, next_task, Some(p))?;
+        let s = &self.learner.sac;
+        let policy = Policy::from_actor(&s.actor, s.config.clone(), self.shape);
+        let steps = self.pool.step(&policy, &mut self.rng)?;
+        let version = self.learner.sac.updates;
+        for s in &steps {
+            self.replay.add(s, version)?;
+        }
+        Ok(steps.len())
+    }
+
+    /// Updates on every batch the limiter allows now; the last update's figures, if any.
+    pub fn train(&mut self) -> Option<UpdateStats> {
+        let mut last = None;
+        while let Some(batch) = self.replay.next_batch(&mut self.rng) {
+            last = Some(self.learner.update(&batch));
+        }
+        last
+    }
+}
+
+/// PPO's on-policy loop over the same environments (`[ppo]`).
+pub struct PpoRunner {
+    pub ppo: escape_policy::ppo::Ppo,
+    pub pool: EnvPool,
+    rng: ChaCha8Rng,
+}
+
+impl PpoRunner {
+    pub fn new(config: &Config, policy: PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
+        let pool = EnvPool::new(config, &policy, envs, seed)?;
+        let ppo = escape_policy::ppo::Ppo::seeded(policy, config.ppo.clone(), pool.shape(), seed);
+        Ok(Self { ppo, pool, rng: ChaCha8Rng::seed_from_u64(seed) })
+    }
+
+    /// Collects `steps` steps of every environment with the current policy.
+    pub fn collect(
+        &mut self,
+        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+        steps: usize,
+    ) -> Result<escape_policy::ppo::Rollout> {
+        let n = self.pool.len();
+        let shape = self.ppo.shape;
+        let mut r = escape_policy::ppo::Rollout { envs: n, steps, ..Default::default() };
+        for _ in 0..steps {
+            self.pool.reset_finished(&mut self.rng, next_task, None)?;
+            let policy = Policy::from_actor(&self.ppo.actor, self.ppo.config.clone(), shape);
+            let (l, t, m) = self.pool.observations();
+            let values = self.ppo.values(&l, &t, &m, n);
+            r.lidar.extend(l);
+            r.target.extend(t);
+            r.mask.extend(m);
+            let stepped = self.pool.step(&policy, &mut self.rng)?;
+            for (i, s) in stepped.iter().enumerate() {
+                r.action.push(s.action as i64);
+                r.log_prob.push(s.prob.max(1e-12).ln());
+                r.value.push(values[i]);
+                r.reward.push(s.reward);
+                r.done.push(s.outcome.is_some());
+            }
+            let (l, t, m) = escape_actor::pool::flatten(stepped.iter().map(|s| &s.next));
+            let next_values = self.ppo.values(&l, &t, &m, n);
+            for (i, s) in stepped.iter().enumerate() {
+                r.next_value.push(if s.terminated { 0.0 } else { next_values[i] });
+            }
+        }
+        Ok(r)
+    }
+}

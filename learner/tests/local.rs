@@ -1,0 +1,165 @@
+//! The in-process learner as a library: SAC through the local replay and its rate limiter,
+//! and PPO, each learning a small task that a constant action cannot solve.
+
+use escape_actor::Task;
+use escape_config::Config;
+use escape_learner::local::{PpoRunner, SacTrainer};
+use escape_policy::inference::Policy;
+use escape_policy::{ObservationShape, PolicyConfig};
+use escape_sim::{Env, EnvSpec, Outcome, Pose, World};
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
+
+/// burn's device RNG is global: tests that build seeded networks take turns, so that
+/// each starts from its own seed's weights whatever else runs.
+static BURN_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// An open room and a target 0.45 m away in a random direction (a constant action
+/// cannot solve it: the robot must turn towards the target, then drive).
+fn near_target(world: &Arc<World>, rng: &mut ChaCha8Rng) -> Task {
+    let phi: f32 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    Task {
+        world: Arc::clone(world),
+        start: Pose::new(0.0, 0.0, 0.0),
+        target: Pose::new(0.45 * phi.cos(), 0.45 * phi.sin(), phi),
+        bounds: (glam::Vec2::splat(-2.1), glam::Vec2::splat(2.1)),
+        category: None,
+    }
+}
+
+fn open_room() -> Arc<World> {
+    Arc::new(World::new(escape_sim::clutter::walls(glam::Vec2::new(2.0, 2.0))).unwrap())
+}
+
+/// Greedy successes of `actor` in 20 fresh near-target episodes.
+fn greedy_successes(
+    actor: &escape_policy::network::PolicyNet,
+    policy: &PolicyConfig,
+    config: &Config,
+) -> usize {
+    let spec = EnvSpec::new(config.sim()).unwrap();
+    let shape = ObservationShape { beams: 500, target: 5, actions: 42 };
+    let policy = Policy::from_actor(actor, policy.clone(), shape);
+    let world = open_room();
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let mut successes = 0;
+    for k in 0..20 {
+        let task = near_target(&world, &mut rng);
+        let mut env = Env::new(Arc::clone(&spec), k);
+        let mut obs = env.reset(Arc::clone(&task.world), task.start, task.target).unwrap();
+        for _ in 0..60 {
+            let d = policy.act::<ChaCha8Rng>(&obs.lidar, &obs.target, &obs.mask, None).unwrap();
+            let s = env.step(d.action).unwrap();
+            obs = s.observation;
+            if let Some(o) = s.outcome {
+                successes += (o == Outcome::Success) as usize;
+                break;
+            }
+        }
+    }
+    successes
+}
+
+fn small_policy() -> PolicyConfig {
+    PolicyConfig { d_model: 32, hidden: 32, d_ff: 64, batch: 64, lr: 1e-3, ..PolicyConfig::default() }
+}
+
+/// SAC learns the near-target task: greedy, on fresh directions.
+#[test]
+fn learns_to_reach_a_near_target_in_an_open_room() {
+    let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = Config::default();
+    // Seed 2: 0/20 untrained. (Seed 5's untrained ReLU network happens to solve 19/20,
+    // which the check below would refuse as proving nothing.)
+    let mut trainer = SacTrainer::new(&config, small_policy(), false, 8, 2).unwrap();
+    let before = greedy_successes(&trainer.learner.sac.actor, &trainer.learner.sac.config, &config);
+    let world = open_room();
+    let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
+    while trainer.pool.env_steps < 12_000 {
+        trainer.step(&mut next).unwrap();
+        trainer.train();
+    }
+    let successes = greedy_successes(&trainer.learner.sac.actor, &trainer.learner.sac.config, &config);
+    println!(
+        "near-target task: {before}/20 greedy successes untrained, {successes}/20 after {} env steps, {} updates",
+        trainer.pool.env_steps, trainer.learner.sac.updates
+    );
+    assert!(
+        before <= 8,
+        "the untrained policy already reaches the target {before}/20 times: the task proves nothing"
+    );
+    assert!(successes >= 16, "only {successes}/20");
+}
+
+/// PPO on the same task: it learns too (more slowly per step, being on-policy).
+#[test]
+fn ppo_learns_the_near_target_task() {
+    let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = Config::default();
+    let mut runner = PpoRunner::new(&config, small_policy(), 8, 5).unwrap();
+    let world = open_room();
+    let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    while runner.pool.env_steps < 40_000 {
+        let r = runner.collect(&mut next, 64).unwrap();
+        runner.ppo.update(&r, &mut rng);
+    }
+    let successes = greedy_successes(&runner.ppo.actor, &runner.ppo.config, &config);
+    println!(
+        "ppo near-target task: {successes}/20 greedy successes after {} env steps",
+        runner.pool.env_steps
+    );
+    assert!(successes >= 14, "only {successes}/20");
+}
+
+/// The local replay holds the learner to the server's ratio: no sample before `min_size`,
+/// then a first run as wide as the band, then `samples_per_insert` samples per insert.
+#[test]
+fn the_in_process_trainer_updates_at_the_replays_ratio() {
+    let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let (spi, min, band, batch) = (8.0, 200u64, 160.0, 32u64);
+    let config = Config::load_text(
+        None,
+        &[
+            format!("policy.batch={batch}"),
+            format!("replay.min_size={min}"),
+            format!("replay.samples_per_insert={spi}"),
+            format!("replay.error_buffer={band}"),
+        ],
+    )
+    .unwrap();
+    let policy = PolicyConfig { d_model: 16, hidden: 16, d_ff: 32, ..config.policy.clone() };
+    let mut trainer = SacTrainer::new(&config, policy, false, 4, 9).unwrap();
+    let world = open_room();
+    let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
+    let mut first = None;
+    while trainer.pool.env_steps < 600 {
+        trainer.step(&mut next).unwrap();
+        let before = trainer.learner.sac.updates;
+        trainer.train();
+        let (inserts, samples) = trainer.replay.counts();
+        assert_eq!(samples, trainer.learner.sac.updates * batch);
+        if inserts < min {
+            assert_eq!(trainer.learner.sac.updates, 0, "sampled before min_size ({inserts} inserts)");
+        }
+        if trainer.learner.sac.updates > 0 && first.is_none() {
+            first = Some(trainer.learner.sac.updates - before);
+        }
+        // Never ahead of the ratio by more than the band, and never a whole batch behind
+        // it (the loop takes every batch the limiter allows).
+        let owed = inserts as f64 * spi - samples as f64;
+        if inserts >= min {
+            assert!(owed >= spi * min as f64 - band, "ahead of the ratio: {owed}");
+            assert!(owed < spi * min as f64 - band + batch as f64, "behind the ratio: {owed}");
+        }
+    }
+    // The first run: (band + spi x the inserts past min_size) / batch updates at once.
+    let first = first.expect("updates started");
+    assert!(first >= (band / batch as f64) as u64, "first run of {first} updates");
+    let (inserts, _) = trainer.replay.counts();
+    let expect = ((inserts - min) as f64 * spi + band) / batch as f64;
+    println!("{inserts} inserts, {} updates (ratio predicts {expect:.1})", trainer.learner.sac.updates);
+    assert!((trainer.learner.sac.updates as f64 - expect).abs() <= 1.0);
+}
