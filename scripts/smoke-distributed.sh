@@ -28,7 +28,17 @@ until ge "$(counter $LP updates)" 100 && ge "$(counter $AP weights_version)" 60 
 done
 inserted=$(counter $RP inserted); updates=$(counter $LP updates); version=$(counter $AP weights_version)
 acked=$(counter $AP transitions_acked)
-curl -sf "127.0.0.1:$((RP + 100))/metrics" | grep -q '^escape_replay_inserted_total ' || { echo "smoke: no Prometheus metrics"; exit 1; }
+# The whole page first, then the check (a `curl | grep -q` pipe fails under pipefail when
+# grep stops reading before curl has written everything); three tries.
+metrics=""
+for _ in 1 2 3; do
+  metrics=$(curl -sf "127.0.0.1:$((RP + 100))/metrics" || true)
+  grep -q '^escape_replay_inserted_total ' <<<"$metrics" && break
+  sleep 1
+done
+grep -q '^escape_replay_inserted_total ' <<<"$metrics" || {
+  echo "smoke: no Prometheus metrics at 127.0.0.1:$((RP + 100)); got ${#metrics} bytes:"; head -c 600 <<<"$metrics"; tail -n 20 "$DIR"/replay.log; exit 1
+}
 echo "smoke: replay inserted $inserted, actor acked $acked, learner updates $updates, actor weights version $version, checkpoints written"
 for p in "${pids[@]}"; do kill -TERM "$p"; done
 for p in "${pids[@]}"; do wait "$p" || { echo "smoke: a process exited non-zero on SIGTERM"; tail -n 20 "$DIR"/*.log; exit 1; }; done

@@ -68,6 +68,43 @@ pub struct TrainArgs {
     /// schedule). PPO always trains this way.
     #[arg(long)]
     pub in_process: bool,
+    /// Flags of the old in-process loop, now config values: refused with the `--set` to use.
+    #[arg(long = "learning-starts", hide = true)]
+    pub old_learning_starts: Option<String>,
+    #[arg(long = "replay", hide = true)]
+    pub old_replay: Option<String>,
+    #[arg(long = "steps-per-update", hide = true)]
+    pub old_steps_per_update: Option<String>,
+    #[arg(long = "guide-start", hide = true)]
+    pub old_guide_start: Option<String>,
+    #[arg(long = "guide-end", hide = true)]
+    pub old_guide_end: Option<String>,
+}
+
+impl TrainArgs {
+    /// An old flag's replacement, if one was given.
+    fn old_flag(&self) -> Option<String> {
+        let old = [
+            (&self.old_learning_starts, "--learning-starts", "--set replay.min_size="),
+            (&self.old_replay, "--replay", "--set replay.capacity="),
+            (
+                &self.old_steps_per_update,
+                "--steps-per-update",
+                "--set replay.samples_per_insert=(policy.batch / ",
+            ),
+            (&self.old_guide_start, "--guide-start", "--set actor.guide_start="),
+            (&self.old_guide_end, "--guide-end", "--set actor.guide_end="),
+        ];
+        old.into_iter().find_map(|(v, flag, set)| {
+            v.as_ref().map(|v| {
+                let close = if set.ends_with("/ ") { ")" } else { "" };
+                format!(
+                    "{flag} is gone: `escape train` reads [replay] and [actor] in every mode; use {set}{v}{close} \
+                     (docs/TRAINING.md)"
+                )
+            })
+        })
+    }
 }
 
 /// `escape train --method ppo`: rollouts of `[ppo] rollout` steps per environment, then
@@ -126,6 +163,9 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
 }
 
 pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
+    if let Some(why) = args.old_flag() {
+        bail!("{why}");
+    }
     let envs = args.envs.unwrap_or(config.actor.envs);
     if envs == 0 {
         bail!("--envs must be at least 1");

@@ -282,6 +282,17 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(dir.path().join("loop/learner.ckpt").exists());
+    // The old loop's own flags are refused with the config value that replaced them.
+    let o = escape(&[
+        "train",
+        "--in-process",
+        "--learning-starts",
+        "100",
+        "--out",
+        dir.path().join("old").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--set replay.min_size=100"), "{err}");
     let o = escape(&[
         "--config",
         run.join("config.toml").to_str().unwrap(),
