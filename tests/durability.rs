@@ -24,7 +24,6 @@ fn transition(v: u8) -> Transition {
         truncated: false,
         next_observation: Some(obs(v.wrapping_add(1))),
         weights_version: 1,
-        actor_id: 0,
         guided: false,
         priority: 0.0,
     }

@@ -309,7 +309,6 @@ impl Adder for GrpcAdder {
             truncated: s.truncated,
             next_observation: Some(wire::observation(&s.next)),
             weights_version: version,
-            actor_id: self.actor_id,
             guided: s.guided,
             priority: 0.0,
         });

@@ -133,6 +133,8 @@ const MONOTONIC: &[(&str, &str)] = &[
         "transitions evicted before capacity newer ones came (observation ring full: observations not shared)",
     ),
     ("observations_stored", "observations written into the observation ring"),
+    ("guided_inserted", "accepted transitions whose action the A* guide chose"),
+    ("truncated_inserted", "accepted transitions whose episode the step limit cut"),
     ("rejected", "transitions rejected by validation"),
     ("checkpoints", "checkpoints written"),
     ("wal_syncs", "write-ahead log syncs (fdatasync)"),

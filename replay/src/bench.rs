@@ -54,7 +54,6 @@ pub fn run(
             truncated: false,
             next_observation: Some(crate::wire::observation(&obs())),
             weights_version: 1,
-            actor_id: 0,
             guided: false,
             priority: 0.0,
         })

@@ -65,6 +65,9 @@ struct State {
     refusing: std::collections::BTreeMap<u32, String>,
     /// Refusal reports received.
     refusals: u64,
+    /// Accepted transitions the guide chose, and those cut by the step limit.
+    guided: u64,
+    truncated: u64,
     /// (time, inserted, sampled) once a second, for recent rates.
     history: VecDeque<(Instant, u64, u64)>,
 }
@@ -187,6 +190,8 @@ impl ReplayCore {
                 wal_errors: 0,
                 refusing: Default::default(),
                 refusals: 0,
+                guided: 0,
+                truncated: 0,
                 history: VecDeque::new(),
             }),
             changed: Notify::new(),
@@ -457,6 +462,8 @@ impl ReplayCore {
             last_checkpoint: s.last_checkpoint.clone(),
             evicted_early: s.table.evicted_early(),
             observations_stored: s.table.observations().0,
+            guided_inserted: s.guided,
+            truncated_inserted: s.truncated,
         }
     }
 
@@ -475,6 +482,8 @@ impl ReplayCore {
             ("sampled".into(), i.sampled as f64),
             ("evicted".into(), i.evicted as f64),
             ("evicted_early".into(), i.evicted_early as f64),
+            ("guided_inserted".into(), i.guided_inserted as f64),
+            ("truncated_inserted".into(), i.truncated_inserted as f64),
             ("observations_stored".into(), i.observations_stored as f64),
             ("rejected".into(), i.rejected as f64),
             ("inserts_per_second".into(), i.inserts_per_second),
@@ -666,9 +675,14 @@ impl Replay for ReplayService {
                 }
                 let mut rejected = Vec::new();
                 let mut records = Vec::with_capacity(msg.transitions.len());
+                let (mut guided, mut truncated) = (0u64, 0u64);
                 for (i, t) in msg.transitions.iter().enumerate() {
                     match validate(t, i, layout) {
-                        Ok(()) => records.push(record(t)),
+                        Ok(()) => {
+                            records.push(record(t));
+                            guided += t.guided as u64;
+                            truncated += t.truncated as u64;
+                        }
                         Err(r) => rejected.push(r),
                     }
                 }
@@ -687,12 +701,13 @@ impl Replay for ReplayService {
                     let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
                     break;
                 };
-                let ack = InsertAck {
-                    seq: msg.seq,
-                    accepted: records.len() as u32,
-                    rejected,
-                    table_size: lock(&core.state).table.len() as u64,
+                let table_size = {
+                    let mut s = lock(&core.state);
+                    s.guided += guided;
+                    s.truncated += truncated;
+                    s.table.len() as u64
                 };
+                let ack = InsertAck { seq: msg.seq, accepted: records.len() as u32, rejected, table_size };
                 // Acknowledged once durable, in order, while the next batch goes in: batches
                 // in flight share the log's syncs.
                 if acks_tx.send(Ok((ack, position, arrived))).await.is_err() {

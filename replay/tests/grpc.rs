@@ -49,7 +49,6 @@ fn good(v: u8) -> Transition {
         truncated: false,
         next_observation: Some(obs(v + 1)),
         weights_version: 7,
-        actor_id: 0,
         guided: false,
         priority: 0.0,
     }
@@ -103,7 +102,9 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
     assert!(ack.rejected[0].reason.contains("19 bytes, want 20"), "{}", ack.rejected[0].reason);
 
     // A second batch on the same stream goes on being served.
-    tx.send(InsertRequest { seq: 12, transitions: vec![good(8)], ..Default::default() }).await.unwrap();
+    // The guide's choices and step-limit cuts travel with each transition and are counted.
+    let flagged = Transition { guided: true, truncated: true, ..good(8) };
+    tx.send(InsertRequest { seq: 12, transitions: vec![flagged], ..Default::default() }).await.unwrap();
     let ack = acks.next().await.unwrap().unwrap();
     assert_eq!((ack.seq, ack.accepted, ack.table_size), (12, 1, 3));
 
@@ -135,6 +136,7 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
 
     let info = c.info(InfoRequest {}).await.unwrap().into_inner();
     assert_eq!((info.size, info.inserted, info.rejected, info.sampled), (3, 3, 5, 8));
+    assert_eq!((info.guided_inserted, info.truncated_inserted), (1, 1), "only the flagged one, counted once");
 
     // Checkpoint, stop, start again from it: the same items.
     let ck = c.checkpoint(CheckpointRequest {}).await.unwrap().into_inner();
