@@ -124,7 +124,16 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     }
     let footprint = Footprint::from_config(&config.robot);
     let actions = ActionSet::new(&config.robot, &config.actions);
+    let t = Instant::now();
     let (test, worlds) = escape_eval::episodes::test_set(config, args.scenarios.as_deref(), threads)?;
+    if args.scenarios.is_none() {
+        eprintln!(
+            "generated the test set ({} scenarios, seed {}) in {:.1} s",
+            test.len(),
+            config.scenarios.seed,
+            t.elapsed().as_secs_f64()
+        );
+    }
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
     let sim_config = config.sim();
     let specs = Specs::new(&sim_config)?;

@@ -158,15 +158,8 @@ pub fn test_set(
             s
         }
         None => {
-            let t = std::time::Instant::now();
             let (r, a, sc) = (&config.robot, &config.actions, &config.scenarios);
             let g = sets::generate_set(SetName::Test, r, a, sc, threads, &|_| {});
-            eprintln!(
-                "generated the test set ({} scenarios, seed {}) in {:.1} s",
-                g.len(),
-                sc.seed,
-                t.elapsed().as_secs_f64()
-            );
             g.into_iter().map(|g| g.scenario).collect()
         }
     };

@@ -8,8 +8,7 @@ use crate::method::Method;
 use crate::run::{EpisodeTrace, Specs, Workload, evaluate};
 use anyhow::{Context, Result};
 use escape_config::Config;
-use escape_sim::scenario::sets::{self, SetName};
-use escape_sim::{ActionSet, Footprint, World};
+use escape_sim::{ActionSet, Footprint};
 use std::sync::{Arc, Mutex};
 
 /// A trained actor as an evaluation method, on the observation alone: greedy, or (with
@@ -101,12 +100,7 @@ pub fn eval_weights(
     let shape = escape_config::shape_of(config);
     let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
     let p = Arc::new(p);
-    let test: Vec<_> =
-        sets::generate_set(SetName::Test, &config.robot, &config.actions, &config.scenarios, 1, &|_| {})
-            .into_iter()
-            .map(|g| g.scenario)
-            .collect();
-    let worlds: Vec<Arc<World>> = test.iter().map(|s| s.world().map(Arc::new)).collect::<Result<_, _>>()?;
+    let (test, worlds) = crate::episodes::test_set(config, None, 1)?;
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
     let specs = Specs::new(&config.sim())?;
     let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };

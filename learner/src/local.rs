@@ -40,11 +40,7 @@ impl LocalReplay {
             batch as u64,
         )
         .context("the in-process replay")?;
-        let sampler = if replay.prioritized {
-            Sampler::Prioritized { exponent: replay.priority_exponent }
-        } else {
-            Sampler::Uniform
-        };
+        let sampler = Sampler::of(replay.prioritized, replay.priority_exponent);
         let layout = Layout { beams: shape.beams, actions: shape.actions };
         Ok(Self { table: Table::new(layout, replay.capacity, sampler), limiter, batch })
     }

@@ -108,11 +108,7 @@ impl ReplayCore {
             options.capacity as u64,
             options.batch,
         )?;
-        let sampler = if options.prioritized {
-            Sampler::Prioritized { exponent: options.priority_exponent }
-        } else {
-            Sampler::Uniform
-        };
+        let sampler = Sampler::of(options.prioritized, options.priority_exponent);
         let mut rejected = 0;
         let table = match options.checkpoint.as_deref().filter(|p| p.exists()) {
             Some(path) => {

@@ -120,6 +120,13 @@ pub enum Sampler {
     },
 }
 
+impl Sampler {
+    /// The sampler `[replay]` asks for: prioritised with `exponent` when `prioritized`.
+    pub fn of(prioritized: bool, exponent: f64) -> Self {
+        if prioritized { Sampler::Prioritized { exponent } } else { Sampler::Uniform }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum TableError {
     #[error("checkpoint {0}")]

@@ -495,17 +495,15 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
             .with_context(|| format!("escape serve: binding {addr}"))?;
         let shutdown = Shutdown::new();
         shutdown.on_signals();
-        if let Some(m) = &args.metrics {
-            let a = escape_proto::service::parse_listen(m).map_err(anyhow::Error::msg)?;
-            let s = Arc::clone(&server);
-            escape_proto::service::spawn_metrics(
-                Some(a),
-                "serve",
-                Arc::new(move || s.counters()),
-                shutdown.clone(),
-            )
-            .await?;
-        }
+        let s = Arc::clone(&server);
+        escape_proto::service::metrics_flag(
+            args.metrics.as_deref(),
+            "serve",
+            Arc::new(move || s.counters()),
+            shutdown.clone(),
+        )
+        .await
+        .map_err(anyhow::Error::msg)?;
         tracing::info!(
             "serving {} (weights version {}) on {}",
             server.path.display(),
