@@ -29,12 +29,12 @@ pub struct EvalArgs {
     /// Episodes per category, or per family with --scenarios (default: eval.per_category, 200).
     #[arg(long)]
     pub per_category: Option<usize>,
-    /// Evaluate the scenario files in this folder (and its sub-folders) instead of the
-    /// generated test set: a row per family — a file's `family` field, else its category,
+    /// Evaluate this scenario file, or the scenario files in this folder (and its
+    /// sub-folders), instead of the generated test set: a row per family — a file's `family` field, else its category,
     /// else its sub-folder (hand-made and imported scenes need neither). A folder written by
     /// `escape scenarios generate` reads as its test set; `escape scenarios suite` writes the
     /// out-of-distribution suite.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "PATH")]
     pub scenarios: Option<PathBuf>,
     /// Write the tables and every episode's result as JSON here.
     #[arg(long, default_value = "eval.json")]

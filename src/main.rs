@@ -55,6 +55,11 @@ enum Command {
     /// Serve a trained policy to robots over gRPC (escape.v1.Policy: Act and ActStream take a
     /// LaserScan-like scan and the target in the robot frame); health, reflection, hot reload.
     Serve(serve::ServeArgs),
+    /// Run the policy as a ROS 2 node (no ROS install needed): sensor_msgs/LaserScan on /scan,
+    /// nav_msgs/Odometry on /odom and the target as geometry_msgs/PoseStamped on /goal_pose
+    /// in; geometry_msgs/Twist on /cmd_vel (one per control interval) and a JSON status on
+    /// /escape/status out. `escape ros2 sim` is a simulated robot on the same bus (docs/ROS2.md).
+    Ros2(Box<escape_ros2::Ros2Args>),
     /// Generate the fixed scenario sets; show, render and import scenarios.
     #[command(subcommand)]
     Scenarios(scenarios::Scenarios),
@@ -87,6 +92,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Health(a) => services::health(a),
         Command::Eval(a) => eval::run(a, &load()?),
         Command::Serve(a) => serve::run(a, &load()?),
+        Command::Ros2(a) => escape_ros2::run(a, &load()?),
         Command::Scenarios(s) => scenarios::run(s, &load()?),
         Command::Bench(b) => bench::run(b, &load()?),
         Command::Config(c) => {

@@ -444,6 +444,25 @@ fn eval_scenarios_reports_a_row_per_family_of_any_folder() {
         dir.path().join("b.json").to_str().unwrap(),
     ]);
     assert_eq!(String::from_utf8_lossy(&again.stdout), text);
+    // One file is a set of one: its family's row only.
+    let one = root.join("handmade/by-hand.json");
+    let one_json = dir.path().join("one.json");
+    let o = escape(&[
+        "eval",
+        "--scenarios",
+        one.to_str().unwrap(),
+        "--methods",
+        "rrt@0.18",
+        "--per-category",
+        "2",
+        "--json",
+        one_json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&one_json).unwrap()).unwrap();
+    assert_eq!(report["episodes"], 2);
+    assert_eq!(report["methods"][0]["per_category"].as_array().unwrap().len(), 1, "{report}");
     // An empty folder is refused by name.
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();

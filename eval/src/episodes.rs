@@ -137,8 +137,8 @@ fn perturb(s: &Scenario, actions: &ActionSet, footprint: &Footprint, rng: &mut C
     (start, target)
 }
 
-/// The scenes an evaluation runs, with their worlds: the scenario files under `dir` (and its
-/// sub-folders), or the fixed test set generated from `config` on `threads` threads.
+/// The scenes an evaluation runs, with their worlds: the scenario file `dir`, the scenario
+/// files under `dir` (and its sub-folders), or the fixed test set generated from `config` on `threads` threads.
 pub fn test_set(
     config: &escape_config::Config,
     dir: Option<&std::path::Path>,
@@ -147,6 +147,10 @@ pub fn test_set(
     use anyhow::Context;
     use escape_sim::scenario::sets::{self, SetName};
     let test = match dir {
+        // One scenario file is a set of one.
+        Some(file) if file.is_file() => {
+            vec![Scenario::load(file, &Footprint::from_config(&config.robot))?]
+        }
         Some(dir) => {
             let s = sets::load_dir(dir, &Footprint::from_config(&config.robot))?;
             if s.is_empty() {

@@ -22,8 +22,13 @@ pub type CounterFn = Arc<dyn Fn() -> Counters + Send + Sync>;
 /// Structured logs to stderr; `RUST_LOG` (e.g. `RUST_LOG=escape=debug`) picks the level,
 /// info by default. Safe to call more than once.
 pub fn init_logs() {
+    init_logs_or("info")
+}
+
+/// [`init_logs`] with another default filter than `info` (used when `RUST_LOG` is unset).
+pub fn init_logs_or(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     use std::io::IsTerminal;
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
@@ -155,6 +160,20 @@ const MONOTONIC: &[(&str, &str)] = &[
         "request bodies that were not a valid protobuf message of their type, or too large (INVALID_ARGUMENT)",
     ),
     ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
+    // escape ros2
+    ("ticks", "control intervals published (a Twist and a status each)"),
+    ("actions", "control intervals that drove an action"),
+    ("zero_twists", "zero Twists published (no goal, stale input, every action masked, goal reached)"),
+    ("scans", "scans received"),
+    ("odometry", "odometry messages received"),
+    ("goals", "goals received"),
+    ("refused_inputs", "control intervals whose scan or target the policy endpoint refused"),
+    ("refused_odometry", "odometry messages refused (pose not finite or not a rotation)"),
+    ("refused_goals", "goals refused (frame without TF, pose not finite)"),
+    ("stale_inputs", "control intervals with a stale scan or odometry"),
+    ("all_masked", "control intervals with every action masked"),
+    ("goals_reached", "goals reached"),
+    ("odometry_behind", "sim-time intervals acted on odometry older than the scan"),
 ];
 
 /// A latency histogram in seconds, exported as a Prometheus histogram (`_bucket{le=..}`,

@@ -1,0 +1,450 @@
+//! `escape ros2 sim`: a simulated robot on the ROS 2 bus. For each evaluation episode it
+//! publishes the goal, then per control interval its odometry and its scan (stamped in
+//! simulated time), waits for the next `/cmd_vel`, and drives the action whose
+//! (linear.x, angular.z) it is for one interval. The episodes, their seeds and the
+//! simulator are `escape eval`'s, so its success rates compare with `escape eval
+//! --checkpoint` on the same scenes and episode count.
+
+use crate::msgs::{self, LaserScan, Odometry, PoseStamped, Twist};
+use crate::{BusArgs, default_qos, sensor_qos, topic};
+use anyhow::{Context as _, Result, bail};
+use escape_config::Config;
+use escape_eval::run::{EpisodeResult, EpisodeTrace, Specs, StepRecord};
+use escape_sim::robot::Footprint;
+use escape_sim::{ActionSet, Env, Outcome};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct SimArgs {
+    /// A scenario file, or a folder of them (and its sub-folders), as `escape eval
+    /// --scenarios`. Default: the fixed test set generated from the config.
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Episodes per category (per family for scenario files), as `escape eval --per-category`.
+    #[arg(long, default_value_t = 20)]
+    pub per_category: usize,
+    /// Run only the first N episodes of that list.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Seconds to wait for the node's answer on /cmd_vel before publishing the scan again
+    /// (three tries, then the run stops: no node is answering).
+    #[arg(long, default_value_t = 5.0)]
+    pub answer_timeout: f64,
+    /// Seconds to wait at the start for a node subscribed to the scan topic.
+    #[arg(long, default_value_t = 30.0)]
+    pub discovery_timeout: f64,
+    /// Zero Twists in a row (the node not acting: no goal yet, say) after which the
+    /// episode is counted as not answered and the next one starts.
+    #[arg(long, default_value_t = 20)]
+    pub max_idle: u32,
+    /// Write the results (each episode's outcome, the table, scan-to-Twist latency) as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Record every episode to MCAP in this folder (one file per episode; Foxglove schemas,
+    /// as `escape eval --mcap`).
+    #[arg(long)]
+    pub mcap: Option<PathBuf>,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+/// What `--json` writes.
+#[derive(Debug, Serialize)]
+pub struct SimReport {
+    pub scenes: String,
+    pub episodes: usize,
+    pub report: escape_eval::report::MethodReport,
+    pub results: Vec<EpisodeResult>,
+    /// Episodes the node never acted in (counted as failures).
+    pub not_answered: usize,
+    /// Twists that were not one of the action set's (driven as the nearest).
+    pub off_set_twists: u64,
+    /// From publishing a scan to receiving its Twist, milliseconds.
+    pub latency_ms_p50: f64,
+    pub latency_ms_p99: f64,
+    pub latency_samples: usize,
+}
+
+/// The action whose (angular.z, linear.x) is nearest `t`, and how far it is.
+pub fn nearest_action(actions: &ActionSet, t: &Twist) -> (usize, f64) {
+    actions
+        .actions()
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (i, (a.w as f64 - t.angular.z).hypot(a.v as f64 - t.linear.x)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap_or((0, f64::INFINITY))
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// `escape ros2 sim`: runs the episodes through the bus and prints the table.
+pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
+    let params = args.bus.apply_ros_args()?;
+    if let Some((n, v)) = params.first() {
+        bail!("--ros-args -p {n}:={v}: the simulated robot takes no parameters (only -r remaps)");
+    }
+    if args.per_category == 0 {
+        bail!("--per-category must be at least 1");
+    }
+    if !(args.answer_timeout.is_finite() && args.answer_timeout > 0.0) {
+        bail!("--answer-timeout {}: must be a positive number of seconds", args.answer_timeout);
+    }
+    escape_proto::service::init_logs_or(crate::LOG_FILTER);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (test, worlds) = escape_eval::episodes::test_set(config, args.scenario.as_deref(), threads)?;
+    let footprint = Footprint::from_config(&config.robot);
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let mut eps =
+        escape_eval::episodes::episodes(&test, args.per_category, config.eval.seed, &actions, &footprint);
+    if let Some(n) = args.episodes {
+        eps.truncate(n);
+    }
+    let sim_config = config.sim();
+    let specs = Specs::new(&sim_config)?;
+    if let Some(dir) = &args.mcap {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let files = escape_eval::files::EpisodeFiles::new(
+        "ros2-sim",
+        (args.mcap.as_deref(), None, false),
+        &test,
+        &footprint,
+        &sim_config,
+    );
+    let scenes = match &args.scenario {
+        Some(p) => p.display().to_string(),
+        None => format!("the test set ({} scenarios, seed {})", test.len(), config.scenarios.seed),
+    };
+
+    let bus = &args.bus;
+    let mut node = bus.node("escape_sim")?;
+    let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &sensor_qos())?;
+    let odom_t = topic(&mut node, &bus.odom_topic, msgs::odometry_type(), &sensor_qos())?;
+    let goal_t = topic(&mut node, &bus.goal_topic, msgs::pose_stamped_type(), &default_qos())?;
+    let cmd_t = topic(&mut node, &bus.cmd_vel_topic, msgs::twist_type(), &default_qos())?;
+    let status_t = topic(&mut node, &bus.status_topic, msgs::string_type(), &default_qos())?;
+    let e = |what: &'static str| move |e: ros2_client::CreateError| anyhow::anyhow!("{what}: {e:?}");
+    // The robot's own writers are reliable (a driver on loopback may be); the node reads
+    // them best-effort, which matches.
+    let scan_pub = node.create_publisher::<LaserScan>(&scan_t, Some(default_qos())).map_err(e("scan"))?;
+    let odom_pub = node.create_publisher::<Odometry>(&odom_t, Some(default_qos())).map_err(e("odom"))?;
+    let goal_pub = node.create_publisher::<PoseStamped>(&goal_t, None).map_err(e("goal"))?;
+    let cmd_sub = node.create_subscription::<Twist>(&cmd_t, None).map_err(e("cmd_vel"))?;
+    let status_sub = node.create_subscription::<msgs::StringMsg>(&status_t, None).map_err(e("status"))?;
+
+    eprintln!(
+        "escape ros2 sim on domain {}: {} episodes of {scenes}; waiting for a node on {} ...",
+        bus.domain_id,
+        eps.len(),
+        bus.scan_topic
+    );
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let found = rt.block_on(async {
+        tokio::time::timeout(Duration::from_secs_f64(args.discovery_timeout), async {
+            scan_pub.wait_for_subscription(&node).await;
+            goal_pub.wait_for_subscription(&node).await;
+        })
+        .await
+    });
+    if found.is_err() {
+        bail!(
+            "no node subscribed to {} on domain {} within {} s: start `escape ros2 --use-sim-time` (same \
+             --domain-id / ROS_DOMAIN_ID)",
+            bus.scan_topic,
+            bus.domain_id,
+            args.discovery_timeout
+        );
+    }
+    // Discovery of our readers by the node's writers runs on its own; a moment for it.
+    std::thread::sleep(Duration::from_millis(300));
+
+    let dt = actions.dt() as f64;
+    let mut clock = 1.0f64;
+    let mut latencies = Vec::new();
+    let mut off_set = 0u64;
+    let mut not_answered = 0usize;
+    let mut results = Vec::with_capacity(eps.len());
+    let start = Instant::now();
+    let recv = |deadline: Instant| -> Option<Twist> {
+        loop {
+            match cmd_sub.take() {
+                Ok(Some((t, _))) => return Some(t),
+                Ok(None) => {}
+                Err(e) => tracing::warn!("cmd_vel: undecodable: {e:?}"),
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    };
+    for ep in &eps {
+        let spec = Arc::clone(&specs.masked);
+        let mut env = Env::new(spec, ep.seed);
+        let mut result = EpisodeResult {
+            episode: ep.index,
+            scenario: ep.scenario,
+            category: ep.category.clone(),
+            outcome: None,
+            planned: None,
+            steps: 0,
+            path_length: 0.0,
+            total_reward: 0.0,
+        };
+        if env.reset(Arc::clone(&worlds[ep.scenario]), ep.start, ep.target).is_err() {
+            result.outcome = Some(Outcome::Collision);
+            results.push(result);
+            continue;
+        }
+        let mut trace = files.wanted().then(|| EpisodeTrace {
+            result: result.clone(),
+            scenario_name: test[ep.scenario].name.clone(),
+            start: ep.start,
+            target: ep.target,
+            ranges0: env.scan().ranges.clone(),
+            mask0: env.mask().fractions().collect(),
+            steps: Vec::new(),
+            planned_path: None,
+        });
+        let goal = PoseStamped {
+            header: msgs::Header { stamp: msgs::Time::from_secs(clock), frame_id: bus.odom_frame.clone() },
+            pose: pose_msg(&ep.target),
+        };
+        // The first scan only once the node has this goal: the goal and the scan travel on
+        // different topics, in no order between them.
+        let goal_stamp = goal.header.stamp.secs();
+        let mut accepted = false;
+        for _ in 0..3 {
+            goal_pub.publish(goal.clone()).map_err(|e| anyhow::anyhow!("publishing the goal: {e:?}"))?;
+            let deadline = Instant::now() + Duration::from_secs_f64(args.answer_timeout);
+            while !accepted && Instant::now() < deadline {
+                match status_sub.take() {
+                    Ok(Some((m, _))) => {
+                        let v: serde_json::Value = serde_json::from_str(&m.data).unwrap_or_default();
+                        let stamp = v["goal_stamp"].as_f64();
+                        if stamp.is_some_and(|s| (s - goal_stamp).abs() < 1e-6) {
+                            if v["state"] == "goal_refused" {
+                                bail!("the node refused the goal: {}", v["detail"]);
+                            }
+                            accepted = v["state"] == "new_goal";
+                        }
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_micros(200)),
+                    Err(e) => tracing::warn!("status: undecodable: {e:?}"),
+                }
+            }
+            if accepted {
+                break;
+            }
+            tracing::warn!(
+                "the node did not confirm the goal of episode {} on {}",
+                ep.index,
+                bus.status_topic
+            );
+        }
+        if !accepted {
+            bail!(
+                "no node confirmed the goal on {} (is it `escape ros2` on domain {}?)",
+                bus.status_topic,
+                bus.domain_id
+            );
+        }
+        clock += dt;
+        let (mut idle, mut tries) = (0u32, 0u32);
+        let mut last = env.pose();
+        loop {
+            while let Ok(Some(_)) = cmd_sub.take() {} // an answer to an earlier scan
+            let stamp = msgs::Time::from_secs(clock);
+            odom_pub
+                .publish(odom_msg(&env.pose(), stamp, bus))
+                .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
+            let sent = Instant::now();
+            scan_pub
+                .publish(scan_msg(&env, stamp))
+                .map_err(|e| anyhow::anyhow!("publishing the scan: {e:?}"))?;
+            clock += dt;
+            let Some(twist) = recv(sent + Duration::from_secs_f64(args.answer_timeout)) else {
+                tries += 1;
+                tracing::warn!(
+                    "no Twist on {} within {} s (try {tries} of 3)",
+                    bus.cmd_vel_topic,
+                    args.answer_timeout
+                );
+                if tries >= 3 {
+                    bail!("the node stopped answering on {} (episode {})", bus.cmd_vel_topic, ep.index);
+                }
+                continue;
+            };
+            latencies.push(sent.elapsed().as_secs_f64() * 1e3);
+            tries = 0;
+            let index = if twist.is_zero() {
+                if env.mask().all_invalid() {
+                    0 // the env ends the episode as stuck, whatever is asked
+                } else {
+                    idle += 1;
+                    if idle >= args.max_idle {
+                        not_answered += 1;
+                        tracing::warn!("episode {}: the node did not act in {idle} intervals", ep.index);
+                        break;
+                    }
+                    continue;
+                }
+            } else {
+                let (i, d) = nearest_action(&env.spec().actions, &twist);
+                if d > 1e-3 {
+                    off_set += 1;
+                }
+                i
+            };
+            idle = 0;
+            let step = env.step(index).context("stepping the simulator")?;
+            result.steps += 1;
+            result.path_length += env.pose().position().distance(last.position());
+            result.total_reward += step.reward.total();
+            last = env.pose();
+            if let Some(t) = trace.as_mut() {
+                t.steps.push(StepRecord {
+                    pose: env.pose(),
+                    action: index,
+                    reward: step.reward,
+                    ranges: env.scan().ranges.clone(),
+                    mask: step.observation.mask.clone(),
+                });
+            }
+            if step.outcome.is_some() {
+                result.outcome = step.outcome;
+                break;
+            }
+        }
+        if let Some(mut t) = trace {
+            t.result = result.clone();
+            files.episode(&result, t);
+        }
+        let done = results.len() + 1;
+        if done % 10 == 0 || done == eps.len() {
+            let ok = results.iter().filter(|r: &&EpisodeResult| r.success()).count()
+                + usize::from(result.success());
+            eprintln!(
+                "  {done}/{} episodes, {ok} escaped, {:.0} s",
+                eps.len(),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        results.push(result);
+    }
+    // Stop the robot's node from acting on a last scan: nothing more is published.
+    for e in files.finish()? {
+        eprintln!("warning: not written: {e}");
+    }
+    latencies.sort_by(f64::total_cmp);
+    let report = escape_eval::report::summarize("ros2-sim", &results);
+    let (p50, p99) = (quantile(&latencies, 0.5), quantile(&latencies, 0.99));
+    let per: Vec<String> = report
+        .per_category
+        .iter()
+        .map(|c| format!("{} {:.3} ({})", c.category, c.success, c.episodes))
+        .collect();
+    println!(
+        "escape ros2 sim: {} episodes of {scenes} through the bus in {:.1} s: success {:.3} (collision {:.3}, stuck \
+         {:.3}, timeout {:.3}); {}",
+        results.len(),
+        start.elapsed().as_secs_f64(),
+        report.total,
+        report.collision,
+        report.stuck,
+        report.timeout,
+        per.join(", ")
+    );
+    println!(
+        "scan-to-Twist latency over {} intervals: p50 {p50:.3} ms, p99 {p99:.3} ms; not answered {not_answered}, \
+         Twists off the action set {off_set}",
+        latencies.len()
+    );
+    if let Some(path) = &args.json {
+        let r = SimReport {
+            scenes,
+            episodes: results.len(),
+            report,
+            results,
+            not_answered,
+            off_set_twists: off_set,
+            latency_ms_p50: p50,
+            latency_ms_p99: p99,
+            latency_samples: latencies.len(),
+        };
+        escape_sim::scenario::write_atomic(path, (serde_json::to_string_pretty(&r)? + "\n").as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn pose_msg(p: &escape_sim::Pose) -> msgs::Pose {
+    msgs::Pose {
+        position: msgs::Vector3 { x: p.x as f64, y: p.y as f64, z: 0.0 },
+        orientation: msgs::Quaternion::from_yaw(p.theta as f64),
+    }
+}
+
+/// The robot's pose in the odometry frame (the world's frame here: odometry without drift).
+fn odom_msg(p: &escape_sim::Pose, stamp: msgs::Time, bus: &BusArgs) -> Odometry {
+    Odometry {
+        header: msgs::Header { stamp, frame_id: bus.odom_frame.clone() },
+        child_frame_id: bus.base_frame.clone(),
+        pose: msgs::PoseWithCovariance { pose: pose_msg(p), ..Default::default() },
+        ..Default::default()
+    }
+}
+
+/// The simulator's scan as a `sensor_msgs/LaserScan`: beam 0 straight ahead, counter-clockwise
+/// over one turn (REP 103), ranges in metres; no return is +inf (REP 117).
+fn scan_msg(env: &Env, stamp: msgs::Time) -> LaserScan {
+    let lidar = &env.spec().config.lidar;
+    let n = env.scan().ranges.len();
+    let inc = std::f32::consts::TAU / n.max(1) as f32;
+    let max = lidar.range_max;
+    LaserScan {
+        header: msgs::Header { stamp, frame_id: "base_scan".into() },
+        angle_min: 0.0,
+        angle_max: inc * (n.saturating_sub(1)) as f32,
+        angle_increment: inc,
+        time_increment: 0.0,
+        scan_time: env.spec().actions.dt(),
+        range_min: 0.0,
+        range_max: max,
+        ranges: env.scan().ranges.iter().map(|&r| if r >= max { f32::INFINITY } else { r }).collect(),
+        intensities: Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_action_is_its_own_nearest_and_a_stray_twist_is_measured() {
+        let config = Config::load(None, &[]).unwrap();
+        let actions = ActionSet::new(&config.robot, &config.actions);
+        for (i, a) in actions.actions().iter().enumerate() {
+            let (j, d) = nearest_action(&actions, &Twist::new(a.v as f64, a.w as f64));
+            assert_eq!((i, d < 1e-9), (j, true));
+        }
+        let (_, d) = nearest_action(&actions, &Twist::new(5.0, 0.0));
+        assert!(d > 1.0);
+    }
+
+    #[test]
+    fn quantiles() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!((quantile(&v, 0.5), quantile(&v, 0.99)), (51.0, 99.0));
+        assert_eq!(quantile(&[], 0.5), 0.0);
+    }
+}

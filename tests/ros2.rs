@@ -1,0 +1,303 @@
+//! `escape ros2` against an independent DDS implementation: the real binary on a DDS domain
+//! of its own, driven from Python by Eclipse Cyclone DDS (tests/ros2_peer.py) with the ROS 2
+//! wire names; every Twist it answers is checked against what a real `escape serve` answers
+//! over gRPC for the same scan and target. Then `escape ros2 sim` drives the node through
+//! evaluation episodes and its outcomes are compared with `escape eval`'s.
+//!
+//! Needs `python3 -c 'import cyclonedds'` (eval/tests/requirements.txt, installed by
+//! .ci/run); without it the test says so and passes, except under CI=true where it fails.
+
+use escape_proto::v1::policy_client::PolicyClient;
+use escape_proto::v1::{ActMode, ActRequest, LaserScan, Pose2D};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+struct Proc(Child);
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn cyclone() -> bool {
+    let ok = Command::new("python3").args(["-c", "import cyclonedds"]).status().is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI: the cyclonedds Python package is missing (pip install -r eval/tests/requirements.txt)"
+        );
+        eprintln!("skipped: no cyclonedds for python3 (pip install -r eval/tests/requirements.txt)");
+    }
+    ok
+}
+
+/// A DDS domain no other test (or run) on this machine uses at the same time.
+fn domain(offset: u16) -> u16 {
+    20 + ((std::process::id() as u16).wrapping_mul(7) + offset) % 200
+}
+
+fn node(domain: u16, log: &std::path::Path, extra: &[&str]) -> Proc {
+    Proc(
+        Command::new(env!("CARGO_BIN_EXE_escape"))
+            .args(["ros2", "--use-sim-time", "--mode", "greedy", "--domain-id", &domain.to_string()])
+            .args(extra)
+            .env_remove("ESCAPE_CONFIG")
+            .env_remove("RUST_LOG")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(log).unwrap())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn stop(mut p: Proc) -> std::process::ExitStatus {
+    let pid = p.0.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let t = Instant::now();
+    loop {
+        if let Some(s) = p.0.try_wait().unwrap() {
+            return s;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "escape ros2 did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn range(v: &serde_json::Value) -> f32 {
+    match v.as_str() {
+        Some("inf") => f32::INFINITY,
+        Some(_) => f32::NAN,
+        None => v.as_f64().unwrap() as f32,
+    }
+}
+
+/// The goal in the robot's frame, computed here (not with the node's code).
+fn target(odom: &[f64], goal: &[f64]) -> Pose2D {
+    let (dx, dy) = (goal[0] - odom[0], goal[1] - odom[1]);
+    let (s, c) = odom[2].sin_cos();
+    let mut yaw = (goal[2] - odom[2]).rem_euclid(std::f64::consts::TAU);
+    if yaw > std::f64::consts::PI {
+        yaw -= std::f64::consts::TAU;
+    }
+    Pose2D { x: (c * dx + s * dy) as f32, y: (-s * dx + c * dy) as f32, theta: yaw as f32 }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(0);
+    let log = dir.path().join("node.log");
+    let metrics = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let node = node(d, &log, &["--metrics", &metrics.to_string()]);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let _serve = Proc(
+        Command::new(env!("CARGO_BIN_EXE_escape"))
+            .args(["serve", "--mode", "greedy", "--listen", &port.to_string()])
+            .env_remove("ESCAPE_CONFIG")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let out = dir.path().join("peer.json");
+    let mut peer = Proc(
+        Command::new("python3")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_peer.py"))
+            .args([&d.to_string(), out.to_str().unwrap()])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    );
+    let mut lines = BufReader::new(peer.0.stdout.take().unwrap()).lines();
+    let ready = tokio::task::spawn_blocking(move || {
+        let first = lines.next();
+        (first, lines)
+    });
+    let (first, mut lines) =
+        tokio::time::timeout(Duration::from_secs(120), ready).await.expect("peer timed out").unwrap();
+    let node_log = || std::fs::read_to_string(&log).unwrap_or_default();
+    assert_eq!(
+        first.and_then(Result::ok).as_deref(),
+        Some("READY"),
+        "the peer failed; node log:\n{}",
+        node_log()
+    );
+
+    let mut client = {
+        let t = Instant::now();
+        loop {
+            if let Ok(c) = PolicyClient::connect(format!("http://127.0.0.1:{port}")).await {
+                break c;
+            }
+            assert!(t.elapsed() < Duration::from_secs(30), "escape serve did not come up");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    };
+    let got: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let cases = got["cases"].as_array().unwrap();
+    let (mut rooms, mut goals, mut layouts) = (0, 0, std::collections::BTreeSet::new());
+    for (i, c) in cases.iter().enumerate() {
+        let twist: Vec<f64> =
+            c["twist"].as_array().map_or(vec![], |t| t.iter().map(|v| v.as_f64().unwrap()).collect());
+        let status = &c["status"];
+        match c["kind"].as_str().unwrap() {
+            "room" => {
+                rooms += 1;
+                let ranges: Vec<f32> = c["ranges"].as_array().unwrap().iter().map(range).collect();
+                layouts.insert(ranges.len());
+                let f = |k: &str| c[k].as_f64().unwrap() as f32;
+                let v = |k: &str| -> Vec<f64> {
+                    c[k].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+                };
+                let req = ActRequest {
+                    scan: Some(LaserScan {
+                        angle_min: f("angle_min"),
+                        angle_max: 0.0,
+                        angle_increment: f("angle_increment"),
+                        range_min: f("range_min"),
+                        range_max: f("range_max"),
+                        ranges,
+                    }),
+                    target: Some(target(&v("odom"), &v("goal"))),
+                    mode: ActMode::Greedy as i32,
+                    ..Default::default()
+                };
+                let want = client.act(req).await.unwrap().into_inner();
+                assert_eq!(status["state"], "acting", "case {i}: {status}");
+                assert_eq!(status["action"].as_u64(), Some(want.action as u64), "case {i}: {status}");
+                assert_eq!(
+                    (twist[0], twist[1]),
+                    (want.linear_x as f64, want.angular_z as f64),
+                    "case {i}: the Twist is not serve's answer"
+                );
+                assert_eq!((twist[2], twist[3]), (0.0, 0.0), "case {i}: only linear.x and angular.z are set");
+                assert_eq!(
+                    status["masked"].as_u64(),
+                    Some(want.mask.iter().filter(|m| **m <= 0.0).count() as u64)
+                );
+            }
+            "masked" => {
+                assert_eq!((twist[0], twist[1]), (0.0, 0.0));
+                assert_eq!(status["state"], "all_masked", "{status}");
+            }
+            "map_goal" => {
+                // Refused (no TF for 'map'); the node kept driving to the previous goal.
+                assert_eq!(status["state"], "acting", "{status}");
+                assert!(status["goal"]["x"].as_f64().unwrap().abs() <= 2.0, "{status}");
+            }
+            "goal" => {
+                // Accepted at once, named by its stamp, kept in odom as sent.
+                assert_eq!(status["state"], "new_goal", "{status}");
+                let g = c["goal"].as_array().unwrap();
+                assert!(
+                    (status["goal"]["x"].as_f64().unwrap() - g[0].as_f64().unwrap()).abs() < 1e-9,
+                    "{status}"
+                );
+                goals += 1;
+            }
+            "goal_refused" => {
+                assert_eq!(status["state"], "goal_refused", "{status}");
+                assert!(status["detail"].as_str().unwrap().contains("'map'"), "{status}");
+            }
+            k => panic!("unknown case {k}"),
+        }
+    }
+    assert_eq!((rooms, goals), (40, 5));
+    assert_eq!(layouts.len(), 4, "four lidar layouts: {layouts:?}");
+
+    // The node's counters as Prometheus metrics.
+    let page = {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", metrics)).unwrap();
+        s.write_all(b"GET /metrics HTTP/1.1\r\nhost: x\r\n\r\n").unwrap();
+        let mut page = String::new();
+        s.read_to_string(&mut page).unwrap();
+        page
+    };
+    let value = |name: &str| -> f64 {
+        let line = page
+            .lines()
+            .find(|l| l.starts_with(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("no {name}:\n{page}"));
+        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+    };
+    assert_eq!(value("escape_ros2_actions_total"), 41.0, "40 rooms and the map-goal case");
+    assert_eq!(value("escape_ros2_all_masked_total"), 1.0);
+    assert_eq!(value("escape_ros2_refused_goals_total"), 1.0);
+    assert_eq!(value("escape_ros2_requests_total"), 42.0, "every interval went through serve's act");
+
+    // SIGTERM: a clean exit after a zero Twist and a "shutdown" status the peer sees.
+    let status = stop(node);
+    assert!(status.success(), "escape ros2 exited with {status}:\n{}", node_log());
+    let seen = tokio::task::spawn_blocking(move || lines.next()).await.unwrap();
+    assert_eq!(seen.and_then(Result::ok).as_deref(), Some("SHUTDOWN-SEEN"), "node log:\n{}", node_log());
+    let text = node_log();
+    assert!(text.contains("goal in frame 'map'"), "the refused goal is logged:\n{text}");
+    assert!(text.contains("refused_goals 1"), "and counted:\n{text}");
+}
+
+#[test]
+fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(100);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &[]);
+    let sim_json = dir.path().join("sim.json");
+    let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["ros2", "sim", "--per-category", "3", "--domain-id", &d.to_string()])
+        .args(["--json", sim_json.to_str().unwrap(), "--mcap", dir.path().join("mcap").to_str().unwrap()])
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&sim.stdout);
+    assert!(
+        sim.status.success(),
+        "escape ros2 sim failed:\n{stdout}\n{}\nnode:\n{}",
+        String::from_utf8_lossy(&sim.stderr),
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    assert!(stdout.contains("scan-to-Twist latency"), "{stdout}");
+    assert!(stop(node).success());
+    let eval_json = dir.path().join("eval.json");
+    let eval = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--checkpoint", "checkpoints/ours-families/actor.weights", "--policy-mode", "greedy"])
+        .args(["--per-category", "3", "--json", eval_json.to_str().unwrap()])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (sim, eval) = (read(&sim_json), read(&eval_json));
+    let sim_results = sim["results"].as_array().unwrap();
+    let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
+    assert_eq!(sim_results.len(), eval_results.len());
+    assert_eq!(sim["not_answered"], 0);
+    assert_eq!(sim["off_set_twists"], 0);
+    // Greedy, the same episodes and seeds: the same outcome after the same number of steps
+    // in every episode (the scan and the target went through DDS, odometry and serve's
+    // resampling; on the whole test set too: docs/ROS2.md).
+    for (a, b) in sim_results.iter().zip(eval_results) {
+        assert_eq!(a["episode"], b["episode"]);
+        assert_eq!((&a["outcome"], &a["steps"]), (&b["outcome"], &b["steps"]), "episode {}", a["episode"]);
+    }
+    assert!(sim_results.iter().any(|r| r["outcome"] == "success"), "some episode escapes");
+    // Every episode recorded for Foxglove (the MCAP files escape eval --mcap writes).
+    let logs: Vec<_> =
+        std::fs::read_dir(dir.path().join("mcap")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(logs.len(), sim_results.len(), "{logs:?}");
+    for l in &logs {
+        assert!(std::fs::read(l).unwrap().starts_with(b"\x89MCAP0\r\n"), "{} is not MCAP", l.display());
+    }
+}
