@@ -41,7 +41,7 @@ fn domain(offset: u16) -> u16 {
 fn node(domain: u16, log: &std::path::Path, extra: &[&str]) -> Proc {
     Proc(
         Command::new(env!("CARGO_BIN_EXE_escape"))
-            .args(["ros2", "--use-sim-time", "--mode", "greedy", "--domain-id", &domain.to_string()])
+            .args(["ros2", "--mode", "greedy", "--domain-id", &domain.to_string()])
             .args(extra)
             .env_remove("ESCAPE_CONFIG")
             .env_remove("RUST_LOG")
@@ -93,7 +93,7 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
     let d = domain(0);
     let log = dir.path().join("node.log");
     let metrics = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let node = node(d, &log, &["--metrics", &metrics.to_string()]);
+    let node = node(d, &log, &["--use-sim-time", "--metrics", &metrics.to_string()]);
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let _serve = Proc(
         Command::new(env!("CARGO_BIN_EXE_escape"))
@@ -250,7 +250,7 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let d = domain(100);
     let log = dir.path().join("node.log");
-    let node = node(d, &log, &[]);
+    let node = node(d, &log, &["--use-sim-time"]);
     let sim_json = dir.path().join("sim.json");
     let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
         .args(["ros2", "sim", "--per-category", "3", "--domain-id", &d.to_string()])
@@ -300,4 +300,51 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     for l in &logs {
         assert!(std::fs::read(l).unwrap().starts_with(b"\x89MCAP0\r\n"), "{} is not MCAP", l.display());
     }
+}
+
+#[test]
+fn on_the_wall_clock_the_node_publishes_every_interval_and_stops_when_the_scan_goes_stale() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(50);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &["--scan-timeout", "0.6"]);
+    let out = dir.path().join("wall.json");
+    let peer = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_peer.py"))
+        .args([&d.to_string(), out.to_str().unwrap(), "wall"])
+        .output()
+        .unwrap();
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(peer.status.success(), "{}\nnode:\n{node_log}", String::from_utf8_lossy(&peer.stderr));
+    assert!(stop(node).success());
+    let got: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let log: Vec<(f64, String, String)> = serde_json::from_value(got["log"].clone()).unwrap();
+    let states =
+        |phase: &str| -> Vec<&str> { log.iter().filter(|l| l.1 == phase).map(|l| l.2.as_str()).collect() };
+    let twists =
+        |phase: &str| -> Vec<(f64, f64)> { serde_json::from_value(got["twists"][phase].clone()).unwrap() };
+    // No goal: a zero Twist and a no_goal status every 0.5 s.
+    let idle = states("no_goal");
+    assert!(idle.len() >= 2 && idle.iter().all(|s| *s == "no_goal"), "{idle:?}");
+    assert!(twists("no_goal").iter().all(|t| *t == (0.0, 0.0)));
+    // One interval apart (actions.dt = 0.5 s), as a timer, not as fast as messages come.
+    let times: Vec<f64> = log.iter().filter(|l| l.2 != "new_goal").map(|l| l.0).collect();
+    let gaps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    let mut sorted = gaps.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    assert!((0.4..0.6).contains(&median), "intervals {gaps:?}");
+    // With a goal and scans at 10 Hz: acting, and the Twists drive (about 5 in 2.6 s, not 26).
+    let acting = states("acting");
+    assert!(acting.iter().filter(|s| **s == "acting").count() >= 3, "{acting:?}");
+    let moving = twists("acting").iter().filter(|t| **t != (0.0, 0.0)).count();
+    assert!((3..=7).contains(&moving), "{moving} Twists while acting");
+    // Scans stop: within --scan-timeout (0.6 s) and one interval, zero and stale_scan.
+    let stale = states("stale");
+    assert!(stale.iter().filter(|s| **s == "stale_scan").count() >= 2, "{stale:?}");
+    assert_eq!(stale.last(), Some(&"stale_scan"), "{stale:?}");
+    assert_eq!(twists("stale").last(), Some(&(0.0, 0.0)));
 }

@@ -8,7 +8,9 @@ and the status the node answers for each, and writes them as JSON for tests/ros2
 asks `escape serve` for the same scans and targets. Last, it prints READY and waits for the
 zero Twist and "shutdown" status the node publishes when it is stopped.
 
-usage: ros2_peer.py DOMAIN OUT.json
+With `wall` it checks the node on the wall clock instead (tests/ros2.rs says what).
+
+usage: ros2_peer.py DOMAIN OUT.json [wall]
 """
 
 import json
@@ -167,8 +169,47 @@ def room_scan(rng, layout, t):
                      scan_time=0.1, range_min=0.05, range_max=rmax, ranges=ranges, intensities=[])
 
 
+def wall_clock(dp, scan_w, odom_w, goal_w, cmd_r, status_r, out):
+    """The node on the wall clock: a status and a Twist every control interval; zero until
+    there is a goal, acting while scans come at 10 Hz, zero again once they stop."""
+    rng = random.Random(3)
+    log = []  # (seconds since start, phase, state, linear.x, angular.z)
+    t0 = time.time()
+
+    def collect(phase, seconds, feed):
+        end = time.time() + seconds
+        twists = []
+        next_feed = time.time()
+        while time.time() < end:
+            if feed and time.time() >= next_feed:
+                now = time.time() - t0 + 100.0
+                odom_w.write(Odometry(header=Header(stamp=stamp(now), frame_id="odom"), child_frame_id="base_link",
+                                      pose=PoseWithCovariance(pose=pose(0.0, 0.0, 0.0), covariance=[0.0] * 36),
+                                      twist=TwistWithCovariance(twist=Twist(linear=Vector3(x=0.0, y=0.0, z=0.0),
+                                                                            angular=Vector3(x=0.0, y=0.0, z=0.0)),
+                                                                covariance=[0.0] * 36)))
+                scan_w.write(room_scan(rng, LAYOUTS[0], now))
+                next_feed += 0.1
+            for tw in cmd_r.take(N=10):
+                twists.append((tw.linear.x, tw.angular.z))
+            for st in status_r.take(N=10):
+                st = json.loads(st.data)
+                log.append((time.time() - t0, phase, st["state"]))
+            time.sleep(0.005)
+        return twists
+
+    idle = collect("no_goal", 1.6, False)
+    goal_w.write(PoseStamped(header=Header(stamp=stamp(1.0), frame_id="odom"), pose=pose(1.5, 0.5, 0.0)))
+    acting = collect("acting", 2.6, True)
+    stale = collect("stale", 2.1, False)
+    with open(out, "w") as f:
+        json.dump({"log": log, "twists": {"no_goal": idle, "acting": acting, "stale": stale}}, f)
+    print("READY", flush=True)
+
+
 def main():
     domain, out = int(sys.argv[1]), sys.argv[2]
+    wall = len(sys.argv) > 3 and sys.argv[3] == "wall"
     dp = DomainParticipant(domain)
     reliable = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(seconds=1)), Policy.History.KeepLast(10))
     scan_w = DataWriter(dp, Topic(dp, "rt/scan", LaserScan), qos=reliable)
@@ -181,6 +222,9 @@ def main():
     for name, e in [("the node's cmd_vel writer", cmd_r), ("its status writer", status_r)]:
         wait_for(lambda: e.get_subscription_matched_status().current_count > 0, name)
     time.sleep(0.5)
+    if wall:
+        wall_clock(dp, scan_w, odom_w, goal_w, cmd_r, status_r, out)
+        return
 
     rng = random.Random(7)
     cases = []

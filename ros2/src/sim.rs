@@ -9,12 +9,12 @@ use crate::msgs::{self, LaserScan, Odometry, PoseStamped, Twist};
 use crate::{BusArgs, default_qos, sensor_qos, topic};
 use anyhow::{Context as _, Result, bail};
 use escape_config::Config;
-use escape_eval::run::{EpisodeResult, EpisodeTrace, Specs, StepRecord};
+use escape_eval::method::{EpisodeContext, Method};
+use escape_eval::run::{EpisodeResult, Specs, run_episode};
 use escape_sim::robot::Footprint;
-use escape_sim::{ActionSet, Env, Outcome};
+use escape_sim::{ActionSet, Env};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -167,185 +167,49 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     // Discovery of our readers by the node's writers runs on its own; a moment for it.
     std::thread::sleep(Duration::from_millis(300));
 
-    let dt = actions.dt() as f64;
-    let mut clock = 1.0f64;
-    let mut latencies = Vec::new();
-    let mut off_set = 0u64;
-    let mut not_answered = 0usize;
+    let mut robot = BusRobot {
+        args: &args,
+        dt: actions.dt() as f64,
+        clock: 1.0,
+        scan_pub,
+        odom_pub,
+        goal_pub,
+        cmd_sub,
+        status_sub,
+        latencies: Vec::new(),
+        off_set: 0,
+        not_answered: 0,
+        error: None,
+    };
     let mut results = Vec::with_capacity(eps.len());
     let start = Instant::now();
-    let recv = |deadline: Instant| -> Option<Twist> {
-        loop {
-            match cmd_sub.take() {
-                Ok(Some((t, _))) => return Some(t),
-                Ok(None) => {}
-                Err(e) => tracing::warn!("cmd_vel: undecodable: {e:?}"),
-            }
-            if Instant::now() >= deadline {
-                return None;
-            }
-            std::thread::sleep(Duration::from_micros(200));
-        }
-    };
     for ep in &eps {
-        let spec = Arc::clone(&specs.masked);
-        let mut env = Env::new(spec, ep.seed);
-        let mut result = EpisodeResult {
-            episode: ep.index,
-            scenario: ep.scenario,
-            category: ep.category.clone(),
-            outcome: None,
-            planned: None,
-            steps: 0,
-            path_length: 0.0,
-            total_reward: 0.0,
-        };
-        if env.reset(Arc::clone(&worlds[ep.scenario]), ep.start, ep.target).is_err() {
-            result.outcome = Some(Outcome::Collision);
-            results.push(result);
-            continue;
+        // escape eval's own episode runner, with the bus as the method.
+        let (result, trace) =
+            run_episode(&mut robot, &specs, &test[ep.scenario], &worlds[ep.scenario], ep, files.wanted());
+        if let Some(e) = robot.error.take() {
+            return Err(e.context(format!("episode {}", ep.index)));
         }
-        let mut trace = files.wanted().then(|| EpisodeTrace {
-            result: result.clone(),
-            scenario_name: test[ep.scenario].name.clone(),
-            start: ep.start,
-            target: ep.target,
-            ranges0: env.scan().ranges.clone(),
-            mask0: env.mask().fractions().collect(),
-            steps: Vec::new(),
-            planned_path: None,
-        });
-        let goal = PoseStamped {
-            header: msgs::Header { stamp: msgs::Time::from_secs(clock), frame_id: bus.odom_frame.clone() },
-            pose: pose_msg(&ep.target),
-        };
-        // The first scan only once the node has this goal: the goal and the scan travel on
-        // different topics, in no order between them.
-        let goal_stamp = goal.header.stamp.secs();
-        let mut accepted = false;
-        for _ in 0..3 {
-            goal_pub.publish(goal.clone()).map_err(|e| anyhow::anyhow!("publishing the goal: {e:?}"))?;
-            let deadline = Instant::now() + Duration::from_secs_f64(args.answer_timeout);
-            while !accepted && Instant::now() < deadline {
-                match status_sub.take() {
-                    Ok(Some((m, _))) => {
-                        let v: serde_json::Value = serde_json::from_str(&m.data).unwrap_or_default();
-                        let stamp = v["goal_stamp"].as_f64();
-                        if stamp.is_some_and(|s| (s - goal_stamp).abs() < 1e-6) {
-                            if v["state"] == "goal_refused" {
-                                bail!("the node refused the goal: {}", v["detail"]);
-                            }
-                            accepted = v["state"] == "new_goal";
-                        }
-                    }
-                    Ok(None) => std::thread::sleep(Duration::from_micros(200)),
-                    Err(e) => tracing::warn!("status: undecodable: {e:?}"),
-                }
-            }
-            if accepted {
-                break;
-            }
-            tracing::warn!(
-                "the node did not confirm the goal of episode {} on {}",
-                ep.index,
-                bus.status_topic
-            );
-        }
-        if !accepted {
-            bail!(
-                "no node confirmed the goal on {} (is it `escape ros2` on domain {}?)",
-                bus.status_topic,
-                bus.domain_id
-            );
-        }
-        clock += dt;
-        let (mut idle, mut tries) = (0u32, 0u32);
-        let mut last = env.pose();
-        loop {
-            while let Ok(Some(_)) = cmd_sub.take() {} // an answer to an earlier scan
-            let stamp = msgs::Time::from_secs(clock);
-            odom_pub
-                .publish(odom_msg(&env.pose(), stamp, bus))
-                .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
-            let sent = Instant::now();
-            scan_pub
-                .publish(scan_msg(&env, stamp))
-                .map_err(|e| anyhow::anyhow!("publishing the scan: {e:?}"))?;
-            clock += dt;
-            let Some(twist) = recv(sent + Duration::from_secs_f64(args.answer_timeout)) else {
-                tries += 1;
-                tracing::warn!(
-                    "no Twist on {} within {} s (try {tries} of 3)",
-                    bus.cmd_vel_topic,
-                    args.answer_timeout
-                );
-                if tries >= 3 {
-                    bail!("the node stopped answering on {} (episode {})", bus.cmd_vel_topic, ep.index);
-                }
-                continue;
-            };
-            latencies.push(sent.elapsed().as_secs_f64() * 1e3);
-            tries = 0;
-            let index = if twist.is_zero() {
-                if env.mask().all_invalid() {
-                    0 // the env ends the episode as stuck, whatever is asked
-                } else {
-                    idle += 1;
-                    if idle >= args.max_idle {
-                        not_answered += 1;
-                        tracing::warn!("episode {}: the node did not act in {idle} intervals", ep.index);
-                        break;
-                    }
-                    continue;
-                }
-            } else {
-                let (i, d) = nearest_action(&env.spec().actions, &twist);
-                if d > 1e-3 {
-                    off_set += 1;
-                }
-                i
-            };
-            idle = 0;
-            let step = env.step(index).context("stepping the simulator")?;
-            result.steps += 1;
-            result.path_length += env.pose().position().distance(last.position());
-            result.total_reward += step.reward.total();
-            last = env.pose();
-            if let Some(t) = trace.as_mut() {
-                t.steps.push(StepRecord {
-                    pose: env.pose(),
-                    action: index,
-                    reward: step.reward,
-                    ranges: env.scan().ranges.clone(),
-                    mask: step.observation.mask.clone(),
-                });
-            }
-            if step.outcome.is_some() {
-                result.outcome = step.outcome;
-                break;
-            }
-        }
-        if let Some(mut t) = trace {
-            t.result = result.clone();
+        if let Some(t) = trace {
             files.episode(&result, t);
         }
-        let done = results.len() + 1;
+        results.push(result);
+        let done = results.len();
         if done % 10 == 0 || done == eps.len() {
-            let ok = results.iter().filter(|r: &&EpisodeResult| r.success()).count()
-                + usize::from(result.success());
+            let ok = results.iter().filter(|r| r.success()).count();
             eprintln!(
                 "  {done}/{} episodes, {ok} escaped, {:.0} s",
                 eps.len(),
                 start.elapsed().as_secs_f64()
             );
         }
-        results.push(result);
     }
-    // Stop the robot's node from acting on a last scan: nothing more is published.
+    let BusRobot { mut latencies, off_set, not_answered, .. } = robot;
     for e in files.finish()? {
         eprintln!("warning: not written: {e}");
     }
     latencies.sort_by(f64::total_cmp);
+    drop(node);
     let report = escape_eval::report::summarize("ros2-sim", &results);
     let (p50, p99) = (quantile(&latencies, 0.5), quantile(&latencies, 0.99));
     let per: Vec<String> = report
@@ -385,6 +249,161 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// The node behind the bus as an evaluation method: `begin` publishes the episode's goal
+/// and waits for the node to confirm it; each `act` publishes the robot's odometry and scan
+/// (stamped one interval later each time), waits for the node's Twist and names its action.
+struct BusRobot<'a> {
+    args: &'a SimArgs,
+    dt: f64,
+    /// Simulated time, seconds.
+    clock: f64,
+    scan_pub: ros2_client::Publisher<LaserScan>,
+    odom_pub: ros2_client::Publisher<Odometry>,
+    goal_pub: ros2_client::Publisher<PoseStamped>,
+    cmd_sub: ros2_client::Subscription<Twist>,
+    status_sub: ros2_client::Subscription<msgs::StringMsg>,
+    latencies: Vec<f64>,
+    off_set: u64,
+    not_answered: usize,
+    /// Why the run must stop (the node went away); the episode ends at once.
+    error: Option<anyhow::Error>,
+}
+
+/// An action index no action has: the episode runner ends the episode (as stuck).
+const NO_ACTION: usize = usize::MAX;
+
+impl BusRobot<'_> {
+    fn twist(&self, deadline: Instant) -> Option<Twist> {
+        loop {
+            match self.cmd_sub.take() {
+                Ok(Some((t, _))) => return Some(t),
+                Ok(None) => {}
+                Err(e) => tracing::warn!("cmd_vel: undecodable: {e:?}"),
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    /// Publishes the goal until the node confirms it on the status topic (three tries).
+    fn send_goal(&mut self, target: &escape_sim::Pose) -> Result<()> {
+        let bus = &self.args.bus;
+        let stamp = msgs::Time::from_secs(self.clock);
+        self.clock += self.dt;
+        let goal = PoseStamped {
+            header: msgs::Header { stamp, frame_id: bus.odom_frame.clone() },
+            pose: pose_msg(target),
+        };
+        for _ in 0..3 {
+            self.goal_pub.publish(goal.clone()).map_err(|e| anyhow::anyhow!("publishing the goal: {e:?}"))?;
+            let deadline = Instant::now() + Duration::from_secs_f64(self.args.answer_timeout);
+            while Instant::now() < deadline {
+                match self.status_sub.take() {
+                    Ok(Some((m, _))) => {
+                        let v: serde_json::Value = serde_json::from_str(&m.data).unwrap_or_default();
+                        if v["goal_stamp"].as_f64().is_some_and(|s| (s - stamp.secs()).abs() < 1e-6) {
+                            if v["state"] == "goal_refused" {
+                                bail!("the node refused the goal: {}", v["detail"]);
+                            }
+                            if v["state"] == "new_goal" {
+                                return Ok(());
+                            }
+                        }
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_micros(200)),
+                    Err(e) => tracing::warn!("status: undecodable: {e:?}"),
+                }
+            }
+            tracing::warn!("the node did not confirm the goal on {}; again", bus.status_topic);
+        }
+        bail!(
+            "no node confirmed the goal on {} (is `escape ros2` running on domain {}?)",
+            bus.status_topic,
+            bus.domain_id
+        )
+    }
+
+    fn step(&mut self, env: &Env) -> Result<usize> {
+        let bus = &self.args.bus;
+        let (mut idle, mut tries) = (0u32, 0u32);
+        loop {
+            while let Ok(Some(_)) = self.cmd_sub.take() {} // an answer to an earlier scan
+            let stamp = msgs::Time::from_secs(self.clock);
+            self.clock += self.dt;
+            self.odom_pub
+                .publish(odom_msg(&env.pose(), stamp, bus))
+                .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
+            let sent = Instant::now();
+            self.scan_pub
+                .publish(scan_msg(env, stamp))
+                .map_err(|e| anyhow::anyhow!("publishing the scan: {e:?}"))?;
+            let Some(twist) = self.twist(sent + Duration::from_secs_f64(self.args.answer_timeout)) else {
+                tries += 1;
+                tracing::warn!(
+                    "no Twist on {} within {} s (try {tries} of 3)",
+                    bus.cmd_vel_topic,
+                    self.args.answer_timeout
+                );
+                if tries >= 3 {
+                    bail!("the node stopped answering on {}", bus.cmd_vel_topic);
+                }
+                continue;
+            };
+            self.latencies.push(sent.elapsed().as_secs_f64() * 1e3);
+            tries = 0;
+            if !twist.is_zero() {
+                let (i, d) = nearest_action(&env.spec().actions, &twist);
+                if d > 1e-3 {
+                    self.off_set += 1;
+                }
+                return Ok(i);
+            }
+            if env.mask().all_invalid() {
+                return Ok(0); // the simulator ends the episode as stuck, whatever is asked
+            }
+            // The node is not acting (no goal yet, say): another interval, the robot still.
+            idle += 1;
+            if idle >= self.args.max_idle {
+                self.not_answered += 1;
+                tracing::warn!("the node did not act in {idle} intervals; the episode ends");
+                return Ok(NO_ACTION);
+            }
+        }
+    }
+}
+
+impl Method for BusRobot<'_> {
+    fn name(&self) -> String {
+        "ros2-sim".into()
+    }
+
+    fn begin(&mut self, ctx: &EpisodeContext<'_>) -> Option<bool> {
+        if self.error.is_none()
+            && let Err(e) = self.send_goal(&ctx.target)
+        {
+            self.error = Some(e);
+        }
+        None
+    }
+
+    fn act(&mut self, env: &Env, _: &escape_sim::Observation) -> usize {
+        if self.error.is_some() {
+            return NO_ACTION;
+        }
+        self.step(env).unwrap_or_else(|e| {
+            self.error = Some(e);
+            NO_ACTION
+        })
+    }
+
+    /// The robot stops an action at its last safe sub-step, as the masked methods' does.
+    fn enforce_mask(&self) -> bool {
+        true
+    }
 }
 
 fn pose_msg(p: &escape_sim::Pose) -> msgs::Pose {
