@@ -310,7 +310,8 @@ fn on_the_wall_clock_the_node_publishes_every_interval_and_stops_when_the_scan_g
     let dir = tempfile::tempdir().unwrap();
     let d = domain(50);
     let log = dir.path().join("node.log");
-    let node = node(d, &log, &["--scan-timeout", "0.6"]);
+    // Flags through ROS 2's own argument syntax, and reliable scans (the peer's writers are).
+    let node = node(d, &log, &["--ros-args", "-p", "scan_timeout:=0.6", "-p", "scan_qos:=reliable"]);
     let out = dir.path().join("wall.json");
     let peer = Command::new("python3")
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_peer.py"))

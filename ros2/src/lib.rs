@@ -90,6 +90,17 @@ pub struct BusArgs {
     /// The robot's frame (REP 105): goals stamped in it are relative to the robot when received.
     #[arg(long, default_value = "base_link")]
     pub base_frame: String,
+    /// QoS the node reads the scan with: `sensor-data` (best effort, the last 5: matches
+    /// best-effort and reliable lidar drivers alike) or `reliable` (only reliable writers).
+    #[arg(long, value_enum, default_value_t = Qos::SensorData)]
+    pub scan_qos: Qos,
+    /// QoS the node reads odometry with (as --scan-qos).
+    #[arg(long, value_enum, default_value_t = Qos::SensorData)]
+    pub odom_qos: Qos,
+    /// QoS the node reads goals with: `reliable` (what RViz publishes) or `sensor-data` (best
+    /// effort: also matches a best-effort goal publisher).
+    #[arg(long, value_enum, default_value_t = Qos::Reliable)]
+    pub goal_qos: Qos,
     /// ROS 2 arguments, as `ros2 run` takes them: `--ros-args -r /scan:=/base_scan
     /// -p use_sim_time:=true`. Remaps (`-r FROM:=TO`) rename the five topics; parameters
     /// (`-p NAME:=VALUE`) set the node's flags by name (scan_timeout, use_sim_time,
@@ -138,6 +149,15 @@ impl BusArgs {
                 }
             } else {
                 match from {
+                    "scan_qos" | "odom_qos" | "goal_qos" => {
+                        let q = <Qos as clap::ValueEnum>::from_str(to, true)
+                            .map_err(|e| anyhow::anyhow!("--ros-args -p {value}: {e}"))?;
+                        *match from {
+                            "scan_qos" => &mut self.scan_qos,
+                            "odom_qos" => &mut self.odom_qos,
+                            _ => &mut self.goal_qos,
+                        } = q;
+                    }
                     "odom_frame" => self.odom_frame = to.to_string(),
                     "base_frame" => self.base_frame = to.to_string(),
                     "domain_id" => {
@@ -179,6 +199,24 @@ pub fn topic(
 ) -> Result<ros2_client::dds::rustdds::Topic> {
     let parsed = ros2_client::Name::parse(name).map_err(|e| anyhow::anyhow!("topic {name}: {e:?}"))?;
     node.create_topic(&parsed, ty, qos).map_err(|e| anyhow::anyhow!("topic {name}: {e:?}"))
+}
+
+/// A reader QoS of the node's inputs.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Qos {
+    /// ROS 2's sensor-data profile: best effort, the last 5.
+    SensorData,
+    /// ROS 2's default profile: reliable, volatile, the last 10.
+    Reliable,
+}
+
+impl Qos {
+    pub fn profile(self) -> ros2_client::QosProfile {
+        match self {
+            Qos::SensorData => sensor_qos(),
+            Qos::Reliable => default_qos(),
+        }
+    }
 }
 
 /// QoS of ROS 2's sensor-data profile (`rmw_qos_profile_sensor_data`): best effort, the
@@ -231,10 +269,13 @@ mod tests {
             "use_sim_time:=true",
             "-p",
             "odom_frame:=odom_combined",
+            "-p",
+            "goal_qos:=sensor-data",
         ])
         .unwrap();
         assert_eq!((b.scan_topic.as_str(), b.cmd_vel_topic.as_str()), ("/base_scan", "/nav/cmd_vel"));
         assert_eq!(b.odom_frame, "odom_combined");
+        assert_eq!((b.scan_qos, b.goal_qos), (Qos::SensorData, Qos::SensorData));
         assert_eq!(p, vec![("use_sim_time".to_string(), "true".to_string())]);
     }
 

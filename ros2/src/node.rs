@@ -4,7 +4,7 @@
 //! here is tested without DDS; [`run_node`] wires it to the topics.
 
 use crate::msgs::{self, LaserScan, Odometry, PoseStamped, StringMsg, Twist};
-use crate::{BusArgs, default_qos, param, sensor_qos, topic};
+use crate::{BusArgs, default_qos, param, topic};
 use anyhow::{Result, bail};
 use escape_config::Config;
 use escape_proto::v1 as pb;
@@ -75,7 +75,8 @@ impl NodeArgs {
                 }
                 _ => bail!(
                     "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
-                     odom_timeout, temperature, checkpoint, mode, odom_frame, base_frame, domain_id)"
+                     odom_timeout, temperature, checkpoint, mode, odom_frame, base_frame, domain_id, scan_qos, \
+                     odom_qos, goal_qos)"
                 ),
             }
         }
@@ -487,9 +488,9 @@ pub fn run_node(args: NodeArgs, config: &Config) -> Result<()> {
 async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Result<()> {
     let bus = &args.bus;
     let mut node = bus.node(&args.node_name)?;
-    let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &sensor_qos())?;
-    let odom_t = topic(&mut node, &bus.odom_topic, msgs::odometry_type(), &sensor_qos())?;
-    let goal_t = topic(&mut node, &bus.goal_topic, msgs::pose_stamped_type(), &default_qos())?;
+    let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &bus.scan_qos.profile())?;
+    let odom_t = topic(&mut node, &bus.odom_topic, msgs::odometry_type(), &bus.odom_qos.profile())?;
+    let goal_t = topic(&mut node, &bus.goal_topic, msgs::pose_stamped_type(), &bus.goal_qos.profile())?;
     let cmd_t = topic(&mut node, &bus.cmd_vel_topic, msgs::twist_type(), &default_qos())?;
     let status_t = topic(&mut node, &bus.status_topic, msgs::string_type(), &default_qos())?;
     let err = |what: &str, e: String| anyhow::anyhow!("{what}: {e}");
@@ -520,11 +521,11 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     };
     let info = server.info();
     tracing::info!(
-        "escape ros2 on domain {}: {} ({}) + {} + {} -> {} at one action per {:.2} s ({}), status on {}; \
+        "escape ros2 on domain {}: {} ({:?} QoS) + {} + {} -> {} at one action per {:.2} s ({}), status on {}; \
          weights {} version {}{}",
         bus.domain_id,
         bus.scan_topic,
-        "sensor-data QoS",
+        bus.scan_qos,
         bus.odom_topic,
         bus.goal_topic,
         bus.cmd_vel_topic,
