@@ -326,6 +326,27 @@ impl Controller {
         Ok(())
     }
 
+    /// A goal, and the status that answers it at once — `new_goal` or `goal_refused` — so
+    /// that its sender (RViz, a behaviour tree, `escape ros2 sim`) can match it by
+    /// `goal_stamp`.
+    fn answer_goal(&mut self, goal: PoseStamped, odom_frame: &str, throttle: &mut Throttle) -> Status {
+        let stamp = goal.header.stamp.secs();
+        match self.on_goal(goal) {
+            Ok(()) => {
+                if let Some(g) = self.goal {
+                    tracing::info!("new goal: ({:.3}, {:.3}) yaw {:.3} in {odom_frame}", g.x, g.y, g.yaw);
+                }
+                self.status("new_goal", String::new())
+            }
+            Err(e) => {
+                throttle.warn("goal", &e);
+                let mut st = self.status("goal_refused", e);
+                st.goal_stamp = Some(stamp);
+                st
+            }
+        }
+    }
+
     /// Sim time: whether a scan is waiting for its action (and its odometry is in, or has
     /// been waited for long enough).
     pub fn sim_due(&self, now: Instant) -> bool {
@@ -576,29 +597,13 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                 },
                 m = goal_s.next() => match m {
                     Some(Ok((goal, _))) => {
-                    // A status at once, accepted or refused: a sender (RViz, a behaviour
-                    // tree, `escape ros2 sim`) can match it to its goal by goal_stamp.
-                    let stamp = goal.header.stamp.secs();
-                    let st = match ctl.on_goal(goal) {
-                        Ok(()) => {
-                            if let Some(g) = ctl.goal {
-                                tracing::info!("new goal: ({:.3}, {:.3}) yaw {:.3} in {}", g.x, g.y, g.yaw, bus.odom_frame);
-                            }
-                            ctl.status("new_goal", String::new())
+                        let st = ctl.answer_goal(goal, &bus.odom_frame, &mut throttle);
+                        let data = serde_json::to_string(&st).unwrap_or_default();
+                        if let Err(e) = status.publish(StringMsg { data }) {
+                            throttle.warn("status", &format!("publishing: {e:?}"));
                         }
-                        Err(e) => {
-                            throttle.warn("goal", &e);
-                            let mut st = ctl.status("goal_refused", e);
-                            st.goal_stamp = Some(stamp);
-                            st
-                        }
-                    };
-                    let data = serde_json::to_string(&st).unwrap_or_default();
-                    if let Err(e) = status.publish(StringMsg { data }) {
-                        throttle.warn("status", &format!("publishing: {e:?}"));
                     }
-                }
-                Some(Err(e)) => throttle.warn("goal", &format!("undecodable: {e:?}")),
+                    Some(Err(e)) => throttle.warn("goal", &format!("undecodable: {e:?}")),
                     None => bail!("the goal subscription ended"),
                 },
                 _ = control.tick(), if !args.use_sim_time => tick = true,
