@@ -303,15 +303,17 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
 }
 
 #[test]
-fn on_the_wall_clock_the_node_publishes_every_interval_and_stops_when_the_scan_goes_stale() {
+fn on_the_wall_clock_the_node_decides_every_interval_repeats_between_and_stops_when_the_scan_goes_stale() {
     if !cyclone() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
     let d = domain(50);
     let log = dir.path().join("node.log");
-    // Flags through ROS 2's own argument syntax, and reliable scans (the peer's writers are).
-    let node = node(d, &log, &["--ros-args", "-p", "scan_timeout:=0.6", "-p", "scan_qos:=reliable"]);
+    // Flags through ROS 2's own argument syntax, reliable scans (the peer's writers are), and
+    // the command repeated at 6 Hz between decisions.
+    let args = ["--ros-args", "-p", "scan_timeout:=0.6", "-p", "scan_qos:=reliable", "-p", "repeat_hz:=6"];
+    let node = node(d, &log, &args);
     let out = dir.path().join("wall.json");
     let peer = Command::new("python3")
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_peer.py"))
@@ -338,11 +340,13 @@ fn on_the_wall_clock_the_node_publishes_every_interval_and_stops_when_the_scan_g
     sorted.sort_by(f64::total_cmp);
     let median = sorted[sorted.len() / 2];
     assert!((0.4..0.6).contains(&median), "intervals {gaps:?}");
-    // With a goal and scans at 10 Hz: acting, and the Twists drive (about 5 in 2.6 s, not 26).
+    // With a goal and scans at 10 Hz: acting once per interval (about 5 decisions in 2.6 s,
+    // not one per scan), each command repeated at 6 Hz until the next (3-4 Twists each).
     let acting = states("acting");
-    assert!(acting.iter().filter(|s| **s == "acting").count() >= 3, "{acting:?}");
+    let decisions = acting.iter().filter(|s| **s == "acting").count();
+    assert!((3..=7).contains(&decisions), "{acting:?}");
     let moving = twists("acting").iter().filter(|t| **t != (0.0, 0.0)).count();
-    assert!((3..=7).contains(&moving), "{moving} Twists while acting");
+    assert!(moving >= 2 * decisions && moving <= 5 * decisions, "{moving} Twists for {decisions} decisions");
     // Scans stop: within --scan-timeout (0.6 s) and one interval, zero and stale_scan.
     let stale = states("stale");
     assert!(stale.iter().filter(|s| **s == "stale_scan").count() >= 2, "{stale:?}");

@@ -52,6 +52,11 @@ pub struct NodeArgs {
     /// Seconds between checks of the weights file for a newer version (0 = never).
     #[arg(long, default_value_t = 2.0)]
     pub reload_every: f64,
+    /// Publish the current command again this many times a second between decisions (0 =
+    /// once per control interval), for base drivers that stop when no command has come for
+    /// less than the interval (0.5 s). The status stays once per interval. Wall clock only.
+    #[arg(long, default_value_t = 0.0)]
+    pub repeat_hz: f64,
     /// Serve Prometheus metrics on this address (GET /metrics).
     #[arg(long)]
     pub metrics: Option<String>,
@@ -68,6 +73,7 @@ impl NodeArgs {
                 "scan_timeout" => self.scan_timeout = param(&name, &value)?,
                 "odom_timeout" => self.odom_timeout = param(&name, &value)?,
                 "temperature" => self.temperature = param(&name, &value)?,
+                "repeat_hz" => self.repeat_hz = param(&name, &value)?,
                 "checkpoint" => self.checkpoint = Some(PathBuf::from(value)),
                 "mode" => {
                     self.mode = <ServeMode as clap::ValueEnum>::from_str(&value, true)
@@ -75,10 +81,16 @@ impl NodeArgs {
                 }
                 _ => bail!(
                     "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
-                     odom_timeout, temperature, checkpoint, mode, odom_frame, base_frame, domain_id, scan_qos, \
-                     odom_qos, goal_qos)"
+                     odom_timeout, temperature, repeat_hz, checkpoint, mode, odom_frame, base_frame, domain_id, \
+                     scan_qos, odom_qos, goal_qos)"
                 ),
             }
+        }
+        if !(self.repeat_hz.is_finite() && (0.0..=1000.0).contains(&self.repeat_hz)) {
+            bail!("--repeat-hz {}: must be from 0 (off) to 1000", self.repeat_hz);
+        }
+        if self.repeat_hz > 0.0 && self.use_sim_time {
+            bail!("--repeat-hz is for the wall clock: with --use-sim-time the node answers each scan once");
         }
         for (flag, v) in [("--scan-timeout", self.scan_timeout), ("--odom-timeout", self.odom_timeout)] {
             if !(v.is_finite() && v > 0.0) {
@@ -563,6 +575,9 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     // Sim time: a short poll for a scan that waited its ODOM_WAIT out.
     let mut poll = tokio::time::interval(Duration::from_millis(20));
     let mut reload = tokio::time::interval(Duration::from_secs_f64(args.reload_every.max(0.05)));
+    let mut repeat = tokio::time::interval(Duration::from_secs_f64(1.0 / args.repeat_hz.max(1e-3)));
+    repeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut current = Twist::default();
     let mut throttle = Throttle(Default::default());
     let publish = |twist: Twist, st: &Status, throttle: &mut Throttle| {
         if let Err(e) = cmd.publish(twist) {
@@ -609,6 +624,11 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                 _ = control.tick(), if !args.use_sim_time => tick = true,
                 _ = poll.tick(), if args.use_sim_time => tick = true,
                 _ = reload.tick(), if args.reload_every > 0.0 => server.reload_if_changed(),
+                _ = repeat.tick(), if args.repeat_hz > 0.0 => {
+                    if let Err(e) = cmd.publish(current) {
+                        throttle.warn("cmd_vel", &format!("publishing: {e:?}"));
+                    }
+                }
             }
             let now = Instant::now();
             if tick && (!args.use_sim_time || ctl.sim_due(now)) {
@@ -622,6 +642,8 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                     last_state = st.state;
                 }
                 publish(twist, &st, &mut throttle);
+                current = twist;
+                repeat.reset();
             }
         }
     }
@@ -781,6 +803,25 @@ mod tests {
             .unwrap();
         let acted = acted.load(Ordering::Relaxed);
         assert!(acted * 10 >= cases as u64, "acted in only {acted} of {cases} cases");
+    }
+
+    #[test]
+    fn bad_node_flags_are_named() {
+        let resolve = |a: &[&str]| {
+            Cli::try_parse_from(std::iter::once("x").chain(a.iter().copied())).unwrap().node.resolve()
+        };
+        let e = resolve(&["--repeat-hz", "5", "--use-sim-time"]).unwrap_err().to_string();
+        assert!(e.contains("--repeat-hz is for the wall clock"), "{e}");
+        let e = resolve(&["--repeat-hz=-1"]).unwrap_err().to_string();
+        assert!(e.contains("--repeat-hz -1"), "{e}");
+        let e = resolve(&["--scan-timeout", "0"]).unwrap_err().to_string();
+        assert!(e.contains("--scan-timeout 0"), "{e}");
+        let e = resolve(&["--ros-args", "-p", "speed:=3"]).unwrap_err().to_string();
+        assert!(e.contains("not a parameter of this node"), "{e}");
+        let e = resolve(&["--ros-args", "-p", "use_sim_time:=maybe"]).unwrap_err().to_string();
+        assert!(e.contains("use_sim_time:=maybe"), "{e}");
+        let ok = resolve(&["--ros-args", "-p", "repeat_hz:=10", "-p", "mode:=greedy"]).unwrap();
+        assert_eq!((ok.repeat_hz, ok.mode), (10.0, ServeMode::Greedy));
     }
 
     #[test]
