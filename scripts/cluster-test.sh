@@ -28,6 +28,9 @@ fail() {
   exit 1
 }
 trap '"${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true' EXIT
+# A command that fails outside a check says which, rather than ending the script silently.
+set -o errtrace
+trap 'say "FAILED at line $LINENO: $BASH_COMMAND (exit $?)"' ERR
 
 deploy/build-image.sh "$BIN" "$ESCAPE_IMAGE"
 "${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
@@ -95,8 +98,14 @@ acked_before=$(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 5005
 sleep 3
 "${DC[@]}" start replay >/dev/null 2>&1
 t_start=$SECONDS
-restored() { "${DC[@]}" logs replay 2>/dev/null | grep -q "restored"; }
-wait_for 60 "the replay to restore its snapshot" restored
+# Both lines: the snapshot restored, then the write-ahead log replayed after it (logged a
+# moment later; reading the second before it was written once ended the script silently).
+restored() {
+  local logs
+  logs=$("${DC[@]}" logs replay 2>/dev/null) || return 1
+  grep -q "restored" <<<"$logs" && grep -q "write-ahead log" <<<"$logs"
+}
+wait_for 60 "the replay to restore its snapshot and replay its write-ahead log" restored
 restored_line=$("${DC[@]}" logs replay 2>/dev/null | grep "restored" | tail -1 | sed 's/.*restored/restored/')
 wal_line=$("${DC[@]}" logs replay 2>/dev/null | grep "write-ahead log" | tail -1 | sed 's/.*write-ahead log [^:]*: //')
 # Nothing acknowledged before the kill is lost: the restarted replay's insert count (its
