@@ -134,6 +134,14 @@ def pose(x, y, yaw):
     return Pose(position=Point(x=x, y=y, z=0.0), orientation=quat(yaw))
 
 
+def odometry(t, x, y, yaw):
+    """The robot at (x, y, yaw) in odom at time t, standing still."""
+    zero = Vector3(x=0.0, y=0.0, z=0.0)
+    return Odometry(header=Header(stamp=t, frame_id="odom"), child_frame_id="base_link",
+                    pose=PoseWithCovariance(pose=pose(x, y, yaw), covariance=[0.0] * 36),
+                    twist=TwistWithCovariance(twist=Twist(linear=zero, angular=zero), covariance=[0.0] * 36))
+
+
 def wait_for(cond, what, timeout=30.0):
     t = time.time()
     while not cond():
@@ -183,11 +191,7 @@ def wall_clock(dp, scan_w, odom_w, goal_w, cmd_r, status_r, out):
         while time.time() < end:
             if feed and time.time() >= next_feed:
                 now = time.time() - t0 + 100.0
-                odom_w.write(Odometry(header=Header(stamp=stamp(now), frame_id="odom"), child_frame_id="base_link",
-                                      pose=PoseWithCovariance(pose=pose(0.0, 0.0, 0.0), covariance=[0.0] * 36),
-                                      twist=TwistWithCovariance(twist=Twist(linear=Vector3(x=0.0, y=0.0, z=0.0),
-                                                                            angular=Vector3(x=0.0, y=0.0, z=0.0)),
-                                                                covariance=[0.0] * 36)))
+                odom_w.write(odometry(stamp(now), 0.0, 0.0, 0.0))
                 scan_w.write(room_scan(rng, LAYOUTS[0], now))
                 next_feed += 0.1
             for tw in cmd_r.take(N=10):
@@ -235,12 +239,7 @@ def main():
         # Odometry, then the scan of the same stamp; the node answers once per stamp.
         cmd_r.take(N=100)
         status_r.take(N=100)
-        x, y, yaw = odom_pose
-        odom_w.write(Odometry(header=Header(stamp=scan.header.stamp, frame_id="odom"), child_frame_id="base_link",
-                              pose=PoseWithCovariance(pose=pose(x, y, yaw), covariance=[0.0] * 36),
-                              twist=TwistWithCovariance(twist=Twist(linear=Vector3(x=0.0, y=0.0, z=0.0),
-                                                                    angular=Vector3(x=0.0, y=0.0, z=0.0)),
-                                                        covariance=[0.0] * 36)))
+        odom_w.write(odometry(scan.header.stamp, *odom_pose))
         scan_w.write(scan)
         want = scan.header.stamp.sec + scan.header.stamp.nanosec * 1e-9
         twist, status, t0 = None, None, time.time()

@@ -455,16 +455,8 @@ impl Controller {
             return (zero, s);
         }
         self.seq += 1;
-        let s = &scan.msg;
         let req = pb::ActRequest {
-            scan: Some(pb::LaserScan {
-                angle_min: s.angle_min,
-                angle_max: s.angle_max,
-                angle_increment: s.angle_increment,
-                range_min: s.range_min,
-                range_max: s.range_max,
-                ranges: s.ranges.clone(),
-            }),
+            scan: Some(proto_scan(&scan.msg)),
             target: Some(pb::Pose2D { x: target.x as f32, y: target.y as f32, theta: target.yaw as f32 }),
             stochastic: false,
             seq: self.seq,
@@ -492,6 +484,18 @@ impl Controller {
                 (Twist::new(r.linear_x as f64, r.angular_z as f64), st)
             }
         }
+    }
+}
+
+/// A `sensor_msgs/LaserScan` as `escape serve`'s request carries it.
+fn proto_scan(s: &LaserScan) -> pb::LaserScan {
+    pb::LaserScan {
+        angle_min: s.angle_min,
+        angle_max: s.angle_max,
+        angle_increment: s.angle_increment,
+        range_min: s.range_min,
+        range_max: s.range_max,
+        ranges: s.ranges.clone(),
     }
 }
 
@@ -579,14 +583,17 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     repeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut current = Twist::default();
     let mut throttle = Throttle(Default::default());
-    let publish = |twist: Twist, st: &Status, throttle: &mut Throttle| {
-        if let Err(e) = cmd.publish(twist) {
-            throttle.warn("cmd_vel", &format!("publishing: {e:?}"));
-        }
+    let publish_status = |st: &Status, throttle: &mut Throttle| {
         let data = serde_json::to_string(st).unwrap_or_default();
         if let Err(e) = status.publish(StringMsg { data }) {
             throttle.warn("status", &format!("publishing: {e:?}"));
         }
+    };
+    let publish = |twist: Twist, st: &Status, throttle: &mut Throttle| {
+        if let Err(e) = cmd.publish(twist) {
+            throttle.warn("cmd_vel", &format!("publishing: {e:?}"));
+        }
+        publish_status(st, throttle);
     };
     let mut last_state = "";
     {
@@ -613,10 +620,7 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                 m = goal_s.next() => match m {
                     Some(Ok((goal, _))) => {
                         let st = ctl.answer_goal(goal, &bus.odom_frame, &mut throttle);
-                        let data = serde_json::to_string(&st).unwrap_or_default();
-                        if let Err(e) = status.publish(StringMsg { data }) {
-                            throttle.warn("status", &format!("publishing: {e:?}"));
-                        }
+                        publish_status(&st, &mut throttle);
                     }
                     Some(Err(e)) => throttle.warn("goal", &format!("undecodable: {e:?}")),
                     None => bail!("the goal subscription ended"),
@@ -858,14 +862,7 @@ mod tests {
         let want = c
             .server
             .act(&pb::ActRequest {
-                scan: Some(pb::LaserScan {
-                    angle_min: s.angle_min,
-                    angle_max: s.angle_max,
-                    angle_increment: s.angle_increment,
-                    range_min: s.range_min,
-                    range_max: s.range_max,
-                    ranges: s.ranges.clone(),
-                }),
+                scan: Some(proto_scan(&s)),
                 target: Some(pb::Pose2D { x: rel.x as f32, y: rel.y as f32, theta: rel.yaw as f32 }),
                 ..Default::default()
             })
