@@ -65,6 +65,7 @@ pub async fn drive(
             stochastic,
             seq,
             mode: if stochastic { ActMode::Sample } else { ActMode::Greedy } as i32,
+            ..Default::default()
         };
         tx.send(req.clone()).await?;
         let resp = responses.message().await?.ok_or("the server closed the stream")?;

@@ -7,7 +7,7 @@ use escape_eval::episodes::episodes;
 use escape_eval::files::EpisodeFiles;
 use escape_eval::method::{Baseline, GuideMethod, Method};
 use escape_eval::policy::{PolicyMethod, eval_weights};
-use escape_eval::report::{MethodReport, summarize, table_i, table_ii};
+use escape_eval::report::{MethodReport, summarize, table_i, table_ii, table_spl};
 use escape_eval::run::{EpisodeTrace, Specs, Workload, evaluate};
 use escape_sim::{ActionSet, Footprint};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -84,6 +84,17 @@ pub struct EvalArgs {
     /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
     #[arg(long, default_value = "ours")]
     pub method: escape_policy::Method,
+    /// How the simulated robot executes commands: `masked` stops each action at its last
+    /// safe sub-step (the simulator's robot, what training sees); `hold` is a real base —
+    /// each command held for the whole interval, nothing enforcing the mask, a collision
+    /// ends the episode — with the masked methods' commands as `escape serve` answers them
+    /// (safe to hold: docs/SERVING.md).
+    #[arg(long, value_enum, default_value_t = escape_eval::run::BaseArg::Masked)]
+    pub base: escape_eval::run::BaseArg,
+    /// With --base hold: seconds into each interval at which its command takes effect (the
+    /// previous command runs until then), and the latency the commands are made safe for.
+    #[arg(long, default_value_t = 0.0)]
+    pub latency: f32,
 }
 
 /// How `escape eval` runs trained policies.
@@ -135,8 +146,29 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         );
     }
     let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
+    let t = Instant::now();
+    let step_length = config.robot.v_max * config.actions.dt;
+    let refs = escape_eval::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
+    eprintln!(
+        "reference paths for SPL: {} of {} episodes have one ({} with no collision-free path, left out of SPL) in {:.1} s",
+        refs.iter().filter(|r| r.is_some()).count(),
+        eps.len(),
+        refs.iter().filter(|r| r.is_none()).count(),
+        t.elapsed().as_secs_f64()
+    );
     let sim_config = config.sim();
-    let specs = Specs::new(&sim_config)?;
+    if !(args.latency.is_finite() && (0.0..=config.actions.dt).contains(&args.latency)) {
+        bail!(
+            "--latency {}: must be within [0, {}] seconds (one control interval)",
+            args.latency,
+            config.actions.dt
+        );
+    }
+    let base = args.base.base(args.latency);
+    let specs = Specs::new(&sim_config)?.with_base(base)?;
+    if base != escape_eval::run::Base::Masked {
+        eprintln!("base: {base} (commands held for the interval, nothing enforcing the mask)");
+    }
     for dir in [&args.mcap, &args.render].into_iter().flatten() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -176,27 +208,35 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             }
         };
         let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
-        let results = evaluate(&make, &work, threads, &traced, &on_done);
+        let mut results = evaluate(&make, &work, threads, &traced, &on_done);
+        escape_eval::efficiency::attach(&mut results, &refs);
         bar.finish_and_clear();
         for e in files.finish()? {
             eprintln!("warning: not written: {e}");
         }
         let report = summarize(name, &results);
         eprintln!(
-            "{name}: {} episodes in {:.1} s on {threads} thread(s), total success {:.3}",
+            "{name}: {} episodes in {:.1} s on {threads} thread(s), total success {:.3}, SPL {}",
             results.len(),
             t.elapsed().as_secs_f64(),
-            report.total
+            report.total,
+            report.spl.map_or("–".into(), |v| format!("{v:.3}"))
         );
         all_results.insert(name.clone(), serde_json::to_value(&results)?);
         reports.push(report);
     }
 
+    let lidar = &config.lidar;
+    let conditions = format!("base {base}, lidar noise {} m, dropout {}", lidar.noise_sigma, lidar.dropout);
     println!(
-        "## Table I — success rate per category ({per_category} episodes each, eval seed {})\n",
+        "## Table I — success rate per category ({per_category} episodes each, eval seed {}; {conditions})\n",
         config.eval.seed
     );
     println!("{}", table_i(&reports));
+    println!(
+        "## SPL per category (success weighted by path length against the reference path; docs/EVALUATION.md)\n"
+    );
+    println!("{}", table_spl(&reports));
     println!("## Table II — planning, control and total success ({} episodes)\n", eps.len());
     println!("{}", table_ii(&reports));
     let json = escape_eval::report::to_json(
@@ -230,10 +270,10 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
         .open(&args.follow_csv)
         .with_context(|| format!("opening {}", args.follow_csv.display()))?;
     if new {
-        writeln!(csv, "unix_seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total")?;
+        writeln!(csv, "unix_seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl")?;
     }
     println!(
-        "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total |\n|---|---|---|---|---|---|---|"
+        "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total | SPL |\n|---|---|---|---|---|---|---|---|"
     );
     escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
@@ -258,16 +298,16 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
             }
             last = Some(w.version);
             let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
-            let (version, rates) = tokio::task::spawn_blocking(move || {
+            let q = tokio::task::spawn_blocking(move || {
                 eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref())
             })
             .await??;
-            let total = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
-            let cells: Vec<String> = rates.iter().map(|r| format!("{r:.3}")).collect();
-            println!("| {version} | {} | **{total:.3}** |", cells.join(" | "));
+            let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
+            let cells: Vec<String> = q.rates.iter().map(|r| format!("{r:.3}")).collect();
+            println!("| {version} | {} | **{total:.3}** | {spl:.3} |", cells.join(" | "));
             let now =
                 std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-            writeln!(csv, "{now},{version},{},{total:.4}", cells.join(","))?;
+            writeln!(csv, "{now},{version},{},{total:.4},{spl:.4}", cells.join(","))?;
             csv.flush()?;
         }
         Ok(ExitCode::SUCCESS)

@@ -115,6 +115,13 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     writeln!(curve, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
     let start = Instant::now();
     let limit = args.minutes * 60.0;
+    let weights = args.out.join("actor.weights");
+    let save = |runner: &PpoRunner| -> Result<()> {
+        let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
+        escape_sim::scenario::write_atomic(&weights, &w)?;
+        Ok(())
+    };
+    let mut last_save = 0.0f64;
     loop {
         let elapsed = start.elapsed().as_secs_f64();
         if elapsed >= limit
@@ -122,6 +129,12 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             || (args.max_updates > 0 && runner.ppo.updates >= args.max_updates)
         {
             break;
+        }
+        // The weights so far, every learner.checkpoint_every_s: a long PPO run can be
+        // evaluated while it trains, and a stop loses at most one interval.
+        if elapsed - last_save >= config.learner.checkpoint_every_s.max(1) as f64 {
+            last_save = elapsed;
+            save(&runner)?;
         }
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         let rollout = runner.collect(&mut next, config.ppo.rollout)?;
@@ -151,8 +164,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         )?;
         curve.flush()?;
     }
-    let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
-    escape_sim::scenario::write_atomic(&args.out.join("actor.weights"), &w)?;
+    save(&runner)?;
     eprintln!(
         "done: {} env steps, {} PPO minibatch updates; weights {}",
         runner.pool.env_steps,
@@ -406,25 +418,25 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                     let r = tokio::task::spawn_blocking(move || escape_eval::policy::quick_eval(&config, &policy, &weights, per))
                         .await?;
                     match r {
-                        Ok((version, rates)) => {
+                        Ok(q) => {
                             let f = eval_file.get_or_insert_with(|| {
                                 let p = plan.out.join("eval.csv");
                                 let new = !p.exists();
                                 let mut f = std::fs::OpenOptions::new().create(true).append(true).open(p).expect("eval.csv");
                                 if new {
-                                    let _ = writeln!(f, "seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total");
+                                    let _ = writeln!(f, "seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl");
                                 }
                                 f
                             });
-                            let total = rates.iter().sum::<f64>() / rates.len().max(1) as f64;
+                            let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
                             eprintln!(
-                                "[{elapsed:>6.0} s] eval of weights v{version} ({per}/category, greedy): {} total {total:.3}",
-                                rates.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / ")
+                                "[{elapsed:>6.0} s] eval of weights v{version} ({per}/category, greedy): {} total {total:.3}, SPL {spl:.3}",
+                                q.rates.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / ")
                             );
                             let _ = writeln!(
                                 f,
-                                "{elapsed:.1},{version},{},{total:.4}",
-                                rates.iter().map(|r| format!("{r:.4}")).collect::<Vec<_>>().join(",")
+                                "{elapsed:.1},{version},{},{total:.4},{spl:.4}",
+                                q.rates.iter().map(|r| format!("{r:.4}")).collect::<Vec<_>>().join(",")
                             );
                         }
                         Err(e) => tracing::warn!("periodic evaluation failed: {e:#}"),

@@ -210,7 +210,7 @@ fn replay_learner_and_actors_train_and_survive_faults() {
     let row = table.lines().nth(2).expect("a Table I row");
     let version: u64 = row.trim_start_matches("| ").split(' ').next().unwrap().parse().unwrap();
     assert!(version > 0, "{table}");
-    assert_eq!(row.matches('|').count(), 8, "version, five categories and total: {row}");
+    assert_eq!(row.matches('|').count(), 9, "version, five categories, total and SPL: {row}");
 
     // 2. SIGKILL actor 0: actor 1 goes on.
     let acked0 = counter(a0p, "transitions_acked").unwrap();

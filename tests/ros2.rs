@@ -302,6 +302,58 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     }
 }
 
+/// A base that holds each Twist for the whole interval, nothing enforcing the mask (`escape
+/// ros2 sim --base hold`): the node's commands are safe to hold, so no episode collides,
+/// and each ends as `escape eval --base hold` says, step for step.
+#[test]
+fn through_the_bus_a_base_that_holds_each_twist_never_collides() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(101);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &["--use-sim-time"]);
+    let sim_json = dir.path().join("sim.json");
+    let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["ros2", "sim", "--per-category", "4", "--base", "hold", "--domain-id", &d.to_string()])
+        .args(["--json", sim_json.to_str().unwrap()])
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&sim.stdout);
+    assert!(
+        sim.status.success(),
+        "escape ros2 sim --base hold failed:\n{stdout}\n{}\nnode:\n{}",
+        String::from_utf8_lossy(&sim.stderr),
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    assert!(stop(node).success());
+    let eval_json = dir.path().join("eval.json");
+    let eval = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--checkpoint", "checkpoints/ours-families/actor.weights", "--policy-mode", "greedy"])
+        .args(["--per-category", "4", "--base", "hold", "--json", eval_json.to_str().unwrap()])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (sim, eval) = (read(&sim_json), read(&eval_json));
+    let sim_results = sim["results"].as_array().unwrap();
+    let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
+    assert_eq!(sim_results.len(), 20);
+    assert_eq!(sim["not_answered"], 0);
+    assert_eq!(sim["report"]["collision"], 0.0, "{}", sim["report"]);
+    for (a, b) in sim_results.iter().zip(eval_results) {
+        assert_ne!(a["outcome"], "collision", "episode {}", a["episode"]);
+        assert_eq!((&a["outcome"], &a["steps"]), (&b["outcome"], &b["steps"]), "episode {}", a["episode"]);
+    }
+    assert!(sim["report"]["spl"].as_f64().is_some(), "SPL is reported: {}", sim["report"]);
+}
+
 #[test]
 fn on_the_wall_clock_the_node_decides_every_interval_repeats_between_and_stops_when_the_scan_goes_stale() {
     if !cyclone() {

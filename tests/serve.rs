@@ -146,6 +146,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
         stochastic: false,
         seq: 1,
         mode: ActMode::Greedy as i32,
+        ..Default::default()
     };
     let mut nan = good.clone();
     nan.target.as_mut().unwrap().y = f32::NAN;

@@ -369,22 +369,30 @@ pub fn policy_beside(
 }
 
 /// The network of run config `run` (read from `file`, for the weights `weights`), refused
-/// when its simulator sections differ from the config in effect.
+/// when what shapes the network's observations and actions differs from the config in
+/// effect: the robot and the action set, the lidar's beams and ranges (the scan's encoding),
+/// the target's distance scale. Sensor noise and dropout, target noise and the mask margin
+/// are conditions of an evaluation, not of the network: they may differ (an evaluation
+/// under noise names them in its tables).
 pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> Result<PolicyConfig> {
+    let (a, b) = (&run.lidar, &config.lidar);
     let differ: Vec<&str> = [
-        ("robot", run.robot != config.robot),
-        ("lidar", run.lidar != config.lidar),
-        ("actions", run.actions != config.actions),
-        ("mask", run.mask != config.mask),
-        ("observation", run.observation != config.observation),
+        ("[robot]", run.robot != config.robot),
+        (
+            "[lidar] beams/range_min/range_max",
+            (a.beams, a.range_min, a.range_max) != (b.beams, b.range_min, b.range_max),
+        ),
+        ("[actions]", run.actions != config.actions),
+        ("[observation] distance_scale", run.observation.distance_scale != config.observation.distance_scale),
     ]
     .into_iter()
     .filter_map(|(name, d)| d.then_some(name))
     .collect();
     if !differ.is_empty() {
         bail!(
-            "{weights}: the run config beside it, {file}, differs from the config in effect in [{}]; pass --config {file}",
-            differ.join("], [")
+            "{weights}: the run config beside it, {file}, differs from the config in effect in {}, which shape \
+             the network's observations and actions; pass --config {file}",
+            differ.join(", ")
         );
     }
     Ok(run.policy.clone())

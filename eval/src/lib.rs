@@ -11,6 +11,7 @@
 //! whatever the number of threads.
 
 pub mod bench;
+pub mod efficiency;
 pub mod episodes;
 pub mod files;
 pub mod mcap_log;

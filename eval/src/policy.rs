@@ -71,20 +71,37 @@ pub fn load_policy(path: &std::path::Path, config: &Config) -> Result<escape_pol
     Ok(policy)
 }
 
+/// What a quick evaluation of one set of weights gives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuickEval {
+    pub version: u64,
+    /// Greedy success per category, in Table I's order.
+    pub rates: Vec<f64>,
+    /// Greedy SPL over every episode with a reference path ([`crate::efficiency`]).
+    pub spl: Option<f64>,
+}
+
+impl QuickEval {
+    /// The mean of the per-category rates (the categories have equal episode counts).
+    pub fn total(&self) -> f64 {
+        self.rates.iter().sum::<f64>() / self.rates.len().max(1) as f64
+    }
+}
+
 /// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
-/// `per_category` episodes per category of the test set, on one thread: (weights version,
-/// success rate per category in Table I's order).
+/// `per_category` episodes per category of the test set, on one thread.
 pub fn quick_eval(
     config: &Config,
     policy: &escape_policy::PolicyConfig,
     path: &std::path::Path,
     per_category: usize,
-) -> Result<(u64, Vec<f64>)> {
+) -> Result<QuickEval> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     eval_weights(config, policy, &bytes, per_category, 1, None)
 }
 
-/// Greedy success per category (Table I's order) of actor weights `bytes`, and their version.
+/// Greedy success per category (Table I's order) and SPL of actor weights `bytes`, and
+/// their version.
 /// With `mcap`, the first episode of each category is logged to `<mcap>/v<version>.mcap`
 /// (Foxglove), so that a follower leaves a log per evaluated version.
 pub fn eval_weights(
@@ -94,7 +111,7 @@ pub fn eval_weights(
     per_category: usize,
     threads: usize,
     mcap: Option<&std::path::Path>,
-) -> Result<(u64, Vec<f64>)> {
+) -> Result<QuickEval> {
     let actions = ActionSet::new(&config.robot, &config.actions);
     let footprint = Footprint::from_config(&config.robot);
     let shape = escape_config::shape_of(config);
@@ -112,7 +129,10 @@ pub fn eval_weights(
             traces.lock().unwrap_or_else(|p| p.into_inner()).push(t);
         }
     };
-    let results = evaluate(&make, &work, threads, &traced, &keep);
+    let mut results = evaluate(&make, &work, threads, &traced, &keep);
+    let step_length = config.robot.v_max * config.actions.dt;
+    let refs = crate::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
+    crate::efficiency::attach(&mut results, &refs);
     if let Some(dir) = mcap {
         let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
         traces.sort_by_key(|t| t.result.episode);
@@ -128,7 +148,8 @@ pub fn eval_weights(
             of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64
         })
         .collect();
-    Ok((version, rates))
+    let spl = crate::report::summarize("policy", &results).spl;
+    Ok(QuickEval { version, rates, spl })
 }
 
 /// A table column of a trained policy: its name, the policy, its temperature (None = greedy).

@@ -11,6 +11,9 @@ pub struct CategoryStats {
     pub category: String,
     pub episodes: usize,
     pub success: f64,
+    /// SPL over the group's episodes with a reference path (None: none has one).
+    #[serde(default)]
+    pub spl: Option<f64>,
 }
 
 /// Everything the tables say about one method.
@@ -33,6 +36,25 @@ pub struct MethodReport {
     /// Mean steps and driven length of the successful episodes.
     pub mean_steps: Option<f64>,
     pub mean_path_length: Option<f64>,
+    /// SPL (success weighted by path length) over the episodes with a reference path
+    /// ([`crate::efficiency`]); None when no episode has one.
+    #[serde(default)]
+    pub spl: Option<f64>,
+    /// Mean steps per step of the reference path at v_max, over the successes with one.
+    #[serde(default)]
+    pub time_ratio: Option<f64>,
+    /// Episodes with no reference path (no collision-free path exists), left out of SPL.
+    #[serde(default)]
+    pub no_reference: usize,
+}
+
+/// Mean of the values `f` gives (None when it gives none).
+fn mean_of<'a>(
+    rs: impl Iterator<Item = &'a EpisodeResult>,
+    f: impl Fn(&EpisodeResult) -> Option<f64>,
+) -> Option<f64> {
+    let (sum, n) = rs.filter_map(f).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
 }
 
 /// Summarises one method's results.
@@ -47,6 +69,7 @@ pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
                 category: g,
                 episodes: rs.len(),
                 success: rs.iter().filter(|r| r.success()).count() as f64 / rs.len() as f64,
+                spl: mean_of(rs.iter().copied(), EpisodeResult::spl),
             }
         })
         .collect();
@@ -69,6 +92,9 @@ pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
         no_path: frac(&|r| r.outcome.is_none()),
         mean_steps: mean(&|r| r.steps as f64),
         mean_path_length: mean(&|r| r.path_length as f64),
+        spl: mean_of(results.iter(), EpisodeResult::spl),
+        time_ratio: mean_of(results.iter(), EpisodeResult::time_ratio),
+        no_reference: results.iter().filter(|r| r.reference_length.is_none()).count(),
     }
 }
 
@@ -111,6 +137,22 @@ fn group_order<'a>(names: impl Iterator<Item = impl Iterator<Item = &'a str>>) -
 
 /// Table I: success per category (rows) for every method (columns).
 pub fn table_i(reports: &[MethodReport]) -> String {
+    per_group_table(reports, &|x| Some(x.success), &|r| Some(r.total))
+}
+
+/// Table I's layout for SPL: SPL per category (rows) for every method (columns).
+pub fn table_spl(reports: &[MethodReport]) -> String {
+    per_group_table(reports, &|x| x.spl, &|r| r.spl)
+}
+
+/// A row per group, a column per method, `cell` of each group's stats and `total` of each
+/// method in the last row ("–" where there is none).
+fn per_group_table(
+    reports: &[MethodReport],
+    cell: &dyn Fn(&CategoryStats) -> Option<f64>,
+    total: &dyn Fn(&MethodReport) -> Option<f64>,
+) -> String {
+    let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
     let mut s = String::from("| category |");
     for r in reports {
         s += &format!(" {} |", r.name);
@@ -126,7 +168,7 @@ pub fn table_i(reports: &[MethodReport]) -> String {
             match r.per_category.iter().find(|x| x.category == c) {
                 Some(x) => {
                     any = true;
-                    row += &format!(" {:.3} |", x.success);
+                    row += &format!(" {} |", fmt(cell(x)));
                 }
                 None => row += " – |",
             }
@@ -138,7 +180,7 @@ pub fn table_i(reports: &[MethodReport]) -> String {
     }
     let mut row = String::from("| **total** |");
     for r in reports {
-        row += &format!(" **{:.3}** |", r.total);
+        row += &format!(" **{}** |", fmt(total(r)));
     }
     s + &row + "\n"
 }
@@ -147,17 +189,19 @@ pub fn table_i(reports: &[MethodReport]) -> String {
 pub fn table_ii(reports: &[MethodReport]) -> String {
     let opt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
     let mut s = String::from(
-        "| method | planning | control | total | paper total | collision | stuck | timeout | no path | mean steps | mean path (m) |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| method | planning | control | total | paper total | SPL | time ratio | collision | stuck | timeout | no path | mean steps | mean path (m) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in reports {
         s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
+            "| {} | {} | {} | {:.3} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
             r.name,
             opt(r.planning),
             opt(r.control),
             r.total,
             opt(paper_total(&r.name)),
+            opt(r.spl),
+            r.time_ratio.map_or("–".into(), |v| format!("{v:.2}")),
             r.collision,
             r.stuck,
             r.timeout,
@@ -204,6 +248,8 @@ mod tests {
             steps: 10,
             path_length: 1.0,
             total_reward: 0.0,
+            reference_length: Some(0.5),
+            reference_steps: Some(4),
         }
     }
 
@@ -225,7 +271,15 @@ mod tests {
         assert_eq!(m.per_category[1].success, 0.5);
         let t = table_i(std::slice::from_ref(&m));
         assert!(t.contains("| simple | 0.500 |") && t.contains("**0.500**"), "{t}");
-        let t2 = table_ii(&[m]);
-        assert!(t2.contains("| ros-nav@0.20 | 0.750 | 0.667 | 0.500 | 0.203 |"), "{t2}");
+        // Two successes of path 1.0 m against a 0.5 m reference: SPL (0.5 + 0 + 0 + 0.5) / 4;
+        // 10 steps each against 4: time ratio 2.5.
+        assert_eq!(m.spl, Some(0.25));
+        assert_eq!(m.time_ratio, Some(2.5));
+        assert_eq!(m.per_category[0].spl, Some(0.25));
+        assert_eq!(m.no_reference, 0);
+        let t2 = table_ii(std::slice::from_ref(&m));
+        assert!(t2.contains("| ros-nav@0.20 | 0.750 | 0.667 | 0.500 | 0.203 | 0.250 | 2.50 |"), "{t2}");
+        let t3 = table_spl(&[m]);
+        assert!(t3.contains("| simple | 0.250 |") && t3.contains("**0.250**"), "{t3}");
     }
 }

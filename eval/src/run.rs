@@ -25,11 +25,29 @@ pub struct EpisodeResult {
     pub path_length: f32,
     /// Sum of the rewards.
     pub total_reward: f32,
+    /// Length of the episode's reference path, m ([`crate::efficiency`]); None when it has
+    /// none (no collision-free path) or none was computed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_length: Option<f32>,
+    /// Control intervals the reference path needs at v_max.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_steps: Option<u32>,
 }
 
 impl EpisodeResult {
     pub fn success(&self) -> bool {
         self.outcome == Some(Outcome::Success)
+    }
+
+    /// This episode's SPL term, `S · l / max(l, p)`; None without a reference path.
+    pub fn spl(&self) -> Option<f64> {
+        crate::efficiency::spl_term(self.success(), self.reference_length, self.path_length)
+    }
+
+    /// Steps taken per step of the reference path at v_max, for a success with a reference.
+    pub fn time_ratio(&self) -> Option<f64> {
+        (self.success()).then_some(())?;
+        Some(self.steps as f64 / self.reference_steps?.max(1) as f64)
     }
 }
 
@@ -59,10 +77,61 @@ pub struct EpisodeTrace {
     pub planned_path: Option<Vec<glam::Vec2>>,
 }
 
-/// The simulator twice: masked execution and whole-interval execution.
+/// How the simulated robot executes what a method answers.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Base {
+    /// The simulator's own robot: an action index, stopped at its last safe sub-step when
+    /// the method is masked (what training sees).
+    #[default]
+    Masked,
+    /// A real base: the velocity command ([`Method::command`]) held until the next one,
+    /// which arrives `latency` seconds into its interval; nothing enforces the mask and a
+    /// collision ends the episode ([`escape_sim::Env::step_command`]). The masked methods'
+    /// commands take their safe fraction from the scan with
+    /// [`escape_sim::ActionSet::latency_margin`] of the previous command more margin, as
+    /// `escape serve --hold-latency` does.
+    Hold { latency: f32 },
+    /// As `Hold`, but each command is the chosen action at full speed — what `escape serve`
+    /// answered before its commands were made safe to hold: the "before" of docs/SERVING.md.
+    HoldRaw { latency: f32 },
+}
+
+impl std::fmt::Display for Base {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Base::Masked => write!(f, "masked"),
+            Base::Hold { latency } if *latency > 0.0 => write!(f, "hold (latency {:.0} ms)", latency * 1e3),
+            Base::Hold { .. } => write!(f, "hold"),
+            Base::HoldRaw { latency } => {
+                write!(f, "hold-raw (full-speed commands, latency {:.0} ms)", latency * 1e3)
+            }
+        }
+    }
+}
+
+/// `--base` of `escape eval` and `escape ros2 sim`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BaseArg {
+    Masked,
+    Hold,
+    HoldRaw,
+}
+
+impl BaseArg {
+    pub fn base(self, latency: f32) -> Base {
+        match self {
+            BaseArg::Masked => Base::Masked,
+            BaseArg::Hold => Base::Hold { latency },
+            BaseArg::HoldRaw => Base::HoldRaw { latency },
+        }
+    }
+}
+
+/// The simulator twice: masked execution and whole-interval execution, and the base model.
 pub struct Specs {
     pub masked: Arc<EnvSpec>,
     pub unmasked: Arc<EnvSpec>,
+    pub base: Base,
 }
 
 impl Specs {
@@ -71,7 +140,13 @@ impl Specs {
         m.mask.enforce = true;
         let mut u = config.clone();
         u.mask.enforce = false;
-        Ok(Self { masked: EnvSpec::new(m)?, unmasked: EnvSpec::new(u)? })
+        Ok(Self { masked: EnvSpec::new(m)?, unmasked: EnvSpec::new(u)?, base: Base::Masked })
+    }
+
+    /// The same simulator with another base model.
+    pub fn with_base(mut self, base: Base) -> Result<Self, escape_sim::ConfigError> {
+        self.base = base;
+        Ok(self)
     }
 }
 
@@ -99,6 +174,8 @@ pub fn run_episode(
         steps: 0,
         path_length: 0.0,
         total_reward: 0.0,
+        reference_length: None,
+        reference_steps: None,
     };
     let mut obs = match env.reset(Arc::clone(world), episode.start, episode.target) {
         Ok(o) => o,
@@ -125,9 +202,29 @@ pub fn run_episode(
         return (result, tr);
     }
     let mut last = env.pose();
+    let mut prev = escape_sim::Action { w: 0.0, v: 0.0 };
     loop {
         let action = method.act(&env, &obs);
-        let step = match env.step(action) {
+        let stepped = match specs.base {
+            Base::Masked => env.step(action),
+            Base::Hold { .. } | Base::HoldRaw { .. } if action >= env.spec().actions.len() => {
+                Err(escape_sim::SimError::InvalidAction { index: action, count: env.spec().actions.len() })
+            }
+            Base::Hold { latency } => {
+                let cmd = method.command(&env, action, prev, latency);
+                let r = env.step_command(cmd, prev, latency);
+                prev = cmd;
+                r
+            }
+            Base::HoldRaw { latency } => {
+                let full = env.spec().actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
+                let cmd = if env.mask().all_invalid() { escape_sim::Action { w: 0.0, v: 0.0 } } else { full };
+                let r = env.step_command(cmd, prev, latency);
+                prev = cmd;
+                r
+            }
+        };
+        let step = match stepped {
             Ok(s) => s,
             Err(_) => {
                 // A method that names no valid action has failed the episode.

@@ -17,6 +17,7 @@ fuzz_target!(|data: &[u8]| {
     let ranges: Vec<f32> = data[22.min(data.len())..].chunks_exact(4).map(|c| f32_at(c, 0)).collect();
     let scan = LaserScan {
         angle_min: f32_at(data, 6),
+        angle_max: 0.0,
         angle_increment: f32_at(data, 10),
         range_min: f32_at(data, 14),
         range_max: if data.len() >= 22 { f32_at(data, 18) } else { 10.0 },

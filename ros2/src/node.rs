@@ -60,6 +60,21 @@ pub struct NodeArgs {
     /// Serve Prometheus metrics on this address (GET /metrics).
     #[arg(long)]
     pub metrics: Option<String>,
+    /// Once the policy has reached the goal's position, turn in place (masked, so safely)
+    /// until the heading is within this many radians of the goal's yaw (Nav2's default
+    /// yaw_goal_tolerance is 0.25).
+    #[arg(long, default_value_t = 0.25)]
+    pub yaw_goal_tolerance: f64,
+    /// Ignore the goal's yaw: the goal is reached when its position is (the status says so).
+    #[arg(long)]
+    pub ignore_goal_yaw: bool,
+    /// The goal's position is reached within this distance, metres; 0 = when the robot's
+    /// footprint covers the goal's with IoU >= reward.success_iou (the simulator's success,
+    /// about 0.09 m at the goal's heading).
+    #[arg(long, default_value_t = 0.0)]
+    pub xy_goal_tolerance: f64,
+    #[command(flatten)]
+    pub safety: escape_serve::SafetyArgs,
     #[command(flatten)]
     pub bus: BusArgs,
 }
@@ -74,6 +89,12 @@ impl NodeArgs {
                 "odom_timeout" => self.odom_timeout = param(&name, &value)?,
                 "temperature" => self.temperature = param(&name, &value)?,
                 "repeat_hz" => self.repeat_hz = param(&name, &value)?,
+                "hold_latency" => self.safety.hold_latency = param(&name, &value)?,
+                "yaw_goal_tolerance" => self.yaw_goal_tolerance = param(&name, &value)?,
+                "xy_goal_tolerance" => self.xy_goal_tolerance = param(&name, &value)?,
+                "ignore_goal_yaw" => self.ignore_goal_yaw = param(&name, &value)?,
+                "min_valid_fraction" => self.safety.min_valid_fraction = param(&name, &value)?,
+                "min_beams" => self.safety.min_beams = param(&name, &value)?,
                 "checkpoint" => self.checkpoint = Some(PathBuf::from(value)),
                 "mode" => {
                     self.mode = <ServeMode as clap::ValueEnum>::from_str(&value, true)
@@ -81,8 +102,9 @@ impl NodeArgs {
                 }
                 _ => bail!(
                     "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
-                     odom_timeout, temperature, repeat_hz, checkpoint, mode, odom_frame, base_frame, domain_id, \
-                     scan_qos, odom_qos, goal_qos)"
+                     odom_timeout, temperature, repeat_hz, hold_latency, min_valid_fraction, min_beams, \
+                     yaw_goal_tolerance, xy_goal_tolerance, ignore_goal_yaw, checkpoint, \
+                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos)"
                 ),
             }
         }
@@ -92,6 +114,16 @@ impl NodeArgs {
         if self.repeat_hz > 0.0 && self.use_sim_time {
             bail!("--repeat-hz is for the wall clock: with --use-sim-time the node answers each scan once");
         }
+        if !(self.yaw_goal_tolerance.is_finite() && self.yaw_goal_tolerance > 0.0) {
+            bail!("--yaw-goal-tolerance {}: must be a positive number of radians", self.yaw_goal_tolerance);
+        }
+        if !(self.xy_goal_tolerance.is_finite() && self.xy_goal_tolerance >= 0.0) {
+            bail!(
+                "--xy-goal-tolerance {}: must be 0 (the footprint rule) or a positive distance",
+                self.xy_goal_tolerance
+            );
+        }
+        self.safety.validate()?;
         for (flag, v) in [("--scan-timeout", self.scan_timeout), ("--odom-timeout", self.odom_timeout)] {
             if !(v.is_finite() && v > 0.0) {
                 bail!("{flag} {v}: must be a positive number of seconds");
@@ -154,8 +186,9 @@ struct Received<T> {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Status {
     /// Per control interval: acting, no_goal, no_scan, stale_scan, no_odom, stale_odom,
-    /// refused (serve refused the scan or the target: `detail` names the field), all_masked,
-    /// reached; between intervals (no Twist with them): new_goal
+    /// refused (serve refused the scan or the target: `detail` names the field), blind (the
+    /// scan cannot be driven on: `detail` says why), all_masked, aligning (at the goal's
+    /// position, turning to its yaw), reached; between intervals (no Twist with them): new_goal
     /// when a goal is accepted, goal_refused when one is not; last: shutdown.
     pub state: &'static str,
     /// Why, for the states that have a reason (a refused input names its field).
@@ -196,6 +229,10 @@ pub struct NodeCounters {
     pub refused_goals: AtomicU64,
     pub stale: AtomicU64,
     pub all_masked: AtomicU64,
+    /// Intervals whose scan was blind (state `blind`).
+    pub blind: AtomicU64,
+    /// Intervals spent turning to the goal's yaw (state `aligning`).
+    pub aligning: AtomicU64,
     pub reached: AtomicU64,
     /// Sim time: acted on odometry older than the scan (it did not come in time).
     pub odom_behind: AtomicU64,
@@ -216,6 +253,8 @@ impl NodeCounters {
             ("refused_goals".into(), g(&self.refused_goals)),
             ("stale_inputs".into(), g(&self.stale)),
             ("all_masked".into(), g(&self.all_masked)),
+            ("blind_scans".into(), g(&self.blind)),
+            ("aligning".into(), g(&self.aligning)),
             ("goals_reached".into(), g(&self.reached)),
             ("odometry_behind".into(), g(&self.odom_behind)),
         ]
@@ -227,6 +266,10 @@ pub struct Controller {
     server: Arc<Server>,
     footprint: Footprint,
     success_iou: f32,
+    /// None: the goal's yaw is ignored (--ignore-goal-yaw).
+    yaw_tolerance: Option<f64>,
+    /// 0: the footprint IoU rule.
+    xy_tolerance: f64,
     dt: f64,
     odom_frame: String,
     base_frame: String,
@@ -240,6 +283,8 @@ pub struct Controller {
     reached: bool,
     /// Sim time: the stamp of the last scan acted on.
     last_acted: Option<f64>,
+    /// The last Twist decided (what the base is executing: `ActRequest.previous_*`).
+    last_cmd: Twist,
     seq: u64,
     pub counters: Arc<NodeCounters>,
 }
@@ -254,6 +299,8 @@ impl Controller {
             server,
             footprint: Footprint::from_config(&config.robot),
             success_iou: config.reward.success_iou,
+            yaw_tolerance: (!args.ignore_goal_yaw).then_some(args.yaw_goal_tolerance),
+            xy_tolerance: args.xy_goal_tolerance,
             dt: config.actions.dt as f64,
             odom_frame: args.bus.odom_frame.clone(),
             base_frame: args.bus.base_frame.clone(),
@@ -266,6 +313,7 @@ impl Controller {
             goal_stamp: None,
             reached: false,
             last_acted: None,
+            last_cmd: Twist::default(),
             seq: 0,
             counters: Arc::default(),
         }
@@ -395,6 +443,7 @@ impl Controller {
         let c = Arc::clone(&self.counters);
         c.ticks.fetch_add(1, Ordering::Relaxed);
         let (twist, status) = self.decide_inner(now);
+        self.last_cmd = twist.clone();
         if let Some(s) = &self.scan
             && self.sim_time
         {
@@ -404,6 +453,8 @@ impl Controller {
             "acting" => c.actions.fetch_add(1, Ordering::Relaxed),
             "stale_scan" | "stale_odom" => c.stale.fetch_add(1, Ordering::Relaxed),
             "all_masked" => c.all_masked.fetch_add(1, Ordering::Relaxed),
+            "blind" => c.blind.fetch_add(1, Ordering::Relaxed),
+            "aligning" => c.aligning.fetch_add(1, Ordering::Relaxed),
             "refused" => c.refused_inputs.fetch_add(1, Ordering::Relaxed),
             _ => 0,
         };
@@ -444,13 +495,62 @@ impl Controller {
         }
         let robot = odom.msg.0;
         let target = robot.relative(&goal);
-        if self.reached || self.footprint.iou(&robot.sim(), &goal.sim()) >= self.success_iou {
+        let at_position = if self.xy_tolerance > 0.0 {
+            target.x.hypot(target.y) <= self.xy_tolerance
+        } else {
+            self.footprint.iou(&robot.sim(), &goal.sim()) >= self.success_iou
+        };
+        if self.reached || at_position {
+            match self.yaw_tolerance {
+                Some(tol) if !self.reached && target.yaw.abs() > tol => {
+                    // At the position, not yet at the heading: turn in place, masked.
+                    let mut st =
+                        self.status("aligning", format!("yaw error {:.3} rad (tolerance {tol})", target.yaw));
+                    st.target = Some(target);
+                    return match self.server.turn_in_place(&proto_scan(&scan.msg), target.yaw as f32) {
+                        Err(e) => {
+                            st.state = "refused";
+                            st.detail = e.message().to_string();
+                            (zero, st)
+                        }
+                        Ok(r) if r.blind => {
+                            st.state = "blind";
+                            st.detail = r.blind_reason;
+                            (zero, st)
+                        }
+                        Ok(r) => {
+                            st.masked = r.mask.iter().filter(|m| **m <= 0.0).count() as u32;
+                            if r.all_masked {
+                                st.detail += "; the turn is masked: waiting";
+                                return (zero, st);
+                            }
+                            st.action = Some(r.action);
+                            st.linear_x = r.linear_x as f64;
+                            st.angular_z = r.angular_z as f64;
+                            (Twist::new(r.linear_x as f64, r.angular_z as f64), st)
+                        }
+                    };
+                }
+                _ => {}
+            }
             if !self.reached {
                 self.counters.reached.fetch_add(1, Ordering::Relaxed);
-                tracing::info!("goal reached at ({:.2}, {:.2})", goal.x, goal.y);
+                tracing::info!(
+                    "goal reached at ({:.2}, {:.2}), yaw error {:.3} rad{}",
+                    goal.x,
+                    goal.y,
+                    target.yaw,
+                    if self.yaw_tolerance.is_none() { " (yaw ignored: --ignore-goal-yaw)" } else { "" }
+                );
             }
             self.reached = true;
-            let mut s = self.status("reached", "the robot covers the goal; waiting for a new one".into());
+            let detail = match self.yaw_tolerance {
+                Some(_) => "the robot is at the goal's position and heading; waiting for a new one",
+                None => {
+                    "the robot covers the goal's position (its yaw is ignored: --ignore-goal-yaw); waiting for a new one"
+                }
+            };
+            let mut s = self.status("reached", detail.into());
             s.target = Some(target);
             return (zero, s);
         }
@@ -461,6 +561,8 @@ impl Controller {
             stochastic: false,
             seq: self.seq,
             mode: pb::ActMode::Default as i32,
+            previous_linear_x: self.last_cmd.linear.x as f32,
+            previous_angular_z: self.last_cmd.angular.z as f32,
         };
         let mut st = self.status("acting", String::new());
         st.target = Some(target);
@@ -473,6 +575,11 @@ impl Controller {
             Ok(r) => {
                 st.masked = r.mask.iter().filter(|m| **m <= 0.0).count() as u32;
                 st.weights_version = r.weights_version;
+                if r.blind {
+                    st.state = "blind";
+                    st.detail = r.blind_reason;
+                    return (zero, st);
+                }
                 if r.all_masked {
                     st.state = "all_masked";
                     st.detail = "every action is masked: the robot cannot move without touching".into();
@@ -516,8 +623,14 @@ impl Throttle {
 pub fn run_node(args: NodeArgs, config: &Config) -> Result<()> {
     let args = args.resolve()?;
     escape_proto::service::init_logs_or(crate::LOG_FILTER);
-    let server =
-        Server::with_mode(config, args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
+    let server = Server::with_mode(
+        config,
+        args.method,
+        args.checkpoint.as_deref(),
+        args.mode,
+        args.temperature,
+        args.safety,
+    )?;
     let rt = escape_proto::service::runtime()?;
     rt.block_on(node_loop(args, config, server))
 }
@@ -723,7 +836,15 @@ mod tests {
         static SERVER: std::sync::OnceLock<Arc<Server>> = std::sync::OnceLock::new();
         let config = Config::load(None, &[]).unwrap();
         Arc::clone(SERVER.get_or_init(|| {
-            Server::with_mode(&config, escape_policy::Method::Ours, None, ServeMode::Greedy, 1.0).unwrap()
+            Server::with_mode(
+                &config,
+                escape_policy::Method::Ours,
+                None,
+                ServeMode::Greedy,
+                1.0,
+                Default::default(),
+            )
+            .unwrap()
         }))
     }
 
@@ -743,9 +864,12 @@ mod tests {
         use proptest::test_runner::{Config as Cases, TestCaseError, TestRunner};
         let config = Config::load(None, &[]).unwrap();
         let acted = AtomicU64::new(0);
+        // Half the scans cover the whole turn with plausible readings (a real lidar: the
+        // node should act on those), the rest any beam count and increment (blind or all
+        // masked where they leave the robot's surroundings unknown).
         let inputs = (
-            (f32s(-4.0..4.0), f32s(-0.0175..0.0175), f32s(0.0..0.1), f32s(4.0..12.0)),
-            proptest::collection::vec(f32s(0.6..8.0), 0..360),
+            (f32s(-4.0..4.0), f32s(-0.0175..0.0175), f32s(0.0..0.1), f32s(8.0..12.0)),
+            proptest::collection::vec(f32s(0.6..8.0), 0..720),
             proptest::array::uniform6(f64s()),
             proptest::array::uniform6(f64s()),
             proptest::sample::select(vec!["odom", "base_link", "map", "", "/odom"]),
@@ -778,6 +902,12 @@ mod tests {
                     let _ = c.on_goal(PoseStamped { header, pose: p(goal) });
                     let header =
                         msgs::Header { stamp: msgs::Time::from_secs(stamp), frame_id: String::new() };
+                    let full_turn = sim_time == (ranges.len() % 2 == 0);
+                    let inc = if full_turn && ranges.len() >= 180 {
+                        std::f32::consts::TAU / ranges.len() as f32 * if inc < 0.0 { -1.0 } else { 1.0 }
+                    } else {
+                        inc
+                    };
                     let scan = LaserScan {
                         header,
                         angle_min,
@@ -795,7 +925,7 @@ mod tests {
                     if !all.iter().all(|v| v.is_finite()) {
                         return Err(TestCaseError::fail(format!("{tw:?}")));
                     }
-                    if st.state == "acting" {
+                    if st.state == "acting" || st.state == "aligning" {
                         acted.fetch_add(1, Ordering::Relaxed);
                     } else if !tw.is_zero() {
                         return Err(TestCaseError::fail(format!("{st:?} {tw:?}")));
@@ -877,6 +1007,79 @@ mod tests {
         c.on_scan(scan(3.0, 2.5), later);
         assert_eq!(c.decide(later).1.state, "stale_odom");
         assert!(c.counters.stale.load(Ordering::Relaxed) >= 2);
+    }
+
+    /// REP 117: a scan of NaN, of zeros, of -1 or of one beam stops the robot with a
+    /// `blind` state that says why, counted; a good scan afterwards acts again.
+    #[test]
+    fn blind_scans_stop_the_robot_and_say_why() {
+        let mut c = controller(&[]);
+        let t = Instant::now();
+        c.on_goal(goal("odom", 2.0, 0.0, 0.0)).unwrap();
+        c.on_odom(odom(0.0, 0.0, 0.0, 0.0), t).unwrap();
+        for (what, value, beams) in
+            [("NaN", f32::NAN, 360), ("zeros", 0.0, 360), ("-1", -1.0, 360), ("one beam", 2.0, 1)]
+        {
+            let mut s = scan(value, 0.0);
+            s.ranges.truncate(beams);
+            if beams == 1 {
+                s.angle_max = s.angle_min;
+            }
+            c.on_scan(s, t);
+            let (tw, st) = c.decide(t);
+            assert!(tw.is_zero(), "{what}: {tw:?}");
+            assert_eq!(st.state, "blind", "{what}: {st:?}");
+            assert!(!st.detail.is_empty(), "{what}");
+        }
+        assert_eq!(c.counters.blind.load(Ordering::Relaxed), 4);
+        // An angle_max that contradicts the increment: the readings' angles are unknown.
+        let mut s = scan(3.0, 0.0);
+        s.angle_max = 0.5;
+        c.on_scan(s, t);
+        let (tw, st) = c.decide(t);
+        assert!(tw.is_zero() && st.state == "blind" && st.detail.contains("angle_max"), "{st:?}");
+        c.on_scan(scan(3.0, 0.0), t);
+        assert_eq!(c.decide(t).1.state, "acting");
+    }
+
+    /// At the goal's position the node turns in place to its yaw (masked, never past it),
+    /// then reports reached; with --ignore-goal-yaw it reports reached at once and says so.
+    #[test]
+    fn the_goal_yaw_is_met_by_turning_in_place() {
+        let mut c = controller(&[]);
+        let t = Instant::now();
+        // At the goal's position, 1.2 rad off its heading.
+        c.on_goal(goal("odom", 0.0, 0.0, 1.2)).unwrap();
+        c.on_odom(odom(0.0, 0.0, 0.0, 0.0), t).unwrap();
+        c.on_scan(scan(3.0, 0.0), t);
+        let (tw, st) = c.decide(t);
+        assert_eq!(st.state, "aligning", "{st:?}");
+        assert_eq!(st.action, Some(0), "turning left towards +1.2 rad");
+        assert!(tw.linear.x == 0.0 && tw.angular.z > 0.0, "{tw:?}");
+        // Held for the interval it turns no farther than the heading error.
+        assert!(tw.angular.z * c.dt() <= 1.2 + 1e-6, "{tw:?}");
+        // 0.1 rad off (within the default 0.25): reached.
+        c.on_odom(odom(0.0, 0.0, 1.1, 0.5), t).unwrap();
+        let (tw, st) = c.decide(t);
+        assert!(tw.is_zero());
+        assert_eq!(st.state, "reached", "{st:?}");
+        // Near the heading the turn is slowed not to overshoot: 0.3 rad off with a tight tolerance.
+        let mut c = controller(&["--yaw-goal-tolerance", "0.05"]);
+        c.on_goal(goal("odom", 0.0, 0.0, -0.3)).unwrap();
+        c.on_odom(odom(0.0, 0.0, 0.0, 0.0), t).unwrap();
+        c.on_scan(scan(3.0, 0.0), t);
+        let (tw, st) = c.decide(t);
+        assert_eq!((st.state, st.action), ("aligning", Some(1)));
+        assert!((tw.angular.z * c.dt() + 0.3).abs() < 1e-3, "turns exactly the 0.3 rad left: {tw:?}");
+        // The yaw ignored: reached at the position, and the status says the yaw is ignored.
+        let mut c = controller(&["--ignore-goal-yaw"]);
+        c.on_goal(goal("odom", 0.0, 0.0, 1.2)).unwrap();
+        c.on_odom(odom(0.0, 0.0, 0.0, 0.0), t).unwrap();
+        c.on_scan(scan(3.0, 0.0), t);
+        let (tw, st) = c.decide(t);
+        assert!(tw.is_zero());
+        assert_eq!(st.state, "reached");
+        assert!(st.detail.contains("ignore-goal-yaw"), "{st:?}");
     }
 
     #[test]

@@ -40,6 +40,22 @@ pub struct SimArgs {
     /// episode is counted as not answered and the next one starts.
     #[arg(long, default_value_t = 20)]
     pub max_idle: u32,
+    /// How the simulated robot executes the node's Twists: `masked` drives the action each
+    /// Twist is for and stops it at its last safe sub-step, as training does; `hold`
+    /// behaves like a real base — each Twist held for the whole interval (after the
+    /// previous one for --latency), nothing enforcing the mask, a collision ends the
+    /// episode. Run the node with the same --hold-latency.
+    #[arg(long, value_enum, default_value_t = BaseArg::Masked)]
+    pub base: BaseArg,
+    /// With --base hold: seconds into each interval at which its Twist takes effect (the
+    /// previous Twist runs until then): control latency.
+    #[arg(long, default_value_t = 0.0)]
+    pub latency: f32,
+    /// Publish scans of this many beams over the turn (another lidar, e.g. 360 or 720; the
+    /// node resamples them to the policy's beams as it would a real one's), with the
+    /// config's noise and dropout. Default: the simulator's own beams (`lidar.beams`).
+    #[arg(long)]
+    pub scan_beams: Option<usize>,
     /// Write the results (each episode's outcome, the table, scan-to-Twist latency) as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -50,6 +66,8 @@ pub struct SimArgs {
     #[command(flatten)]
     pub bus: BusArgs,
 }
+
+pub use escape_eval::run::BaseArg;
 
 /// What `--json` writes.
 #[derive(Debug, Serialize)]
@@ -68,13 +86,19 @@ pub struct SimReport {
     pub latency_samples: usize,
 }
 
-/// The action whose (angular.z, linear.x) is nearest `t`, and how far it is.
+/// The action `t` is a slowed copy of — `t = s · (w, v)` with `s` in (0, 1], as `escape
+/// serve` answers an action its mask allows for part of the interval — and how far `t` is
+/// from that line (0 for a Twist of the set or a slowed one).
 pub fn nearest_action(actions: &ActionSet, t: &Twist) -> (usize, f64) {
     actions
         .actions()
         .iter()
         .enumerate()
-        .map(|(i, a)| (i, (a.w as f64 - t.angular.z).hypot(a.v as f64 - t.linear.x)))
+        .map(|(i, a)| {
+            let (w, v) = (a.w as f64, a.v as f64);
+            let s = ((w * t.angular.z + v * t.linear.x) / (w * w + v * v).max(1e-12)).clamp(0.0, 1.0);
+            (i, (s * w - t.angular.z).hypot(s * v - t.linear.x))
+        })
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .unwrap_or((0, f64::INFINITY))
 }
@@ -109,7 +133,21 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         eps.truncate(n);
     }
     let sim_config = config.sim();
-    let specs = Specs::new(&sim_config)?;
+    if !(args.latency.is_finite() && (0.0..=actions.dt()).contains(&args.latency)) {
+        bail!(
+            "--latency {}: must be within [0, {}] seconds (one control interval)",
+            args.latency,
+            actions.dt()
+        );
+    }
+    if let Some(n) = args.scan_beams
+        && !(1..=escape_sim::laserscan::MAX_BEAMS).contains(&n)
+    {
+        bail!("--scan-beams {n}: must be from 1 to {}", escape_sim::laserscan::MAX_BEAMS);
+    }
+    let base = args.base.base(args.latency);
+    let specs = Specs::new(&sim_config)?.with_base(base)?;
+    eprintln!("escape ros2 sim: base {base}");
     if let Some(dir) = &args.mcap {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -177,6 +215,15 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         cmd_sub,
         status_sub,
         latencies: Vec::new(),
+        last: escape_sim::Action { w: 0.0, v: 0.0 },
+        lidar: match args.scan_beams {
+            Some(n) => {
+                let mut l = config.lidar.clone();
+                l.beams = n;
+                Some((escape_sim::Lidar::new(&l), rand::SeedableRng::seed_from_u64(config.eval.seed)))
+            }
+            None => None,
+        },
         off_set: 0,
         not_answered: 0,
         error: None,
@@ -210,6 +257,9 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     }
     latencies.sort_by(f64::total_cmp);
     drop(node);
+    let step_length = config.robot.v_max * config.actions.dt;
+    let refs = escape_eval::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
+    escape_eval::efficiency::attach(&mut results, &refs);
     let report = escape_eval::report::summarize("ros2-sim", &results);
     let (p50, p99) = (quantile(&latencies, 0.5), quantile(&latencies, 0.99));
     let per: Vec<String> = report
@@ -219,13 +269,14 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         .collect();
     println!(
         "escape ros2 sim: {} episodes of {scenes} through the bus in {:.1} s: success {:.3} (collision {:.3}, stuck \
-         {:.3}, timeout {:.3}); {}",
+         {:.3}, timeout {:.3}), SPL {}; {}",
         results.len(),
         start.elapsed().as_secs_f64(),
         report.total,
         report.collision,
         report.stuck,
         report.timeout,
+        report.spl.map_or("–".into(), |v| format!("{v:.3}")),
         per.join(", ")
     );
     println!(
@@ -265,6 +316,11 @@ struct BusRobot<'a> {
     cmd_sub: ros2_client::Subscription<Twist>,
     status_sub: ros2_client::Subscription<msgs::StringMsg>,
     latencies: Vec<f64>,
+    /// The last Twist received, as the base holds it (`--base hold`).
+    last: escape_sim::Action,
+    /// `--scan-beams`: the lidar whose scans are published (None: the simulator's own), and
+    /// its noise.
+    lidar: Option<(escape_sim::Lidar, rand_chacha::ChaCha8Rng)>,
     off_set: u64,
     not_answered: usize,
     /// Why the run must stop (the node went away); the episode ends at once.
@@ -337,10 +393,9 @@ impl BusRobot<'_> {
             self.odom_pub
                 .publish(odom_msg(&env.pose(), stamp, bus))
                 .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
+            let scan = self.scan_msg(env, stamp);
             let sent = Instant::now();
-            self.scan_pub
-                .publish(scan_msg(env, stamp))
-                .map_err(|e| anyhow::anyhow!("publishing the scan: {e:?}"))?;
+            self.scan_pub.publish(scan).map_err(|e| anyhow::anyhow!("publishing the scan: {e:?}"))?;
             let Some(twist) = self.twist(sent + Duration::from_secs_f64(self.args.answer_timeout)) else {
                 tries += 1;
                 tracing::warn!(
@@ -355,6 +410,7 @@ impl BusRobot<'_> {
             };
             self.latencies.push(sent.elapsed().as_secs_f64() * 1e3);
             tries = 0;
+            self.last = escape_sim::Action { w: twist.angular.z as f32, v: twist.linear.x as f32 };
             if !twist.is_zero() {
                 let (i, d) = nearest_action(&env.spec().actions, &twist);
                 if d > 1e-3 {
@@ -404,6 +460,11 @@ impl Method for BusRobot<'_> {
     fn enforce_mask(&self) -> bool {
         true
     }
+
+    /// `--base hold`: the Twist exactly as the node published it.
+    fn command(&mut self, _: &Env, _: usize, _: escape_sim::Action, _: f32) -> escape_sim::Action {
+        self.last
+    }
 }
 
 fn pose_msg(p: &escape_sim::Pose) -> msgs::Pose {
@@ -423,24 +484,36 @@ fn odom_msg(p: &escape_sim::Pose, stamp: msgs::Time, bus: &BusArgs) -> Odometry 
     }
 }
 
-/// The simulator's scan as a `sensor_msgs/LaserScan`: beam 0 straight ahead, counter-clockwise
-/// over one turn (REP 103), ranges in metres; no return is +inf (REP 117).
-fn scan_msg(env: &Env, stamp: msgs::Time) -> LaserScan {
-    let lidar = &env.spec().config.lidar;
-    let n = env.scan().ranges.len();
-    let inc = std::f32::consts::TAU / n.max(1) as f32;
-    let max = lidar.range_max;
-    LaserScan {
-        header: msgs::Header { stamp, frame_id: "base_scan".into() },
-        angle_min: 0.0,
-        angle_max: inc * (n.saturating_sub(1)) as f32,
-        angle_increment: inc,
-        time_increment: 0.0,
-        scan_time: env.spec().actions.dt(),
-        range_min: 0.0,
-        range_max: max,
-        ranges: env.scan().ranges.iter().map(|&r| if r >= max { f32::INFINITY } else { r }).collect(),
-        intensities: Vec::new(),
+impl BusRobot<'_> {
+    /// The robot's scan as a `sensor_msgs/LaserScan`: beam 0 straight ahead, counter-clockwise
+    /// over one turn (REP 103), ranges in metres; no return is +inf (REP 117). The
+    /// simulator's own scan, or `--scan-beams`' lidar's of the same world and pose.
+    fn scan_msg(&mut self, env: &Env, stamp: msgs::Time) -> LaserScan {
+        let lidar = &env.spec().config.lidar;
+        let other = match (&mut self.lidar, env.world()) {
+            (Some((l, rng)), Some(world)) => {
+                let mut out = escape_sim::Scan::default();
+                l.scan(world, &env.pose(), rng, &mut out);
+                Some(out.ranges)
+            }
+            _ => None,
+        };
+        let ranges = other.as_deref().unwrap_or(&env.scan().ranges);
+        let n = ranges.len();
+        let inc = std::f32::consts::TAU / n.max(1) as f32;
+        let max = lidar.range_max;
+        LaserScan {
+            header: msgs::Header { stamp, frame_id: "base_scan".into() },
+            angle_min: 0.0,
+            angle_max: inc * (n.saturating_sub(1)) as f32,
+            angle_increment: inc,
+            time_increment: 0.0,
+            scan_time: env.spec().actions.dt(),
+            range_min: 0.0,
+            range_max: max,
+            ranges: ranges.iter().map(|&r| if r >= max { f32::INFINITY } else { r }).collect(),
+            intensities: Vec::new(),
+        }
     }
 }
 
@@ -458,6 +531,11 @@ mod tests {
         }
         let (_, d) = nearest_action(&actions, &Twist::new(5.0, 0.0));
         assert!(d > 1.0);
+        // A slowed action (serve's answer for a partly allowed one) is that action.
+        for (i, a) in actions.actions().iter().enumerate() {
+            let (j, d) = nearest_action(&actions, &Twist::new(0.3 * a.v as f64, 0.3 * a.w as f64));
+            assert_eq!((i, d < 1e-6), (j, true), "action {i} slowed to 0.3");
+        }
     }
 
     #[test]

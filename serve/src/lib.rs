@@ -73,6 +73,70 @@ pub struct ServeArgs {
     /// weights yet, as in `docker compose up`) instead of exiting.
     #[arg(long)]
     pub wait: bool,
+    #[command(flatten)]
+    pub safety: SafetyArgs,
+}
+
+/// What keeps a served command safe on a real base (docs/SERVING.md, "Safe to hold"): the
+/// latency it must tolerate and when a scan is too broken to drive on. Shared by
+/// `escape serve` and `escape ros2`.
+#[derive(clap::Args, Debug, Clone, Copy, PartialEq)]
+pub struct SafetyArgs {
+    /// Seconds a base may run a command beyond its control interval, or start it late
+    /// (control latency, network jitter). The command is slowed so that, held for
+    /// duration_s plus this, it still ends at the last safe sub-step, and its safe fraction
+    /// comes from the scan with latency x (|v| + |w| x circumscribed radius) of the command
+    /// still running (ActRequest.previous_*) more margin. 0: commands run within their
+    /// interval.
+    #[arg(long, default_value_t = 0.0)]
+    pub hold_latency: f32,
+    /// A scan with fewer valid readings than this fraction is blind (REP 117: NaN and
+    /// values outside [range_min, range_max] are invalid): the command is zero.
+    #[arg(long, default_value_t = 0.5)]
+    pub min_valid_fraction: f32,
+    /// A scan of fewer readings than this is blind (a 360-beam lidar passes at 180).
+    #[arg(long, default_value_t = 180)]
+    pub min_beams: usize,
+}
+
+impl Default for SafetyArgs {
+    fn default() -> Self {
+        let rule = escape_sim::laserscan::BlindRule::default();
+        Self { hold_latency: 0.0, min_valid_fraction: rule.min_valid_fraction, min_beams: rule.min_readings }
+    }
+}
+
+impl SafetyArgs {
+    /// The values checked: an error names the flag.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.hold_latency.is_finite() && (0.0..=2.0).contains(&self.hold_latency)) {
+            bail!("--hold-latency {}: must be within [0, 2] seconds", self.hold_latency);
+        }
+        if !(0.0..=1.0).contains(&self.min_valid_fraction) {
+            bail!("--min-valid-fraction {}: must be within [0, 1]", self.min_valid_fraction);
+        }
+        if self.min_beams == 0 {
+            bail!("--min-beams must be at least 1");
+        }
+        Ok(())
+    }
+
+    pub fn rule(&self) -> escape_sim::laserscan::BlindRule {
+        escape_sim::laserscan::BlindRule {
+            min_valid_fraction: self.min_valid_fraction,
+            min_readings: self.min_beams,
+        }
+    }
+
+    /// The extra mask margin for the latency: how far any point of the footprint can move
+    /// in `hold_latency` seconds under the command the base is executing.
+    pub fn latency_margin(
+        &self,
+        robot: &escape_sim::config::RobotConfig,
+        previous: escape_sim::Action,
+    ) -> f32 {
+        escape_sim::ActionSet::latency_margin(robot, previous, self.hold_latency)
+    }
 }
 
 /// The default action choice of `escape serve`.
@@ -99,7 +163,10 @@ pub struct Server {
     /// Requests that do not choose are sampled (else greedy).
     sample_by_default: bool,
     temperature: f32,
+    safety: SafetyArgs,
     pub requests: AtomicU64,
+    /// Scans answered with a zero command because they were blind.
+    pub blind: AtomicU64,
     /// Answers refused because the network's output was not finite.
     pub nonfinite: AtomicU64,
     pub invalid: AtomicU64,
@@ -129,7 +196,14 @@ fn bad(field: &str, why: impl std::fmt::Display) -> Status {
 impl Server {
     /// A server that samples by default, at [`DEFAULT_TEMPERATURE`].
     pub fn new(config: &Config, method: escape_policy::Method, checkpoint: &Path) -> Result<Arc<Self>> {
-        Self::with_mode(config, method, Some(checkpoint), ServeMode::Sample, DEFAULT_TEMPERATURE)
+        Self::with_mode(
+            config,
+            method,
+            Some(checkpoint),
+            ServeMode::Sample,
+            DEFAULT_TEMPERATURE,
+            SafetyArgs::default(),
+        )
     }
 
     /// `checkpoint` None: the embedded checkpoint ([`EMBEDDED_WEIGHTS`]), never reloaded.
@@ -139,10 +213,12 @@ impl Server {
         checkpoint: Option<&Path>,
         mode: ServeMode,
         temperature: f32,
+        safety: SafetyArgs,
     ) -> Result<Arc<Self>> {
         if !(temperature.is_finite() && temperature > 0.0) {
             bail!("--temperature {temperature}: must be finite and above 0");
         }
+        safety.validate()?;
         let shape = escape_config::shape_of(config);
         let spec = EnvSpec::new(config.sim())?;
         let (path, policy, loaded, stamp) = match checkpoint {
@@ -179,7 +255,9 @@ impl Server {
             rng: Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(1)),
             sample_by_default: mode == ServeMode::Sample,
             temperature,
+            safety,
             requests: AtomicU64::new(0),
+            blind: AtomicU64::new(0),
             nonfinite: AtomicU64::new(0),
             invalid: AtomicU64::new(0),
             reloads: AtomicU64::new(0),
@@ -237,14 +315,21 @@ impl Server {
     /// The scan in the policy's beams and units (ranges / range_max, beam 0 ahead,
     /// counter-clockwise), following REP 117; errors name the field.
     pub fn resample(&self, scan: &LaserScan) -> Result<Vec<f32>, Status> {
+        self.read(scan).map(|r| r.network)
+    }
+
+    /// The scan read for the network and, conservatively, for the mask, with its quality
+    /// ([`escape_sim::laserscan::read`]); errors name the field.
+    pub fn read(&self, scan: &LaserScan) -> Result<escape_sim::laserscan::Reading, Status> {
         let s = escape_sim::laserscan::LaserScan {
             angle_min: scan.angle_min,
+            angle_max: scan.angle_max,
             angle_increment: scan.angle_increment,
             range_min: scan.range_min,
             range_max: scan.range_max,
             ranges: &scan.ranges,
         };
-        escape_sim::laserscan::resample(&s, self.shape.beams, self.spec.config.lidar.range_max)
+        escape_sim::laserscan::read(&s, self.shape.beams, self.spec.config.lidar.range_max)
             .map_err(|e| bad(e.field, e.why))
     }
 
@@ -277,17 +362,22 @@ impl Server {
                 return Err(bad(name, format!("{v} is beyond +-{limit} (no real target is that far)")));
             }
         }
-        let lidar = self.resample(scan)?;
-        let max = self.spec.config.lidar.range_max;
-        let ranges = escape_sim::lidar::Scan { ranges: lidar.iter().map(|x| x * max).collect() };
+        let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
+        let reading = match self.sense(scan, req.seq, loaded.version)? {
+            Ok(r) => r,
+            Err(blind) => return Ok(blind),
+        };
+        let lidar = reading.network;
+        let ranges = escape_sim::lidar::Scan { ranges: reading.mask };
         let mask = self.spec.mask_table.mask(&ranges);
         let mask_f: Vec<f32> = mask.fractions().collect();
+        let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
+        let extra = self.safety.latency_margin(&self.spec.config.robot, previous);
         let target = escape_sim::observation::encode_target(
             &Pose::new(0.0, 0.0, 0.0),
             &Pose::new(t.x, t.y, t.theta),
             self.spec.config.observation.distance_scale,
         );
-        let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
         let sample = match ActMode::try_from(req.mode) {
             Ok(ActMode::Greedy) => false,
             Ok(ActMode::Sample) => true,
@@ -313,12 +403,25 @@ impl Server {
             // Nothing may run: every action has probability 0, as the proto says.
             d.probs.iter_mut().for_each(|p| *p = 0.0);
         }
-        let a = self.spec.actions.get(d.action).expect("the policy chooses among the actions");
-        let (w, v) = if all_masked { (0.0, 0.0) } else { (a.w, a.v) };
+        let a = self.spec.actions.get(d.action).ok_or_else(|| {
+            Status::internal(format!("the policy chose action {} of {}", d.action, self.shape.actions))
+        })?;
+        // Safe to hold: the chosen action slowed along its arc to end at its last safe
+        // sub-step when the base holds it for the interval (plus the latency).
+        let fraction = if all_masked {
+            0.0
+        } else if extra > 0.0 {
+            // The command starts `hold_latency` late, from wherever the running one takes
+            // the robot: its fraction from the scan with that much more margin.
+            self.spec.mask_table.mask_with_margin(&ranges, extra).fraction(d.action)
+        } else {
+            mask_f.get(d.action).copied().unwrap_or(0.0)
+        };
+        let cmd = self.spec.actions.hold_command(a, fraction, self.safety.hold_latency);
         Ok(ActResponse {
             action: d.action as u32,
-            angular_z: w,
-            linear_x: v,
+            angular_z: cmd.w,
+            linear_x: cmd.v,
             duration_s: self.spec.actions.dt(),
             probabilities: d.probs,
             mask: mask_f,
@@ -326,6 +429,76 @@ impl Server {
             seq: req.seq,
             all_masked,
             error: String::new(),
+            blind: false,
+            blind_reason: String::new(),
+            safe_fraction: fraction,
+        })
+    }
+
+    /// The scan read for the policy, or the zero-command answer for a blind one (counted,
+    /// logged at the first and then every power of two).
+    fn sense(
+        &self,
+        scan: &LaserScan,
+        seq: u64,
+        version: u64,
+    ) -> Result<Result<escape_sim::laserscan::Reading, ActResponse>, Status> {
+        let reading = self.read(scan)?;
+        let Some(why) = reading.blind(&self.safety.rule()) else { return Ok(Ok(reading)) };
+        // A blind scan stops the robot: nothing is known about what a command would hit.
+        let n = self.blind.fetch_add(1, Ordering::Relaxed) + 1;
+        if n.is_power_of_two() {
+            tracing::warn!("blind scan ({n} so far): {why}; answering a zero command");
+        }
+        Ok(Err(ActResponse {
+            duration_s: self.spec.actions.dt(),
+            probabilities: vec![0.0; self.shape.actions],
+            mask: vec![0.0; self.shape.actions],
+            weights_version: version,
+            seq,
+            blind: true,
+            blind_reason: why,
+            ..ActResponse::default()
+        }))
+    }
+
+    /// A turn in place towards `yaw_error` (radians, counter-clockwise positive) that is
+    /// safe to hold: the rotation action the mask allows, slowed so that it neither runs
+    /// past its safe sub-step nor past the heading. Used by `escape ros2` to meet a goal's
+    /// yaw once the policy has reached its position. Blind scans get the blind answer, a
+    /// masked rotation a zero command with `all_masked`.
+    pub fn turn_in_place(&self, scan: &LaserScan, yaw_error: f32) -> Result<ActResponse, Status> {
+        if !(yaw_error.is_finite() && yaw_error.abs() <= MAX_ANGLE) {
+            return Err(bad("yaw_error", format!("{yaw_error} must be finite and within +-{MAX_ANGLE} rad")));
+        }
+        let version = self.version();
+        let reading = match self.sense(scan, 0, version)? {
+            Ok(r) => r,
+            Err(blind) => return Ok(blind),
+        };
+        let mask = self.spec.mask_table.mask(&escape_sim::lidar::Scan { ranges: reading.mask });
+        let mask_f: Vec<f32> = mask.fractions().collect();
+        let index = if yaw_error >= 0.0 { 0 } else { 1 };
+        let a =
+            self.spec.actions.get(index).ok_or_else(|| Status::internal("no rotation in the action set"))?;
+        let dt = self.spec.actions.dt();
+        let allowed = mask_f.get(index).copied().unwrap_or(0.0);
+        let needed = (yaw_error.abs() / (a.w.abs() * dt).max(1e-6)).min(1.0);
+        let fraction = allowed.min(needed);
+        let cmd = self.spec.actions.hold_command(a, fraction, self.safety.hold_latency);
+        let mut probabilities = vec![0.0; self.shape.actions];
+        probabilities[index] = 1.0;
+        Ok(ActResponse {
+            action: index as u32,
+            angular_z: cmd.w,
+            linear_x: cmd.v,
+            duration_s: dt,
+            probabilities,
+            mask: mask_f,
+            weights_version: version,
+            all_masked: allowed <= 0.0,
+            safe_fraction: fraction,
+            ..ActResponse::default()
         })
     }
 
@@ -348,6 +521,7 @@ impl Server {
         vec![
             ("requests".into(), self.requests.load(Ordering::Relaxed) as f64),
             ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
+            ("blind_scans".into(), self.blind.load(Ordering::Relaxed) as f64),
             ("undecodable_requests".into(), escape_proto::codec::undecodable_total() as f64),
             ("act_seconds_p50".into(), escape_proto::service::SERVE_ACT_SECONDS.quantile(0.5).unwrap_or(0.0)),
             (
@@ -485,8 +659,14 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
             std::thread::sleep(Duration::from_millis(500));
         }
     }
-    let server =
-        Server::with_mode(config, args.method, args.checkpoint.as_deref(), args.mode, args.temperature)?;
+    let server = Server::with_mode(
+        config,
+        args.method,
+        args.checkpoint.as_deref(),
+        args.mode,
+        args.temperature,
+        args.safety,
+    )?;
     escape_proto::service::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
@@ -537,6 +717,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         stochastic: false,
         seq: 0,
         mode: ActMode::Greedy as i32,
+        ..Default::default()
     };
     println!(
         "escape bench serve: {} (weights version {}), unary Act with a {beams}-beam scan over loopback gRPC, {seconds} s per row",
@@ -602,6 +783,7 @@ mod tests {
                 None,
                 ServeMode::Sample,
                 DEFAULT_TEMPERATURE,
+                SafetyArgs::default(),
             )
             .unwrap()
         })
@@ -668,12 +850,23 @@ mod tests {
                 prop_assert!(*m > 0.0 || *p == 0.0, "masked action with probability {p}");
             }
             let sum: f32 = r.probabilities.iter().sum();
-            if r.all_masked {
+            if r.blind {
+                // A blind scan: a zero command, nothing probable, and the reason.
+                prop_assert_eq!(sum, 0.0);
+                prop_assert_eq!((r.angular_z, r.linear_x), (0.0, 0.0));
+                prop_assert!(!r.blind_reason.is_empty());
+            } else if r.all_masked {
                 prop_assert_eq!(sum, 0.0);
                 prop_assert_eq!((r.angular_z, r.linear_x), (0.0, 0.0));
             } else {
                 prop_assert!((sum - 1.0).abs() < 1e-4, "probabilities sum to {sum}");
                 prop_assert!(r.mask[r.action as usize] > 0.0, "chose masked action {}", r.action);
+                // Safe to hold: the action slowed by exactly its mask fraction.
+                let info = server().info();
+                let (w, v) = (info.action_angular_z[r.action as usize], info.action_linear_x[r.action as usize]);
+                prop_assert_eq!(r.safe_fraction, r.mask[r.action as usize]);
+                prop_assert!((r.angular_z - w * r.safe_fraction).abs() < 1e-6 && (r.linear_x - v * r.safe_fraction).abs() < 1e-6,
+                    "command ({}, {}) is not action {} ({w}, {v}) x {}", r.angular_z, r.linear_x, r.action, r.safe_fraction);
             }
             prop_assert!(r.angular_z.is_finite() && r.linear_x.is_finite());
         }

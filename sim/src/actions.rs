@@ -89,6 +89,36 @@ impl ActionSet {
         arc(pose, a.w, a.v, self.dt * k as f32 / self.substeps as f32)
     }
 
+    /// The command for action `a` that is safe to hold (docs/SERVING.md, "Safe to hold"): a
+    /// real base holds a Twist until the next one arrives, so the command answered for an
+    /// action the mask allows for only `fraction` of the interval is the same arc driven
+    /// slower — (w, v) scaled by `fraction · dt / (dt + latency)` — and, held for the whole
+    /// interval plus `latency` seconds, it ends at (or short of) the last safe sub-step the
+    /// simulator's masked robot would stop at. A fully allowed action is scaled by
+    /// `dt / (dt + latency)` only (1 with no latency). The fraction is clamped to [0, 1];
+    /// NaN or a negative latency read as 0.
+    pub fn hold_command(&self, a: Action, fraction: f32, latency: f32) -> Action {
+        let f = if fraction.is_nan() { 0.0 } else { fraction.clamp(0.0, 1.0) };
+        let l = if latency.is_nan() { 0.0 } else { latency.max(0.0) };
+        let s = f * self.dt / (self.dt + l);
+        Action { w: a.w * s, v: a.v * s }
+    }
+
+    /// How much more room the mask must keep when a new command takes effect `latency`
+    /// seconds after its scan, `previous` running meanwhile: the farthest any point of the
+    /// footprint moves under `previous` in that time, `latency · (|v| + |w| · R)` with R the
+    /// circumscribed radius. `escape serve --hold-latency` and `escape eval --base hold
+    /// --latency` take a command's safe fraction from the scan with this more margin.
+    pub fn latency_margin(robot: &RobotConfig, previous: Action, latency: f32) -> f32 {
+        let r = 0.5 * robot.length.hypot(robot.width);
+        let l = if latency.is_nan() { 0.0 } else { latency.max(0.0) };
+        let (v, w) = (previous.v.abs(), previous.w.abs());
+        if !(v.is_finite() && w.is_finite()) {
+            return l * (robot.v_max + robot.w_max * r);
+        }
+        l * (v.min(robot.v_max) + w.min(robot.w_max) * r)
+    }
+
     /// A short human name, for logs and tables: `rot+`, `r0.32 fwd-left`, ...
     pub fn name(&self, index: usize) -> String {
         match index {
@@ -109,6 +139,36 @@ impl ActionSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A held scaled command ends where the masked robot stops: scaling (w, v) by f and
+    /// driving the whole interval is driving the full command for f of it.
+    #[test]
+    fn a_held_scaled_command_ends_at_the_safe_substep() {
+        let set = ActionSet::new(&RobotConfig::default(), &ActionsConfig::default());
+        let start = Pose::new(1.0, -2.0, 0.7);
+        for i in 0..set.len() {
+            let a = set.get(i).unwrap();
+            for k in 0..=set.substeps() {
+                let f = k as f32 / set.substeps() as f32;
+                let held = set.hold_command(a, f, 0.0);
+                let end = arc(&start, held.w, held.v, set.dt());
+                let safe = set.substep_pose(&start, a, k);
+                assert!((end.x - safe.x).abs() < 1e-5 && (end.y - safe.y).abs() < 1e-5, "action {i} f {f}");
+                assert!(crate::geometry::wrap_angle(end.theta - safe.theta).abs() < 1e-5);
+            }
+            // With latency, held for dt + latency it still ends at the safe sub-step.
+            let held = set.hold_command(a, 0.6, 0.15);
+            let end = arc(&start, held.w, held.v, set.dt() + 0.15);
+            let safe = set.substep_pose(&start, a, 6);
+            assert!(
+                (end.x - safe.x).abs() < 1e-5 && (end.y - safe.y).abs() < 1e-5,
+                "action {i} with latency"
+            );
+        }
+        let a = set.get(5).unwrap();
+        assert_eq!(set.hold_command(a, f32::NAN, 0.0), Action { w: 0.0, v: 0.0 });
+        assert_eq!(set.hold_command(a, 2.0, f32::NAN), a);
+    }
 
     #[test]
     fn the_42_actions_in_order() {

@@ -2,7 +2,7 @@
 //! observation, the reward by part and how the episode ended, in Gymnasium's terms
 //! (`terminated` for success / collision / stuck, `truncated` for the time limit).
 
-use crate::actions::ActionSet;
+use crate::actions::{Action, ActionSet};
 use crate::config::{ConfigError, SimConfig};
 use crate::geometry::Pose;
 use crate::lidar::{Lidar, Scan};
@@ -57,6 +57,8 @@ pub enum SimError {
     NonFinitePose { which: &'static str, pose: Pose },
     #[error("the start pose {0:?} collides with an obstacle")]
     StartInCollision(Pose),
+    #[error("the command (angular {w}, linear {v}) is not finite")]
+    NonFiniteCommand { w: f32, v: f32 },
 }
 
 /// The result of one step.
@@ -142,26 +144,74 @@ impl Env {
         let action =
             spec.actions.get(index).ok_or(SimError::InvalidAction { index, count: spec.actions.len() })?;
 
-        let mut collided = false;
-        let mut driven = 0u8;
         let enforce = spec.config.mask.enforce;
+        let mut poses = Vec::with_capacity(spec.actions.substeps());
         if !(enforce && self.mask.all_invalid()) {
             let allowed = if enforce { self.mask.max_step[index] as usize } else { spec.actions.substeps() };
             let from = self.pose;
-            for k in 1..=allowed {
-                let p = spec.actions.substep_pose(&from, action, k);
-                self.pose = p;
-                driven = k as u8;
-                if world.collides(&spec.footprint, &p) {
-                    collided = true;
-                    break;
+            poses.extend((1..=allowed).map(|k| spec.actions.substep_pose(&from, action, k)));
+        }
+        // Stuck is the masked robot's dead end: no action may move it. Without the mask the
+        // robot can always drive (and answers for its collisions), so it is never stuck.
+        Ok(self.drive(&world, &poses, enforce))
+    }
+
+    /// Drives a velocity command as a real base does (`--base hold`): the base holds each
+    /// command until the next one arrives, and a command computed from this interval's scan
+    /// arrives `latency` seconds into it, so the robot runs `prev` for `latency` seconds and
+    /// then `cmd` for the rest of the interval; nothing enforces the mask. Collision is
+    /// checked at the interval's K sub-steps and at the switch. With `mask.enforce` on (the
+    /// masked methods) the episode ends as stuck when the mask allows nothing (the command
+    /// is then zero, as `escape serve` answers).
+    pub fn step_command(&mut self, cmd: Action, prev: Action, latency: f32) -> Result<Step, SimError> {
+        if let Some(o) = self.ended {
+            return Err(SimError::EpisodeOver(o));
+        }
+        let world = self.world.clone().ok_or(SimError::NotReset)?;
+        if !(cmd.w.is_finite() && cmd.v.is_finite() && prev.w.is_finite() && prev.v.is_finite()) {
+            return Err(SimError::NonFiniteCommand { w: cmd.w, v: cmd.v });
+        }
+        let dt = self.spec.actions.dt();
+        let k = self.spec.actions.substeps();
+        let latency = latency.clamp(0.0, dt);
+        let from = self.pose;
+        let switched = crate::robot::arc(&from, prev.w, prev.v, latency);
+        let mut times: Vec<f32> = (1..=k).map(|i| dt * i as f32 / k as f32).collect();
+        if latency > 0.0 {
+            times.push(latency);
+            times.sort_by(f32::total_cmp);
+        }
+        let poses: Vec<Pose> = times
+            .iter()
+            .map(|&t| {
+                if t <= latency {
+                    crate::robot::arc(&from, prev.w, prev.v, t)
+                } else {
+                    crate::robot::arc(&switched, cmd.w, cmd.v, t - latency)
                 }
+            })
+            .collect();
+        let stuck_counts = self.spec.config.mask.enforce;
+        Ok(self.drive(&world, &poses, stuck_counts))
+    }
+
+    /// Moves through `poses` (the interval's sub-step poses) until the first that collides,
+    /// then senses, scores and ends the step. `stuck_counts`: a mask that allows nothing
+    /// ends the episode as stuck.
+    fn drive(&mut self, world: &World, poses: &[Pose], stuck_counts: bool) -> Step {
+        let spec = Arc::clone(&self.spec);
+        let mut collided = false;
+        let mut driven = 0u8;
+        let stuck_before = stuck_counts && self.mask.all_invalid();
+        for p in poses {
+            self.pose = *p;
+            driven = driven.saturating_add(1);
+            if world.collides(&spec.footprint, p) {
+                collided = true;
+                break;
             }
         }
         self.steps += 1;
-        // Stuck is the masked robot's dead end: no action may move it. Without the mask the
-        // robot can always drive (and answers for its collisions), so it is never stuck.
-        let stuck_before = enforce && self.mask.all_invalid();
         self.sense();
 
         let distance = self.pose.position().distance(self.target.position());
@@ -170,7 +220,7 @@ impl Env {
             Some(Outcome::Collision)
         } else if iou >= spec.config.reward.success_iou {
             Some(Outcome::Success)
-        } else if stuck_before || (enforce && self.mask.all_invalid()) {
+        } else if stuck_before || (stuck_counts && self.mask.all_invalid()) {
             Some(Outcome::Stuck)
         } else if self.steps >= spec.config.episode.max_steps {
             Some(Outcome::Timeout)
@@ -179,14 +229,14 @@ impl Env {
         };
         let reward = self.tracker.step(&spec.config.reward, self.steps, distance, iou, outcome);
         self.ended = outcome;
-        Ok(Step {
+        Step {
             observation: self.observation(),
             reward,
             outcome,
             terminated: outcome.is_some_and(Outcome::terminated),
             truncated: outcome == Some(Outcome::Timeout),
             substeps: driven,
-        })
+        }
     }
 
     fn sense(&mut self) {

@@ -10,11 +10,14 @@ pub const MAX_BEAMS: usize = 100_000;
 /// loses the fraction of a turn that sets the beam.
 pub const MAX_ANGLE: f32 = 100.0;
 
-/// The fields of a LaserScan that place its readings (angle_max and the times are implied or
-/// unused).
+/// The fields of a LaserScan that place its readings (the times are unused).
 #[derive(Debug, Clone, Copy)]
 pub struct LaserScan<'a> {
     pub angle_min: f32,
+    /// The last reading's angle (`angle_min + (n - 1) · angle_increment`; drivers that write
+    /// `n · angle_increment` are accepted too). 0 reads as unset (proto3's default); any
+    /// other value that contradicts the increment makes the scan blind ([`Reading::blind`]).
+    pub angle_max: f32,
     pub angle_increment: f32,
     pub range_min: f32,
     pub range_max: f32,
@@ -40,14 +43,84 @@ fn bad(field: &'static str, why: impl Into<String>) -> ScanError {
     ScanError { field, why: why.into() }
 }
 
+/// A scan read into the simulator's beams, twice: as the network saw scans in training, and
+/// conservatively for the action mask, with how much of it was usable.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reading {
+    /// `beams` values in [0, 1] (range / range_max) as the policy was trained on them: a
+    /// beam with no usable reading reads as no return, like a dropout in training.
+    pub network: Vec<f32>,
+    /// `beams` ranges in metres for the action mask, conservative: a beam with no usable
+    /// reading takes the nearest reading on either side within a few beams (the smaller),
+    /// and reads 0 — something touching the robot — where there is none (outside the
+    /// field of view, a long run of NaN). The mask never takes "unknown" for free space.
+    pub mask: Vec<f32>,
+    /// Readings in the scan.
+    pub readings: usize,
+    /// Readings that carry information (REP 117): finite within the scan's own
+    /// [range_min, range_max], +Inf (no return) and -Inf (too close). NaN and finite
+    /// values outside the range are invalid.
+    pub valid: usize,
+    /// Set when `angle_max` contradicts `angle_min + (n - 1) · angle_increment`.
+    pub angle_max_error: Option<String>,
+}
+
+/// When a scan is too broken to drive on (`escape serve`'s and the ROS 2 node's blind rule).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BlindRule {
+    /// Fewest valid readings, as a fraction of the scan's readings.
+    pub min_valid_fraction: f32,
+    /// Fewest readings a scan may have.
+    pub min_readings: usize,
+}
+
+impl Default for BlindRule {
+    /// Half the readings valid, at least 180 readings (2 degrees apart over a turn: a
+    /// 360- or 720-beam lidar passes, a single range finder does not).
+    fn default() -> Self {
+        Self { min_valid_fraction: 0.5, min_readings: 180 }
+    }
+}
+
+impl Reading {
+    /// Why this scan must not be driven on, if it must not: too few readings, too few valid
+    /// ones, or an angle_max that contradicts the increment.
+    pub fn blind(&self, rule: &BlindRule) -> Option<String> {
+        if self.readings < rule.min_readings {
+            return Some(format!(
+                "{} readings in the scan, at least {} needed to see the robot's surroundings",
+                self.readings, rule.min_readings
+            ));
+        }
+        let fraction = self.valid as f32 / self.readings.max(1) as f32;
+        if !(fraction >= rule.min_valid_fraction) {
+            return Some(format!(
+                "{} of {} readings valid ({:.0}%; NaN or outside [range_min, range_max] are invalid, REP 117), at least {:.0}% needed",
+                self.valid,
+                self.readings,
+                100.0 * fraction,
+                100.0 * rule.min_valid_fraction
+            ));
+        }
+        self.angle_max_error.clone()
+    }
+}
+
 /// The scan in `beams` beams of the simulator's lidar (beam 0 ahead, counter-clockwise),
-/// divided by `range_max` (the simulator's, metres), following REP 117: +Inf = no return
-/// (free to range_max), -Inf = too close (0), NaN and readings outside the scan's own
-/// [range_min, range_max] carry no information (like a dropout in training: no return).
-/// Each reading goes to the beam nearest its angle, keeping the nearest return; beams between
-/// coarser readings take the nearest reading within one source step; the rest (outside the
-/// field of view) read as no return. Every output is finite, in [0, 1].
+/// divided by `range_max` (the simulator's, metres), as the network sees it: see [`read`].
 pub fn resample(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Vec<f32>, ScanError> {
+    read(scan, beams, range_max).map(|r| r.network)
+}
+
+/// The scan in `beams` beams of the simulator's lidar (beam 0 ahead, counter-clockwise),
+/// following REP 117: +Inf = no return (free to range_max), -Inf = too close (0), NaN and
+/// readings outside the scan's own [range_min, range_max] carry no information. Each
+/// reading goes to the beam nearest its angle, keeping the nearest return; beams between
+/// coarser readings take the nearest reading within one source step (for the network) or
+/// the smaller of the two nearest (for the mask); what is left has no reading: no return
+/// for the network, 0 for the mask ([`Reading`]). Every output is finite; an error names
+/// the field that makes the scan unusable at all.
+pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Reading, ScanError> {
     let n = scan.ranges.len();
     if n == 0 {
         return Err(bad("scan.ranges", "empty"));
@@ -77,9 +150,11 @@ pub fn resample(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Ve
     if beams == 0 || !(range_max.is_finite() && range_max > 0.0) {
         return Err(bad("lidar", format!("{beams} beams to {range_max} m: not a lidar")));
     }
+    let angle_max_error = angle_max_error(scan);
     let max = range_max;
     let step = TAU / beams as f32;
     let mut bins = vec![f32::NAN; beams];
+    let mut valid = 0usize;
     for (j, &r) in scan.ranges.iter().enumerate() {
         let d = if r == f32::INFINITY {
             max
@@ -90,25 +165,74 @@ pub fn resample(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Ve
         } else {
             r.min(max)
         };
+        valid += 1;
         let a = (scan.angle_min + j as f32 * inc).rem_euclid(TAU);
         let k = ((a / step).round() as usize) % beams;
         bins[k] = if bins[k].is_nan() { d } else { bins[k].min(d) };
     }
     let reach = ((inc.abs() / step).ceil() as usize).max(1);
-    let filled = (0..beams).map(|k| {
-        if !bins[k].is_nan() {
-            return bins[k];
+    // The mask bridges a gap of a few beams (a dropout) with the nearer side's reading.
+    let bridge = reach.max(beams / 100).max(1);
+    let nearest = |k: usize, within: usize| -> (Option<f32>, Option<f32>) {
+        let (mut left, mut right) = (None, None);
+        for off in 1..=within.min(beams) {
+            if left.is_none() && !bins[(k + off) % beams].is_nan() {
+                left = Some(bins[(k + off) % beams]);
+            }
+            if right.is_none() && !bins[(k + beams - off % beams) % beams].is_nan() {
+                right = Some(bins[(k + beams - off % beams) % beams]);
+            }
+            if left.is_some() && right.is_some() {
+                break;
+            }
         }
-        for off in 1..=reach {
+        (left, right)
+    };
+    let mut network = Vec::with_capacity(beams);
+    let mut mask = Vec::with_capacity(beams);
+    for k in 0..beams {
+        if !bins[k].is_nan() {
+            network.push(bins[k] / max);
+            mask.push(bins[k]);
+            continue;
+        }
+        // The network: the nearest reading within one source step, else no return.
+        let mut near = None;
+        'search: for off in 1..=reach {
             for kk in [(k + off) % beams, (k + beams - off % beams) % beams] {
                 if !bins[kk].is_nan() {
-                    return bins[kk];
+                    near = Some(bins[kk]);
+                    break 'search;
                 }
             }
         }
-        max
-    });
-    Ok(filled.map(|d| d / max).collect())
+        network.push(near.unwrap_or(max) / max);
+        // The mask: the smaller of the nearest readings on both sides within the bridge,
+        // else something at the robot.
+        mask.push(match nearest(k, bridge) {
+            (Some(a), Some(b)) => a.min(b),
+            _ => 0.0,
+        });
+    }
+    Ok(Reading { network, mask, readings: n, valid, angle_max_error })
+}
+
+/// Why `angle_max` contradicts the scan's other fields, if it does (0 = unset).
+fn angle_max_error(scan: &LaserScan<'_>) -> Option<String> {
+    let n = scan.ranges.len();
+    if scan.angle_max == 0.0 || n < 2 {
+        return None;
+    }
+    let inc = scan.angle_increment;
+    let last = scan.angle_min + (n - 1) as f32 * inc;
+    let tolerance = 1.5 * inc.abs() + 1e-3;
+    if !scan.angle_max.is_finite() || (scan.angle_max - last).abs() > tolerance {
+        return Some(format!(
+            "angle_max {} contradicts angle_min {} + ({n} - 1) x angle_increment {inc} = {last}: the readings' angles are unknown",
+            scan.angle_max, scan.angle_min
+        ));
+    }
+    None
 }
 
 #[cfg(test)]
@@ -116,7 +240,14 @@ mod tests {
     use super::*;
 
     fn scan(angle_min: f32, inc: f32, ranges: &[f32]) -> LaserScan<'_> {
-        LaserScan { angle_min, angle_increment: inc, range_min: 0.05, range_max: 10.0, ranges }
+        LaserScan {
+            angle_min,
+            angle_max: 0.0,
+            angle_increment: inc,
+            range_min: 0.05,
+            range_max: 10.0,
+            ranges,
+        }
     }
 
     #[test]
@@ -142,5 +273,61 @@ mod tests {
         assert_eq!(resample(&scan(0.0, 0.0, &[1.0]), 500, 10.0).unwrap_err().field, "scan.angle_increment");
         assert_eq!(resample(&scan(1e30, 0.01, &[1.0]), 500, 10.0).unwrap_err().field, "scan.angle_min");
         assert_eq!(resample(&scan(0.0, 0.01, &[]), 500, 10.0).unwrap_err().field, "scan.ranges");
+    }
+
+    /// REP 117 for the mask: an unknown beam is never free space; a dropout of a few beams
+    /// takes its neighbours' smaller reading.
+    #[test]
+    fn the_mask_reads_unknown_beams_as_blocked_and_bridges_dropouts() {
+        let mut r: Vec<f32> = vec![3.0; 500];
+        r[10] = f32::NAN;
+        r[11] = 2.0;
+        r[9] = 4.0;
+        for x in &mut r[100..200] {
+            *x = f32::NAN;
+        }
+        let got = read(&scan(0.0, TAU / 500.0, &r), 500, 10.0).unwrap();
+        assert_eq!(got.readings, 500);
+        assert_eq!(got.valid, 399);
+        assert_eq!(got.mask[10], 2.0, "a one-beam dropout takes the smaller neighbour");
+        assert_eq!(got.mask[150], 0.0, "a long run of NaN is unknown: blocked");
+        assert_eq!(got.network[150], 1.0, "the network sees no return, as in training");
+        assert!(got.blind(&BlindRule::default()).is_none());
+        // A half scan: behind the robot the mask sees nothing, so nothing may drive there.
+        let half: Vec<f32> = vec![3.0; 250];
+        let got = read(&scan(0.0, TAU / 500.0, &half), 500, 10.0).unwrap();
+        assert_eq!(got.mask[375], 0.0);
+        assert_eq!(got.network[375], 1.0);
+    }
+
+    #[test]
+    fn blind_scans_are_named() {
+        let rule = BlindRule::default();
+        let nan = vec![f32::NAN; 500];
+        let why = read(&scan(0.0, TAU / 500.0, &nan), 500, 10.0).unwrap().blind(&rule).unwrap();
+        assert!(why.contains("0 of 500 readings valid"), "{why}");
+        for v in [0.0, -1.0, 20.0] {
+            let r = vec![v; 500];
+            assert!(read(&scan(0.0, TAU / 500.0, &r), 500, 10.0).unwrap().blind(&rule).is_some(), "{v}");
+        }
+        let one = read(&scan(0.0, 0.01, &[1.0]), 500, 10.0).unwrap().blind(&rule).unwrap();
+        assert!(one.contains("1 readings"), "{one}");
+        // +Inf is no return and -Inf too close: both valid readings.
+        let inf = vec![f32::INFINITY; 360];
+        assert!(read(&scan(0.0, TAU / 360.0, &inf), 500, 10.0).unwrap().blind(&rule).is_none());
+        // angle_max: the last reading's angle (or one increment past it) is fine, others not.
+        let r = vec![2.0; 360];
+        let inc = TAU / 360.0;
+        let mut s = scan(-std::f32::consts::PI, inc, &r);
+        for (angle_max, ok) in [
+            (s.angle_min + 359.0 * inc, true),
+            (s.angle_min + 360.0 * inc, true),
+            (0.5, false),
+            (f32::NAN, false),
+        ] {
+            s.angle_max = angle_max;
+            let b = read(&s, 500, 10.0).unwrap().blind(&rule);
+            assert_eq!(b.is_none(), ok, "angle_max {angle_max}: {b:?}");
+        }
     }
 }
