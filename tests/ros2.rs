@@ -242,35 +242,38 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
     assert!(text.contains("refused_goals 1"), "and counted:\n{text}");
 }
 
-#[test]
-fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
-    if !cyclone() {
-        return;
-    }
-    let dir = tempfile::tempdir().unwrap();
-    let d = domain(100);
-    let log = dir.path().join("node.log");
+/// `escape ros2 sim ARGS` against a node on a fresh domain, then `escape eval` of the
+/// shipped checkpoint greedy on the same episodes (`EVAL_ARGS`); both JSON reports and the
+/// sim's stdout. `dir` keeps the node's log and the files.
+fn sim_and_eval(
+    dir: &std::path::Path,
+    offset: u16,
+    sim_args: &[&str],
+    eval_args: &[&str],
+) -> (serde_json::Value, serde_json::Value, String) {
+    let d = domain(offset);
+    let log = dir.join("node.log");
     let node = node(d, &log, &["--use-sim-time"]);
-    let sim_json = dir.path().join("sim.json");
+    let sim_json = dir.join("sim.json");
     let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["ros2", "sim", "--per-category", "3", "--domain-id", &d.to_string()])
-        .args(["--json", sim_json.to_str().unwrap(), "--mcap", dir.path().join("mcap").to_str().unwrap()])
+        .args(["ros2", "sim", "--domain-id", &d.to_string(), "--json", sim_json.to_str().unwrap()])
+        .args(sim_args)
         .env_remove("ESCAPE_CONFIG")
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&sim.stdout);
+    let stdout = String::from_utf8_lossy(&sim.stdout).into_owned();
     assert!(
         sim.status.success(),
-        "escape ros2 sim failed:\n{stdout}\n{}\nnode:\n{}",
+        "escape ros2 sim {sim_args:?} failed:\n{stdout}\n{}\nnode:\n{}",
         String::from_utf8_lossy(&sim.stderr),
         std::fs::read_to_string(&log).unwrap_or_default()
     );
-    assert!(stdout.contains("scan-to-Twist latency"), "{stdout}");
     assert!(stop(node).success());
-    let eval_json = dir.path().join("eval.json");
+    let eval_json = dir.join("eval.json");
     let eval = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["eval", "--checkpoint", "checkpoints/ours-families/actor.weights", "--policy-mode", "greedy"])
-        .args(["--per-category", "3", "--json", eval_json.to_str().unwrap()])
+        .args(["eval", "--checkpoint", "checkpoints/ppo-families/actor.weights", "--policy-mode", "greedy"])
+        .args(["--json", eval_json.to_str().unwrap()])
+        .args(eval_args)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .env_remove("ESCAPE_CONFIG")
         .output()
@@ -279,7 +282,23 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     let read = |p: &std::path::Path| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
     };
-    let (sim, eval) = (read(&sim_json), read(&eval_json));
+    (read(&sim_json), read(&eval_json), stdout)
+}
+
+#[test]
+fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("mcap");
+    let (sim, eval, stdout) = sim_and_eval(
+        dir.path(),
+        100,
+        &["--per-category", "3", "--mcap", mcap.to_str().unwrap()],
+        &["--per-category", "3"],
+    );
+    assert!(stdout.contains("scan-to-Twist latency"), "{stdout}");
     let sim_results = sim["results"].as_array().unwrap();
     let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
     assert_eq!(sim_results.len(), eval_results.len());
@@ -311,37 +330,12 @@ fn through_the_bus_a_base_that_holds_each_twist_never_collides() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let d = domain(101);
-    let log = dir.path().join("node.log");
-    let node = node(d, &log, &["--use-sim-time"]);
-    let sim_json = dir.path().join("sim.json");
-    let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["ros2", "sim", "--per-category", "4", "--base", "hold", "--domain-id", &d.to_string()])
-        .args(["--json", sim_json.to_str().unwrap()])
-        .env_remove("ESCAPE_CONFIG")
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&sim.stdout);
-    assert!(
-        sim.status.success(),
-        "escape ros2 sim --base hold failed:\n{stdout}\n{}\nnode:\n{}",
-        String::from_utf8_lossy(&sim.stderr),
-        std::fs::read_to_string(&log).unwrap_or_default()
+    let (sim, eval, _) = sim_and_eval(
+        dir.path(),
+        101,
+        &["--per-category", "4", "--base", "hold"],
+        &["--per-category", "4", "--base", "hold"],
     );
-    assert!(stop(node).success());
-    let eval_json = dir.path().join("eval.json");
-    let eval = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["eval", "--checkpoint", "checkpoints/ours-families/actor.weights", "--policy-mode", "greedy"])
-        .args(["--per-category", "4", "--base", "hold", "--json", eval_json.to_str().unwrap()])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .env_remove("ESCAPE_CONFIG")
-        .output()
-        .unwrap();
-    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
-    let read = |p: &std::path::Path| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-    };
-    let (sim, eval) = (read(&sim_json), read(&eval_json));
     let sim_results = sim["results"].as_array().unwrap();
     let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
     assert_eq!(sim_results.len(), 20);

@@ -1,7 +1,8 @@
 //! A LaserScan from any lidar (`escape serve`'s Act): any fields give the simulator's beams,
-//! finite and in [0, 1], or an error naming the field; never a panic.
+//! finite and in [0, 1] (and the mask's conservative ranges within [0, range_max]), or an
+//! error naming the field; never a panic.
 #![no_main]
-use escape_sim::laserscan::{LaserScan, resample};
+use escape_sim::laserscan::{BlindRule, LaserScan, read, resample};
 use libfuzzer_sys::fuzz_target;
 
 fn f32_at(d: &[u8], i: usize) -> f32 {
@@ -26,5 +27,13 @@ fuzz_target!(|data: &[u8]| {
     if let Ok(out) = resample(&scan, beams, range_max) {
         assert_eq!(out.len(), beams);
         assert!(out.iter().all(|x| x.is_finite() && (0.0..=1.0).contains(x)), "{out:?}");
+    }
+    // Both views of the scan, and the blind rule: finite, the mask's ranges within
+    // [0, range_max], the counts consistent; never a panic.
+    if let Ok(r) = read(&scan, beams, range_max, 0.26) {
+        assert_eq!((r.network.len(), r.mask.len()), (beams, beams));
+        assert!(r.mask.iter().all(|x| x.is_finite() && (0.0..=range_max).contains(x)), "{:?}", r.mask);
+        assert!(r.valid <= r.readings && r.readings == ranges.len());
+        let _ = r.blind(&BlindRule::default());
     }
 });

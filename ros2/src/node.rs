@@ -443,7 +443,7 @@ impl Controller {
         let c = Arc::clone(&self.counters);
         c.ticks.fetch_add(1, Ordering::Relaxed);
         let (twist, status) = self.decide_inner(now);
-        self.last_cmd = twist.clone();
+        self.last_cmd = twist;
         if let Some(s) = &self.scan
             && self.sim_time
         {

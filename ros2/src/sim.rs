@@ -216,6 +216,7 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         status_sub,
         latencies: Vec::new(),
         last: escape_sim::Action { w: 0.0, v: 0.0 },
+        hold: base != escape_eval::run::Base::Masked,
         lidar: match args.scan_beams {
             Some(n) => {
                 let mut l = config.lidar.clone();
@@ -318,6 +319,8 @@ struct BusRobot<'a> {
     latencies: Vec<f64>,
     /// The last Twist received, as the base holds it (`--base hold`).
     last: escape_sim::Action,
+    /// `--base hold`: every Twist is driven, a zero one included (the robot stands still).
+    hold: bool,
     /// `--scan-beams`: the lidar whose scans are published (None: the simulator's own), and
     /// its noise.
     lidar: Option<(escape_sim::Lidar, rand_chacha::ChaCha8Rng)>,
@@ -411,6 +414,12 @@ impl BusRobot<'_> {
             self.latencies.push(sent.elapsed().as_secs_f64() * 1e3);
             tries = 0;
             self.last = escape_sim::Action { w: twist.angular.z as f32, v: twist.linear.x as f32 };
+            if self.hold && twist.is_zero() {
+                // A real base holds a zero Twist too: the robot stands still for the
+                // interval, as the node's next `previous` command says (an episode of such
+                // intervals ends at the time limit).
+                return Ok(0);
+            }
             if !twist.is_zero() {
                 let (i, d) = nearest_action(&env.spec().actions, &twist);
                 if d > 1e-3 {

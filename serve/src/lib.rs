@@ -41,7 +41,7 @@ pub const MAX_ANGLE: f32 = escape_sim::laserscan::MAX_ANGLE;
 pub struct ServeArgs {
     /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one),
     /// reloaded when the file changes. Default: the shipped checkpoint embedded in the
-    /// binary (checkpoints/ours-families, with its config.toml), so `escape serve` works
+    /// binary (checkpoints/ppo-families, with its config.toml), so `escape serve` works
     /// from any folder.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -65,8 +65,8 @@ pub struct ServeArgs {
     #[arg(long, value_enum, default_value_t = ServeMode::Sample)]
     pub mode: ServeMode,
     /// Sampling temperature: draws from p^(1/T) renormalised (1 = the policy itself). The
-    /// default, 1.5, is what evaluated best for the shipped checkpoint on the test set, the
-    /// out-of-distribution suite and the hand-drawn rooms (docs/SERVING.md).
+    /// default, 1, is what evaluated best for the shipped checkpoint (PPO) on the test set
+    /// and the out-of-distribution suite, success and SPL (docs/SERVING.md).
     #[arg(long, default_value_t = DEFAULT_TEMPERATURE)]
     pub temperature: f32,
     /// Wait for the weights file to appear (a learner that has not written its first
@@ -176,14 +176,14 @@ pub struct Server {
 }
 
 /// The sampling temperature `escape serve` uses unless told: the one that evaluated best.
-pub const DEFAULT_TEMPERATURE: f32 = 1.5;
+pub const DEFAULT_TEMPERATURE: f32 = 1.0;
 
 /// The shipped checkpoint, embedded: what `escape serve` answers with by default.
-pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ours-families/actor.weights");
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ppo-families/actor.weights");
 /// Its run config (the network it trains).
-pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ours-families/config.toml");
+pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ppo-families/config.toml");
 /// How the embedded checkpoint is named in logs and status (no such file exists).
-pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ours-families/actor.weights";
+pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ppo-families/actor.weights";
 
 fn weights_path(p: &Path) -> PathBuf {
     if p.is_dir() { p.join("actor.weights") } else { p.to_path_buf() }
@@ -329,7 +329,11 @@ impl Server {
             range_max: scan.range_max,
             ranges: &scan.ranges,
         };
-        escape_sim::laserscan::read(&s, self.shape.beams, self.spec.config.lidar.range_max)
+        // Unseen space (outside the field of view, long NaN runs) is clear only to the
+        // circumscribed radius: turning in place and driving forward stay possible, reversing
+        // or sweeping into what the lidar cannot see does not.
+        let unknown = self.spec.footprint.circumscribed_radius() + self.spec.config.mask.margin + 0.005;
+        escape_sim::laserscan::read(&s, self.shape.beams, self.spec.config.lidar.range_max, unknown)
             .map_err(|e| bad(e.field, e.why))
     }
 

@@ -52,8 +52,9 @@ pub struct Reading {
     pub network: Vec<f32>,
     /// `beams` ranges in metres for the action mask, conservative: a beam with no usable
     /// reading takes the nearest reading on either side within a few beams (the smaller),
-    /// and reads 0 — something touching the robot — where there is none (outside the
-    /// field of view, a long run of NaN). The mask never takes "unknown" for free space.
+    /// and reads `unknown` where there is none (outside the field of view, a long run of
+    /// NaN): the caller's bound on what it may assume unseen space holds. The mask never
+    /// takes "unknown" for free space.
     pub mask: Vec<f32>,
     /// Readings in the scan.
     pub readings: usize,
@@ -93,7 +94,7 @@ impl Reading {
             ));
         }
         let fraction = self.valid as f32 / self.readings.max(1) as f32;
-        if !(fraction >= rule.min_valid_fraction) {
+        if fraction.is_nan() || fraction < rule.min_valid_fraction {
             return Some(format!(
                 "{} of {} readings valid ({:.0}%; NaN or outside [range_min, range_max] are invalid, REP 117), at least {:.0}% needed",
                 self.valid,
@@ -109,7 +110,7 @@ impl Reading {
 /// The scan in `beams` beams of the simulator's lidar (beam 0 ahead, counter-clockwise),
 /// divided by `range_max` (the simulator's, metres), as the network sees it: see [`read`].
 pub fn resample(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Vec<f32>, ScanError> {
-    read(scan, beams, range_max).map(|r| r.network)
+    read(scan, beams, range_max, 0.0).map(|r| r.network)
 }
 
 /// The scan in `beams` beams of the simulator's lidar (beam 0 ahead, counter-clockwise),
@@ -118,9 +119,12 @@ pub fn resample(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Ve
 /// reading goes to the beam nearest its angle, keeping the nearest return; beams between
 /// coarser readings take the nearest reading within one source step (for the network) or
 /// the smaller of the two nearest (for the mask); what is left has no reading: no return
-/// for the network, 0 for the mask ([`Reading`]). Every output is finite; an error names
-/// the field that makes the scan unusable at all.
-pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Reading, ScanError> {
+/// for the network, `unknown` metres for the mask ([`Reading`]; `escape serve` uses the
+/// robot's circumscribed radius plus the mask margin, so that a robot may turn in place and
+/// drive forward but never sweep into a sector it cannot see). Every output is finite; an
+/// error names the field that makes the scan unusable at all.
+pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) -> Result<Reading, ScanError> {
+    let unknown = if unknown.is_finite() { unknown.clamp(0.0, range_max.max(0.0)) } else { 0.0 };
     let n = scan.ranges.len();
     if n == 0 {
         return Err(bad("scan.ranges", "empty"));
@@ -208,10 +212,10 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32) -> Result<Readin
         }
         network.push(near.unwrap_or(max) / max);
         // The mask: the smaller of the nearest readings on both sides within the bridge,
-        // else something at the robot.
+        // else the caller's bound for unseen space.
         mask.push(match nearest(k, bridge) {
             (Some(a), Some(b)) => a.min(b),
-            _ => 0.0,
+            _ => unknown,
         });
     }
     Ok(Reading { network, mask, readings: n, valid, angle_max_error })
@@ -286,7 +290,7 @@ mod tests {
         for x in &mut r[100..200] {
             *x = f32::NAN;
         }
-        let got = read(&scan(0.0, TAU / 500.0, &r), 500, 10.0).unwrap();
+        let got = read(&scan(0.0, TAU / 500.0, &r), 500, 10.0, 0.0).unwrap();
         assert_eq!(got.readings, 500);
         assert_eq!(got.valid, 399);
         assert_eq!(got.mask[10], 2.0, "a one-beam dropout takes the smaller neighbour");
@@ -295,8 +299,8 @@ mod tests {
         assert!(got.blind(&BlindRule::default()).is_none());
         // A half scan: behind the robot the mask sees nothing, so nothing may drive there.
         let half: Vec<f32> = vec![3.0; 250];
-        let got = read(&scan(0.0, TAU / 500.0, &half), 500, 10.0).unwrap();
-        assert_eq!(got.mask[375], 0.0);
+        let got = read(&scan(0.0, TAU / 500.0, &half), 500, 10.0, 0.26).unwrap();
+        assert_eq!(got.mask[375], 0.26, "unseen: only the caller's bound");
         assert_eq!(got.network[375], 1.0);
     }
 
@@ -304,17 +308,17 @@ mod tests {
     fn blind_scans_are_named() {
         let rule = BlindRule::default();
         let nan = vec![f32::NAN; 500];
-        let why = read(&scan(0.0, TAU / 500.0, &nan), 500, 10.0).unwrap().blind(&rule).unwrap();
+        let why = read(&scan(0.0, TAU / 500.0, &nan), 500, 10.0, 0.0).unwrap().blind(&rule).unwrap();
         assert!(why.contains("0 of 500 readings valid"), "{why}");
         for v in [0.0, -1.0, 20.0] {
             let r = vec![v; 500];
-            assert!(read(&scan(0.0, TAU / 500.0, &r), 500, 10.0).unwrap().blind(&rule).is_some(), "{v}");
+            assert!(read(&scan(0.0, TAU / 500.0, &r), 500, 10.0, 0.0).unwrap().blind(&rule).is_some(), "{v}");
         }
-        let one = read(&scan(0.0, 0.01, &[1.0]), 500, 10.0).unwrap().blind(&rule).unwrap();
+        let one = read(&scan(0.0, 0.01, &[1.0]), 500, 10.0, 0.0).unwrap().blind(&rule).unwrap();
         assert!(one.contains("1 readings"), "{one}");
         // +Inf is no return and -Inf too close: both valid readings.
         let inf = vec![f32::INFINITY; 360];
-        assert!(read(&scan(0.0, TAU / 360.0, &inf), 500, 10.0).unwrap().blind(&rule).is_none());
+        assert!(read(&scan(0.0, TAU / 360.0, &inf), 500, 10.0, 0.0).unwrap().blind(&rule).is_none());
         // angle_max: the last reading's angle (or one increment past it) is fine, others not.
         let r = vec![2.0; 360];
         let inc = TAU / 360.0;
@@ -326,7 +330,7 @@ mod tests {
             (f32::NAN, false),
         ] {
             s.angle_max = angle_max;
-            let b = read(&s, 500, 10.0).unwrap().blind(&rule);
+            let b = read(&s, 500, 10.0, 0.0).unwrap().blind(&rule);
             assert_eq!(b.is_none(), ok, "angle_max {angle_max}: {b:?}");
         }
     }

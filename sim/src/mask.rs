@@ -170,7 +170,7 @@ impl MaskTable {
 
     /// The mask of `scan` with `extra` metres more margin: every range shortened by it.
     pub fn mask_with_margin(&self, scan: &Scan, extra: f32) -> ActionMask {
-        if !(extra > 0.0) {
+        if extra.is_nan() || extra <= 0.0 {
             return self.mask(scan);
         }
         let shorter = Scan { ranges: scan.ranges.iter().map(|r| (r - extra).max(0.0)).collect() };

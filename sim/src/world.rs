@@ -120,6 +120,12 @@ pub struct World {
     pub(crate) discs: Vec<(Vec2, f32)>,
 }
 
+/// Farthest an obstacle's centre may lie from the origin, metres: beyond, f32 loses the
+/// centimetres that collision checks need (and no room is that far).
+pub const MAX_COORDINATE: f32 = 1.0e4;
+/// Largest an obstacle may be (its bounding circle's radius), metres.
+pub const MAX_OBSTACLE_RADIUS: f32 = 1.0e3;
+
 fn finite_all(xs: &[f32]) -> bool {
     xs.iter().all(|x| x.is_finite())
 }
@@ -193,6 +199,17 @@ impl World {
                         radius: *radius,
                     });
                     discs.push((Vec2::from(*center), *radius));
+                }
+            }
+            if let Some(b) = bodies.last() {
+                if b.centre.x.abs() > MAX_COORDINATE || b.centre.y.abs() > MAX_COORDINATE {
+                    return Err(bad(format!(
+                        "centre ({}, {}) is beyond +-{MAX_COORDINATE} m (no room is that far)",
+                        b.centre.x, b.centre.y
+                    )));
+                }
+                if b.radius > MAX_OBSTACLE_RADIUS {
+                    return Err(bad(format!("{} m across: at most {MAX_OBSTACLE_RADIUS} m", 2.0 * b.radius)));
                 }
             }
             if let Some(outline) = o.outline() {

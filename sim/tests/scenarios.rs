@@ -195,4 +195,26 @@ fn malformed_files_name_the_file_and_the_field() {
     assert!(e.to_string().contains("`start`"), "{e}");
     let e = Scenario::load(std::path::Path::new("/nonexistent/s.json"), &f).unwrap_err();
     assert!(e.to_string().contains("/nonexistent/s.json"), "{e}");
+    // Finite but absurd: an obstacle at 1e30 m (a panic in the grid once), bounds of
+    // +-1e30 or 1e6 m (an abort on allocation, a render that never ended), a target
+    // outside the bounds: each refused naming the field.
+    let mut far = s.clone();
+    far.obstacles.push(escape_sim::Obstacle::disc(glam::Vec2::new(1e30, 0.0), 0.1));
+    let e = Scenario::from_json(&far.to_json(), "bad.json", &f).unwrap_err().to_string();
+    assert!(e.contains(&format!("obstacles[{}]", s.obstacles.len())) && e.contains("beyond"), "{e}");
+    let mut huge = s.clone();
+    huge.obstacles.push(escape_sim::Obstacle::disc(glam::Vec2::new(0.0, 40.0), 5e3));
+    let e = Scenario::from_json(&huge.to_json(), "bad.json", &f).unwrap_err().to_string();
+    assert!(e.contains("at most"), "{e}");
+    for (min, max) in [(-1e30f32, 1e30f32), (0.0, 1e6), (-60.0, 60.0)] {
+        let mut wide = s.clone();
+        wide.bounds.min = [min, min];
+        wide.bounds.max = [max, max];
+        let e = Scenario::from_json(&wide.to_json(), "bad.json", &f).unwrap_err().to_string();
+        assert!(e.contains("`bounds`") && e.contains("at most 100 m"), "{min}..{max}: {e}");
+    }
+    let mut out = s.clone();
+    out.target = escape_sim::Pose::new(out.bounds.max[0] + 1.0, out.target.y, 0.0);
+    let e = Scenario::from_json(&out.to_json(), "bad.json", &f).unwrap_err().to_string();
+    assert!(e.contains("`target`") && e.contains("outside the bounds"), "{e}");
 }

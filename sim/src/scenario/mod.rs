@@ -155,6 +155,10 @@ pub struct Walk {
     pub poses: Vec<[f32; 3]>,
 }
 
+/// Longest side a scenario's bounds may have, metres (the planners' grids cover them at
+/// 0.02 m cells).
+pub const MAX_BOUNDS_SIDE: f32 = 100.0;
+
 /// One scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -247,6 +251,26 @@ impl Scenario {
         if !(b.min.iter().chain(&b.max).all(|v| v.is_finite()) && b.min[0] < b.max[0] && b.min[1] < b.max[1])
         {
             return Err(("bounds".into(), format!("min must be below max and finite: {b:?}")));
+        }
+        // The planners' and the classifier's grids cover the bounds at 0.02 m cells: 100 m
+        // a side is 25 million cells (100 MB of clearances), the most a scene may ask for.
+        let side = (b.max[0] - b.min[0]).max(b.max[1] - b.min[1]);
+        if side > MAX_BOUNDS_SIDE
+            || b.min.iter().chain(&b.max).any(|v| v.abs() > crate::world::MAX_COORDINATE)
+        {
+            return Err((
+                "bounds".into(),
+                format!(
+                    "{side} m a side (at most {MAX_BOUNDS_SIDE} m: the planners' grids must fit in memory), \
+                     within +-{} m: {b:?}",
+                    crate::world::MAX_COORDINATE
+                ),
+            ));
+        }
+        for (field, p) in [("start", self.start), ("target", self.target)] {
+            if !(b.min[0]..=b.max[0]).contains(&p.x) || !(b.min[1]..=b.max[1]).contains(&p.y) {
+                return Err((field.into(), format!("({}, {}) is outside the bounds {b:?}", p.x, p.y)));
+            }
         }
         if world.collides(footprint, &self.start) {
             return Err(("start".into(), "the robot's footprint at the start overlaps an obstacle".into()));
