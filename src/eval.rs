@@ -165,7 +165,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         );
     }
     let base = args.base.base(args.latency);
-    let specs = Specs::new(&sim_config)?.with_base(base)?;
+    let specs = Specs::new(&sim_config)?.with_base(base);
     if base != escape_eval::run::Base::Masked {
         eprintln!("base: {base} (commands held for the interval, nothing enforcing the mask)");
     }

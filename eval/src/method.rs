@@ -49,17 +49,10 @@ pub trait Method: Send {
         latency: f32,
     ) -> escape_sim::Action {
         let spec = env.spec();
-        let a = spec.actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
         if !self.enforce_mask() {
-            return a;
+            return spec.actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
         }
-        let extra = escape_sim::ActionSet::latency_margin(&spec.config.robot, previous, latency);
-        let fraction = if extra > 0.0 {
-            spec.mask_table.mask_with_margin(env.scan(), extra).fraction(action)
-        } else {
-            env.mask().fraction(action)
-        };
-        spec.actions.hold_command(a, fraction, latency)
+        spec.hold_command(env.scan(), env.mask(), action, previous, latency).0
     }
     /// The planned path, for logs and pictures.
     fn planned_path(&self) -> Option<&Path> {

@@ -46,7 +46,9 @@ impl EpisodeResult {
 
     /// Steps taken per step of the reference path at v_max, for a success with a reference.
     pub fn time_ratio(&self) -> Option<f64> {
-        (self.success()).then_some(())?;
+        if !self.success() {
+            return None;
+        }
         Some(self.steps as f64 / self.reference_steps?.max(1) as f64)
     }
 }
@@ -144,9 +146,9 @@ impl Specs {
     }
 
     /// The same simulator with another base model.
-    pub fn with_base(mut self, base: Base) -> Result<Self, escape_sim::ConfigError> {
+    pub fn with_base(mut self, base: Base) -> Self {
         self.base = base;
-        Ok(self)
+        self
     }
 }
 
@@ -210,15 +212,14 @@ pub fn run_episode(
             Base::Hold { .. } | Base::HoldRaw { .. } if action >= env.spec().actions.len() => {
                 Err(escape_sim::SimError::InvalidAction { index: action, count: env.spec().actions.len() })
             }
-            Base::Hold { latency } => {
-                let cmd = method.command(&env, action, prev, latency);
-                let r = env.step_command(cmd, prev, latency);
-                prev = cmd;
-                r
-            }
-            Base::HoldRaw { latency } => {
-                let full = env.spec().actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
-                let cmd = if env.mask().all_invalid() { escape_sim::Action { w: 0.0, v: 0.0 } } else { full };
+            Base::Hold { latency } | Base::HoldRaw { latency } => {
+                let cmd = match specs.base {
+                    Base::HoldRaw { .. } if !env.mask().all_invalid() => {
+                        env.spec().actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 })
+                    }
+                    Base::HoldRaw { .. } => escape_sim::Action { w: 0.0, v: 0.0 },
+                    _ => method.command(&env, action, prev, latency),
+                };
                 let r = env.step_command(cmd, prev, latency);
                 prev = cmd;
                 r

@@ -146,7 +146,7 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         bail!("--scan-beams {n}: must be from 1 to {}", escape_sim::laserscan::MAX_BEAMS);
     }
     let base = args.base.base(args.latency);
-    let specs = Specs::new(&sim_config)?.with_base(base)?;
+    let specs = Specs::new(&sim_config)?.with_base(base);
     eprintln!("escape ros2 sim: base {base}");
     if let Some(dir) = &args.mcap {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

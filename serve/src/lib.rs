@@ -127,16 +127,6 @@ impl SafetyArgs {
             min_readings: self.min_beams,
         }
     }
-
-    /// The extra mask margin for the latency: how far any point of the footprint can move
-    /// in `hold_latency` seconds under the command the base is executing.
-    pub fn latency_margin(
-        &self,
-        robot: &escape_sim::config::RobotConfig,
-        previous: escape_sim::Action,
-    ) -> f32 {
-        escape_sim::ActionSet::latency_margin(robot, previous, self.hold_latency)
-    }
 }
 
 /// The default action choice of `escape serve`.
@@ -375,8 +365,6 @@ impl Server {
         let ranges = escape_sim::lidar::Scan { ranges: reading.mask };
         let mask = self.spec.mask_table.mask(&ranges);
         let mask_f: Vec<f32> = mask.fractions().collect();
-        let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
-        let extra = self.safety.latency_margin(&self.spec.config.robot, previous);
         let target = escape_sim::observation::encode_target(
             &Pose::new(0.0, 0.0, 0.0),
             &Pose::new(t.x, t.y, t.theta),
@@ -407,21 +395,15 @@ impl Server {
             // Nothing may run: every action has probability 0, as the proto says.
             d.probs.iter_mut().for_each(|p| *p = 0.0);
         }
-        let a = self.spec.actions.get(d.action).ok_or_else(|| {
+        self.spec.actions.get(d.action).ok_or_else(|| {
             Status::internal(format!("the policy chose action {} of {}", d.action, self.shape.actions))
         })?;
         // Safe to hold: the chosen action slowed along its arc to end at its last safe
-        // sub-step when the base holds it for the interval (plus the latency).
-        let fraction = if all_masked {
-            0.0
-        } else if extra > 0.0 {
-            // The command starts `hold_latency` late, from wherever the running one takes
-            // the robot: its fraction from the scan with that much more margin.
-            self.spec.mask_table.mask_with_margin(&ranges, extra).fraction(d.action)
-        } else {
-            mask_f.get(d.action).copied().unwrap_or(0.0)
-        };
-        let cmd = self.spec.actions.hold_command(a, fraction, self.safety.hold_latency);
+        // sub-step when the base holds it for the interval (plus the latency, the running
+        // command covering its reach meanwhile).
+        let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
+        let (cmd, fraction) =
+            self.spec.hold_command(&ranges, &mask, d.action, previous, self.safety.hold_latency);
         Ok(ActResponse {
             action: d.action as u32,
             angular_z: cmd.w,

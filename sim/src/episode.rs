@@ -38,6 +38,33 @@ impl EnvSpec {
         Ok(Arc::new(Self { config, footprint, actions, lidar, mask_table }))
     }
 
+    /// The command for action `index` that is safe for a real base to hold (docs/SERVING.md,
+    /// "Safe to hold"), with the fraction it is slowed to: the action's fraction from
+    /// `mask` (of `scan`), or — when it starts `latency` seconds late with `previous`
+    /// running meanwhile — from `scan` with the room `previous` covers in that time more
+    /// margin ([`ActionSet::latency_margin`]); then [`ActionSet::hold_command`]. One code
+    /// path for `escape serve` and `escape eval --base hold`. An index outside the action
+    /// set is a zero command.
+    pub fn hold_command(
+        &self,
+        scan: &Scan,
+        mask: &ActionMask,
+        index: usize,
+        previous: Action,
+        latency: f32,
+    ) -> (Action, f32) {
+        let Some(a) = self.actions.get(index) else { return (Action { w: 0.0, v: 0.0 }, 0.0) };
+        let extra = ActionSet::latency_margin(&self.config.robot, previous, latency);
+        let fraction = if mask.all_invalid() {
+            0.0
+        } else if extra > 0.0 {
+            self.mask_table.mask_with_margin(scan, extra).fraction(index)
+        } else {
+            mask.fraction(index)
+        };
+        (self.actions.hold_command(a, fraction, latency), fraction)
+    }
+
     /// Length of a flattened observation: beams + 5 + actions.
     pub fn observation_len(&self) -> usize {
         self.lidar.beams() + crate::observation::TARGET_LEN + self.actions.len()
