@@ -59,9 +59,12 @@ services:
   actor:
     <<: *escape
     # Each replica takes its id (and so its seeds) from its container's host name.
-    command: [actor, --replay, "replay:50051", --learner, "learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103"]
+    # The training scenes are made by the first actor and read back by every later one
+    # (replicas added with --scale, restarts) from the shared scenes volume.
+    command: [actor, --replay, "replay:50051", --learner, "learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /data/scenes]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
+      - scenes:/data/scenes
     depends_on:
       replay: {condition: service_healthy}
       learner: {condition: service_healthy}
@@ -74,7 +77,7 @@ services:
 
   evaluator:
     <<: *escape
-    command: [eval, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1"]
+    command: [eval, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1", --keep-mcap, "50"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - logs:/data/logs
@@ -99,6 +102,7 @@ volumes:
   run:
   replay:
   logs:
+  scenes:
 
 networks:
   escape:

@@ -15,7 +15,7 @@ RUN cargo build --release --locked --bin escape && strip target/release/escape
 
 FROM ${RUNTIME_IMAGE}
 RUN useradd --uid 10001 --user-group --no-create-home --home-dir /data escape \
- && mkdir -p /data/run /data/replay /data/logs /etc/escape \
+ && mkdir -p /data/run /data/replay /data/logs /data/scenes /etc/escape \
  && chown -R 10001:10001 /data
 COPY --from=build /src/target/release/escape /usr/local/bin/escape
 COPY config/default.toml /etc/escape/default.toml

@@ -4,10 +4,13 @@
 # containers, each with its figure:
 #   1. transitions flow, learner updates rise, both actors' weights versions rise, a
 #      checkpoint and an MCAP log appear on the volumes, the policy server answers Act;
-#   2. `kill` the replay and start it again: it restores its snapshot, the actors reconnect
-#      and training goes on;
+#   2. `kill` the replay and start it again (default checkpoint interval: what it holds is
+#      in its write-ahead log): nothing acknowledged is lost, the rate limiter's state comes
+#      back with it, and the actors are acknowledged again within 5 s of it serving;
 #   3. `docker network disconnect` one actor for 20 s: it catches up after reconnecting;
-#   4. `restart` the learner: it resumes from its checkpoint;
+#   4. `kill` (SIGKILL) the learner and start it again: it resumes from its checkpoint and
+#      issues no weights version twice (its versions start above every one published);
+#   5. `--scale actor=3`: the new actor reads its training scenes from the shared cache;
 # then `down -v`. Every wait is bounded; the whole run stops by itself.
 # Usage: scripts/cluster-test.sh [ESCAPE_BINARY] [SERVE_CLIENT_BINARY]
 set -euo pipefail
@@ -103,18 +106,27 @@ t_start=$SECONDS
 restored() {
   local logs
   logs=$("${DC[@]}" logs replay 2>/dev/null) || return 1
-  grep -q "restored" <<<"$logs" && grep -q "write-ahead log" <<<"$logs"
+  grep -q "write-ahead log" <<<"$logs" && [ "$(grep -c "replay on" <<<"$logs")" -ge 2 ]
 }
-wait_for 60 "the replay to restore its snapshot and replay its write-ahead log" restored
+wait_for 60 "the replay to replay its write-ahead log and serve" restored
+t_serving=$SECONDS
 restored_line=$("${DC[@]}" logs replay 2>/dev/null | grep "restored" | tail -1 | sed 's/.*restored/restored/')
+restored_line=${restored_line:-"no snapshot yet"}
 wal_line=$("${DC[@]}" logs replay 2>/dev/null | grep "write-ahead log" | tail -1 | sed 's/.*write-ahead log [^:]*: //')
 # Nothing acknowledged before the kill is lost: the restarted replay's insert count (its
 # checkpoint plus its write-ahead log) is at least what the actors had been acknowledged.
 inserted_after=$(counter "$(replay)" 50051 inserted)
 [ "$inserted_after" -ge "$acked_before" ] || fail "the restarted replay holds $inserted_after inserted transitions; the actors had $acked_before acknowledged before the kill"
-resumed_acks() { [ $(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) )) -gt "$acked_before" ]; }
-wait_for 90 "the actors to reconnect to the restarted replay" resumed_acks
-say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; $inserted_after inserted after the restart, 0 acknowledged lost; actors acknowledged again $((SECONDS - t_start)) s after the start (reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
+acks_now() { echo $(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) )); }
+acked_at_restart=$(acks_now)
+until [ "$(acks_now)" -gt "$acked_at_restart" ]; do
+  [ $((SECONDS - t_serving)) -le 30 ] || fail "the actors were not acknowledged within 30 s of the restarted replay serving"
+  sleep 0.5
+done
+acked_after=$((SECONDS - t_serving))
+[ "$acked_after" -le 5 ] || fail "the actors were acknowledged again only $acked_after s after the restarted replay served (at most 5 s: the rate limiter's state must survive the restart)"
+limiter_line=$("${DC[@]}" logs replay 2>/dev/null | grep "rate limiter after restore" | tail -1 | sed 's/.*rate limiter/rate limiter/')
+say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; ${limiter_line:-rate limiter state restored as it was}; $inserted_after inserted after the restart, 0 acknowledged lost; actors acknowledged again within $acked_after s of it serving ($((SECONDS - t_start)) s after the start; reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
 
 # 3. Cut one actor off the network for 20 s.
 v_cut=$(counter "$a2" 50053 weights_version)
@@ -127,15 +139,33 @@ caught_up() { [ "$(counter "$a2" 50053 weights_version)" -ge "$lv" ]; }
 wait_for 120 "the reconnected actor to catch up with the learner's weights" caught_up
 say "actor cut off for 20 s at weights v$v_cut (learner at v$lv when reconnected): caught up to v$(counter "$a2" 50053 weights_version) in $((SECONDS - t_con)) s"
 
-# 4. Restart the learner: it resumes from its checkpoint.
+# 4. SIGKILL the learner, start it again: it resumes from its checkpoint, and no weights
+# version is issued twice.
 u_before=$(counter "$(learner)" 50052 updates)
-"${DC[@]}" restart learner >/dev/null 2>&1
+v_before=$(counter "$(learner)" 50052 weights_version)
+"${DC[@]}" kill learner >/dev/null 2>&1
+v_held=$(counter "$a1" 50053 weights_version)
+"${DC[@]}" start learner >/dev/null 2>&1
 t_re=$SECONDS
 resumed() { [ "$(counter "$(learner)" 50052 resumed_from)" -gt 0 ] && [ "$(counter "$(learner)" 50052 updates)" -gt "$(counter "$(learner)" 50052 resumed_from)" ]; }
 wait_for 120 "the restarted learner to resume and update" resumed
-say "learner restarted at $u_before updates: resumed from update $(counter "$(learner)" 50052 resumed_from), updating again $((SECONDS - t_re)) s later (now $(counter "$(learner)" 50052 updates))"
+v_first=$(docker logs "$(learner)" 2>&1 | sed -n 's/.*learner: weights version \([0-9]*\).*/\1/p' | tail -1)
+[ -n "$v_first" ] && [ "$v_first" -gt "$v_before" ] && [ "$v_first" -gt "$v_held" ] ||
+  fail "the resumed learner's first weights version is ${v_first:-unknown}; the killed learner had published $v_before (actor 1 held $v_held): a version issued twice"
+taken() { [ "$(counter "$a1" 50053 weights_version)" -ge "$v_first" ]; }
+wait_for 60 "actor 1 to take the resumed learner's weights" taken
+say "learner SIGKILLed at $u_before updates (version $v_before published, actor 1 held v$v_held): resumed from update $(counter "$(learner)" 50052 resumed_from), its first version $v_first (none issued twice), updating again $((SECONDS - t_re)) s later (now $(counter "$(learner)" 50052 updates)); actor 1 on v$(counter "$a1" 50053 weights_version)"
+
+# 5. Scale up: the new actor reads the training scenes from the shared scene cache that the
+# first actors wrote, instead of making them again.
+"${DC[@]}" up -d --no-recreate --scale actor=3 2>&1 | grep -v -i deprecat || true
+a3=$("${DC[@]}" ps -q actor | grep -v -e "$a1" -e "$a2" | head -1)
+[ -n "$a3" ] || fail "no third actor container after --scale actor=3"
+from_cache() { docker logs "$a3" 2>&1 | grep -q "read from the scene cache"; }
+wait_for 120 "the third actor to read its scenes from the scene cache" from_cache
+say "scaled to 3 actors: $(docker logs "$a3" 2>&1 | grep "read from the scene cache" | tail -1 | sed 's/.*actor [0-9]*: //')"
 
 "${DC[@]}" down -v --remove-orphans >/dev/null 2>&1
 trap - EXIT
 rm -rf "$tmp"
-say "passed: 4 checks, down -v"
+say "passed: 5 checks, down -v"

@@ -71,6 +71,10 @@ pub struct EvalArgs {
     pub follow: Option<String>,
     #[arg(long, default_value = "follow.csv")]
     pub follow_csv: PathBuf,
+    /// With --follow and --mcap: keep the newest N `v<VERSION>.mcap` files in the folder and
+    /// delete older ones as new ones are written (0 = keep every one). Each is a few MB.
+    #[arg(long, default_value_t = 50, value_name = "N")]
+    pub keep_mcap: usize,
     /// How trained policies act: `greedy` (the most likely action; column `policy:RUN`),
     /// `sample` (drawn from the policy's distribution, as SAC trains it, with an RNG seeded
     /// per episode so the numbers repeat; column `sampled:RUN`), or `both` (two columns).
@@ -252,6 +256,27 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Deletes the oldest `v<VERSION>.mcap` files in `dir` beyond the newest `keep` (by version).
+fn prune_mcap(dir: &std::path::Path, keep: usize) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let mut logs: Vec<(u64, PathBuf)> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let v = name.strip_prefix('v')?.strip_suffix(".mcap")?.parse().ok()?;
+            Some((v, e.path()))
+        })
+        .collect();
+    logs.sort();
+    let extra = logs.len().saturating_sub(keep);
+    for (_, path) in logs.into_iter().take(extra) {
+        match std::fs::remove_file(&path) {
+            Ok(()) => tracing::info!("deleted {} (--keep-mcap {keep})", path.display()),
+            Err(e) => tracing::warn!("deleting {}: {e}", path.display()),
+        }
+    }
+}
+
 /// `escape eval --follow ADDR`: evaluates each newest version the learner publishes.
 fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     use std::io::Write;
@@ -293,15 +318,36 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
                 _ = shutdown.wait() => break,
             }
             let Some(w) = rx.borrow_and_update().clone() else { continue };
-            if last == Some(w.version) {
+            if last.is_some_and(|v| w.version <= v) {
+                if last != Some(w.version) {
+                    tracing::warn!(
+                        "weights version {} is older than version {} evaluated already: skipped",
+                        w.version,
+                        last.unwrap_or(0)
+                    );
+                }
                 continue;
             }
-            last = Some(w.version);
             let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
+            let (keep, version) = (args.keep_mcap, w.version);
             let q = tokio::task::spawn_blocking(move || {
-                eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref())
+                let q = eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref());
+                if let (Some(dir), true) = (mcap.as_deref(), keep > 0) {
+                    prune_mcap(dir, keep);
+                }
+                q
             })
-            .await??;
+            .await?;
+            let q = match q {
+                Ok(q) => q,
+                Err(e) => {
+                    // Weights that do not load (corrupt, not finite): said, not evaluated, and
+                    // the follower goes on with the next version.
+                    tracing::error!("weights version {version} not evaluated: {e:#}");
+                    continue;
+                }
+            };
+            last = Some(version);
             let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
             let cells: Vec<String> = q.rates.iter().map(|r| format!("{r:.3}")).collect();
             println!("| {version} | {} | **{total:.3}** | {spl:.3} |", cells.join(" | "));
@@ -312,4 +358,25 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
         }
         Ok(ExitCode::SUCCESS)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// The follower's MCAP folder keeps the newest N logs by version (not by name: v10 is
+    /// newer than v9), and leaves other files alone.
+    #[test]
+    fn prune_mcap_keeps_the_newest_versions() {
+        let dir = tempfile::tempdir().unwrap();
+        for v in [3, 9, 10, 120, 7] {
+            std::fs::write(dir.path().join(format!("v{v}.mcap")), b"x").unwrap();
+        }
+        std::fs::write(dir.path().join("follow.csv"), b"x").unwrap();
+        super::prune_mcap(dir.path(), 3);
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["follow.csv", "v10.mcap", "v120.mcap", "v9.mcap"]);
+    }
 }

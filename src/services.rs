@@ -28,6 +28,12 @@ pub struct ReplayArgs {
     /// Seed of the sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Start even if the write-ahead log is damaged before its last entry: keep a copy of
+    /// the file (`<checkpoint>.wal.corrupt-<time>`), skip the damaged bytes and restore the
+    /// intact entries (replay.salvage). Without it such a log stops the replay with the
+    /// file, the offset and what is at stake.
+    #[arg(long)]
+    pub salvage: bool,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -88,7 +94,8 @@ fn counter_fn<T: Send + Sync + 'static>(x: &Arc<T>, f: fn(&T) -> Vec<(String, f6
 pub fn replay(args: &ReplayArgs, config: &Config) -> Result<ExitCode> {
     escape_proto::service::init_logs();
     let checkpoint = (args.checkpoint != "none").then(|| PathBuf::from(&args.checkpoint));
-    let options = replay_options(config, checkpoint, args.seed)?;
+    let mut options = replay_options(config, checkpoint, args.seed)?;
+    options.salvage |= args.salvage;
     runtime()?.block_on(async {
         let core = ReplayCore::start(options)?;
         let listener = bind(&args.listen, "escape replay").await?;

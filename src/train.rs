@@ -203,6 +203,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         return run_ppo(args, config, policy, &tasks);
     }
     let mut trainer = SacTrainer::new(config, policy, args.method.guided(), envs, args.seed)?;
+    trainer.learner.max_skipped_in_a_row = config.learner.max_skipped_updates;
     let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
     writeln!(
         curve,
@@ -216,7 +217,10 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     let save = |t: &SacTrainer| -> Result<()> {
         let counters =
             Counters::from([("env_steps".into(), t.pool.env_steps), ("episodes".into(), t.pool.episodes)]);
-        t.learner.save(&ckpt, &weights, &counters, &t.learner.weights()?)
+        match t.learner.weights()? {
+            Some(w) => t.learner.save(&ckpt, &weights, &counters, &w),
+            None => bail!("the learner's weights are not finite: nothing written"),
+        }
     };
     loop {
         let elapsed = start.elapsed().as_secs_f64();
@@ -229,7 +233,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         }
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         trainer.step(&mut next)?;
-        if let Some(s) = trainer.train() {
+        if let Some(s) = trainer.train()? {
             stats = s;
         }
         let elapsed = start.elapsed().as_secs_f64();
@@ -348,6 +352,7 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                     metrics: None,
                     max_steps: 0,
                     seed: plan.seed,
+                    scene_cache: None,
                 },
                 config.clone(),
                 Some(Arc::clone(&tasks)),

@@ -568,3 +568,46 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stdout).contains("not reachable"));
 }
+
+/// `escape train` killed with SIGKILL a little after it started resumes its learner from
+/// the checkpoint it wrote early (at most 30 s in, whatever learner.checkpoint_every_s says),
+/// not from a fresh network.
+#[test]
+fn train_killed_early_resumes_its_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = |limit: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["train", "--eval-every", "0", "--envs", "2", "--categories", "simple"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.extend(limit.iter().map(|s| s.to_string()));
+        for kv in ["replay.min_size=200", "policy.batch=32", "scenarios.train=20", "families.per_family=5"] {
+            v.extend(["--set".to_string(), kv.to_string()]);
+        }
+        v.extend(["--out".to_string(), run.to_str().unwrap().to_string()]);
+        v
+    };
+    let log = std::fs::File::create(dir.path().join("first.log")).unwrap();
+    let mut first = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(args(&["--minutes", "10"]))
+        .env_remove("ESCAPE_CONFIG")
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let t = std::time::Instant::now();
+    while !run.join("learner.ckpt").exists() {
+        let log = std::fs::read_to_string(dir.path().join("first.log")).unwrap_or_default();
+        assert!(t.elapsed().as_secs() < 240, "no learner checkpoint in 240 s:\n{log}");
+        assert!(first.try_wait().unwrap().is_none(), "train ended early:\n{log}");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    first.kill().unwrap(); // SIGKILL
+    first.wait().unwrap();
+    let o = escape(&args(&["--env-steps", "100"]).iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("resumed network"), "the second run started from a fresh network:\n{err}");
+}

@@ -236,12 +236,21 @@ fn replay_learner_and_actors_train_and_survive_faults() {
     // 4. SIGKILL the learner after a checkpoint, start it again: it resumes, not from zero.
     wait_for(30, "a learner checkpoint", logs, || (counter(lp, "checkpoints")? >= 2.0).then_some(()));
     let updates = counter(lp, "updates").unwrap();
+    let published = counter(lp, "weights_version").unwrap();
     learner.kill9();
+    let held = counter(a1p, "weights_version").unwrap();
     let learner = Proc::start("learner2", &learner_args, logs);
     let resumed = wait_for(120, "the learner back", logs, || counter(lp, "resumed_from"));
     assert!(resumed > 0.0 && resumed <= updates, "resumed from update {resumed}, it had done {updates}");
+    // No version issued twice: the resumed learner's versions start above every one the
+    // killed learner published (the durable mark), and the actor takes them at once.
+    let first = counter(lp, "weights_version").unwrap();
+    assert!(
+        first > published.max(held),
+        "the resumed learner publishes version {first}, the killed one had published {published} (actor 1 held {held})"
+    );
     wait_for(120, "the resumed learner's weights at actor 1", logs, || {
-        (counter(a1p, "weights_version")? > resumed).then_some(())
+        (counter(a1p, "weights_version")? > published.max(held)).then_some(())
     });
 
     // 5. Clean shutdown on SIGTERM, each with a final checkpoint.
@@ -265,6 +274,60 @@ fn a_deadlocking_rate_limiter_is_refused_at_start() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("replay.error_buffer") && err.contains("error_buffer >= 136"), "{err}");
+}
+
+#[test]
+fn an_actor_of_another_lidar_is_refused_at_its_first_insert() {
+    // The replay is told 360 beams, the learner and the actor the default 500: the actor's
+    // first insert is refused with both layouts named and it exits non-zero, instead of
+    // having every transition rejected for ever.
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path();
+    let (rp, lp) = (free_port(), free_port());
+    let _replay = Proc::start(
+        "replay",
+        &s(&["replay", "--set", "lidar.beams=360", "--listen", &rp.to_string(), "--checkpoint", "none"]),
+        logs,
+    );
+    let _learner = Proc::start(
+        "learner",
+        &s(&[
+            "learner",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--listen",
+            &lp.to_string(),
+            "--out",
+            dir.path().join("run").to_str().unwrap(),
+        ]),
+        logs,
+    );
+    let mut actor = Proc::start(
+        "actor0",
+        &s(&[
+            "actor",
+            "--categories",
+            "simple",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--learner",
+            &format!("127.0.0.1:{lp}"),
+        ]),
+        logs,
+    );
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = actor.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t.elapsed().as_secs() < 240, "the actor kept running:\n{}", tail(logs, "actor0"));
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(!status.success(), "exit status {status}");
+    let log = tail(logs, "actor0");
+    assert!(log.contains("stores 360 lidar beams") && log.contains("has 500 lidar beams"), "{log}");
+    assert!(counter(rp, "refused_requests").unwrap() >= 1.0);
+    assert_eq!(counter(rp, "rejected"), Some(0.0), "refused as a whole, not transition by transition");
 }
 
 #[test]

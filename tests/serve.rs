@@ -266,6 +266,33 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     tokio::time::sleep(Duration::from_millis(800)).await;
     tx.send(good.clone()).await.unwrap();
     assert_eq!(out.message().await.unwrap().unwrap().weights_version, version + 1000);
+    // Nor an older version (a learner restarted from an older checkpoint), nor weights
+    // with a NaN in them (a diverged learner's, checksum and all): each refused, counted.
+    let older =
+        escape_policy::weights::encode_actor(&actor, &shipped_policy(), &shape, version + 10).unwrap();
+    escape_sim::scenario::write_atomic(&weights, &older).unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    struct Poison;
+    impl burn::module::ModuleMapper for Poison {
+        fn map_float<const D: usize>(
+            &mut self,
+            p: burn::module::Param<burn::tensor::Tensor<D>>,
+        ) -> burn::module::Param<burn::tensor::Tensor<D>> {
+            p.map(|t| t.mul_scalar(f32::NAN))
+        }
+    }
+    let poisoned = {
+        use burn::module::Module;
+        actor.clone().map(&mut Poison)
+    };
+    let nan =
+        escape_policy::weights::encode_actor(&poisoned, &shipped_policy(), &shape, version + 2000).unwrap();
+    escape_sim::scenario::write_atomic(&weights, &nan).unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    tx.send(good.clone()).await.unwrap();
+    let r = out.message().await.unwrap().unwrap();
+    assert_eq!(r.weights_version, version + 1000);
+    assert!(r.error.is_empty(), "still answering: {}", r.error);
 
     // Standard health and reflection, as grpcurl and Kubernetes probes use them.
     let url = format!("http://127.0.0.1:{port}");

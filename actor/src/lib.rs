@@ -17,7 +17,10 @@
 pub mod pool;
 pub mod remote;
 
-pub use pool::{EnvPool, Outcomes, Stepped, Task, TaskPool, task_from, training_tasks};
+pub use pool::{
+    EnvPool, Outcomes, Stepped, Task, TaskPool, scene_cache_file, task_from, training_tasks,
+    training_tasks_cached,
+};
 
 /// Where an actor's transitions go: the replay over gRPC ([`remote::GrpcAdder`]: insert
 /// requests held until acknowledged) or a table in the same process (escape-learner's

@@ -130,32 +130,32 @@ pub fn task_from(s: &Scenario) -> Result<Task> {
     })
 }
 
-/// The training tasks: the corridors of the fixed training set in `categories` (the
-/// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
-/// generated on `threads` threads.
-pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
+/// The training scenarios of `config` in `categories`, in groups (name, weight, scenarios):
+/// the corridors of the fixed training set (the `corridor` family), then each walk-first
+/// family of `[families]` with a weight above 0, generated on `threads` threads.
+fn training_scenarios(
+    config: &Config,
+    categories: &[String],
+    threads: usize,
+) -> Result<Vec<(String, f64, Vec<Scenario>)>> {
     use escape_sim::scenario::families::{Configs, Family, TRAIN_SALT, family_set};
     let cats: Vec<Category> = categories
         .iter()
         .map(|c| Category::parse(c).with_context(|| format!("unknown category {c:?}")))
         .collect::<Result<_>>()?;
     let fam = &config.families;
-    let corridors = || -> Result<Vec<Task>> {
-        generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
-            .into_iter()
-            .map(|g| g.scenario)
-            .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
-            .map(|s| task_from(&s))
-            .collect()
-    };
-    let mut pool = TaskPool::empty();
+    let mut groups = Vec::new();
     for (f, w) in fam.weights() {
         // A family of weight 0, or the corridors with no category asked for, is not generated.
         if w == 0.0 || cats.is_empty() && f == Family::Corridor {
             continue;
         }
-        let tasks = if f == Family::Corridor {
-            corridors()?
+        let scenarios = if f == Family::Corridor {
+            generate_set(SetName::Train, &config.robot, &config.actions, &config.scenarios, threads, &|_| {})
+                .into_iter()
+                .map(|g| g.scenario)
+                .filter(|s| s.category.is_some_and(|c| cats.contains(&c)))
+                .collect()
         } else {
             family_set(
                 f,
@@ -165,11 +165,16 @@ pub fn training_tasks(config: &Config, categories: &[String], threads: usize) ->
                 Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
                 threads,
             )
-            .iter()
-            .map(task_from)
-            .collect::<Result<_>>()?
         };
-        pool.push(f.as_str(), w, tasks);
+        groups.push((f.as_str().to_string(), w, scenarios));
+    }
+    Ok(groups)
+}
+
+fn pool_of(groups: &[(String, f64, Vec<Scenario>)], categories: &[String]) -> Result<TaskPool> {
+    let mut pool = TaskPool::empty();
+    for (name, w, scenarios) in groups {
+        pool.push(name, *w, scenarios.iter().map(task_from).collect::<Result<_>>()?);
     }
     if pool.is_empty() {
         bail!(
@@ -178,6 +183,71 @@ pub fn training_tasks(config: &Config, categories: &[String], threads: usize) ->
         );
     }
     Ok(pool)
+}
+
+/// The training tasks: the corridors of the fixed training set in `categories` (the
+/// `corridor` family), and the walk-first families of `[families]` with a weight above 0,
+/// generated on `threads` threads.
+pub fn training_tasks(config: &Config, categories: &[String], threads: usize) -> Result<TaskPool> {
+    pool_of(&training_scenarios(config, categories, threads)?, categories)
+}
+
+/// The scene cache's file for `config` and `categories`: `scenes-<key>.json`, the key a
+/// hash of everything the scenes depend on (robot, actions, [scenarios], [families], the
+/// categories, this build's version).
+pub fn scene_cache_file(dir: &std::path::Path, config: &Config, categories: &[String]) -> std::path::PathBuf {
+    let text = serde_json::to_string(&(
+        SCENE_CACHE_FORMAT,
+        env!("CARGO_PKG_VERSION"),
+        &config.robot,
+        &config.actions,
+        &config.scenarios,
+        &config.families,
+        categories,
+    ))
+    .unwrap_or_default();
+    let key =
+        text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    dir.join(format!("scenes-{key:016x}.json"))
+}
+
+const SCENE_CACHE_FORMAT: u32 = 1;
+
+/// [`training_tasks`], read from the scene cache in `cache` when it holds this config's
+/// scenes, else generated and written there (atomically) for the next start. The scenes
+/// are the same either way (JSON keeps every f32 exactly), so a seed gives the same
+/// episodes. A cache file that does not read is said (WARN) and made again.
+pub fn training_tasks_cached(
+    config: &Config,
+    categories: &[String],
+    threads: usize,
+    cache: Option<&std::path::Path>,
+) -> Result<(TaskPool, bool)> {
+    let Some(dir) = cache else { return Ok((training_tasks(config, categories, threads)?, false)) };
+    let file = scene_cache_file(dir, config, categories);
+    match std::fs::read(&file) {
+        Ok(bytes) => match serde_json::from_slice::<(u32, Vec<(String, f64, Vec<Scenario>)>)>(&bytes) {
+            // Each scene is checked again as its world is built (task_from).
+            Ok((SCENE_CACHE_FORMAT, groups)) => return Ok((pool_of(&groups, categories)?, true)),
+            Ok(_) => tracing::warn!(
+                "scene cache {}: not this build's format; making the scenes again",
+                file.display()
+            ),
+            Err(e) => tracing::warn!("scene cache {}: {e}; making the scenes again", file.display()),
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => tracing::warn!("scene cache {}: {e}; making the scenes again", file.display()),
+    }
+    let groups = training_scenarios(config, categories, threads)?;
+    let pool = pool_of(&groups, categories)?;
+    let write = std::fs::create_dir_all(dir).and_then(|()| {
+        escape_sim::scenario::write_atomic(&file, &serde_json::to_vec(&(SCENE_CACHE_FORMAT, &groups))?)
+    });
+    match write {
+        Ok(()) => tracing::info!("scene cache: wrote {}", file.display()),
+        Err(e) => tracing::warn!("scene cache {}: not written: {e}", file.display()),
+    }
+    Ok((pool, false))
 }
 
 /// Observations flattened row by row (lidar, target, mask), as the network takes them.
@@ -352,5 +422,52 @@ impl EnvPool {
             });
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Config {
+        let mut c = Config::default();
+        c.scenarios.train = 12;
+        c.families.per_family = 2;
+        c
+    }
+
+    fn summary(p: &TaskPool) -> Vec<String> {
+        p.tasks
+            .iter()
+            .map(|t| format!("{:?} {:?} {:?} {:?}", t.start, t.target, t.bounds, t.category))
+            .collect()
+    }
+
+    /// The scenes read back from the cache are the scenes made (the same episodes for a
+    /// seed); a damaged cache file is made again, not trusted.
+    #[test]
+    fn the_scene_cache_gives_back_the_same_scenes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (config, cats) = (small(), vec!["simple".to_string(), "N".to_string()]);
+        let made = training_tasks(&config, &cats, 2).unwrap();
+        let (first, cached) = training_tasks_cached(&config, &cats, 2, Some(dir.path())).unwrap();
+        assert!(!cached);
+        let file = scene_cache_file(dir.path(), &config, &cats);
+        assert!(file.exists());
+        let (again, cached) = training_tasks_cached(&config, &cats, 2, Some(dir.path())).unwrap();
+        assert!(cached);
+        assert_eq!(summary(&again), summary(&made));
+        assert_eq!(summary(&first), summary(&made));
+        assert_eq!(again.describe(), made.describe());
+        // Another config has another file.
+        let mut other = small();
+        other.families.per_family = 3;
+        assert_ne!(scene_cache_file(dir.path(), &other, &cats), file);
+        // A damaged file: made again (and rewritten).
+        std::fs::write(&file, b"{not json").unwrap();
+        let (fresh, cached) = training_tasks_cached(&config, &cats, 2, Some(dir.path())).unwrap();
+        assert!(!cached);
+        assert_eq!(summary(&fresh), summary(&made));
+        assert!(training_tasks_cached(&config, &cats, 2, Some(dir.path())).unwrap().1);
     }
 }

@@ -5,7 +5,7 @@
 //! the learner is away it retries with backoff and carries on: unacknowledged batches are
 //! sent again after a reconnect.
 
-use crate::{Adder, EnvPool, Outcomes, Stepped, TaskPool, training_tasks};
+use crate::{Adder, EnvPool, Outcomes, Stepped, TaskPool, training_tasks_cached};
 use anyhow::{Context, Result, bail};
 use escape_config::{Config, policy_for, shape_of};
 use escape_policy::inference::Policy;
@@ -51,6 +51,11 @@ pub struct ActorArgs {
     /// Seed of the run.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Keep the training scenes in this folder (`scenes-<key>.json`, the key a hash of what
+    /// they depend on) and read them back on the next start instead of making them again
+    /// (about a minute for the default set). Replicas may share it.
+    #[arg(long, value_name = "DIR")]
+    pub scene_cache: Option<std::path::PathBuf>,
 }
 
 /// The actor's live counters.
@@ -67,6 +72,9 @@ pub struct ActorStats {
     pub reconnects: AtomicU64,
     /// Weights versions refused (another network config): the actor then stops.
     pub weights_refused: AtomicU64,
+    /// Weights versions not taken (older than those held, or not loadable: corrupt, or
+    /// not finite): the actor goes on with those it holds.
+    pub weights_rejected: AtomicU64,
     /// Why this actor refuses the learner's weights, once it does (it then stops).
     pub refusal: Mutex<Option<String>>,
     pub recent: Mutex<Outcomes>,
@@ -100,6 +108,7 @@ impl ActorStats {
             ("transitions_rejected".into(), g(&self.rejected)),
             ("reconnects".into(), g(&self.reconnects)),
             ("weights_refused".into(), g(&self.weights_refused)),
+            ("weights_rejected".into(), g(&self.weights_rejected)),
             ("recent_episodes".into(), n as f64),
             ("recent_success_rate".into(), rate),
         ]
@@ -247,6 +256,12 @@ async fn send_transitions(
                             );
                         }
                     }
+                    Some(Err(e)) if matches!(e.code(), tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument) => {
+                        // Sending the same again cannot help (another observation layout, a
+                        // request the replay cannot take): this actor stops, saying why.
+                        stats.refuse(format!("the replay {url} refuses this actor's transitions: {}", e.message()));
+                        return;
+                    }
                     Some(Err(e)) => {
                         tracing::warn!("insert stream to {url}: {}; reconnecting", e.message());
                         break;
@@ -364,12 +379,15 @@ pub async fn run(
             let (config, args) = (config.clone(), args.clone());
             tokio::task::spawn_blocking(move || {
                 let t = Instant::now();
-                let tasks = Arc::new(training_tasks(&config, &args.categories, 1)?);
+                let (tasks, cached) =
+                    training_tasks_cached(&config, &args.categories, 1, args.scene_cache.as_deref())?;
+                let tasks = Arc::new(tasks);
                 tracing::info!(
-                    "actor {}: {} training scenarios ({}) in {:.1} s",
+                    "actor {}: {} training scenarios ({}) {} in {:.1} s",
                     args.id,
                     tasks.len(),
                     tasks.describe(),
+                    if cached { "read from the scene cache" } else { "made" },
                     t.elapsed().as_secs_f64()
                 );
                 Ok::<_, anyhow::Error>(tasks)
@@ -405,6 +423,7 @@ pub async fn run(
             let mut pool = EnvPool::new(&config, &policy, envs, seed)?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut version = u64::MAX;
+            let mut refused = u64::MAX;
             let mut net: Option<Policy> = None;
             let mut adder = GrpcAdder::new(btx, config.actor.send_batch, args.id);
             let mut steps = 0u64;
@@ -427,14 +446,41 @@ pub async fn run(
                 }
                 if let Some(w) = wrx.borrow_and_update().clone()
                     && w.version != version
+                    && w.version != refused
                 {
-                    let (p, v) = Policy::from_weights(&w.data, policy.clone(), shape)
-                        .context("decoding the learner's weights")?;
-                    net = Some(p);
-                    version = v;
-                    stats.weights_version.store(v, Ordering::Relaxed);
+                    // Never back to older weights, never to weights that do not load (a
+                    // checksum, or a NaN from a diverged learner): the ones held stay.
+                    let why = if version != u64::MAX && w.version < version {
+                        Err(format!("it is older than version {version}, held"))
+                    } else {
+                        Policy::from_weights(&w.data, policy.clone(), shape).map_err(|e| format!("{e:#}"))
+                    };
+                    match why {
+                        Ok((p, v)) => {
+                            net = Some(p);
+                            version = v;
+                            stats.weights_version.store(v, Ordering::Relaxed);
+                        }
+                        Err(e) => {
+                            refused = w.version;
+                            stats.weights_rejected.fetch_add(1, Ordering::Relaxed);
+                            tracing::error!(
+                                "actor {}: refusing the learner's weights version {}: {e}; {}",
+                                args.id,
+                                w.version,
+                                if net.is_some() {
+                                    format!("still stepping with version {version}")
+                                } else {
+                                    "waiting for usable weights".into()
+                                }
+                            );
+                        }
+                    }
                 }
-                let policy_net = net.as_ref().expect("weights before the first step");
+                let Some(policy_net) = net.as_ref() else {
+                    std::thread::sleep(Duration::from_millis(100));
+                    continue;
+                };
                 let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
                 pool.reset_finished(&mut rng, &mut |rng| tasks.pick(rng).clone(), Some(p_guide))?;
                 for st in pool.step(policy_net, &mut rng)? {
@@ -456,6 +502,9 @@ pub async fn run(
             }
             // Waits while the replay holds the actor back (rate limiter, or away).
             let _ = adder.flush();
+            if let Some(why) = stats.refusal() {
+                bail!("{why}");
+            }
             Ok(())
         })?
     };

@@ -64,6 +64,8 @@ pub struct ReplayConfig {
     pub checkpoint_every_s: u64,
     pub max_insert_batch: usize,
     pub wal: bool,
+    pub max_sample_batch: u64,
+    pub salvage: bool,
 }
 
 impl Default for ReplayConfig {
@@ -78,6 +80,8 @@ impl Default for ReplayConfig {
             checkpoint_every_s: 300,
             max_insert_batch: 4096,
             wal: true,
+            max_sample_batch: 8192,
+            salvage: false,
         }
     }
 }
@@ -89,11 +93,12 @@ pub struct LearnerConfig {
     pub publish_every: u64,
     pub checkpoint_every_s: u64,
     pub prefetch: usize,
+    pub max_skipped_updates: u64,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { publish_every: 20, checkpoint_every_s: 300, prefetch: 4 }
+        Self { publish_every: 20, checkpoint_every_s: 300, prefetch: 4, max_skipped_updates: 100 }
     }
 }
 
@@ -215,6 +220,13 @@ impl Config {
         }
         if r.max_insert_batch == 0 {
             bail!("invalid config: replay.max_insert_batch must be at least 1 (got 0)");
+        }
+        if r.max_sample_batch < self.policy.batch as u64 {
+            bail!(
+                "invalid config: replay.max_sample_batch ({}) is less than the learner's batch (policy.batch = {})",
+                r.max_sample_batch,
+                self.policy.batch
+            );
         }
         // The rate limiter checks itself (deadlock, min_size, ratio) with the learner's batch.
         escape_replay::limiter::RateLimiter::new(
@@ -338,7 +350,26 @@ pub fn replay_options(
         seed,
         max_insert_batch: r.max_insert_batch,
         wal: r.wal,
+        max_sample_batch: r.max_sample_batch,
+        bounds: field_bounds(config),
+        salvage: r.salvage,
     })
+}
+
+/// What a transition's numbers can be in a run of `config`: one step's reward at most every
+/// reward term at its largest (the robot moving twice v_max x dt towards the target, the
+/// whole IoU gained, the largest terminal reward), and the target's distance within the
+/// largest scene a scenario may have (a square of [`escape_sim::scenario::MAX_BOUNDS_SIDE`]).
+pub fn field_bounds(config: &Config) -> escape_replay::FieldBounds {
+    let w = &config.reward;
+    let step = 2.0 * config.robot.v_max * config.actions.dt;
+    let terminal = [w.success, w.collision, w.stuck, w.timeout].iter().fold(0f32, |m, x| m.max(x.abs()));
+    let reward = w.reward_scale.abs() * (w.w_time.abs() + w.w_dist.abs() * step + w.w_iou.abs() + terminal);
+    let diagonal = escape_sim::scenario::MAX_BOUNDS_SIDE * std::f32::consts::SQRT_2;
+    escape_replay::FieldBounds {
+        reward: reward * 1.01 + 1e-3,
+        target_distance: diagonal / config.observation.distance_scale * 1.01,
+    }
 }
 
 /// The network shape of `config`'s simulator: its beams, the target encoding, its actions.

@@ -2,7 +2,7 @@
 //! sample batch as the learner decodes it. Any bytes give a result or an error, never a panic.
 #![no_main]
 use escape_proto::v1::{InsertRequest, SampleBatch};
-use escape_replay::server::validate;
+use escape_replay::server::{FieldBounds, validate};
 use escape_replay::table::Layout;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
@@ -11,7 +11,7 @@ fuzz_target!(|data: &[u8]| {
     let layout = Layout { beams: 500, actions: 42 };
     if let Ok(req) = InsertRequest::decode(data) {
         for (i, t) in req.transitions.iter().enumerate() {
-            let _ = validate(t, i, layout);
+            let _ = validate(t, i, layout, FieldBounds { reward: 6.25, target_distance: 30.0 });
         }
     }
     if let Ok(b) = SampleBatch::decode(data)

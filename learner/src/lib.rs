@@ -16,14 +16,18 @@
 //!   [`escape_actor::EnvPool`] stepping between updates (`escape train --in-process`);
 //!   and PPO's on-policy loop ([`local::PpoRunner`]) over the same pool.
 //!
-//! Invariants: a published weights version is the number of updates that made it, and
-//! versions only grow; a checkpoint and its `actor.weights` are written atomically
-//! (a reader sees the old file or the new one, never a torn one).
+//! Invariants: a published weights version is the number of updates that made it plus an
+//! offset that only grows (updates lost to a crash, or taken back because they were not
+//! finite), so versions only grow and never repeat, across crashes too ([`VersionMark`]);
+//! nothing non-finite is applied, published or checkpointed; a checkpoint and its
+//! `actor.weights` are written atomically (a reader sees the old file or the new one, never
+//! a torn one).
 
 pub mod local;
 pub mod service;
 
 use anyhow::Result;
+use escape_policy::sac::SacState;
 use escape_policy::weights::{Counters, encode_actor, save_checkpoint};
 use escape_policy::{Batch, Sac, UpdateStats};
 use escape_proto::v1::Weights;
@@ -35,34 +39,132 @@ pub struct SacLearner {
     pub sac: Sac,
     /// The config hash of the network it trains (actors of another network refuse it).
     pub hash: u64,
+    /// Published version = updates + this: raised past every version published before a
+    /// crash (see [`VersionMark`]) and by every update taken back, so versions never repeat.
+    pub version_offset: u64,
+    /// Updates not applied (a non-finite batch, loss or result), in all.
+    pub skipped: u64,
+    /// Of those, how many in a row just now.
+    pub skipped_in_a_row: u64,
+    /// After this many skipped updates in a row the learner gives up (0: never).
+    pub max_skipped_in_a_row: u64,
+    /// The state before the last update that gave finite numbers: the last one known good.
+    good: Option<SacState>,
+}
+
+/// An update the learner did not apply, once it has given up on them.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{run} updates in a row were not finite (learner.max_skipped_updates = {max}), the last: {last}; \
+     the learner stops with its last good parameters (update {updates}). Look for transitions the replay \
+     should not have taken, or lower policy.lr"
+)]
+pub struct Diverged {
+    pub run: u64,
+    pub max: u64,
+    pub last: String,
+    pub updates: u64,
+}
+
+/// Why a batch cannot be learned from, if it cannot.
+fn batch_problem(b: &Batch) -> Option<String> {
+    let bad = |name: &str, v: &[f32]| {
+        v.iter().position(|x| !x.is_finite()).map(|i| format!("batch {name}[{i}] is {}", v[i]))
+    };
+    bad("reward", &b.reward)
+        .or_else(|| bad("target", &b.target))
+        .or_else(|| bad("next_target", &b.next_target))
+        .or_else(|| bad("lidar", &b.lidar))
+        .or_else(|| bad("next_lidar", &b.next_lidar))
 }
 
 impl SacLearner {
     pub fn new(sac: Sac) -> Self {
         let hash = escape_policy::config_hash(&sac.config, &sac.shape);
-        Self { sac, hash }
-    }
-
-    /// One update on `batch`, timed into the update-latency histogram.
-    pub fn update(&mut self, batch: &Batch) -> UpdateStats {
-        let t = Instant::now();
-        let s = self.sac.update(batch);
-        escape_proto::service::LEARNER_UPDATE_SECONDS.observe(t.elapsed());
-        if !(s.critic_loss.is_finite() && s.actor_loss.is_finite()) {
-            tracing::error!("update {} gave a non-finite loss ({s:?})", self.sac.updates);
+        Self {
+            sac,
+            hash,
+            version_offset: 0,
+            skipped: 0,
+            skipped_in_a_row: 0,
+            max_skipped_in_a_row: 100,
+            good: None,
         }
-        s
     }
 
-    /// The actor's weights now, as the learner publishes them (version = updates).
-    pub fn weights(&self) -> Result<Weights> {
+    /// The version the weights have now.
+    pub fn version(&self) -> u64 {
+        self.sac.updates + self.version_offset
+    }
+
+    /// One update on `batch`, timed into the update-latency histogram. An update that would
+    /// leave the learner with non-finite numbers (a batch with NaN or infinity in it, a loss
+    /// that is not finite: the parameters it started from were already bad, or the batch
+    /// blew up) is not applied: the learner goes back to its last good state (logged,
+    /// counted in `skipped`) and answers None. After `max_skipped_in_a_row` of them in a
+    /// row it gives up with [`Diverged`].
+    pub fn update(&mut self, batch: &Batch) -> Result<Option<UpdateStats>, Diverged> {
+        let problem = match batch_problem(batch) {
+            Some(p) => Some(p),
+            None => {
+                let before = self.sac.snapshot();
+                let t = Instant::now();
+                let s = self.sac.update(batch);
+                escape_proto::service::LEARNER_UPDATE_SECONDS.observe(t.elapsed());
+                let finite =
+                    [s.critic_loss, s.actor_loss, s.alpha, s.entropy, s.q_mean].iter().all(|x| x.is_finite());
+                if finite {
+                    self.good = Some(before);
+                    self.skipped_in_a_row = 0;
+                    return Ok(Some(s));
+                }
+                // The parameters this update started from gave non-finite numbers (or the
+                // batch did): back to the last state known good.
+                let updates = self.sac.updates;
+                self.sac.restore(self.good.clone().unwrap_or(before));
+                self.version_offset += updates - self.sac.updates;
+                Some(format!("non-finite update ({s:?})"))
+            }
+        };
+        let why = problem.unwrap_or_default();
+        self.skipped += 1;
+        self.skipped_in_a_row += 1;
+        if self.skipped_in_a_row == 1 || self.skipped_in_a_row.is_power_of_two() {
+            tracing::error!(
+                "update {} skipped ({} in a row, {} in all): {why}; the last good parameters kept",
+                self.sac.updates + 1,
+                self.skipped_in_a_row,
+                self.skipped
+            );
+        }
+        if self.max_skipped_in_a_row > 0 && self.skipped_in_a_row >= self.max_skipped_in_a_row {
+            return Err(Diverged {
+                run: self.skipped_in_a_row,
+                max: self.max_skipped_in_a_row,
+                last: why,
+                updates: self.sac.updates,
+            });
+        }
+        Ok(None)
+    }
+
+    /// The actor's weights now, as the learner publishes them (version = updates + offset);
+    /// None if any of them is not finite (then nothing is published).
+    pub fn weights(&self) -> Result<Option<Weights>> {
         let s = &self.sac;
-        let data = encode_actor(&s.actor, &s.config, &s.shape, s.updates)?;
-        Ok(Weights { version: s.updates, config_hash: self.hash, data: data.into() })
+        let bad = escape_policy::sac::non_finite(&s.actor);
+        if bad > 0 {
+            tracing::error!("not publishing update {}: {bad} actor parameters are not finite", s.updates);
+            return Ok(None);
+        }
+        let version = self.version();
+        let data = encode_actor(&s.actor, &s.config, &s.shape, version)?;
+        Ok(Some(Weights { version, config_hash: self.hash, data: data.into() }))
     }
 
-    /// Writes the checkpoint (with `counters`) to `ckpt` and `weights` (as from
-    /// [`Self::weights`]) to `weights_path`, each atomically.
+    /// Writes the checkpoint (with `counters` and the version offset) to `ckpt` and
+    /// `weights` (as from [`Self::weights`]) to `weights_path`, each atomically. A learner
+    /// with non-finite parameters writes nothing (an error).
     pub fn save(
         &self,
         ckpt: &Path,
@@ -70,8 +172,68 @@ impl SacLearner {
         counters: &Counters,
         weights: &Weights,
     ) -> Result<()> {
-        save_checkpoint(ckpt, &self.sac, counters)?;
+        let bad = self.sac.non_finite_parameters();
+        if bad > 0 {
+            anyhow::bail!("not checkpointing update {}: {bad} parameters are not finite", self.sac.updates);
+        }
+        let mut counters = counters.clone();
+        counters.insert("version_offset".into(), self.version_offset);
+        save_checkpoint(ckpt, &self.sac, &counters)?;
         escape_sim::scenario::write_atomic(weights_path, &weights.data)?;
+        Ok(())
+    }
+}
+
+/// A durable high-water mark of the weights versions a learner may have published
+/// (`versions` in its folder): written, with fsync, ahead of the versions it covers, in
+/// steps of [`VersionMark::STEP`]. A learner that restarts from an older checkpoint after a
+/// crash starts its versions above the mark, so no version is ever issued twice with
+/// different weights, and actors holding the newest pre-crash weights take the new ones at
+/// once.
+pub struct VersionMark {
+    path: std::path::PathBuf,
+    reserved: u64,
+}
+
+impl VersionMark {
+    pub const STEP: u64 = 1000;
+
+    /// The mark in `dir` (none yet: 0) and whether there was one.
+    pub fn open(dir: &Path) -> Result<(Self, Option<u64>)> {
+        let path = dir.join("versions");
+        let found = match std::fs::read_to_string(&path) {
+            Ok(t) => {
+                Some(t.trim().strip_prefix("reserved=").and_then(|v| v.parse::<u64>().ok()).ok_or_else(
+                    || anyhow::anyhow!("{}: not a version mark ({:?})", path.display(), t.trim()),
+                )?)
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(anyhow::anyhow!("{}: {e}", path.display())),
+        };
+        Ok((Self { path, reserved: found.unwrap_or(0) }, found))
+    }
+
+    /// Makes sure the mark covers `version` before it is published.
+    pub fn cover(&mut self, version: u64) -> Result<()> {
+        if version > self.reserved || self.reserved == 0 {
+            self.write(version + Self::STEP)?;
+        }
+        Ok(())
+    }
+
+    /// Sets the mark to exactly `version` (the last one published, at a clean stop).
+    pub fn close(&mut self, version: u64) -> Result<()> {
+        self.write(version)
+    }
+
+    fn write(&mut self, reserved: u64) -> Result<()> {
+        use std::io::Write;
+        let tmp = self.path.with_extension("tmp");
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(format!("reserved={reserved}\n").as_bytes())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, &self.path)?;
+        self.reserved = reserved;
         Ok(())
     }
 }
@@ -109,20 +271,22 @@ pub fn bench(config: &escape_config::Config, seconds: f64) -> Result<()> {
         batch.action = (0..b).map(|_| rng.random_range(0..shape.actions) as i64).collect();
         batch.reward = fill(b, &mut rng);
         batch.terminated = (0..b).map(|_| (rng.random::<f32>() < 0.05) as u8 as f32).collect();
-        let mut sac = Sac::new(pc.clone(), shape);
+        // The learner's update as the services run it: checked, with its state kept to go
+        // back to.
+        let mut learner = SacLearner::new(Sac::new(pc.clone(), shape));
         let params = {
             use burn::module::Module;
-            sac.actor.num_params()
+            learner.sac.actor.num_params()
         };
-        sac.update(&batch); // warm-up
+        let _ = learner.update(&batch); // warm-up
         let t = Instant::now();
         let mut n = 0;
         while t.elapsed().as_secs_f64() < seconds || n < 3 {
-            sac.update(&batch);
+            let _ = learner.update(&batch);
             n += 1;
         }
         let ups = n as f64 / t.elapsed().as_secs_f64();
-        let policy = Policy::from_actor(&sac.actor, pc.clone(), shape);
+        let policy = Policy::from_actor(&learner.sac.actor, pc.clone(), shape);
         let lat = |rows: usize| {
             let (l, tg, m) = (
                 batch.lidar[..rows * shape.beams].to_vec(),

@@ -139,20 +139,23 @@ impl SacTrainer {
         let s = &self.learner.sac;
         let policy = Policy::from_actor(&s.actor, s.config.clone(), self.shape);
         let steps = self.pool.step(&policy, &mut self.rng)?;
-        let version = self.learner.sac.updates;
+        let version = self.learner.version();
         for s in &steps {
             self.replay.add(s, version)?;
         }
         Ok(steps.len())
     }
 
-    /// Updates on every batch the limiter allows now; the last update's figures, if any.
-    pub fn train(&mut self) -> Option<UpdateStats> {
+    /// Updates on every batch the limiter allows now; the last applied update's figures, if
+    /// any. Fails once the learner gives up on non-finite updates.
+    pub fn train(&mut self) -> Result<Option<UpdateStats>> {
         let mut last = None;
         while let Some(batch) = self.replay.next_batch(&mut self.rng) {
-            last = Some(self.learner.update(&batch));
+            if let Some(s) = self.learner.update(&batch)? {
+                last = Some(s);
+            }
         }
-        last
+        Ok(last)
     }
 }
 

@@ -3,7 +3,7 @@
 //! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
 //! `--out` if there is one.
 
-use crate::SacLearner;
+use crate::{SacLearner, VersionMark};
 use anyhow::{Context, Result};
 use escape_config::{Config, policy_for, shape_of};
 use escape_policy::weights::{Counters, load_checkpoint};
@@ -61,6 +61,45 @@ pub struct LearnerStats {
     pub started: Mutex<Option<Instant>>,
     /// Actors that asked for another network's weights: id -> their config hash.
     pub refusing: Mutex<std::collections::BTreeMap<u32, u64>>,
+    /// Updates not applied because they were not finite.
+    pub skipped: AtomicU64,
+    /// Weight streams open now (actors and evaluators following the learner).
+    pub watchers: AtomicU64,
+    /// The update rate over the last seconds.
+    pub rate: RecentRate,
+}
+
+/// A rate over the last ~10 s: counts noted with their time, the oldest dropped.
+#[derive(Default)]
+pub struct RecentRate(Mutex<std::collections::VecDeque<(Instant, u64)>>);
+
+impl RecentRate {
+    /// Notes the count now (at most one sample kept per 100 ms).
+    pub fn note(&self, count: u64) {
+        let mut q = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let now = Instant::now();
+        if q.back().is_some_and(|(t, _)| now.duration_since(*t) < Duration::from_millis(100)) {
+            if let Some(b) = q.back_mut() {
+                b.1 = count;
+            }
+        } else {
+            q.push_back((now, count));
+        }
+        while q.front().is_some_and(|(t, _)| now.duration_since(*t) > Duration::from_secs(10)) {
+            q.pop_front();
+        }
+    }
+
+    /// Per second over the window (0 with less than two samples, or none for 10 s).
+    pub fn per_second(&self) -> f64 {
+        let q = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        match (q.front(), q.back()) {
+            (Some(a), Some(b)) if b.0 > a.0 && b.0.elapsed() < Duration::from_secs(10) => {
+                b.1.saturating_sub(a.1) as f64 / (b.0 - a.0).as_secs_f64()
+            }
+            _ => 0.0,
+        }
+    }
 }
 
 impl LearnerStats {
@@ -74,10 +113,13 @@ impl LearnerStats {
             ("updates".into(), updates as f64),
             ("weights_version".into(), self.version.load(Ordering::Relaxed) as f64),
             ("resumed_from".into(), resumed as f64),
+            ("updates_per_second".into(), self.rate.per_second()),
             (
-                "updates_per_second".into(),
+                "updates_per_second_mean".into(),
                 if elapsed > 0.0 { (updates - resumed) as f64 / elapsed } else { 0.0 },
             ),
+            ("skipped_updates".into(), self.skipped.load(Ordering::Relaxed) as f64),
+            ("watchers".into(), self.watchers.load(Ordering::Relaxed) as f64),
             ("checkpoints".into(), self.checkpoints.load(Ordering::Relaxed) as f64),
             ("actors_refusing".into(), self.refusing.lock().unwrap_or_else(|p| p.into_inner()).len() as f64),
             (
@@ -92,6 +134,15 @@ impl LearnerStats {
             ("entropy".into(), s.entropy as f64),
             ("q_mean".into(), s.q_mean as f64),
         ]
+    }
+}
+
+/// One open weights stream, counted while it lives.
+struct Watcher(Arc<LearnerStats>);
+
+impl Drop for Watcher {
+    fn drop(&mut self) {
+        self.0.watchers.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -132,15 +183,29 @@ impl Learner for WeightsSvc {
                 tracing::info!("actor {} now runs this learner's network", req.actor_id);
             }
         }
+        self.stats.watchers.fetch_add(1, Ordering::Relaxed);
+        let open = Watcher(Arc::clone(&self.stats));
         let stream = tokio_stream::wrappers::WatchStream::new(self.rx.clone())
             .filter(move |w| w.version > after || (after == 0 && w.version == 0))
-            .map(|w| Ok((*w).clone()));
+            .map(move |w| {
+                let _open = &open;
+                Ok((*w).clone())
+            });
         Ok(Response::new(Box::pin(stream)))
     }
 
     async fn get_weights(&self, _: Request<GetWeightsRequest>) -> Result<Response<Weights>, Status> {
         Ok(Response::new((**self.rx.borrow()).clone()))
     }
+}
+
+/// The weights to write beside a checkpoint of `learner` now: its own if they are finite
+/// and newer than `published`, else `published`.
+fn published_or(learner: &SacLearner, published: &Weights) -> Result<Weights> {
+    Ok(match learner.weights()? {
+        Some(w) if w.version >= published.version => w,
+        _ => published.clone(),
+    })
 }
 
 /// Runs the learner until `shutdown` (or `max_updates`), serving weights on `listener`.
@@ -168,7 +233,7 @@ pub async fn run(
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let (sac, _counters) = if ckpt.exists() {
+            let (sac, counters) = if ckpt.exists() {
                 let device = burn::tensor::Device::flex().autodiff();
                 match load_checkpoint(&ckpt, &policy, &shape, &device) {
                     Ok(r) => r,
@@ -181,6 +246,27 @@ pub async fn run(
                 (Sac::seeded(policy.clone(), shape, args.seed), Counters::new())
             };
             let mut learner = SacLearner::new(sac);
+            learner.max_skipped_in_a_row = config.learner.max_skipped_updates;
+            // Versions continue above every one this folder's learner may have published,
+            // even those after the checkpoint that a crash lost.
+            let (mut mark, marked) = match VersionMark::open(&args.out) {
+                Ok(m) => m,
+                Err(e) => {
+                    let _ = first_tx.send(Err(format!("{e:#}")));
+                    return Ok(());
+                }
+            };
+            let saved_offset = counters.get("version_offset").copied().unwrap_or(0);
+            let floor = marked.map_or(0, |m| m + 1);
+            learner.version_offset = saved_offset.max(floor.saturating_sub(learner.sac.updates));
+            if learner.version_offset > saved_offset {
+                tracing::warn!(
+                    "resuming at update {} below version mark {}: versions continue from {} (none is issued twice)",
+                    learner.sac.updates,
+                    marked.unwrap_or(0),
+                    learner.version()
+                );
+            }
             let updates = |l: &SacLearner| l.sac.updates;
             stats.resumed_from.store(updates(&learner), Ordering::Relaxed);
             stats.updates.store(updates(&learner), Ordering::Relaxed);
@@ -189,31 +275,58 @@ pub async fn run(
                 stats.checkpoints.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             };
-            let w = learner.weights()?;
+            let Some(w) = learner.weights()? else {
+                let _ = first_tx.send(Err("the learner's first weights are not finite".into()));
+                return Ok(());
+            };
+            mark.cover(w.version)?;
             stats.version.store(w.version, Ordering::Relaxed);
             // The weights first, then the go-ahead: the server starts on the go-ahead, and a
             // watcher must never see the placeholder.
             let _ = weights_tx.send(Arc::new(w.clone()));
-            let _ = first_tx.send(Ok(w));
+            let _ = first_tx.send(Ok(w.clone()));
+            let mut published = w;
             *stats.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
             let mut last_ckpt = Instant::now();
             let every = Duration::from_secs(config.learner.checkpoint_every_s.max(1));
+            // The first checkpoint comes early (a crash in the first minutes then loses
+            // seconds of updates, not all of them); then every `checkpoint_every_s`.
+            let mut next_every = every.min(Duration::from_secs(30));
+            let mut failure = None;
             while let Some((batch, staleness)) = batch_rx.blocking_recv() {
                 if shutdown.is_triggered() {
                     break;
                 }
-                let s = learner.update(&batch);
+                let s = match learner.update(&batch) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        tracing::error!("{e}");
+                        failure = Some(e);
+                        shutdown.trigger();
+                        break;
+                    }
+                };
                 stats.updates.store(updates(&learner), Ordering::Relaxed);
+                stats.skipped.store(learner.skipped, Ordering::Relaxed);
+                stats.rate.note(updates(&learner));
+                let Some(s) = s else { continue };
                 *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (s, staleness);
-                if updates(&learner) % config.learner.publish_every == 0 {
-                    let w = learner.weights()?;
+                if updates(&learner) % config.learner.publish_every == 0
+                    && let Some(w) = learner.weights()?
+                {
+                    mark.cover(w.version)?;
                     stats.version.store(w.version, Ordering::Relaxed);
+                    published = w.clone();
                     let _ = weights_tx.send(Arc::new(w));
                 }
-                if last_ckpt.elapsed() >= every {
+                if last_ckpt.elapsed() >= next_every {
                     last_ckpt = Instant::now();
-                    save(&learner, &learner.weights()?)?;
-                    tracing::info!("checkpoint at update {} in {}", updates(&learner), ckpt.display());
+                    next_every = every;
+                    if let Some(w) = learner.weights()? {
+                        mark.cover(w.version)?;
+                        save(&learner, &w)?;
+                        tracing::info!("checkpoint at update {} in {}", updates(&learner), ckpt.display());
+                    }
                 }
                 if args.max_updates > 0 && updates(&learner) >= args.max_updates {
                     tracing::info!("reached --max-updates {}", args.max_updates);
@@ -221,12 +334,20 @@ pub async fn run(
                     break;
                 }
             }
-            let w = learner.weights()?;
-            stats.version.store(w.version, Ordering::Relaxed);
-            let _ = weights_tx.send(Arc::new(w.clone()));
-            save(&learner, &w)?;
+            if let Some(w) = learner.weights()?.filter(|w| w.version > published.version) {
+                mark.cover(w.version)?;
+                stats.version.store(w.version, Ordering::Relaxed);
+                let _ = weights_tx.send(Arc::new(w.clone()));
+                published = w;
+            }
+            // The last good parameters (never non-finite ones: SacLearner keeps those out).
+            save(&learner, &published_or(&learner, &published)?)?;
+            mark.close(learner.version().max(published.version))?;
             tracing::info!("final checkpoint at update {} in {}", updates(&learner), ckpt.display());
-            Ok(())
+            match failure {
+                Some(e) => Err(e.into()),
+                None => Ok(()),
+            }
         })?
     };
     let first = tokio::task::spawn_blocking(move || first_rx.recv())
@@ -242,7 +363,7 @@ pub async fn run(
     tracing::info!(
         "learner: weights version {} ({} network), serving on {}",
         first.version,
-        if first.version > 0 { "resumed" } else { "fresh" },
+        if stats.resumed_from.load(Ordering::Relaxed) > 0 { "resumed" } else { "fresh" },
         listener.local_addr()?
     );
 

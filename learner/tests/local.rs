@@ -98,7 +98,7 @@ fn learns_to_reach_a_near_target_in_an_open_room() {
     let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
     while trainer.pool.env_steps < 12_000 {
         trainer.step(&mut next).unwrap();
-        trainer.train();
+        trainer.train().unwrap();
     }
     let successes = successes(&trainer.learner.sac.actor, &trainer.learner.sac.config, &config, true);
     println!(
@@ -160,7 +160,7 @@ fn the_in_process_trainer_updates_at_the_replays_ratio() {
     while trainer.pool.env_steps < 600 {
         trainer.step(&mut next).unwrap();
         let before = trainer.learner.sac.updates;
-        trainer.train();
+        trainer.train().unwrap();
         let (inserts, samples) = trainer.replay.counts();
         assert_eq!(samples, trainer.learner.sac.updates * batch);
         if inserts < min {

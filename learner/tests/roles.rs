@@ -70,6 +70,7 @@ fn a_replay_a_learner_and_an_actor_train_together_as_libraries() {
                 metrics: None,
                 max_steps: 0,
                 seed: 1,
+                scene_cache: None,
             },
             config.clone(),
             None,

@@ -171,6 +171,22 @@ impl ModuleMapper for Polyak {
     }
 }
 
+/// Counts the parameters of `m` that are not finite.
+struct NonFinite(usize);
+impl ModuleVisitor for NonFinite {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let data = param.val().into_data();
+        self.0 += data.iter::<f32>().filter(|x| !x.is_finite()).count();
+    }
+}
+
+/// How many of `m`'s parameters are NaN or infinite (0 for a usable network).
+pub fn non_finite<M: Module>(m: &M) -> usize {
+    let mut v = NonFinite(0);
+    m.visit(&mut v);
+    v.0
+}
+
 /// Moves `target` a step `tau` towards `online`.
 pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
     let mut c = Collect(Vec::new());
@@ -339,6 +355,54 @@ impl Sac {
         self.targets = polyak(self.targets.clone(), &self.critics, cfg.tau);
         self.updates += 1;
         UpdateStats { critic_loss: c_value, actor_loss: a_value, alpha, entropy: h_mean, q_mean }
+    }
+}
+
+/// Everything an update changes, kept to go back to (burn's modules and optimiser states are
+/// shared handles: the copy costs references, and an update makes new tensors rather than
+/// writing into these).
+#[derive(Clone)]
+pub struct SacState {
+    actor: PolicyNet,
+    critics: Critics,
+    targets: Critics,
+    temperature: Temperature,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    alpha_opt: ModuleOptimizer,
+    updates: u64,
+}
+
+impl Sac {
+    /// The learner's state now, to [`Sac::restore`] later.
+    pub fn snapshot(&self) -> SacState {
+        SacState {
+            actor: self.actor.clone(),
+            critics: self.critics.clone(),
+            targets: self.targets.clone(),
+            temperature: self.temperature.clone(),
+            actor_opt: self.actor_opt.clone(),
+            critic_opt: self.critic_opt.clone(),
+            alpha_opt: self.alpha_opt.clone(),
+            updates: self.updates,
+        }
+    }
+
+    /// Goes back to `state` (from [`Sac::snapshot`]).
+    pub fn restore(&mut self, state: SacState) {
+        self.actor = state.actor;
+        self.critics = state.critics;
+        self.targets = state.targets;
+        self.temperature = state.temperature;
+        self.actor_opt = state.actor_opt;
+        self.critic_opt = state.critic_opt;
+        self.alpha_opt = state.alpha_opt;
+        self.updates = state.updates;
+    }
+
+    /// Parameters of the actor and the critics that are NaN or infinite.
+    pub fn non_finite_parameters(&self) -> usize {
+        non_finite(&self.actor) + non_finite(&self.critics) + non_finite(&self.targets)
     }
 }
 

@@ -56,6 +56,10 @@ pub enum WeightsError {
     Io { path: String, source: std::io::Error },
     #[error("checkpoint config: {0}")]
     Config(String),
+    #[error(
+        "{count} parameters of the {what} are NaN or infinite: refusing to load them (a diverged learner)"
+    )]
+    NonFinite { what: &'static str, count: usize },
 }
 
 fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
@@ -148,7 +152,10 @@ pub fn decode_actor(
     }
     let version = u64::from_le_bytes(rest[..8].try_into().expect("8 bytes"));
     let actor = load(PolicyNet::new(config, shape, device), &rest[8..])?;
-    Ok((actor, version))
+    match crate::sac::non_finite(&actor) {
+        0 => Ok((actor, version)),
+        count => Err(WeightsError::NonFinite { what: "actor weights", count }),
+    }
 }
 
 /// Extra counters a checkpoint carries besides the learner's own.
@@ -236,7 +243,10 @@ pub fn decode_checkpoint(
         }
     }
     sac.updates = counters.remove("updates").unwrap_or(0);
-    Ok((sac, counters))
+    match sac.non_finite_parameters() {
+        0 => Ok((sac, counters)),
+        count => Err(WeightsError::NonFinite { what: "checkpoint's networks", count }),
+    }
 }
 
 /// Writes a checkpoint to `path` atomically (a temporary file, then a rename).
@@ -250,7 +260,12 @@ pub fn save_checkpoint(path: &Path, sac: &Sac, counters: &Counters) -> Result<()
         path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         std::process::id()
     ));
-    std::fs::write(&tmp, bytes).map_err(io)?;
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(&bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
     std::fs::rename(&tmp, path).map_err(io)
 }
 
@@ -290,5 +305,27 @@ mod tests {
         let mut v1 = bytes[..bytes.len() - 4].to_vec();
         v1[4..8].copy_from_slice(&1u32.to_le_bytes());
         assert_eq!(decode_actor(&v1, &config, &shape, &device).unwrap().1, 7);
+    }
+
+    /// Weights with a NaN in them (a diverged learner's, checksum and all) are refused.
+    #[test]
+    fn non_finite_weights_are_refused() {
+        use burn::module::{ModuleMapper, Param};
+        use burn::tensor::Tensor;
+        struct Poison(bool);
+        impl ModuleMapper for Poison {
+            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                if std::mem::replace(&mut self.0, false) { p.map(|t| t.mul_scalar(f32::NAN)) } else { p }
+            }
+        }
+        let (config, shape) =
+            (PolicyConfig::default(), ObservationShape { beams: 16, target: 5, actions: 42 });
+        let device = Device::flex();
+        let actor = PolicyNet::new(&config, &shape, &device).map(&mut Poison(true));
+        assert!(crate::sac::non_finite(&actor) > 0);
+        let bytes = encode_actor(&actor, &config, &shape, 9).unwrap();
+        let e = decode_actor(&bytes, &config, &shape, &device).err().unwrap();
+        assert!(matches!(e, WeightsError::NonFinite { .. }), "{e}");
+        assert!(e.to_string().contains("NaN or infinite"), "{e}");
     }
 }

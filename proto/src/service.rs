@@ -141,6 +141,13 @@ const MONOTONIC: &[(&str, &str)] = &[
     ("guided_inserted", "accepted transitions whose action the A* guide chose"),
     ("truncated_inserted", "accepted transitions whose episode the step limit cut"),
     ("rejected", "transitions rejected by validation"),
+    ("rejected_by_actor", "transitions rejected by validation, by the actor that sent them"),
+    (
+        "refused_requests",
+        "requests refused as a whole (too large, undecodable, another observation layout, a sample over the bound)",
+    ),
+    ("skipped_updates", "updates not applied because they were not finite (the last good parameters kept)"),
+    ("weights_rejected", "weights versions not taken (older than those held, or not loadable)"),
     ("checkpoints", "checkpoints written"),
     ("wal_syncs", "write-ahead log syncs (fdatasync)"),
     ("wal_entries", "write-ahead log entries appended"),
@@ -277,18 +284,27 @@ pub static HISTOGRAMS: [&Histogram; 4] =
 /// and a TYPE line each, monotonic counts as counters named `..._total`, the rest gauges.
 pub fn prometheus_text(role: &str, counters: &Counters) -> String {
     let mut s = String::new();
+    let mut described = std::collections::BTreeSet::new();
     for (name, v) in counters {
-        match MONOTONIC.iter().find(|(m, _)| m == name) {
+        // `name{label="value"}`: one series of a family, described once.
+        let (base, labels) = name.split_at(name.find('{').unwrap_or(name.len()));
+        match MONOTONIC.iter().find(|(m, _)| *m == base) {
             Some((_, help)) => {
-                let n = format!("escape_{role}_{name}_total");
-                s.push_str(&format!("# HELP {n} {help}.\n# TYPE {n} counter\n{n} {v}\n"));
+                let n = format!("escape_{role}_{base}_total");
+                if described.insert(n.clone()) {
+                    s.push_str(&format!("# HELP {n} {help}.\n# TYPE {n} counter\n"));
+                }
+                s.push_str(&format!("{n}{labels} {v}\n"));
             }
             None => {
-                let n = format!("escape_{role}_{name}");
-                let help = name.replace('_', " ");
-                s.push_str(&format!(
-                    "# HELP {n} {role} {help} (as `escape status` shows it).\n# TYPE {n} gauge\n{n} {v}\n"
-                ));
+                let n = format!("escape_{role}_{base}");
+                if described.insert(n.clone()) {
+                    let help = base.replace('_', " ");
+                    s.push_str(&format!(
+                        "# HELP {n} {role} {help} (as `escape status` shows it).\n# TYPE {n} gauge\n"
+                    ));
+                }
+                s.push_str(&format!("{n}{labels} {v}\n"));
             }
         }
     }
@@ -377,7 +393,7 @@ impl Backoff {
 
 impl Default for Backoff {
     fn default() -> Self {
-        Self::new(Duration::from_millis(100), Duration::from_secs(5))
+        Self::new(Duration::from_millis(100), Duration::from_secs(2))
     }
 }
 

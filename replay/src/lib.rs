@@ -24,7 +24,7 @@ use escape_proto::v1::replay_server::ReplayServer;
 use std::sync::Arc;
 use tokio::net::TcpListener;
 
-pub use server::{ReplayCore, ReplayOptions, ReplayService, StartError};
+pub use server::{FieldBounds, ReplayCore, ReplayOptions, ReplayService, StartError};
 
 /// Serves `core` on `listener` (Replay, Status and gRPC health) until `shutdown`, then
 /// writes a final checkpoint (if the replay has a checkpoint path).

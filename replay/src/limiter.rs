@@ -84,6 +84,25 @@ impl RateLimiter {
             >= self.samples_per_insert * self.min_size as f64 - self.error_buffer
     }
 
+    /// Brings a restored state back into the band the limiter never leaves while it runs
+    /// (samples made after the last record of them are lost in a crash, which leaves the
+    /// balance looking as if the learner were behind): the sample count is raised, or
+    /// lowered, to the nearest state inside it.
+    pub fn settle(&mut self) {
+        if self.samples_per_insert == 0.0 || self.inserts < self.min_size {
+            return;
+        }
+        let centre = self.samples_per_insert * self.min_size as f64;
+        let (lo, hi) = (centre - self.error_buffer, centre + self.error_buffer);
+        let diff = self.diff(self.inserts, self.samples);
+        let owed = self.inserts as f64 * self.samples_per_insert;
+        if diff > hi {
+            self.samples = (owed - hi).ceil().max(0.0) as u64;
+        } else if diff < lo {
+            self.samples = (owed - lo).floor().max(0.0) as u64;
+        }
+    }
+
     /// The largest sample the band allows at all.
     pub fn max_batch(&self) -> u64 {
         if self.samples_per_insert == 0.0 {
@@ -132,6 +151,28 @@ mod tests {
         // The ratio off: only the min-size gate.
         let l = RateLimiter::new(0.0, 10, 0.0, 200, 256).unwrap();
         assert!(l.can_insert() && !l.can_sample(256, 9) && l.can_sample(256, 10));
+    }
+
+    #[test]
+    fn a_restored_state_is_settled_into_the_band() {
+        let mut l = RateLimiter::new(16.0, 100, 4096.0, 10_000, 256).unwrap();
+        // 5,000 inserts restored, samples known only up to an old checkpoint.
+        l.inserts = 5000;
+        l.samples = 1000;
+        assert!(!l.can_insert(), "as restored, the learner looks 78,000 samples behind");
+        l.settle();
+        let d = l.inserts as f64 * 16.0 - l.samples as f64;
+        assert!((d - (1600.0 + 4096.0)).abs() <= 1.0, "at the band's top: {d}");
+        assert!(l.can_sample(256, 5000));
+        // Too many samples (a count from after the checkpoint that the log lost inserts of).
+        l.samples = 90_000;
+        l.settle();
+        assert!(l.can_insert() && l.samples <= 80_000 - 1600 + 4096);
+        // Before min_size, or with the ratio off, nothing changes.
+        let mut m = RateLimiter::new(16.0, 100, 4096.0, 10_000, 256).unwrap();
+        m.inserts = 50;
+        m.settle();
+        assert_eq!(m.samples, 0);
     }
 
     /// Alternating inserts and samples of a whole batch under the smallest allowed band

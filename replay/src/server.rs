@@ -3,6 +3,7 @@
 
 use crate::limiter::{LimiterError, RateLimiter};
 use crate::table::{Layout, Record, Sampler, TARGET_LEN, Table, TableError};
+use escape_proto::service::MAX_MESSAGE_BYTES;
 use escape_proto::v1::replay_server::Replay;
 use escape_proto::v1::{
     CheckpointRequest, CheckpointResponse, InfoRequest, InsertAck, InsertRequest, Observation, Rejected,
@@ -40,7 +41,32 @@ pub struct ReplayOptions {
     /// With a checkpoint path: keep a write-ahead log beside it (`<checkpoint>.wal`) and
     /// acknowledge an insert only once it is on disk (see [`crate::wal`]).
     pub wal: bool,
+    /// Most transitions in one sample request (whatever the rate limiter would allow).
+    pub max_sample_batch: u64,
+    /// What a transition's numbers may be (from the simulator's config): the rest is
+    /// rejected, naming the field.
+    pub bounds: FieldBounds,
+    /// A write-ahead log damaged before its last entry: restore what is intact (keeping a
+    /// copy of the file) instead of refusing to start.
+    pub salvage: bool,
 }
+
+/// The ranges a simulator of the run's config can produce, checked on every insert.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldBounds {
+    /// |reward| of one step at most (every reward term and the largest terminal reward).
+    pub reward: f32,
+    /// The target's first value (distance / distance_scale) at most.
+    pub target_distance: f32,
+}
+
+impl FieldBounds {
+    /// No bound but finiteness.
+    pub const ANY: FieldBounds = FieldBounds { reward: f32::MAX, target_distance: f32::MAX };
+}
+
+/// Per-actor counts are kept for this many actor ids; the rest are counted together.
+const MAX_ACTORS_COUNTED: usize = 256;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
@@ -48,6 +74,12 @@ pub enum StartError {
     Limiter(#[from] LimiterError),
     #[error("restoring {path}: {source}")]
     Restore { path: String, source: TableError },
+    #[error(
+        "write-ahead log {path}: {}; refusing to start with it (the file is left as it is). Start with \
+         --salvage (or replay.salvage = true) to keep a copy of the file, skip the damaged bytes and restore \
+         what is intact", .damage
+    )]
+    CorruptLog { path: String, damage: crate::wal::Damage },
 }
 
 struct State {
@@ -65,6 +97,14 @@ struct State {
     refusing: std::collections::BTreeMap<u32, String>,
     /// Refusal reports received.
     refusals: u64,
+    /// Rejected transitions per actor id (at most [`MAX_ACTORS_COUNTED`] ids; the rest
+    /// under u32::MAX).
+    rejected_by_actor: std::collections::BTreeMap<u32, u64>,
+    /// Insert streams open now (one per connected actor).
+    streams: u64,
+    /// Requests refused as a whole: undecodable or oversized insert messages, a layout
+    /// that is not this replay's, sample requests over the bound.
+    refused_requests: u64,
     /// Accepted transitions the guide chose, and those cut by the step limit.
     guided: u64,
     truncated: u64,
@@ -140,13 +180,14 @@ impl ReplayCore {
             None => Table::new(options.layout, options.capacity, sampler),
         };
         let mut table = table;
+        let mut salvaged = false;
         let wal = match options.checkpoint.as_deref().filter(|_| options.wal) {
             Some(ckpt) => {
                 let path = wal_path(ckpt);
                 let restore = |source| StartError::Restore { path: path.display().to_string(), source };
                 let (layout, mut replayed, mut skipped) = (options.layout, 0u64, 0u64);
                 let size = crate::table::record_size(layout);
-                let found = crate::wal::read(&path, layout, |first, count, bytes| {
+                let found = crate::wal::read(&path, layout, options.salvage, |first, count, bytes| {
                     for j in 0..count {
                         // Keys the checkpoint already holds are skipped.
                         if first + (j as u64) < table.inserted() {
@@ -159,21 +200,60 @@ impl ReplayCore {
                         replayed += 1;
                     }
                 })
-                .map_err(|e| restore(e.into()))?;
+                .map_err(|e| restore(e.into()))?
+                .map_err(|damage| StartError::CorruptLog { path: path.display().to_string(), damage })?;
                 limiter.inserts += replayed;
                 if found.entries > 0 || found.dropped_bytes > 0 {
                     tracing::info!(
-                        "write-ahead log {}: {} entries, {replayed} transitions replayed after the checkpoint ({skipped} already in it), {} torn or corrupt bytes at the end dropped",
+                        "write-ahead log {}: {} entries, {replayed} transitions replayed after the checkpoint ({skipped} already in it), {} torn bytes at the end dropped",
                         path.display(),
                         found.entries,
                         found.dropped_bytes
                     );
                 }
+                if !found.salvaged.is_empty() {
+                    // Keep the evidence: the damaged file, as it was.
+                    let stamp = std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map_or(0, |d| d.as_secs());
+                    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+                    name.push(format!(".corrupt-{stamp}"));
+                    let copy = path.with_file_name(name);
+                    std::fs::copy(&path, &copy).map_err(|e| restore(e.into()))?;
+                    for d in &found.salvaged {
+                        tracing::warn!("write-ahead log {}: salvaged past damage: {d}", path.display());
+                    }
+                    tracing::warn!(
+                        "write-ahead log {}: {} damaged stretches skipped, the intact entries restored; the damaged file is kept as {}",
+                        path.display(),
+                        found.salvaged.len(),
+                        copy.display()
+                    );
+                    salvaged = true;
+                }
                 Some(crate::wal::Wal::open(&path, found.valid_bytes, layout).map_err(|e| restore(e.into()))?)
             }
             None => None,
         };
-        Ok(Arc::new(Self {
+        // Samples are not logged: the last count written beside the checkpoint (every second)
+        // is the best known, kept within the band the limiter never leaves, so that after a
+        // restart neither side waits on samples or inserts that were made before it.
+        if let Some(ckpt) = options.checkpoint.as_deref() {
+            if let Some(samples) = read_limiter_mark(&limiter_path(ckpt)) {
+                limiter.samples = limiter.samples.max(samples);
+            }
+            let before = limiter;
+            limiter.settle();
+            if limiter != before {
+                tracing::info!(
+                    "rate limiter after restore: {} inserts, samples {} -> {} (kept within its band)",
+                    limiter.inserts,
+                    before.samples,
+                    limiter.samples
+                );
+            }
+        }
+        let core = Arc::new(Self {
             state: Mutex::new(State {
                 table,
                 limiter,
@@ -186,6 +266,9 @@ impl ReplayCore {
                 wal_errors: 0,
                 refusing: Default::default(),
                 refusals: 0,
+                rejected_by_actor: Default::default(),
+                streams: 0,
+                refused_requests: 0,
                 guided: 0,
                 truncated: 0,
                 history: VecDeque::new(),
@@ -196,7 +279,17 @@ impl ReplayCore {
             insert_turn: tokio::sync::Mutex::new(()),
             wal,
             options,
-        }))
+        });
+        if salvaged {
+            // The log held damage: a checkpoint of what was restored empties it.
+            match core.checkpoint() {
+                Ok((path, items, _)) => {
+                    tracing::info!("checkpoint after the salvage: {items} transitions in {path}")
+                }
+                Err(e) => tracing::error!("checkpoint after the salvage failed: {e}"),
+            }
+        }
+        Ok(core)
     }
 
     /// Stops inserts (for shutdown): waiting inserts return unfinished.
@@ -236,8 +329,11 @@ impl ReplayCore {
         let mut s = lock(&self.state);
         if !refusing.is_empty() {
             s.refusals += 1;
-            tracing::warn!("actor {actor} refuses the learner's weights and stops: {refusing}");
-            s.refusing.insert(actor, refusing.to_string());
+            let why = clip(refusing);
+            tracing::warn!("actor {actor} refuses the learner's weights and stops: {why}");
+            if s.refusing.len() < MAX_ACTORS_COUNTED || s.refusing.contains_key(&actor) {
+                s.refusing.insert(actor, why);
+            }
         } else if !s.refusing.is_empty() && s.refusing.remove(&actor).is_some() {
             tracing::info!("actor {actor} is inserting again");
         }
@@ -373,18 +469,37 @@ impl ReplayCore {
         lock(&self.state).table.update_priorities(keys, priorities)
     }
 
-    fn note_rejected(&self, n: u64) {
-        lock(&self.state).rejected += n;
+    fn note_rejected(&self, actor: u32, n: u64) {
+        let mut s = lock(&self.state);
+        s.rejected += n;
+        let known =
+            s.rejected_by_actor.len() < MAX_ACTORS_COUNTED || s.rejected_by_actor.contains_key(&actor);
+        *s.rejected_by_actor.entry(if known { actor } else { u32::MAX }).or_default() += n;
     }
 
-    /// Records the counters once; called every second by [`ReplayCore::tick`].
-    fn tick_once(&self) {
+    fn note_refused(&self) {
+        lock(&self.state).refused_requests += 1;
+    }
+
+    fn note_stream(&self, open: bool) {
+        let mut s = lock(&self.state);
+        if open {
+            s.streams += 1;
+        } else {
+            s.streams = s.streams.saturating_sub(1);
+        }
+    }
+
+    /// Records the counters once; called every second by [`ReplayCore::tick`]. Returns the
+    /// sample count to write beside the checkpoint.
+    fn tick_once(&self) -> u64 {
         let mut s = lock(&self.state);
         let entry = (Instant::now(), s.table.inserted(), s.limiter.samples);
         s.history.push_back(entry);
         while s.history.len() > 11 {
             s.history.pop_front();
         }
+        s.limiter.samples
     }
 
     /// Every second: the counters for recent rates; every `checkpoint_every`: a checkpoint.
@@ -395,7 +510,15 @@ impl ReplayCore {
                 _ = tokio::time::sleep(Duration::from_secs(1)) => {}
                 _ = shutdown.wait() => return,
             }
-            self.tick_once();
+            let samples = self.tick_once();
+            if let Some(ckpt) = self.options.checkpoint.clone() {
+                let r =
+                    tokio::task::spawn_blocking(move || write_limiter_mark(&limiter_path(&ckpt), samples))
+                        .await;
+                if let Ok(Err(e)) = r {
+                    tracing::warn!("rate limiter mark beside the checkpoint: {e}");
+                }
+            }
             if self.options.checkpoint.is_some() && last_ckpt.elapsed() >= self.options.checkpoint_every {
                 last_ckpt = Instant::now();
                 let me = Arc::clone(&self);
@@ -467,11 +590,18 @@ impl ReplayCore {
     pub fn counters(&self) -> Vec<(String, f64)> {
         let i = self.info();
         // One lock, taken and released here (a guard in the vec! below would live to its end).
-        let (wal_errors, refusing, refusals) = {
+        let (wal_errors, refusing, refusals, streams, refused, by_actor) = {
             let s = lock(&self.state);
-            (s.wal_errors, s.refusing.len(), s.refusals)
+            (
+                s.wal_errors,
+                s.refusing.len(),
+                s.refusals,
+                s.streams,
+                s.refused_requests,
+                s.rejected_by_actor.clone(),
+            )
         };
-        vec![
+        let mut out = vec![
             ("capacity".into(), i.capacity as f64),
             ("size".into(), i.size as f64),
             ("inserted".into(), i.inserted as f64),
@@ -482,6 +612,8 @@ impl ReplayCore {
             ("truncated_inserted".into(), i.truncated_inserted as f64),
             ("observations_stored".into(), i.observations_stored as f64),
             ("rejected".into(), i.rejected as f64),
+            ("refused_requests".into(), refused as f64),
+            ("actors_connected".into(), streams as f64),
             ("inserts_per_second".into(), i.inserts_per_second),
             ("samples_per_second".into(), i.samples_per_second),
             ("insert_blocked_seconds".into(), i.insert_blocked_seconds),
@@ -509,8 +641,38 @@ impl ReplayCore {
                 "sample_seconds_p50".into(),
                 escape_proto::service::REPLAY_SAMPLE_SECONDS.quantile(0.5).unwrap_or(0.0),
             ),
-        ]
+        ];
+        for (actor, n) in by_actor {
+            let id = if actor == u32::MAX { "other".to_string() } else { actor.to_string() };
+            out.push((format!("rejected_by_actor{{actor=\"{id}\"}}"), n as f64));
+        }
+        out
     }
+}
+
+/// The rate limiter's sample count beside a checkpoint: `<checkpoint>.limiter`.
+pub fn limiter_path(checkpoint: &Path) -> PathBuf {
+    let mut name = checkpoint.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".limiter");
+    checkpoint.with_file_name(name)
+}
+
+fn read_limiter_mark(path: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    text.lines().find_map(|l| l.strip_prefix("samples="))?.trim().parse().ok()
+}
+
+/// Writes the mark atomically (a temporary file, fsync, rename).
+fn write_limiter_mark(path: &Path, samples: u64) -> std::io::Result<()> {
+    use std::io::Write;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp = path.with_extension("limiter.tmp");
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(format!("samples={samples}\n").as_bytes())?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)
 }
 
 /// The write-ahead log beside a checkpoint: `<checkpoint>.wal`.
@@ -545,7 +707,7 @@ fn write_checkpoint(path: &Path, s: &State) -> std::io::Result<(u64, u64)> {
 }
 
 /// Checks one transition against the layout; the error names the field.
-pub fn validate(t: &Transition, index: usize, layout: Layout) -> Result<(), Rejected> {
+pub fn validate(t: &Transition, index: usize, layout: Layout, bounds: FieldBounds) -> Result<(), Rejected> {
     let reject = |field: String, reason: String| Rejected { index: index as u32, field, reason };
     let at = |f: &str| format!("transitions[{index}].{f}");
     let obs = |o: &Option<Observation>, name: &str| -> Result<(), Rejected> {
@@ -569,6 +731,22 @@ pub fn validate(t: &Transition, index: usize, layout: Layout) -> Result<(), Reje
         }
         if let Some(j) = o.target.iter().position(|x| !x.is_finite()) {
             return Err(reject(at(&format!("{name}.target[{j}]")), format!("{} is not finite", o.target[j])));
+        }
+        if !(0.0..=bounds.target_distance).contains(&o.target[0]) {
+            return Err(reject(
+                at(&format!("{name}.target[0]")),
+                format!(
+                    "{} is outside 0..={} (distance / distance_scale within the largest scene)",
+                    o.target[0], bounds.target_distance
+                ),
+            ));
+        }
+        // cos and sin, with room for rounding.
+        if let Some(j) = (1..TARGET_LEN).find(|&j| o.target[j].abs() > 1.0 + 1e-3) {
+            return Err(reject(
+                at(&format!("{name}.target[{j}]")),
+                format!("{} is outside -1..=1 (a cosine or sine)", o.target[j]),
+            ));
         }
         if o.mask_q8.len() != layout.actions {
             return Err(reject(
@@ -595,6 +773,16 @@ pub fn validate(t: &Transition, index: usize, layout: Layout) -> Result<(), Reje
     if !t.reward.is_finite() {
         return Err(reject(at("reward"), format!("{} is not finite", t.reward)));
     }
+    if t.reward.abs() > bounds.reward {
+        return Err(reject(
+            at("reward"),
+            format!(
+                "{} is outside -{b}..={b} (the largest reward one step of this config can give)",
+                t.reward,
+                b = bounds.reward
+            ),
+        ));
+    }
     if !(t.priority.is_finite() && t.priority >= 0.0) {
         return Err(reject(at("priority"), format!("{} must be finite and >= 0", t.priority)));
     }
@@ -619,6 +807,41 @@ fn record(t: &Transition) -> Record<'_> {
     }
 }
 
+/// Closes an insert stream's count when its task ends.
+struct StreamGuard(Arc<ReplayCore>);
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        self.0.note_stream(false);
+    }
+}
+
+fn describe(l: Layout) -> String {
+    format!("{} lidar beams, {TARGET_LEN} target values and {} actions", l.beams, l.actions)
+}
+
+/// The layout of a batch whose every transition is shaped for another table than `layout`
+/// (another lidar, action set or target encoding): a misconfigured actor, refused as a whole.
+/// A batch of mixed shapes is not a layout: its odd transitions are rejected one by one.
+fn foreign_layout(ts: &[Transition], layout: Layout) -> Option<String> {
+    let shape =
+        |t: &Transition| t.observation.as_ref().map(|o| (o.lidar_q16.len(), o.target.len(), o.mask_q8.len()));
+    let first = shape(ts.first()?)?;
+    if first == (2 * layout.beams, TARGET_LEN, layout.actions) || ts.iter().any(|t| shape(t) != Some(first)) {
+        return None;
+    }
+    Some(format!("{} lidar beams, {} target values and {} actions", first.0 / 2, first.1, first.2))
+}
+
+/// Client text bound for a log line: at most 200 characters, control characters escaped.
+pub fn clip(text: &str) -> String {
+    let mut out: String = text.chars().take(200).flat_map(char::escape_debug).collect();
+    if text.chars().count() > 200 {
+        out.push_str("...");
+    }
+    out
+}
+
 /// The gRPC service.
 #[derive(Clone)]
 pub struct ReplayService {
@@ -640,6 +863,8 @@ impl Replay for ReplayService {
         let (tx, rx) = mpsc::channel(64);
         let (acks_tx, mut acks_rx) = mpsc::channel::<Result<(InsertAck, u64, Instant), Status>>(64);
         tokio::spawn(async move {
+            core.note_stream(true);
+            let _open = StreamGuard(Arc::clone(&core));
             loop {
                 let next = tokio::select! {
                     m = inbound.next() => m,
@@ -653,13 +878,37 @@ impl Replay for ReplayService {
                     None => break,
                     Some(Ok(m)) => m,
                     Some(Err(e)) => {
-                        tracing::debug!("insert stream ended: {e}");
+                        // A message too large or that does not decode: say so to the client
+                        // (the stream cannot go on: its framing is lost) rather than end it
+                        // silently. A client that went away gets nothing, as it hears nothing.
+                        let refused = matches!(
+                            e.code(),
+                            tonic::Code::InvalidArgument
+                                | tonic::Code::OutOfRange
+                                | tonic::Code::ResourceExhausted
+                                | tonic::Code::Internal
+                        );
+                        if refused {
+                            core.note_refused();
+                            tracing::warn!("insert stream refused: {}", e.message());
+                            let _ = acks_tx
+                                .send(Err(Status::invalid_argument(format!(
+                                    "insert request: {} (at most {} bytes a message, replay.max_insert_batch {} transitions)",
+                                    e.message(),
+                                    MAX_MESSAGE_BYTES,
+                                    core.options.max_insert_batch
+                                ))))
+                                .await;
+                        } else {
+                            tracing::debug!("insert stream ended: {e}");
+                        }
                         break;
                     }
                 };
                 core.note_actor(msg.actor_id, &msg.refusing);
                 let layout = core.options.layout;
                 if msg.transitions.len() > core.options.max_insert_batch {
+                    core.note_refused();
                     let _ = acks_tx
                         .send(Err(Status::invalid_argument(format!(
                             "transitions: {} in one request, at most {} (replay.max_insert_batch)",
@@ -669,11 +918,27 @@ impl Replay for ReplayService {
                         .await;
                     break;
                 }
+                if let Some(other) = foreign_layout(&msg.transitions, layout) {
+                    core.note_refused();
+                    tracing::error!(
+                        "actor {}: its transitions have {other}, this replay stores {}: refusing its stream",
+                        msg.actor_id,
+                        describe(layout)
+                    );
+                    let _ = acks_tx
+                        .send(Err(Status::failed_precondition(format!(
+                            "observation layout: this replay stores {}, the batch has {other}: start every role \
+                             with the same [lidar] and [actions] config",
+                            describe(layout)
+                        ))))
+                        .await;
+                    break;
+                }
                 let mut rejected = Vec::new();
                 let mut records = Vec::with_capacity(msg.transitions.len());
                 let (mut guided, mut truncated) = (0u64, 0u64);
                 for (i, t) in msg.transitions.iter().enumerate() {
-                    match validate(t, i, layout) {
+                    match validate(t, i, layout, core.options.bounds) {
                         Ok(()) => {
                             records.push(record(t));
                             guided += t.guided as u64;
@@ -684,14 +949,15 @@ impl Replay for ReplayService {
                 }
                 if !rejected.is_empty() {
                     tracing::warn!(
-                        "insert batch {}: {} of {} transitions rejected, first: {}: {}",
+                        "actor {} insert batch {}: {} of {} transitions rejected, first: {}: {}",
+                        msg.actor_id,
                         msg.seq,
                         rejected.len(),
                         msg.transitions.len(),
                         rejected[0].field,
-                        rejected[0].reason
+                        clip(&rejected[0].reason)
                     );
-                    core.note_rejected(rejected.len() as u64);
+                    core.note_rejected(msg.actor_id, rejected.len() as u64);
                 }
                 let Some((_, position)) = core.insert_unsynced(&records).await else {
                     let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
@@ -741,8 +1007,16 @@ impl Replay for ReplayService {
         if r.batch_size == 0 {
             return Err(Status::invalid_argument("batch_size: must be at least 1"));
         }
+        if r.batch_size as u64 > self.core.options.max_sample_batch {
+            self.core.note_refused();
+            return Err(Status::invalid_argument(format!(
+                "batch_size: {} is more than this replay serves in one request ({}, replay.max_sample_batch)",
+                r.batch_size, self.core.options.max_sample_batch
+            )));
+        }
         let max = lock(&self.core.state).limiter.max_batch();
         if r.batch_size as u64 > max {
+            self.core.note_refused();
             return Err(Status::invalid_argument(format!(
                 "batch_size: {} is more than the rate limiter's band allows ({max}); raise replay.error_buffer",
                 r.batch_size

@@ -19,10 +19,13 @@
 //!
 //! # Recovery
 //!
-//! Reading stops at the first entry that is torn (the file ends inside it) or fails its
-//! checksum; such a tail was never acknowledged (its sync never returned). The file is cut
-//! back to the last good entry before new appends, and the reader says how many bytes it
-//! dropped.
+//! Reading stops at a torn tail: a last entry that the file ends inside or that fails its
+//! checksum with nothing intact after it. Such a tail was never acknowledged (its sync never
+//! returned); the file is cut back to the last good entry before new appends, and the
+//! reader says how many bytes it dropped. An entry that fails its checksum with intact
+//! entries after it is not a torn write but damage on disk: the replay refuses to start
+//! (naming the file, the offset and what is at stake) unless told to salvage, and then keeps
+//! a copy of the file, skips the damaged bytes and restores the intact entries.
 
 use crate::table::{Layout, Record, encode_record, record_size};
 use std::fs::{File, OpenOptions};
@@ -56,53 +59,131 @@ pub struct Wal {
 pub struct Recovered {
     pub entries: u64,
     pub transitions: u64,
-    /// Length of the good prefix.
+    /// Length of the good prefix (where appends go on; with a salvage, the whole file).
     pub valid_bytes: u64,
     /// Bytes after it (a torn or corrupt tail), dropped.
     pub dropped_bytes: u64,
+    /// With a salvage: the damaged stretches skipped (entries after them were restored).
+    pub salvaged: Vec<Damage>,
+}
+
+/// A stretch of the log that fails its checks with intact entries after it: not a torn
+/// tail (a write cut short by a crash is always the last entry), but bytes changed on disk.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "{bytes} bytes from offset {offset} fail their checksum (or framing), with {entries_after} intact \
+     entries ({transitions_after} acknowledged transitions) after them"
+)]
+pub struct Damage {
+    pub offset: u64,
+    pub bytes: u64,
+    pub entries_after: u64,
+    pub transitions_after: u64,
 }
 
 fn lock(m: &Mutex<File>) -> std::sync::MutexGuard<'_, File> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// The entry at `at`, if it is whole and intact: (first key, count, records, its length).
+fn entry_at(bytes: &[u8], at: usize, size: usize) -> Option<(u64, usize, &[u8], usize)> {
+    let header = bytes.get(at..at.checked_add(HEADER)?)?;
+    if &header[..4] != MAGIC {
+        return None;
+    }
+    let len = u32::from_le_bytes(header[4..8].try_into().ok()?) as usize;
+    let crc = u32::from_le_bytes(header[8..12].try_into().ok()?);
+    let payload = bytes.get(at + HEADER..(at + HEADER).checked_add(len)?)?;
+    if payload.len() < 12 || crc32c::crc32c(payload) != crc {
+        return None;
+    }
+    let first = u64::from_le_bytes(payload[..8].try_into().ok()?);
+    let count = u32::from_le_bytes(payload[8..12].try_into().ok()?) as usize;
+    if payload.len() != 12 + count.checked_mul(size)? {
+        return None;
+    }
+    Some((first, count, &payload[12..], HEADER + len))
+}
+
+/// The next intact entry at or after `from`.
+fn next_entry(bytes: &[u8], from: usize, size: usize) -> Option<usize> {
+    (from..bytes.len().saturating_sub(HEADER - 1))
+        .filter(|&i| &bytes[i..i + 4] == MAGIC)
+        .find(|&i| entry_at(bytes, i, size).is_some())
+}
+
+/// The entries and transitions intact from `from` on, skipping damage.
+fn intact_after(bytes: &[u8], mut from: usize, size: usize) -> (u64, u64) {
+    let (mut entries, mut transitions) = (0, 0);
+    while let Some(i) = next_entry(bytes, from, size) {
+        let (_, count, _, len) = entry_at(bytes, i, size).expect("found intact");
+        entries += 1;
+        transitions += count as u64;
+        from = i + len;
+    }
+    (entries, transitions)
+}
+
 /// Reads the log at `path` (a missing file is an empty log), handing each entry's first key
 /// and its record bytes (`count` records of [`record_size`]) to `f`.
-pub fn read(path: &Path, layout: Layout, mut f: impl FnMut(u64, usize, &[u8])) -> std::io::Result<Recovered> {
+///
+/// An entry that fails its checks with nothing intact after it is a torn tail (its write
+/// never finished, so it was never acknowledged): reading stops there. One with intact
+/// entries after it is damage: without `salvage` the read fails with a [`Damage`] (and
+/// hands nothing to `f`); with it, the damaged bytes are skipped and the rest restored.
+pub fn read(
+    path: &Path,
+    layout: Layout,
+    salvage: bool,
+    mut f: impl FnMut(u64, usize, &[u8]),
+) -> std::io::Result<Result<Recovered, Damage>> {
     let mut bytes = Vec::new();
     match File::open(path) {
         Ok(mut file) => {
             file.read_to_end(&mut bytes)?;
         }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Recovered::default()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Ok(Recovered::default())),
         Err(e) => return Err(e),
     }
     let size = record_size(layout);
+    // First pass: find damage before handing anything over.
     let mut at = 0usize;
+    let mut good: Vec<(usize, usize)> = Vec::new();
+    let mut salvaged = Vec::new();
+    loop {
+        if let Some((_, _, _, len)) = entry_at(&bytes, at, size) {
+            good.push((at, len));
+            at += len;
+            continue;
+        }
+        if at >= bytes.len() {
+            break;
+        }
+        match next_entry(&bytes, at + 1, size) {
+            None => break, // a torn tail
+            Some(next) => {
+                let (entries_after, transitions_after) = intact_after(&bytes, next, size);
+                let damage =
+                    Damage { offset: at as u64, bytes: (next - at) as u64, entries_after, transitions_after };
+                if !salvage {
+                    return Ok(Err(damage));
+                }
+                salvaged.push(damage);
+                at = next;
+            }
+        }
+    }
     let mut out = Recovered::default();
-    while at + HEADER <= bytes.len() {
-        if &bytes[at..at + 4] != MAGIC {
-            break;
-        }
-        let len = u32::from_le_bytes(bytes[at + 4..at + 8].try_into().expect("4 bytes")) as usize;
-        let crc = u32::from_le_bytes(bytes[at + 8..at + 12].try_into().expect("4 bytes"));
-        let Some(payload) = bytes.get(at + HEADER..at + HEADER + len) else { break };
-        if crc32c::crc32c(payload) != crc || payload.len() < 12 {
-            break;
-        }
-        let first = u64::from_le_bytes(payload[..8].try_into().expect("8 bytes"));
-        let count = u32::from_le_bytes(payload[8..12].try_into().expect("4 bytes")) as usize;
-        if payload.len() != 12 + count * size {
-            break;
-        }
-        f(first, count, &payload[12..]);
+    for (i, _) in &good {
+        let (first, count, records, _) = entry_at(&bytes, *i, size).expect("checked");
+        f(first, count, records);
         out.entries += 1;
         out.transitions += count as u64;
-        at += HEADER + len;
     }
     out.valid_bytes = at as u64;
     out.dropped_bytes = (bytes.len() - at) as u64;
-    Ok(out)
+    out.salvaged = salvaged;
+    Ok(Ok(out))
 }
 
 impl Wal {

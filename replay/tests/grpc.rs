@@ -29,6 +29,9 @@ fn options(dir: &std::path::Path) -> ReplayOptions {
         seed: 1,
         max_insert_batch: 16,
         wal: true,
+        max_sample_batch: 64,
+        bounds: escape_replay::FieldBounds { reward: 100.0, target_distance: 30.0 },
+        salvage: false,
     }
 }
 
@@ -199,6 +202,255 @@ async fn the_rate_limiter_holds_samples_until_inserts_come() {
     let info = c.info(InfoRequest {}).await.unwrap().into_inner();
     assert!(info.insert_blocked_seconds > 0.2, "{}", info.insert_blocked_seconds);
     drop(tx);
+    shutdown.trigger();
+    task.await.unwrap();
+}
+
+/// Inserts `batch` on a fresh stream; the first answer.
+async fn insert_once(
+    c: &mut ReplayClient<tonic::transport::Channel>,
+    req: InsertRequest,
+) -> Result<escape_proto::v1::InsertAck, tonic::Status> {
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(req).await.unwrap();
+    let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await?.into_inner();
+    let r = acks.next().await.expect("an answer");
+    drop(tx);
+    r
+}
+
+fn counter(core: &ReplayCore, name: &str) -> f64 {
+    core.counters().into_iter().find(|(n, _)| n == name).map_or(f64::NAN, |(_, v)| v)
+}
+
+/// Finite but absurd numbers (what the simulator cannot produce) are rejected, naming the
+/// field, and counted for the actor that sent them; a batch of another lidar is refused as
+/// a whole; requests too large are INVALID_ARGUMENT and the server goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn absurd_values_foreign_layouts_and_huge_requests_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let core = ReplayCore::start(options(dir.path())).unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let shutdown = Shutdown::new();
+    let task = {
+        let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
+        tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
+    };
+    let mut c = ReplayClient::connect(addr).await.unwrap();
+
+    let mut big_reward = good(1);
+    big_reward.reward = 3e38;
+    let mut negative = good(2);
+    negative.reward = -3e38;
+    let mut far = good(3);
+    far.observation.as_mut().unwrap().target[0] = 3e38;
+    let mut sine = good(4);
+    sine.next_observation.as_mut().unwrap().target[4] = 7.0;
+    let batch = vec![big_reward, negative, far, sine, good(5)];
+    let ack =
+        insert_once(&mut c, InsertRequest { seq: 1, transitions: batch, actor_id: 5, ..Default::default() })
+            .await
+            .unwrap();
+    let fields: Vec<&str> = ack.rejected.iter().map(|r| r.field.as_str()).collect();
+    assert_eq!(
+        fields,
+        [
+            "transitions[0].reward",
+            "transitions[1].reward",
+            "transitions[2].observation.target[0]",
+            "transitions[3].next_observation.target[4]"
+        ]
+    );
+    assert!(ack.rejected[0].reason.contains("outside -100..=100"), "{}", ack.rejected[0].reason);
+    assert_eq!(ack.accepted, 1);
+    assert_eq!(counter(&core, "rejected_by_actor{actor=\"5\"}"), 4.0);
+    assert_eq!(counter(&core, "rejected"), 4.0);
+
+    // An actor of another lidar (12 beams for this replay's 10): refused at the door, both
+    // layouts named.
+    let mut other = good(6);
+    other.observation.as_mut().unwrap().lidar_q16 = vec![1u8; 24].into();
+    other.next_observation.as_mut().unwrap().lidar_q16 = vec![1u8; 24].into();
+    let e = insert_once(
+        &mut c,
+        InsertRequest { seq: 1, transitions: vec![other.clone(), other], ..Default::default() },
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(
+        e.message().contains("stores 10 lidar beams") && e.message().contains("has 12 lidar beams"),
+        "{}",
+        e.message()
+    );
+
+    // Sample requests beyond replay.max_sample_batch (here the ratio is off, so the limiter
+    // alone would allow any size).
+    for n in [u32::MAX, 1_000_000, 65] {
+        let e = c.sample(SampleRequest { batch_size: n, timeout_ms: 100 }).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("max_sample_batch"), "{}", e.message());
+    }
+
+    // An insert message over the 64 MiB limit: INVALID_ARGUMENT, not a silent end.
+    let mut huge = good(7);
+    huge.observation.as_mut().unwrap().lidar_q16 = vec![0u8; 65 << 20].into();
+    let e = insert_once(&mut c, InsertRequest { seq: 1, transitions: vec![huge], ..Default::default() })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(counter(&core, "refused_requests") >= 5.0);
+    // Still serving.
+    let ack = insert_once(&mut c, InsertRequest { seq: 1, transitions: vec![good(8)], ..Default::default() })
+        .await
+        .unwrap();
+    assert_eq!(ack.accepted, 1);
+    let t = std::time::Instant::now();
+    while counter(&core, "actors_connected") != 0.0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "every stream above has ended: {}",
+            counter(&core, "actors_connected")
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    shutdown.trigger();
+    task.await.unwrap();
+}
+
+/// Writes 20 acknowledged batches of 4 into the log and stops without a checkpoint (a
+/// crash): the serve task is aborted before its final checkpoint.
+async fn crash_with_a_log(dir: &std::path::Path) {
+    let core = ReplayCore::start(options(dir)).unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let shutdown = Shutdown::new();
+    let task = {
+        let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
+        tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
+    };
+    let mut c = ReplayClient::connect(addr).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(32);
+    let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    for seq in 1..=20u64 {
+        let transitions = (0..4).map(|i| good((seq * 4 + i) as u8 % 200)).collect();
+        tx.send(InsertRequest { seq, transitions, ..Default::default() }).await.unwrap();
+        assert_eq!(acks.next().await.unwrap().unwrap().seq, seq);
+    }
+    task.abort();
+    let _ = task.await;
+    shutdown.trigger(); // the ticker
+    drop((tx, acks, c, core));
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+}
+
+/// Offsets of the log's entries (magic b"EWAL").
+fn entries(log: &[u8]) -> Vec<usize> {
+    (0..log.len() - 3).filter(|&i| &log[i..i + 4] == b"EWAL").collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_log_stops_the_replay_unless_salvaged_and_a_torn_tail_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    crash_with_a_log(dir.path()).await;
+    let log_path = dir.path().join("replay.ckpt.wal");
+    let clean = std::fs::read(&log_path).unwrap();
+    let at = entries(&clean);
+    assert_eq!(at.len(), 20, "one entry per acknowledged batch");
+
+    // A torn tail (the last entry cut short): a normal restart with 19 batches.
+    std::fs::write(&log_path, &clean[..clean.len() - 7]).unwrap();
+    let core = ReplayCore::start(options(dir.path())).unwrap();
+    assert_eq!(core.info().size, 76);
+    drop(core);
+
+    // One flipped byte inside entry 5 of 20: refused, naming the file, the offset and what
+    // is at stake; the file left as it was.
+    let mut bad = clean.clone();
+    bad[at[4] + 40] ^= 0x5a;
+    std::fs::write(&log_path, &bad).unwrap();
+    let e = match ReplayCore::start(options(dir.path())) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a damaged log must not start"),
+    };
+    assert!(e.contains("replay.ckpt.wal"), "{e}");
+    assert!(e.contains(&format!("from offset {}", at[4])), "{e}");
+    assert!(e.contains("15 intact entries (60 acknowledged transitions)"), "{e}");
+    assert!(e.contains("--salvage"), "{e}");
+    assert_eq!(std::fs::read(&log_path).unwrap(), bad, "the evidence is kept");
+
+    // Salvaged: a copy of the damaged file kept, the 19 intact batches restored, the log
+    // emptied by a checkpoint of them.
+    let mut o = options(dir.path());
+    o.salvage = true;
+    let core = ReplayCore::start(o.clone()).unwrap();
+    assert_eq!(core.info().size, 76);
+    let copies: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("replay.ckpt.wal.corrupt-"))
+        .collect();
+    assert_eq!(copies.len(), 1);
+    assert_eq!(std::fs::read(copies[0].path()).unwrap(), bad);
+    assert_eq!(std::fs::metadata(&log_path).unwrap().len(), 0);
+    drop(core);
+    // And a restart after it starts normally from the checkpoint.
+    assert_eq!(ReplayCore::start(options(dir.path())).unwrap().info().size, 76);
+}
+
+/// A replay restarted after a crash, with the ratio on, takes inserts at once: the samples
+/// made after its last checkpoint are known from the mark it writes every second.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restarted_replay_takes_inserts_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options(dir.path());
+    (o.samples_per_insert, o.error_buffer, o.min_size) = (4.0, 16.0, 4);
+    let run = |o: ReplayOptions| async move {
+        let core = ReplayCore::start(o).unwrap();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = format!("http://{}", listener.local_addr().unwrap());
+        let shutdown = Shutdown::new();
+        let task = {
+            let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
+            tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
+        };
+        (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
+    };
+    let (core, mut c, shutdown, task) = run(o.clone()).await;
+    // Inserts and samples in step, as actors and a learner would: 40 inserts, 160 samples.
+    for k in 0..10u64 {
+        let ack = insert_once(
+            &mut c,
+            InsertRequest { seq: k + 1, transitions: (0..4).map(good).collect(), ..Default::default() },
+        )
+        .await
+        .unwrap();
+        assert_eq!(ack.accepted, 4);
+        for _ in 0..2 {
+            c.sample(SampleRequest { batch_size: 8, timeout_ms: 2000 }).await.unwrap();
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(2500)).await; // the mark is written every second
+    task.abort();
+    let _ = task.await;
+    shutdown.trigger();
+    drop((core, c));
+    let (core, mut c, shutdown, task) = run(o).await;
+    assert_eq!(core.info().sampled, 160, "the samples after the last checkpoint are known");
+    let t = std::time::Instant::now();
+    let ack = tokio::time::timeout(
+        Duration::from_secs(5),
+        insert_once(
+            &mut c,
+            InsertRequest { seq: 1, transitions: (0..4).map(good).collect(), ..Default::default() },
+        ),
+    )
+    .await
+    .expect("acknowledged within 5 s of the restart")
+    .unwrap();
+    assert_eq!(ack.accepted, 4);
+    assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
     shutdown.trigger();
     task.await.unwrap();
 }

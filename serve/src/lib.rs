@@ -258,6 +258,14 @@ impl Server {
     fn load(&self) -> Result<u64> {
         let (loaded, stamp) = load_weights(&self.path, &self.config, &self.shape)?;
         let version = loaded.version;
+        if version < self.version() {
+            bail!(
+                "{}: weights version {version} is older than version {} served (a learner restarted from \
+                 an older checkpoint, or another run's file); restart escape serve to serve it",
+                self.path.display(),
+                self.version()
+            );
+        }
         *self.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
         *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) = stamp;
         Ok(version)

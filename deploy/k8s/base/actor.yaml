@@ -18,7 +18,7 @@ spec:
       containers:
         - name: actor
           image: escape
-          args: [actor, --replay, "replay-0.replay:50051", --learner, "learner-0.learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103"]
+          args: [actor, --replay, "replay-0.replay:50051", --learner, "learner-0.learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /cache/scenes]
           env:
             - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
           ports:
@@ -37,6 +37,11 @@ spec:
             limits: {cpu: "2", memory: 2Gi}
           volumeMounts:
             - {name: config, mountPath: /etc/escape, readOnly: true}
+            # The training scenes, made once per pod and read back when its container
+            # restarts (a minute saved each time).
+            - {name: scenes, mountPath: /cache}
       volumes:
         - name: config
           configMap: {name: escape-config}
+        - name: scenes
+          emptyDir: {sizeLimit: 512Mi}

@@ -1,5 +1,6 @@
 # The evaluator: follows the learner's weights; a Table I row (follow.csv) and an MCAP log
-# per evaluated version on its volume claim.
+# per evaluated version on its volume claim. --keep-mcap 200 keeps the newest 200 logs (5
+# episodes each, at most ~10 MB: ~2 GB), well inside the 10Gi claim.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -26,7 +27,7 @@ spec:
       containers:
         - name: evaluator
           image: escape
-          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1"]
+          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200"]
           env:
             - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
           resources:
