@@ -110,23 +110,35 @@ restored() {
 }
 wait_for 60 "the replay to replay its write-ahead log and serve" restored
 t_serving=$SECONDS
-restored_line=$("${DC[@]}" logs replay 2>/dev/null | grep "restored" | tail -1 | sed 's/.*restored/restored/')
+restored_line=$("${DC[@]}" logs replay 2>/dev/null | { grep "restored" || true; } | tail -1 | sed 's/.*restored/restored/')
 restored_line=${restored_line:-"no snapshot yet"}
 wal_line=$("${DC[@]}" logs replay 2>/dev/null | grep "write-ahead log" | tail -1 | sed 's/.*write-ahead log [^:]*: //')
 # Nothing acknowledged before the kill is lost: the restarted replay's insert count (its
 # checkpoint plus its write-ahead log) is at least what the actors had been acknowledged.
 inserted_after=$(counter "$(replay)" 50051 inserted)
 [ "$inserted_after" -ge "$acked_before" ] || fail "the restarted replay holds $inserted_after inserted transitions; the actors had $acked_before acknowledged before the kill"
-acks_now() { echo $(( $(counter "$a1" 50053 transitions_acked) + $(counter "$a2" 50053 transitions_acked) )); }
-acked_at_restart=$(acks_now)
-until [ "$(acks_now)" -gt "$acked_at_restart" ]; do
-  [ $((SECONDS - t_serving)) -le 30 ] || fail "the actors were not acknowledged within 30 s of the restarted replay serving"
-  sleep 0.5
-done
-acked_after=$((SECONDS - t_serving))
-[ "$acked_after" -le 5 ] || fail "the actors were acknowledged again only $acked_after s after the restarted replay served (at most 5 s: the rate limiter's state must survive the restart)"
-limiter_line=$("${DC[@]}" logs replay 2>/dev/null | grep "rate limiter after restore" | tail -1 | sed 's/.*rate limiter/rate limiter/')
-say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; ${limiter_line:-rate limiter state restored as it was}; $inserted_after inserted after the restart, 0 acknowledged lost; actors acknowledged again within $acked_after s of it serving ($((SECONDS - t_start)) s after the start; reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
+# How long the restart held the actors up: from the replay's "replay on" line to each
+# actor's first acknowledgement after reconnecting (both log lines carry the same host's
+# clock).
+replay_on=$(docker logs "$(replay)" 2>&1 | { grep "replay on" || true; } | tail -1 | awk '{print $1}')
+acked_again() {
+  [ -n "$(docker logs --since "$replay_on" "$a1" 2>&1 | grep "acknowledged again")" ] &&
+    [ -n "$(docker logs --since "$replay_on" "$a2" 2>&1 | grep "acknowledged again")" ]
+}
+wait_for 60 "both actors acknowledged again by the restarted replay" acked_again
+acked_after=$(python3 - "$replay_on" \
+  "$(docker logs --since "$replay_on" "$a1" 2>&1 | grep "acknowledged again" | head -1 | awk '{print $1}')" \
+  "$(docker logs --since "$replay_on" "$a2" 2>&1 | grep "acknowledged again" | head -1 | awk '{print $1}')" <<'PY'
+import sys
+from datetime import datetime
+t = [datetime.fromisoformat(s.rstrip("Z")[:26]) for s in sys.argv[1:]]
+print(f"{max((x - t[0]).total_seconds() for x in t[1:]):.2f}")
+PY
+)
+python3 -c "import sys; sys.exit(0 if float('$acked_after') <= 5.0 else 1)" ||
+  fail "the actors were acknowledged again only $acked_after s after the restarted replay served (at most 5 s: the rate limiter's state must survive the restart)"
+limiter_line=$("${DC[@]}" logs replay 2>/dev/null | { grep "rate limiter after restore" || true; } | tail -1 | sed 's/.*rate limiter/rate limiter/')
+say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; ${limiter_line:-rate limiter state restored as it was}; $inserted_after inserted after the restart, 0 acknowledged lost; both actors acknowledged again $acked_after s after it served ($((SECONDS - t_start)) s after the start; reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
 
 # 3. Cut one actor off the network for 20 s.
 v_cut=$(counter "$a2" 50053 weights_version)

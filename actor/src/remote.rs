@@ -221,6 +221,9 @@ async fn send_transitions(
             }
         };
         backoff.reset();
+        // After a lost connection, the first acknowledgement on the new one is logged: how
+        // long a replay restart held this actor up.
+        let mut reconnected = (stats.reconnects.load(Ordering::Relaxed) > 0).then(Instant::now);
         if !unacked.is_empty() {
             tracing::info!("connected to replay {url}; sending {} held batches again", unacked.len());
         }
@@ -244,6 +247,12 @@ async fn send_transitions(
                 },
                 a = acks.next() => match a {
                     Some(Ok(ack)) => {
+                        if let Some(t) = reconnected.take() {
+                            tracing::info!(
+                                "replay {url} acknowledged again, {:.2} s after reconnecting",
+                                t.elapsed().as_secs_f64()
+                            );
+                        }
                         while unacked.front().is_some_and(|b| b.seq <= ack.seq) {
                             unacked.pop_front();
                         }
