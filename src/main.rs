@@ -25,6 +25,14 @@ struct Cli {
     #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
 
+    /// A shared bearer token (first line of the file): every server of this process then
+    /// refuses requests without it (UNAUTHENTICATED, counted in `unauthenticated_requests`;
+    /// gRPC health and reflection stay open for probes), and every client sends it. Give
+    /// every role of a cluster the same file. Without it nothing is checked (the loopback
+    /// default). docs/DISTRIBUTED.md, "Tokens".
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
+
     #[command(subcommand)]
     command: Command,
 }
@@ -82,6 +90,11 @@ enum ConfigCommand {
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
+    if let Some(path) = &cli.token_file {
+        escape_proto::service::set_token(
+            escape_proto::service::read_token_file(path).map_err(anyhow::Error::msg)?,
+        );
+    }
     let load = || config::Config::load(cli.config.as_deref(), &cli.overrides);
     match &cli.command {
         Command::Train(a) => train::run(a, &load()?),

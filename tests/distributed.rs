@@ -328,6 +328,23 @@ fn an_actor_of_another_lidar_is_refused_at_its_first_insert() {
     assert!(log.contains("stores 360 lidar beams") && log.contains("has 500 lidar beams"), "{log}");
     assert!(counter(rp, "refused_requests").unwrap() >= 1.0);
     assert_eq!(counter(rp, "rejected"), Some(0.0), "refused as a whole, not transition by transition");
+    // An undecodable Insert from an independent client (grpcio): INVALID_ARGUMENT, counted.
+    if Command::new("python3").args(["-c", "import grpc"]).status().is_ok_and(|s| s.success()) {
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/raw_insert.py");
+        let o = Command::new("python3").arg(script).arg(format!("127.0.0.1:{rp}")).output().unwrap();
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{out}{}", String::from_utf8_lossy(&o.stderr));
+        assert!(out.contains("INVALID_ARGUMENT") && out.contains("InsertRequest"), "{out}");
+        assert!(counter(rp, "undecodable_requests").unwrap() >= 1.0);
+    } else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI: grpcio is missing (pip install -r eval/tests/requirements.txt)"
+        );
+        eprintln!(
+            "skipped the undecodable insert: no grpcio for python3 (pip install -r eval/tests/requirements.txt)"
+        );
+    }
 }
 
 #[test]
@@ -389,4 +406,107 @@ fn an_actor_given_weights_of_another_network_says_so_and_stops() {
         "{}",
         tail(logs, "replay")
     );
+}
+
+#[test]
+fn with_a_token_file_every_role_needs_the_token() {
+    // A replay, a learner and an actor sharing a token train; an independent client (grpcio)
+    // is answered with the token and refused (UNAUTHENTICATED) without it or with a wrong
+    // one, health open; `escape status` without the token is refused; an actor without it
+    // stops with the reason.
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "s3cret-token-0123456789abcdef\n").unwrap();
+    let t = ["--token-file", token.to_str().unwrap()];
+    let (rp, lp) = (free_port(), free_port());
+    let with = |v: &[&str]| -> Vec<String> { t.iter().chain(v).map(|x| x.to_string()).collect() };
+    let _replay =
+        Proc::start("replay", &with(&["replay", "--listen", &rp.to_string(), "--checkpoint", "none"]), logs);
+    let run = dir.path().join("run");
+    let _learner = Proc::start(
+        "learner",
+        &with(&[
+            "learner",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--listen",
+            &lp.to_string(),
+            "--out",
+            run.to_str().unwrap(),
+        ]),
+        logs,
+    );
+    let _actor = Proc::start(
+        "actor0",
+        &with(&[
+            "actor",
+            "--categories",
+            "simple",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--learner",
+            &format!("127.0.0.1:{lp}"),
+        ]),
+        logs,
+    );
+    let status_with_token = |port: u16, name: &str| -> Option<f64> {
+        let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+            .args(t)
+            .args(["status", "--json", &format!("127.0.0.1:{port}")])
+            .stderr(Stdio::null())
+            .output()
+            .ok()?;
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
+        v["counters"][name].as_f64()
+    };
+    wait_for(240, "updates with the token on every role", logs, || {
+        (status_with_token(lp, "updates")? >= 5.0).then_some(())
+    });
+    assert_eq!(status(rp), None, "escape status without the token must be refused");
+    if Command::new("python3").args(["-c", "import grpc"]).status().is_ok_and(|s| s.success()) {
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/token_client.py");
+        for (port, method) in [(rp, "/escape.v1.Replay/Info"), (lp, "/escape.v1.Learner/GetWeights")] {
+            let o = Command::new("python3")
+                .args([script, &format!("127.0.0.1:{port}"), method, "s3cret-token-0123456789abcdef"])
+                .output()
+                .unwrap();
+            let out = String::from_utf8_lossy(&o.stdout);
+            assert!(o.status.success(), "{method}: {out}{}", String::from_utf8_lossy(&o.stderr));
+        }
+        assert!(status_with_token(rp, "unauthenticated_requests").unwrap() >= 3.0);
+    } else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI: grpcio is missing (pip install -r eval/tests/requirements.txt)"
+        );
+    }
+    // An actor without the token: stops, saying why.
+    let mut stranger = Proc::start(
+        "actor1",
+        &s(&[
+            "actor",
+            "--id",
+            "9",
+            "--replay",
+            &format!("127.0.0.1:{rp}"),
+            "--learner",
+            &format!("127.0.0.1:{lp}"),
+        ]),
+        logs,
+    );
+    let t0 = Instant::now();
+    let code = loop {
+        if let Some(c) = stranger.child.try_wait().unwrap() {
+            break c;
+        }
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "an actor without the token kept running:\n{}",
+            tail(logs, "actor1")
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(!code.success());
+    assert!(tail(logs, "actor1").contains("bearer token"), "{}", tail(logs, "actor1"));
 }

@@ -180,7 +180,8 @@ async fn send_transitions(
                 .connect()
                 .await?;
             Ok::<_, tonic::transport::Error>(
-                ReplayClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES),
+                ReplayClient::new(escape_proto::service::authed(ch))
+                    .max_encoding_message_size(MAX_MESSAGE_BYTES),
             )
         };
         let mut client = match connect.await {
@@ -214,6 +215,10 @@ async fn send_transitions(
         }
         let mut acks = match client.insert(tokio_stream::wrappers::ReceiverStream::new(out_rx)).await {
             Ok(r) => r.into_inner(),
+            Err(e) if e.code() == tonic::Code::Unauthenticated => {
+                stats.refuse(format!("the replay {url} refuses this actor: {}", e.message()));
+                return;
+            }
             Err(e) => {
                 tracing::warn!("replay {url} refused the insert stream: {}", e.message());
                 tokio::time::sleep(backoff.next_delay()).await;
@@ -265,7 +270,10 @@ async fn send_transitions(
                             );
                         }
                     }
-                    Some(Err(e)) if matches!(e.code(), tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument) => {
+                    Some(Err(e)) if matches!(
+                        e.code(),
+                        tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument | tonic::Code::Unauthenticated
+                    ) => {
                         // Sending the same again cannot help (another observation layout, a
                         // request the replay cannot take): this actor stops, saying why.
                         stats.refuse(format!("the replay {url} refuses this actor's transitions: {}", e.message()));

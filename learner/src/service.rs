@@ -381,7 +381,8 @@ pub async fn run(
                     .connect()
                     .await
                 {
-                    Ok(ch) => ReplayClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES),
+                    Ok(ch) => ReplayClient::new(escape_proto::service::authed(ch))
+                        .max_decoding_message_size(MAX_MESSAGE_BYTES),
                     Err(e) => {
                         if warned.elapsed() > Duration::from_secs(10) {
                             tracing::warn!("replay {url} unreachable ({e}); retrying");
@@ -465,10 +466,10 @@ pub async fn run(
     let server = escape_proto::service::server()
         .add_service(health_svc)
         .add_service(StatusSvc::server("learner", counters))
-        .add_service(
+        .add_service(escape_proto::service::guarded(
             LearnerServer::new(WeightsSvc { rx: weights_rx, hash, stats: Arc::clone(&stats) })
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        )
+        ))
         .serve_with_incoming_shutdown(
             escape_proto::service::incoming(listener),
             async move { s.wait().await },

@@ -102,9 +102,105 @@ pub struct StatusSvc {
 }
 
 impl StatusSvc {
-    pub fn server(role: &str, counters: CounterFn) -> StatusServiceServer<Self> {
-        StatusServiceServer::new(Self { role: role.into(), started: Instant::now(), counters })
+    /// The status service of `role`, behind the token check ([`guarded`]).
+    pub fn server(role: &str, counters: CounterFn) -> Guarded<StatusServiceServer<Self>> {
+        guarded(StatusServiceServer::new(Self { role: role.into(), started: Instant::now(), counters }))
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// Bearer tokens.
+
+static TOKEN: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+/// Requests refused for a missing or wrong token (UNAUTHENTICATED).
+pub static UNAUTHENTICATED: AtomicU64 = AtomicU64::new(0);
+
+/// Reads a token file: its first line, trimmed; it must be 16 to 4096 printable ASCII
+/// characters without spaces (a token that fits an `authorization: Bearer` header).
+pub fn read_token_file(path: &std::path::Path) -> Result<String, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("--token-file {}: {e}", path.display()))?;
+    let token = text.lines().next().unwrap_or("").trim().to_string();
+    if !(16..=4096).contains(&token.len()) || !token.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(format!(
+            "--token-file {}: the token must be 16 to 4096 printable characters without spaces on the first line \
+             (e.g. `head -c 32 /dev/urandom | base64 > token`)",
+            path.display()
+        ));
+    }
+    Ok(token)
+}
+
+/// Sets this process's token: its servers then refuse requests without it (UNAUTHENTICATED,
+/// counted), gRPC health and reflection excepted, and its clients send it
+/// (`authorization: Bearer <token>`). Set once, before any server or client starts.
+pub fn set_token(token: String) {
+    let _ = TOKEN.set(token);
+}
+
+/// Whether this process has a token.
+pub fn has_token() -> bool {
+    TOKEN.get().is_some()
+}
+
+/// Constant-time comparison (a wrong token takes as long as a right one).
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
+}
+
+type Check = fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>;
+/// A service behind the token check.
+pub type Guarded<S> = tonic::service::interceptor::InterceptedService<S, Check>;
+/// A channel that sends the token.
+pub type AuthChannel = tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Check>;
+
+fn check_token(req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    let Some(token) = TOKEN.get() else { return Ok(req) };
+    let given = req
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    match given {
+        Some(g) if same(g.as_bytes(), token.as_bytes()) => Ok(req),
+        Some(_) => {
+            UNAUTHENTICATED.fetch_add(1, Ordering::Relaxed);
+            Err(tonic::Status::unauthenticated("the bearer token is wrong"))
+        }
+        None => {
+            UNAUTHENTICATED.fetch_add(1, Ordering::Relaxed);
+            Err(tonic::Status::unauthenticated(
+                "no bearer token: this server needs `authorization: Bearer <token>` (escape: --token-file)",
+            ))
+        }
+    }
+}
+
+fn add_token(mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    if let Some(token) = TOKEN.get() {
+        let v = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| tonic::Status::internal("the token is not a header value"))?;
+        req.metadata_mut().insert("authorization", v);
+    }
+    Ok(req)
+}
+
+/// `svc` behind the token check (a no-op without a token).
+pub fn guarded<S>(svc: S) -> Guarded<S> {
+    tonic::service::interceptor::InterceptedService::new(svc, check_token as Check)
+}
+
+/// `ch` sending this process's token (none without one).
+pub fn authed(ch: tonic::transport::Channel) -> AuthChannel {
+    tonic::service::interceptor::InterceptedService::new(ch, add_token as Check)
+}
+
+/// The counters every role shows beside its own.
+fn common_counters(mut c: Counters) -> Counters {
+    if has_token() {
+        c.push(("unauthenticated_requests".into(), UNAUTHENTICATED.load(Ordering::Relaxed) as f64));
+    }
+    c
 }
 
 #[tonic::async_trait]
@@ -115,7 +211,7 @@ impl StatusService for StatusSvc {
     ) -> Result<tonic::Response<Status>, tonic::Status> {
         Ok(tonic::Response::new(Status {
             role: self.role.clone(),
-            counters: (self.counters)().into_iter().collect(),
+            counters: common_counters((self.counters)()).into_iter().collect(),
             uptime_seconds: self.started.elapsed().as_secs_f64(),
             version: env!("CARGO_PKG_VERSION").into(),
         }))
@@ -166,6 +262,7 @@ const MONOTONIC: &[(&str, &str)] = &[
         "undecodable_requests",
         "request bodies that were not a valid protobuf message of their type, or too large (INVALID_ARGUMENT)",
     ),
+    ("unauthenticated_requests", "requests refused for a missing or wrong bearer token (UNAUTHENTICATED)"),
     ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
     // escape ros2
     ("ticks", "control intervals published (a Twist and a status each)"),
@@ -340,7 +437,7 @@ pub async fn serve_metrics(listener: TcpListener, role: String, counters: Counte
             let req = String::from_utf8_lossy(&buf[..n]);
             let path = req.split_whitespace().nth(1).unwrap_or("/");
             let (code, body) = match path {
-                "/metrics" => ("200 OK", prometheus_text(&role, &counters())),
+                "/metrics" => ("200 OK", prometheus_text(&role, &common_counters(counters()))),
                 "/healthz" => ("200 OK", "ok\n".to_string()),
                 _ => ("404 Not Found", "try /metrics or /healthz\n".to_string()),
             };
@@ -522,9 +619,13 @@ pub async fn check_health(addr: &str, service: &str, timeout: Duration) -> Resul
     use tonic_health::pb::health_check_response::ServingStatus;
     use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
     let ch = connect_for(addr, timeout).await?;
-    let r = HealthClient::new(ch).check(HealthCheckRequest { service: service.to_string() }).await.map_err(
-        |e| ClientError { addr: addr.to_string(), what: format!("health check: {}", e.message()) },
-    )?;
+    let r = HealthClient::new(authed(ch))
+        .check(HealthCheckRequest { service: service.to_string() })
+        .await
+        .map_err(|e| ClientError {
+            addr: addr.to_string(),
+            what: format!("health check: {}", e.message()),
+        })?;
     let s = r.into_inner().status;
     Ok(ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().to_string()))
 }
@@ -532,7 +633,7 @@ pub async fn check_health(addr: &str, service: &str, timeout: Duration) -> Resul
 /// The counters of any escape service at `addr` (`escape.v1.StatusService/GetStatus`).
 pub async fn fetch_status(addr: &str, timeout: Duration) -> Result<Status, ClientError> {
     let ch = connect_for(addr, timeout).await?;
-    Ok(crate::v1::status_service_client::StatusServiceClient::new(ch)
+    Ok(crate::v1::status_service_client::StatusServiceClient::new(authed(ch))
         .get_status(StatusRequest {})
         .await
         .map_err(|e| ClientError { addr: addr.to_string(), what: e.message().to_string() })?
@@ -569,7 +670,7 @@ pub async fn follow_weights(
         let after = tx.borrow().as_ref().map_or(0, |w| w.version);
         let attempt = async {
             let ch = endpoint(url)?.connect_timeout(Duration::from_secs(2)).connect().await?;
-            let mut client = LearnerClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
+            let mut client = LearnerClient::new(authed(ch)).max_decoding_message_size(MAX_MESSAGE_BYTES);
             let req = WatchRequest { after_version: after, config_hash: hash, actor_id: id };
             Ok::<_, Box<dyn std::error::Error + Send + Sync>>(client.watch_weights(req).await?.into_inner())
         };
@@ -577,7 +678,7 @@ pub async fn follow_weights(
             Ok(s) => s,
             Err(e) => {
                 if let Some(s) = e.downcast_ref::<tonic::Status>()
-                    && s.code() == tonic::Code::FailedPrecondition
+                    && matches!(s.code(), tonic::Code::FailedPrecondition | tonic::Code::Unauthenticated)
                 {
                     return Some(format!("the learner at {url} refuses: {}", s.message()));
                 }

@@ -54,7 +54,7 @@ pub async fn serve(
     let result = escape_proto::service::server()
         .add_service(health_svc)
         .add_service(StatusSvc::server("replay", counters))
-        .add_service(svc)
+        .add_service(escape_proto::service::guarded(svc))
         .serve_with_incoming_shutdown(
             escape_proto::service::incoming(listener),
             async move { s.wait().await },

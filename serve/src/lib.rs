@@ -622,14 +622,14 @@ pub async fn serve(
         .add_service(reflection)
         .add_service(reflection_v1alpha)
         .add_service(StatusSvc::server("serve", counters))
-        .add_service(
+        .add_service(escape_proto::service::guarded(
             PolicyServer::new(PolicySvc(server))
                 // Frames up to the transport's limit are read whole, so that one over
                 // MAX_ACT_REQUEST_BYTES is answered as a bad request and a stream goes on
                 // (escape_proto::codec); only a frame over this limit ends the stream.
                 .max_decoding_message_size(escape_proto::service::MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(escape_proto::codec::MAX_ACT_REQUEST_BYTES),
-        )
+        ))
         .serve_with_incoming_shutdown(
             escape_proto::service::incoming(listener),
             async move { s.wait().await },
@@ -728,7 +728,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
             let mut tasks = Vec::new();
             for _ in 0..clients {
                 let ch = escape_proto::service::endpoint(&url)?.connect().await?;
-                let mut c = PolicyClient::new(ch);
+                let mut c = PolicyClient::new(escape_proto::service::authed(ch));
                 let req = req.clone();
                 tasks.push(tokio::spawn(async move {
                     let mut lat = Vec::new();
