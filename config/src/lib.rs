@@ -449,6 +449,32 @@ mod tests {
     }
 
     #[test]
+    fn the_default_file_has_exactly_the_keys_of_default() {
+        // Equal values are not enough: a key missing from the file takes its Default value
+        // and the comparison above cannot see it.
+        fn keys(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match v {
+                    toml::Value::Table(inner) => keys(&key, inner, out),
+                    _ => out.push(key),
+                }
+            }
+        }
+        let (mut file, mut code) = (Vec::new(), Vec::new());
+        keys("", &DEFAULT_TOML.parse::<toml::Table>().unwrap(), &mut file);
+        keys("", &toml::Table::try_from(Config::default()).unwrap(), &mut code);
+        file.sort();
+        code.sort();
+        let missing: Vec<&String> = code.iter().filter(|k| !file.contains(k)).collect();
+        let extra: Vec<&String> = file.iter().filter(|k| !code.contains(k)).collect();
+        assert!(
+            missing.is_empty() && extra.is_empty(),
+            "config/default.toml lacks {missing:?} and has {extra:?} that Default does not"
+        );
+    }
+
+    #[test]
     fn the_default_file_is_the_default_config() {
         let c = Config::load(None, &[]).unwrap();
         assert_eq!(c, Config::default(), "config/default.toml and the Default impls disagree");
