@@ -2,8 +2,9 @@
 //! tonic-prost-build from a descriptor that protox compiled, so a fresh machine needs no
 //! `protoc`.
 
-#![allow(clippy::all)]
-
+/// The generated code (clippy's lints are off for it alone; the hand-written modules below
+/// are linted as every other crate is).
+#[allow(clippy::all)]
 pub mod v1 {
     tonic::include_proto!("escape.v1");
 
