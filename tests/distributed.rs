@@ -64,6 +64,18 @@ impl Proc {
         }
     }
 
+    /// The exit status, which must come within `secs`: `why` says what it would mean if not.
+    fn exit_within(&mut self, secs: u64, why: &str, log: &Path) -> std::process::ExitStatus {
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(t.elapsed().as_secs() < secs, "{why}:\n{}", tail(log, &self.name));
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
     fn kill9(mut self) {
         self.signal("-KILL");
         let _ = self.child.wait();
@@ -315,14 +327,7 @@ fn an_actor_of_another_lidar_is_refused_at_its_first_insert() {
         ]),
         logs,
     );
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = actor.child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(t.elapsed().as_secs() < 240, "the actor kept running:\n{}", tail(logs, "actor0"));
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let status = actor.exit_within(240, "the actor kept running", logs);
     assert!(!status.success(), "exit status {status}");
     let log = tail(logs, "actor0");
     assert!(log.contains("stores 360 lidar beams") && log.contains("has 500 lidar beams"), "{log}");
@@ -378,17 +383,7 @@ fn an_actor_given_weights_of_another_network_says_so_and_stops() {
         logs,
     );
     let t = Instant::now();
-    let status = loop {
-        if let Some(s) = actor.child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            t.elapsed().as_secs() < 60,
-            "the actor kept running on weights it cannot use:\n{}",
-            tail(logs, "actor0")
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let status = actor.exit_within(60, "the actor kept running on weights it cannot use", logs);
     assert!(!status.success());
     let log = tail(logs, "actor0");
     assert!(log.contains("network config") && log.contains("same config"), "{log}");
@@ -495,18 +490,7 @@ fn with_a_token_file_every_role_needs_the_token() {
         ]),
         logs,
     );
-    let t0 = Instant::now();
-    let code = loop {
-        if let Some(c) = stranger.child.try_wait().unwrap() {
-            break c;
-        }
-        assert!(
-            t0.elapsed().as_secs() < 60,
-            "an actor without the token kept running:\n{}",
-            tail(logs, "actor1")
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let code = stranger.exit_within(60, "an actor without the token kept running", logs);
     assert!(!code.success());
     assert!(tail(logs, "actor1").contains("bearer token"), "{}", tail(logs, "actor1"));
 }

@@ -227,12 +227,7 @@ impl VersionMark {
     }
 
     fn write(&mut self, reserved: u64) -> Result<()> {
-        use std::io::Write;
-        let tmp = self.path.with_extension("tmp");
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(format!("reserved={reserved}\n").as_bytes())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, &self.path)?;
+        escape_sim::scenario::write_durable(&self.path, format!("reserved={reserved}\n").as_bytes())?;
         self.reserved = reserved;
         Ok(())
     }

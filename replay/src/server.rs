@@ -664,15 +664,10 @@ fn read_limiter_mark(path: &Path) -> Option<u64> {
 
 /// Writes the mark atomically (a temporary file, fsync, rename).
 fn write_limiter_mark(path: &Path, samples: u64) -> std::io::Result<()> {
-    use std::io::Write;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    let tmp = path.with_extension("limiter.tmp");
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(format!("samples={samples}\n").as_bytes())?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)
+    escape_sim::scenario::write_durable(path, format!("samples={samples}\n").as_bytes())
 }
 
 /// The write-ahead log beside a checkpoint: `<checkpoint>.wal`.

@@ -58,15 +58,23 @@ fn good(v: u8) -> Transition {
 }
 
 async fn start(options: ReplayOptions) -> (String, Shutdown, tokio::task::JoinHandle<()>) {
+    let (_, addr, shutdown, task) = start_core(options).await;
+    (addr, shutdown, task)
+}
+
+/// As [`start`], keeping the core (its counters) too.
+async fn start_core(
+    options: ReplayOptions,
+) -> (std::sync::Arc<ReplayCore>, String, Shutdown, tokio::task::JoinHandle<()>) {
     let core = ReplayCore::start(options).unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = format!("http://{}", listener.local_addr().unwrap());
     let shutdown = Shutdown::new();
-    let s = shutdown.clone();
-    let task = tokio::spawn(async move {
-        escape_replay::serve(core, listener, s).await.unwrap();
-    });
-    (addr, shutdown, task)
+    let task = {
+        let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
+        tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
+    };
+    (core, addr, shutdown, task)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -229,14 +237,7 @@ fn counter(core: &ReplayCore, name: &str) -> f64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn absurd_values_foreign_layouts_and_huge_requests_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let core = ReplayCore::start(options(dir.path())).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = format!("http://{}", listener.local_addr().unwrap());
-    let shutdown = Shutdown::new();
-    let task = {
-        let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
-        tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
-    };
+    let (core, addr, shutdown, task) = start_core(options(dir.path())).await;
     let mut c = ReplayClient::connect(addr).await.unwrap();
 
     let mut big_reward = good(1);
@@ -322,14 +323,7 @@ async fn absurd_values_foreign_layouts_and_huge_requests_are_refused() {
 /// Writes 20 acknowledged batches of 4 into the log and stops without a checkpoint (a
 /// crash): the serve task is aborted before its final checkpoint.
 async fn crash_with_a_log(dir: &std::path::Path) {
-    let core = ReplayCore::start(options(dir)).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = format!("http://{}", listener.local_addr().unwrap());
-    let shutdown = Shutdown::new();
-    let task = {
-        let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
-        tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
-    };
+    let (core, addr, shutdown, task) = start_core(options(dir)).await;
     let mut c = ReplayClient::connect(addr).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(32);
     let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
@@ -407,14 +401,7 @@ async fn a_restarted_replay_takes_inserts_at_once() {
     let mut o = options(dir.path());
     (o.samples_per_insert, o.error_buffer, o.min_size) = (4.0, 16.0, 4);
     let run = |o: ReplayOptions| async move {
-        let core = ReplayCore::start(o).unwrap();
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = format!("http://{}", listener.local_addr().unwrap());
-        let shutdown = Shutdown::new();
-        let task = {
-            let (core, s) = (std::sync::Arc::clone(&core), shutdown.clone());
-            tokio::spawn(async move { escape_replay::serve(core, listener, s).await.unwrap() })
-        };
+        let (core, addr, shutdown, task) = start_core(o).await;
         (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
     };
     let (core, mut c, shutdown, task) = run(o.clone()).await;
