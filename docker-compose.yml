@@ -14,25 +14,52 @@
 # Volumes: `run` (learner checkpoint and actor.weights; serve reads it read-only),
 # `replay` (replay snapshots), `logs` (the evaluator's follow.csv and MCAP logs).
 # The config is deploy/cluster.toml (ESCAPE_CLUSTER_CONFIG picks another file).
+#
+# Security: TLS, mutual TLS and bearer tokens on every gRPC port. The one-shot `certs`
+# service writes a CA, certificates and tokens into the `secrets` volume on the first `up`
+# (`escape certs --if-missing`); every role reads them (ESCAPE_TLS_*, ESCAPE_TOKEN_FILE). The
+# learner, replay and serve hold the full token; actors and the evaluator the actors' token
+# (scope `actor`: insert and read weights, not sample or checkpoint). A client of the
+# published policy port needs ca.pem, client.pem, client-key.pem and a token: copy them out
+# with `docker cp "$(docker compose ps -q serve)":/data/secrets ./secrets`. Rotate: `down`,
+# `docker volume rm <project>_secrets`, `up` (docs/DISTRIBUTED.md, "Security").
+
+x-env: &env
+  ESCAPE_CONFIG: /etc/escape/cluster.toml
+  RUST_LOG: ${RUST_LOG:-info}
+  ESCAPE_TLS_CERT: /data/secrets/server.pem
+  ESCAPE_TLS_KEY: /data/secrets/server-key.pem
+  ESCAPE_TLS_CA: /data/secrets/ca.pem
+  ESCAPE_TLS_CLIENT_CA: /data/secrets/ca.pem
+  ESCAPE_TOKEN_FILE: /data/secrets/token
 
 x-escape: &escape
   image: ${ESCAPE_IMAGE:-escape:local}
   init: true
   restart: unless-stopped
-  environment:
-    ESCAPE_CONFIG: /etc/escape/cluster.toml
-    RUST_LOG: ${RUST_LOG:-info}
+  environment: *env
   networks: [escape]
   stop_grace_period: 30s
 
 services:
+  certs:
+    image: ${ESCAPE_IMAGE:-escape:local}
+    command: [certs, --out, /data/secrets, --hosts, "replay,learner,serve,localhost,127.0.0.1", --token, --if-missing]
+    volumes:
+      - secrets:/data/secrets
+    restart: "no"
+    network_mode: none
+
   replay:
     <<: *escape
     command: [replay, --listen, "0.0.0.0:50051", --checkpoint, /data/replay/replay.ckpt, --metrics, "0.0.0.0:9101"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - replay:/data/replay
+      - secrets:/data/secrets:ro
     ports: ["127.0.0.1:9101:9101"]
+    depends_on:
+      certs: {condition: service_completed_successfully}
     healthcheck:
       test: [CMD, /usr/local/bin/escape, health, "127.0.0.1:50051"]
       interval: 5s
@@ -46,8 +73,10 @@ services:
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - run:/data/run
+      - secrets:/data/secrets:ro
     ports: ["127.0.0.1:9102:9102"]
     depends_on:
+      certs: {condition: service_completed_successfully}
       replay: {condition: service_healthy}
     healthcheck:
       test: [CMD, /usr/local/bin/escape, health, "127.0.0.1:50052"]
@@ -65,7 +94,12 @@ services:
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - scenes:/data/scenes
+      - secrets:/data/secrets:ro
+    environment:
+      <<: *env
+      ESCAPE_TOKEN_FILE: /data/secrets/actor-token
     depends_on:
+      certs: {condition: service_completed_successfully}
       replay: {condition: service_healthy}
       learner: {condition: service_healthy}
     healthcheck:
@@ -81,7 +115,12 @@ services:
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - logs:/data/logs
+      - secrets:/data/secrets:ro
+    environment:
+      <<: *env
+      ESCAPE_TOKEN_FILE: /data/secrets/actor-token
     depends_on:
+      certs: {condition: service_completed_successfully}
       learner: {condition: service_healthy}
 
   serve:
@@ -90,7 +129,10 @@ services:
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - run:/data/run:ro
+      - secrets:/data/secrets:ro
     ports: ["127.0.0.1:50061:50061", "127.0.0.1:9105:9105"]
+    depends_on:
+      certs: {condition: service_completed_successfully}
     healthcheck:
       test: [CMD, /usr/local/bin/escape, health, "127.0.0.1:50061"]
       interval: 5s
@@ -103,6 +145,7 @@ volumes:
   replay:
   logs:
   scenes:
+  secrets:
 
 networks:
   escape:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the escape image with no registry: the host's release binary (stripped) and the
 # shared libraries `ldd` names, FROM scratch (deploy/Dockerfile.local). A user with a
-# registry can use deploy/Dockerfile instead; both give the same layout:
+# registry can use the Dockerfile at the root instead (`docker build -t escape:local .`); both give the same layout:
 #   /usr/local/bin/escape, /etc/escape/default.toml, /usr/share/escape/checkpoints/,
 #   /data (owned by uid 10001, the user it runs as).
 # Usage: deploy/build-image.sh [ESCAPE_BINARY] [TAG]   (defaults: target/release/escape, escape:local)
@@ -13,7 +13,7 @@ TAG=${2:-escape:local}
 CTX=$(mktemp -d)
 trap 'rm -rf "$CTX"' EXIT
 mkdir -p "$CTX/rootfs/usr/local/bin" "$CTX/rootfs/etc/escape" "$CTX/rootfs/usr/share/escape" \
-  "$CTX/rootfs/tmp" "$CTX/data/run" "$CTX/data/replay" "$CTX/data/logs" "$CTX/data/scenes"
+  "$CTX/rootfs/tmp" "$CTX/data/run" "$CTX/data/replay" "$CTX/data/logs" "$CTX/data/scenes" "$CTX/data/secrets"
 chmod 1777 "$CTX/rootfs/tmp"
 strip -o "$CTX/rootfs/usr/local/bin/escape" "$BIN"
 # The libraries the binary links, at the paths the loader looks for them.

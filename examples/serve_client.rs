@@ -9,6 +9,9 @@
 //! cargo run --release --example serve_client -- 127.0.0.1:50061 N+C 5 greedy
 //! ```
 //! (address, category, episodes, `sample` (the default) or `greedy`). `tests/serve.rs` runs the same code against a real server.
+//! Against a server with TLS and tokens, the same variables as `escape`'s flags:
+//! `ESCAPE_TLS_CA` (then https, the server's name checked), `ESCAPE_TLS_CERT` and
+//! `ESCAPE_TLS_KEY` (a client certificate, for mutual TLS) and `ESCAPE_TOKEN_FILE`.
 
 use escape_proto::v1::policy_client::PolicyClient;
 use escape_proto::v1::{ActMode, ActRequest, ActResponse, LaserScan, Pose2D};
@@ -45,7 +48,7 @@ pub fn target_in_robot_frame(env: &Env) -> Pose2D {
 /// see docs/EVALUATION.md) or the most likely one; calls `each` with the request and the
 /// response of every step. Returns the outcome and the steps taken.
 pub async fn drive(
-    client: &mut PolicyClient<tonic::transport::Channel>,
+    client: &mut PolicyClient<escape_proto::service::AuthChannel>,
     spec: &Arc<EnvSpec>,
     scenario: &Scenario,
     stochastic: bool,
@@ -104,7 +107,18 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     .filter(|s| s.category == Some(category))
     .take(episodes)
     .collect();
-    let mut client = PolicyClient::connect(format!("http://{addr}")).await?;
+    let var = |k: &str| std::env::var_os(k).map(std::path::PathBuf::from);
+    escape_proto::security::set_tls(&escape_proto::security::TlsFiles {
+        cert: var("ESCAPE_TLS_CERT"),
+        key: var("ESCAPE_TLS_KEY"),
+        ca: var("ESCAPE_TLS_CA"),
+        client_ca: None,
+    })?;
+    if let Some(path) = var("ESCAPE_TOKEN_FILE") {
+        escape_proto::service::set_token(escape_proto::service::read_token_file(&path)?);
+    }
+    let ch = escape_proto::service::endpoint(addr)?.connect().await?;
+    let mut client = PolicyClient::new(escape_proto::service::authed(ch));
     for s in &test {
         let (outcome, steps) = drive(&mut client, &spec, s, stochastic, |_, _, _| {}).await?;
         println!("{}: {outcome:?} after {steps} steps", s.name);

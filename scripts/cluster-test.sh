@@ -11,6 +11,11 @@
 #   4. `kill` (SIGKILL) the learner and start it again: it resumes from its checkpoint and
 #      issues no weights version twice (its versions start above every one published);
 #   5. `--scale actor=3`: the new actor reads its training scenes from the shared cache;
+#   6. TLS, mutual TLS and tokens (on throughout: the compose file's `certs` service makes
+#      them): anonymous clients on the compose network are refused (plaintext: no answer;
+#      TLS without a client certificate: refused; with one but no token: UNAUTHENTICATED),
+#      and an independent client (grpcio) on the published policy port gets the matrix of
+#      tests/tls_client.py;
 # then `down -v`. Every wait is bounded; the whole run stops by itself.
 # Usage: scripts/cluster-test.sh [ESCAPE_BINARY] [SERVE_CLIENT_BINARY]
 set -euo pipefail
@@ -90,9 +95,15 @@ assert "/scan" in topics, topics
 print("cluster: MCAP read back by the mcap package:", ", ".join(f"{t} {n}" for t, n in sorted(topics.items())))
 PY
 fi
-served() { "$CLIENT" 127.0.0.1:50061 simple 1 >"$tmp/act.txt" 2>&1; }
+# The policy port speaks mutual TLS and wants a token: the client takes the cluster's
+# files, copied out of the secrets volume.
+docker cp "$(cid serve):/data/secrets" "$tmp/secrets"
+served() {
+  ESCAPE_TLS_CA="$tmp/secrets/ca.pem" ESCAPE_TLS_CERT="$tmp/secrets/client.pem" ESCAPE_TLS_KEY="$tmp/secrets/client-key.pem" \
+    ESCAPE_TOKEN_FILE="$tmp/secrets/actor-token" "$CLIENT" 127.0.0.1:50061 simple 1 >"$tmp/act.txt" 2>&1
+}
 wait_for 120 "an Act answer from the policy server on 127.0.0.1:50061" served
-say "serve: $(tail -1 "$tmp/act.txt")"
+say "serve (mutual TLS, the actors' token): $(tail -1 "$tmp/act.txt")"
 
 # 2. Kill the replay, start it again.
 before=$(counter "$(replay)" 50051 size)
@@ -177,7 +188,29 @@ from_cache() { docker logs "$a3" 2>&1 | grep -q "read from the scene cache"; }
 wait_for 120 "the third actor to read its scenes from the scene cache" from_cache
 say "scaled to 3 actors: $(docker logs "$a3" 2>&1 | grep "read from the scene cache" | tail -1 | sed 's/.*actor [0-9]*: //')"
 
+# 6. Anonymous clients on the compose network, and an independent client on the policy port.
+anon() {
+  timeout 30 docker run --rm --network "$NET" -v "${PROJECT}_secrets:/data/secrets:ro" "$@" "$ESCAPE_IMAGE" \
+    status replay:50051 2>&1 && echo "ANSWERED"
+}
+plain=$(anon) || true
+grep -q ANSWERED <<<"$plain" && fail "a plaintext client on the compose network was answered: $plain"
+no_cert=$(anon -e ESCAPE_TLS_CA=/data/secrets/ca.pem) || true
+grep -q ANSWERED <<<"$no_cert" && fail "a TLS client without a client certificate was answered: $no_cert"
+no_token=$(anon -e ESCAPE_TLS_CA=/data/secrets/ca.pem -e ESCAPE_TLS_CERT=/data/secrets/client.pem \
+  -e ESCAPE_TLS_KEY=/data/secrets/client-key.pem) || true
+grep -q "bearer token" <<<"$no_token" || fail "a client with a certificate but no token was not refused for its token: $no_token"
+say "anonymous clients on the network refused: plaintext ($(tail -1 <<<"$plain" | cut -c1-90)), TLS without a client certificate ($(tail -1 <<<"$no_cert" | cut -c1-90)), no token ($(tail -1 <<<"$no_token" | cut -c1-90))"
+if python3 -c "import grpc" 2>/dev/null; then
+  full=$(grep -v '^#' "$tmp/secrets/token" | head -1)
+  actor=$(cut -d' ' -f1 "$tmp/secrets/actor-token")
+  matrix=$(python3 tests/tls_client.py 127.0.0.1:50061 /escape.v1.Policy/Info --certs "$tmp/secrets" --token "$full" --actor-token "$actor") ||
+    fail "the policy port's TLS and token matrix: $matrix"
+  say "policy port, independent grpcio client: $matrix"
+fi
+[ "$(counter "$(replay)" 50051 tls)" -eq 2 ] || fail "the replay does not report mutual TLS (tls=2)"
+
 "${DC[@]}" down -v --remove-orphans >/dev/null 2>&1
 trap - EXIT
 rm -rf "$tmp"
-say "passed: 5 checks, down -v"
+say "passed: 6 checks, down -v"

@@ -14,6 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
@@ -71,6 +72,11 @@ pub struct EvalArgs {
     pub follow: Option<String>,
     #[arg(long, default_value = "follow.csv")]
     pub follow_csv: PathBuf,
+    /// With --follow: serve gRPC health and the status RPC here (host:port, or a port on
+    /// 127.0.0.1), for probes and `escape status`: versions evaluated, refused and skipped,
+    /// the last version's success and SPL.
+    #[arg(long, value_name = "ADDR")]
+    pub listen: Option<String>,
     /// With --follow and --mcap: keep the newest N `v<VERSION>.mcap` files in the folder and
     /// delete older ones as new ones are written (0 = keep every one). Each is a few MB.
     #[arg(long, default_value_t = 50, value_name = "N")]
@@ -277,6 +283,36 @@ fn prune_mcap(dir: &std::path::Path, keep: usize) {
     }
 }
 
+/// What `escape eval --follow` shows on its status port.
+#[derive(Default)]
+struct FollowStats {
+    evaluated: AtomicU64,
+    weights_rejected: AtomicU64,
+    version: AtomicU64,
+    /// f64 bits.
+    success: AtomicU64,
+    spl: AtomicU64,
+}
+
+impl FollowStats {
+    fn record(&self, version: u64, success: f64, spl: f64) {
+        self.evaluated.fetch_add(1, Ordering::Relaxed);
+        self.version.store(version, Ordering::Relaxed);
+        self.success.store(success.to_bits(), Ordering::Relaxed);
+        self.spl.store(spl.to_bits(), Ordering::Relaxed);
+    }
+    fn counters(&self) -> Vec<(String, f64)> {
+        let f = |a: &AtomicU64| f64::from_bits(a.load(Ordering::Relaxed));
+        vec![
+            ("versions_evaluated".into(), self.evaluated.load(Ordering::Relaxed) as f64),
+            ("weights_rejected".into(), self.weights_rejected.load(Ordering::Relaxed) as f64),
+            ("weights_version".into(), self.version.load(Ordering::Relaxed) as f64),
+            ("success".into(), f(&self.success)),
+            ("spl".into(), f(&self.spl)),
+        ]
+    }
+}
+
 /// `escape eval --follow ADDR`: evaluates each newest version the learner publishes.
 fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     use std::io::Write;
@@ -300,9 +336,24 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
     println!(
         "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total | SPL |\n|---|---|---|---|---|---|---|---|"
     );
+    let stats = std::sync::Arc::new(FollowStats::default());
     escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
         shutdown.on_signals();
+        if let Some(l) = &args.listen {
+            let a = escape_proto::service::parse_listen(l).map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
+            let listener =
+                tokio::net::TcpListener::bind(a).await.with_context(|| format!("--listen: binding {a}"))?;
+            let s = std::sync::Arc::clone(&stats);
+            escape_proto::service::spawn_health_status(
+                listener,
+                "evaluator",
+                std::sync::Arc::new(move || s.counters()),
+                shutdown.clone(),
+            )
+            .await;
+            tracing::info!("evaluator: health and status on {a}");
+        }
         let (tx, mut rx) = tokio::sync::watch::channel(None);
         let (url, stop) = (escape_proto::service::endpoint_url(addr), shutdown.clone());
         tokio::spawn(async move {
@@ -320,6 +371,7 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
             let Some(w) = rx.borrow_and_update().clone() else { continue };
             if last.is_some_and(|v| w.version <= v) {
                 if last != Some(w.version) {
+                    stats.weights_rejected.fetch_add(1, Ordering::Relaxed);
                     tracing::warn!(
                         "weights version {} is older than version {} evaluated already: skipped",
                         w.version,
@@ -344,11 +396,13 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
                     // Weights that do not load (corrupt, not finite): said, not evaluated, and
                     // the follower goes on with the next version.
                     tracing::error!("weights version {version} not evaluated: {e:#}");
+                    stats.weights_rejected.fetch_add(1, Ordering::Relaxed);
                     continue;
                 }
             };
             last = Some(version);
             let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
+            stats.record(version, total, spl);
             let cells: Vec<String> = q.rates.iter().map(|r| format!("{r:.3}")).collect();
             println!("| {version} | {} | **{total:.3}** | {spl:.3} |", cells.join(" | "));
             let now =

@@ -5,6 +5,7 @@ pub use escape_config as config;
 pub use escape_replay::wire;
 
 pub mod bench;
+pub mod certs;
 pub mod eval;
 pub mod scenarios;
 pub mod services;

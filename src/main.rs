@@ -1,7 +1,7 @@
 //! `escape`: train robot vacuum cleaners to escape dead zones. One binary, one subcommand per
 //! role; see `escape --help` and the README.
 
-use escape::{bench, config, eval, scenarios, services, train};
+use escape::{bench, certs, config, eval, scenarios, services, train};
 use escape_learner::service as learner;
 use escape_serve as serve;
 
@@ -25,13 +25,33 @@ struct Cli {
     #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
     overrides: Vec<String>,
 
-    /// A shared bearer token (first line of the file): every server of this process then
-    /// refuses requests without it (UNAUTHENTICATED, counted in `unauthenticated_requests`;
-    /// gRPC health and reflection stay open for probes), and every client sends it. Give
-    /// every role of a cluster the same file. Without it nothing is checked (the loopback
-    /// default). docs/DISTRIBUTED.md, "Tokens".
+    /// Bearer tokens, one a line (`TOKEN`, or `TOKEN actor` for a token that may insert and
+    /// read weights but not sample or checkpoint): every server of this process then refuses
+    /// requests without one of them (UNAUTHENTICATED, counted; gRPC health and reflection
+    /// stay open for probes), and every client sends the first. Without it nothing is
+    /// checked (the loopback default). [security] token_file; docs/DISTRIBUTED.md, "Security".
     #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TOKEN_FILE")]
     token_file: Option<PathBuf>,
+
+    /// This process's certificate (PEM): its servers then serve only TLS, and its clients
+    /// show it to servers that ask for one (mutual TLS). With --tls-key. `escape certs`
+    /// writes one. [security] tls_cert.
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CERT")]
+    tls_cert: Option<PathBuf>,
+
+    /// The private key of --tls-cert (PEM). [security] tls_key.
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_KEY")]
+    tls_key: Option<PathBuf>,
+
+    /// The CA (PEM) of the servers this process connects to: its clients then speak only
+    /// TLS (https) and check each server's name against its certificate. [security] tls_ca.
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+
+    /// Mutual TLS: this process's servers accept only clients whose certificate this CA
+    /// (PEM) signed. Needs --tls-cert. [security] tls_client_ca.
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CLIENT_CA")]
+    tls_client_ca: Option<PathBuf>,
 
     #[command(subcommand)]
     command: Command,
@@ -71,6 +91,10 @@ enum Command {
     /// Generate the fixed scenario sets; show, render and import scenarios.
     #[command(subcommand)]
     Scenarios(scenarios::Scenarios),
+    /// Write a CA, a certificate for the services and one for clients (and bearer tokens
+    /// with --token), for a cluster with TLS and tokens without openssl (docs/DISTRIBUTED.md,
+    /// "Security").
+    Certs(certs::CertsArgs),
     /// Benchmarks that print their figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -89,13 +113,37 @@ enum ConfigCommand {
     Check,
 }
 
-fn run(cli: Cli) -> Result<ExitCode> {
-    if let Some(path) = &cli.token_file {
+/// The token and TLS files in effect: a flag (or its variable) wins over [security].
+fn security(cli: &Cli, config: Option<&config::Config>) -> Result<()> {
+    let pick = |flag: &Option<PathBuf>, key: Option<&String>| {
+        flag.clone().or_else(|| key.filter(|k| !k.is_empty()).map(PathBuf::from))
+    };
+    let sec = config.map(|c| &c.security);
+    if let Some(path) = pick(&cli.token_file, sec.map(|s| &s.token_file)) {
         escape_proto::service::set_token(
-            escape_proto::service::read_token_file(path).map_err(anyhow::Error::msg)?,
+            escape_proto::service::read_token_file(&path).map_err(anyhow::Error::msg)?,
         );
     }
+    let files = escape_proto::security::TlsFiles {
+        cert: pick(&cli.tls_cert, sec.map(|s| &s.tls_cert)),
+        key: pick(&cli.tls_key, sec.map(|s| &s.tls_key)),
+        ca: pick(&cli.tls_ca, sec.map(|s| &s.tls_ca)),
+        client_ca: pick(&cli.tls_client_ca, sec.map(|s| &s.tls_client_ca)),
+    };
+    escape_proto::security::set_tls(&files).map_err(anyhow::Error::msg)
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
     let load = || config::Config::load(cli.config.as_deref(), &cli.overrides);
+    // The clients `status` and `health` and the offline commands read no config file
+    // unless one is named; the rest read theirs anyway.
+    match &cli.command {
+        Command::Config(_) | Command::Scenarios(_) | Command::Certs(_) => {}
+        Command::Status(_) | Command::Health(_) if cli.config.is_none() && cli.overrides.is_empty() => {
+            security(&cli, None)?
+        }
+        _ => security(&cli, Some(&load()?))?,
+    }
     match &cli.command {
         Command::Train(a) => train::run(a, &load()?),
         Command::Replay(a) => services::replay(a, &load()?),
@@ -107,6 +155,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Serve(a) => serve::run(a, &load()?),
         Command::Ros2(a) => escape_ros2::run(a, &load()?),
         Command::Scenarios(s) => scenarios::run(s, &load()?),
+        Command::Certs(a) => certs::run(a),
         Command::Bench(b) => bench::run(b, &load()?),
         Command::Config(c) => {
             match c {

@@ -19,6 +19,53 @@ fn help_lists_every_role() {
 }
 
 #[test]
+fn bad_tls_and_token_files_stop_the_process_naming_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    std::fs::write(p("junk.pem"), "not a certificate\n").unwrap();
+    std::fs::write(p("short"), "abc\n").unwrap();
+    let made = escape(&["certs", "--out", &p("c"), "--hosts", "localhost"]);
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let (cert, key, other_key) = (p("c/server.pem"), p("c/server-key.pem"), p("c/client-key.pem"));
+    let (junk, missing, short) = (p("junk.pem"), p("missing.pem"), p("short"));
+    let cases: [(Vec<&str>, &str); 7] = [
+        (vec!["--tls-cert", &cert], "--tls-cert needs --tls-key"),
+        (vec!["--tls-key", &key], "--tls-key needs --tls-cert"),
+        (vec!["--tls-cert", &junk, "--tls-key", &key], "junk.pem: not a PEM file with a CERTIFICATE"),
+        (
+            vec!["--tls-cert", &cert, "--tls-key", &other_key],
+            "--tls-key is not the private key of --tls-cert",
+        ),
+        (vec!["--tls-client-ca", &cert], "--tls-client-ca needs --tls-cert"),
+        (vec!["--tls-ca", &missing], "--tls-ca"),
+        (vec!["--token-file", &short], "16 to 4096"),
+    ];
+    for (flags, says) in cases {
+        let args: Vec<&str> = flags.iter().copied().chain(["status", "127.0.0.1:1"]).collect();
+        let out = escape(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{flags:?}: {err}");
+        assert!(err.contains(says) && !err.contains("not reachable"), "{flags:?}: {err}");
+    }
+    // A right pair starts (the status call then fails on the port, not on the files).
+    let ok = escape(&[
+        "--tls-cert",
+        &cert,
+        "--tls-key",
+        &key,
+        "--tls-ca",
+        &p("c/ca.pem"),
+        "status",
+        "127.0.0.1:1",
+    ]);
+    assert!(
+        String::from_utf8_lossy(&ok.stderr).contains("not reachable"),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+}
+
+#[test]
 fn config_check_names_the_bad_field() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.toml");

@@ -404,90 +404,152 @@ fn an_actor_given_weights_of_another_network_says_so_and_stops() {
 }
 
 #[test]
-fn with_a_token_file_every_role_needs_the_token() {
-    // A replay, a learner and an actor sharing a token train; an independent client (grpcio)
-    // is answered with the token and refused (UNAUTHENTICATED) without it or with a wrong
-    // one, health open; `escape status` without the token is refused; an actor without it
-    // stops with the reason.
+fn tls_mutual_tls_and_scoped_tokens_on_every_role() {
+    // `escape certs --token` writes a CA, certificates and tokens; a replay, a learner (full
+    // token), an actor (the actors' token, scope `actor`) and a policy server, all with TLS,
+    // mutual TLS and tokens, train and answer. An independent client (grpcio) against each
+    // server: TLS + client certificate + token answered; plaintext no answer; no or a wrong
+    // token UNAUTHENTICATED; no client certificate refused; health open; the actors' token
+    // refused (PERMISSION_DENIED) on the replay's Checkpoint. `escape status` needs TLS and
+    // the token; an actor without a token stops with the reason.
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path();
-    let token = dir.path().join("token");
-    std::fs::write(&token, "s3cret-token-0123456789abcdef\n").unwrap();
-    let t = ["--token-file", token.to_str().unwrap()];
-    let (rp, lp) = (free_port(), free_port());
-    let with = |v: &[&str]| -> Vec<String> { t.iter().chain(v).map(|x| x.to_string()).collect() };
-    let _replay =
-        Proc::start("replay", &with(&["replay", "--listen", &rp.to_string(), "--checkpoint", "none"]), logs);
+    let certs = dir.path().join("certs");
+    let c = certs.to_str().unwrap();
+    let made = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["certs", "--out", c, "--hosts", "localhost,127.0.0.1", "--token"])
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let again = Command::new(env!("CARGO_BIN_EXE_escape")).args(["certs", "--out", c]).output().unwrap();
+    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--force"));
+    let first_token = |f: &str| -> String {
+        let text = std::fs::read_to_string(certs.join(f)).unwrap();
+        let line = text.lines().find(|l| !l.starts_with('#')).unwrap().to_string();
+        line.split_whitespace().next().unwrap().to_string()
+    };
+    let (full, actor_token) = (first_token("token"), first_token("actor-token"));
+    let tls = |token: &str| -> Vec<String> {
+        s(&[
+            "--tls-cert",
+            &format!("{c}/server.pem"),
+            "--tls-key",
+            &format!("{c}/server-key.pem"),
+            "--tls-ca",
+            &format!("{c}/ca.pem"),
+            "--tls-client-ca",
+            &format!("{c}/ca.pem"),
+            "--token-file",
+            &format!("{c}/{token}"),
+        ])
+    };
+    let (rp, lp, ap, sp) = (free_port(), free_port(), free_port(), free_port());
+    let with = |token: &str, v: &[&str]| -> Vec<String> { tls(token).into_iter().chain(s(v)).collect() };
+    let _replay = Proc::start(
+        "replay",
+        &with("token", &["replay", "--listen", &rp.to_string(), "--checkpoint", "none"]),
+        logs,
+    );
     let run = dir.path().join("run");
     let _learner = Proc::start(
         "learner",
-        &with(&[
-            "learner",
-            "--replay",
-            &format!("127.0.0.1:{rp}"),
-            "--listen",
-            &lp.to_string(),
-            "--out",
-            run.to_str().unwrap(),
-        ]),
+        &with(
+            "token",
+            &[
+                "learner",
+                "--replay",
+                &format!("localhost:{rp}"),
+                "--listen",
+                &lp.to_string(),
+                "--out",
+                run.to_str().unwrap(),
+            ],
+        ),
         logs,
     );
     let _actor = Proc::start(
         "actor0",
-        &with(&[
-            "actor",
-            "--categories",
-            "simple",
-            "--replay",
-            &format!("127.0.0.1:{rp}"),
-            "--learner",
-            &format!("127.0.0.1:{lp}"),
-        ]),
+        &with(
+            "actor-token",
+            &[
+                "actor",
+                "--categories",
+                "simple",
+                "--replay",
+                &format!("localhost:{rp}"),
+                "--learner",
+                &format!("127.0.0.1:{lp}"),
+                "--listen",
+                &ap.to_string(),
+            ],
+        ),
         logs,
     );
-    let status_with_token = |port: u16, name: &str| -> Option<f64> {
+    let _serve = Proc::start("serve", &with("token", &["serve", "--listen", &sp.to_string()]), logs);
+    let status_tls = |port: u16, token: &str, name: &str| -> Option<f64> {
         let out = Command::new(env!("CARGO_BIN_EXE_escape"))
-            .args(t)
-            .args(["status", "--json", &format!("127.0.0.1:{port}")])
+            .args(tls(token))
+            .args(["status", "--json", &format!("localhost:{port}")])
             .stderr(Stdio::null())
             .output()
             .ok()?;
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
         v["counters"][name].as_f64()
     };
-    wait_for(240, "updates with the token on every role", logs, || {
-        (status_with_token(lp, "updates")? >= 5.0).then_some(())
+    wait_for(240, "updates with TLS and tokens on every role", logs, || {
+        (status_tls(lp, "token", "updates")? >= 5.0).then_some(())
     });
-    assert_eq!(status(rp), None, "escape status without the token must be refused");
+    assert_eq!(status_tls(rp, "token", "tls"), Some(2.0), "the replay serves mutual TLS");
+    assert!(
+        status_tls(ap, "actor-token", "transitions_acked").unwrap() > 0.0,
+        "the actor's token may insert"
+    );
+    assert_eq!(status(rp), None, "escape status in plaintext must get no answer");
     if Command::new("python3").args(["-c", "import grpc"]).status().is_ok_and(|s| s.success()) {
-        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/token_client.py");
-        for (port, method) in [(rp, "/escape.v1.Replay/Info"), (lp, "/escape.v1.Learner/GetWeights")] {
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/tls_client.py");
+        for (port, method, token, extra) in [
+            (
+                rp,
+                "/escape.v1.Replay/Info",
+                &full,
+                vec!["--actor-token", &actor_token, "--full-only", "/escape.v1.Replay/Checkpoint"],
+            ),
+            (lp, "/escape.v1.Learner/GetWeights", &full, vec!["--actor-token", &actor_token]),
+            (ap, "/escape.v1.StatusService/GetStatus", &actor_token, vec![]),
+            (sp, "/escape.v1.Policy/Info", &full, vec!["--actor-token", &actor_token]),
+        ] {
             let o = Command::new("python3")
-                .args([script, &format!("127.0.0.1:{port}"), method, "s3cret-token-0123456789abcdef"])
+                .args([script, &format!("127.0.0.1:{port}"), method, "--certs", c, "--token", token])
+                .args(extra)
                 .output()
                 .unwrap();
             let out = String::from_utf8_lossy(&o.stdout);
             assert!(o.status.success(), "{method}: {out}{}", String::from_utf8_lossy(&o.stderr));
         }
-        assert!(status_with_token(rp, "unauthenticated_requests").unwrap() >= 3.0);
+        assert!(status_tls(rp, "token", "unauthenticated_requests").unwrap() >= 2.0);
+        assert!(status_tls(rp, "token", "permission_denied_requests").unwrap() >= 1.0);
     } else {
         assert!(
             std::env::var("CI").is_err(),
             "CI: grpcio is missing (pip install -r eval/tests/requirements.txt)"
         );
     }
-    // An actor without the token: stops, saying why.
+    // An actor with TLS but without a token: stops, saying why.
+    let tls_only: Vec<String> = tls("token").into_iter().take(8).collect();
     let mut stranger = Proc::start(
         "actor1",
-        &s(&[
-            "actor",
-            "--id",
-            "9",
-            "--replay",
-            &format!("127.0.0.1:{rp}"),
-            "--learner",
-            &format!("127.0.0.1:{lp}"),
-        ]),
+        &tls_only
+            .into_iter()
+            .chain(s(&[
+                "actor",
+                "--id",
+                "9",
+                "--replay",
+                &format!("localhost:{rp}"),
+                "--learner",
+                &format!("localhost:{lp}"),
+            ]))
+            .collect::<Vec<_>>(),
         logs,
     );
     let code = stranger.exit_within(60, "an actor without the token kept running", logs);

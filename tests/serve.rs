@@ -32,7 +32,7 @@ impl Drop for Serve {
     }
 }
 
-async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<tonic::transport::Channel>, u16) {
+async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<escape_proto::service::AuthChannel>, u16) {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let child = Serve(
         Command::new(env!("CARGO_BIN_EXE_escape"))
@@ -45,8 +45,12 @@ async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<tonic::transpo
     );
     let t = Instant::now();
     loop {
-        if let Ok(c) = PolicyClient::connect(format!("http://127.0.0.1:{port}")).await {
-            return (child, c, port);
+        if let Ok(ch) = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))
+            .unwrap()
+            .connect()
+            .await
+        {
+            return (child, PolicyClient::new(escape_proto::service::authed(ch)), port);
         }
         assert!(t.elapsed() < Duration::from_secs(30), "escape serve did not come up");
         tokio::time::sleep(Duration::from_millis(100)).await;

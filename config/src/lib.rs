@@ -33,6 +33,20 @@ pub struct Config {
     pub learner: LearnerConfig,
     pub actor: ActorConfig,
     pub ppo: escape_policy::PpoConfig,
+    pub security: SecurityConfig,
+}
+
+/// `[security]`: TLS and bearer tokens of every server and client of a process (the global
+/// `--token-file` and `--tls-*` flags and their environment variables win over these). An
+/// empty path is none. docs/DISTRIBUTED.md, "Security".
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SecurityConfig {
+    pub token_file: String,
+    pub tls_cert: String,
+    pub tls_key: String,
+    pub tls_ca: String,
+    pub tls_client_ca: String,
 }
 
 /// `[eval]`: the evaluator's knobs.

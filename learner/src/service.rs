@@ -463,7 +463,7 @@ pub async fn run(
     .await
     .map_err(anyhow::Error::msg)?;
     let s = shutdown.clone();
-    let server = escape_proto::service::server()
+    let server = escape_proto::service::server()?
         .add_service(health_svc)
         .add_service(StatusSvc::server("learner", counters))
         .add_service(escape_proto::service::guarded(

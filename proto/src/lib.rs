@@ -13,4 +13,5 @@ pub mod v1 {
 }
 
 pub mod codec;
+pub mod security;
 pub mod service;

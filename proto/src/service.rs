@@ -108,98 +108,28 @@ impl StatusSvc {
     }
 }
 
-// ---------------------------------------------------------------------------------------
-// Bearer tokens.
-
-static TOKEN: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-/// Requests refused for a missing or wrong token (UNAUTHENTICATED).
-pub static UNAUTHENTICATED: AtomicU64 = AtomicU64::new(0);
-
-/// Reads a token file: its first line, trimmed; it must be 16 to 4096 printable ASCII
-/// characters without spaces (a token that fits an `authorization: Bearer` header).
-pub fn read_token_file(path: &std::path::Path) -> Result<String, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("--token-file {}: {e}", path.display()))?;
-    let token = text.lines().next().unwrap_or("").trim().to_string();
-    if !(16..=4096).contains(&token.len()) || !token.bytes().all(|b| b.is_ascii_graphic()) {
-        return Err(format!(
-            "--token-file {}: the token must be 16 to 4096 printable characters without spaces on the first line \
-             (e.g. `head -c 32 /dev/urandom | base64 > token`)",
-            path.display()
-        ));
-    }
-    Ok(token)
-}
-
-/// Sets this process's token: its servers then refuse requests without it (UNAUTHENTICATED,
-/// counted), gRPC health and reflection excepted, and its clients send it
-/// (`authorization: Bearer <token>`). Set once, before any server or client starts.
-pub fn set_token(token: String) {
-    let _ = TOKEN.set(token);
-}
-
-/// Whether this process has a token.
-pub fn has_token() -> bool {
-    TOKEN.get().is_some()
-}
-
-/// Constant-time comparison (a wrong token takes as long as a right one).
-fn same(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
-}
-
-type Check = fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>;
-/// A service behind the token check.
-pub type Guarded<S> = tonic::service::interceptor::InterceptedService<S, Check>;
-/// A channel that sends the token.
-pub type AuthChannel = tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Check>;
-
-fn check_token(req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-    let Some(token) = TOKEN.get() else { return Ok(req) };
-    let given = req
-        .metadata()
-        .get("authorization")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
-    match given {
-        Some(g) if same(g.as_bytes(), token.as_bytes()) => Ok(req),
-        Some(_) => {
-            UNAUTHENTICATED.fetch_add(1, Ordering::Relaxed);
-            Err(tonic::Status::unauthenticated("the bearer token is wrong"))
-        }
-        None => {
-            UNAUTHENTICATED.fetch_add(1, Ordering::Relaxed);
-            Err(tonic::Status::unauthenticated(
-                "no bearer token: this server needs `authorization: Bearer <token>` (escape: --token-file)",
-            ))
-        }
-    }
-}
-
-fn add_token(mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-    if let Some(token) = TOKEN.get() {
-        let v = format!("Bearer {token}")
-            .parse()
-            .map_err(|_| tonic::Status::internal("the token is not a header value"))?;
-        req.metadata_mut().insert("authorization", v);
-    }
-    Ok(req)
-}
-
-/// `svc` behind the token check (a no-op without a token).
-pub fn guarded<S>(svc: S) -> Guarded<S> {
-    tonic::service::interceptor::InterceptedService::new(svc, check_token as Check)
-}
-
-/// `ch` sending this process's token (none without one).
-pub fn authed(ch: tonic::transport::Channel) -> AuthChannel {
-    tonic::service::interceptor::InterceptedService::new(ch, add_token as Check)
-}
+pub use crate::security::{
+    AuthChannel, Guarded, PERMISSION_DENIED, UNAUTHENTICATED, authed, guarded, has_token, read_token_file,
+    require_full, set_token,
+};
 
 /// The counters every role shows beside its own.
 fn common_counters(mut c: Counters) -> Counters {
     if has_token() {
         c.push(("unauthenticated_requests".into(), UNAUTHENTICATED.load(Ordering::Relaxed) as f64));
+        c.push(("permission_denied_requests".into(), PERMISSION_DENIED.load(Ordering::Relaxed) as f64));
     }
+    let (tls, mutual) = crate::security::tls_server();
+    c.push((
+        "tls".into(),
+        if mutual {
+            2.0
+        } else if tls {
+            1.0
+        } else {
+            0.0
+        },
+    ));
     c
 }
 
@@ -244,6 +174,7 @@ const MONOTONIC: &[(&str, &str)] = &[
     ),
     ("skipped_updates", "updates not applied because they were not finite (the last good parameters kept)"),
     ("weights_rejected", "weights versions not taken (older than those held, or not loadable)"),
+    ("versions_evaluated", "weights versions the evaluator evaluated (a Table I row each)"),
     ("checkpoints", "checkpoints written"),
     ("wal_syncs", "write-ahead log syncs (fdatasync)"),
     ("wal_entries", "write-ahead log entries appended"),
@@ -263,6 +194,10 @@ const MONOTONIC: &[(&str, &str)] = &[
         "request bodies that were not a valid protobuf message of their type, or too large (INVALID_ARGUMENT)",
     ),
     ("unauthenticated_requests", "requests refused for a missing or wrong bearer token (UNAUTHENTICATED)"),
+    (
+        "permission_denied_requests",
+        "requests refused because the token's scope does not allow them (PERMISSION_DENIED)",
+    ),
     ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
     // escape ros2
     ("ticks", "control intervals published (a Twist and a status each)"),
@@ -502,9 +437,16 @@ pub fn parse_listen(s: &str) -> Result<SocketAddr, String> {
     s.parse().map_err(|e| format!("{s:?} is not an address like 127.0.0.1:50051 ({e})"))
 }
 
-/// A client endpoint URL from `host:port` or a URL.
+/// A client endpoint URL from `host:port` or a URL: `https://` when this process's clients
+/// speak TLS (`--tls-ca`), `http://` otherwise.
 pub fn endpoint_url(s: &str) -> String {
-    if s.starts_with("http://") || s.starts_with("https://") { s.to_string() } else { format!("http://{s}") }
+    if s.starts_with("http://") || s.starts_with("https://") {
+        s.to_string()
+    } else if crate::security::tls_client() {
+        format!("https://{s}")
+    } else {
+        format!("http://{s}")
+    }
 }
 
 #[cfg(test)]
@@ -563,30 +505,47 @@ mod tests {
 pub const STREAM_WINDOW: u32 = 8 * 1024 * 1024;
 pub const CONNECTION_WINDOW: u32 = 16 * 1024 * 1024;
 
-/// A client endpoint for `addr` (host:port or URL) with escape's windows and timeouts.
+/// A client endpoint for `addr` (host:port or URL) with escape's windows and timeouts, and
+/// this process's TLS for an `https://` address.
 pub fn endpoint(addr: &str) -> Result<tonic::transport::Endpoint, tonic::transport::Error> {
-    Ok(tonic::transport::Endpoint::from_shared(endpoint_url(addr))?
+    let url = endpoint_url(addr);
+    let mut e = tonic::transport::Endpoint::from_shared(url.clone())?
         .connect_timeout(Duration::from_secs(2))
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
-        .tcp_nodelay(true))
+        .tcp_nodelay(true);
+    if url.starts_with("https://")
+        && let Some(tls) = crate::security::client_tls()
+    {
+        e = e.tls_config(tls)?;
+    }
+    Ok(e)
 }
 
-/// A server builder with escape's windows.
-pub fn server() -> tonic::transport::Server {
-    tonic::transport::Server::builder()
+/// A server builder with escape's windows, serving this process's TLS (if any; the
+/// certificate and key were checked when it was set).
+pub fn server() -> Result<tonic::transport::Server, tonic::transport::Error> {
+    let s = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
-        .tcp_nodelay(true)
+        .tcp_nodelay(true);
+    match crate::security::server_tls() {
+        Some(tls) => s.tls_config(tls),
+        None => Ok(s),
+    }
 }
 
 /// The connections of `listener`, with Nagle's algorithm off (with it, small responses
 /// wait for the peer's delayed ACK: 40 ms a call). A server's own `tcp_nodelay` setting
-/// does not reach connections handed to it this way.
+/// does not reach connections handed to it this way. Warns when the listener is reachable
+/// beyond loopback without TLS or a token.
 pub fn incoming(
     listener: TcpListener,
 ) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> + Send + 'static {
     use tokio_stream::StreamExt;
+    if let Ok(a) = listener.local_addr() {
+        crate::security::warn_if_exposed(a);
+    }
     tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
         let s = s?;
         s.set_nodelay(true)?;
@@ -602,6 +561,31 @@ pub struct ClientError {
     pub what: String,
 }
 
+/// A call's error as a user can act on it: the message, what caused it (a TLS alert, a
+/// protocol error) and, for the usual mistakes, which flag is missing.
+pub fn explain(e: &tonic::Status) -> String {
+    let mut what = e.message().to_string();
+    let mut cur = std::error::Error::source(e);
+    while let Some(c) = cur {
+        let c_text = c.to_string();
+        if !what.contains(&c_text) {
+            what.push_str(&format!(": {c_text}"));
+        }
+        cur = c.source();
+    }
+    let tls = crate::security::tls_client();
+    if !tls && (what.contains("h2 protocol error") || what.contains("connection closed")) {
+        what.push_str(" (does the server speak TLS? then give its CA: --tls-ca)");
+    } else if tls
+        && (what.contains("CertificateRequired")
+            || what.contains("HandshakeFailure")
+            || what.contains("transport error"))
+    {
+        what.push_str(" (a server with mutual TLS wants a client certificate: --tls-cert and --tls-key)");
+    }
+    what
+}
+
 async fn connect_for(addr: &str, timeout: Duration) -> Result<tonic::transport::Channel, ClientError> {
     let err = |what: String| ClientError { addr: addr.to_string(), what };
     endpoint(&endpoint_url(addr))
@@ -610,7 +594,7 @@ async fn connect_for(addr: &str, timeout: Duration) -> Result<tonic::transport::
         .timeout(timeout)
         .connect()
         .await
-        .map_err(|e| err(format!("not reachable ({e})")))
+        .map_err(|e| err(format!("not reachable ({})", crate::security::source_chain(&e))))
 }
 
 /// The grpc.health.v1 `Check` of `service` ("" = the server as a whole) at `addr`: the
@@ -624,7 +608,7 @@ pub async fn check_health(addr: &str, service: &str, timeout: Duration) -> Resul
         .await
         .map_err(|e| ClientError {
             addr: addr.to_string(),
-            what: format!("health check: {}", e.message()),
+            what: format!("health check: {}", explain(&e)),
         })?;
     let s = r.into_inner().status;
     Ok(ServingStatus::try_from(s).map_or_else(|_| format!("status {s}"), |x| x.as_str_name().to_string()))
@@ -636,7 +620,7 @@ pub async fn fetch_status(addr: &str, timeout: Duration) -> Result<Status, Clien
     Ok(crate::v1::status_service_client::StatusServiceClient::new(authed(ch))
         .get_status(StatusRequest {})
         .await
-        .map_err(|e| ClientError { addr: addr.to_string(), what: e.message().to_string() })?
+        .map_err(|e| ClientError { addr: addr.to_string(), what: explain(&e) })?
         .into_inner())
 }
 
@@ -740,7 +724,14 @@ pub async fn metrics_flag(
 pub async fn spawn_health_status(listener: TcpListener, role: &str, counters: CounterFn, shutdown: Shutdown) {
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_service_status("", tonic_health::ServingStatus::Serving).await;
-    let service = server()
+    let mut server = match server() {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::error!("{role} status port: {e}");
+            return;
+        }
+    };
+    let service = server
         .add_service(health_svc)
         .add_service(StatusSvc::server(role, counters))
         .serve_with_incoming_shutdown(incoming(listener), async move { shutdown.wait().await });

@@ -64,7 +64,7 @@ pub fn run(
         ..Default::default()
     });
     println!(
-        "escape bench replay: {} beams, {} actions: {} bytes per transition on the wire, {} in a full table (observations shared); insert requests of {insert_batch}, samples of {sample_batch}; write-ahead log {}",
+        "escape bench replay: {} beams, {} actions: {} bytes per transition on the wire, {} in a full table (observations shared); insert requests of {insert_batch}, samples of {sample_batch}; write-ahead log {}; {}",
         shape.beams,
         shape.actions,
         bytes / insert_batch.max(1),
@@ -72,18 +72,20 @@ pub fn run(
         wal.map_or_else(
             || "off".to_string(),
             |d| format!("on, in {} (acknowledged once synced)", d.display())
-        )
+        ),
+        escape_proto::security::describe()
     );
     escape_proto::service::runtime()?.block_on(async move {
         let core = ReplayCore::start(options)?;
         let listener = TcpListener::bind("127.0.0.1:0").await?;
-        let url = format!("http://{}", listener.local_addr()?);
+        // The process's TLS and token, if any (`escape --tls-cert ... --tls-ca ... bench replay`).
+        let url = escape_proto::service::endpoint_url(&listener.local_addr()?.to_string());
         let shutdown = Shutdown::new();
         let server = tokio::spawn(crate::serve(Arc::clone(&core), listener, shutdown.clone()));
         let connect = || async {
             let ch = escape_proto::service::endpoint(&url)?.connect().await?;
             Ok::<_, anyhow::Error>(
-                ReplayClient::new(ch)
+                ReplayClient::new(escape_proto::service::authed(ch))
                     .max_decoding_message_size(MAX_MESSAGE_BYTES)
                     .max_encoding_message_size(MAX_MESSAGE_BYTES),
             )

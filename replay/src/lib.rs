@@ -51,7 +51,7 @@ pub async fn serve(
         });
     }
     let s = shutdown.clone();
-    let result = escape_proto::service::server()
+    let result = escape_proto::service::server()?
         .add_service(health_svc)
         .add_service(StatusSvc::server("replay", counters))
         .add_service(escape_proto::service::guarded(svc))

@@ -998,6 +998,7 @@ impl Replay for ReplayService {
     }
 
     async fn sample(&self, req: Request<SampleRequest>) -> Result<Response<SampleBatch>, Status> {
+        escape_proto::service::require_full(&req, "Sample")?;
         let r = req.into_inner();
         if r.batch_size == 0 {
             return Err(Status::invalid_argument("batch_size: must be at least 1"));
@@ -1046,6 +1047,7 @@ impl Replay for ReplayService {
         &self,
         req: Request<UpdatePrioritiesRequest>,
     ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
+        escape_proto::service::require_full(&req, "UpdatePriorities")?;
         let r = req.into_inner();
         if r.keys.len() != r.priorities.len() {
             return Err(Status::invalid_argument(format!(
@@ -1070,8 +1072,9 @@ impl Replay for ReplayService {
 
     async fn checkpoint(
         &self,
-        _: Request<CheckpointRequest>,
+        req: Request<CheckpointRequest>,
     ) -> Result<Response<CheckpointResponse>, Status> {
+        escape_proto::service::require_full(&req, "Checkpoint")?;
         let core = Arc::clone(&self.core);
         let r = tokio::task::spawn_blocking(move || core.checkpoint())
             .await

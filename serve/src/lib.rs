@@ -617,7 +617,7 @@ pub async fn serve(
         Arc::new(move || s.counters()) as escape_proto::service::CounterFn
     };
     let s = shutdown.clone();
-    escape_proto::service::server()
+    escape_proto::service::server()?
         .add_service(health_svc)
         .add_service(reflection)
         .add_service(reflection_v1alpha)
@@ -714,13 +714,14 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         ..Default::default()
     };
     println!(
-        "escape bench serve: {} (weights version {}), unary Act with a {beams}-beam scan over loopback gRPC, {seconds} s per row",
+        "escape bench serve: {} (weights version {}), unary Act with a {beams}-beam scan over loopback gRPC ({}), {seconds} s per row",
         server.path.display(),
-        server.version()
+        server.version(),
+        escape_proto::security::describe()
     );
     escape_proto::service::runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let url = format!("http://{}", listener.local_addr()?);
+        let url = escape_proto::service::endpoint_url(&listener.local_addr()?.to_string());
         let shutdown = Shutdown::new();
         let task = tokio::spawn(serve(Arc::clone(&server), listener, shutdown.clone(), 0.0));
         for clients in [1usize, 16] {

@@ -23,21 +23,59 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: evaluator}
     spec:
-      securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, runAsNonRoot: true}
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      automountServiceAccountToken: false
       containers:
         - name: evaluator
           image: escape
-          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200"]
+          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200", --listen, "0.0.0.0:50054"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
           env:
             - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
+            - {name: ESCAPE_TLS_CERT, value: /var/run/escape/tls/server.pem}
+            - {name: ESCAPE_TLS_KEY, value: /var/run/escape/tls/server-key.pem}
+            - {name: ESCAPE_TLS_CA, value: /var/run/escape/tls/ca.pem}
+            - {name: ESCAPE_TLS_CLIENT_CA, value: /var/run/escape/tls/ca.pem}
+            - {name: ESCAPE_TOKEN_FILE, value: /var/run/escape/token/actor-token}
+          ports:
+            - {name: grpc, containerPort: 50054}
+          # Health and status on 50054 (escape status shows versions evaluated, the last
+          # success and SPL); the first evaluation waits for the learner's first weights.
+          readinessProbe:
+            exec: {command: [/usr/local/bin/escape, health, "127.0.0.1:50054"]}
+            periodSeconds: 10
+            timeoutSeconds: 4
+          livenessProbe:
+            exec: {command: [/usr/local/bin/escape, health, "127.0.0.1:50054"]}
+            initialDelaySeconds: 10
+            periodSeconds: 20
+            timeoutSeconds: 4
+            failureThreshold: 6
           resources:
             requests: {cpu: "1", memory: 1Gi}
             limits: {cpu: "1", memory: 2Gi}
           volumeMounts:
             - {name: logs, mountPath: /data/logs}
             - {name: config, mountPath: /etc/escape, readOnly: true}
+            - {name: tls, mountPath: /var/run/escape/tls, readOnly: true}
+            - {name: token, mountPath: /var/run/escape/token, readOnly: true}
+            - {name: tmp, mountPath: /tmp}
       volumes:
         - name: logs
           persistentVolumeClaim: {claimName: logs}
         - name: config
           configMap: {name: escape-config}
+        - name: tls
+          secret: {secretName: escape-tls, defaultMode: 0440}
+        - name: token
+          secret: {secretName: escape-actor-token, defaultMode: 0440}
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}

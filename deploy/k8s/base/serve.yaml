@@ -24,21 +24,38 @@ spec:
       labels: {app.kubernetes.io/name: serve}
       annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9105"}
     spec:
-      securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true}
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      automountServiceAccountToken: false
       containers:
         - name: serve
           image: escape
           args: [serve, --listen, "0.0.0.0:50061", --metrics, "0.0.0.0:9105"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
           env:
             - {name: ESCAPE_CONFIG, value: /etc/escape/cluster.toml}
+            - {name: ESCAPE_TLS_CERT, value: /var/run/escape/tls/server.pem}
+            - {name: ESCAPE_TLS_KEY, value: /var/run/escape/tls/server-key.pem}
+            - {name: ESCAPE_TLS_CA, value: /var/run/escape/tls/ca.pem}
+            - {name: ESCAPE_TLS_CLIENT_CA, value: /var/run/escape/tls/ca.pem}
+            - {name: ESCAPE_TOKEN_FILE, value: /var/run/escape/token/token}
           ports:
             - {name: grpc, containerPort: 50061}
             - {name: metrics, containerPort: 9105}
           readinessProbe:
-            grpc: {port: 50061}
+            exec: {command: [/usr/local/bin/escape, health, "127.0.0.1:50061"]}
             periodSeconds: 5
+            timeoutSeconds: 4
           livenessProbe:
-            grpc: {port: 50061}
+            exec: {command: [/usr/local/bin/escape, health, "127.0.0.1:50061"]}
+            timeoutSeconds: 4
             initialDelaySeconds: 5
             periodSeconds: 10
             failureThreshold: 6
@@ -47,6 +64,25 @@ spec:
             limits: {cpu: "2", memory: 1Gi}
           volumeMounts:
             - {name: config, mountPath: /etc/escape, readOnly: true}
+            - {name: tls, mountPath: /var/run/escape/tls, readOnly: true}
+            - {name: token, mountPath: /var/run/escape/token, readOnly: true}
+            - {name: tmp, mountPath: /tmp}
       volumes:
         - name: config
           configMap: {name: escape-config}
+        - name: tls
+          secret: {secretName: escape-tls, defaultMode: 0440}
+        - name: token
+          secret: {secretName: escape-token, defaultMode: 0440}
+        - name: tmp
+          emptyDir: {sizeLimit: 64Mi}
+---
+# At least one policy server stays up while nodes are drained (robots keep their answers).
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: serve
+spec:
+  minAvailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: serve}
