@@ -406,8 +406,8 @@ fn an_actor_given_weights_of_another_network_says_so_and_stops() {
 #[test]
 fn tls_mutual_tls_and_scoped_tokens_on_every_role() {
     // `escape certs --token` writes a CA, certificates and tokens; a replay, a learner (full
-    // token), an actor (the actors' token, scope `actor`) and a policy server, all with TLS,
-    // mutual TLS and tokens, train and answer. An independent client (grpcio) against each
+    // token), an actor and an evaluator (the actors' token, scope `actor`) and a policy
+    // server, all with TLS, mutual TLS and tokens, train, evaluate and answer. An independent client (grpcio) against each
     // server: TLS + client certificate + token answered; plaintext no answer; no or a wrong
     // token UNAUTHENTICATED; no client certificate refused; health open; the actors' token
     // refused (PERMISSION_DENIED) on the replay's Checkpoint. `escape status` needs TLS and
@@ -486,6 +486,28 @@ fn tls_mutual_tls_and_scoped_tokens_on_every_role() {
         logs,
     );
     let _serve = Proc::start("serve", &with("token", &["serve", "--listen", &sp.to_string()]), logs);
+    let ep = free_port();
+    let follow_csv = dir.path().join("follow.csv");
+    let _evaluator = Proc::start(
+        "evaluator",
+        &with(
+            "actor-token",
+            &[
+                "eval",
+                "--follow",
+                &format!("localhost:{lp}"),
+                "--follow-csv",
+                follow_csv.to_str().unwrap(),
+                "--per-category",
+                "1",
+                "--threads",
+                "1",
+                "--listen",
+                &ep.to_string(),
+            ],
+        ),
+        logs,
+    );
     let status_tls = |port: u16, token: &str, name: &str| -> Option<f64> {
         let out = Command::new(env!("CARGO_BIN_EXE_escape"))
             .args(tls(token))
@@ -504,6 +526,9 @@ fn tls_mutual_tls_and_scoped_tokens_on_every_role() {
         status_tls(ap, "actor-token", "transitions_acked").unwrap() > 0.0,
         "the actor's token may insert"
     );
+    wait_for(180, "the evaluator (the actors' token) to evaluate a version", logs, || {
+        (status_tls(ep, "actor-token", "versions_evaluated")? >= 1.0).then_some(())
+    });
     assert_eq!(status(rp), None, "escape status in plaintext must get no answer");
     if Command::new("python3").args(["-c", "import grpc"]).status().is_ok_and(|s| s.success()) {
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/tls_client.py");
@@ -517,6 +542,7 @@ fn tls_mutual_tls_and_scoped_tokens_on_every_role() {
             (lp, "/escape.v1.Learner/GetWeights", &full, vec!["--actor-token", &actor_token]),
             (ap, "/escape.v1.StatusService/GetStatus", &actor_token, vec![]),
             (sp, "/escape.v1.Policy/Info", &full, vec!["--actor-token", &actor_token]),
+            (ep, "/escape.v1.StatusService/GetStatus", &actor_token, vec![]),
         ] {
             let o = Command::new("python3")
                 .args([script, &format!("127.0.0.1:{port}"), method, "--certs", c, "--token", token])
