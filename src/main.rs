@@ -17,12 +17,24 @@ use std::process::ExitCode;
 #[command(name = "escape", version, propagate_version = true, max_term_width = 100)]
 struct Cli {
     /// Configuration file (TOML) laid over the embedded default (`escape config default` prints it).
-    #[arg(long, short, global = true, value_name = "PATH", env = "ESCAPE_CONFIG")]
+    #[arg(
+        long,
+        short,
+        global = true,
+        value_name = "PATH",
+        env = "ESCAPE_CONFIG",
+        help_heading = "Configuration (every command)"
+    )]
     config: Option<PathBuf>,
 
     /// Override one config value, e.g. `--set robot.v_max=0.25` (TOML syntax; repeatable;
     /// applied after the file).
-    #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
+    #[arg(
+        long = "set",
+        global = true,
+        value_name = "SECTION.KEY=VALUE",
+        help_heading = "Configuration (every command)"
+    )]
     overrides: Vec<String>,
 
     /// Bearer tokens, one a line (`TOKEN`, or `TOKEN actor` for a token that may insert and
@@ -30,27 +42,57 @@ struct Cli {
     /// requests without one of them (UNAUTHENTICATED, counted; gRPC health and reflection
     /// stay open for probes), and every client sends the first. Without it nothing is
     /// checked (the loopback default). [security] token_file; docs/DISTRIBUTED.md, "Security".
-    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TOKEN_FILE")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "FILE",
+        env = "ESCAPE_TOKEN_FILE",
+        help_heading = "Security (every command)"
+    )]
     token_file: Option<PathBuf>,
 
     /// This process's certificate (PEM): its servers then serve only TLS, and its clients
     /// show it to servers that ask for one (mutual TLS). With --tls-key. `escape certs`
     /// writes one. [security] tls_cert.
-    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CERT")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "FILE",
+        env = "ESCAPE_TLS_CERT",
+        help_heading = "Security (every command)"
+    )]
     tls_cert: Option<PathBuf>,
 
     /// The private key of --tls-cert (PEM). [security] tls_key.
-    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_KEY")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "FILE",
+        env = "ESCAPE_TLS_KEY",
+        help_heading = "Security (every command)"
+    )]
     tls_key: Option<PathBuf>,
 
     /// The CA (PEM) of the servers this process connects to: its clients then speak only
     /// TLS (https) and check each server's name against its certificate. [security] tls_ca.
-    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CA")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "FILE",
+        env = "ESCAPE_TLS_CA",
+        help_heading = "Security (every command)"
+    )]
     tls_ca: Option<PathBuf>,
 
     /// Mutual TLS: this process's servers accept only clients whose certificate this CA
     /// (PEM) signed. Needs --tls-cert. [security] tls_client_ca.
-    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CLIENT_CA")]
+    #[arg(
+        long,
+        global = true,
+        value_name = "FILE",
+        env = "ESCAPE_TLS_CLIENT_CA",
+        help_heading = "Security (every command)"
+    )]
     tls_client_ca: Option<PathBuf>,
 
     #[command(subcommand)]
