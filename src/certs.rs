@@ -51,29 +51,11 @@ fn params(names: Vec<String>, cn: &str, days: u32) -> Result<CertificateParams> 
     Ok(p)
 }
 
-/// Writes `text` to `dir/name` through a temporary file made with its final mode (keys and
-/// tokens for the owner only, from the first byte), synced, then renamed over.
+/// Writes `dir/name`, durably: keys and tokens for the owner only from the first byte.
 fn write(dir: &Path, name: &str, text: &str, secret: bool) -> Result<()> {
-    use std::io::Write;
     let path = dir.join(name);
-    let tmp = dir.join(format!(".{name}.tmp"));
-    let mut o = std::fs::OpenOptions::new();
-    o.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        o.mode(if secret { 0o600 } else { 0o644 });
-    }
-    #[cfg(not(unix))]
-    let _ = secret;
-    let _ = std::fs::remove_file(&tmp);
-    let mut f = o.open(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    f.write_all(text.as_bytes())
-        .and_then(|()| f.sync_all())
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    let write = if secret { escape_sim::scenario::write_secret } else { escape_sim::scenario::write_durable };
+    write(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
 /// A token: 32 random bytes, hex (64 characters).

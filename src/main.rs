@@ -37,66 +37,44 @@ struct Cli {
     )]
     overrides: Vec<String>,
 
+    #[command(flatten)]
+    security: SecurityArgs,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// The global TLS and token flags (with their variables), under a heading of their own.
+#[derive(clap::Args, Debug)]
+#[command(next_help_heading = "Security (every command)")]
+struct SecurityArgs {
     /// Bearer tokens, one a line (`TOKEN`, or `TOKEN actor` for a token that may insert and
     /// read weights but not sample or checkpoint): every server of this process then refuses
     /// requests without one of them (UNAUTHENTICATED, counted; gRPC health and reflection
     /// stay open for probes), and every client sends the first. Without it nothing is
     /// checked (the loopback default). [security] token_file; docs/DISTRIBUTED.md, "Security".
-    #[arg(
-        long,
-        global = true,
-        value_name = "FILE",
-        env = "ESCAPE_TOKEN_FILE",
-        help_heading = "Security (every command)"
-    )]
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TOKEN_FILE")]
     token_file: Option<PathBuf>,
 
     /// This process's certificate (PEM): its servers then serve only TLS, and its clients
     /// show it to servers that ask for one (mutual TLS). With --tls-key. `escape certs`
     /// writes one. [security] tls_cert.
-    #[arg(
-        long,
-        global = true,
-        value_name = "FILE",
-        env = "ESCAPE_TLS_CERT",
-        help_heading = "Security (every command)"
-    )]
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CERT")]
     tls_cert: Option<PathBuf>,
 
     /// The private key of --tls-cert (PEM). [security] tls_key.
-    #[arg(
-        long,
-        global = true,
-        value_name = "FILE",
-        env = "ESCAPE_TLS_KEY",
-        help_heading = "Security (every command)"
-    )]
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_KEY")]
     tls_key: Option<PathBuf>,
 
     /// The CA (PEM) of the servers this process connects to: its clients then speak only
     /// TLS (https) and check each server's name against its certificate. [security] tls_ca.
-    #[arg(
-        long,
-        global = true,
-        value_name = "FILE",
-        env = "ESCAPE_TLS_CA",
-        help_heading = "Security (every command)"
-    )]
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CA")]
     tls_ca: Option<PathBuf>,
 
     /// Mutual TLS: this process's servers accept only clients whose certificate this CA
     /// (PEM) signed. Needs --tls-cert. [security] tls_client_ca.
-    #[arg(
-        long,
-        global = true,
-        value_name = "FILE",
-        env = "ESCAPE_TLS_CLIENT_CA",
-        help_heading = "Security (every command)"
-    )]
+    #[arg(long, global = true, value_name = "FILE", env = "ESCAPE_TLS_CLIENT_CA")]
     tls_client_ca: Option<PathBuf>,
-
-    #[command(subcommand)]
-    command: Command,
 }
 
 #[derive(Subcommand, Debug)]
@@ -156,49 +134,57 @@ enum ConfigCommand {
 }
 
 /// The token and TLS files in effect: a flag (or its variable) wins over [security].
-fn security(cli: &Cli, config: Option<&config::Config>) -> Result<()> {
+fn security(flags: &SecurityArgs, config: Option<&config::Config>) -> Result<()> {
     let pick = |flag: &Option<PathBuf>, key: Option<&String>| {
         flag.clone().or_else(|| key.filter(|k| !k.is_empty()).map(PathBuf::from))
     };
     let sec = config.map(|c| &c.security);
-    if let Some(path) = pick(&cli.token_file, sec.map(|s| &s.token_file)) {
+    if let Some(path) = pick(&flags.token_file, sec.map(|s| &s.token_file)) {
         escape_proto::service::set_token(
             escape_proto::service::read_token_file(&path).map_err(anyhow::Error::msg)?,
         );
     }
     let files = escape_proto::security::TlsFiles {
-        cert: pick(&cli.tls_cert, sec.map(|s| &s.tls_cert)),
-        key: pick(&cli.tls_key, sec.map(|s| &s.tls_key)),
-        ca: pick(&cli.tls_ca, sec.map(|s| &s.tls_ca)),
-        client_ca: pick(&cli.tls_client_ca, sec.map(|s| &s.tls_client_ca)),
+        cert: pick(&flags.tls_cert, sec.map(|s| &s.tls_cert)),
+        key: pick(&flags.tls_key, sec.map(|s| &s.tls_key)),
+        ca: pick(&flags.tls_ca, sec.map(|s| &s.tls_ca)),
+        client_ca: pick(&flags.tls_client_ca, sec.map(|s| &s.tls_client_ca)),
     };
     escape_proto::security::set_tls(&files).map_err(anyhow::Error::msg)
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {
-    let load = || config::Config::load(cli.config.as_deref(), &cli.overrides);
+    // The configuration, read once: by the security setup and then by the command.
+    let loaded = std::cell::OnceCell::new();
+    let load = || -> Result<&config::Config> {
+        if let Some(c) = loaded.get() {
+            return Ok(c);
+        }
+        let c = config::Config::load(cli.config.as_deref(), &cli.overrides)?;
+        Ok(loaded.get_or_init(|| c))
+    };
     // The clients `status` and `health` and the offline commands read no config file
     // unless one is named; the rest read theirs anyway.
     match &cli.command {
         Command::Config(_) | Command::Scenarios(_) | Command::Certs(_) => {}
         Command::Status(_) | Command::Health(_) if cli.config.is_none() && cli.overrides.is_empty() => {
-            security(&cli, None)?
+            security(&cli.security, None)?
         }
-        _ => security(&cli, Some(&load()?))?,
+        _ => security(&cli.security, Some(load()?))?,
     }
     match &cli.command {
-        Command::Train(a) => train::run(a, &load()?),
-        Command::Replay(a) => services::replay(a, &load()?),
-        Command::Learner(a) => services::learner(a, &load()?),
-        Command::Actor(a) => services::actor(a, &load()?),
+        Command::Train(a) => train::run(a, load()?),
+        Command::Replay(a) => services::replay(a, load()?),
+        Command::Learner(a) => services::learner(a, load()?),
+        Command::Actor(a) => services::actor(a, load()?),
         Command::Status(a) => services::status(a),
         Command::Health(a) => services::health(a),
-        Command::Eval(a) => eval::run(a, &load()?),
-        Command::Serve(a) => serve::run(a, &load()?),
-        Command::Ros2(a) => escape_ros2::run(a, &load()?),
-        Command::Scenarios(s) => scenarios::run(s, &load()?),
+        Command::Eval(a) => eval::run(a, load()?),
+        Command::Serve(a) => serve::run(a, load()?),
+        Command::Ros2(a) => escape_ros2::run(a, load()?),
+        Command::Scenarios(s) => scenarios::run(s, load()?),
         Command::Certs(a) => certs::run(a),
-        Command::Bench(b) => bench::run(b, &load()?),
+        Command::Bench(b) => bench::run(b, load()?),
         Command::Config(c) => {
             match c {
                 ConfigCommand::Default => print!("{}", config::DEFAULT_TOML),

@@ -223,7 +223,34 @@ pub struct TlsFiles {
 struct Tls {
     server: Option<ServerTlsConfig>,
     client: Option<ClientTlsConfig>,
-    mutual: bool,
+    mode: TlsMode,
+}
+
+/// What this process's servers serve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TlsMode {
+    Plaintext,
+    Tls,
+    /// TLS, and only to clients with a certificate the client CA signed.
+    Mutual,
+}
+
+impl TlsMode {
+    /// As `escape status` shows it (`tls`): 0, 1 or 2.
+    pub fn level(self) -> f64 {
+        match self {
+            Self::Plaintext => 0.0,
+            Self::Tls => 1.0,
+            Self::Mutual => 2.0,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plaintext => "plaintext",
+            Self::Tls => "TLS",
+            Self::Mutual => "mutual TLS",
+        }
+    }
 }
 
 static TLS: OnceLock<Tls> = OnceLock::new();
@@ -293,22 +320,31 @@ pub fn set_tls(files: &TlsFiles) -> Result<(), String> {
         }
         None => None,
     };
-    let _ = TLS.set(Tls { server, client, mutual: files.client_ca.is_some() });
+    let mode = match (&server, &files.client_ca) {
+        (None, _) => TlsMode::Plaintext,
+        (Some(_), None) => TlsMode::Tls,
+        (Some(_), Some(_)) => TlsMode::Mutual,
+    };
+    let _ = TLS.set(Tls { server, client, mode });
     Ok(())
 }
 
 /// An error with its causes, `: `-separated.
 pub fn source_chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
+    with_causes(e.to_string(), e)
+}
+
+/// `head`, then each cause of `e` that `head` and the causes before it do not already say.
+pub fn with_causes(mut head: String, e: &dyn std::error::Error) -> String {
     let mut cur = e.source();
     while let Some(c) = cur {
         let text = c.to_string();
-        if !s.contains(&text) {
-            s.push_str(&format!(": {text}"));
+        if !head.contains(&text) {
+            head.push_str(&format!(": {text}"));
         }
         cur = c.source();
     }
-    s
+    head
 }
 
 /// The server TLS of this process, if it serves TLS.
@@ -326,26 +362,15 @@ pub fn tls_client() -> bool {
     TLS.get().is_some_and(|t| t.client.is_some())
 }
 
-/// Whether this process's servers serve TLS, and ask for client certificates.
-pub fn tls_server() -> (bool, bool) {
-    match TLS.get() {
-        Some(t) if t.server.is_some() => (true, t.mutual),
-        _ => (false, false),
-    }
+/// What this process's servers serve.
+pub fn tls_server() -> TlsMode {
+    TLS.get().map_or(TlsMode::Plaintext, |t| t.mode)
 }
 
 /// This process's security in words, for a benchmark's header: "plaintext, no token",
-/// "mutual TLS, token", ...
+/// "mutual TLS, bearer token", ...
 pub fn describe() -> String {
-    let (tls, mutual) = tls_server();
-    let t = if mutual {
-        "mutual TLS"
-    } else if tls {
-        "TLS"
-    } else {
-        "plaintext"
-    };
-    format!("{t}, {}", if has_token() { "bearer token" } else { "no token" })
+    format!("{}, {}", tls_server().name(), if has_token() { "bearer token" } else { "no token" })
 }
 
 /// A warning when a gRPC server listens beyond loopback without TLS or without a token:
@@ -354,8 +379,7 @@ pub fn warn_if_exposed(addr: SocketAddr) {
     if addr.ip().is_loopback() {
         return;
     }
-    let (tls, _) = tls_server();
-    match (tls, has_token()) {
+    match (tls_server() != TlsMode::Plaintext, has_token()) {
         (true, true) => {}
         (false, true) => tracing::warn!(
             "gRPC on {addr} is plaintext and reachable beyond this machine: the token and everything \

@@ -119,17 +119,7 @@ fn common_counters(mut c: Counters) -> Counters {
         c.push(("unauthenticated_requests".into(), UNAUTHENTICATED.load(Ordering::Relaxed) as f64));
         c.push(("permission_denied_requests".into(), PERMISSION_DENIED.load(Ordering::Relaxed) as f64));
     }
-    let (tls, mutual) = crate::security::tls_server();
-    c.push((
-        "tls".into(),
-        if mutual {
-            2.0
-        } else if tls {
-            1.0
-        } else {
-            0.0
-        },
-    ));
+    c.push(("tls".into(), crate::security::tls_server().level()));
     c
 }
 
@@ -564,15 +554,7 @@ pub struct ClientError {
 /// A call's error as a user can act on it: the message, what caused it (a TLS alert, a
 /// protocol error) and, for the usual mistakes, which flag is missing.
 pub fn explain(e: &tonic::Status) -> String {
-    let mut what = e.message().to_string();
-    let mut cur = std::error::Error::source(e);
-    while let Some(c) = cur {
-        let c_text = c.to_string();
-        if !what.contains(&c_text) {
-            what.push_str(&format!(": {c_text}"));
-        }
-        cur = c.source();
-    }
+    let mut what = crate::security::with_causes(e.message().to_string(), e);
     let tls = crate::security::tls_client();
     if !tls && (what.contains("h2 protocol error") || what.contains("connection closed")) {
         what.push_str(" (does the server speak TLS? then give its CA: --tls-ca)");
@@ -588,7 +570,7 @@ pub fn explain(e: &tonic::Status) -> String {
 
 async fn connect_for(addr: &str, timeout: Duration) -> Result<tonic::transport::Channel, ClientError> {
     let err = |what: String| ClientError { addr: addr.to_string(), what };
-    endpoint(&endpoint_url(addr))
+    endpoint(addr)
         .map_err(|e| err(e.to_string()))?
         .connect_timeout(timeout)
         .timeout(timeout)
