@@ -379,14 +379,17 @@ pub fn warn_if_exposed(addr: SocketAddr) {
     if addr.ip().is_loopback() {
         return;
     }
-    match (tls_server() != TlsMode::Plaintext, has_token()) {
+    let mode = tls_server();
+    match (mode != TlsMode::Plaintext, has_token()) {
+        // With mutual TLS only holders of a certificate the CA signed get a call through.
         (true, true) => {}
+        (true, false) if mode == TlsMode::Mutual => {}
         (false, true) => tracing::warn!(
             "gRPC on {addr} is plaintext and reachable beyond this machine: the token and everything \
              else can be read on the network (--tls-cert/--tls-key; docs/DISTRIBUTED.md, Security)"
         ),
         (true, false) => tracing::warn!(
-            "gRPC on {addr} has TLS but no token: any client that reaches it may call it \
+            "gRPC on {addr} has TLS but no token and no client CA: any client that reaches it may call it \
              (--token-file or --tls-client-ca; docs/DISTRIBUTED.md, Security)"
         ),
         (false, false) => tracing::warn!(
