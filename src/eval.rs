@@ -190,7 +190,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             ProgressStyle::with_template(
                 "{prefix:>14} [{bar:30}] {pos}/{len} episodes {per_sec} eta {eta}  {msg}",
             )
-            .expect("valid template")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
         );
         bar.set_prefix(name.clone());

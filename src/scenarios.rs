@@ -304,7 +304,7 @@ fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result
         }
         let bar = ProgressBar::new(count as u64).with_style(
             ProgressStyle::with_template("{prefix:>6} [{bar:40}] {pos}/{len} scenarios {per_sec} eta {eta}")
-                .expect("valid template")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> "),
         );
         bar.set_prefix(set.as_str());

@@ -62,6 +62,24 @@ pub struct TrainArgs {
     pub eval_every: f64,
     #[arg(long, default_value_t = 10)]
     pub eval_per_category: usize,
+    /// Evaluate periodically on the scenario files under DIR (e.g. the suite of `escape
+    /// scenarios suite`), --eval-per-category episodes per family, instead of the test set
+    /// (--method ppo).
+    #[arg(long, value_name = "DIR")]
+    pub eval_scenarios: Option<PathBuf>,
+    /// The periodic evaluation samples at this temperature (1 = the policy itself, the
+    /// served mode of a PPO policy); 0 = greedy (--method ppo).
+    #[arg(long, default_value_t = 0.0)]
+    pub eval_temperature: f32,
+    /// Time to quality: stop when a periodic evaluation reaches SUCCESS (and SPL, when
+    /// given), and print the minutes it took (--method ppo).
+    #[arg(long, value_name = "SUCCESS[,SPL]", value_delimiter = ',', num_args = 1..=2)]
+    pub stop_at: Vec<f64>,
+    /// Start the actor from these weights (fine-tuning; its critic first learns alone for
+    /// `ppo.critic_warmup` rollouts). Ignored when --out holds a checkpoint to resume
+    /// (--method ppo).
+    #[arg(long, value_name = "FILE")]
+    pub init_weights: Option<PathBuf>,
     /// Train in one loop without the services: the environments, a replay table in memory
     /// and the learner take turns on one thread, at the ratio of the same rate limiter
     /// ([replay] min_size, samples_per_insert, error_buffer, capacity; the [actor] guide
@@ -107,54 +125,228 @@ impl TrainArgs {
     }
 }
 
+/// One periodic evaluation of a training run: the set, the mode and the episodes per group.
+struct PeriodicEval {
+    dir: Option<PathBuf>,
+    per_group: usize,
+    temperature: Option<f32>,
+}
+
+impl PeriodicEval {
+    fn of(args: &TrainArgs) -> Result<Self> {
+        let t = args.eval_temperature;
+        if !(t.is_finite() && t >= 0.0) {
+            bail!("--eval-temperature {t}: must be 0 (greedy) or above");
+        }
+        if args.eval_per_category == 0 {
+            bail!("--eval-per-category must be at least 1");
+        }
+        if let Some(d) = &args.eval_scenarios
+            && !d.exists()
+        {
+            bail!(
+                "--eval-scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
+                d.display()
+            );
+        }
+        if let Some(bad) = args.stop_at.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
+            bail!("--stop-at {bad}: success and SPL are between 0 and 1");
+        }
+        Ok(Self {
+            dir: args.eval_scenarios.clone(),
+            per_group: args.eval_per_category,
+            temperature: (t > 0.0).then_some(t),
+        })
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{} ({}/group, {})",
+            self.dir.as_ref().map_or("the test set".into(), |d| d.display().to_string()),
+            self.per_group,
+            self.temperature.map_or("greedy".into(), |t| format!("sampled at T = {t}"))
+        )
+    }
+}
+
 /// `escape train --method ppo`: rollouts of `[ppo] rollout` steps per environment, then
-/// PPO epochs.
+/// PPO epochs. Resumes from `<out>/ppo.ckpt` (the actor, the critic, both optimisers and
+/// the counters) when it is there; otherwise starts fresh or, with `--init-weights`, from
+/// trained actor weights (the critic learns alone first, `ppo.critic_warmup` rollouts).
 fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &TaskPool) -> Result<ExitCode> {
-    let mut runner = PpoRunner::new(config, policy, args.envs.unwrap_or(config.actor.envs), args.seed)?;
-    let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
-    writeln!(curve, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
+    let eval = PeriodicEval::of(args)?;
+    let mut runner =
+        PpoRunner::new(config, policy.clone(), args.envs.unwrap_or(config.actor.envs), args.seed)?;
+    let ckpt = args.out.join("ppo.ckpt");
+    let weights = args.out.join("actor.weights");
+    let mut trained_s = 0.0f64;
+    let mut warmup = 0usize;
+    if ckpt.exists() {
+        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+        let (ppo, counters) = escape_policy::ppo::Ppo::decode_checkpoint(
+            &bytes,
+            policy.clone(),
+            config.ppo.clone(),
+            runner.ppo.shape,
+            args.seed,
+        )
+        .with_context(|| format!("{} (delete it, or pick another --out, to start afresh)", ckpt.display()))?;
+        runner.ppo = ppo;
+        runner.pool.env_steps = counters.get("env_steps").copied().unwrap_or(0);
+        runner.pool.episodes = counters.get("episodes").copied().unwrap_or(0);
+        trained_s = counters.get("trained_ms").copied().unwrap_or(0) as f64 / 1000.0;
+        eprintln!(
+            "escape train: resuming {} at {} PPO updates, {} env steps, {:.1} min trained{}",
+            ckpt.display(),
+            runner.ppo.updates,
+            runner.pool.env_steps,
+            trained_s / 60.0,
+            if args.init_weights.is_some() {
+                " (--init-weights ignored: the checkpoint goes on)"
+            } else {
+                ""
+            }
+        );
+    } else if let Some(init) = &args.init_weights {
+        let bytes =
+            std::fs::read(init).with_context(|| format!("reading --init-weights {}", init.display()))?;
+        let (actor, version) =
+            escape_policy::weights::decode_actor(&bytes, &policy, &runner.ppo.shape, &runner.ppo.device)
+                .with_context(|| format!("--init-weights {}", init.display()))?;
+        runner.ppo.actor = actor;
+        // The run's versions go on from the weights' own, so that a server holding them
+        // takes the fine-tuned ones as newer.
+        runner.ppo.updates = version;
+        warmup = config.ppo.critic_warmup;
+        eprintln!(
+            "escape train: the actor starts from {} (version {version}); the critic learns alone for {warmup} rollouts",
+            init.display()
+        );
+    }
+    let curve_path = args.out.join("curve.csv");
+    let new_curve = !curve_path.exists() || runner.ppo.updates == 0 && runner.pool.env_steps == 0;
+    let mut curve = if new_curve {
+        let mut f = std::fs::File::create(&curve_path)?;
+        writeln!(f, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
+        f
+    } else {
+        std::fs::OpenOptions::new().append(true).open(&curve_path)?
+    };
+    let eval_path = args.out.join("eval.csv");
     let start = Instant::now();
     let limit = args.minutes * 60.0;
-    let weights = args.out.join("actor.weights");
-    let save = |runner: &PpoRunner| -> Result<()> {
+    let save = |runner: &PpoRunner, trained: f64| -> Result<()> {
         let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
         escape_sim::scenario::write_atomic(&weights, &w)?;
+        let counters: Counters = [
+            ("env_steps".to_string(), runner.pool.env_steps),
+            ("episodes".to_string(), runner.pool.episodes),
+            ("trained_ms".to_string(), (trained * 1000.0) as u64),
+        ]
+        .into_iter()
+        .collect();
+        escape_sim::scenario::write_atomic(&ckpt, &runner.ppo.encode_checkpoint(&counters)?)?;
         Ok(())
     };
-    let mut last_save = 0.0f64;
+    if args.eval_every > 0.0 || !args.stop_at.is_empty() {
+        eprintln!("escape train: evaluating every {} min on {}", args.eval_every, eval.describe());
+    }
+    let (mut last_save, mut last_eval, mut paused) = (0.0f64, 0.0f64, 0.0f64);
+    let mut reached = None;
+    let mut rollouts = 0u64;
     loop {
+        // Minutes of training in all, the pauses for evaluation left out.
         let elapsed = start.elapsed().as_secs_f64();
+        let trained = trained_s + elapsed - paused;
         if elapsed >= limit
             || (args.env_steps > 0 && runner.pool.env_steps >= args.env_steps)
             || (args.max_updates > 0 && runner.ppo.updates >= args.max_updates)
         {
             break;
         }
-        // The weights so far, every learner.checkpoint_every_s: a long PPO run can be
-        // evaluated while it trains, and a stop loses at most one interval.
+        // The weights and the checkpoint, every learner.checkpoint_every_s: a long PPO run
+        // can be evaluated while it trains, and a stop loses at most one interval.
         if elapsed - last_save >= config.learner.checkpoint_every_s.max(1) as f64 {
             last_save = elapsed;
-            save(&runner)?;
+            save(&runner, trained)?;
+        }
+        if args.eval_every > 0.0 && elapsed - last_eval >= args.eval_every * 60.0 && rollouts > 0 {
+            last_eval = elapsed;
+            let t = Instant::now();
+            let w =
+                encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let q = escape_eval::policy::eval_set(
+                config,
+                &policy,
+                &w,
+                eval.dir.as_deref(),
+                eval.per_group,
+                eval.temperature,
+                threads,
+            )?;
+            paused += t.elapsed().as_secs_f64();
+            let spl = q.spl.unwrap_or(f64::NAN);
+            eprintln!(
+                "[{elapsed:>6.0} s] eval of v{} on {}: success {:.3}, SPL {spl:.3} ({} episodes in {:.0} s; {})",
+                q.version,
+                eval.describe(),
+                q.success,
+                q.episodes,
+                t.elapsed().as_secs_f64(),
+                q.groups.iter().map(|(g, r)| format!("{g} {r:.2}")).collect::<Vec<_>>().join(", ")
+            );
+            let new = !eval_path.exists();
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&eval_path)
+                .with_context(|| format!("opening {}", eval_path.display()))?;
+            if new {
+                writeln!(f, "trained_seconds,env_steps,updates,set,mode,episodes,success,spl,groups")?;
+            }
+            writeln!(
+                f,
+                "{trained:.1},{},{},{},{},{},{:.4},{spl:.4},{}",
+                runner.pool.env_steps,
+                runner.ppo.updates,
+                eval.dir.as_ref().map_or("test".into(), |d| d.display().to_string()),
+                eval.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
+                q.episodes,
+                q.success,
+                q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
+            )?;
+            let goal_success = args.stop_at.first().copied();
+            let goal_spl = args.stop_at.get(1).copied();
+            if goal_success.is_some_and(|g| q.success >= g) && goal_spl.is_none_or(|g| spl >= g) {
+                reached = Some((trained, q.success, spl));
+                break;
+            }
         }
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         let rollout = runner.collect(&mut next, config.ppo.rollout)?;
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ runner.ppo.updates);
-        let stats = runner.ppo.update(&rollout, &mut rng);
+        let critic_only = warmup > 0;
+        warmup = warmup.saturating_sub(1);
+        let stats = runner.ppo.update(&rollout, &mut rng, critic_only);
+        rollouts += 1;
         let elapsed = start.elapsed().as_secs_f64();
         let (pool, updates) = (&runner.pool, runner.ppo.updates);
         eprintln!(
-            "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {updates:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}",
+            "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {updates:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}{}",
             pool.env_steps,
-            pool.env_steps as f64 / elapsed,
+            pool.env_steps as f64 / (trained_s + elapsed - paused).max(1e-9),
             pool.episodes,
             pool.recent.len(),
             pool.recent.success_rate(),
             stats.entropy,
-            stats.value_loss
+            stats.value_loss,
+            if critic_only { "  (critic warm-up)" } else { "" }
         );
         writeln!(
             curve,
-            "{elapsed:.1},{},{updates},{},{:.4},{:.5},{:.4},{:.5}",
+            "{:.1},{},{updates},{},{:.4},{:.5},{:.4},{:.5}",
+            trained_s + elapsed - paused,
             pool.env_steps,
             pool.episodes,
             pool.recent.success_rate(),
@@ -164,13 +356,30 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         )?;
         curve.flush()?;
     }
-    save(&runner)?;
+    let trained = trained_s + start.elapsed().as_secs_f64() - paused;
+    save(&runner, trained)?;
     eprintln!(
-        "done: {} env steps, {} PPO minibatch updates; weights {}",
+        "done: {} env steps, {} PPO minibatch updates, {:.1} min trained; weights {}, checkpoint {} (resume: run the same command again)",
         runner.pool.env_steps,
         runner.ppo.updates,
-        args.out.join("actor.weights").display()
+        trained / 60.0,
+        weights.display(),
+        ckpt.display()
     );
+    match reached {
+        Some((t, success, spl)) => eprintln!(
+            "time to quality: success {success:.3} and SPL {spl:.3} on {} after {:.1} min of training ({} env steps)",
+            eval.describe(),
+            t / 60.0,
+            runner.pool.env_steps
+        ),
+        None if !args.stop_at.is_empty() => eprintln!(
+            "time to quality: --stop-at {:?} not reached in {:.1} min of training",
+            args.stop_at,
+            trained / 60.0
+        ),
+        None => {}
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -181,6 +390,17 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     let envs = args.envs.unwrap_or(config.actor.envs);
     if envs == 0 {
         bail!("--envs must be at least 1");
+    }
+    if !args.method.on_policy() {
+        let ppo_only = [
+            (args.init_weights.is_some(), "--init-weights"),
+            (args.eval_scenarios.is_some(), "--eval-scenarios"),
+            (!args.stop_at.is_empty(), "--stop-at"),
+            (args.eval_temperature != 0.0, "--eval-temperature"),
+        ];
+        if let Some((_, flag)) = ppo_only.iter().find(|(given, _)| *given) {
+            bail!("{flag} works with --method ppo only (method {} here)", args.method);
+        }
     }
     if !args.in_process && !args.method.on_policy() {
         escape_config::policy_for(config, args.method)?;
@@ -424,15 +644,20 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                         .await?;
                     match r {
                         Ok(q) => {
-                            let f = eval_file.get_or_insert_with(|| {
+                            if eval_file.is_none() {
                                 let p = plan.out.join("eval.csv");
                                 let new = !p.exists();
-                                let mut f = std::fs::OpenOptions::new().create(true).append(true).open(p).expect("eval.csv");
+                                let mut f = std::fs::OpenOptions::new()
+                                    .create(true)
+                                    .append(true)
+                                    .open(&p)
+                                    .with_context(|| format!("opening {}", p.display()))?;
                                 if new {
-                                    let _ = writeln!(f, "seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl");
+                                    writeln!(f, "seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl")?;
                                 }
-                                f
-                            });
+                                eval_file = Some(f);
+                            }
+                            let Some(f) = eval_file.as_mut() else { continue };
                             let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
                             eprintln!(
                                 "[{elapsed:>6.0} s] eval of weights v{version} ({per}/category, greedy): {} total {total:.3}, SPL {spl:.3}",

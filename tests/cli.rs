@@ -658,3 +658,109 @@ fn train_killed_early_resumes_its_learner() {
     assert!(o.status.success(), "{err}");
     assert!(err.contains("resumed network"), "the second run started from a fresh network:\n{err}");
 }
+
+/// A PPO run resumes from its checkpoint; `--init-weights` fine-tunes from weights (the
+/// versions go on from theirs); `--stop-at` stops at the first evaluation that reaches it
+/// and prints the time to quality; the PPO-only flags are refused for SAC.
+#[test]
+fn ppo_resumes_fine_tunes_and_stops_at_a_quality() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("ppo");
+    let small = [
+        "--set",
+        "scenarios.train=10",
+        "--set",
+        "families.per_family=3",
+        "--set",
+        "ppo.rollout=16",
+        "--set",
+        "ppo.minibatch=64",
+        "--set",
+        "ppo.critic_warmup=1",
+        "--envs",
+        "2",
+        "--categories",
+        "simple",
+        "--eval-every",
+        "0",
+    ];
+    let train = |extra: &[&str]| {
+        let mut a = vec!["train", "--method", "ppo", "--out", run.to_str().unwrap()];
+        a.extend_from_slice(&small);
+        a.extend_from_slice(extra);
+        escape(&a)
+    };
+    let o = train(&["--env-steps", "64"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(run.join("ppo.ckpt").exists() && run.join("actor.weights").exists());
+    let rows = |p: &std::path::Path| std::fs::read_to_string(p).unwrap().lines().count();
+    let first = rows(&run.join("curve.csv"));
+    // Again: it goes on from the checkpoint (steps counted from where it stopped).
+    let o = train(&["--env-steps", "128"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("resuming"), "{err}");
+    assert!(err.contains("done: 128 env steps"), "{err}");
+    assert!(rows(&run.join("curve.csv")) > first, "the curve goes on");
+
+    // Fine-tuning another run from these weights; the versions go on from theirs.
+    let weights = run.join("actor.weights");
+    let tuned = dir.path().join("tuned");
+    let suite = dir.path().join("suite");
+    let o = escape(&[
+        "scenarios",
+        "families",
+        "--out",
+        suite.to_str().unwrap(),
+        "--family",
+        "dining",
+        "--count",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut a = vec![
+        "train",
+        "--method",
+        "ppo",
+        "--out",
+        tuned.to_str().unwrap(),
+        "--init-weights",
+        weights.to_str().unwrap(),
+        "--minutes",
+        "5",
+    ];
+    a.extend_from_slice(&small[..small.len() - 2]);
+    a.extend_from_slice(&[
+        "--eval-every",
+        "0.0001",
+        "--eval-scenarios",
+        suite.to_str().unwrap(),
+        "--eval-per-category",
+        "2",
+        "--eval-temperature",
+        "1",
+        "--stop-at",
+        "0,0",
+    ]);
+    let o = escape(&a);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("the actor starts from") && err.contains("critic warm-up"), "{err}");
+    assert!(err.contains("time to quality: success"), "{err}");
+    let eval = std::fs::read_to_string(tuned.join("eval.csv")).unwrap();
+    assert!(
+        eval.starts_with("trained_seconds,") && eval.contains("sampled@1") && eval.contains("dining="),
+        "{eval}"
+    );
+    let version = |p: &std::path::Path| {
+        let b = std::fs::read(p).unwrap();
+        u64::from_le_bytes(b[16..24].try_into().unwrap())
+    };
+    assert!(
+        version(&tuned.join("actor.weights")) > version(&weights),
+        "fine-tuned versions go on from the weights'"
+    );
+
+    let o = escape(&["train", "--method", "ours", "--init-weights", weights.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--init-weights works with --method ppo only"), "{err}");
+}

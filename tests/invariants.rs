@@ -43,3 +43,49 @@ fn crates_link_only_what_their_invariants_allow() {
         assert!(bad.is_empty(), "{krate} links {bad:?}, but {why} (ARCHITECTURE.md)");
     }
 }
+
+/// The library sources of every crate of the workspace (each crate's `src/`, without the
+/// generated protobuf code), with each file's text up to its `#[cfg(test)]` module.
+fn library_sources() -> Vec<(std::path::PathBuf, String)> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut dirs = vec![root.join("src")];
+    for c in ["sim", "policy", "replay", "config", "eval", "proto", "actor", "learner", "serve", "ros2"] {
+        dirs.push(root.join(c).join("src"));
+    }
+    let mut out = Vec::new();
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())) {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                if p.file_name().is_some_and(|n| n != "gen") {
+                    dirs.push(p);
+                }
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                let lib = text.split("#[cfg(test)]").next().unwrap_or("").to_string();
+                out.push((p, lib));
+            }
+        }
+    }
+    out
+}
+
+/// Library code states its invariants as errors or handled cases; `.expect(` is kept only
+/// where an invariant truly holds (each says why), at most 15 in all (issue #28).
+#[test]
+fn library_code_expects_only_where_an_invariant_holds() {
+    let mut found = Vec::new();
+    for (path, lib) in library_sources() {
+        for (n, line) in lib.lines().enumerate() {
+            if line.contains(".expect(") && !line.trim_start().starts_with("//") {
+                found.push(format!("{}:{}: {}", path.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        found.len() <= 15,
+        "{} `.expect(` in library code (at most 15):\n{}",
+        found.len(),
+        found.join("\n")
+    );
+}

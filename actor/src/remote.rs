@@ -174,8 +174,7 @@ async fn send_transitions(
             return;
         }
         let connect = async {
-            let ch = escape_proto::service::endpoint(&url)
-                .expect("a valid endpoint")
+            let ch = escape_proto::service::endpoint(&url)?
                 .connect_timeout(Duration::from_secs(2))
                 .connect()
                 .await?;

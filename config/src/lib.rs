@@ -187,7 +187,7 @@ impl Config {
                 .with_context(|| format!("--set {o:?}"))?;
         }
         let source = path.map_or_else(|| "the default config".to_string(), |p| format!("config file {p}"));
-        let merged = toml::to_string(&table).expect("a table serialises");
+        let merged = toml::to_string(&table).with_context(|| format!("--set {overrides:?}"))?;
         let config: Config = toml::from_str(&merged)
             .map_err(|e| anyhow!("{e}"))
             .with_context(|| format!("in {source} with {} --set override(s)", overrides.len()))?;
@@ -328,7 +328,9 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
     if parts.iter().any(|p| p.is_empty()) {
         bail!("key {key:?} has an empty part");
     }
-    let (last, sections) = parts.split_last().expect("split yields at least one part");
+    let Some((last, sections)) = parts.split_last() else {
+        bail!("key {key:?} is empty");
+    };
     let mut t = table;
     for s in sections {
         t = t

@@ -49,8 +49,11 @@ pub fn sim(config: &Config, steps: u64, boxes: usize, discs: usize, seed: u64) -
         valid.extend((0..spec.actions.len()).filter(|&a| env.mask().is_valid(a)));
         let action = if valid.is_empty() { 0 } else { valid[rng.random_range(0..valid.len())] };
         let step = env.step(action)?;
-        if i % 97 == 0 && sample.len() < 4096 {
-            sample.push((Arc::clone(env.world().expect("reset")), env.pose()));
+        if i % 97 == 0
+            && sample.len() < 4096
+            && let Some(world) = env.world()
+        {
+            sample.push((Arc::clone(world), env.pose()));
         }
         if let Some(o) = step.outcome {
             *outcomes.entry(o.as_str()).or_default() += 1;

@@ -26,7 +26,6 @@ use escape_sim::scenario::Scenario;
 use escape_sim::{Footprint, World};
 use glam::Vec2;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// The grid cell of the reference search, m (the guide's default cell).
 pub const REFERENCE_CELL: f32 = 0.02;
@@ -72,27 +71,18 @@ pub fn references(
     step_length: f32,
     threads: usize,
 ) -> Vec<Option<Reference>> {
-    let next = AtomicUsize::new(0);
-    let slots = std::sync::Mutex::new(vec![None; episodes.len()]);
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= episodes.len() {
-                        break;
-                    }
-                    let ep = &episodes[i];
-                    let sc = &test[ep.scenario];
-                    let bounds = (sc.bounds.min.into(), sc.bounds.max.into());
-                    let ends = (ep.start.position(), ep.target.position());
-                    let r = reference(&worlds[ep.scenario], bounds, ends, footprint, step_length);
-                    slots.lock().unwrap_or_else(|p| p.into_inner())[i] = r;
-                }
-            });
-        }
-    });
-    slots.into_inner().unwrap_or_else(|p| p.into_inner())
+    escape_sim::parallel::ordered_map(
+        episodes.len(),
+        threads,
+        || (),
+        |_, i| {
+            let ep = &episodes[i];
+            let sc = &test[ep.scenario];
+            let bounds = (sc.bounds.min.into(), sc.bounds.max.into());
+            let ends = (ep.start.position(), ep.target.position());
+            reference(&worlds[ep.scenario], bounds, ends, footprint, step_length)
+        },
+    )
 }
 
 /// Writes each episode's reference into its result (results and references both in

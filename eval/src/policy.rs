@@ -192,3 +192,57 @@ pub fn columns(
     }
     Ok(out)
 }
+
+/// What an evaluation of one set of weights on a scenario set gives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SetEval {
+    pub version: u64,
+    /// Success per group of the set ([`crate::episodes::groups`]: a family, a category).
+    pub groups: Vec<(String, f64)>,
+    /// Success over every episode.
+    pub success: f64,
+    /// SPL over every episode with a reference path ([`crate::efficiency`]).
+    pub spl: Option<f64>,
+    pub episodes: usize,
+}
+
+/// Actor weights `bytes` on `per_group` episodes per group of the scenario files under
+/// `dir` (the test set when None), greedy or sampled at `sample`, on `threads` threads —
+/// what `escape train --eval-scenarios` runs periodically, and the same numbers
+/// `escape eval --scenarios DIR --per-category N` gives for these weights.
+pub fn eval_set(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    dir: Option<&std::path::Path>,
+    per_group: usize,
+    sample: Option<f32>,
+    threads: usize,
+) -> Result<SetEval> {
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let footprint = Footprint::from_config(&config.robot);
+    let shape = escape_config::shape_of(config);
+    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
+    let p = Arc::new(p);
+    let (test, worlds) = crate::episodes::test_set(config, dir, threads)?;
+    let eps = episodes(&test, per_group, config.eval.seed, &actions, &footprint);
+    let specs = Specs::new(&config.sim())?;
+    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), sample)) };
+    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
+    let mut results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
+    let step_length = config.robot.v_max * config.actions.dt;
+    let refs = crate::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
+    crate::efficiency::attach(&mut results, &refs);
+    let groups = crate::episodes::groups(&test)
+        .into_iter()
+        .map(|g| {
+            let of: Vec<_> =
+                results.iter().filter(|r| crate::episodes::group_of(&test[r.scenario]) == g).collect();
+            let rate = of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64;
+            (g, rate)
+        })
+        .collect();
+    let success = results.iter().filter(|r| r.success()).count() as f64 / results.len().max(1) as f64;
+    let spl = crate::report::summarize("policy", &results).spl;
+    Ok(SetEval { version, groups, success, spl, episodes: results.len() })
+}

@@ -7,7 +7,6 @@ use escape_sim::scenario::Scenario;
 use escape_sim::{Env, EnvSpec, Outcome, Pose, RewardParts, SimConfig, World};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// How one episode went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -277,31 +276,11 @@ pub fn evaluate(
     on_done: &(dyn Fn(&EpisodeResult, Option<EpisodeTrace>) + Sync),
 ) -> Vec<EpisodeResult> {
     let Workload { specs, test, worlds, episodes } = *work;
-    let next = AtomicUsize::new(0);
-    let slots = std::sync::Mutex::new(vec![None; episodes.len()]);
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| {
-                let mut method = make();
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= episodes.len() {
-                        break;
-                    }
-                    let ep = &episodes[i];
-                    let (r, t) = run_episode(
-                        method.as_mut(),
-                        specs,
-                        &test[ep.scenario],
-                        &worlds[ep.scenario],
-                        ep,
-                        traced(i),
-                    );
-                    on_done(&r, t);
-                    slots.lock().expect("no panics under the lock")[i] = Some(r);
-                }
-            });
-        }
-    });
-    slots.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every episode ran")).collect()
+    escape_sim::parallel::ordered_map(episodes.len(), threads, make, |method, i| {
+        let ep = &episodes[i];
+        let (r, t) =
+            run_episode(method.as_mut(), specs, &test[ep.scenario], &worlds[ep.scenario], ep, traced(i));
+        on_done(&r, t);
+        r
+    })
 }

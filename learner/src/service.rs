@@ -375,12 +375,11 @@ pub async fn run(
             let mut backoff = Backoff::default();
             let mut warned = Instant::now() - Duration::from_secs(60);
             'connect: while !shutdown.is_triggered() {
-                let mut client = match escape_proto::service::endpoint(&url)
-                    .expect("a valid endpoint")
-                    .connect_timeout(Duration::from_secs(2))
-                    .connect()
-                    .await
-                {
+                let connected = match escape_proto::service::endpoint(&url) {
+                    Ok(e) => e.connect_timeout(Duration::from_secs(2)).connect().await,
+                    Err(e) => Err(e),
+                };
+                let mut client = match connected {
                     Ok(ch) => ReplayClient::new(escape_proto::service::authed(ch))
                         .max_decoding_message_size(MAX_MESSAGE_BYTES),
                     Err(e) => {

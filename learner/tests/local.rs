@@ -126,7 +126,7 @@ fn ppo_learns_the_near_target_task() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     while runner.pool.env_steps < 40_000 {
         let r = runner.collect(&mut next, 64).unwrap();
-        runner.ppo.update(&r, &mut rng);
+        runner.ppo.update(&r, &mut rng, false);
     }
     let successes = greedy_successes(&runner.ppo.actor, &runner.ppo.config, &config);
     println!(
@@ -134,6 +134,58 @@ fn ppo_learns_the_near_target_task() {
         runner.pool.env_steps
     );
     assert!(successes >= 14, "only {successes}/20");
+}
+
+/// A PPO checkpoint holds the whole learner: the one decoded from it takes the same next
+/// update bit for bit (networks and both optimisers' moments); a flipped byte is refused;
+/// the critic's warm-up leaves the actor as it was.
+#[test]
+fn a_ppo_checkpoint_resumes_bit_for_bit() {
+    use escape_policy::weights::{Counters, encode_actor};
+    let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = Config::default();
+    let mut runner = PpoRunner::new(&config, small_policy(), 4, 9).unwrap();
+    let world = open_room();
+    let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let r = runner.collect(&mut next, 32).unwrap();
+    runner.ppo.update(&r, &mut rng, false);
+    let counters: Counters = [("env_steps".to_string(), runner.pool.env_steps)].into_iter().collect();
+    let bytes = runner.ppo.encode_checkpoint(&counters).unwrap();
+    let (mut resumed, back) = escape_policy::ppo::Ppo::decode_checkpoint(
+        &bytes,
+        runner.ppo.config.clone(),
+        runner.ppo.ppo.clone(),
+        runner.ppo.shape,
+        9,
+    )
+    .unwrap();
+    assert_eq!(back.get("env_steps"), Some(&runner.pool.env_steps));
+    assert_eq!(resumed.updates, runner.ppo.updates);
+    let weights = |p: &escape_policy::ppo::Ppo| encode_actor(&p.actor, &p.config, &p.shape, 0).unwrap();
+    assert_eq!(weights(&resumed), weights(&runner.ppo));
+    let r2 = runner.collect(&mut next, 32).unwrap();
+    runner.ppo.update(&r2, &mut ChaCha8Rng::seed_from_u64(2), false);
+    resumed.update(&r2, &mut ChaCha8Rng::seed_from_u64(2), false);
+    assert_eq!(weights(&resumed), weights(&runner.ppo), "the resumed learner's update differs");
+    let mut bad = bytes.clone();
+    let at = bad.len() / 2;
+    bad[at] ^= 1;
+    let err = escape_policy::ppo::Ppo::decode_checkpoint(
+        &bad,
+        runner.ppo.config.clone(),
+        runner.ppo.ppo.clone(),
+        runner.ppo.shape,
+        9,
+    )
+    .err()
+    .expect("a corrupt checkpoint is refused");
+    assert!(err.to_string().contains("CRC32C"), "{err}");
+    let before = weights(&runner.ppo);
+    let r3 = runner.collect(&mut next, 32).unwrap();
+    let stats = runner.ppo.update(&r3, &mut rng, true);
+    assert_eq!(weights(&runner.ppo), before, "the critic's warm-up moved the actor");
+    assert!(stats.value_loss.is_finite());
 }
 
 /// The local replay holds the learner to the server's ratio: no sample before `min_size`,

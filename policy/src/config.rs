@@ -30,6 +30,10 @@ pub struct PpoConfig {
     pub epochs: usize,
     /// Minibatch size.
     pub minibatch: usize,
+    /// Rollouts at the start of a run from trained actor weights (`escape train
+    /// --init-weights`) in which only the critic learns, so that the actor's first updates
+    /// see advantages from a critic that fits it.
+    pub critic_warmup: usize,
 }
 
 impl Default for PpoConfig {
@@ -42,6 +46,7 @@ impl Default for PpoConfig {
             value_weight: 0.5,
             epochs: 4,
             minibatch: 256,
+            critic_warmup: 8,
         }
     }
 }

@@ -3,9 +3,11 @@
 //! advantage estimation, the clipped surrogate objective, a value loss and an entropy
 //! bonus, several epochs of minibatches per rollout.
 
+use crate::config::config_hash;
 use crate::config::{ObservationShape, PolicyConfig};
 use crate::network::PolicyNet;
 use crate::sac::{ObsTensors, adam, entropy, masked_policy};
+use crate::weights::{Counters, PPO_CHECKPOINT_MAGIC, WeightsError};
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
@@ -71,6 +73,55 @@ pub struct Ppo {
 }
 
 impl Ppo {
+    /// The learner's whole state as checkpoint bytes (format of [`crate::weights`], magic
+    /// [`crate::weights::PPO_CHECKPOINT_MAGIC`]); `counters` are the caller's (environment
+    /// steps, episodes, seconds), `updates` is added.
+    pub fn encode_checkpoint(&self, counters: &Counters) -> Result<Vec<u8>, WeightsError> {
+        use crate::weights::{optimizer_bytes, push_section, record_bytes};
+        let mut out = crate::weights::header(PPO_CHECKPOINT_MAGIC, config_hash(&self.config, &self.shape));
+        let config = toml::to_string(&self.config).map_err(|e| WeightsError::Config(e.to_string()))?;
+        push_section(&mut out, "config", config.as_bytes());
+        let shape = format!("{} {} {}", self.shape.beams, self.shape.target, self.shape.actions);
+        push_section(&mut out, "shape", shape.as_bytes());
+        push_section(&mut out, "actor", &record_bytes(&self.actor)?);
+        push_section(&mut out, "critic", &record_bytes(&self.critic)?);
+        push_section(&mut out, "actor_opt", &optimizer_bytes(&self.actor_opt)?);
+        push_section(&mut out, "critic_opt", &optimizer_bytes(&self.critic_opt)?);
+        let mut all = counters.clone();
+        all.insert("updates".into(), self.updates);
+        push_section(&mut out, "counters", crate::weights::counters_text(&all).as_bytes());
+        Ok(crate::weights::seal(out))
+    }
+
+    /// A learner from checkpoint bytes made for `config` and `shape` (the network's config
+    /// hash must match; the rest, the learning rate say, is taken from `config`), and the
+    /// caller's counters.
+    pub fn decode_checkpoint(
+        bytes: &[u8],
+        config: PolicyConfig,
+        ppo: PpoConfig,
+        shape: ObservationShape,
+        seed: u64,
+    ) -> Result<(Self, Counters), WeightsError> {
+        use crate::weights::{load, optimizer_from};
+        let hash = config_hash(&config, &shape);
+        let rest = crate::weights::check_header(bytes, PPO_CHECKPOINT_MAGIC, "PPO checkpoint", hash)?;
+        let sections = crate::weights::read_sections(rest)?;
+        let get = |name: &str| sections.get(name).copied().ok_or_else(|| WeightsError::Missing(name.into()));
+        let mut p = Self::seeded(config, ppo, shape, seed);
+        p.actor = load(p.actor, get("actor")?)?;
+        p.critic = load(p.critic, get("critic")?)?;
+        p.actor_opt = optimizer_from(adam(&p.config), get("actor_opt")?)?;
+        p.critic_opt = optimizer_from(adam(&p.config), get("critic_opt")?)?;
+        let mut counters = crate::weights::parse_counters(get("counters")?)?;
+        p.updates = counters.remove("updates").unwrap_or(0);
+        let bad = crate::sac::non_finite(&p.actor) + crate::sac::non_finite(&p.critic);
+        if bad > 0 {
+            return Err(WeightsError::NonFinite { what: "PPO checkpoint's networks", count: bad });
+        }
+        Ok((p, counters))
+    }
+
     pub fn seeded(config: PolicyConfig, ppo: PpoConfig, shape: ObservationShape, seed: u64) -> Self {
         let device = Device::flex().autodiff();
         device.seed(seed);
@@ -96,7 +147,9 @@ impl Ppo {
     }
 
     /// Epochs of clipped-surrogate minibatch updates on `rollout`.
-    pub fn update(&mut self, rollout: &Rollout, rng: &mut ChaCha8Rng) -> PpoStats {
+    /// With `critic_only` the actor is left as it is (the critic's warm-up after a run
+    /// starts from trained actor weights: `escape train --init-weights`).
+    pub fn update(&mut self, rollout: &Rollout, rng: &mut ChaCha8Rng, critic_only: bool) -> PpoStats {
         let (adv, ret) = gae(rollout, self.config.gamma, self.ppo.lambda);
         let n = adv.len();
         let mean = adv.iter().sum::<f32>() / n as f32;
@@ -136,21 +189,23 @@ impl Ppo {
                     &dev,
                 );
 
-                let valid = self.config.masking.then(|| obs.valid());
-                let (p, lp) = masked_policy(
-                    self.actor.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone()),
-                    valid,
-                );
-                let lp_a: Tensor<1> = lp.clone().gather(1, actions.reshape([m, 1])).reshape([m]);
-                let ratio = (lp_a - old).exp();
-                let clipped = ratio.clone().clamp(1.0 - self.ppo.clip, 1.0 + self.ppo.clip);
-                let surrogate = (ratio * advantage.clone()).min_pair(clipped * advantage);
-                let h = entropy(p, lp).mean();
-                let policy_loss = surrogate.mean().neg() - h.clone().mul_scalar(self.ppo.entropy_weight);
-                stats.policy_loss = policy_loss.clone().into_scalar::<f32>();
-                stats.entropy = h.into_scalar::<f32>();
-                let grads = GradientsParams::from_grads(policy_loss.backward(), &self.actor);
-                self.actor = self.actor_opt.step(self.config.lr, self.actor.clone(), grads);
+                if !critic_only {
+                    let valid = self.config.masking.then(|| obs.valid());
+                    let (p, lp) = masked_policy(
+                        self.actor.forward(obs.lidar.clone(), obs.target.clone(), obs.mask.clone()),
+                        valid,
+                    );
+                    let lp_a: Tensor<1> = lp.clone().gather(1, actions.reshape([m, 1])).reshape([m]);
+                    let ratio = (lp_a - old).exp();
+                    let clipped = ratio.clone().clamp(1.0 - self.ppo.clip, 1.0 + self.ppo.clip);
+                    let surrogate = (ratio * advantage.clone()).min_pair(clipped * advantage);
+                    let h = entropy(p, lp).mean();
+                    let policy_loss = surrogate.mean().neg() - h.clone().mul_scalar(self.ppo.entropy_weight);
+                    stats.policy_loss = policy_loss.clone().into_scalar::<f32>();
+                    stats.entropy = h.into_scalar::<f32>();
+                    let grads = GradientsParams::from_grads(policy_loss.backward(), &self.actor);
+                    self.actor = self.actor_opt.step(self.config.lr, self.actor.clone(), grads);
+                }
 
                 let v: Tensor<1> = self.critic.forward(obs.lidar, obs.target, obs.mask).reshape([m]);
                 let value_loss = (v - returns).powi_scalar(2).mean().mul_scalar(self.ppo.value_weight);

@@ -26,6 +26,9 @@ use std::path::Path;
 
 pub const WEIGHTS_MAGIC: &[u8; 4] = b"ESCW";
 pub const CHECKPOINT_MAGIC: &[u8; 4] = b"ESCK";
+/// A PPO learner's checkpoint (`escape train --method ppo`): the same layout as [`CHECKPOINT_MAGIC`]'s
+/// with sections `config`, `shape`, `actor`, `critic`, `actor_opt`, `critic_opt`, `counters`.
+pub const PPO_CHECKPOINT_MAGIC: &[u8; 4] = b"ESCP";
 pub const FORMAT_VERSION: u32 = 2;
 
 /// Why bytes were refused.
@@ -62,18 +65,36 @@ pub enum WeightsError {
     NonFinite { what: &'static str, count: usize },
 }
 
-fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
+pub(crate) fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
     let bytes = m.clone().into_record().into_bytes().map_err(|e| WeightsError::Record(format!("{e:?}")))?;
     Ok(bytes.to_vec())
 }
 
-fn load<M: Module>(m: M, data: &[u8]) -> Result<M, WeightsError> {
+pub(crate) fn load<M: Module>(m: M, data: &[u8]) -> Result<M, WeightsError> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(data.to_vec()))
         .map_err(|e| WeightsError::Record(format!("{e:?}")))?;
     m.try_load_record(record).map_err(|e| WeightsError::Record(format!("{e:?}")))
 }
 
-fn header(magic: &[u8; 4], hash: u64) -> Vec<u8> {
+/// The little-endian u32 at `at` of `bytes`, or `Truncated(what)`.
+fn le_u32(bytes: &[u8], at: usize, what: &'static str) -> Result<u32, WeightsError> {
+    bytes
+        .get(at..)
+        .and_then(|b| b.first_chunk::<4>())
+        .map(|b| u32::from_le_bytes(*b))
+        .ok_or(WeightsError::Truncated(what))
+}
+
+/// The little-endian u64 at `at` of `bytes`, or `Truncated(what)`.
+fn le_u64(bytes: &[u8], at: usize, what: &'static str) -> Result<u64, WeightsError> {
+    bytes
+        .get(at..)
+        .and_then(|b| b.first_chunk::<8>())
+        .map(|b| u64::from_le_bytes(*b))
+        .ok_or(WeightsError::Truncated(what))
+}
+
+pub(crate) fn header(magic: &[u8; 4], hash: u64) -> Vec<u8> {
     let mut v = Vec::with_capacity(16);
     v.extend_from_slice(magic);
     v.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
@@ -82,7 +103,7 @@ fn header(magic: &[u8; 4], hash: u64) -> Vec<u8> {
 }
 
 /// Appends the CRC32C of everything in `v` (format 2's trailer).
-fn seal(mut v: Vec<u8>) -> Vec<u8> {
+pub(crate) fn seal(mut v: Vec<u8>) -> Vec<u8> {
     let crc = crc32c::crc32c(&v);
     v.extend_from_slice(&crc.to_le_bytes());
     v
@@ -90,7 +111,7 @@ fn seal(mut v: Vec<u8>) -> Vec<u8> {
 
 /// Checks magic, version, checksum (format 2) and hash; returns the rest (without the
 /// checksum).
-fn check_header<'a>(
+pub(crate) fn check_header<'a>(
     bytes: &'a [u8],
     magic: &[u8; 4],
     what: &'static str,
@@ -102,7 +123,7 @@ fn check_header<'a>(
     if &bytes[..4] != magic {
         return Err(WeightsError::BadMagic { what, found: bytes[..4].to_vec() });
     }
-    let version = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+    let version = le_u32(bytes, 4, "format version")?;
     let bytes = match version {
         1 => bytes,
         FORMAT_VERSION => {
@@ -110,7 +131,7 @@ fn check_header<'a>(
                 return Err(WeightsError::Truncated("checksum"));
             }
             let (body, tail) = bytes.split_at(bytes.len() - 4);
-            let stored = u32::from_le_bytes(tail.try_into().expect("4 bytes"));
+            let stored = le_u32(tail, 0, "checksum")?;
             let computed = crc32c::crc32c(body);
             if computed != stored {
                 return Err(WeightsError::Corrupt { what, computed, stored });
@@ -119,7 +140,7 @@ fn check_header<'a>(
         }
         v => return Err(WeightsError::Version(v)),
     };
-    let found = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
+    let found = le_u64(bytes, 8, "config hash")?;
     if found != expected {
         return Err(WeightsError::ConfigMismatch { expected, found });
     }
@@ -147,10 +168,7 @@ pub fn decode_actor(
     device: &Device,
 ) -> Result<(PolicyNet, u64), WeightsError> {
     let rest = check_header(bytes, WEIGHTS_MAGIC, "weights", config_hash(config, shape))?;
-    if rest.len() < 8 {
-        return Err(WeightsError::Truncated("weights version"));
-    }
-    let version = u64::from_le_bytes(rest[..8].try_into().expect("8 bytes"));
+    let version = le_u64(rest, 0, "weights version")?;
     let actor = load(PolicyNet::new(config, shape, device), &rest[8..])?;
     match crate::sac::non_finite(&actor) {
         0 => Ok((actor, version)),
@@ -162,17 +180,69 @@ pub fn decode_actor(
 pub type Counters = BTreeMap<String, u64>;
 
 /// Encodes the whole learner, with `counters` (environment steps, ...).
+/// Appends one named section (`name length (u16 LE), name, data length (u64 LE), data`).
+pub(crate) fn push_section(out: &mut Vec<u8>, name: &str, data: &[u8]) {
+    out.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    out.extend_from_slice(name.as_bytes());
+    out.extend_from_slice(&(data.len() as u64).to_le_bytes());
+    out.extend_from_slice(data);
+}
+
+/// An optimiser's state as bytes.
+pub(crate) fn optimizer_bytes(o: &burn::optim::ModuleOptimizer) -> Result<Vec<u8>, WeightsError> {
+    o.clone().into_bytes().map(|b| b.to_vec()).map_err(|e| WeightsError::Record(format!("{e:?}")))
+}
+
+/// A fresh optimiser given saved state.
+pub(crate) fn optimizer_from(
+    fresh: burn::optim::ModuleOptimizer,
+    data: &[u8],
+) -> Result<burn::optim::ModuleOptimizer, WeightsError> {
+    fresh.from_bytes(Bytes::from_bytes_vec(data.to_vec())).map_err(|e| WeightsError::Record(format!("{e:?}")))
+}
+
+/// Splits the sections after a checkpoint's header.
+pub(crate) fn read_sections(mut rest: &[u8]) -> Result<BTreeMap<String, &[u8]>, WeightsError> {
+    let mut sections = BTreeMap::new();
+    while !rest.is_empty() {
+        if rest.len() < 2 {
+            return Err(WeightsError::Truncated("section name length"));
+        }
+        let n = u16::from_le_bytes([rest[0], rest[1]]) as usize;
+        let name = rest.get(2..2 + n).ok_or(WeightsError::Truncated("section name"))?;
+        let len_at = 2 + n;
+        let len = le_u64(rest, len_at, "section length")?;
+        let len = usize::try_from(len).map_err(|_| WeightsError::Truncated("section data"))?;
+        let end = (len_at + 8).checked_add(len).ok_or(WeightsError::Truncated("section data"))?;
+        let data = rest.get(len_at + 8..end).ok_or(WeightsError::Truncated("section data"))?;
+        sections.insert(String::from_utf8_lossy(name).into_owned(), data);
+        rest = &rest[end..];
+    }
+    Ok(sections)
+}
+
+/// The `counters` section: `name=value` lines.
+pub(crate) fn counters_text(counters: &Counters) -> String {
+    counters.iter().map(|(k, v)| format!("{k}={v}\n")).collect()
+}
+
+pub(crate) fn parse_counters(data: &[u8]) -> Result<Counters, WeightsError> {
+    let mut counters = Counters::new();
+    for line in String::from_utf8_lossy(data).lines() {
+        if let Some((k, v)) = line.split_once('=') {
+            counters.insert(
+                k.to_string(),
+                v.parse().map_err(|_| WeightsError::Config(format!("counter {line:?}")))?,
+            );
+        }
+    }
+    Ok(counters)
+}
+
 pub fn encode_checkpoint(sac: &Sac, counters: &Counters) -> Result<Vec<u8>, WeightsError> {
     let mut out = header(CHECKPOINT_MAGIC, config_hash(&sac.config, &sac.shape));
-    let mut section = |name: &str, data: &[u8]| {
-        out.extend_from_slice(&(name.len() as u16).to_le_bytes());
-        out.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(&(data.len() as u64).to_le_bytes());
-        out.extend_from_slice(data);
-    };
-    let opt = |o: &burn::optim::ModuleOptimizer| {
-        o.clone().into_bytes().map(|b| b.to_vec()).map_err(|e| WeightsError::Record(format!("{e:?}")))
-    };
+    let mut section = |name: &str, data: &[u8]| push_section(&mut out, name, data);
+    let opt = optimizer_bytes;
     section(
         "config",
         toml::to_string(&sac.config).map_err(|e| WeightsError::Config(e.to_string()))?.as_bytes(),
@@ -187,8 +257,7 @@ pub fn encode_checkpoint(sac: &Sac, counters: &Counters) -> Result<Vec<u8>, Weig
     section("alpha_opt", &opt(&sac.alpha_opt)?);
     let mut all = counters.clone();
     all.insert("updates".into(), sac.updates);
-    let text: String = all.iter().map(|(k, v)| format!("{k}={v}\n")).collect();
-    section("counters", text.as_bytes());
+    section("counters", counters_text(&all).as_bytes());
     Ok(seal(out))
 }
 
@@ -200,21 +269,8 @@ pub fn decode_checkpoint(
     shape: &ObservationShape,
     device: &Device,
 ) -> Result<(Sac, Counters), WeightsError> {
-    let mut rest = check_header(bytes, CHECKPOINT_MAGIC, "checkpoint", config_hash(config, shape))?;
-    let mut sections = BTreeMap::new();
-    while !rest.is_empty() {
-        if rest.len() < 2 {
-            return Err(WeightsError::Truncated("section name length"));
-        }
-        let n = u16::from_le_bytes([rest[0], rest[1]]) as usize;
-        let name = rest.get(2..2 + n).ok_or(WeightsError::Truncated("section name"))?;
-        let len_at = 2 + n;
-        let len = rest.get(len_at..len_at + 8).ok_or(WeightsError::Truncated("section length"))?;
-        let len = u64::from_le_bytes(len.try_into().expect("8 bytes")) as usize;
-        let data = rest.get(len_at + 8..len_at + 8 + len).ok_or(WeightsError::Truncated("section data"))?;
-        sections.insert(String::from_utf8_lossy(name).into_owned(), data);
-        rest = &rest[len_at + 8 + len..];
-    }
+    let rest = check_header(bytes, CHECKPOINT_MAGIC, "checkpoint", config_hash(config, shape))?;
+    let sections = read_sections(rest)?;
     let get = |name: &str| sections.get(name).copied().ok_or_else(|| WeightsError::Missing(name.into()));
     let mut sac = Sac::on_device(config.clone(), *shape, device.clone());
     sac.actor = load(sac.actor, get("actor")?)?;
@@ -223,25 +279,11 @@ pub fn decode_checkpoint(
     sac.temperature = load::<Temperature>(sac.temperature, get("temperature")?)?;
     // Each optimiser is built as `Sac` builds it (with this config's clipping), then given
     // its saved state.
-    let opt = |fresh: burn::optim::ModuleOptimizer,
-               name: &str|
-     -> Result<burn::optim::ModuleOptimizer, WeightsError> {
-        fresh
-            .from_bytes(Bytes::from_bytes_vec(get(name)?.to_vec()))
-            .map_err(|e| WeightsError::Record(format!("{e:?}")))
-    };
+    let opt = |fresh: burn::optim::ModuleOptimizer, name: &str| optimizer_from(fresh, get(name)?);
     sac.actor_opt = opt(crate::sac::adam(config), "actor_opt")?;
     sac.critic_opt = opt(crate::sac::adam(config), "critic_opt")?;
     sac.alpha_opt = opt(AdamConfig::new().init(), "alpha_opt")?;
-    let mut counters = Counters::new();
-    for line in String::from_utf8_lossy(get("counters")?).lines() {
-        if let Some((k, v)) = line.split_once('=') {
-            counters.insert(
-                k.to_string(),
-                v.parse().map_err(|_| WeightsError::Config(format!("counter {line:?}")))?,
-            );
-        }
-    }
+    let mut counters = parse_counters(get("counters")?)?;
     sac.updates = counters.remove("updates").unwrap_or(0);
     match sac.non_finite_parameters() {
         0 => Ok((sac, counters)),

@@ -78,8 +78,17 @@ impl Shutdown {
             let ctrl_c = tokio::signal::ctrl_c();
             #[cfg(unix)]
             {
-                let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                    .expect("installing a SIGTERM handler");
+                let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                else {
+                    tracing::warn!(
+                        "no SIGTERM handler could be installed: only SIGINT (Ctrl-C) shuts down cleanly"
+                    );
+                    if ctrl_c.await.is_ok() {
+                        tracing::info!("SIGINT: shutting down");
+                    }
+                    s.trigger();
+                    return;
+                };
                 tokio::select! {
                     _ = ctrl_c => tracing::info!("SIGINT: shutting down"),
                     _ = term.recv() => tracing::info!("SIGTERM: shutting down"),

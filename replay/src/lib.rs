@@ -13,6 +13,7 @@
 //! [`table::Layout`].
 
 pub mod bench;
+pub mod codec;
 pub mod limiter;
 pub mod server;
 pub mod table;

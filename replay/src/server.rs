@@ -1,13 +1,15 @@
 //! The replay service: one table behind a lock, the rate limiter, validation on insert,
 //! periodic checkpoints, and the escape.v1.Replay gRPC service over it.
 
+pub use crate::codec::validate;
+use crate::codec::{describe, foreign_layout};
 use crate::limiter::{LimiterError, RateLimiter};
-use crate::table::{Layout, Record, Sampler, TARGET_LEN, Table, TableError};
+use crate::table::{Layout, Record, Sampler, Table, TableError};
 use escape_proto::service::MAX_MESSAGE_BYTES;
 use escape_proto::v1::replay_server::Replay;
 use escape_proto::v1::{
-    CheckpointRequest, CheckpointResponse, InfoRequest, InsertAck, InsertRequest, Observation, Rejected,
-    ReplayInfo, SampleBatch, SampleRequest, Transition, UpdatePrioritiesRequest, UpdatePrioritiesResponse,
+    CheckpointRequest, CheckpointResponse, InfoRequest, InsertAck, InsertRequest, ReplayInfo, SampleBatch,
+    SampleRequest, UpdatePrioritiesRequest, UpdatePrioritiesResponse,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -19,6 +21,9 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, mpsc};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
+
+mod grpc;
+pub use grpc::ReplayService;
 
 /// The `[replay]` section of the config, plus what the server is told on its command line.
 #[derive(Debug, Clone, PartialEq)]
@@ -701,107 +706,6 @@ fn write_checkpoint(path: &Path, s: &State) -> std::io::Result<(u64, u64)> {
     Ok((s.table.len() as u64, bytes))
 }
 
-/// Checks one transition against the layout; the error names the field.
-pub fn validate(t: &Transition, index: usize, layout: Layout, bounds: FieldBounds) -> Result<(), Rejected> {
-    let reject = |field: String, reason: String| Rejected { index: index as u32, field, reason };
-    let at = |f: &str| format!("transitions[{index}].{f}");
-    let obs = |o: &Option<Observation>, name: &str| -> Result<(), Rejected> {
-        let o = o.as_ref().ok_or_else(|| reject(at(name), "missing".into()))?;
-        if o.lidar_q16.len() != 2 * layout.beams {
-            return Err(reject(
-                at(&format!("{name}.lidar_q16")),
-                format!(
-                    "{} bytes, want {} ({} beams x 2)",
-                    o.lidar_q16.len(),
-                    2 * layout.beams,
-                    layout.beams
-                ),
-            ));
-        }
-        if o.target.len() != TARGET_LEN {
-            return Err(reject(
-                at(&format!("{name}.target")),
-                format!("{} values, want {TARGET_LEN}", o.target.len()),
-            ));
-        }
-        if let Some(j) = o.target.iter().position(|x| !x.is_finite()) {
-            return Err(reject(at(&format!("{name}.target[{j}]")), format!("{} is not finite", o.target[j])));
-        }
-        if !(0.0..=bounds.target_distance).contains(&o.target[0]) {
-            return Err(reject(
-                at(&format!("{name}.target[0]")),
-                format!(
-                    "{} is outside 0..={} (distance / distance_scale within the largest scene)",
-                    o.target[0], bounds.target_distance
-                ),
-            ));
-        }
-        // cos and sin, with room for rounding.
-        if let Some(j) = (1..TARGET_LEN).find(|&j| o.target[j].abs() > 1.0 + 1e-3) {
-            return Err(reject(
-                at(&format!("{name}.target[{j}]")),
-                format!("{} is outside -1..=1 (a cosine or sine)", o.target[j]),
-            ));
-        }
-        if o.mask_q8.len() != layout.actions {
-            return Err(reject(
-                at(&format!("{name}.mask_q8")),
-                format!("{} bytes, want {} (one per action)", o.mask_q8.len(), layout.actions),
-            ));
-        }
-        if let Some(j) = o.mask_q8.iter().position(|&m| m as f32 > crate::wire::MASK_SCALE) {
-            return Err(reject(
-                at(&format!("{name}.mask_q8[{j}]")),
-                format!("{} is above 250 (the fraction 1)", o.mask_q8[j]),
-            ));
-        }
-        Ok(())
-    };
-    obs(&t.observation, "observation")?;
-    obs(&t.next_observation, "next_observation")?;
-    if t.action as usize >= layout.actions {
-        return Err(reject(
-            at("action"),
-            format!("{} is not an action index (0..{})", t.action, layout.actions),
-        ));
-    }
-    if !t.reward.is_finite() {
-        return Err(reject(at("reward"), format!("{} is not finite", t.reward)));
-    }
-    if t.reward.abs() > bounds.reward {
-        return Err(reject(
-            at("reward"),
-            format!(
-                "{} is outside -{b}..={b} (the largest reward one step of this config can give)",
-                t.reward,
-                b = bounds.reward
-            ),
-        ));
-    }
-    if !(t.priority.is_finite() && t.priority >= 0.0) {
-        return Err(reject(at("priority"), format!("{} must be finite and >= 0", t.priority)));
-    }
-    Ok(())
-}
-
-fn record(t: &Transition) -> Record<'_> {
-    let o = t.observation.as_ref().expect("validated");
-    let n = t.next_observation.as_ref().expect("validated");
-    Record {
-        lidar_q16: &o.lidar_q16,
-        target: &o.target,
-        mask_q8: &o.mask_q8,
-        action: t.action as u8,
-        reward: t.reward,
-        terminated: t.terminated,
-        next_lidar_q16: &n.lidar_q16,
-        next_target: &n.target,
-        next_mask_q8: &n.mask_q8,
-        weights_version: t.weights_version,
-        priority: t.priority,
-    }
-}
-
 /// Closes an insert stream's count when its task ends.
 struct StreamGuard(Arc<ReplayCore>);
 
@@ -811,23 +715,6 @@ impl Drop for StreamGuard {
     }
 }
 
-fn describe(l: Layout) -> String {
-    format!("{} lidar beams, {TARGET_LEN} target values and {} actions", l.beams, l.actions)
-}
-
-/// The layout of a batch whose every transition is shaped for another table than `layout`
-/// (another lidar, action set or target encoding): a misconfigured actor, refused as a whole.
-/// A batch of mixed shapes is not a layout: its odd transitions are rejected one by one.
-fn foreign_layout(ts: &[Transition], layout: Layout) -> Option<String> {
-    let shape =
-        |t: &Transition| t.observation.as_ref().map(|o| (o.lidar_q16.len(), o.target.len(), o.mask_q8.len()));
-    let first = shape(ts.first()?)?;
-    if first == (2 * layout.beams, TARGET_LEN, layout.actions) || ts.iter().any(|t| shape(t) != Some(first)) {
-        return None;
-    }
-    Some(format!("{} lidar beams, {} target values and {} actions", first.0 / 2, first.1, first.2))
-}
-
 /// Client text bound for a log line: at most 200 characters, control characters escaped.
 pub fn clip(text: &str) -> String {
     let mut out: String = text.chars().take(200).flat_map(char::escape_debug).collect();
@@ -835,253 +722,4 @@ pub fn clip(text: &str) -> String {
         out.push_str("...");
     }
     out
-}
-
-/// The gRPC service.
-#[derive(Clone)]
-pub struct ReplayService {
-    pub core: Arc<ReplayCore>,
-    /// Ends open insert streams when the server shuts down.
-    pub shutdown: escape_proto::service::Shutdown,
-}
-
-type AckStream = Pin<Box<dyn Stream<Item = Result<InsertAck, Status>> + Send>>;
-
-#[tonic::async_trait]
-impl Replay for ReplayService {
-    type InsertStream = AckStream;
-
-    async fn insert(&self, req: Request<Streaming<InsertRequest>>) -> Result<Response<AckStream>, Status> {
-        let mut inbound = req.into_inner();
-        let core = Arc::clone(&self.core);
-        let shutdown = self.shutdown.clone();
-        let (tx, rx) = mpsc::channel(64);
-        let (acks_tx, mut acks_rx) = mpsc::channel::<Result<(InsertAck, u64, Instant), Status>>(64);
-        tokio::spawn(async move {
-            core.note_stream(true);
-            let _open = StreamGuard(Arc::clone(&core));
-            loop {
-                let next = tokio::select! {
-                    m = inbound.next() => m,
-                    _ = shutdown.wait() => {
-                        let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
-                        break;
-                    }
-                };
-                let arrived = Instant::now();
-                let msg = match next {
-                    None => break,
-                    Some(Ok(m)) => m,
-                    Some(Err(e)) => {
-                        // A message too large or that does not decode: say so to the client
-                        // (the stream cannot go on: its framing is lost) rather than end it
-                        // silently. A client that went away gets nothing, as it hears nothing.
-                        let refused = matches!(
-                            e.code(),
-                            tonic::Code::InvalidArgument
-                                | tonic::Code::OutOfRange
-                                | tonic::Code::ResourceExhausted
-                                | tonic::Code::Internal
-                        );
-                        if refused {
-                            core.note_refused();
-                            tracing::warn!("insert stream refused: {}", e.message());
-                            let _ = acks_tx
-                                .send(Err(Status::invalid_argument(format!(
-                                    "insert request: {} (at most {} bytes a message, replay.max_insert_batch {} transitions)",
-                                    e.message(),
-                                    MAX_MESSAGE_BYTES,
-                                    core.options.max_insert_batch
-                                ))))
-                                .await;
-                        } else {
-                            tracing::debug!("insert stream ended: {e}");
-                        }
-                        break;
-                    }
-                };
-                core.note_actor(msg.actor_id, &msg.refusing);
-                let layout = core.options.layout;
-                if msg.transitions.len() > core.options.max_insert_batch {
-                    core.note_refused();
-                    let _ = acks_tx
-                        .send(Err(Status::invalid_argument(format!(
-                            "transitions: {} in one request, at most {} (replay.max_insert_batch)",
-                            msg.transitions.len(),
-                            core.options.max_insert_batch
-                        ))))
-                        .await;
-                    break;
-                }
-                if let Some(other) = foreign_layout(&msg.transitions, layout) {
-                    core.note_refused();
-                    tracing::error!(
-                        "actor {}: its transitions have {other}, this replay stores {}: refusing its stream",
-                        msg.actor_id,
-                        describe(layout)
-                    );
-                    let _ = acks_tx
-                        .send(Err(Status::failed_precondition(format!(
-                            "observation layout: this replay stores {}, the batch has {other}: start every role \
-                             with the same [lidar] and [actions] config",
-                            describe(layout)
-                        ))))
-                        .await;
-                    break;
-                }
-                let mut rejected = Vec::new();
-                let mut records = Vec::with_capacity(msg.transitions.len());
-                let (mut guided, mut truncated) = (0u64, 0u64);
-                for (i, t) in msg.transitions.iter().enumerate() {
-                    match validate(t, i, layout, core.options.bounds) {
-                        Ok(()) => {
-                            records.push(record(t));
-                            guided += t.guided as u64;
-                            truncated += t.truncated as u64;
-                        }
-                        Err(r) => rejected.push(r),
-                    }
-                }
-                if !rejected.is_empty() {
-                    tracing::warn!(
-                        "actor {} insert batch {}: {} of {} transitions rejected, first: {}: {}",
-                        msg.actor_id,
-                        msg.seq,
-                        rejected.len(),
-                        msg.transitions.len(),
-                        rejected[0].field,
-                        clip(&rejected[0].reason)
-                    );
-                    core.note_rejected(msg.actor_id, rejected.len() as u64);
-                }
-                let Some((_, position)) = core.insert_unsynced(&records).await else {
-                    let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
-                    break;
-                };
-                let table_size = {
-                    let mut s = lock(&core.state);
-                    s.guided += guided;
-                    s.truncated += truncated;
-                    s.table.len() as u64
-                };
-                let ack = InsertAck { seq: msg.seq, accepted: records.len() as u32, rejected, table_size };
-                // Acknowledged once durable, in order, while the next batch goes in: batches
-                // in flight share the log's syncs.
-                if acks_tx.send(Ok((ack, position, arrived))).await.is_err() {
-                    break;
-                }
-            }
-        });
-        let core = Arc::clone(&self.core);
-        tokio::spawn(async move {
-            while let Some(item) = acks_rx.recv().await {
-                let msg = match item {
-                    Ok((ack, position, arrived)) => {
-                        if core.sync(position).await {
-                            escape_proto::service::REPLAY_INSERT_SECONDS.observe(arrived.elapsed());
-                            Ok(ack)
-                        } else {
-                            Err(Status::unavailable(
-                                "the replay could not make the batch durable (write-ahead log)",
-                            ))
-                        }
-                    }
-                    Err(e) => Err(e),
-                };
-                let stop = msg.is_err();
-                if tx.send(msg).await.is_err() || stop {
-                    break;
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
-    }
-
-    async fn sample(&self, req: Request<SampleRequest>) -> Result<Response<SampleBatch>, Status> {
-        escape_proto::service::require_full(&req, "Sample")?;
-        let r = req.into_inner();
-        if r.batch_size == 0 {
-            return Err(Status::invalid_argument("batch_size: must be at least 1"));
-        }
-        if r.batch_size as u64 > self.core.options.max_sample_batch {
-            self.core.note_refused();
-            return Err(Status::invalid_argument(format!(
-                "batch_size: {} is more than this replay serves in one request ({}, replay.max_sample_batch)",
-                r.batch_size, self.core.options.max_sample_batch
-            )));
-        }
-        let max = lock(&self.core.state).limiter.max_batch();
-        if r.batch_size as u64 > max {
-            self.core.note_refused();
-            return Err(Status::invalid_argument(format!(
-                "batch_size: {} is more than the rate limiter's band allows ({max}); raise replay.error_buffer",
-                r.batch_size
-            )));
-        }
-        let timeout = Duration::from_millis(if r.timeout_ms == 0 { 30_000 } else { r.timeout_ms as u64 });
-        let start = Instant::now();
-        let (c, size) = self.core.sample(r.batch_size as usize, timeout).await?;
-        escape_proto::service::REPLAY_SAMPLE_SECONDS.observe(start.elapsed());
-        let l = self.core.options.layout;
-        Ok(Response::new(SampleBatch {
-            size: c.size as u32,
-            beams: l.beams as u32,
-            actions: l.actions as u32,
-            lidar_q16: c.lidar_q16.into(),
-            target: c.target,
-            mask_q8: c.mask_q8.into(),
-            action: c.action.into(),
-            reward: c.reward,
-            terminated: c.terminated.into(),
-            next_lidar_q16: c.next_lidar_q16.into(),
-            next_target: c.next_target,
-            next_mask_q8: c.next_mask_q8.into(),
-            weights_version: c.weights_version,
-            keys: c.keys,
-            probability: c.probability,
-            table_size: size,
-        }))
-    }
-
-    async fn update_priorities(
-        &self,
-        req: Request<UpdatePrioritiesRequest>,
-    ) -> Result<Response<UpdatePrioritiesResponse>, Status> {
-        escape_proto::service::require_full(&req, "UpdatePriorities")?;
-        let r = req.into_inner();
-        if r.keys.len() != r.priorities.len() {
-            return Err(Status::invalid_argument(format!(
-                "priorities: {} values for {} keys",
-                r.priorities.len(),
-                r.keys.len()
-            )));
-        }
-        if let Some(j) = r.priorities.iter().position(|p| !(p.is_finite() && *p > 0.0)) {
-            return Err(Status::invalid_argument(format!(
-                "priorities[{j}]: {} must be finite and > 0",
-                r.priorities[j]
-            )));
-        }
-        let missing = self.core.update_priorities(&r.keys, &r.priorities) as u32;
-        Ok(Response::new(UpdatePrioritiesResponse { missing }))
-    }
-
-    async fn info(&self, _: Request<InfoRequest>) -> Result<Response<ReplayInfo>, Status> {
-        Ok(Response::new(self.core.info()))
-    }
-
-    async fn checkpoint(
-        &self,
-        req: Request<CheckpointRequest>,
-    ) -> Result<Response<CheckpointResponse>, Status> {
-        escape_proto::service::require_full(&req, "Checkpoint")?;
-        let core = Arc::clone(&self.core);
-        let r = tokio::task::spawn_blocking(move || core.checkpoint())
-            .await
-            .map_err(|e| Status::internal(format!("checkpoint task: {e}")))?;
-        match r {
-            Ok((path, items, bytes)) => Ok(Response::new(CheckpointResponse { path, items, bytes })),
-            Err(e) => Err(Status::failed_precondition(e)),
-        }
-    }
 }

@@ -19,9 +19,15 @@
 //! evicted early, counted in [`Table::evicted_early`]. Checkpoints and the write-ahead log
 //! keep whole records, so their formats do not depend on the sharing.
 
+pub use crate::codec::{decode_record, encode_record, record_size};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::io::{Read, Write};
+
+mod store;
+mod sumtree;
+use store::{NO_OWNER, Obs, ObservationStore};
+use sumtree::SumTree;
 
 /// Length of the target encoding.
 pub const TARGET_LEN: usize = escape_sim::observation::TARGET_LEN;
@@ -68,48 +74,6 @@ pub struct Columns {
     pub probability: Vec<f64>,
 }
 
-/// A sum tree over `n` leaves: O(log n) update and proportional search.
-#[derive(Debug, Clone)]
-struct SumTree {
-    leaves: usize,
-    tree: Vec<f64>,
-}
-
-impl SumTree {
-    fn new(n: usize) -> Self {
-        let leaves = n.next_power_of_two();
-        Self { leaves, tree: vec![0.0; 2 * leaves] }
-    }
-    fn set(&mut self, i: usize, v: f64) {
-        let mut j = i + self.leaves;
-        self.tree[j] = v;
-        while j > 1 {
-            j /= 2;
-            self.tree[j] = self.tree[2 * j] + self.tree[2 * j + 1];
-        }
-    }
-    fn get(&self, i: usize) -> f64 {
-        self.tree[i + self.leaves]
-    }
-    fn total(&self) -> f64 {
-        self.tree[1]
-    }
-    /// The leaf where the running sum passes `u` (0 <= u < total).
-    fn find(&self, mut u: f64) -> usize {
-        let mut j = 1;
-        while j < self.leaves {
-            let left = self.tree[2 * j];
-            if u < left || self.tree[2 * j + 1] <= 0.0 {
-                j *= 2;
-            } else {
-                u -= left;
-                j = 2 * j + 1;
-            }
-        }
-        j - self.leaves
-    }
-}
-
 /// How items are drawn.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Sampler {
@@ -135,126 +99,6 @@ pub enum TableError {
     Mismatch { what: &'static str, found: u64, want: u64 },
     #[error(transparent)]
     Io(#[from] std::io::Error),
-}
-
-/// No transition references this observation slot.
-const NO_OWNER: u64 = u64::MAX;
-
-/// How many recent next observations are remembered as candidates for sharing (a few
-/// batches of every environment of every actor).
-const RECENT: usize = 65_536;
-
-/// Observations, each stored once, in a ring of slots.
-struct ObservationStore {
-    layout: Layout,
-    slots: usize,
-    lidar: Vec<u8>,
-    target: Vec<f32>,
-    mask: Vec<u8>,
-    /// Allocations ever made; allocation `n` is in slot `n % slots`.
-    allocated: u64,
-    /// Per slot: the newest key of a transition that refers to it.
-    owner: Vec<u64>,
-    /// Recently stored next observations: checksum -> allocation.
-    recent: std::collections::HashMap<u32, u64>,
-    order: std::collections::VecDeque<(u32, u64)>,
-}
-
-/// An observation as a transition carries it.
-#[derive(Clone, Copy)]
-struct Obs<'a> {
-    lidar: &'a [u8],
-    target: &'a [f32],
-    mask: &'a [u8],
-}
-
-impl Obs<'_> {
-    fn checksum(&self) -> u32 {
-        let mut c = crc32c::crc32c(self.lidar);
-        for x in self.target {
-            c = crc32c::crc32c_append(c, &x.to_le_bytes());
-        }
-        crc32c::crc32c_append(c, self.mask)
-    }
-    fn same(&self, o: &Obs) -> bool {
-        self.lidar == o.lidar
-            && self.mask == o.mask
-            && self.target.iter().zip(o.target).all(|(a, b)| a.to_bits() == b.to_bits())
-    }
-}
-
-impl ObservationStore {
-    /// Slots for a table of `capacity` transitions: two per transition for small tables
-    /// (sharing never needed), else capacity + 1/16 + 1024.
-    fn slots_for(capacity: usize) -> usize {
-        (2 * capacity).min(capacity + capacity / 16 + 1024)
-    }
-
-    fn new(layout: Layout, capacity: usize) -> Self {
-        let slots = Self::slots_for(capacity);
-        Self {
-            layout,
-            slots,
-            lidar: vec![0; slots * 2 * layout.beams],
-            target: vec![0.0; slots * TARGET_LEN],
-            mask: vec![0; slots * layout.actions],
-            allocated: 0,
-            owner: vec![NO_OWNER; slots],
-            recent: std::collections::HashMap::new(),
-            order: std::collections::VecDeque::new(),
-        }
-    }
-
-    fn get(&self, i: usize) -> Obs<'_> {
-        let (b, a) = (self.layout.beams, self.layout.actions);
-        Obs {
-            lidar: &self.lidar[i * 2 * b..(i + 1) * 2 * b],
-            target: &self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN],
-            mask: &self.mask[i * a..(i + 1) * a],
-        }
-    }
-
-    /// The slot of a recently stored next observation equal to `o`, if it is still there
-    /// and survives the allocation after it.
-    fn find(&self, o: &Obs, sum: u32) -> Option<usize> {
-        let &n = self.recent.get(&sum)?;
-        if n + self.slots as u64 <= self.allocated {
-            return None;
-        }
-        let i = (n % self.slots as u64) as usize;
-        self.get(i).same(o).then_some(i)
-    }
-
-    /// Remembers slot allocation `n` (a next observation) as a candidate for sharing.
-    fn remember(&mut self, sum: u32, n: u64) {
-        self.recent.insert(sum, n);
-        self.order.push_back((sum, n));
-        if self.order.len() > RECENT
-            && let Some((s, old)) = self.order.pop_front()
-            && self.recent.get(&s) == Some(&old)
-        {
-            self.recent.remove(&s);
-        }
-    }
-
-    /// The slot the next allocation overwrites, and the newest key that still refers to it.
-    fn next_slot(&self) -> (usize, u64) {
-        let i = (self.allocated % self.slots as u64) as usize;
-        (i, self.owner[i])
-    }
-
-    /// Writes `o` into the next slot (its old transitions must be gone) for `key`.
-    fn write(&mut self, o: &Obs, key: u64) -> (usize, u64) {
-        let (b, a) = (self.layout.beams, self.layout.actions);
-        let (i, _) = self.next_slot();
-        self.lidar[i * 2 * b..(i + 1) * 2 * b].copy_from_slice(o.lidar);
-        self.target[i * TARGET_LEN..(i + 1) * TARGET_LEN].copy_from_slice(o.target);
-        self.mask[i * a..(i + 1) * a].copy_from_slice(o.mask);
-        self.owner[i] = key;
-        let n = self.allocated;
-        self.allocated += 1;
-        (i, n)
-    }
 }
 
 pub struct Table {
@@ -661,66 +505,6 @@ pub fn table_bytes(layout: Layout, capacity: usize) -> usize {
 
 /// The checkpoint format this build writes.
 pub const CHECKPOINT_FORMAT: u32 = 2;
-
-/// Bytes of one record in checkpoints and the write-ahead log.
-pub fn record_size(layout: Layout) -> usize {
-    2 * (2 * layout.beams + 4 * TARGET_LEN + layout.actions) + 1 + 4 + 1 + 8 + 4
-}
-
-/// One record, little-endian: lidar, next lidar (u16 each), target and next target (f32),
-/// mask and next mask (u8), action (u8), reward (f32), terminated (u8), weights version
-/// (u64), priority (f32).
-pub fn encode_record(r: &Record, buf: &mut Vec<u8>) {
-    buf.extend_from_slice(r.lidar_q16);
-    buf.extend_from_slice(r.next_lidar_q16);
-    for x in r.target.iter().chain(r.next_target) {
-        buf.extend_from_slice(&x.to_le_bytes());
-    }
-    buf.extend_from_slice(r.mask_q8);
-    buf.extend_from_slice(r.next_mask_q8);
-    buf.push(r.action);
-    buf.extend_from_slice(&r.reward.to_le_bytes());
-    buf.push(r.terminated as u8);
-    buf.extend_from_slice(&r.weights_version.to_le_bytes());
-    buf.extend_from_slice(&r.priority.to_le_bytes());
-}
-
-/// Decodes one record of [`record_size`] bytes and hands it to `f`.
-pub fn decode_record(buf: &[u8], layout: Layout, f: impl FnOnce(&Record)) {
-    let (b, a) = (layout.beams, layout.actions);
-    let mut at = 0;
-    let mut take = |len: usize| {
-        let s = &buf[at..at + len];
-        at += len;
-        s
-    };
-    let lidar = take(2 * b);
-    let next_lidar = take(2 * b);
-    let targets: Vec<f32> = take(8 * TARGET_LEN)
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-        .collect();
-    let mask = take(a);
-    let next_mask = take(a);
-    let action = take(1)[0];
-    let reward = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
-    let terminated = take(1)[0] != 0;
-    let version = u64::from_le_bytes(take(8).try_into().expect("8 bytes"));
-    let priority = f32::from_le_bytes(take(4).try_into().expect("4 bytes"));
-    f(&Record {
-        lidar_q16: lidar,
-        target: &targets[..TARGET_LEN],
-        mask_q8: mask,
-        action,
-        reward,
-        terminated,
-        next_lidar_q16: next_lidar,
-        next_target: &targets[TARGET_LEN..],
-        next_mask_q8: next_mask,
-        weights_version: version,
-        priority,
-    });
-}
 
 /// A writer that keeps the CRC32C of what went through it.
 struct Crc32cWriter<'a, W: Write> {

@@ -309,6 +309,7 @@ pub struct FamiliesConfig {
     pub ring: f64,
     pub mix: f64,
     pub partition: f64,
+    pub dining: f64,
 }
 
 impl Default for FamiliesConfig {
@@ -325,14 +326,15 @@ impl Default for FamiliesConfig {
             ring: 0.1,
             mix: 0.1,
             partition: 0.1,
+            dining: 0.1,
         }
     }
 }
 
 impl FamiliesConfig {
-    /// The weight of each training family, in [`crate::scenario::families::Family::TRAINING`] order.
-    pub fn weights(&self) -> [(crate::scenario::families::Family, f64); 8] {
-        use crate::scenario::families::Family::*;
+    /// The weight of each training family, in [`crate::scenario::family::Family::TRAINING`] order.
+    pub fn weights(&self) -> [(crate::scenario::family::Family, f64); 9] {
+        use crate::scenario::family::Family::*;
         [
             (Corridor, self.corridor),
             (Room, self.room),
@@ -342,6 +344,7 @@ impl FamiliesConfig {
             (Ring, self.ring),
             (Mix, self.mix),
             (Partition, self.partition),
+            (Dining, self.dining),
         ]
     }
 

@@ -267,7 +267,10 @@ impl Env {
     }
 
     fn sense(&mut self) {
-        let world = self.world.as_ref().expect("sense after reset");
+        // Before the first reset there is no world and nothing to sense.
+        let Some(world) = self.world.as_ref() else {
+            return;
+        };
         self.spec.lidar.scan(world, &self.pose, &mut self.rng, &mut self.scan);
         self.spec.mask_table.evaluate(&self.scan, &mut self.mask);
     }
@@ -278,13 +281,17 @@ impl Env {
         let max = cfg.lidar.range_max;
         let mut target = self.target;
         let o = &cfg.observation;
-        if o.target_noise_xy > 0.0 {
-            let n = Normal::new(0.0, o.target_noise_xy).expect("validated");
+        // (The config's validation keeps the sigmas finite and >= 0, so `Normal::new` holds.)
+        if o.target_noise_xy > 0.0
+            && let Ok(n) = Normal::new(0.0, o.target_noise_xy)
+        {
             target.x += n.sample(&mut self.rng);
             target.y += n.sample(&mut self.rng);
         }
-        if o.target_noise_theta > 0.0 {
-            target.theta += Normal::new(0.0, o.target_noise_theta).expect("validated").sample(&mut self.rng);
+        if o.target_noise_theta > 0.0
+            && let Ok(n) = Normal::new(0.0, o.target_noise_theta)
+        {
+            target.theta += n.sample(&mut self.rng);
         }
         Observation {
             lidar: self.scan.ranges.iter().map(|r| r / max).collect(),

@@ -33,6 +33,7 @@ pub mod laserscan;
 pub mod lidar;
 pub mod mask;
 pub mod observation;
+pub mod parallel;
 pub mod planning;
 pub mod reward;
 pub mod robot;

@@ -176,12 +176,13 @@ impl Lidar {
             return;
         }
         let (min, max) = (self.config.range_min, self.config.range_max);
-        let normal = Normal::new(0.0f32, sigma.max(0.0)).expect("sigma validated");
+        // None only for a NaN sigma, which the config's validation refuses.
+        let normal = Normal::new(0.0f32, sigma.max(0.0)).ok();
         for r in out.ranges.iter_mut() {
             if dropout > 0.0 && rng.random::<f32>() < dropout {
                 *r = max;
-            } else if sigma > 0.0 && *r < max {
-                *r = (*r + normal.sample(rng)).clamp(min, max);
+            } else if let Some(n) = normal.as_ref().filter(|_| sigma > 0.0 && *r < max) {
+                *r = (*r + n.sample(rng)).clamp(min, max);
             }
         }
     }

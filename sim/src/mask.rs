@@ -96,7 +96,7 @@ impl MaskTable {
         let mut thresholds = vec![0.0f32; na * nk * nb];
         let mut boundary = vec![0.0f32; nb];
         for a in 0..na {
-            let action = actions.get(a).expect("in range");
+            let Some(action) = actions.get(a) else { continue };
             boundary.iter_mut().for_each(|b| *b = 0.0);
             for k in 1..=nk {
                 let pose = actions.substep_pose(&Pose::default(), action, k);

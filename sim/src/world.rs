@@ -29,6 +29,20 @@ impl Obstacle {
         Obstacle::Disc { center: center.into(), radius }
     }
 
+    /// The same obstacle moved by `by`.
+    pub fn translated(&self, by: Vec2) -> Self {
+        let add = |p: [f32; 2]| (Vec2::from(p) + by).into();
+        match self {
+            Obstacle::Box { center, half_extents, angle } => {
+                Obstacle::Box { center: add(*center), half_extents: *half_extents, angle: *angle }
+            }
+            Obstacle::Disc { center, radius } => Obstacle::Disc { center: add(*center), radius: *radius },
+            Obstacle::Polygon { vertices } => {
+                Obstacle::Polygon { vertices: vertices.iter().map(|v| add(*v)).collect() }
+            }
+        }
+    }
+
     /// The obstacle's outline as counter-clockwise vertices (None for a disc).
     pub fn outline(&self) -> Option<Vec<Vec2>> {
         match self {
@@ -163,7 +177,7 @@ impl World {
                     if !vs.iter().all(|v| finite_all(v)) {
                         return Err(bad("polygon has a non-finite vertex".into()));
                     }
-                    let outline = o.outline().expect("polygon");
+                    let outline = o.outline().unwrap_or_default();
                     if polygon_area(&outline) <= 1e-9 {
                         return Err(bad("polygon has no area".into()));
                     }
@@ -212,8 +226,7 @@ impl World {
                     return Err(bad(format!("{} m across: at most {MAX_OBSTACLE_RADIUS} m", 2.0 * b.radius)));
                 }
             }
-            if let Some(outline) = o.outline() {
-                let b = bodies.last().expect("pushed above");
+            if let (Some(outline), Some(b)) = (o.outline(), bodies.last()) {
                 outlines.push((vertices.len() as u32, outline.len() as u32, b.centre, b.radius));
                 vertices.extend(outline);
             }

@@ -88,7 +88,7 @@ impl Tracker {
             remaining -= seg;
             at = end;
         }
-        *pts.last().expect("len >= 2")
+        pts.last().copied().unwrap_or(at)
     }
 
     /// Where to steer from `p`: the goal itself on the final approach (first: whether it is),

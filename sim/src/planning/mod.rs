@@ -100,7 +100,9 @@ fn astar_shortcut(
 ) -> Option<Path> {
     let mut points = grid.astar(start, goal, inflation)?.points;
     points[0] = start;
-    *points.last_mut().expect("a path has cells") = goal;
+    if let Some(last) = points.last_mut() {
+        *last = goal;
+    }
     Some(Path { points }.shortcut(grid, inflation))
 }
 

@@ -27,12 +27,11 @@
 use super::{Bounds, Scenario, Walk};
 use crate::actions::ActionSet;
 use crate::config::{ActionsConfig, RobotConfig, ScenarioConfig};
-use crate::geometry::{Pose, wrap_angle};
+use crate::geometry::Pose;
 use crate::robot::Footprint;
 use crate::world::{Obstacle, World};
 use glam::Vec2;
-use parry2d::query::intersection_test;
-use parry2d::shape::{Ball, Cuboid, Shape};
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f32::consts::{FRAC_PI_2, PI};
@@ -41,334 +40,9 @@ use std::f32::consts::{FRAC_PI_2, PI};
 /// metres (the action mask's default margin is 0.01 m).
 pub const MIN_CLEARANCE: f32 = 0.012;
 
-/// A family of scenes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Family {
-    Corridor,
-    Room,
-    Clutter,
-    Pocket,
-    DeadEnd,
-    Ring,
-    Mix,
-    Doorway,
-    Bed,
-    Dense,
-    /// Added after the others: the discriminants (which seed each family) stay as they were.
-    Partition,
-}
-
-impl Family {
-    /// The families `escape train` draws from.
-    pub const TRAINING: [Family; 8] = [
-        Family::Corridor,
-        Family::Room,
-        Family::Clutter,
-        Family::Pocket,
-        Family::DeadEnd,
-        Family::Ring,
-        Family::Mix,
-        Family::Partition,
-    ];
-    /// The out-of-distribution families: never in training.
-    pub const HELD_OUT: [Family; 3] = [Family::Doorway, Family::Bed, Family::Dense];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Family::Corridor => "corridor",
-            Family::Room => "room",
-            Family::Clutter => "clutter",
-            Family::Pocket => "pocket",
-            Family::DeadEnd => "deadend",
-            Family::Ring => "ring",
-            Family::Mix => "mix",
-            Family::Partition => "partition",
-            Family::Doorway => "doorway",
-            Family::Bed => "bed",
-            Family::Dense => "dense",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Family> {
-        Self::TRAINING.into_iter().chain(Self::HELD_OUT).find(|f| f.as_str().eq_ignore_ascii_case(s))
-    }
-
-    pub fn held_out(self) -> bool {
-        Self::HELD_OUT.contains(&self)
-    }
-}
-
-fn uniform(rng: &mut ChaCha8Rng, (a, b): (f32, f32)) -> f32 {
-    if b <= a {
-        return a;
-    }
-    rng.random_range(a..=b)
-}
-
-/// The walk being driven, with every sub-step pose.
-pub struct Walker<'a> {
-    actions: &'a ActionSet,
-    pose: Pose,
-    seq: Vec<u8>,
-    poses: Vec<Pose>,
-    substeps: Vec<Pose>,
-    /// Alternation state of the straight runs (L R R L L R R ...: no mean heading drift).
-    wiggle: u32,
-}
-
-impl<'a> Walker<'a> {
-    pub fn new(actions: &'a ActionSet, start: Pose) -> Self {
-        Self { actions, pose: start, seq: Vec::new(), poses: Vec::new(), substeps: vec![start], wiggle: 0 }
-    }
-
-    pub fn pose(&self) -> Pose {
-        self.pose
-    }
-
-    /// Drives action `a` for one whole interval.
-    pub fn push(&mut self, a: u8) {
-        let action = self.actions.get(a as usize).expect("an index of the action set");
-        let k = self.actions.substeps();
-        for j in 1..=k {
-            self.substeps.push(self.actions.substep_pose(&self.pose, action, j));
-        }
-        self.pose = self.actions.substep_pose(&self.pose, action, k);
-        self.poses.push(self.pose);
-        self.seq.push(a);
-    }
-
-    fn quad(&self) -> usize {
-        self.actions.len() / 4 - 1
-    }
-
-    /// Index of the arc of radius index `r`, turning left or right, forwards or in reverse.
-    fn arc_index(r: usize, left: bool, forward: bool) -> u8 {
-        (2 + 4 * r + if forward { 0 } else { 2 } + if left { 0 } else { 1 }) as u8
-    }
-
-    /// Rotates in place `n` intervals (left: counter-clockwise).
-    pub fn rotate(&mut self, n: usize, left: bool) {
-        for _ in 0..n {
-            self.push(if left { 0 } else { 1 });
-        }
-    }
-
-    /// Rotates in place until the heading is within half a rotation step of `heading`.
-    pub fn face(&mut self, heading: f32) {
-        let per = self.actions.get(0).map_or(0.5, |a| a.w.abs() * self.actions.dt());
-        for _ in 0..16 {
-            let err = wrap_angle(heading - self.pose.theta);
-            if err.abs() <= 0.5 * per {
-                break;
-            }
-            self.push(if err > 0.0 { 0 } else { 1 });
-        }
-    }
-
-    /// Drives nearly straight for at least `metres`, forwards or in reverse, on the
-    /// straightest arcs alternated so that the heading does not drift.
-    pub fn straight(&mut self, metres: f32, forward: bool) {
-        let r = self.quad();
-        let mut done = 0.0;
-        while done < metres {
-            let left = matches!(self.wiggle % 4, 0 | 3);
-            self.wiggle += 1;
-            let a = Self::arc_index(r, left, forward);
-            done += self.actions.get(a as usize).map_or(0.15, |x| x.v.abs() * self.actions.dt());
-            self.push(a);
-        }
-    }
-
-    /// `n` intervals of the arc of radius index `r`.
-    pub fn arc(&mut self, r: usize, n: usize, left: bool, forward: bool) {
-        for _ in 0..n {
-            self.push(Self::arc_index(r.min(self.quad()), left, forward));
-        }
-    }
-
-    /// A random drive onwards in the open, `metres` long in all, never turning more than
-    /// 100 degrees away from `away` (so that it does not fold back into a trap).
-    pub fn wander(&mut self, rng: &mut ChaCha8Rng, metres: f32, away: f32) {
-        let start_len = self.length();
-        let mut guard = 0;
-        while self.length() - start_len < metres && guard < 40 {
-            guard += 1;
-            let left_over = metres - (self.length() - start_len);
-            match rng.random_range(0..3) {
-                0 => {
-                    let h = away + uniform(rng, (-1.6, 1.6));
-                    self.face(h);
-                    self.straight(uniform(rng, (0.3, 2.0)).min(left_over.max(0.15)), true);
-                }
-                1 => {
-                    let r = self.quad().saturating_sub(rng.random_range(1..=4));
-                    let off = wrap_angle(self.pose.theta - away);
-                    let left = if off.abs() > 1.2 { off < 0.0 } else { rng.random::<bool>() };
-                    self.arc(r, rng.random_range(2..=6), left, true);
-                }
-                _ => self.straight(uniform(rng, (0.3, 1.5)).min(left_over.max(0.15)), true),
-            }
-        }
-    }
-
-    /// Driven length of the robot centre, metres.
-    pub fn length(&self) -> f32 {
-        self.substeps.windows(2).map(|w| (w[1].position() - w[0].position()).length()).sum()
-    }
-
-    /// Every sub-step pose from the start.
-    pub fn substeps(&self) -> &[Pose] {
-        &self.substeps
-    }
-
-    fn into_walk(self) -> (Walk, Vec<Pose>) {
-        (
-            Walk { actions: self.seq, poses: self.poses.iter().map(|p| [p.x, p.y, p.theta]).collect() },
-            self.substeps,
-        )
-    }
-}
-
-/// The swept footprint of the walk, grown by a clearance: what free obstacles keep out of.
-struct KeepOut {
-    rects: Vec<(parry2d::math::Pose, Cuboid, f32)>,
-}
-
-impl KeepOut {
-    fn new(poses: &[Pose], half: Vec2, clearance: f32) -> Self {
-        let h = half + Vec2::splat(clearance);
-        let shape = Cuboid::new(h);
-        Self { rects: poses.iter().step_by(2).map(|p| (p.to_parry(), shape, h.length())).collect() }
-    }
-
-    fn hit(&self, shape: &dyn Shape, pose: &parry2d::math::Pose) -> bool {
-        let radius = shape.compute_local_bounding_sphere().radius();
-        self.rects.iter().any(|(rp, rect, r)| {
-            let reach = r + radius;
-            rp.translation.distance_squared(pose.translation) <= reach * reach
-                && intersection_test(pose, shape, rp, rect).map_or(true, |i| i.intersecting)
-        })
-    }
-
-    fn admits(&self, o: &Obstacle) -> bool {
-        match o {
-            Obstacle::Box { center, half_extents, angle } => !self.hit(
-                &Cuboid::new(Vec2::from(*half_extents)),
-                &parry2d::math::Pose::new(Vec2::from(*center), *angle),
-            ),
-            Obstacle::Disc { center, radius } => {
-                !self.hit(&Ball::new(*radius), &parry2d::math::Pose::new(Vec2::from(*center), 0.0))
-            }
-            Obstacle::Polygon { .. } => true,
-        }
-    }
-}
-
-/// The pieces of one piece of furniture at `at` (its centre) turned by `angle`.
-fn furniture(rng: &mut ChaCha8Rng, at: Vec2, angle: f32, kind: u32) -> Vec<Obstacle> {
-    let rot = |p: Vec2| Pose::new(at.x, at.y, angle).transform_point(p);
-    let legs = |a: f32, b: f32, r: f32| -> Vec<Obstacle> {
-        [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
-            .iter()
-            .map(|(sx, sy)| Obstacle::disc(rot(Vec2::new(sx * a, sy * b)), r))
-            .collect()
-    };
-    match kind {
-        // A chair: four thin legs, sometimes a backrest.
-        0 => {
-            let a = 0.5 * uniform(rng, (0.38, 0.52));
-            let mut v = legs(a, a, uniform(rng, (0.012, 0.025)));
-            if rng.random_bool(0.4) {
-                v.push(Obstacle::rect(rot(Vec2::new(-a, 0.0)), Vec2::new(0.02, a), angle));
-            }
-            v
-        }
-        // A table: four legs, round or square.
-        1 => {
-            let (a, b) = (0.5 * uniform(rng, (0.7, 1.6)), 0.5 * uniform(rng, (0.6, 1.0)));
-            if rng.random_bool(0.5) {
-                legs(a, b, uniform(rng, (0.02, 0.04)))
-            } else {
-                let s = uniform(rng, (0.02, 0.035));
-                [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
-                    .iter()
-                    .map(|(sx, sy)| Obstacle::rect(rot(Vec2::new(sx * a, sy * b)), Vec2::splat(s), angle))
-                    .collect()
-            }
-        }
-        // A bed or a sofa seen from below the lidar's plane: a solid box.
-        2 => vec![Obstacle::rect(
-            at,
-            Vec2::new(0.5 * uniform(rng, (0.8, 2.0)), 0.5 * uniform(rng, (0.6, 1.6))),
-            angle,
-        )],
-        // A box or a bin.
-        3 => vec![Obstacle::rect(at, Vec2::new(uniform(rng, (0.05, 0.3)), uniform(rng, (0.05, 0.3))), angle)],
-        // A round thing: a bin, a plant pot, a pillar.
-        _ => vec![Obstacle::disc(at, uniform(rng, (0.03, 0.2)))],
-    }
-}
-
-/// The parts of a scene before the room walls.
-struct Draft {
-    walk: Walk,
-    substeps: Vec<Pose>,
-    obstacles: Vec<Obstacle>,
-    /// Extra room around the walk, metres.
-    margin: f32,
-}
-
-/// Scatters free obstacles around the walk: `n` pieces of furniture of the kinds `kinds`
-/// within `spread` of the walk's bounding box.
-fn scatter(
-    rng: &mut ChaCha8Rng,
-    keep: &KeepOut,
-    substeps: &[Pose],
-    spread: f32,
-    n: usize,
-    kinds: &[u32],
-    out: &mut Vec<Obstacle>,
-) {
-    let (lo, hi) = extent(substeps.iter().map(|p| p.position()));
-    let (lo, hi) = (lo - Vec2::splat(spread), hi + Vec2::splat(spread));
-    for _ in 0..n {
-        let at = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
-        let kind = kinds[rng.random_range(0..kinds.len())];
-        let angle = rng.random_range(-PI..PI);
-        for o in furniture(rng, at, angle, kind) {
-            if keep.admits(&o) {
-                out.push(o);
-            }
-        }
-    }
-}
-
-fn extent(points: impl Iterator<Item = Vec2>) -> (Vec2, Vec2) {
-    points.fold((Vec2::splat(f32::INFINITY), Vec2::splat(f32::NEG_INFINITY)), |(lo, hi), p| {
-        (lo.min(p), hi.max(p))
-    })
-}
-
-/// Ends a family's draft: free furniture (`count` pieces of `kinds`, kept out of the walk's
-/// sweep grown by a clearance drawn from `clear`) around the walk, and the room's margin
-/// drawn from `margin`.
-#[allow(clippy::too_many_arguments)]
-fn furnish(
-    rng: &mut ChaCha8Rng,
-    w: Walker,
-    half: Vec2,
-    mut obstacles: Vec<Obstacle>,
-    clear: (f32, f32),
-    count: std::ops::Range<usize>,
-    kinds: &[u32],
-    margin: (f32, f32),
-) -> Draft {
-    let keep = KeepOut::new(w.substeps(), half, uniform(rng, clear));
-    let n = rng.random_range(count);
-    scatter(rng, &keep, w.substeps(), 1.0, n, kinds, &mut obstacles);
-    let (walk, substeps) = w.into_walk();
-    Draft { walk, substeps, obstacles, margin: uniform(rng, margin) }
-}
+pub use super::family::Family;
+pub use super::walker::Walker;
+use super::walker::{Draft, KeepOut, extent, furnish, scatter, uniform};
 
 /// A U-shaped pocket around the start whose mouth of `width` faces `heading`; `inner` is the
 /// half size of its inside (square), `depth` the thickness of the mouth's jaws.
@@ -623,6 +297,94 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             }
             furnish(rng, w, half, obstacles, (0.05, 0.2), 1..6, &[0, 2, 3], (0.3, 1.0))
         }
+        Family::Dining => {
+            // Under a dining table with chairs pushed in around it (the kitchen of
+            // scenarios/rooms is one). The furniture goes first here, then the walk: of the
+            // robot's rotations in place followed by a straight run out (forwards or in
+            // reverse), in random order, the first that clears every leg is the escape — out
+            // past the end of the table, between two chairs, or under a chair between its
+            // legs — and the other sides stay a fence of legs with gaps narrower than the
+            // robot. A layout with no such way out is redrawn (the caller's next seed).
+            let (a, b) = (0.5 * uniform(rng, (0.8, 1.6)), 0.5 * uniform(rng, (0.6, 1.0)));
+            let (dx, dy) = ((a - 0.25).max(0.0), (b - 0.25).max(0.0));
+            // The table's pose in the start's frame (the start is the origin).
+            let table =
+                Pose::new(uniform(rng, (-dx, dx)), uniform(rng, (-dy, dy)), rng.random_range(-PI..PI));
+            let at = |x: f32, y: f32| table.transform_point(Vec2::new(x, y));
+            let square = rng.random_bool(0.5);
+            let leg = uniform(rng, (0.02, 0.035));
+            let mut layout = Vec::new();
+            for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+                let c = at(sx * a, sy * b);
+                layout.push(if square {
+                    Obstacle::rect(c, Vec2::splat(leg), table.theta)
+                } else {
+                    Obstacle::disc(c, leg)
+                });
+            }
+            // A chair of half size `s` centred at (x, y) of the table's frame, facing the
+            // table along `facing` (its backrest, when it has one, on the far side).
+            let chair =
+                |rng: &mut ChaCha8Rng, x: f32, y: f32, s: f32, facing: f32, out: &mut Vec<Obstacle>| {
+                    let r = uniform(rng, (0.012, 0.025));
+                    let c = Pose::new(x, y, facing);
+                    for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+                        let p = c.transform_point(Vec2::new(sx * s, sy * s));
+                        out.push(Obstacle::disc(at(p.x, p.y), r));
+                    }
+                    if rng.random_bool(0.4) {
+                        let p = c.transform_point(Vec2::new(-s, 0.0));
+                        out.push(Obstacle::rect(at(p.x, p.y), Vec2::new(0.02, s), table.theta + facing));
+                    }
+                };
+            // Along both long sides, pushed in so that the front legs stand near the edge.
+            for side in [-1.0f32, 1.0] {
+                let mut x = -a + uniform(rng, (-0.1, 0.15));
+                loop {
+                    let s = 0.5 * uniform(rng, (0.38, 0.5));
+                    if x + 2.0 * s > a + 0.15 {
+                        break;
+                    }
+                    if rng.random_bool(0.9) {
+                        let y = side * (b + uniform(rng, (0.0, s + 0.03)));
+                        chair(rng, x + s, y, s, if side > 0.0 { -FRAC_PI_2 } else { FRAC_PI_2 }, &mut layout);
+                    }
+                    x += 2.0 * s + uniform(rng, (0.04, 0.3));
+                }
+            }
+            // Often one at an end.
+            for end in [-1.0f32, 1.0] {
+                if rng.random_bool(0.4) {
+                    let s = 0.5 * uniform(rng, (0.38, 0.5));
+                    let x = end * (a + uniform(rng, (0.0, s + 0.03)));
+                    let y = uniform(rng, (-0.1, 0.1));
+                    chair(rng, x, y, s, if end > 0.0 { PI } else { 0.0 }, &mut layout);
+                }
+            }
+            let mut ways: Vec<(usize, bool, bool)> = (0..=6)
+                .flat_map(|n| [(n, true, true), (n, false, true), (n, true, false), (n, false, false)])
+                .collect();
+            ways.shuffle(rng);
+            let clear = uniform(rng, (0.015, 0.04));
+            let out_len = uniform(rng, (0.9, 1.6));
+            let found = ways.into_iter().find_map(|(n, left, forward)| {
+                let mut t = Walker::new(actions, start);
+                t.rotate(n, left);
+                t.straight(out_len, forward);
+                let keep = KeepOut::new(t.substeps(), half, clear);
+                layout.iter().all(|o| keep.admits(o)).then_some(t)
+            });
+            let Some(found) = found else {
+                return Draft { walk: Walk::default(), substeps: Vec::new(), obstacles, margin: 0.0 };
+            };
+            w = found;
+            obstacles.extend(layout);
+            let away = w.pose().theta;
+            let len = open_walk(rng).min(4.0);
+            w.wander(rng, len, away);
+            end_turn(rng, &mut w);
+            furnish(rng, w, half, obstacles, (0.05, 0.2), 1..5, &[0, 2, 3], (0.3, 1.0))
+        }
         Family::Corridor => unreachable!("the corridor family is the path-first generator"),
     }
 }
@@ -742,7 +504,7 @@ pub fn generate_family(
         return None;
     }
     let start = substeps[0];
-    let target = *substeps.last().expect("a walk has poses");
+    let target = *substeps.last()?;
     if (target.position() - start.position()).length() < 0.3 {
         return None;
     }
@@ -804,23 +566,15 @@ pub fn family_set(
     threads: usize,
 ) -> Vec<Scenario> {
     let Configs { robot, actions, scenarios: cfg } = configs;
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let slots = std::sync::Mutex::new(vec![None; count]);
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    if i >= count {
-                        break;
-                    }
-                    let s = family_member(family, set_seed, salt, i, robot, actions, cfg);
-                    slots.lock().expect("no panics under the lock")[i] = s;
-                }
-            });
-        }
-    });
-    slots.into_inner().expect("threads joined").into_iter().flatten().collect()
+    crate::parallel::ordered_map(
+        count,
+        threads,
+        || (),
+        |_, i| family_member(family, set_seed, salt, i, robot, actions, cfg),
+    )
+    .into_iter()
+    .flatten()
+    .collect()
 }
 
 /// The salt of the training pool and of the held-out suite: the two never share a seed.

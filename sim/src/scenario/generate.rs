@@ -132,8 +132,8 @@ fn random_walk(
         // the start heading so that the walk never folds back onto itself.
         let radius = straightest.saturating_sub(rng.random_range(2..=4));
         let mut left = rng.random::<bool>();
-        let a = actions.get(idx(radius, true) as usize).expect("index in range");
-        let per = a.w.abs() * actions.dt();
+        // (idx() names an arc of the set: radius <= the straightest.)
+        let per = actions.get(idx(radius, true) as usize).map_or(0.5, |a| a.w.abs() * actions.dt());
         let n = ((uniform(rng, (25.0, 80.0)).to_radians() / per).round() as usize).max(1);
         let turn = n as f32 * per;
         if (heading + if left { turn } else { -turn }).abs() > 100f32.to_radians() {
@@ -174,7 +174,7 @@ fn random_walk(
     let mut p = start;
     let mut s = 0.0;
     for &a in &seq {
-        let action = actions.get(a as usize).expect("index in range");
+        let Some(action) = actions.get(a as usize) else { continue };
         let ds = action.v.abs() * actions.dt() / k as f32;
         for j in 1..=k {
             let q = actions.substep_pose(&p, action, j);

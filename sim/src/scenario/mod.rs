@@ -35,9 +35,11 @@
 
 pub mod classify;
 pub mod families;
+pub mod family;
 pub mod generate;
 pub mod rosmap;
 pub mod sets;
+pub mod walker;
 
 use crate::geometry::Pose;
 use crate::robot::Footprint;

@@ -89,17 +89,19 @@ pub fn generate_member(
     cfg: &ScenarioConfig,
 ) -> Generated {
     let category = category_of(index, set.count(cfg));
-    let mut last = None;
-    for attempt in 0..cfg.max_attempts {
+    // The first attempt with the category's labels, else the last (at least one attempt,
+    // whatever the config says).
+    let attempts = cfg.max_attempts.max(1);
+    let mut attempt = 0;
+    loop {
         let seed = scenario_seed(cfg.seed, set, index, attempt);
         let mut scenario = super::generate::generate(category, seed, robot, actions, cfg);
         scenario.name = format!("{}-{index:04}-{}", set.as_str(), slug(category));
-        if Category::from_labels(&scenario.labels) == Some(category) {
-            return Generated { scenario, attempts: attempt + 1 };
+        attempt += 1;
+        if Category::from_labels(&scenario.labels) == Some(category) || attempt >= attempts {
+            return Generated { scenario, attempts: attempt };
         }
-        last = Some(scenario);
     }
-    Generated { scenario: last.expect("max_attempts >= 1"), attempts: cfg.max_attempts }
 }
 
 /// Generates a whole set on `threads` threads; `progress` is called with the number done.
@@ -113,26 +115,17 @@ pub fn generate_set(
     progress: &(dyn Fn(usize) + Sync),
 ) -> Vec<Generated> {
     let count = set.count(cfg);
-    let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let mut slots: Vec<Option<Generated>> = vec![None; count];
-    let results = std::sync::Mutex::new(&mut slots);
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= count {
-                        break;
-                    }
-                    let g = generate_member(set, i, robot, actions, cfg);
-                    results.lock().expect("no thread panics while holding the lock")[i] = Some(g);
-                    progress(done.fetch_add(1, Ordering::Relaxed) + 1);
-                }
-            });
-        }
-    });
-    slots.into_iter().map(|g| g.expect("every index generated")).collect()
+    crate::parallel::ordered_map(
+        count,
+        threads,
+        || (),
+        |_, i| {
+            let g = generate_member(set, i, robot, actions, cfg);
+            progress(done.fetch_add(1, Ordering::Relaxed) + 1);
+            g
+        },
+    )
 }
 
 /// Where scenario `s` of `set` goes under `dir`.

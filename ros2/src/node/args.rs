@@ -1,0 +1,119 @@
+//! `escape ros2`'s command line.
+
+use super::*;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct NodeArgs {
+    /// Actor weights (an `actor.weights` file or a run folder), reloaded when the file
+    /// changes. Default: the shipped checkpoint embedded in the binary, as `escape serve`.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Method the weights were trained with, when no run config.toml is beside them.
+    #[arg(long, default_value = "ours")]
+    pub method: escape_policy::Method,
+    /// `sample` draws from the policy (the mode that evaluates best), `greedy` takes its most
+    /// probable action — what `escape serve --mode` means.
+    #[arg(long, value_enum, default_value_t = ServeMode::Sample)]
+    pub mode: ServeMode,
+    /// Sampling temperature (as `escape serve --temperature`).
+    #[arg(long, default_value_t = escape_serve::DEFAULT_TEMPERATURE)]
+    pub temperature: f32,
+    /// A scan older than this (seconds since it was received) is stale: the node publishes a
+    /// zero Twist until a fresh one comes.
+    #[arg(long, default_value_t = 1.0)]
+    pub scan_timeout: f64,
+    /// Odometry older than this (seconds since received) is stale (zero Twist).
+    #[arg(long, default_value_t = 1.0)]
+    pub odom_timeout: f64,
+    /// Simulated time (ROS's use_sim_time): the clock is the scans' header stamps. The node
+    /// acts on each scan stamped at least one control interval after the last one it acted
+    /// on, once odometry of that stamp (or later) has come, instead of on a wall-clock timer;
+    /// nothing is stale. What `escape ros2 sim` drives.
+    #[arg(long)]
+    pub use_sim_time: bool,
+    /// The node's name on the ROS graph.
+    #[arg(long, default_value = "escape")]
+    pub node_name: String,
+    /// Seconds between checks of the weights file for a newer version (0 = never).
+    #[arg(long, default_value_t = 2.0)]
+    pub reload_every: f64,
+    /// Publish the current command again this many times a second between decisions (0 =
+    /// once per control interval), for base drivers that stop when no command has come for
+    /// less than the interval (0.5 s). The status stays once per interval. Wall clock only.
+    #[arg(long, default_value_t = 0.0)]
+    pub repeat_hz: f64,
+    /// Serve Prometheus metrics on this address (GET /metrics).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Once the policy has reached the goal's position, turn in place (masked, so safely)
+    /// until the heading is within this many radians of the goal's yaw (Nav2's default
+    /// yaw_goal_tolerance is 0.25).
+    #[arg(long, default_value_t = 0.25)]
+    pub yaw_goal_tolerance: f64,
+    /// Ignore the goal's yaw: the goal is reached when its position is (the status says so).
+    #[arg(long)]
+    pub ignore_goal_yaw: bool,
+    /// The goal's position is reached within this distance, metres; 0 = when the robot's
+    /// footprint covers the goal's with IoU >= reward.success_iou (the simulator's success,
+    /// about 0.09 m at the goal's heading).
+    #[arg(long, default_value_t = 0.0)]
+    pub xy_goal_tolerance: f64,
+    #[command(flatten)]
+    pub safety: escape_serve::SafetyArgs,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+impl NodeArgs {
+    /// Applies `--ros-args` (remaps and parameters) and checks the values.
+    pub fn resolve(mut self) -> Result<Self> {
+        for (name, value) in self.bus.apply_ros_args()? {
+            match name.as_str() {
+                "use_sim_time" => self.use_sim_time = param(&name, &value)?,
+                "scan_timeout" => self.scan_timeout = param(&name, &value)?,
+                "odom_timeout" => self.odom_timeout = param(&name, &value)?,
+                "temperature" => self.temperature = param(&name, &value)?,
+                "repeat_hz" => self.repeat_hz = param(&name, &value)?,
+                "hold_latency" => self.safety.hold_latency = param(&name, &value)?,
+                "yaw_goal_tolerance" => self.yaw_goal_tolerance = param(&name, &value)?,
+                "xy_goal_tolerance" => self.xy_goal_tolerance = param(&name, &value)?,
+                "ignore_goal_yaw" => self.ignore_goal_yaw = param(&name, &value)?,
+                "min_valid_fraction" => self.safety.min_valid_fraction = param(&name, &value)?,
+                "min_beams" => self.safety.min_beams = param(&name, &value)?,
+                "checkpoint" => self.checkpoint = Some(PathBuf::from(value)),
+                "mode" => {
+                    self.mode = <ServeMode as clap::ValueEnum>::from_str(&value, true)
+                        .map_err(|e| anyhow::anyhow!("--ros-args -p mode:={value}: {e}"))?
+                }
+                _ => bail!(
+                    "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
+                     odom_timeout, temperature, repeat_hz, hold_latency, min_valid_fraction, min_beams, \
+                     yaw_goal_tolerance, xy_goal_tolerance, ignore_goal_yaw, checkpoint, \
+                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos)"
+                ),
+            }
+        }
+        if !(self.repeat_hz.is_finite() && (0.0..=1000.0).contains(&self.repeat_hz)) {
+            bail!("--repeat-hz {}: must be from 0 (off) to 1000", self.repeat_hz);
+        }
+        if self.repeat_hz > 0.0 && self.use_sim_time {
+            bail!("--repeat-hz is for the wall clock: with --use-sim-time the node answers each scan once");
+        }
+        if !(self.yaw_goal_tolerance.is_finite() && self.yaw_goal_tolerance > 0.0) {
+            bail!("--yaw-goal-tolerance {}: must be a positive number of radians", self.yaw_goal_tolerance);
+        }
+        if !(self.xy_goal_tolerance.is_finite() && self.xy_goal_tolerance >= 0.0) {
+            bail!(
+                "--xy-goal-tolerance {}: must be 0 (the footprint rule) or a positive distance",
+                self.xy_goal_tolerance
+            );
+        }
+        self.safety.validate()?;
+        for (flag, v) in [("--scan-timeout", self.scan_timeout), ("--odom-timeout", self.odom_timeout)] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{flag} {v}: must be a positive number of seconds");
+            }
+        }
+        Ok(self)
+    }
+}

@@ -1,0 +1,96 @@
+//! The names of the scene families, and nothing else: this module imports nothing of the
+//! crate, so the config (which weighs the families) and the generators (which build them)
+//! both depend on it without an import circle.
+//!
+//! The discriminants are explicit because they seed the scenes: scene `i` of a family is
+//! drawn from a seed mixed with `family as u64` ([`super::families::family_member`]), so a
+//! family's number must never change, and a new family takes the next free one.
+
+/// A family of scenes (docs/SCENARIOS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum Family {
+    Corridor = 0,
+    Room = 1,
+    Clutter = 2,
+    Pocket = 3,
+    DeadEnd = 4,
+    Ring = 5,
+    Mix = 6,
+    Doorway = 7,
+    Bed = 8,
+    Dense = 9,
+    Partition = 10,
+    /// A dining table with chairs pushed in around it, the start under the table or a chair.
+    Dining = 11,
+}
+
+impl Family {
+    /// The families `escape train` draws from.
+    pub const TRAINING: [Family; 9] = [
+        Family::Corridor,
+        Family::Room,
+        Family::Clutter,
+        Family::Pocket,
+        Family::DeadEnd,
+        Family::Ring,
+        Family::Mix,
+        Family::Partition,
+        Family::Dining,
+    ];
+    /// The out-of-distribution families: never in training.
+    pub const HELD_OUT: [Family; 3] = [Family::Doorway, Family::Bed, Family::Dense];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Family::Corridor => "corridor",
+            Family::Room => "room",
+            Family::Clutter => "clutter",
+            Family::Pocket => "pocket",
+            Family::DeadEnd => "deadend",
+            Family::Ring => "ring",
+            Family::Mix => "mix",
+            Family::Partition => "partition",
+            Family::Doorway => "doorway",
+            Family::Bed => "bed",
+            Family::Dense => "dense",
+            Family::Dining => "dining",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Family> {
+        Self::TRAINING.into_iter().chain(Self::HELD_OUT).find(|f| f.as_str().eq_ignore_ascii_case(s))
+    }
+
+    pub fn held_out(self) -> bool {
+        Self::HELD_OUT.contains(&self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Family;
+
+    #[test]
+    fn discriminants_are_the_seeds_of_old_scenes() {
+        // Changing one of these changes every scene of that family (and the suite).
+        let want = [
+            (Family::Corridor, 0),
+            (Family::Room, 1),
+            (Family::Clutter, 2),
+            (Family::Pocket, 3),
+            (Family::DeadEnd, 4),
+            (Family::Ring, 5),
+            (Family::Mix, 6),
+            (Family::Doorway, 7),
+            (Family::Bed, 8),
+            (Family::Dense, 9),
+            (Family::Partition, 10),
+            (Family::Dining, 11),
+        ];
+        for (f, n) in want {
+            assert_eq!(f as u64, n, "{f:?}");
+            assert_eq!(Family::parse(f.as_str()), Some(f));
+        }
+    }
+}
