@@ -24,14 +24,21 @@ def main() -> None:
     ent = [float(r["entropy"]) for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     axes[0].plot(t, succ, label="training episodes (last 200)")
-    # The periodic test-set evaluations (greedy), when eval.csv sits beside the curve.
+    # The periodic evaluations, when eval.csv sits beside the curve: today's layout
+    # (trained_seconds, set, mode, success, spl) or the old test-set one (seconds, total).
     evals = os.path.join(os.path.dirname(path), "eval.csv")
     if os.path.exists(evals):
         rows_e = list(csv.DictReader(open(evals)))
-        te = [float(r["seconds"]) / 60 for r in rows_e]
-        for key, style in [("simple", "^"), ("N", "s"), ("total", "o")]:
-            if rows_e and key in rows_e[0]:
-                axes[0].plot(te, [float(r[key]) for r in rows_e], style + "--", label=f"test set {key}, greedy")
+        if rows_e and "trained_seconds" in rows_e[0]:
+            te = [float(r["trained_seconds"]) / 60 for r in rows_e]
+            what = f"{os.path.basename(rows_e[0]['set'])}, {rows_e[0]['mode']}"
+            axes[0].plot(te, [float(r["success"]) for r in rows_e], "o--", label=f"eval success ({what})")
+            axes[0].plot(te, [float(r["spl"]) for r in rows_e], "s:", label=f"eval SPL ({what})")
+        else:
+            te = [float(r["seconds"]) / 60 for r in rows_e]
+            for key, style in [("simple", "^"), ("N", "s"), ("total", "o")]:
+                if rows_e and key in rows_e[0]:
+                    axes[0].plot(te, [float(r[key]) for r in rows_e], style + "--", label=f"test set {key}, greedy")
         axes[0].legend(fontsize=7, loc="lower right")
     axes[0].set_xlabel("wall clock (min)")
     axes[0].set_ylabel("success, last 200 training episodes")

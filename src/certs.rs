@@ -54,7 +54,7 @@ fn params(names: Vec<String>, cn: &str, days: u32) -> Result<CertificateParams> 
 /// Writes `dir/name`, durably: keys and tokens for the owner only from the first byte.
 fn write(dir: &Path, name: &str, text: &str, secret: bool) -> Result<()> {
     let path = dir.join(name);
-    let write = if secret { escape_sim::scenario::write_secret } else { escape_sim::scenario::write_durable };
+    let write = if secret { escape_sim::files::write_secret } else { escape_sim::files::write_atomic };
     write(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 

@@ -256,7 +256,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         config.scenarios.seed,
         (per_category, eps.len()),
     );
-    escape_sim::scenario::write_atomic(&args.json, (serde_json::to_string_pretty(&json)? + "\n").as_bytes())
+    escape_sim::files::write_atomic(&args.json, (serde_json::to_string_pretty(&json)? + "\n").as_bytes())
         .with_context(|| format!("writing {}", args.json.display()))?;
     eprintln!("wrote {}", args.json.display());
     Ok(ExitCode::SUCCESS)

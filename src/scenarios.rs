@@ -137,7 +137,7 @@ fn write_families(
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let configs =
             Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios };
-        let scenes = family_set(*f, config.families.seed, salt, count, configs, threads);
+        let scenes = family_set(*f, config.families.seed, salt, count, configs, threads)?;
         for s in &scenes {
             s.save(&dir.join(format!("{}.json", s.name)))?;
         }
@@ -341,7 +341,7 @@ fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result
         manifest.insert(set.as_str().into(), st.manifest(count));
     }
     let text = serde_json::to_string_pretty(&serde_json::Value::Object(manifest))? + "\n";
-    escape_sim::scenario::write_atomic(&out.join("manifest.json"), text.as_bytes())?;
+    escape_sim::files::write_atomic(&out.join("manifest.json"), text.as_bytes())?;
     if failures > 0 {
         bail!("{failures} scenario(s) did not reach their category's labels within scenarios.max_attempts");
     }

@@ -25,6 +25,9 @@ use std::time::Duration;
 use std::time::Instant;
 use tokio::net::TcpListener;
 
+mod periodic;
+use periodic::{EvalPoint, PeriodicEval, signal_stop};
+
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
     /// Method: ours (mask + guide), sac-am (mask only), sac-hy (guide only), sac (neither),
@@ -56,23 +59,23 @@ pub struct TrainArgs {
     /// Stop after this many learner updates in all (0 = no limit).
     #[arg(long, default_value_t = 0)]
     pub max_updates: u64,
-    /// Evaluate the newest weights greedily every this many minutes (0 = never), on
-    /// --eval-per-category episodes per category of the test set; written to eval.csv.
+    /// Evaluate the newest weights every this many minutes of training (0 = never), on
+    /// --eval-per-category episodes per group of the test set (or of --eval-scenarios),
+    /// greedy unless --eval-temperature; a row of eval.csv each (every method, every loop).
     #[arg(long, default_value_t = 10.0)]
     pub eval_every: f64,
     #[arg(long, default_value_t = 10)]
     pub eval_per_category: usize,
     /// Evaluate periodically on the scenario files under DIR (e.g. the suite of `escape
-    /// scenarios suite`), --eval-per-category episodes per family, instead of the test set
-    /// (--method ppo).
+    /// scenarios suite`), --eval-per-category episodes per family, instead of the test set.
     #[arg(long, value_name = "DIR")]
     pub eval_scenarios: Option<PathBuf>,
     /// The periodic evaluation samples at this temperature (1 = the policy itself, the
-    /// served mode of a PPO policy); 0 = greedy (--method ppo).
+    /// served mode); 0 = greedy.
     #[arg(long, default_value_t = 0.0)]
     pub eval_temperature: f32,
     /// Time to quality: stop when a periodic evaluation reaches SUCCESS (and SPL, when
-    /// given), and print the minutes it took (--method ppo).
+    /// given), and print the minutes it took (the time to quality of BENCHMARKS.md).
     #[arg(long, value_name = "SUCCESS[,SPL]", value_delimiter = ',', num_args = 1..=2)]
     pub stop_at: Vec<f64>,
     /// Start the actor from these weights (fine-tuning; its critic first learns alone for
@@ -122,50 +125,6 @@ impl TrainArgs {
                 )
             })
         })
-    }
-}
-
-/// One periodic evaluation of a training run: the set, the mode and the episodes per group.
-struct PeriodicEval {
-    dir: Option<PathBuf>,
-    per_group: usize,
-    temperature: Option<f32>,
-}
-
-impl PeriodicEval {
-    fn of(args: &TrainArgs) -> Result<Self> {
-        let t = args.eval_temperature;
-        if !(t.is_finite() && t >= 0.0) {
-            bail!("--eval-temperature {t}: must be 0 (greedy) or above");
-        }
-        if args.eval_per_category == 0 {
-            bail!("--eval-per-category must be at least 1");
-        }
-        if let Some(d) = &args.eval_scenarios
-            && !d.exists()
-        {
-            bail!(
-                "--eval-scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
-                d.display()
-            );
-        }
-        if let Some(bad) = args.stop_at.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
-            bail!("--stop-at {bad}: success and SPL are between 0 and 1");
-        }
-        Ok(Self {
-            dir: args.eval_scenarios.clone(),
-            per_group: args.eval_per_category,
-            temperature: (t > 0.0).then_some(t),
-        })
-    }
-
-    fn describe(&self) -> String {
-        format!(
-            "{} ({}/group, {})",
-            self.dir.as_ref().map_or("the test set".into(), |d| d.display().to_string()),
-            self.per_group,
-            self.temperature.map_or("greedy".into(), |t| format!("sampled at T = {t}"))
-        )
     }
 }
 
@@ -232,12 +191,11 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     } else {
         std::fs::OpenOptions::new().append(true).open(&curve_path)?
     };
-    let eval_path = args.out.join("eval.csv");
     let start = Instant::now();
     let limit = args.minutes * 60.0;
     let save = |runner: &PpoRunner, trained: f64| -> Result<()> {
         let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
-        escape_sim::scenario::write_atomic(&weights, &w)?;
+        escape_sim::files::write_atomic(&weights, &w)?;
         let counters: Counters = [
             ("env_steps".to_string(), runner.pool.env_steps),
             ("episodes".to_string(), runner.pool.episodes),
@@ -245,7 +203,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         ]
         .into_iter()
         .collect();
-        escape_sim::scenario::write_atomic(&ckpt, &runner.ppo.encode_checkpoint(&counters)?)?;
+        escape_sim::files::write_atomic(&ckpt, &runner.ppo.encode_checkpoint(&counters)?)?;
         Ok(())
     };
     if args.eval_every > 0.0 || !args.stop_at.is_empty() {
@@ -254,10 +212,15 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     let (mut last_save, mut last_eval, mut paused) = (0.0f64, 0.0f64, 0.0f64);
     let mut reached = None;
     let mut rollouts = 0u64;
+    let stop = signal_stop();
     loop {
         // Minutes of training in all, the pauses for evaluation left out.
         let elapsed = start.elapsed().as_secs_f64();
         let trained = trained_s + elapsed - paused;
+        if stop.is_triggered() {
+            eprintln!("escape train: stopping on a signal (the weights and ppo.ckpt are written now)");
+            break;
+        }
         if elapsed >= limit
             || (args.env_steps > 0 && runner.pool.env_steps >= args.env_steps)
             || (args.max_updates > 0 && runner.ppo.updates >= args.max_updates)
@@ -265,7 +228,8 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             break;
         }
         // The weights and the checkpoint, every learner.checkpoint_every_s: a long PPO run
-        // can be evaluated while it trains, and a stop loses at most one interval.
+        // can be evaluated while it trains, and a crash loses at most one interval (a
+        // signal, none: the loop stops and saves).
         if elapsed - last_save >= config.learner.checkpoint_every_s.max(1) as f64 {
             last_save = elapsed;
             save(&runner, trained)?;
@@ -275,51 +239,15 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             let t = Instant::now();
             let w =
                 encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
-            let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-            let q = escape_eval::policy::eval_set(
-                config,
-                &policy,
-                &w,
-                eval.dir.as_deref(),
-                eval.per_group,
-                eval.temperature,
-                threads,
-            )?;
+            let at = EvalPoint {
+                trained_s: trained,
+                env_steps: runner.pool.env_steps,
+                updates: runner.ppo.updates,
+            };
+            let (q, done) = eval.run(config, &policy, &w, &args.out, at)?;
             paused += t.elapsed().as_secs_f64();
-            let spl = q.spl.unwrap_or(f64::NAN);
-            eprintln!(
-                "[{elapsed:>6.0} s] eval of v{} on {}: success {:.3}, SPL {spl:.3} ({} episodes in {:.0} s; {})",
-                q.version,
-                eval.describe(),
-                q.success,
-                q.episodes,
-                t.elapsed().as_secs_f64(),
-                q.groups.iter().map(|(g, r)| format!("{g} {r:.2}")).collect::<Vec<_>>().join(", ")
-            );
-            let new = !eval_path.exists();
-            let mut f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&eval_path)
-                .with_context(|| format!("opening {}", eval_path.display()))?;
-            if new {
-                writeln!(f, "trained_seconds,env_steps,updates,set,mode,episodes,success,spl,groups")?;
-            }
-            writeln!(
-                f,
-                "{trained:.1},{},{},{},{},{},{:.4},{spl:.4},{}",
-                runner.pool.env_steps,
-                runner.ppo.updates,
-                eval.dir.as_ref().map_or("test".into(), |d| d.display().to_string()),
-                eval.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
-                q.episodes,
-                q.success,
-                q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
-            )?;
-            let goal_success = args.stop_at.first().copied();
-            let goal_spl = args.stop_at.get(1).copied();
-            if goal_success.is_some_and(|g| q.success >= g) && goal_spl.is_none_or(|g| spl >= g) {
-                reached = Some((trained, q.success, spl));
+            if done {
+                reached = Some((trained, q.success, q.spl.unwrap_or(f64::NAN)));
                 break;
             }
         }
@@ -366,20 +294,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         weights.display(),
         ckpt.display()
     );
-    match reached {
-        Some((t, success, spl)) => eprintln!(
-            "time to quality: success {success:.3} and SPL {spl:.3} on {} after {:.1} min of training ({} env steps)",
-            eval.describe(),
-            t / 60.0,
-            runner.pool.env_steps
-        ),
-        None if !args.stop_at.is_empty() => eprintln!(
-            "time to quality: --stop-at {:?} not reached in {:.1} min of training",
-            args.stop_at,
-            trained / 60.0
-        ),
-        None => {}
-    }
+    eval.report(reached, trained, runner.pool.env_steps);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -391,16 +306,11 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     if envs == 0 {
         bail!("--envs must be at least 1");
     }
-    if !args.method.on_policy() {
-        let ppo_only = [
-            (args.init_weights.is_some(), "--init-weights"),
-            (args.eval_scenarios.is_some(), "--eval-scenarios"),
-            (!args.stop_at.is_empty(), "--stop-at"),
-            (args.eval_temperature != 0.0, "--eval-temperature"),
-        ];
-        if let Some((_, flag)) = ppo_only.iter().find(|(given, _)| *given) {
-            bail!("{flag} works with --method ppo only (method {} here)", args.method);
-        }
+    if !args.method.on_policy() && args.init_weights.is_some() {
+        bail!(
+            "--init-weights works with --method ppo only (method {} here; a SAC run resumes from its learner.ckpt)",
+            args.method
+        );
     }
     if !args.in_process && !args.method.on_policy() {
         escape_config::policy_for(config, args.method)?;
@@ -418,17 +328,34 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         t0.elapsed().as_secs_f64(),
         args.out.display()
     );
-    std::fs::write(args.out.join("config.toml"), config.run_toml(args.method.name(), policy.clone()))?;
+    escape_sim::files::write_atomic(
+        &args.out.join("config.toml"),
+        config.run_toml(args.method.name(), policy.clone()).as_bytes(),
+    )?;
     if args.method.on_policy() {
         return run_ppo(args, config, policy, &tasks);
     }
-    let mut trainer = SacTrainer::new(config, policy, args.method.guided(), envs, args.seed)?;
-    trainer.learner.max_skipped_in_a_row = config.learner.max_skipped_updates;
-    let mut curve = std::fs::File::create(args.out.join("curve.csv"))?;
-    writeln!(
-        curve,
-        "seconds,env_steps,updates,episodes,success_recent,alpha,entropy,critic_loss,guided_fraction"
-    )?;
+    let (mut trainer, mark, resumed) =
+        SacTrainer::open(config, policy, args.method.guided(), envs, args.seed, &args.out)?;
+    if resumed {
+        eprintln!(
+            "escape train: resuming {} at update {} (weights v{}), {} env steps; the in-memory replay fills again first",
+            args.out.join("learner.ckpt").display(),
+            trainer.learner.sac.updates,
+            trainer.learner.version(),
+            trainer.pool.env_steps
+        );
+    }
+    let mark = std::cell::RefCell::new(mark);
+    let curve_path = args.out.join("curve.csv");
+    let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
+    if !resumed || curve.metadata()?.len() == 0 {
+        curve.set_len(0)?;
+        writeln!(
+            curve,
+            "seconds,env_steps,updates,episodes,success_recent,alpha,entropy,critic_loss,guided_fraction"
+        )?;
+    }
     let start = Instant::now();
     let limit = args.minutes * 60.0;
     let (mut last_print, mut last_ckpt) = (0.0f64, 0.0f64);
@@ -438,13 +365,38 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         let counters =
             Counters::from([("env_steps".into(), t.pool.env_steps), ("episodes".into(), t.pool.episodes)]);
         match t.learner.weights()? {
-            Some(w) => t.learner.save(&ckpt, &weights, &counters, &w),
+            Some(w) => {
+                // The mark covers a version before any file holds it, as the services' learner.
+                mark.borrow_mut().cover(w.version)?;
+                t.learner.save(&ckpt, &weights, &counters, &w)
+            }
             None => bail!("the learner's weights are not finite: nothing written"),
         }
     };
+    let eval = PeriodicEval::of(args)?;
+    let (mut last_eval, mut paused, mut reached) = (0.0f64, 0.0f64, None);
+    let stop = signal_stop();
     loop {
         let elapsed = start.elapsed().as_secs_f64();
         let updates = trainer.learner.sac.updates;
+        if args.eval_every > 0.0 && elapsed - last_eval >= args.eval_every * 60.0 && updates > 0 {
+            last_eval = elapsed;
+            let t = Instant::now();
+            if let Some(w) = trainer.learner.weights()? {
+                let at =
+                    EvalPoint { trained_s: elapsed - paused, env_steps: trainer.pool.env_steps, updates };
+                let (q, done) = eval.run(config, &trainer.learner.sac.config, &w.data, &args.out, at)?;
+                if done {
+                    reached = Some((elapsed - paused, q.success, q.spl.unwrap_or(f64::NAN)));
+                    break;
+                }
+            }
+            paused += t.elapsed().as_secs_f64();
+        }
+        if stop.is_triggered() {
+            eprintln!("escape train: stopping on a signal (the checkpoint is written now)");
+            break;
+        }
         if elapsed >= limit
             || (args.env_steps > 0 && trainer.pool.env_steps >= args.env_steps)
             || (args.max_updates > 0 && updates >= args.max_updates)
@@ -499,6 +451,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         trainer.pool.recent.success_rate(),
         ckpt.display()
     );
+    eval.report(reached, start.elapsed().as_secs_f64() - paused, trainer.pool.env_steps);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -513,7 +466,10 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
     }
     std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
     let policy = escape_config::policy_for(config, plan.method)?;
-    std::fs::write(plan.out.join("config.toml"), config.run_toml(plan.method.name(), policy))?;
+    escape_sim::files::write_atomic(
+        &plan.out.join("config.toml"),
+        config.run_toml(plan.method.name(), policy).as_bytes(),
+    )?;
     let t0 = Instant::now();
     let tasks = Arc::new(escape_actor::training_tasks(config, &plan.categories, 2)?);
     eprintln!(
@@ -593,7 +549,8 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
         let start = Instant::now();
         let limit = plan.minutes * 60.0;
         let mut last_eval = Instant::now();
-        let mut eval_file = None;
+        let eval = PeriodicEval::of(plan)?;
+        let mut reached = None;
         loop {
             tokio::select! {
                 _ = tokio::time::sleep(Duration::from_secs(5)) => {}
@@ -636,39 +593,20 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             curve.flush()?;
             if plan.eval_every > 0.0 && last_eval.elapsed().as_secs_f64() >= plan.eval_every * 60.0 {
                 last_eval = Instant::now();
+                // The weights the learner last wrote (every checkpoint), evaluated off the
+                // runtime's threads while the parts keep training.
                 let weights = plan.out.join("actor.weights");
-                if weights.exists() {
-                    let (config, per) = (config.clone(), plan.eval_per_category);
+                if let Ok(w) = std::fs::read(&weights) {
+                    let (config, eval, out) = (config.clone(), eval.clone(), plan.out.clone());
                     let policy = escape_config::policy_for(&config, plan.method)?;
-                    let r = tokio::task::spawn_blocking(move || escape_eval::policy::quick_eval(&config, &policy, &weights, per))
-                        .await?;
+                    let at = EvalPoint { trained_s: elapsed, env_steps: steps, updates };
+                    let r = tokio::task::spawn_blocking(move || eval.run(&config, &policy, &w, &out, at)).await?;
                     match r {
-                        Ok(q) => {
-                            if eval_file.is_none() {
-                                let p = plan.out.join("eval.csv");
-                                let new = !p.exists();
-                                let mut f = std::fs::OpenOptions::new()
-                                    .create(true)
-                                    .append(true)
-                                    .open(&p)
-                                    .with_context(|| format!("opening {}", p.display()))?;
-                                if new {
-                                    writeln!(f, "seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl")?;
-                                }
-                                eval_file = Some(f);
-                            }
-                            let Some(f) = eval_file.as_mut() else { continue };
-                            let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
-                            eprintln!(
-                                "[{elapsed:>6.0} s] eval of weights v{version} ({per}/category, greedy): {} total {total:.3}, SPL {spl:.3}",
-                                q.rates.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>().join(" / ")
-                            );
-                            let _ = writeln!(
-                                f,
-                                "{elapsed:.1},{version},{},{total:.4},{spl:.4}",
-                                q.rates.iter().map(|r| format!("{r:.4}")).collect::<Vec<_>>().join(",")
-                            );
+                        Ok((q, true)) => {
+                            reached = Some((elapsed, q.success, q.spl.unwrap_or(f64::NAN)));
+                            break;
                         }
+                        Ok(_) => {}
                         Err(e) => tracing::warn!("periodic evaluation failed: {e:#}"),
                     }
                 }
@@ -714,6 +652,7 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             start.elapsed().as_secs_f64(),
             plan.out.join("learner.ckpt").display()
         );
+        eval.report(reached, start.elapsed().as_secs_f64(), steps);
         Ok(ExitCode::SUCCESS)
     })
 }

@@ -764,3 +764,189 @@ fn ppo_resumes_fine_tunes_and_stops_at_a_quality() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--init-weights works with --method ppo only"), "{err}");
 }
+
+/// Every method evaluates periodically on any scenario set, into the one eval.csv layout,
+/// and stops at a quality: SAC in one loop and SAC as the services, as PPO does.
+#[test]
+fn sac_evaluates_on_a_scenario_set_and_stops_at_a_quality_in_both_loops() {
+    let dir = tempfile::tempdir().unwrap();
+    let suite = dir.path().join("suite");
+    let o = escape(&[
+        "scenarios",
+        "families",
+        "--out",
+        suite.to_str().unwrap(),
+        "--family",
+        "room",
+        "--count",
+        "2",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (name, extra) in [("in-process", &["--in-process"][..]), ("services", &[][..])] {
+        let run = dir.path().join(name);
+        let mut a = vec![
+            "train",
+            "--method",
+            "sac-am",
+            "--minutes",
+            "3",
+            "--envs",
+            "2",
+            "--categories",
+            "simple",
+            "--out",
+            run.to_str().unwrap(),
+            "--eval-every",
+            "0.0001",
+            "--eval-scenarios",
+            suite.to_str().unwrap(),
+            "--eval-per-category",
+            "2",
+            "--eval-temperature",
+            "1",
+            "--stop-at",
+            "0,0",
+        ];
+        for kv in [
+            "replay.min_size=100",
+            "replay.error_buffer=64",
+            "policy.batch=32",
+            "scenarios.train=20",
+            "families.per_family=5",
+            "learner.checkpoint_every_s=1",
+        ] {
+            a.extend(["--set", kv]);
+        }
+        a.extend_from_slice(extra);
+        let o = escape(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{name}: {err}");
+        assert!(err.contains("time to quality: success"), "{name}: {err}");
+        let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+        let mut lines = eval.lines();
+        assert_eq!(
+            lines.next(),
+            Some("trained_seconds,env_steps,updates,set,mode,episodes,success,spl,groups"),
+            "{name}"
+        );
+        let row: Vec<&str> =
+            lines.next().unwrap_or_else(|| panic!("{name}: no row:\n{eval}")).split(',').collect();
+        assert_eq!((row[4], row[5]), ("sampled@1", "2"), "{name}: {eval}");
+        assert!(row[8].starts_with("room="), "{name}: {eval}");
+    }
+}
+
+/// SIGTERM stops a PPO run at the end of its rollout with its checkpoint written (nothing
+/// trained is lost), and the same command resumes it.
+#[test]
+fn ppo_stops_on_sigterm_with_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = [
+        "train",
+        "--method",
+        "ppo",
+        "--minutes",
+        "10",
+        "--envs",
+        "2",
+        "--categories",
+        "simple",
+        "--eval-every",
+        "0",
+        "--set",
+        "ppo.rollout=16",
+        "--set",
+        "ppo.minibatch=16",
+        "--set",
+        "scenarios.train=20",
+        "--set",
+        "families.per_family=5",
+        "--set",
+        "learner.checkpoint_every_s=3600",
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    let log = dir.path().join("train.log");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(args)
+        .env_remove("ESCAPE_CONFIG")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let t = std::time::Instant::now();
+    // A few rollouts in (the periodic save is an hour away: only the stop can save).
+    while std::fs::read_to_string(&log).unwrap_or_default().matches("env steps").count() < 3 {
+        assert!(
+            t.elapsed().as_secs() < 240,
+            "no rollouts in 240 s:\n{}",
+            std::fs::read_to_string(&log).unwrap()
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "train ended early:\n{}",
+            std::fs::read_to_string(&log).unwrap()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let ok = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success();
+    assert!(ok);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t.elapsed().as_secs() < 300, "train did not stop on SIGTERM");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{status}:\n{text}");
+    assert!(text.contains("stopping on a signal"), "{text}");
+    // The checkpoint holds every step taken, not the first save's zero.
+    let done: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("done: ")?.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(done >= 3 * 32, "{text}");
+    let o = escape(&args.iter().map(|s| if *s == "10" { "0" } else { *s }).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("resuming") && err.contains(&format!("{done} env steps")), "{err}");
+}
+
+/// `escape train --in-process` resumes its learner from learner.ckpt (updates, counters and
+/// versions go on, as the services' learner does) instead of starting a fresh network.
+#[test]
+fn the_in_process_trainer_resumes_its_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let train = |steps: &str| {
+        let mut a =
+            vec!["train", "--in-process", "--method", "sac-am", "--env-steps", steps, "--eval-every", "0"];
+        for kv in [
+            "replay.min_size=100",
+            "replay.error_buffer=64",
+            "policy.batch=32",
+            "scenarios.train=20",
+            "families.per_family=5",
+        ] {
+            a.extend(["--set", kv]);
+        }
+        a.extend(["--envs", "2", "--categories", "simple", "--out", run.to_str().unwrap()]);
+        escape(&a)
+    };
+    let version = |p: &std::path::Path| {
+        let b = std::fs::read(p).unwrap();
+        u64::from_le_bytes(b[16..24].try_into().unwrap())
+    };
+    let o = train("300");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let first = version(&run.join("actor.weights"));
+    assert!(first > 0, "the first run updated");
+    let o = train("600");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("resuming") && err.contains("300 env steps"), "{err}");
+    assert!(version(&run.join("actor.weights")) > first, "the versions go on:\n{err}");
+    let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
+    assert_eq!(curve.matches("seconds,env_steps").count(), 1, "one header, the curve goes on:\n{curve}");
+}

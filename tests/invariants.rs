@@ -29,7 +29,16 @@ fn crates_link_only_what_their_invariants_allow() {
             &["tokio", "tonic", "hyper", "burn", "escape-policy", "escape-proto"][..],
             "the simulator depends on no async runtime, no gRPC and no neural network crate",
         ),
-        ("escape-config", &["burn"][..], "the config loader takes escape-policy without its `net` feature"),
+        (
+            "escape-config",
+            &["burn", "tonic", "tokio", "escape-proto"][..],
+            "the config loader takes escape-policy without its `net` feature and escape-replay without `grpc`",
+        ),
+        (
+            "escape-eval",
+            &["tonic", "tokio", "hyper", "escape-proto"][..],
+            "the evaluator has no gRPC and no async runtime",
+        ),
         (
             "escape-proto",
             &["burn", "escape-sim", "escape-policy"][..],

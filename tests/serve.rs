@@ -254,7 +254,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     assert_eq!(out.message().await.unwrap().unwrap().weights_version, version);
     let newer =
         escape_policy::weights::encode_actor(&actor, &shipped_policy(), &shape, version + 1000).unwrap();
-    escape_sim::scenario::write_atomic(&weights, &newer).unwrap();
+    escape_sim::files::write_atomic(&weights, &newer).unwrap();
     let t = Instant::now();
     loop {
         tx.send(good.clone()).await.unwrap();
@@ -274,7 +274,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     // with a NaN in them (a diverged learner's, checksum and all): each refused, counted.
     let older =
         escape_policy::weights::encode_actor(&actor, &shipped_policy(), &shape, version + 10).unwrap();
-    escape_sim::scenario::write_atomic(&weights, &older).unwrap();
+    escape_sim::files::write_atomic(&weights, &older).unwrap();
     tokio::time::sleep(Duration::from_millis(800)).await;
     struct Poison;
     impl burn::module::ModuleMapper for Poison {
@@ -291,7 +291,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     };
     let nan =
         escape_policy::weights::encode_actor(&poisoned, &shipped_policy(), &shape, version + 2000).unwrap();
-    escape_sim::scenario::write_atomic(&weights, &nan).unwrap();
+    escape_sim::files::write_atomic(&weights, &nan).unwrap();
     tokio::time::sleep(Duration::from_millis(800)).await;
     tx.send(good.clone()).await.unwrap();
     let r = out.message().await.unwrap().unwrap();

@@ -32,3 +32,21 @@ pub trait Adder {
     /// Hands over whatever is held back (the end of a run).
     fn flush(&mut self) -> anyhow::Result<()>;
 }
+
+/// The one insert form of a stepped transition, for every adder: the remote actor sends it
+/// over the wire, the in-process replay runs it through the server's own check
+/// (`escape_replay::codec::validate`) into its table, so both store the same record and
+/// count the same guided and truncated steps.
+pub fn transition(s: &Stepped, version: u64) -> escape_proto::v1::Transition {
+    escape_proto::v1::Transition {
+        observation: Some(escape_replay::wire::observation(&s.obs)),
+        action: s.action as u32,
+        reward: s.reward,
+        terminated: s.terminated,
+        truncated: s.truncated,
+        next_observation: Some(escape_replay::wire::observation(&s.next)),
+        weights_version: version,
+        guided: s.guided,
+        priority: 0.0,
+    }
+}

@@ -164,7 +164,7 @@ fn training_scenarios(
                 fam.per_family,
                 Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios },
                 threads,
-            )
+            )?
         };
         groups.push((f.as_str().to_string(), w, scenarios));
     }
@@ -241,7 +241,7 @@ pub fn training_tasks_cached(
     let groups = training_scenarios(config, categories, threads)?;
     let pool = pool_of(&groups, categories)?;
     let write = std::fs::create_dir_all(dir).and_then(|()| {
-        escape_sim::scenario::write_atomic(&file, &serde_json::to_vec(&(SCENE_CACHE_FORMAT, &groups))?)
+        escape_sim::files::write_atomic(&file, &serde_json::to_vec(&(SCENE_CACHE_FORMAT, &groups))?)
     });
     match write {
         Ok(()) => tracing::info!("scene cache: wrote {}", file.display()),

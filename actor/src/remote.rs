@@ -12,7 +12,6 @@ use escape_policy::inference::Policy;
 use escape_proto::service::{Backoff, FollowEvent, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
 use escape_proto::v1::replay_client::ReplayClient;
 use escape_proto::v1::{InsertRequest, Transition, Weights};
-use escape_replay::wire;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -332,17 +331,7 @@ impl GrpcAdder {
 
 impl Adder for GrpcAdder {
     fn add(&mut self, s: &Stepped, version: u64) -> Result<()> {
-        self.pending.push(Transition {
-            observation: Some(wire::observation(&s.obs)),
-            action: s.action as u32,
-            reward: s.reward,
-            terminated: s.terminated,
-            truncated: s.truncated,
-            next_observation: Some(wire::observation(&s.next)),
-            weights_version: version,
-            guided: s.guided,
-            priority: 0.0,
-        });
+        self.pending.push(crate::transition(s, version));
         if self.pending.len() >= self.send_batch {
             let t = std::mem::replace(&mut self.pending, Vec::with_capacity(self.send_batch));
             self.send(t, String::new())?;

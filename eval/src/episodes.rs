@@ -24,20 +24,6 @@ pub struct EvalEpisode {
     pub seed: u64,
 }
 
-/// The walk's sub-step poses, from the start.
-fn walk_substeps(s: &Scenario, actions: &ActionSet) -> Vec<Pose> {
-    let mut poses = vec![s.start];
-    let mut p = s.start;
-    for &a in &s.walk.actions {
-        let Some(action) = actions.get(a as usize) else { break };
-        for k in 1..=actions.substeps() {
-            poses.push(actions.substep_pose(&p, action, k));
-        }
-        p = actions.substep_pose(&p, action, actions.substeps());
-    }
-    poses
-}
-
 /// The row of Table I a scenario counts in: its `family` (a generated family, a hand-made
 /// set's sub-folder), else its category, else "uncategorised".
 pub fn group_of(s: &Scenario) -> String {
@@ -111,7 +97,7 @@ pub fn episodes(
 /// without a walk keeps its own), the start's heading jittered by up to 0.05 rad where
 /// that stays collision-free.
 fn perturb(s: &Scenario, actions: &ActionSet, footprint: &Footprint, rng: &mut ChaCha8Rng) -> (Pose, Pose) {
-    let poses = walk_substeps(s, actions);
+    let poses = actions.replay_walk(s.start, &s.walk.actions);
     if poses.len() < 2 {
         return (s.start, s.target);
     }

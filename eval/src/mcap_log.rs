@@ -167,8 +167,13 @@ pub fn write_episodes(
     config: &SimConfig,
 ) -> Result<(), LogError> {
     let err = |problem: String| LogError { path: path.display().to_string(), problem };
+    // Written beside `path` and renamed over it once closed and fsynced (as every file of
+    // the project, `escape_sim::files`): a reader never opens half an episode log.
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
+    let _ = std::fs::remove_file(&tmp);
     let ctx = Context::new();
-    let writer = ctx.mcap_writer().create_new_buffered_file(path).map_err(|e| err(e.to_string()))?;
+    let writer = ctx.mcap_writer().create_new_buffered_file(&tmp).map_err(|e| err(e.to_string()))?;
     let scan_ch = ctx.channel_builder("/scan").build::<LaserScan>();
     let tf_ch = ctx.channel_builder("/tf").build::<FrameTransform>();
     let scene_ch = ctx.channel_builder("/scene").build::<SceneUpdate>();
@@ -271,7 +276,14 @@ pub fn write_episodes(
         base += (steps + 20) * dt_ns;
     }
     writer.close().map_err(|e| err(e.to_string()))?;
-    Ok(())
+    let finish = || -> std::io::Result<()> {
+        std::fs::File::open(&tmp)?.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    finish().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        err(e.to_string())
+    })
 }
 
 /// One episode read back from a log: the robot's poses (from `/tf`) and the target (from the

@@ -178,6 +178,6 @@ pub fn render_episode(
     );
     heading(&mut c, &scenario.start, red);
 
-    c.pixmap.save_png(out).with_context(|| format!("writing {}", out.display()))?;
-    Ok(())
+    let png = c.pixmap.encode_png().with_context(|| format!("encoding {}", out.display()))?;
+    escape_sim::files::write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
 }

@@ -26,9 +26,9 @@
 pub mod local;
 pub mod service;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use escape_policy::sac::SacState;
-use escape_policy::weights::{Counters, encode_actor, save_checkpoint};
+use escape_policy::weights::{Counters, encode_actor, encode_checkpoint};
 use escape_policy::{Batch, Sac, UpdateStats};
 use escape_proto::v1::Weights;
 use std::path::Path;
@@ -178,9 +178,60 @@ impl SacLearner {
         }
         let mut counters = counters.clone();
         counters.insert("version_offset".into(), self.version_offset);
-        save_checkpoint(ckpt, &self.sac, &counters)?;
-        escape_sim::scenario::write_atomic(weights_path, &weights.data)?;
+        escape_sim::files::write_atomic(ckpt, &encode_checkpoint(&self.sac, &counters)?)
+            .with_context(|| format!("writing {}", ckpt.display()))?;
+        escape_sim::files::write_atomic(weights_path, &weights.data)?;
         Ok(())
+    }
+}
+
+/// A SAC learner opened on its run folder: the one way both batch sources start one.
+pub struct Opened {
+    pub learner: SacLearner,
+    /// The folder's version mark, to cover every version before it is published.
+    pub mark: VersionMark,
+    /// The counters of the checkpoint it resumed (`env_steps`, `episodes`, ...; empty when
+    /// fresh), to be written back with the next checkpoint.
+    pub counters: Counters,
+    /// Whether it resumed from `<out>/learner.ckpt`.
+    pub resumed: bool,
+}
+
+impl SacLearner {
+    /// Resumes from `<out>/learner.ckpt` when it is there, otherwise a fresh network of
+    /// `policy` from `seed`; its versions continue above every one this folder's learner may
+    /// have published, those a crash lost after the checkpoint included (`<out>/versions`).
+    pub fn open(
+        out: &Path,
+        policy: &escape_policy::PolicyConfig,
+        shape: escape_policy::ObservationShape,
+        seed: u64,
+        max_skipped_in_a_row: u64,
+    ) -> Result<Opened> {
+        let ckpt = out.join("learner.ckpt");
+        let resumed = ckpt.exists();
+        let (sac, mut counters) = if resumed {
+            let device = burn::tensor::Device::flex().autodiff();
+            escape_policy::weights::load_checkpoint(&ckpt, policy, &shape, &device)
+                .with_context(|| format!("resuming from {}", ckpt.display()))?
+        } else {
+            (Sac::seeded(policy.clone(), shape, seed), Counters::new())
+        };
+        let mut learner = SacLearner::new(sac);
+        learner.max_skipped_in_a_row = max_skipped_in_a_row;
+        let (mark, marked) = VersionMark::open(out)?;
+        let saved_offset = counters.remove("version_offset").unwrap_or(0);
+        let floor = marked.map_or(0, |m| m + 1);
+        learner.version_offset = saved_offset.max(floor.saturating_sub(learner.sac.updates));
+        if learner.version_offset > saved_offset {
+            tracing::warn!(
+                "resuming at update {} below version mark {}: versions continue from {} (none is issued twice)",
+                learner.sac.updates,
+                marked.unwrap_or(0),
+                learner.version()
+            );
+        }
+        Ok(Opened { learner, mark, counters, resumed })
     }
 }
 
@@ -227,7 +278,7 @@ impl VersionMark {
     }
 
     fn write(&mut self, reserved: u64) -> Result<()> {
-        escape_sim::scenario::write_durable(&self.path, format!("reserved={reserved}\n").as_bytes())?;
+        escape_sim::files::write_atomic(&self.path, format!("reserved={reserved}\n").as_bytes())?;
         self.reserved = reserved;
         Ok(())
     }

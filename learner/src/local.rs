@@ -15,23 +15,35 @@ use escape_actor::{Adder, EnvPool, Stepped, Task};
 use escape_config::{Config, ReplayConfig};
 use escape_policy::inference::Policy;
 use escape_policy::{Batch, ObservationShape, PolicyConfig, UpdateStats};
+use escape_replay::codec;
 use escape_replay::limiter::RateLimiter;
-use escape_replay::table::{Layout, Record, Sampler, Table};
+use escape_replay::table::{Layout, Sampler, Table};
 use escape_replay::wire;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-/// A replay table in memory, fed and sampled through the server's rate limiter.
+/// A replay table in memory, fed and sampled through the server's rate limiter; every
+/// transition checked on insert by the server's own codec.
 pub struct LocalReplay {
     table: Table,
     limiter: RateLimiter,
     batch: usize,
+    bounds: escape_replay::FieldBounds,
+    /// Transitions inserted with the A* guide acting, and cut off by the step limit (the
+    /// server's `guided_inserted` and `truncated_inserted`).
+    pub guided: u64,
+    pub truncated: u64,
 }
 
 impl LocalReplay {
     /// The table and limiter of `[replay]` for batches of `batch` (the limiter refuses a
     /// band that could deadlock, as the server does).
-    pub fn new(replay: &ReplayConfig, batch: usize, shape: ObservationShape) -> Result<Self> {
+    pub fn new(
+        replay: &ReplayConfig,
+        batch: usize,
+        shape: ObservationShape,
+        bounds: escape_replay::FieldBounds,
+    ) -> Result<Self> {
         let limiter = RateLimiter::new(
             replay.samples_per_insert,
             replay.min_size,
@@ -42,7 +54,14 @@ impl LocalReplay {
         .context("the in-process replay")?;
         let sampler = Sampler::of(replay.prioritized, replay.priority_exponent);
         let layout = Layout { beams: shape.beams, actions: shape.actions };
-        Ok(Self { table: Table::new(layout, replay.capacity, sampler), limiter, batch })
+        Ok(Self {
+            table: Table::new(layout, replay.capacity, sampler),
+            limiter,
+            batch,
+            bounds,
+            guided: 0,
+            truncated: 0,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -73,21 +92,16 @@ impl LocalReplay {
 /// updates until the limiter allows no more samples before it steps again).
 impl Adder for LocalReplay {
     fn add(&mut self, s: &Stepped, version: u64) -> Result<()> {
-        let (o, n) = (wire::observation(&s.obs), wire::observation(&s.next));
-        self.table.push(&Record {
-            lidar_q16: &o.lidar_q16,
-            target: &o.target,
-            mask_q8: &o.mask_q8,
-            action: s.action as u8,
-            reward: s.reward,
-            terminated: s.terminated,
-            next_lidar_q16: &n.lidar_q16,
-            next_target: &n.target,
-            next_mask_q8: &n.mask_q8,
-            weights_version: version,
-            priority: 0.0,
-        });
+        let t = escape_actor::transition(s, version);
+        // A transition of our own simulator that the server would refuse is a bug here, not
+        // bad input: stop, naming the field, rather than train on it.
+        let record = codec::validate(&t, 0, self.table.layout(), self.bounds).map_err(|r| {
+            anyhow::anyhow!("the in-process replay refused a transition: {}: {}", r.field, r.reason)
+        })?;
+        self.table.push(&record);
         self.limiter.inserts += 1;
+        self.guided += t.guided as u64;
+        self.truncated += t.truncated as u64;
         Ok(())
     }
 
@@ -114,7 +128,8 @@ impl SacTrainer {
     pub fn new(config: &Config, policy: PolicyConfig, guided: bool, envs: usize, seed: u64) -> Result<Self> {
         let pool = EnvPool::new(config, &policy, envs, seed)?;
         let shape = pool.shape();
-        let replay = LocalReplay::new(&config.replay, policy.batch, shape)?;
+        let replay =
+            LocalReplay::new(&config.replay, policy.batch, shape, escape_config::field_bounds(config))?;
         Ok(Self {
             learner: SacLearner::new(escape_policy::Sac::seeded(policy, shape, seed)),
             replay,
@@ -124,6 +139,27 @@ impl SacTrainer {
             actor: config.actor.clone(),
             rng: ChaCha8Rng::seed_from_u64(seed),
         })
+    }
+
+    /// As [`SacTrainer::new`], on the run folder `out`: the learner resumed from
+    /// `<out>/learner.ckpt` when it is there, with its versions above the folder's mark and
+    /// the environment counters of its checkpoint ([`SacLearner::open`], as the services'
+    /// learner starts). The table is in memory: a resumed run fills it again to `min_size`
+    /// before it updates. Also the version mark, and whether it resumed.
+    pub fn open(
+        config: &Config,
+        policy: PolicyConfig,
+        guided: bool,
+        envs: usize,
+        seed: u64,
+        out: &std::path::Path,
+    ) -> Result<(Self, crate::VersionMark, bool)> {
+        let mut t = Self::new(config, policy.clone(), guided, envs, seed)?;
+        let o = SacLearner::open(out, &policy, t.shape, seed, config.learner.max_skipped_updates)?;
+        t.learner = o.learner;
+        t.pool.env_steps = o.counters.get("env_steps").copied().unwrap_or(0);
+        t.pool.episodes = o.counters.get("episodes").copied().unwrap_or(0);
+        Ok((t, o.mark, o.resumed))
     }
 
     /// The probability that an episode starting now is guided.

@@ -3,11 +3,10 @@
 //! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
 //! `--out` if there is one.
 
-use crate::{SacLearner, VersionMark};
+use crate::{Opened, SacLearner};
 use anyhow::{Context, Result};
 use escape_config::{Config, policy_for, shape_of};
-use escape_policy::weights::{Counters, load_checkpoint};
-use escape_policy::{Sac, UpdateStats};
+use escape_policy::UpdateStats;
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
 use escape_proto::v1::learner_server::{Learner, LearnerServer};
 use escape_proto::v1::replay_client::ReplayClient;
@@ -233,45 +232,21 @@ pub async fn run(
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let (sac, counters) = if ckpt.exists() {
-                let device = burn::tensor::Device::flex().autodiff();
-                match load_checkpoint(&ckpt, &policy, &shape, &device) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        let _ = first_tx.send(Err(format!("resuming from {}: {e}", ckpt.display())));
-                        return Ok(());
-                    }
-                }
-            } else {
-                (Sac::seeded(policy.clone(), shape, args.seed), Counters::new())
-            };
-            let mut learner = SacLearner::new(sac);
-            learner.max_skipped_in_a_row = config.learner.max_skipped_updates;
-            // Versions continue above every one this folder's learner may have published,
-            // even those after the checkpoint that a crash lost.
-            let (mut mark, marked) = match VersionMark::open(&args.out) {
-                Ok(m) => m,
+            let opened =
+                SacLearner::open(&args.out, &policy, shape, args.seed, config.learner.max_skipped_updates);
+            let Opened { mut learner, mut mark, counters, .. } = match opened {
+                Ok(o) => o,
                 Err(e) => {
                     let _ = first_tx.send(Err(format!("{e:#}")));
                     return Ok(());
                 }
             };
-            let saved_offset = counters.get("version_offset").copied().unwrap_or(0);
-            let floor = marked.map_or(0, |m| m + 1);
-            learner.version_offset = saved_offset.max(floor.saturating_sub(learner.sac.updates));
-            if learner.version_offset > saved_offset {
-                tracing::warn!(
-                    "resuming at update {} below version mark {}: versions continue from {} (none is issued twice)",
-                    learner.sac.updates,
-                    marked.unwrap_or(0),
-                    learner.version()
-                );
-            }
             let updates = |l: &SacLearner| l.sac.updates;
             stats.resumed_from.store(updates(&learner), Ordering::Relaxed);
             stats.updates.store(updates(&learner), Ordering::Relaxed);
+            // The counters it resumed with go on into every checkpoint it writes.
             let save = |l: &SacLearner, w: &Weights| -> Result<()> {
-                l.save(&ckpt, &weights_path, &Counters::new(), w)?;
+                l.save(&ckpt, &weights_path, &counters, w)?;
                 stats.checkpoints.fetch_add(1, Ordering::Relaxed);
                 Ok(())
             };

@@ -237,3 +237,45 @@ fn the_in_process_trainer_updates_at_the_replays_ratio() {
     println!("{inserts} inserts, {} updates (ratio predicts {expect:.1})", trainer.learner.sac.updates);
     assert!((trainer.learner.sac.updates as f64 - expect).abs() <= 1.0);
 }
+
+/// The in-process replay runs every transition through the server's codec: a transition the
+/// server would refuse is an error naming the field, not a record, and guided and
+/// truncated steps are counted as the server counts them.
+#[test]
+fn the_in_process_replay_checks_what_it_stores_as_the_server_does() {
+    use escape_actor::{Adder, Stepped};
+    use escape_learner::local::LocalReplay;
+    let config = Config::load_text(None, &[]).unwrap();
+    let shape = escape_config::shape_of(&config);
+    let mut replay =
+        LocalReplay::new(&config.replay, config.policy.batch, shape, escape_config::field_bounds(&config))
+            .unwrap();
+    let obs = escape_sim::Observation {
+        lidar: vec![0.5; shape.beams],
+        target: [0.2, 1.0, 0.0, 1.0, 0.0],
+        mask: vec![1.0; shape.actions],
+    };
+    let mut s = Stepped {
+        obs: obs.clone(),
+        action: 3,
+        prob: 0.5,
+        reward: 0.1,
+        terminated: false,
+        truncated: true,
+        next: obs,
+        guided: true,
+        outcome: None,
+        category: None,
+    };
+    replay.add(&s, 7).unwrap();
+    assert_eq!((replay.len(), replay.guided, replay.truncated), (1, 1, 1));
+    s.reward = f32::NAN;
+    let e = replay.add(&s, 7).unwrap_err().to_string();
+    assert!(e.contains("reward") && e.contains("not finite"), "{e}");
+    s.reward = 0.1;
+    s.action = shape.actions;
+    let e = replay.add(&s, 7).unwrap_err().to_string();
+    assert!(e.contains("action") && e.contains("not an action index"), "{e}");
+    assert_eq!(replay.len(), 1, "nothing refused was stored");
+    assert_eq!(replay.counts().0, 1);
+}

@@ -291,26 +291,6 @@ pub fn decode_checkpoint(
     }
 }
 
-/// Writes a checkpoint to `path` atomically (a temporary file, then a rename).
-pub fn save_checkpoint(path: &Path, sac: &Sac, counters: &Counters) -> Result<(), WeightsError> {
-    let bytes = encode_checkpoint(sac, counters)?;
-    let io = |source| WeightsError::Io { path: path.display().to_string(), source };
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io)?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        std::process::id()
-    ));
-    {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(&bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)
-}
-
 /// Reads a checkpoint from `path`.
 pub fn load_checkpoint(
     path: &Path,

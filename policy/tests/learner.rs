@@ -3,7 +3,7 @@
 use burn::tensor::Device;
 use escape_policy::inference::Policy;
 use escape_policy::weights::{
-    Counters, WeightsError, decode_actor, encode_actor, load_checkpoint, save_checkpoint,
+    Counters, WeightsError, decode_actor, encode_actor, encode_checkpoint, load_checkpoint,
 };
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
 use rand::{Rng, SeedableRng};
@@ -143,7 +143,7 @@ fn a_checkpoint_resumes_exactly() {
     let path = dir.path().join("learner.ckpt");
     let mut counters = Counters::new();
     counters.insert("env_steps".into(), 1234);
-    save_checkpoint(&path, &a, &counters).unwrap();
+    std::fs::write(&path, encode_checkpoint(&a, &counters).unwrap()).unwrap();
     let (mut b, back) = load_checkpoint(&path, &small(), &SHAPE, &a.device).unwrap();
     assert_eq!(b.updates, 3);
     assert_eq!(back.get("env_steps"), Some(&1234));

@@ -71,6 +71,32 @@ impl Shutdown {
         let mut rx = self.rx.clone();
         let _ = rx.wait_for(|&v| v).await;
     }
+    /// As [`Shutdown::on_signals`], for a synchronous loop with no runtime of its own (PPO
+    /// and `escape train --in-process`): the signals are watched on a thread of their own,
+    /// and the loop polls [`Shutdown::is_triggered`].
+    pub fn on_signals_in_thread(&self) {
+        let s = self.clone();
+        let spawned = std::thread::Builder::new().name("signals".into()).spawn(move || {
+            let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                Ok(rt) => rt,
+                Err(e) => {
+                    tracing::warn!("no signal handler (a runtime for it failed: {e}): Ctrl-C stops without a final checkpoint");
+                    return;
+                }
+            };
+            rt.block_on(async {
+                let watch = Shutdown::new();
+                watch.on_signals();
+                watch.wait().await;
+            });
+            s.trigger();
+        });
+        if let Err(e) = spawned {
+            tracing::warn!(
+                "no signal handler (its thread failed: {e}): Ctrl-C stops without a final checkpoint"
+            );
+        }
+    }
     /// Flips the switch on SIGINT (Ctrl-C) or SIGTERM.
     pub fn on_signals(&self) {
         let s = self.clone();

@@ -1,15 +1,19 @@
 //! The one transition codec of the replay: an insert's transition checked against the
 //! table's layout and the run's bounds and turned into the [`Record`] the table stores
 //! ([`validate`], what the server runs on every Insert), and a record's bytes in
-//! checkpoints and the write-ahead log ([`encode_record`], [`decode_record`]).
+//! checkpoints and the write-ahead log ([`encode_record`], [`decode_record`]). The record
+//! bytes are built without the `grpc` feature (the table's checkpoints use them); the
+//! checks of a wire transition need it.
 
-use crate::server::FieldBounds;
+#[cfg(feature = "grpc")]
+use crate::options::FieldBounds;
 use crate::table::{Layout, Record, TARGET_LEN};
+#[cfg(feature = "grpc")]
 use escape_proto::v1::{Observation, Rejected, Transition};
 
-/// Checks one transition against the layout; the error names the field.
 /// Checks transition `index` of an insert against the table's layout and the run's bounds;
 /// what the table stores of it, or the first field that is wrong.
+#[cfg(feature = "grpc")]
 pub fn validate(
     t: &Transition,
     index: usize,
@@ -112,6 +116,7 @@ pub fn validate(
     })
 }
 
+#[cfg(feature = "grpc")]
 pub fn describe(l: Layout) -> String {
     format!("{} lidar beams, {TARGET_LEN} target values and {} actions", l.beams, l.actions)
 }
@@ -119,6 +124,7 @@ pub fn describe(l: Layout) -> String {
 /// The layout of a batch whose every transition is shaped for another table than `layout`
 /// (another lidar, action set or target encoding): a misconfigured actor, refused as a whole.
 /// A batch of mixed shapes is not a layout: its odd transitions are rejected one by one.
+#[cfg(feature = "grpc")]
 pub fn foreign_layout(ts: &[Transition], layout: Layout) -> Option<String> {
     let shape =
         |t: &Transition| t.observation.as_ref().map(|o| (o.lidar_q16.len(), o.target.len(), o.mask_q8.len()));

@@ -11,24 +11,41 @@
 //!
 //! It knows nothing of burn or of the simulator: a transition is bytes and floats of a
 //! [`table::Layout`].
+//!
+//! The `grpc` feature (on by default) is the server and its wire: [`server`], the checks
+//! of [`codec`], [`wal`], [`wire`], [`bench`] and [`serve`]. Without it the crate is the
+//! table (with the record bytes of its checkpoints), the limiter and the [`options`], with
+//! no gRPC and no async runtime: what `escape-config` (and through it the evaluator) needs.
 
+#[cfg(feature = "grpc")]
 pub mod bench;
 pub mod codec;
 pub mod limiter;
+pub mod options;
+#[cfg(feature = "grpc")]
 pub mod server;
 pub mod table;
+#[cfg(feature = "grpc")]
 pub mod wal;
+#[cfg(feature = "grpc")]
 pub mod wire;
 
+#[cfg(feature = "grpc")]
 use escape_proto::service::{MAX_MESSAGE_BYTES, Shutdown, StatusSvc};
+#[cfg(feature = "grpc")]
 use escape_proto::v1::replay_server::ReplayServer;
+#[cfg(feature = "grpc")]
 use std::sync::Arc;
+#[cfg(feature = "grpc")]
 use tokio::net::TcpListener;
 
-pub use server::{FieldBounds, ReplayCore, ReplayOptions, ReplayService, StartError};
+pub use options::{FieldBounds, ReplayOptions};
+#[cfg(feature = "grpc")]
+pub use server::{ReplayCore, ReplayService, StartError};
 
 /// Serves `core` on `listener` (Replay, Status and gRPC health) until `shutdown`, then
 /// writes a final checkpoint (if the replay has a checkpoint path).
+#[cfg(feature = "grpc")]
 pub async fn serve(
     core: Arc<ReplayCore>,
     listener: TcpListener,

@@ -4,7 +4,7 @@
 pub use crate::codec::validate;
 use crate::codec::{describe, foreign_layout};
 use crate::limiter::{LimiterError, RateLimiter};
-use crate::table::{Layout, Record, Sampler, Table, TableError};
+use crate::table::{Record, Sampler, Table, TableError};
 use escape_proto::service::MAX_MESSAGE_BYTES;
 use escape_proto::v1::replay_server::Replay;
 use escape_proto::v1::{
@@ -23,52 +23,8 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 mod grpc;
+pub use crate::options::{FieldBounds, ReplayOptions};
 pub use grpc::ReplayService;
-
-/// The `[replay]` section of the config, plus what the server is told on its command line.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ReplayOptions {
-    pub layout: Layout,
-    pub capacity: usize,
-    pub min_size: u64,
-    pub samples_per_insert: f64,
-    pub error_buffer: f64,
-    /// The largest sample request the limiter must allow (the learner's batch).
-    pub batch: u64,
-    pub prioritized: bool,
-    pub priority_exponent: f64,
-    /// Where checkpoints go (and are restored from on start); None: no checkpoints.
-    pub checkpoint: Option<PathBuf>,
-    pub checkpoint_every: Duration,
-    pub seed: u64,
-    /// Most transitions in one insert request.
-    pub max_insert_batch: usize,
-    /// With a checkpoint path: keep a write-ahead log beside it (`<checkpoint>.wal`) and
-    /// acknowledge an insert only once it is on disk (see [`crate::wal`]).
-    pub wal: bool,
-    /// Most transitions in one sample request (whatever the rate limiter would allow).
-    pub max_sample_batch: u64,
-    /// What a transition's numbers may be (from the simulator's config): the rest is
-    /// rejected, naming the field.
-    pub bounds: FieldBounds,
-    /// A write-ahead log damaged before its last entry: restore what is intact (keeping a
-    /// copy of the file) instead of refusing to start.
-    pub salvage: bool,
-}
-
-/// The ranges a simulator of the run's config can produce, checked on every insert.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FieldBounds {
-    /// |reward| of one step at most (every reward term and the largest terminal reward).
-    pub reward: f32,
-    /// The target's first value (distance / distance_scale) at most.
-    pub target_distance: f32,
-}
-
-impl FieldBounds {
-    /// No bound but finiteness.
-    pub const ANY: FieldBounds = FieldBounds { reward: f32::MAX, target_distance: f32::MAX };
-}
 
 /// Per-actor counts are kept for this many actor ids; the rest are counted together.
 const MAX_ACTORS_COUNTED: usize = 256;
@@ -672,7 +628,7 @@ fn write_limiter_mark(path: &Path, samples: u64) -> std::io::Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
-    escape_sim::scenario::write_durable(path, format!("samples={samples}\n").as_bytes())
+    escape_sim::files::write_atomic(path, format!("samples={samples}\n").as_bytes())
 }
 
 /// The write-ahead log beside a checkpoint: `<checkpoint>.wal`.
@@ -683,26 +639,17 @@ pub fn wal_path(checkpoint: &Path) -> PathBuf {
 }
 
 fn write_checkpoint(path: &Path, s: &State) -> std::io::Result<(u64, u64)> {
-    use std::io::Write;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let file = std::fs::File::create(&tmp)?;
-    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
-    s.table.write_to(
-        &mut w,
-        &[
-            ("limiter_inserts", s.limiter.inserts as f64),
-            ("limiter_samples", s.limiter.samples as f64),
-            ("rejected", s.rejected as f64),
-        ],
-    )?;
-    w.flush()?;
-    let file = w.into_inner().map_err(|e| e.into_error())?;
-    file.sync_all()?;
-    let bytes = file.metadata()?.len();
-    std::fs::rename(&tmp, path)?;
+    let bytes = escape_sim::files::write_atomic_with(path, false, |w| {
+        s.table.write_to(
+            w,
+            &[
+                ("limiter_inserts", s.limiter.inserts as f64),
+                ("limiter_samples", s.limiter.samples as f64),
+                ("rejected", s.rejected as f64),
+            ],
+        )?;
+        std::io::Seek::stream_position(w)
+    })?;
     Ok((s.table.len() as u64, bytes))
 }
 

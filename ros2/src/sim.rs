@@ -297,7 +297,7 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
             latency_ms_p99: p99,
             latency_samples: latencies.len(),
         };
-        escape_sim::scenario::write_atomic(path, (serde_json::to_string_pretty(&r)? + "\n").as_bytes())
+        escape_sim::files::write_atomic(path, (serde_json::to_string_pretty(&r)? + "\n").as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

@@ -375,14 +375,15 @@ impl Server {
             Ok(r) => r,
             Err(blind) => return Ok(blind),
         };
-        let lidar = reading.network;
         let ranges = escape_sim::lidar::Scan { ranges: reading.mask };
         let mask = self.spec.mask_table.mask(&ranges);
-        let mask_f: Vec<f32> = mask.fractions().collect();
-        let target = escape_sim::observation::encode_target(
+        // The robot is the origin of its own frame, the target is given in it.
+        let escape_sim::Observation { lidar, target, mask: mask_f } = escape_sim::Observation::assemble(
+            reading.network,
             &Pose::new(0.0, 0.0, 0.0),
             &Pose::new(t.x, t.y, t.theta),
             self.spec.config.observation.distance_scale,
+            &mask,
         );
         let sample = match ActMode::try_from(req.mode) {
             Ok(ActMode::Greedy) => false,

@@ -89,6 +89,27 @@ impl ActionSet {
         arc(pose, a.w, a.v, self.dt * k as f32 / self.substeps as f32)
     }
 
+    /// The sub-step poses of one interval of action `a` from `pose`: sub-steps 1..=K, the
+    /// last the pose after the whole interval.
+    pub fn interval_poses(&self, pose: Pose, a: Action) -> impl Iterator<Item = Pose> + '_ {
+        (1..=self.substeps).map(move |k| self.substep_pose(&pose, a, k))
+    }
+
+    /// The one walk replay: the sub-step poses of the action indices `walk` driven from
+    /// `start` for whole intervals, `start` first (K per action). An index outside the
+    /// set ends the walk there.
+    pub fn replay_walk(&self, start: Pose, walk: &[u8]) -> Vec<Pose> {
+        let mut poses = Vec::with_capacity(1 + walk.len() * self.substeps);
+        poses.push(start);
+        let mut p = start;
+        for &a in walk {
+            let Some(action) = self.get(a as usize) else { break };
+            poses.extend(self.interval_poses(p, action));
+            p = *poses.last().unwrap_or(&p);
+        }
+        poses
+    }
+
     /// The command for action `a` that is safe to hold (docs/SERVING.md, "Safe to hold"): a
     /// real base holds a Twist until the next one arrives, so the command answered for an
     /// action the mask allows for only `fraction` of the interval is the same arc driven
@@ -139,6 +160,27 @@ impl ActionSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_walk_replays_into_k_substeps_per_action_and_stops_at_a_bad_index() {
+        let set = ActionSet::new(&RobotConfig::default(), &ActionsConfig::default());
+        let start = Pose::new(0.5, 0.25, -1.0);
+        let walk = [0u8, 5, 12, 41];
+        let poses = set.replay_walk(start, &walk);
+        assert_eq!(poses.len(), 1 + walk.len() * set.substeps());
+        assert_eq!(poses[0], start);
+        let mut p = start;
+        for (i, &a) in walk.iter().enumerate() {
+            let action = set.get(a as usize).unwrap();
+            for k in 1..=set.substeps() {
+                assert_eq!(poses[i * set.substeps() + k], set.substep_pose(&p, action, k));
+            }
+            p = set.substep_pose(&p, action, set.substeps());
+        }
+        assert_eq!(*poses.last().unwrap(), p);
+        let cut = set.replay_walk(start, &[0, 200, 5]);
+        assert_eq!(cut.len(), 1 + set.substeps(), "an index outside the set ends the walk");
+    }
 
     /// A held scaled command ends where the masked robot stops: scaling (w, v) by f and
     /// driving the whole interval is driving the full command for f of it.

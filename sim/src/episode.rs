@@ -7,7 +7,7 @@ use crate::config::{ConfigError, SimConfig};
 use crate::geometry::Pose;
 use crate::lidar::{Lidar, Scan};
 use crate::mask::{ActionMask, MaskTable};
-use crate::observation::{Observation, encode_target};
+use crate::observation::Observation;
 use crate::reward::{Outcome, RewardParts, RewardTracker};
 use crate::robot::Footprint;
 use crate::world::World;
@@ -293,11 +293,13 @@ impl Env {
         {
             target.theta += n.sample(&mut self.rng);
         }
-        Observation {
-            lidar: self.scan.ranges.iter().map(|r| r / max).collect(),
-            target: encode_target(&self.pose, &target, o.distance_scale),
-            mask: self.mask.fractions().collect(),
-        }
+        Observation::assemble(
+            self.scan.ranges.iter().map(|r| r / max).collect(),
+            &self.pose,
+            &target,
+            o.distance_scale,
+            &self.mask,
+        )
     }
 
     pub fn pose(&self) -> Pose {

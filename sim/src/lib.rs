@@ -27,6 +27,7 @@ pub mod actions;
 pub mod clutter;
 pub mod config;
 pub mod episode;
+pub mod files;
 pub mod geometry;
 pub mod grid;
 pub mod laserscan;

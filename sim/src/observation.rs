@@ -28,6 +28,20 @@ impl Observation {
         self.len() == 0
     }
 
+    /// The one assembly of what the policy sees, in the simulator ([`crate::Env`]) and on a
+    /// real robot (`escape serve`) alike: `lidar` already in the network's units (range /
+    /// range_max), the target pose encoded in the frame of the robot at `robot`, and the
+    /// mask's fractions.
+    pub fn assemble(
+        lidar: Vec<f32>,
+        robot: &Pose,
+        target: &Pose,
+        distance_scale: f32,
+        mask: &crate::mask::ActionMask,
+    ) -> Self {
+        Self { lidar, target: encode_target(robot, target, distance_scale), mask: mask.fractions().collect() }
+    }
+
     /// lidar, then target, then mask, as one vector.
     pub fn to_flat(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(self.len());

@@ -12,6 +12,7 @@ fn set(f: Family, salt: u64, n: usize) -> Vec<Scenario> {
     let (robot, actions, scenarios) =
         (RobotConfig::default(), ActionsConfig::default(), ScenarioConfig::default());
     family_set(f, 11, salt, n, Configs { robot: &robot, actions: &actions, scenarios: &scenarios }, 2)
+        .unwrap()
 }
 
 /// Replays the walk: the episode ends in success, no action is cut short by the mask.
@@ -83,4 +84,17 @@ fn traps_are_narrow_where_they_should_be() {
         let narrow = scenes.iter().filter(|s| s.labels.contains(&escape_sim::scenario::Feature::N)).count();
         assert!(narrow >= 8, "{}: only {narrow} of 12 labelled N", f.as_str());
     }
+}
+
+#[test]
+fn the_corridor_family_is_an_error_not_a_panic() {
+    let (robot, actions, scenarios) =
+        (RobotConfig::default(), ActionsConfig::default(), ScenarioConfig::default());
+    let configs = Configs { robot: &robot, actions: &actions, scenarios: &scenarios };
+    let e = family_set(Family::Corridor, 11, TRAIN_SALT, 3, configs, 2).unwrap_err();
+    assert!(e.to_string().contains("corridor") && e.to_string().contains("path-first"), "{e}");
+    // max_attempts = 0 still tries once.
+    let none = ScenarioConfig { max_attempts: 0, ..ScenarioConfig::default() };
+    let configs = Configs { robot: &robot, actions: &actions, scenarios: &none };
+    assert_eq!(family_set(Family::Room, 11, TRAIN_SALT, 2, configs, 1).unwrap().len(), 2);
 }

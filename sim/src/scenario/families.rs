@@ -24,7 +24,7 @@
 //! a large frame of legs with slats on the sides, headboard against a wall) and `dense`
 //! (thin cylinders at two to three times the clutter family's density).
 
-use super::{Bounds, Scenario, Walk};
+use super::{Bounds, Scenario, ScenarioError, Walk};
 use crate::actions::ActionSet;
 use crate::config::{ActionsConfig, RobotConfig, ScenarioConfig};
 use crate::geometry::Pose;
@@ -385,7 +385,8 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             end_turn(rng, &mut w);
             furnish(rng, w, half, obstacles, (0.05, 0.2), 1..5, &[0, 2, 3], (0.3, 1.0))
         }
-        Family::Corridor => unreachable!("the corridor family is the path-first generator"),
+        // Refused by `generate_family`: no walk, so no scene.
+        Family::Corridor => Draft { walk: Walk::default(), substeps: Vec::new(), obstacles, margin: 0.0 },
     }
 }
 
@@ -463,9 +464,26 @@ fn trap(rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2, family: Family, c
     Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.2)) }
 }
 
-/// One scene of a walk-first `family` (not `corridor`) from `seed`: None when the attempt
-/// fails its clearance check (the caller draws another seed).
+/// One scene of a walk-first `family` from `seed`: None when the attempt fails its
+/// clearance check (the caller draws another seed); an error for `corridor`, whose scenes
+/// come from the path-first generator (`super::generate`), not from a walk.
 pub fn generate_family(
+    family: Family,
+    seed: u64,
+    robot: &RobotConfig,
+    actions_cfg: &ActionsConfig,
+    cfg: &ScenarioConfig,
+) -> Result<Option<Scenario>, ScenarioError> {
+    if family == Family::Corridor {
+        return Err(ScenarioError::Family {
+            family: family.as_str().into(),
+            problem: "its scenes come from the path-first generator (the fixed sets), not from a walk".into(),
+        });
+    }
+    Ok(walk_first(family, seed, robot, actions_cfg, cfg))
+}
+
+fn walk_first(
     family: Family,
     seed: u64,
     robot: &RobotConfig,
@@ -527,7 +545,7 @@ pub fn generate_family(
 }
 
 /// Scene `index` of `family` for the set salted by `salt`: the first attempt that passes
-/// the check (up to `cfg.max_attempts`; None when every attempt failed).
+/// the check (up to `cfg.max_attempts`, at least one; None when every attempt failed).
 pub fn family_member(
     family: Family,
     set_seed: u64,
@@ -536,15 +554,16 @@ pub fn family_member(
     robot: &RobotConfig,
     actions: &ActionsConfig,
     cfg: &ScenarioConfig,
-) -> Option<Scenario> {
+) -> Result<Option<Scenario>, ScenarioError> {
     use super::sets::mix;
-    (0..cfg.max_attempts.max(1) * 4).find_map(|attempt| {
+    for attempt in 0..cfg.max_attempts.max(1) * 4 {
         let seed = mix(mix(mix(set_seed ^ salt) ^ (family as u64) << 40 ^ index as u64) ^ attempt as u64);
-        generate_family(family, seed, robot, actions, cfg).map(|mut s| {
+        if let Some(mut s) = generate_family(family, seed, robot, actions, cfg)? {
             s.name = format!("{}-{index:04}", family.as_str());
-            s
-        })
-    })
+            return Ok(Some(s));
+        }
+    }
+    Ok(None)
 }
 
 /// The configs a scene is generated from.
@@ -556,7 +575,7 @@ pub struct Configs<'a> {
 }
 
 /// `count` scenes of `family` on `threads` threads, in index order (independent of the
-/// thread count).
+/// thread count); an index whose every attempt failed is left out.
 pub fn family_set(
     family: Family,
     set_seed: u64,
@@ -564,17 +583,19 @@ pub fn family_set(
     count: usize,
     configs: Configs<'_>,
     threads: usize,
-) -> Vec<Scenario> {
+) -> Result<Vec<Scenario>, ScenarioError> {
     let Configs { robot, actions, scenarios: cfg } = configs;
-    crate::parallel::ordered_map(
+    let scenes = crate::parallel::ordered_map(
         count,
         threads,
         || (),
         |_, i| family_member(family, set_seed, salt, i, robot, actions, cfg),
-    )
-    .into_iter()
-    .flatten()
-    .collect()
+    );
+    let mut out = Vec::with_capacity(count);
+    for s in scenes {
+        out.extend(s?);
+    }
+    Ok(out)
 }
 
 /// The salt of the training pool and of the held-out suite: the two never share a seed.

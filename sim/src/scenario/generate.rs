@@ -176,13 +176,12 @@ fn random_walk(
     for &a in &seq {
         let Some(action) = actions.get(a as usize) else { continue };
         let ds = action.v.abs() * actions.dt() / k as f32;
-        for j in 1..=k {
-            let q = actions.substep_pose(&p, action, j);
+        for (j, q) in (1..=k).zip(actions.interval_poses(p, action)) {
             if j % 2 == 0 {
                 stations.push(Station { pose: q, s: s + ds * j as f32 });
             }
+            p = q;
         }
-        p = actions.substep_pose(&p, action, k);
         s += action.v.abs() * actions.dt();
         poses.push(p);
     }

@@ -41,6 +41,7 @@ pub mod rosmap;
 pub mod sets;
 pub mod walker;
 
+use crate::files::write_atomic;
 use crate::geometry::Pose;
 use crate::robot::Footprint;
 use crate::world::{Obstacle, World};
@@ -199,6 +200,8 @@ pub enum ScenarioError {
     Version { path: String, found: u64 },
     #[error("{path}: field `{field}`: {problem}")]
     Field { path: String, field: String, problem: String },
+    #[error("scene family `{family}`: {problem}")]
+    Family { family: String, problem: String },
 }
 
 /// Labels as `[N+C]` (`[]` for none).
@@ -355,48 +358,4 @@ impl Scenario {
     pub fn walk_poses(&self) -> Vec<Pose> {
         self.walk.poses.iter().map(|p| Pose::new(p[0], p[1], p[2])).collect()
     }
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so a
-/// reader never sees half a file.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    write_via_tmp(path, bytes, false, false)
-}
-
-/// As [`write_atomic`], and on disk before it returns (the temporary file fsynced before the
-/// rename): for the small files a restart reads back after a crash (the replay's limiter
-/// mark, the learner's version mark).
-pub fn write_durable(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    write_via_tmp(path, bytes, true, false)
-}
-
-/// As [`write_durable`], readable by the owner only from its first byte (on Unix the
-/// temporary file is created with mode 0600): for keys and tokens (`escape certs`).
-pub fn write_secret(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    write_via_tmp(path, bytes, true, true)
-}
-
-fn write_via_tmp(path: &Path, bytes: &[u8], sync: bool, secret: bool) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let mut o = std::fs::OpenOptions::new();
-    o.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    if secret {
-        use std::os::unix::fs::OpenOptionsExt;
-        // A leftover temporary file would keep its old mode: start from none.
-        let _ = std::fs::remove_file(&tmp);
-        o.mode(0o600);
-    }
-    #[cfg(not(unix))]
-    let _ = secret;
-    let mut f = o.open(&tmp)?;
-    f.write_all(bytes)?;
-    if sync {
-        f.sync_all()?;
-    }
-    drop(f);
-    std::fs::rename(&tmp, path)
 }

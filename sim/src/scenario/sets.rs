@@ -5,8 +5,9 @@
 //! scenario, and the first-attempt agreement rate says how well the generator's knobs hit
 //! their features.
 
-use super::{Category, Scenario, ScenarioError, write_atomic};
+use super::{Category, Scenario, ScenarioError};
 use crate::config::{ActionsConfig, RobotConfig, ScenarioConfig};
+use crate::files::write_atomic;
 use crate::robot::Footprint;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};

@@ -45,11 +45,8 @@ impl<'a> Walker<'a> {
     /// nothing).
     pub fn push(&mut self, a: u8) {
         let Some(action) = self.actions.get(a as usize) else { return };
-        let k = self.actions.substeps();
-        for j in 1..=k {
-            self.substeps.push(self.actions.substep_pose(&self.pose, action, j));
-        }
-        self.pose = self.actions.substep_pose(&self.pose, action, k);
+        self.substeps.extend(self.actions.interval_poses(self.pose, action));
+        self.pose = *self.substeps.last().unwrap_or(&self.pose);
         self.poses.push(self.pose);
         self.seq.push(a);
     }
