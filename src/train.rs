@@ -64,6 +64,7 @@ pub struct TrainArgs {
     /// greedy unless --eval-temperature; a row of eval.csv each (every method, every loop).
     #[arg(long, default_value_t = 10.0)]
     pub eval_every: f64,
+    /// Episodes per category (or per family of --eval-scenarios) in each periodic evaluation.
     #[arg(long, default_value_t = 10)]
     pub eval_per_category: usize,
     /// Evaluate periodically on the scenario files under DIR (e.g. the suite of `escape
