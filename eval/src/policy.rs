@@ -1,11 +1,11 @@
 //! Trained policies as evaluation methods: [`PolicyMethod`] (greedy or sampled), the
 //! weights file with the network config beside it ([`load_policy`]), and the evaluation of
-//! one set of weights on the test set that training and `escape eval --follow` run
-//! ([`eval_weights`], [`quick_eval`]).
+//! one set of weights that training ([`eval_set`]) and `escape eval --follow`
+//! ([`eval_weights`]) run, on one shared runner ([`run_weights`]).
 
 use crate::episodes::episodes;
 use crate::method::Method;
-use crate::run::{EpisodeTrace, Specs, Workload, evaluate};
+use crate::run::{EpisodeResult, EpisodeTrace, Specs, Workload, evaluate};
 use anyhow::{Context, Result};
 use escape_config::Config;
 use escape_sim::{ActionSet, Footprint};
@@ -88,18 +88,6 @@ impl QuickEval {
     }
 }
 
-/// A quick greedy evaluation of the weights at `path` (`policy` is the network's config) on
-/// `per_category` episodes per category of the test set, on one thread.
-pub fn quick_eval(
-    config: &Config,
-    policy: &escape_policy::PolicyConfig,
-    path: &std::path::Path,
-    per_category: usize,
-) -> Result<QuickEval> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    eval_weights(config, policy, &bytes, per_category, 1, None)
-}
-
 /// Greedy success per category (Table I's order) and SPL of actor weights `bytes`, and
 /// their version.
 /// With `mcap`, the first episode of each category is logged to `<mcap>/v<version>.mcap`
@@ -112,32 +100,21 @@ pub fn eval_weights(
     threads: usize,
     mcap: Option<&std::path::Path>,
 ) -> Result<QuickEval> {
-    let actions = ActionSet::new(&config.robot, &config.actions);
-    let footprint = Footprint::from_config(&config.robot);
-    let shape = escape_config::shape_of(config);
-    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
-    let p = Arc::new(p);
-    let (test, worlds) = crate::episodes::test_set(config, None, 1)?;
-    let eps = episodes(&test, per_category, config.eval.seed, &actions, &footprint);
-    let specs = Specs::new(&config.sim())?;
-    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), None)) };
-    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
     let traces: Mutex<Vec<EpisodeTrace>> = Mutex::new(Vec::new());
     let traced = |i: usize| mcap.is_some() && i.is_multiple_of(per_category.max(1));
-    let keep = |_: &crate::run::EpisodeResult, t: Option<EpisodeTrace>| {
+    let keep = |_: &EpisodeResult, t: Option<EpisodeTrace>| {
         if let Some(t) = t {
             traces.lock().unwrap_or_else(|p| p.into_inner()).push(t);
         }
     };
-    let mut results = evaluate(&make, &work, threads, &traced, &keep);
-    let step_length = config.robot.v_max * config.actions.dt;
-    let refs = crate::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
-    crate::efficiency::attach(&mut results, &refs);
+    let (version, test, results) =
+        run_weights(config, policy, bytes, None, per_category, None, threads, &traced, &keep)?;
     if let Some(dir) = mcap {
         let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
         traces.sort_by_key(|t| t.result.episode);
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let path = dir.join(format!("v{version}.mcap"));
+        let footprint = Footprint::from_config(&config.robot);
         crate::mcap_log::write_episodes(&path, &test, &traces, &footprint, &config.sim())
             .with_context(|| format!("writing {}", path.display()))?;
     }
@@ -219,20 +196,8 @@ pub fn eval_set(
     sample: Option<f32>,
     threads: usize,
 ) -> Result<SetEval> {
-    let actions = ActionSet::new(&config.robot, &config.actions);
-    let footprint = Footprint::from_config(&config.robot);
-    let shape = escape_config::shape_of(config);
-    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
-    let p = Arc::new(p);
-    let (test, worlds) = crate::episodes::test_set(config, dir, threads)?;
-    let eps = episodes(&test, per_group, config.eval.seed, &actions, &footprint);
-    let specs = Specs::new(&config.sim())?;
-    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), sample)) };
-    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
-    let mut results = evaluate(&make, &work, threads, &|_| false, &|_, _| {});
-    let step_length = config.robot.v_max * config.actions.dt;
-    let refs = crate::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
-    crate::efficiency::attach(&mut results, &refs);
+    let (version, test, results) =
+        run_weights(config, policy, bytes, dir, per_group, sample, threads, &|_| false, &|_, _| {})?;
     let groups = crate::episodes::groups(&test)
         .into_iter()
         .map(|g| {
@@ -245,4 +210,38 @@ pub fn eval_set(
     let success = results.iter().filter(|r| r.success()).count() as f64 / results.len().max(1) as f64;
     let spl = crate::report::summarize("policy", &results).spl;
     Ok(SetEval { version, groups, success, spl, episodes: results.len() })
+}
+
+/// The one runner of an evaluation of actor weights `bytes`: `per_group` episodes per group
+/// of the scenario files under `dir` (the test set when None), greedy or sampled at
+/// `sample`, on `threads` threads (the results do not depend on them), each result with
+/// its reference path attached for SPL; `traced` and `keep` as in [`evaluate`]. The
+/// weights' version, the scenario set and the results in episode order.
+#[allow(clippy::too_many_arguments)]
+fn run_weights(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    dir: Option<&std::path::Path>,
+    per_group: usize,
+    sample: Option<f32>,
+    threads: usize,
+    traced: &(dyn Fn(usize) -> bool + Sync),
+    keep: &(dyn Fn(&EpisodeResult, Option<EpisodeTrace>) + Sync),
+) -> Result<(u64, Vec<escape_sim::scenario::Scenario>, Vec<EpisodeResult>)> {
+    let actions = ActionSet::new(&config.robot, &config.actions);
+    let footprint = Footprint::from_config(&config.robot);
+    let shape = escape_config::shape_of(config);
+    let (p, version) = escape_policy::inference::Policy::from_weights(bytes, policy.clone(), shape)?;
+    let p = Arc::new(p);
+    let (test, worlds) = crate::episodes::test_set(config, dir, threads)?;
+    let eps = episodes(&test, per_group, config.eval.seed, &actions, &footprint);
+    let specs = Specs::new(&config.sim())?;
+    let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), sample)) };
+    let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
+    let mut results = evaluate(&make, &work, threads, traced, keep);
+    let step_length = config.robot.v_max * config.actions.dt;
+    let refs = crate::efficiency::references(&test, &worlds, &eps, &footprint, step_length, threads);
+    crate::efficiency::attach(&mut results, &refs);
+    Ok((version, test, results))
 }
