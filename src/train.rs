@@ -336,7 +336,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     if args.method.on_policy() {
         return run_ppo(args, config, policy, &tasks);
     }
-    let (mut trainer, mark, resumed) =
+    let (mut trainer, mut mark, resumed) =
         SacTrainer::open(config, policy, args.method.guided(), envs, args.seed, &args.out)?;
     if resumed {
         eprintln!(
@@ -347,7 +347,6 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             trainer.pool.env_steps
         );
     }
-    let mark = std::cell::RefCell::new(mark);
     let curve_path = args.out.join("curve.csv");
     let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
     if !resumed || curve.metadata()?.len() == 0 {
@@ -362,13 +361,13 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     let (mut last_print, mut last_ckpt) = (0.0f64, 0.0f64);
     let mut stats = escape_policy::UpdateStats::default();
     let (ckpt, weights) = (args.out.join("learner.ckpt"), args.out.join("actor.weights"));
-    let save = |t: &SacTrainer| -> Result<()> {
+    let mut save = |t: &SacTrainer| -> Result<()> {
         let counters =
             Counters::from([("env_steps".into(), t.pool.env_steps), ("episodes".into(), t.pool.episodes)]);
         match t.learner.weights()? {
             Some(w) => {
                 // The mark covers a version before any file holds it, as the services' learner.
-                mark.borrow_mut().cover(w.version)?;
+                mark.cover(w.version)?;
                 t.learner.save(&ckpt, &weights, &counters, &w)
             }
             None => bail!("the learner's weights are not finite: nothing written"),
