@@ -39,12 +39,16 @@ pub enum Bench {
         /// Seconds to time each measurement.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Where the update runs: cpu, or cuda / wgpu / vulkan in a binary built with that
+        /// cargo feature (default: the config's learner.device).
+        #[arg(long)]
+        device: Option<String>,
     },
     /// `escape serve`'s Act latency over loopback gRPC (p50/p99) at 1 and 16 concurrent
     /// clients, and requests/s, with a 500-beam scan.
     Serve {
         /// Weights to serve.
-        #[arg(long, default_value = "checkpoints/ppo-dining/actor.weights")]
+        #[arg(long, default_value = "checkpoints/ppo-chairs/actor.weights")]
         checkpoint: std::path::PathBuf,
         /// Seconds per measurement.
         #[arg(long, default_value_t = 5.0)]
@@ -80,7 +84,9 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
             escape_eval::bench::sim(config, *steps, *boxes, *discs, *seed)?
         }
         Bench::Astar { inflation, cell } => escape_eval::bench::astar(config, inflation, *cell)?,
-        Bench::Learner { seconds } => escape_learner::bench(config, *seconds)?,
+        Bench::Learner { seconds, device } => {
+            escape_learner::bench(config, *seconds, device.as_deref().unwrap_or(&config.learner.device))?
+        }
         Bench::Serve { checkpoint, seconds } => return escape_serve::bench(config, checkpoint, *seconds),
         Bench::Replay { fill: Some(n), .. } => {
             escape_replay::bench::memory(escape_config::replay_options(config, None, 1)?.layout, *n)?

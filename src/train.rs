@@ -574,12 +574,17 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             let info = core.info();
             let actor_version = astats.iter().map(|s| s.weights_version.load(Ordering::Relaxed)).min().unwrap_or(0);
             eprintln!(
-                "[{elapsed:>6.0} s] env steps {steps:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  weights v{version} (actors v{actor_version}, staleness {staleness:.0})  replay {}  episodes {episodes}  success(last {n}) {success:.2}  alpha {:.3}  guided {:.2}",
+                "[{elapsed:>6.0} s] env steps {steps:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  weights v{version} (actors v{actor_version}, staleness {staleness:.0})  replay {}  episodes {episodes}  success(last {n}) {success:.2}  alpha {:.3}  guided {:.2}  rate limiter: inserts held {:.0}%, samples held {:.0}%",
                 steps as f64 / elapsed.max(1e-9),
                 (updates - resumed_from) as f64 / elapsed.max(1e-9),
                 info.size,
                 st.alpha,
                 guided as f64 / steps.max(1) as f64,
+                // The share of the time the replay's rate limiter held an insert back
+                // (the actors wait for the learner: learner-bound when near 100%), and held
+                // the learner's sample back (it waits for the actors: actor-bound).
+                100.0 * info.insert_blocked_seconds / elapsed.max(1e-9),
+                100.0 * info.sample_blocked_seconds / elapsed.max(1e-9),
             );
             writeln!(
                 curve,
@@ -596,7 +601,19 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 // The weights the learner last wrote (every checkpoint), evaluated off the
                 // runtime's threads while the parts keep training.
                 let weights = plan.out.join("actor.weights");
-                if let Ok(w) = std::fs::read(&weights) {
+                let read = match std::fs::read(&weights) {
+                    Ok(w) => Some(w),
+                    // None written yet (the learner's first checkpoint is still to come).
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                        eprintln!("escape train: periodic evaluation skipped: no {} yet", weights.display());
+                        None
+                    }
+                    Err(e) => {
+                        tracing::warn!("periodic evaluation skipped: reading {}: {e}", weights.display());
+                        None
+                    }
+                };
+                if let Some(w) = read {
                     let (config, eval, out) = (config.clone(), eval.clone(), plan.out.clone());
                     let policy = escape_config::policy_for(&config, plan.method)?;
                     let at = EvalPoint { trained_s: elapsed, env_steps: steps, updates };

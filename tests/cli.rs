@@ -609,7 +609,7 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     child.kill().unwrap();
     let out = child.wait_with_output().unwrap();
     assert!(ok, "serve never became healthy: {}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("embedded:checkpoints/ppo-dining"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("embedded:checkpoints/ppo-chairs"));
     assert!(String::from_utf8_lossy(&status.stdout).contains("weights_version"));
     let o = escape(&["health", "127.0.0.1:1", "--timeout", "1"]);
     assert_eq!(o.status.code(), Some(1));

@@ -104,15 +104,30 @@ impl Default for ReplayConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    /// Updates between weight broadcasts.
     pub publish_every: u64,
+    /// Seconds between checkpoints (one is also written on shutdown).
     pub checkpoint_every_s: u64,
+    /// Batches sampled ahead while the update computes.
     pub prefetch: usize,
+    /// Non-finite updates in a row (each skipped, the last good parameters kept) before the
+    /// learner stops; 0 = never.
     pub max_skipped_updates: u64,
+    /// Where the SAC update runs: `cpu` (burn's flex backend, always built), or `cuda`,
+    /// `wgpu`, `vulkan` in a binary built with that cargo feature (escape_policy::device).
+    /// Weights and checkpoints are the same files whatever the device.
+    pub device: String,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { publish_every: 20, checkpoint_every_s: 300, prefetch: 4, max_skipped_updates: 100 }
+        Self {
+            publish_every: 20,
+            checkpoint_every_s: 300,
+            prefetch: 4,
+            max_skipped_updates: 100,
+            device: "cpu".into(),
+        }
     }
 }
 

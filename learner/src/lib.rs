@@ -207,15 +207,19 @@ impl SacLearner {
         shape: escape_policy::ObservationShape,
         seed: u64,
         max_skipped_in_a_row: u64,
+        device: &str,
     ) -> Result<Opened> {
         let ckpt = out.join("learner.ckpt");
         let resumed = ckpt.exists();
+        let dev = escape_policy::device::open_autodiff(device).context("learner.device")?;
+        if device.trim() != "cpu" {
+            tracing::info!("learner on device {device} ({})", escape_policy::device::describe(&dev));
+        }
         let (sac, mut counters) = if resumed {
-            let device = burn::tensor::Device::flex().autodiff();
-            escape_policy::weights::load_checkpoint(&ckpt, policy, &shape, &device)
+            escape_policy::weights::load_checkpoint(&ckpt, policy, &shape, &dev)
                 .with_context(|| format!("resuming from {}", ckpt.display()))?
         } else {
-            (Sac::seeded(policy.clone(), shape, seed), Counters::new())
+            (Sac::seeded_on(policy.clone(), shape, seed, &dev)?, Counters::new())
         };
         let mut learner = SacLearner::new(sac);
         learner.max_skipped_in_a_row = max_skipped_in_a_row;
@@ -286,7 +290,7 @@ impl VersionMark {
 
 /// `escape bench learner`: SAC updates per second at the configured batch (the default
 /// network and the paper-sized one), and actor inference latency at batch 1 and 64.
-pub fn bench(config: &escape_config::Config, seconds: f64) -> Result<()> {
+pub fn bench(config: &escape_config::Config, seconds: f64, device: &str) -> Result<()> {
     use escape_policy::inference::Policy;
     use escape_policy::{ObservationShape, PolicyConfig};
     use rand::{Rng, SeedableRng};
@@ -298,8 +302,14 @@ pub fn bench(config: &escape_config::Config, seconds: f64) -> Result<()> {
         actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
     };
     let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let dev = escape_policy::device::open_autodiff(device).context("--device")?;
     println!(
-        "escape bench learner: burn flex backend (CPU), {} threads available",
+        "escape bench learner: device {device} ({}), {} CPU threads available",
+        if device.trim() == "cpu" {
+            "burn flex backend".to_string()
+        } else {
+            escape_policy::device::describe(&dev)
+        },
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
     for (label, pc) in [("default ([policy])", config.policy.clone()), ("paper-sized", PolicyConfig::paper())]
@@ -319,7 +329,7 @@ pub fn bench(config: &escape_config::Config, seconds: f64) -> Result<()> {
         batch.terminated = (0..b).map(|_| (rng.random::<f32>() < 0.05) as u8 as f32).collect();
         // The learner's update as the services run it: checked, with its state kept to go
         // back to.
-        let mut learner = SacLearner::new(Sac::new(pc.clone(), shape));
+        let mut learner = SacLearner::new(Sac::seeded_on(pc.clone(), shape, 0, &dev)?);
         let params = {
             use burn::module::Module;
             learner.sac.actor.num_params()

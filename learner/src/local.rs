@@ -155,7 +155,14 @@ impl SacTrainer {
         out: &std::path::Path,
     ) -> Result<(Self, crate::VersionMark, bool)> {
         let mut t = Self::new(config, policy.clone(), guided, envs, seed)?;
-        let o = SacLearner::open(out, &policy, t.shape, seed, config.learner.max_skipped_updates)?;
+        let o = SacLearner::open(
+            out,
+            &policy,
+            t.shape,
+            seed,
+            config.learner.max_skipped_updates,
+            &config.learner.device,
+        )?;
         t.learner = o.learner;
         t.pool.env_steps = o.counters.get("env_steps").copied().unwrap_or(0);
         t.pool.episodes = o.counters.get("episodes").copied().unwrap_or(0);

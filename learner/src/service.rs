@@ -232,8 +232,14 @@ pub async fn run(
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let opened =
-                SacLearner::open(&args.out, &policy, shape, args.seed, config.learner.max_skipped_updates);
+            let opened = SacLearner::open(
+                &args.out,
+                &policy,
+                shape,
+                args.seed,
+                config.learner.max_skipped_updates,
+                &config.learner.device,
+            );
             let Opened { mut learner, mut mark, counters, .. } = match opened {
                 Ok(o) => o,
                 Err(e) => {

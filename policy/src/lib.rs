@@ -13,6 +13,8 @@
 pub mod batch;
 pub mod config;
 #[cfg(feature = "net")]
+pub mod device;
+#[cfg(feature = "net")]
 pub mod inference;
 pub mod method;
 #[cfg(feature = "net")]

@@ -231,6 +231,27 @@ impl Sac {
         Self::on_device(config, shape, device)
     }
 
+    /// Fresh networks from `seed` as [`Sac::seeded`] makes them on the CPU, then moved to
+    /// `device` (an autodiff device from [`crate::device::open_autodiff`]): the same seed
+    /// gives the same initial weights whatever the device.
+    pub fn seeded_on(
+        config: PolicyConfig,
+        shape: ObservationShape,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, crate::weights::WeightsError> {
+        let sac = Self::seeded(config, shape, seed);
+        if *device == sac.device { Ok(sac) } else { sac.to_device(device) }
+    }
+
+    /// This learner's whole state (networks, optimisers, temperature, update count) on
+    /// another device, through the checkpoint's bytes.
+    pub fn to_device(&self, device: &Device) -> Result<Self, crate::weights::WeightsError> {
+        let bytes = crate::weights::encode_checkpoint(self, &Default::default())?;
+        let (sac, _) = crate::weights::decode_checkpoint(&bytes, &self.config, &self.shape, device)?;
+        Ok(sac)
+    }
+
     pub fn on_device(config: PolicyConfig, shape: ObservationShape, device: Device) -> Self {
         let actor = PolicyNet::new(&config, &shape, &device);
         let critics = Critics {

@@ -310,6 +310,9 @@ pub struct FamiliesConfig {
     pub mix: f64,
     pub partition: f64,
     pub dining: f64,
+    /// `dining` packed tight (issue #24's kitchen). A config file written before this family
+    /// existed reads it as this default.
+    pub chairs: f64,
 }
 
 impl Default for FamiliesConfig {
@@ -327,13 +330,14 @@ impl Default for FamiliesConfig {
             mix: 0.1,
             partition: 0.1,
             dining: 0.1,
+            chairs: 0.1,
         }
     }
 }
 
 impl FamiliesConfig {
     /// The weight of each training family, in [`crate::scenario::family::Family::TRAINING`] order.
-    pub fn weights(&self) -> [(crate::scenario::family::Family, f64); 9] {
+    pub fn weights(&self) -> [(crate::scenario::family::Family, f64); 10] {
         use crate::scenario::family::Family::*;
         [
             (Corridor, self.corridor),
@@ -345,6 +349,7 @@ impl FamiliesConfig {
             (Mix, self.mix),
             (Partition, self.partition),
             (Dining, self.dining),
+            (Chairs, self.chairs),
         ]
     }
 

@@ -98,3 +98,18 @@ fn the_corridor_family_is_an_error_not_a_panic() {
     let configs = Configs { robot: &robot, actions: &actions, scenarios: &none };
     assert_eq!(family_set(Family::Room, 11, TRAIN_SALT, 2, configs, 1).unwrap().len(), 2);
 }
+
+/// `chairs` is `dining` packed tight: its ways out are as narrow as the hand-drawn kitchen's
+/// (0.47-0.58 m for this 0.35 m robot), where `dining`'s are mostly 0.65 m and more.
+#[test]
+fn the_chairs_family_leaves_kitchen_wide_ways_out() {
+    let median = |f: Family| {
+        let mut w: Vec<f32> = set(f, SUITE_SALT, 24).iter().filter_map(|s| s.measures.exit_width).collect();
+        assert!(w.len() >= 20, "{}: {} scenes measured", f.as_str(), w.len());
+        w.sort_by(f32::total_cmp);
+        w[w.len() / 2]
+    };
+    let (tight, wide) = (median(Family::Chairs), median(Family::Dining));
+    assert!((0.38..=0.55).contains(&tight), "chairs: median way out {tight} m");
+    assert!(wide > tight + 0.1, "dining {wide} m, chairs {tight} m");
+}

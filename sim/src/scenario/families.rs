@@ -16,7 +16,9 @@
 //! (cylinders and boxes at a random density), `pocket` (a pocket just big enough to turn
 //! in, behind a narrow mouth), `deadend` (a narrow dead-end corridor 1-5 m long: reverse out),
 //! `ring` (an enclosure of boxes with false gaps and one real exit) and `mix` (a room with
-//! clutter and one of the traps). Targets lie 0.3-8 m away, in open space or just past a
+//! clutter and one of the traps), `partition` (rooms split by walls with narrow openings),
+//! `dining` (under a dining table with chairs pushed in, the furniture laid first) and
+//! `chairs` (the same, packed tight). Targets lie 0.3-8 m away, in open space or just past a
 //! mouth, at any heading.
 //!
 //! Out-of-distribution families ([`Family::HELD_OUT`]), never trained on: `doorway` (two
@@ -297,7 +299,12 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             }
             furnish(rng, w, half, obstacles, (0.05, 0.2), 1..6, &[0, 2, 3], (0.3, 1.0))
         }
-        Family::Dining => {
+        Family::Dining | Family::Chairs => {
+            // `chairs` is the same corner packed tight (issue #24's kitchen, whose ways out
+            // are 0.47-0.58 m where `dining`'s are 0.68-0.85 at the quartiles): chairs a few
+            // centimetres apart, nearly always one at each end, so the way out is under a
+            // chair between its legs or past a table leg. `dining`'s draws are untouched.
+            let tight = family == Family::Chairs;
             // Under a dining table with chairs pushed in around it (the kitchen of
             // scenarios/rooms is one). The furniture goes first here, then the walk: of the
             // robot's rotations in place followed by a straight run out (forwards or in
@@ -345,16 +352,16 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
                     if x + 2.0 * s > a + 0.15 {
                         break;
                     }
-                    if rng.random_bool(0.9) {
+                    if rng.random_bool(if tight { 0.97 } else { 0.9 }) {
                         let y = side * (b + uniform(rng, (0.0, s + 0.03)));
                         chair(rng, x + s, y, s, if side > 0.0 { -FRAC_PI_2 } else { FRAC_PI_2 }, &mut layout);
                     }
-                    x += 2.0 * s + uniform(rng, (0.04, 0.3));
+                    x += 2.0 * s + uniform(rng, if tight { (0.0, 0.08) } else { (0.04, 0.3) });
                 }
             }
             // Often one at an end.
             for end in [-1.0f32, 1.0] {
-                if rng.random_bool(0.4) {
+                if rng.random_bool(if tight { 0.85 } else { 0.4 }) {
                     let s = 0.5 * uniform(rng, (0.38, 0.5));
                     let x = end * (a + uniform(rng, (0.0, s + 0.03)));
                     let y = uniform(rng, (-0.1, 0.1));
@@ -370,13 +377,31 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             let found = ways.into_iter().find_map(|(n, left, forward)| {
                 let mut t = Walker::new(actions, start);
                 t.rotate(n, left);
+                let turned = t.pose();
                 t.straight(out_len, forward);
                 let keep = KeepOut::new(t.substeps(), half, clear);
-                layout.iter().all(|o| keep.admits(o)).then_some(t)
+                layout.iter().all(|o| keep.admits(o)).then_some((t, turned, forward))
             });
-            let Some(found) = found else {
+            let Some((found, turned, forward)) = found else {
                 return Draft { walk: Walk::default(), substeps: Vec::new(), obstacles, margin: 0.0 };
             };
+            if tight {
+                // A chair pulled in close on the way out: a leg on each side of the straight
+                // run, 0.25-0.6 m from the start, the gap between them the robot's width, the
+                // clearance on both sides and 0-10 cm more (the kitchen's is 0.47 m for this
+                // 0.35 m robot). A leg that the rotation's sweep would touch is left out.
+                let dir = Vec2::from_angle(turned.theta) * if forward { 1.0 } else { -1.0 };
+                let centre = turned.position() + dir * uniform(rng, (0.25, 0.6));
+                let r = uniform(rng, (0.012, 0.025));
+                let gap = 2.0 * (half.y + clear) + uniform(rng, (0.0, 0.1));
+                let keep = KeepOut::new(found.substeps(), half, clear);
+                for side in [-1.0f32, 1.0] {
+                    let leg = Obstacle::disc(centre + dir.perp() * side * (0.5 * gap + r), r);
+                    if keep.admits(&leg) {
+                        layout.push(leg);
+                    }
+                }
+            }
             w = found;
             obstacles.extend(layout);
             let away = w.pose().theta;
@@ -556,7 +581,11 @@ pub fn family_member(
     cfg: &ScenarioConfig,
 ) -> Result<Option<Scenario>, ScenarioError> {
     use super::sets::mix;
-    for attempt in 0..cfg.max_attempts.max(1) * 4 {
+    // `chairs` packs its corner so tight that most layouts leave no straight way out: it is
+    // given ten times the attempts (the first ones are every family's, so the scenes the
+    // shorter search found stay the same).
+    let attempts = cfg.max_attempts.max(1) * if family == Family::Chairs { 40 } else { 4 };
+    for attempt in 0..attempts {
         let seed = mix(mix(mix(set_seed ^ salt) ^ (family as u64) << 40 ^ index as u64) ^ attempt as u64);
         if let Some(mut s) = generate_family(family, seed, robot, actions, cfg)? {
             s.name = format!("{}-{index:04}", family.as_str());

@@ -23,11 +23,13 @@ pub enum Family {
     Partition = 10,
     /// A dining table with chairs pushed in around it, the start under the table or a chair.
     Dining = 11,
+    /// The dining corner packed tight: chairs centimetres apart, the way out 0.4-0.6 m wide.
+    Chairs = 12,
 }
 
 impl Family {
     /// The families `escape train` draws from.
-    pub const TRAINING: [Family; 9] = [
+    pub const TRAINING: [Family; 10] = [
         Family::Corridor,
         Family::Room,
         Family::Clutter,
@@ -37,6 +39,7 @@ impl Family {
         Family::Mix,
         Family::Partition,
         Family::Dining,
+        Family::Chairs,
     ];
     /// The out-of-distribution families: never in training.
     pub const HELD_OUT: [Family; 3] = [Family::Doorway, Family::Bed, Family::Dense];
@@ -55,6 +58,7 @@ impl Family {
             Family::Bed => "bed",
             Family::Dense => "dense",
             Family::Dining => "dining",
+            Family::Chairs => "chairs",
         }
     }
 
@@ -87,6 +91,7 @@ mod tests {
             (Family::Dense, 9),
             (Family::Partition, 10),
             (Family::Dining, 11),
+            (Family::Chairs, 12),
         ];
         for (f, n) in want {
             assert_eq!(f as u64, n, "{f:?}");
