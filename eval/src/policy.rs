@@ -120,10 +120,7 @@ pub fn eval_weights(
     }
     let rates = escape_sim::scenario::Category::ALL
         .iter()
-        .map(|c| {
-            let of: Vec<_> = results.iter().filter(|r| test[r.scenario].category == Some(*c)).collect();
-            of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64
-        })
+        .map(|c| success_rate(results.iter().filter(|r| test[r.scenario].category == Some(*c))))
         .collect();
     let spl = crate::report::summarize("policy", &results).spl;
     Ok(QuickEval { version, rates, spl })
@@ -201,15 +198,24 @@ pub fn eval_set(
     let groups = crate::episodes::groups(&test)
         .into_iter()
         .map(|g| {
-            let of: Vec<_> =
-                results.iter().filter(|r| crate::episodes::group_of(&test[r.scenario]) == g).collect();
-            let rate = of.iter().filter(|r| r.success()).count() as f64 / of.len().max(1) as f64;
+            let rate =
+                success_rate(results.iter().filter(|r| crate::episodes::group_of(&test[r.scenario]) == g));
             (g, rate)
         })
         .collect();
-    let success = results.iter().filter(|r| r.success()).count() as f64 / results.len().max(1) as f64;
+    let success = success_rate(results.iter());
     let spl = crate::report::summarize("policy", &results).spl;
     Ok(SetEval { version, groups, success, spl, episodes: results.len() })
+}
+
+/// The share of `results` that succeeded (0 for none).
+fn success_rate<'a>(results: impl Iterator<Item = &'a EpisodeResult>) -> f64 {
+    let (mut n, mut ok) = (0usize, 0usize);
+    for r in results {
+        n += 1;
+        ok += r.success() as usize;
+    }
+    ok as f64 / n.max(1) as f64
 }
 
 /// The one runner of an evaluation of actor weights `bytes`: `per_group` episodes per group

@@ -212,7 +212,7 @@ impl SacLearner {
         let ckpt = out.join("learner.ckpt");
         let resumed = ckpt.exists();
         let dev = escape_policy::device::open_autodiff(device).context("learner.device")?;
-        if device.trim() != "cpu" {
+        if !escape_policy::device::is_cpu(&dev) {
             tracing::info!("learner on device {device} ({})", escape_policy::device::describe(&dev));
         }
         let (sac, mut counters) = if resumed {
@@ -305,11 +305,7 @@ pub fn bench(config: &escape_config::Config, seconds: f64, device: &str) -> Resu
     let dev = escape_policy::device::open_autodiff(device).context("--device")?;
     println!(
         "escape bench learner: device {device} ({}), {} CPU threads available",
-        if device.trim() == "cpu" {
-            "burn flex backend".to_string()
-        } else {
-            escape_policy::device::describe(&dev)
-        },
+        escape_policy::device::describe(&dev),
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
     for (label, pc) in [("default ([policy])", config.policy.clone()), ("paper-sized", PolicyConfig::paper())]

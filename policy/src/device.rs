@@ -62,9 +62,14 @@ pub fn open_autodiff(name: &str) -> Result<Device, DeviceError> {
     open(name).map(|d| d.autodiff())
 }
 
+/// Whether `device` is the CPU's flex backend (with autodiff or without).
+pub fn is_cpu(device: &Device) -> bool {
+    *device == Device::flex() || *device == Device::flex().autodiff()
+}
+
 /// A short description of `device` for logs and benches.
 pub fn describe(device: &Device) -> String {
-    format!("{device:?}")
+    if is_cpu(device) { "burn flex backend (CPU)".into() } else { format!("{device:?}") }
 }
 
 fn not_built(name: &str, feature: &'static str) -> DeviceError {
@@ -130,8 +135,9 @@ mod tests {
 
     #[test]
     fn the_cpu_always_opens_and_a_wrong_name_is_named() {
-        assert!(open("cpu").is_ok());
-        assert!(open(" CPU ").is_ok());
+        assert!(open("cpu").is_ok_and(|d| is_cpu(&d)));
+        assert!(open(" CPU ").is_ok_and(|d| is_cpu(&d)));
+        assert!(open_autodiff("flex").is_ok_and(|d| is_cpu(&d)));
         let e = open("tpu").unwrap_err().to_string();
         assert!(e.contains("\"tpu\"") && e.contains("cpu, cuda, wgpu, vulkan"), "{e}");
     }
