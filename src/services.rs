@@ -95,7 +95,7 @@ pub fn replay(args: &ReplayArgs, config: &Config) -> Result<ExitCode> {
     escape_proto::service::init_logs();
     let checkpoint = (args.checkpoint != "none").then(|| PathBuf::from(&args.checkpoint));
     let mut options = replay_options(config, checkpoint, args.seed)?;
-    options.salvage |= args.salvage;
+    options.config.salvage |= args.salvage;
     runtime()?.block_on(async {
         let core = ReplayCore::start(options)?;
         let listener = bind(&args.listen, "escape replay").await?;
@@ -126,6 +126,7 @@ pub fn learner(args: &LearnerArgs, config: &Config) -> Result<ExitCode> {
         escape_learner::service::run(
             args.clone(),
             config.clone(),
+            escape_config::Plan::of(config, args.method)?,
             listener,
             shutdown,
             Arc::new(LearnerStats::default()),
@@ -170,7 +171,8 @@ pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
             let listener = bind(l, "escape actor").await?;
             escape_proto::service::spawn_health_status(listener, "actor", counters, shutdown.clone()).await;
         }
-        escape_actor::remote::run(actor_args, config.clone(), None, shutdown, stats).await?;
+        let plan = escape_config::Plan::of(config, actor_args.method)?;
+        escape_actor::remote::run(actor_args, config.clone(), plan, None, shutdown, stats).await?;
         Ok(ExitCode::SUCCESS)
     });
     // An actor that stops early (refused weights) does not wait for its scenes to be made.

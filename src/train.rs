@@ -26,7 +26,18 @@ use std::time::Instant;
 use tokio::net::TcpListener;
 
 mod periodic;
-use periodic::{EvalPoint, PeriodicEval, signal_stop};
+use escape_eval::periodic::{EvalPoint, PeriodicEval};
+use periodic::signal_stop;
+
+/// The periodic evaluation of `--eval-*` and `--stop-at`.
+fn periodic_eval(args: &TrainArgs) -> Result<PeriodicEval> {
+    PeriodicEval::new(
+        args.eval_scenarios.clone(),
+        args.eval_per_category,
+        args.eval_temperature,
+        args.stop_at.clone(),
+    )
+}
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -134,7 +145,7 @@ impl TrainArgs {
 /// the counters) when it is there; otherwise starts fresh or, with `--init-weights`, from
 /// trained actor weights (the critic learns alone first, `ppo.critic_warmup` rollouts).
 fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &TaskPool) -> Result<ExitCode> {
-    let eval = PeriodicEval::of(args)?;
+    let eval = periodic_eval(args)?;
     let mut runner =
         PpoRunner::new(config, policy.clone(), args.envs.unwrap_or(config.actor.envs), args.seed)?;
     let ckpt = args.out.join("ppo.ckpt");
@@ -314,7 +325,6 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         );
     }
     if !args.in_process && !args.method.on_policy() {
-        escape_config::policy_for(config, args.method)?;
         return train_cluster(args, envs, config);
     }
     let policy = args.method.policy(config.policy.clone());
@@ -336,15 +346,16 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     if args.method.on_policy() {
         return run_ppo(args, config, policy, &tasks);
     }
-    let (mut trainer, mut mark, resumed) =
-        SacTrainer::open(config, policy, args.method.guided(), envs, args.seed, &args.out)?;
+    let mut trainer =
+        SacTrainer::open(config, policy, args.method.guided(), envs, args.seed, &args.out, args.max_updates)?;
+    let resumed = trainer.learning.resumed;
     if resumed {
         eprintln!(
             "escape train: resuming {} at update {} (weights v{}), {} env steps; the in-memory replay fills again first",
             args.out.join("learner.ckpt").display(),
-            trainer.learner.sac.updates,
-            trainer.learner.version(),
-            trainer.pool.env_steps
+            trainer.learner().sac.updates,
+            trainer.learner().version(),
+            trainer.pool().env_steps
         );
     }
     let curve_path = args.out.join("curve.csv");
@@ -358,34 +369,22 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     }
     let start = Instant::now();
     let limit = args.minutes * 60.0;
-    let (mut last_print, mut last_ckpt) = (0.0f64, 0.0f64);
+    let mut last_print = 0.0f64;
     let mut stats = escape_policy::UpdateStats::default();
-    let (ckpt, weights) = (args.out.join("learner.ckpt"), args.out.join("actor.weights"));
-    let mut save = |t: &SacTrainer| -> Result<()> {
-        let counters =
-            Counters::from([("env_steps".into(), t.pool.env_steps), ("episodes".into(), t.pool.episodes)]);
-        match t.learner.weights()? {
-            Some(w) => {
-                // The mark covers a version before any file holds it, as the services' learner.
-                mark.cover(w.version)?;
-                t.learner.save(&ckpt, &weights, &counters, &w)
-            }
-            None => bail!("the learner's weights are not finite: nothing written"),
-        }
-    };
-    let eval = PeriodicEval::of(args)?;
+    let ckpt = args.out.join("learner.ckpt");
+    let eval = periodic_eval(args)?;
     let (mut last_eval, mut paused, mut reached) = (0.0f64, 0.0f64, None);
     let stop = signal_stop();
     loop {
         let elapsed = start.elapsed().as_secs_f64();
-        let updates = trainer.learner.sac.updates;
+        let updates = trainer.learner().sac.updates;
         if args.eval_every > 0.0 && elapsed - last_eval >= args.eval_every * 60.0 && updates > 0 {
             last_eval = elapsed;
             let t = Instant::now();
-            if let Some(w) = trainer.learner.weights()? {
+            if let Some(w) = trainer.learner().weights()? {
                 let at =
-                    EvalPoint { trained_s: elapsed - paused, env_steps: trainer.pool.env_steps, updates };
-                let (q, done) = eval.run(config, &trainer.learner.sac.config, &w.data, &args.out, at)?;
+                    EvalPoint { trained_s: elapsed - paused, env_steps: trainer.pool().env_steps, updates };
+                let (q, done) = eval.run(config, &trainer.learner().sac.config, &w.data, &args.out, at)?;
                 if done {
                     reached = Some((elapsed - paused, q.success, q.spl.unwrap_or(f64::NAN)));
                     break;
@@ -398,20 +397,26 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             break;
         }
         if elapsed >= limit
-            || (args.env_steps > 0 && trainer.pool.env_steps >= args.env_steps)
-            || (args.max_updates > 0 && updates >= args.max_updates)
+            || (args.env_steps > 0 && trainer.pool().env_steps >= args.env_steps)
+            || trainer.learning.reached_max()
         {
             break;
         }
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         trainer.step(&mut next)?;
-        if let Some(s) = trainer.train()? {
-            stats = s;
+        match trainer.train() {
+            Ok(Some(s)) => stats = s,
+            Ok(None) => {}
+            Err(e) => {
+                // Diverged: the last good parameters are written before it stops.
+                trainer.finish()?;
+                return Err(e);
+            }
         }
         let elapsed = start.elapsed().as_secs_f64();
         if elapsed - last_print >= 5.0 {
             last_print = elapsed;
-            let (pool, updates) = (&trainer.pool, trainer.learner.sac.updates);
+            let (pool, updates) = (trainer.pool(), trainer.learner().sac.updates);
             let guided = pool.guided_steps as f64 / pool.env_steps.max(1) as f64;
             eprintln!(
                 "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  episodes {:>5}  success(last {}) {:.2}  alpha {:.3}  entropy {:.2}  guided {guided:.2}",
@@ -436,22 +441,22 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             )?;
             curve.flush()?;
         }
-        if elapsed - last_ckpt >= config.learner.checkpoint_every_s.max(1) as f64 {
-            last_ckpt = elapsed;
-            save(&trainer)?;
-        }
     }
-    save(&trainer)?;
+    let (env_steps, updates, episodes, success) = {
+        let p = trainer.pool();
+        (p.env_steps, trainer.learner().sac.updates, p.episodes, p.recent.success_rate())
+    };
+    trainer.finish()?;
     eprintln!(
         "done: {} env steps, {} updates, {} episodes in {:.0} s; recent success {:.2}; checkpoint {}",
-        trainer.pool.env_steps,
-        trainer.learner.sac.updates,
-        trainer.pool.episodes,
+        env_steps,
+        updates,
+        episodes,
         start.elapsed().as_secs_f64(),
-        trainer.pool.recent.success_rate(),
+        success,
         ckpt.display()
     );
-    eval.report(reached, start.elapsed().as_secs_f64() - paused, trainer.pool.env_steps);
+    eval.report(reached, start.elapsed().as_secs_f64() - paused, env_steps);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -459,28 +464,29 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
 /// loopback gRPC in one process (the code of `escape replay | learner | actor`), with a
 /// progress line, curve.csv, periodic evaluation (eval.csv), stopped in order (actors,
 /// learner, replay) on Ctrl-C or at a limit.
-fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitCode> {
+fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitCode> {
     escape_proto::service::init_logs();
-    if plan.actors == 0 {
+    if args.actors == 0 {
         bail!("--actors must be at least 1");
     }
-    std::fs::create_dir_all(&plan.out).with_context(|| format!("creating {}", plan.out.display()))?;
-    let policy = escape_config::policy_for(config, plan.method)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    // What every role derives from the config and the method, derived once here.
+    let plan = escape_config::Plan::of(config, args.method)?;
     escape_sim::files::write_atomic(
-        &plan.out.join("config.toml"),
-        config.run_toml(plan.method.name(), policy).as_bytes(),
+        &args.out.join("config.toml"),
+        config.run_toml(args.method.name(), plan.policy.clone()).as_bytes(),
     )?;
     let t0 = Instant::now();
-    let tasks = Arc::new(escape_actor::training_tasks(config, &plan.categories, 2)?);
+    let tasks = Arc::new(escape_actor::training_tasks(config, &args.categories, 2)?);
     eprintln!(
         "escape train: method {}, {} training scenarios ({}) in {:.1} s; 1 replay, 1 learner, {} actor(s) x {} envs on loopback; writing to {}",
-        plan.method,
+        args.method,
         tasks.len(),
         tasks.describe(),
         t0.elapsed().as_secs_f64(),
-        plan.actors,
+        args.actors,
         envs,
-        plan.out.display()
+        args.out.display()
     );
     let rt = escape_proto::service::runtime()?;
     rt.block_on(async {
@@ -490,7 +496,7 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
         // batches are acknowledged by the still-running replay), then the learner (its final
         // checkpoint), then the replay (its final checkpoint holds everything acknowledged).
         let (actors_sd, learner_sd, replay_sd) = (Shutdown::new(), Shutdown::new(), Shutdown::new());
-        let core = ReplayCore::start(escape_config::replay_options(config, Some(plan.out.join("replay.ckpt")), plan.seed)?)?;
+        let core = ReplayCore::start(escape_config::replay_options(config, Some(args.out.join("replay.ckpt")), args.seed)?)?;
         let replay_listener = TcpListener::bind("127.0.0.1:0").await?;
         let replay_addr = replay_listener.local_addr()?.to_string();
         let learner_listener = TcpListener::bind("127.0.0.1:0").await?;
@@ -502,19 +508,20 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 replay: replay_addr.clone(),
                 listen: learner_addr.clone(),
                 metrics: None,
-                out: plan.out.clone(),
-                method: plan.method,
-                max_updates: plan.max_updates,
-                seed: plan.seed,
+                out: args.out.clone(),
+                method: args.method,
+                max_updates: args.max_updates,
+                seed: args.seed,
             },
             config.clone(),
+            plan.clone(),
             learner_listener,
             learner_sd.clone(),
             Arc::clone(&lstats),
         ));
         let mut actor_tasks = Vec::new();
         let mut astats = Vec::new();
-        for id in 0..plan.actors {
+        for id in 0..args.actors {
             let stats = Arc::new(ActorStats::default());
             astats.push(Arc::clone(&stats));
             actor_tasks.push(tokio::spawn(escape_actor::remote::run(
@@ -522,21 +529,22 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                     replay: replay_addr.clone(),
                     learner: learner_addr.clone(),
                     id: id as u32,
-                    method: plan.method,
-                    categories: plan.categories.clone(),
+                    method: args.method,
+                    categories: args.categories.clone(),
                     envs: Some(envs),
                     metrics: None,
                     max_steps: 0,
-                    seed: plan.seed,
+                    seed: args.seed,
                     scene_cache: None,
                 },
                 config.clone(),
+                plan.clone(),
                 Some(Arc::clone(&tasks)),
                 actors_sd.clone(),
                 stats,
             )));
         }
-        let curve_path = plan.out.join("curve.csv");
+        let curve_path = args.out.join("curve.csv");
         let resumed = curve_path.exists();
         let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
         use std::io::Write;
@@ -547,9 +555,9 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             )?;
         }
         let start = Instant::now();
-        let limit = plan.minutes * 60.0;
+        let limit = args.minutes * 60.0;
         let mut last_eval = Instant::now();
-        let eval = PeriodicEval::of(plan)?;
+        let eval = periodic_eval(args)?;
         let mut reached = None;
         loop {
             tokio::select! {
@@ -596,11 +604,11 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 info.size
             )?;
             curve.flush()?;
-            if plan.eval_every > 0.0 && last_eval.elapsed().as_secs_f64() >= plan.eval_every * 60.0 {
+            if args.eval_every > 0.0 && last_eval.elapsed().as_secs_f64() >= args.eval_every * 60.0 {
                 last_eval = Instant::now();
                 // The weights the learner last wrote (every checkpoint), evaluated off the
                 // runtime's threads while the parts keep training.
-                let weights = plan.out.join("actor.weights");
+                let weights = args.out.join("actor.weights");
                 let read = match std::fs::read(&weights) {
                     Ok(w) => Some(w),
                     // None written yet (the learner's first checkpoint is still to come).
@@ -614,8 +622,8 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                     }
                 };
                 if let Some(w) = read {
-                    let (config, eval, out) = (config.clone(), eval.clone(), plan.out.clone());
-                    let policy = escape_config::policy_for(&config, plan.method)?;
+                    let (config, eval, out) = (config.clone(), eval.clone(), args.out.clone());
+                    let policy = plan.policy.clone();
                     let at = EvalPoint { trained_s: elapsed, env_steps: steps, updates };
                     let r = tokio::task::spawn_blocking(move || eval.run(&config, &policy, &w, &out, at)).await?;
                     match r {
@@ -628,7 +636,7 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                     }
                 }
             }
-            if elapsed >= limit || (plan.env_steps > 0 && steps >= plan.env_steps) {
+            if elapsed >= limit || (args.env_steps > 0 && steps >= args.env_steps) {
                 break;
             }
             if learner_task.is_finished() || replay_task.is_finished() || actor_tasks.iter().any(|t| t.is_finished())
@@ -667,7 +675,7 @@ fn train_cluster(plan: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             "done: {steps} env steps, {} updates in {:.0} s; checkpoint {} (resume: run the same command again)",
             lstats.updates.load(Ordering::Relaxed),
             start.elapsed().as_secs_f64(),
-            plan.out.join("learner.ckpt").display()
+            args.out.join("learner.ckpt").display()
         );
         eval.report(reached, start.elapsed().as_secs_f64(), steps);
         Ok(ExitCode::SUCCESS)

@@ -9,13 +9,20 @@
 //! again after a reconnect; `escape train --in-process` and PPO feed their own learners
 //! (escape-learner) from the same pool.
 //!
+//! [`acting::Actor::step`] is the one actor loop both run: the environments restarted and
+//! stepped with the weights of a [`WeightsSource`] (the gRPC follower, or the learner in the
+//! same process), every transition handed to an [`Adder`].
+//!
 //! Invariant: an environment is only stepped through [`pool::EnvPool::step`], after
 //! [`pool::EnvPool::reset_finished`]; the same seed, tasks and policy give the same steps.
 //! A batch is dropped by the remote actor only once the replay has acknowledged it (or, on
 //! shutdown, after a logged 5 s flush).
 
+pub mod acting;
 pub mod pool;
 pub mod remote;
+
+pub use acting::{Actor, WeightsSource};
 
 pub use pool::{
     EnvPool, Outcomes, Stepped, Task, TaskPool, scene_cache_file, task_from, training_tasks,

@@ -5,15 +5,13 @@
 //! the learner is away it retries with backoff and carries on: unacknowledged batches are
 //! sent again after a reconnect.
 
-use crate::{Adder, EnvPool, Outcomes, Stepped, TaskPool, training_tasks_cached};
+use crate::{Actor, Adder, EnvPool, Outcomes, Stepped, TaskPool, WeightsSource, training_tasks_cached};
 use anyhow::{Context, Result, bail};
-use escape_config::{Config, policy_for, shape_of};
+use escape_config::{Config, Plan};
 use escape_policy::inference::Policy;
 use escape_proto::service::{Backoff, FollowEvent, MAX_MESSAGE_BYTES, Shutdown, endpoint_url};
 use escape_proto::v1::replay_client::ReplayClient;
 use escape_proto::v1::{InsertRequest, Transition, Weights};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -298,6 +296,82 @@ async fn send_transitions(
     }
 }
 
+/// The remote weights source: the newest weights the follower task received from the
+/// learner (`WatchWeights`), loaded once per version. Never back to older weights, never to
+/// weights that do not load (a checksum, or a NaN from a diverged learner): the ones held
+/// stay, and the refusal is logged and counted.
+struct Follower {
+    wrx: watch::Receiver<Option<Arc<Weights>>>,
+    policy: escape_policy::PolicyConfig,
+    shape: escape_policy::ObservationShape,
+    id: u32,
+    stats: Arc<ActorStats>,
+    net: Option<Policy>,
+    version: u64,
+    refused: u64,
+}
+
+impl Follower {
+    /// Refuses (in the stats) weights of another network, from a learner that does not
+    /// check the hash itself (an older one).
+    fn check_hash(&mut self, hash: u64) {
+        if let Some(w) = self.wrx.borrow_and_update().clone()
+            && w.version != self.version
+            && w.config_hash != hash
+        {
+            self.stats.refuse(format!(
+                "actor {}: the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
+                 start both with the same config and --method",
+                self.id, w.config_hash
+            ));
+        }
+    }
+
+    /// Loads the newest weights received, if they are new and usable.
+    fn take_newest(&mut self) {
+        let Some(w) = self.wrx.borrow_and_update().clone() else { return };
+        if w.version == self.version || w.version == self.refused {
+            return;
+        }
+        let loaded = if self.version != u64::MAX && w.version < self.version {
+            Err(format!("it is older than version {}, held", self.version))
+        } else {
+            Policy::from_weights(&w.data, self.policy.clone(), self.shape).map_err(|e| format!("{e:#}"))
+        };
+        match loaded {
+            Ok((p, v)) => {
+                self.net = Some(p);
+                self.version = v;
+                self.stats.weights_version.store(v, Ordering::Relaxed);
+            }
+            Err(e) => {
+                self.refused = w.version;
+                self.stats.weights_rejected.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(
+                    "actor {}: refusing the learner's weights version {}: {e}; {}",
+                    self.id,
+                    w.version,
+                    if self.net.is_some() {
+                        format!("still stepping with version {}", self.version)
+                    } else {
+                        "waiting for usable weights".into()
+                    }
+                );
+            }
+        }
+    }
+}
+
+impl WeightsSource for Follower {
+    fn with_policy(&mut self, act: &mut dyn FnMut(&Policy, u64) -> Result<()>) -> Result<bool> {
+        self.take_newest();
+        match &self.net {
+            Some(p) => act(p, self.version).map(|()| true),
+            None => Ok(false),
+        }
+    }
+}
+
 /// The gRPC adder: transitions gathered into insert requests of `send_batch` and handed to
 /// the insert stream ([`send_transitions`]: held until acknowledged, resent after a
 /// reconnect). `add` waits while the stream holds `max_unacked` requests (the replay's rate
@@ -348,20 +422,23 @@ impl Adder for GrpcAdder {
     }
 }
 
-/// Runs one actor until `shutdown` or `--max-steps`.
+/// Runs one actor of `plan` (derived from `config` and `args.method` by the caller, once)
+/// until `shutdown` or `--max-steps`.
 pub async fn run(
     args: ActorArgs,
     config: Config,
+    plan: Plan,
     tasks: Option<Arc<TaskPool>>,
     shutdown: Shutdown,
     stats: Arc<ActorStats>,
 ) -> Result<()> {
-    let policy = policy_for(&config, args.method)?;
-    let shape = shape_of(&config);
+    if plan.method != args.method {
+        bail!("the actor's plan is for method {}, its --method is {}", plan.method, args.method);
+    }
+    let Plan { policy, shape, hash, .. } = plan;
     let guide_on = args.method.guided();
     let (wtx, mut wrx) = watch::channel::<Option<Arc<Weights>>>(None);
     let (btx, brx) = mpsc::channel::<InsertRequest>(4);
-    let hash = escape_policy::config_hash(&policy, &shape);
     let follower = tokio::spawn(follow_weights(
         endpoint_url(&args.learner),
         wtx,
@@ -425,73 +502,39 @@ pub async fn run(
         let (stats, shutdown, config, args) =
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         std::thread::Builder::new().name(format!("actor-{}", args.id)).spawn(move || -> Result<()> {
-            let mut pool = EnvPool::new(&config, &policy, envs, seed)?;
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let mut version = u64::MAX;
-            let mut refused = u64::MAX;
-            let mut net: Option<Policy> = None;
+            let pool = EnvPool::new(&config, &policy, envs, seed)?;
+            let mut actor = Actor::new(pool, seed, guide_on, config.actor.clone());
+            let mut follower = Follower {
+                wrx,
+                policy: policy.clone(),
+                shape,
+                id: args.id,
+                stats: Arc::clone(&stats),
+                net: None,
+                version: u64::MAX,
+                refused: u64::MAX,
+            };
             let mut adder = GrpcAdder::new(btx, config.actor.send_batch, args.id);
             let mut steps = 0u64;
-            'run: while !shutdown.is_triggered() {
-                if let Some(w) = wrx.borrow_and_update().clone()
-                    && w.version != version
-                    && w.config_hash != hash
-                {
-                    // A learner that does not check the hash itself (an older one).
-                    stats.refuse(format!(
-                        "actor {}: the learner's weights have config hash {:016x}, this actor's config gives {hash:016x}: \
-                         start both with the same config and --method",
-                        args.id, w.config_hash
-                    ));
-                }
+            while !shutdown.is_triggered() {
+                follower.check_hash(hash);
                 if let Some(why) = stats.refusal() {
                     // What was stepped with the old weights goes in, then the replay hears why.
                     adder.refuse(&why);
                     bail!("{why}");
                 }
-                if let Some(w) = wrx.borrow_and_update().clone()
-                    && w.version != version
-                    && w.version != refused
+                let stepped = match actor.step(&mut follower, &mut |rng| tasks.pick(rng).clone(), &mut adder)
                 {
-                    // Never back to older weights, never to weights that do not load (a
-                    // checksum, or a NaN from a diverged learner): the ones held stay.
-                    let why = if version != u64::MAX && w.version < version {
-                        Err(format!("it is older than version {version}, held"))
-                    } else {
-                        Policy::from_weights(&w.data, policy.clone(), shape).map_err(|e| format!("{e:#}"))
-                    };
-                    match why {
-                        Ok((p, v)) => {
-                            net = Some(p);
-                            version = v;
-                            stats.weights_version.store(v, Ordering::Relaxed);
-                        }
-                        Err(e) => {
-                            refused = w.version;
-                            stats.weights_rejected.fetch_add(1, Ordering::Relaxed);
-                            tracing::error!(
-                                "actor {}: refusing the learner's weights version {}: {e}; {}",
-                                args.id,
-                                w.version,
-                                if net.is_some() {
-                                    format!("still stepping with version {version}")
-                                } else {
-                                    "waiting for usable weights".into()
-                                }
-                            );
-                        }
+                    Ok(Some(s)) => s,
+                    Ok(None) => {
+                        std::thread::sleep(Duration::from_millis(100));
+                        continue;
                     }
-                }
-                let Some(policy_net) = net.as_ref() else {
-                    std::thread::sleep(Duration::from_millis(100));
-                    continue;
+                    // The insert stream has ended (shutdown): what is held is flushed below.
+                    Err(_) if adder.tx.is_closed() => break,
+                    Err(e) => return Err(e),
                 };
-                let p_guide = if guide_on { config.actor.guide_probability(version) } else { 0.0 };
-                pool.reset_finished(&mut rng, &mut |rng| tasks.pick(rng).clone(), Some(p_guide))?;
-                for st in pool.step(policy_net, &mut rng)? {
-                    if adder.add(&st, version).is_err() {
-                        break 'run;
-                    }
+                for st in &stepped {
                     steps += 1;
                     stats.env_steps.fetch_add(1, Ordering::Relaxed);
                     stats.guided_steps.fetch_add(st.guided as u64, Ordering::Relaxed);

@@ -65,42 +65,13 @@ impl Default for EvalConfig {
     }
 }
 
-/// `[replay]`: the replay server.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ReplayConfig {
-    pub capacity: usize,
-    pub min_size: u64,
-    pub samples_per_insert: f64,
-    pub error_buffer: f64,
-    pub prioritized: bool,
-    pub priority_exponent: f64,
-    pub checkpoint_every_s: u64,
-    pub max_insert_batch: usize,
-    pub wal: bool,
-    pub max_sample_batch: u64,
-    pub salvage: bool,
-}
+/// `[replay]`: owned by the replay (`escape_replay::ReplayConfig`, a comment per field).
+pub use escape_replay::ReplayConfig;
 
-impl Default for ReplayConfig {
-    fn default() -> Self {
-        Self {
-            capacity: 200_000,
-            min_size: 5000,
-            samples_per_insert: 16.0,
-            error_buffer: 40960.0,
-            prioritized: false,
-            priority_exponent: 0.6,
-            checkpoint_every_s: 300,
-            max_insert_batch: 4096,
-            wal: true,
-            max_sample_batch: 8192,
-            salvage: false,
-        }
-    }
-}
-
-/// `[learner]`: the learner service.
+/// `[learner]`: the learner (every run of `escape_learner::learning::Learning`: the
+/// services' learner and `escape train --in-process`). It is composed here rather than
+/// in escape-learner, as `[actor]` is rather than in escape-actor: both role crates link
+/// gRPC, and the evaluator, which reads this config, links no gRPC (ARCHITECTURE.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -135,11 +106,20 @@ impl Default for LearnerConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
+    /// Environments an actor steps together (one batched inference per step).
     pub envs: usize,
+    /// Transitions in one insert request to the replay.
     pub send_batch: usize,
+    /// Insert requests in flight, not yet acknowledged, before the actor waits (its
+    /// backpressure: the replay's rate limiter holds acknowledgements back).
     pub max_unacked: usize,
+    /// The probability that an episode starts with the A* guide leading, at weights version 0
+    /// (the methods with guidance: `ours`, `sac-hy`).
     pub guide_start: f64,
+    /// ... and after `guide_anneal_updates` (linear in between).
     pub guide_end: f64,
+    /// Weights versions (updates) over which the guide's probability anneals; 0 = `guide_end`
+    /// from the start.
     pub guide_anneal_updates: u64,
 }
 
@@ -258,14 +238,8 @@ impl Config {
             );
         }
         // The rate limiter checks itself (deadlock, min_size, ratio) with the learner's batch.
-        escape_replay::limiter::RateLimiter::new(
-            r.samples_per_insert,
-            r.min_size,
-            r.error_buffer,
-            r.capacity as u64,
-            self.policy.batch as u64,
-        )
-        .map_err(|e| anyhow!("invalid config: {e}"))?;
+        escape_replay::limiter::RateLimiter::of(r, self.policy.batch as u64)
+            .map_err(|e| anyhow!("invalid config: {e}"))?;
         if self.learner.publish_every == 0 || self.learner.prefetch == 0 {
             bail!("invalid config: learner.publish_every and learner.prefetch must be at least 1");
         }
@@ -366,24 +340,13 @@ pub fn replay_options(
     seed: u64,
 ) -> Result<escape_replay::ReplayOptions> {
     let shape = shape_of(config);
-    let r = &config.replay;
     Ok(escape_replay::ReplayOptions {
+        config: config.replay.clone(),
         layout: escape_replay::table::Layout { beams: shape.beams, actions: shape.actions },
-        capacity: r.capacity,
-        min_size: r.min_size,
-        samples_per_insert: r.samples_per_insert,
-        error_buffer: r.error_buffer,
         batch: config.policy.batch as u64,
-        prioritized: r.prioritized,
-        priority_exponent: r.priority_exponent,
         checkpoint,
-        checkpoint_every: std::time::Duration::from_secs(r.checkpoint_every_s.max(1)),
         seed,
-        max_insert_batch: r.max_insert_batch,
-        wal: r.wal,
-        max_sample_batch: r.max_sample_batch,
         bounds: field_bounds(config),
-        salvage: r.salvage,
     })
 }
 
@@ -469,6 +432,28 @@ pub fn policy_for(config: &Config, m: escape_policy::Method) -> Result<PolicyCon
         );
     }
     Ok(m.policy(config.policy.clone()))
+}
+
+/// What the roles of one run derive from its config and method, derived once (at the
+/// command line, or by a test) and handed to each role: the network the method trains, the
+/// observation shape, and the config hash that actors, learner and replay compare.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub method: escape_policy::Method,
+    pub policy: PolicyConfig,
+    pub shape: ObservationShape,
+    pub hash: u64,
+}
+
+impl Plan {
+    /// The plan of off-policy `method` on `config` (refused for an on-policy method: it
+    /// trains in one process, not as services).
+    pub fn of(config: &Config, method: escape_policy::Method) -> Result<Self> {
+        let policy = policy_for(config, method)?;
+        let shape = shape_of(config);
+        let hash = escape_policy::config_hash(&policy, &shape);
+        Ok(Self { method, policy, shape, hash })
+    }
 }
 
 #[cfg(test)]

@@ -16,6 +16,7 @@ pub mod episodes;
 pub mod files;
 pub mod mcap_log;
 pub mod method;
+pub mod periodic;
 pub mod policy;
 pub mod render;
 pub mod report;

@@ -5,7 +5,9 @@
 //! `escape_learner_update_seconds` histogram), say when a loss is not finite, publish
 //! versioned actor weights ([`SacLearner::weights`]: version = updates, with the network's
 //! config hash) and write the checkpoint beside `actor.weights` ([`SacLearner::save`]).
-//! It learns from one of two batch sources:
+//! [`learning::Learning`] is the one learner loop every run of it goes through (publish,
+//! checkpoint with the run's counters, `max_updates`, the final checkpoint), over a
+//! [`learning::BatchSource`]; it learns from one of two:
 //!
 //! - [`service`]: the distributed learner (`escape learner`): batches sampled from the
 //!   replay server over gRPC and prefetched while an update computes; weights broadcast to
@@ -23,6 +25,7 @@
 //! `actor.weights` are written atomically (a reader sees the old file or the new one, never
 //! a torn one).
 
+pub mod learning;
 pub mod local;
 pub mod service;
 

@@ -10,8 +10,9 @@
 //! (`error_buffer`) allows — as a learner does that finds a full enough server table.
 
 use crate::SacLearner;
+use crate::learning::{BatchSource, Learning};
 use anyhow::{Context, Result};
-use escape_actor::{Adder, EnvPool, Stepped, Task};
+use escape_actor::{Actor, Adder, EnvPool, Stepped, Task, WeightsSource};
 use escape_config::{Config, ReplayConfig};
 use escape_policy::inference::Policy;
 use escape_policy::{Batch, ObservationShape, PolicyConfig, UpdateStats};
@@ -44,14 +45,7 @@ impl LocalReplay {
         shape: ObservationShape,
         bounds: escape_replay::FieldBounds,
     ) -> Result<Self> {
-        let limiter = RateLimiter::new(
-            replay.samples_per_insert,
-            replay.min_size,
-            replay.error_buffer,
-            replay.capacity as u64,
-            batch as u64,
-        )
-        .context("the in-process replay")?;
+        let limiter = RateLimiter::of(replay, batch as u64).context("the in-process replay")?;
         let sampler = Sampler::of(replay.prioritized, replay.priority_exponent);
         let layout = Layout { beams: shape.beams, actions: shape.actions };
         Ok(Self {
@@ -110,42 +104,41 @@ impl Adder for LocalReplay {
     }
 }
 
-/// SAC trained in one loop: the pool steps, its transitions go into the local replay, and
-/// the learner takes every batch the limiter allows.
+/// The local weights source: the learner's own actor, at its version now.
+struct Current<'a>(&'a SacLearner);
+
+impl WeightsSource for Current<'_> {
+    fn with_policy(&mut self, act: &mut dyn FnMut(&Policy, u64) -> Result<()>) -> Result<bool> {
+        let s = &self.0.sac;
+        act(&Policy::from_actor(&s.actor, s.config.clone(), s.shape), self.0.version())?;
+        Ok(true)
+    }
+}
+
+/// The local batch source: whatever the rate limiter allows now.
+impl BatchSource for (&mut LocalReplay, &mut ChaCha8Rng) {
+    fn next_batch(&mut self, _version: u64) -> Option<(Batch, f64)> {
+        self.0.next_batch(self.1).map(|b| (b, 0.0))
+    }
+}
+
+/// SAC trained in one loop: the one actor loop ([`Actor::step`], the learner's own weights)
+/// steps the pool into the local replay, and the one learner loop ([`Learning::run`])
+/// takes every batch the limiter allows — the parts of the services, wired in one thread.
 pub struct SacTrainer {
-    pub learner: SacLearner,
+    pub learning: Learning,
     pub replay: LocalReplay,
-    pub shape: ObservationShape,
-    pub pool: EnvPool,
-    guided: bool,
-    actor: escape_config::ActorConfig,
-    rng: ChaCha8Rng,
+    pub actor: Actor,
 }
 
 impl SacTrainer {
-    /// A fresh network of `policy` (seeded), `envs` environments, the `[replay]` table; A*
-    /// guidance on the `[actor]` schedule (by update count) when `guided`.
-    pub fn new(config: &Config, policy: PolicyConfig, guided: bool, envs: usize, seed: u64) -> Result<Self> {
-        let pool = EnvPool::new(config, &policy, envs, seed)?;
-        let shape = pool.shape();
-        let replay =
-            LocalReplay::new(&config.replay, policy.batch, shape, escape_config::field_bounds(config))?;
-        Ok(Self {
-            learner: SacLearner::new(escape_policy::Sac::seeded(policy, shape, seed)),
-            replay,
-            shape,
-            pool,
-            guided,
-            actor: config.actor.clone(),
-            rng: ChaCha8Rng::seed_from_u64(seed),
-        })
-    }
-
-    /// As [`SacTrainer::new`], on the run folder `out`: the learner resumed from
-    /// `<out>/learner.ckpt` when it is there, with its versions above the folder's mark and
-    /// the environment counters of its checkpoint ([`SacLearner::open`], as the services'
-    /// learner starts). The table is in memory: a resumed run fills it again to `min_size`
-    /// before it updates. Also the version mark, and whether it resumed.
+    /// A trainer on the run folder `out`: the learner resumed from `<out>/learner.ckpt`
+    /// when it is there, with its versions above the folder's mark and the environment
+    /// counters of its checkpoint ([`SacLearner::open`], as the services' learner starts),
+    /// else a fresh network of `policy` (seeded); `envs` environments, the `[replay]`
+    /// table; A* guidance on the `[actor]` schedule when `guided`; at most `max_updates`
+    /// updates in all (0: no limit). The table is in memory: a resumed run fills it again
+    /// to `min_size` before it updates.
     pub fn open(
         config: &Config,
         policy: PolicyConfig,
@@ -153,52 +146,62 @@ impl SacTrainer {
         envs: usize,
         seed: u64,
         out: &std::path::Path,
-    ) -> Result<(Self, crate::VersionMark, bool)> {
-        let mut t = Self::new(config, policy.clone(), guided, envs, seed)?;
+        max_updates: u64,
+    ) -> Result<Self> {
+        let mut pool = EnvPool::new(config, &policy, envs, seed)?;
+        let shape = pool.shape();
+        let replay =
+            LocalReplay::new(&config.replay, policy.batch, shape, escape_config::field_bounds(config))?;
         let o = SacLearner::open(
             out,
             &policy,
-            t.shape,
+            shape,
             seed,
             config.learner.max_skipped_updates,
             &config.learner.device,
         )?;
-        t.learner = o.learner;
-        t.pool.env_steps = o.counters.get("env_steps").copied().unwrap_or(0);
-        t.pool.episodes = o.counters.get("episodes").copied().unwrap_or(0);
-        Ok((t, o.mark, o.resumed))
+        pool.env_steps = o.counters.get("env_steps").copied().unwrap_or(0);
+        pool.episodes = o.counters.get("episodes").copied().unwrap_or(0);
+        let learning = Learning::start(o, out, &config.learner, max_updates, Box::new(|_| {}))?;
+        Ok(Self { learning, replay, actor: Actor::new(pool, seed, guided, config.actor.clone()) })
+    }
+
+    pub fn pool(&self) -> &EnvPool {
+        &self.actor.pool
+    }
+
+    pub fn learner(&self) -> &SacLearner {
+        &self.learning.learner
     }
 
     /// The probability that an episode starting now is guided.
     pub fn guide_probability(&self) -> f64 {
-        if self.guided { self.actor.guide_probability(self.learner.sac.updates) } else { 0.0 }
+        self.actor.guide_probability(self.learning.learner.version())
     }
 
     /// Steps every environment once (new tasks from `next_task` where an episode ended)
     /// into the replay; returns how many steps were taken.
     pub fn step(&mut self, next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task) -> Result<usize> {
-        let p = self.guide_probability();
-        self.pool.reset_finished(&mut self.rng, next_task, Some(p))?;
-        let s = &self.learner.sac;
-        let policy = Policy::from_actor(&s.actor, s.config.clone(), self.shape);
-        let steps = self.pool.step(&policy, &mut self.rng)?;
-        let version = self.learner.version();
-        for s in &steps {
-            self.replay.add(s, version)?;
-        }
-        Ok(steps.len())
+        let steps = self.actor.step(&mut Current(&self.learning.learner), next_task, &mut self.replay)?;
+        let pool = &self.actor.pool;
+        self.learning.counters.insert("env_steps".into(), pool.env_steps);
+        self.learning.counters.insert("episodes".into(), pool.episodes);
+        Ok(steps.map_or(0, |s| s.len()))
     }
 
-    /// Updates on every batch the limiter allows now; the last applied update's figures, if
-    /// any. Fails once the learner gives up on non-finite updates.
+    /// Updates on every batch the limiter allows now (checkpoints and `max_updates` as the
+    /// services' learner); the last applied update's figures, if any. Fails once the
+    /// learner gives up on non-finite updates.
     pub fn train(&mut self) -> Result<Option<UpdateStats>> {
-        let mut last = None;
-        while let Some(batch) = self.replay.next_batch(&mut self.rng) {
-            if let Some(s) = self.learner.update(&batch)? {
-                last = Some(s);
-            }
-        }
-        Ok(last)
+        let before = self.learning.updates();
+        // One random stream for the environments and the sampling, as one loop has.
+        self.learning.run(&mut (&mut self.replay, &mut self.actor.rng), &|| false, &mut |_| {})?;
+        Ok(self.learning.last.filter(|_| self.learning.updates() > before).map(|(s, _)| s))
+    }
+
+    /// The end of the run: the final checkpoint (see [`Learning::finish`]).
+    pub fn finish(self) -> Result<()> {
+        self.learning.finish()
     }
 }
 

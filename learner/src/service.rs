@@ -3,9 +3,10 @@
 //! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
 //! `--out` if there is one.
 
-use crate::{Opened, SacLearner};
+use crate::SacLearner;
+use crate::learning::{BatchSource, Learning, Publish, Stopped};
 use anyhow::{Context, Result};
-use escape_config::{Config, policy_for, shape_of};
+use escape_config::{Config, Plan};
 use escape_policy::UpdateStats;
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
 use escape_proto::v1::learner_server::{Learner, LearnerServer};
@@ -198,39 +199,40 @@ impl Learner for WeightsSvc {
     }
 }
 
-/// The weights to write beside a checkpoint of `learner` now: its own if they are finite
-/// and newer than `published`, else `published`.
-fn published_or(learner: &SacLearner, published: &Weights) -> Result<Weights> {
-    Ok(match learner.weights()? {
-        Some(w) if w.version >= published.version => w,
-        _ => published.clone(),
-    })
+/// The batches the prefetch task samples from the replay, in the order it sampled them
+/// (blocking: None once the task has stopped).
+struct Prefetched(mpsc::Receiver<(escape_policy::Batch, f64)>);
+
+impl BatchSource for Prefetched {
+    fn next_batch(&mut self, _version: u64) -> Option<(escape_policy::Batch, f64)> {
+        self.0.blocking_recv()
+    }
 }
 
-/// Runs the learner until `shutdown` (or `max_updates`), serving weights on `listener`.
+/// Runs the learner of `plan` (derived from `config` and `args.method` by the caller, once)
+/// until `shutdown` (or `max_updates`), serving weights on `listener`.
 pub async fn run(
     args: LearnerArgs,
     config: Config,
+    plan: Plan,
     listener: TcpListener,
     shutdown: Shutdown,
     stats: Arc<LearnerStats>,
 ) -> Result<()> {
-    let policy = policy_for(&config, args.method)?;
-    let shape = shape_of(&config);
-    let hash = escape_policy::config_hash(&policy, &shape);
+    if plan.method != args.method {
+        anyhow::bail!("the learner's plan is for method {}, its --method is {}", plan.method, args.method);
+    }
+    let Plan { policy, shape, hash, .. } = plan;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let ckpt = args.out.join("learner.ckpt");
-    let weights_path = args.out.join("actor.weights");
 
     // The learner state lives on its own thread (burn is synchronous); it reports its
     // first weights before it starts.
     let (first_tx, first_rx) = std::sync::mpsc::channel::<Result<Weights, String>>();
-    let (batch_tx, mut batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(config.learner.prefetch);
+    let (batch_tx, batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(config.learner.prefetch);
     let (weights_tx, weights_rx) = watch::channel(Arc::new(Weights::default()));
     let thread = {
         let (stats, shutdown, config, args) =
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
-        let (ckpt, weights_path) = (ckpt.clone(), weights_path.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
             let opened = SacLearner::open(
                 &args.out,
@@ -240,93 +242,62 @@ pub async fn run(
                 config.learner.max_skipped_updates,
                 &config.learner.device,
             );
-            let Opened { mut learner, mut mark, counters, .. } = match opened {
-                Ok(o) => o,
+            // Published weights go to every watcher: the version first, then the weights.
+            let publish: Publish = {
+                let stats = Arc::clone(&stats);
+                Box::new(move |w: &Weights| {
+                    stats.version.store(w.version, Ordering::Relaxed);
+                    let _ = weights_tx.send(Arc::new(w.clone()));
+                })
+            };
+            // The first weights are published as it starts, then the go-ahead: the server
+            // starts on the go-ahead, and a watcher must never see the placeholder.
+            let started = opened.and_then(|o| {
+                let (updates, resumed) = (o.learner.sac.updates, o.resumed);
+                Learning::start(o, &args.out, &config.learner, args.max_updates, publish)
+                    .map(|l| (l, updates, resumed))
+            });
+            let mut learning = match started {
+                Ok((l, updates, _)) => {
+                    stats.resumed_from.store(updates, Ordering::Relaxed);
+                    stats.updates.store(updates, Ordering::Relaxed);
+                    let _ = first_tx.send(Ok(l.published.clone()));
+                    l
+                }
                 Err(e) => {
                     let _ = first_tx.send(Err(format!("{e:#}")));
                     return Ok(());
                 }
             };
-            let updates = |l: &SacLearner| l.sac.updates;
-            stats.resumed_from.store(updates(&learner), Ordering::Relaxed);
-            stats.updates.store(updates(&learner), Ordering::Relaxed);
-            // The counters it resumed with go on into every checkpoint it writes.
-            let save = |l: &SacLearner, w: &Weights| -> Result<()> {
-                l.save(&ckpt, &weights_path, &counters, w)?;
-                stats.checkpoints.fetch_add(1, Ordering::Relaxed);
-                Ok(())
-            };
-            let Some(w) = learner.weights()? else {
-                let _ = first_tx.send(Err("the learner's first weights are not finite".into()));
-                return Ok(());
-            };
-            mark.cover(w.version)?;
-            stats.version.store(w.version, Ordering::Relaxed);
-            // The weights first, then the go-ahead: the server starts on the go-ahead, and a
-            // watcher must never see the placeholder.
-            let _ = weights_tx.send(Arc::new(w.clone()));
-            let _ = first_tx.send(Ok(w.clone()));
-            let mut published = w;
             *stats.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
-            let mut last_ckpt = Instant::now();
-            let every = Duration::from_secs(config.learner.checkpoint_every_s.max(1));
-            // The first checkpoint comes early (a crash in the first minutes then loses
-            // seconds of updates, not all of them); then every `checkpoint_every_s`.
-            let mut next_every = every.min(Duration::from_secs(30));
-            let mut failure = None;
-            while let Some((batch, staleness)) = batch_rx.blocking_recv() {
-                if shutdown.is_triggered() {
-                    break;
+            let mut source = Prefetched(batch_rx);
+            let stopped = learning.run(&mut source, &|| shutdown.is_triggered(), &mut |l: &Learning| {
+                stats.updates.store(l.updates(), Ordering::Relaxed);
+                stats.skipped.store(l.learner.skipped, Ordering::Relaxed);
+                stats.checkpoints.store(l.checkpoints, Ordering::Relaxed);
+                stats.rate.note(l.updates());
+                if let Some(last) = l.last {
+                    *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = last;
                 }
-                let s = match learner.update(&batch) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        tracing::error!("{e}");
-                        failure = Some(e);
-                        shutdown.trigger();
-                        break;
-                    }
-                };
-                stats.updates.store(updates(&learner), Ordering::Relaxed);
-                stats.skipped.store(learner.skipped, Ordering::Relaxed);
-                stats.rate.note(updates(&learner));
-                let Some(s) = s else { continue };
-                *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (s, staleness);
-                if updates(&learner) % config.learner.publish_every == 0
-                    && let Some(w) = learner.weights()?
-                {
-                    mark.cover(w.version)?;
-                    stats.version.store(w.version, Ordering::Relaxed);
-                    published = w.clone();
-                    let _ = weights_tx.send(Arc::new(w));
-                }
-                if last_ckpt.elapsed() >= next_every {
-                    last_ckpt = Instant::now();
-                    next_every = every;
-                    if let Some(w) = learner.weights()? {
-                        mark.cover(w.version)?;
-                        save(&learner, &w)?;
-                        tracing::info!("checkpoint at update {} in {}", updates(&learner), ckpt.display());
-                    }
-                }
-                if args.max_updates > 0 && updates(&learner) >= args.max_updates {
+            });
+            let failure = match stopped {
+                Ok(Stopped::MaxUpdates) => {
                     tracing::info!("reached --max-updates {}", args.max_updates);
                     shutdown.trigger();
-                    break;
+                    None
                 }
-            }
-            if let Some(w) = learner.weights()?.filter(|w| w.version > published.version) {
-                mark.cover(w.version)?;
-                stats.version.store(w.version, Ordering::Relaxed);
-                let _ = weights_tx.send(Arc::new(w.clone()));
-                published = w;
-            }
+                Ok(_) => None,
+                Err(e) => {
+                    tracing::error!("{e:#}");
+                    shutdown.trigger();
+                    Some(e)
+                }
+            };
             // The last good parameters (never non-finite ones: SacLearner keeps those out).
-            save(&learner, &published_or(&learner, &published)?)?;
-            mark.close(learner.version().max(published.version))?;
-            tracing::info!("final checkpoint at update {} in {}", updates(&learner), ckpt.display());
+            learning.finish()?;
+            stats.checkpoints.fetch_add(1, Ordering::Relaxed);
             match failure {
-                Some(e) => Err(e.into()),
+                Some(e) => Err(e),
                 None => Ok(()),
             }
         })?

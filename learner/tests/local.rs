@@ -92,18 +92,20 @@ fn learns_to_reach_a_near_target_in_an_open_room() {
     let config = Config::default();
     // Seed 2: 0/20 untrained. (Seed 5's untrained ReLU network happens to solve 19/20,
     // which the check below would refuse as proving nothing.)
-    let mut trainer = SacTrainer::new(&config, small_policy(), false, 8, 2).unwrap();
-    let before = successes(&trainer.learner.sac.actor, &trainer.learner.sac.config, &config, true);
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = SacTrainer::open(&config, small_policy(), false, 8, 2, dir.path(), 0).unwrap();
+    let before = successes(&trainer.learner().sac.actor, &trainer.learner().sac.config, &config, true);
     let world = open_room();
     let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
-    while trainer.pool.env_steps < 12_000 {
+    while trainer.pool().env_steps < 12_000 {
         trainer.step(&mut next).unwrap();
         trainer.train().unwrap();
     }
-    let successes = successes(&trainer.learner.sac.actor, &trainer.learner.sac.config, &config, true);
+    let successes = successes(&trainer.learner().sac.actor, &trainer.learner().sac.config, &config, true);
     println!(
         "near-target task: {before}/20 sampled successes untrained, {successes}/20 after {} env steps, {} updates",
-        trainer.pool.env_steps, trainer.learner.sac.updates
+        trainer.pool().env_steps,
+        trainer.learner().sac.updates
     );
     assert!(
         before <= 8,
@@ -205,21 +207,22 @@ fn the_in_process_trainer_updates_at_the_replays_ratio() {
     )
     .unwrap();
     let policy = PolicyConfig { d_model: 16, hidden: 16, d_ff: 32, ..config.policy.clone() };
-    let mut trainer = SacTrainer::new(&config, policy, false, 4, 9).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = SacTrainer::open(&config, policy, false, 4, 9, dir.path(), 0).unwrap();
     let world = open_room();
     let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
     let mut first = None;
-    while trainer.pool.env_steps < 600 {
+    while trainer.pool().env_steps < 600 {
         trainer.step(&mut next).unwrap();
-        let before = trainer.learner.sac.updates;
+        let before = trainer.learner().sac.updates;
         trainer.train().unwrap();
         let (inserts, samples) = trainer.replay.counts();
-        assert_eq!(samples, trainer.learner.sac.updates * batch);
+        assert_eq!(samples, trainer.learner().sac.updates * batch);
         if inserts < min {
-            assert_eq!(trainer.learner.sac.updates, 0, "sampled before min_size ({inserts} inserts)");
+            assert_eq!(trainer.learner().sac.updates, 0, "sampled before min_size ({inserts} inserts)");
         }
-        if trainer.learner.sac.updates > 0 && first.is_none() {
-            first = Some(trainer.learner.sac.updates - before);
+        if trainer.learner().sac.updates > 0 && first.is_none() {
+            first = Some(trainer.learner().sac.updates - before);
         }
         // Never ahead of the ratio by more than the band, and never a whole batch behind
         // it (the loop takes every batch the limiter allows).
@@ -234,8 +237,8 @@ fn the_in_process_trainer_updates_at_the_replays_ratio() {
     assert!(first >= (band / batch as f64) as u64, "first run of {first} updates");
     let (inserts, _) = trainer.replay.counts();
     let expect = ((inserts - min) as f64 * spi + band) / batch as f64;
-    println!("{inserts} inserts, {} updates (ratio predicts {expect:.1})", trainer.learner.sac.updates);
-    assert!((trainer.learner.sac.updates as f64 - expect).abs() <= 1.0);
+    println!("{inserts} inserts, {} updates (ratio predicts {expect:.1})", trainer.learner().sac.updates);
+    assert!((trainer.learner().sac.updates as f64 - expect).abs() <= 1.0);
 }
 
 /// The in-process replay runs every transition through the server's codec: a transition the
@@ -278,4 +281,52 @@ fn the_in_process_replay_checks_what_it_stores_as_the_server_does() {
     assert!(e.contains("action") && e.contains("not an action index"), "{e}");
     assert_eq!(replay.len(), 1, "nothing refused was stored");
     assert_eq!(replay.counts().0, 1);
+}
+
+/// `escape train --in-process` runs the services' learner loop (`Learning`): it stops at
+/// exactly `max_updates` however many batches the limiter would allow, its final checkpoint
+/// holds the environment counters beside the updates, `actor.weights` and the version mark
+/// carry the last version, and opening the folder again goes on from there.
+#[test]
+fn the_in_process_trainer_runs_the_learner_loop_of_the_services() {
+    let _turn = BURN_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = Config::load_text(
+        None,
+        &["policy.batch=16".into(), "replay.min_size=64".into(), "replay.samples_per_insert=0.0".into()],
+    )
+    .unwrap();
+    let policy = PolicyConfig { d_model: 16, hidden: 16, d_ff: 32, ..config.policy.clone() };
+    let dir = tempfile::tempdir().unwrap();
+    let world = open_room();
+    let mut next = |rng: &mut ChaCha8Rng| near_target(&world, rng);
+    let max = 7;
+    let mut trainer = SacTrainer::open(&config, policy.clone(), false, 4, 3, dir.path(), max).unwrap();
+    assert!(!trainer.learning.resumed);
+    while trainer.pool().env_steps < 64 {
+        trainer.step(&mut next).unwrap();
+        assert_eq!(trainer.learner().sac.updates, 0, "no update before min_size");
+        trainer.train().unwrap();
+    }
+    // No ratio (samples_per_insert 0): the limiter would give batches forever; the loop
+    // stops at max_updates.
+    assert_eq!(trainer.learner().sac.updates, max);
+    assert!(trainer.learning.reached_max());
+    trainer.step(&mut next).unwrap();
+    trainer.train().unwrap();
+    assert_eq!(trainer.learner().sac.updates, max, "no update past max_updates");
+    let (steps, episodes) = (trainer.pool().env_steps, trainer.pool().episodes);
+    trainer.finish().unwrap();
+
+    let shape = ObservationShape { beams: 500, target: 5, actions: 42 };
+    let weights = std::fs::read(dir.path().join("actor.weights")).unwrap();
+    let (_, version) = Policy::from_weights(&weights, policy.clone(), shape).unwrap();
+    assert_eq!(version, max);
+    let mark = std::fs::read_to_string(dir.path().join("versions")).unwrap();
+    assert_eq!(mark.trim(), format!("reserved={max}"));
+    let again = SacTrainer::open(&config, policy, false, 4, 3, dir.path(), 0).unwrap();
+    assert!(again.learning.resumed);
+    assert_eq!(again.learner().sac.updates, max);
+    // Above every version the folder may have published: none is issued twice.
+    assert_eq!(again.learner().version(), max + 1);
+    assert_eq!((again.pool().env_steps, again.pool().episodes), (steps, episodes));
 }

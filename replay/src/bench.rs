@@ -4,7 +4,7 @@ use crate::{ReplayCore, ReplayOptions};
 use anyhow::Context;
 use escape_proto::service::Shutdown;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use tokio::net::TcpListener;
 
 /// `escape bench replay`: a replay server and its clients in this process, over loopback
@@ -29,14 +29,14 @@ pub fn run(
             let _ = std::fs::remove_file(f);
         }
         options.checkpoint = Some(ckpt);
-        options.checkpoint_every = Duration::from_secs(24 * 3600);
-        options.wal = true;
+        options.config.checkpoint_every_s = 24 * 3600;
+        options.config.wal = true;
     } else {
-        options.wal = false;
+        options.config.wal = false;
     }
-    options.samples_per_insert = 0.0;
-    options.min_size = 1;
-    options.max_insert_batch = options.max_insert_batch.max(insert_batch);
+    options.config.samples_per_insert = 0.0;
+    options.config.min_size = 1;
+    options.config.max_insert_batch = options.config.max_insert_batch.max(insert_batch);
     let shape = options.layout;
     // Realistic transitions: a scan of random ranges, the real target and mask lengths.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
@@ -68,7 +68,8 @@ pub fn run(
         shape.beams,
         shape.actions,
         bytes / insert_batch.max(1),
-        crate::table::table_bytes(options.layout, options.capacity).div_ceil(options.capacity.max(1)),
+        crate::table::table_bytes(options.layout, options.config.capacity)
+            .div_ceil(options.config.capacity.max(1)),
         wal.map_or_else(
             || "off".to_string(),
             |d| format!("on, in {} (acknowledged once synced)", d.display())

@@ -39,7 +39,7 @@ use std::sync::Arc;
 #[cfg(feature = "grpc")]
 use tokio::net::TcpListener;
 
-pub use options::{FieldBounds, ReplayOptions};
+pub use options::{FieldBounds, ReplayConfig, ReplayOptions};
 #[cfg(feature = "grpc")]
 pub use server::{ReplayCore, ReplayService, StartError};
 

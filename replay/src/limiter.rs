@@ -33,6 +33,19 @@ pub enum LimiterError {
 impl RateLimiter {
     /// A limiter for sample requests of up to `batch` transitions, refused if it could
     /// deadlock (neither an insert nor a sample of `batch` allowed).
+    /// The limiter of a `[replay]` section for sample requests of up to `batch` (the
+    /// learner's batch): the one way the server, the config check and the in-process
+    /// replay build it.
+    pub fn of(config: &crate::ReplayConfig, batch: u64) -> Result<Self, LimiterError> {
+        Self::new(
+            config.samples_per_insert,
+            config.min_size,
+            config.error_buffer,
+            config.capacity as u64,
+            batch,
+        )
+    }
+
     pub fn new(
         samples_per_insert: f64,
         min_size: u64,

@@ -87,7 +87,7 @@ pub struct ReplayCore {
     /// the rate limiter holds inserts back, every actor's batches go in in arrival order
     /// rather than one actor winning every wake-up and the others starving.
     insert_turn: tokio::sync::Mutex<()>,
-    /// The write-ahead log (with a checkpoint path and `options.wal`).
+    /// The write-ahead log (with a checkpoint path and `options.config.wal`).
     wal: Option<crate::wal::Wal>,
     pub options: ReplayOptions,
 }
@@ -102,14 +102,8 @@ impl ReplayCore {
     /// A fresh table, or the one in `options.checkpoint` if that file exists. Refuses a rate
     /// limiter that could deadlock.
     pub fn start(options: ReplayOptions) -> Result<Arc<Self>, StartError> {
-        let mut limiter = RateLimiter::new(
-            options.samples_per_insert,
-            options.min_size,
-            options.error_buffer,
-            options.capacity as u64,
-            options.batch,
-        )?;
-        let sampler = Sampler::of(options.prioritized, options.priority_exponent);
+        let mut limiter = RateLimiter::of(&options.config, options.batch)?;
+        let sampler = Sampler::of(options.config.prioritized, options.config.priority_exponent);
         let mut rejected = 0;
         let table = match options.checkpoint.as_deref().filter(|p| p.exists()) {
             Some(path) => {
@@ -118,7 +112,7 @@ impl ReplayCore {
                 let (table, extra) = Table::read_from(
                     &mut std::io::BufReader::new(file),
                     options.layout,
-                    options.capacity,
+                    options.config.capacity,
                     sampler,
                 )
                 .map_err(restore)?;
@@ -138,17 +132,17 @@ impl ReplayCore {
                 );
                 table
             }
-            None => Table::new(options.layout, options.capacity, sampler),
+            None => Table::new(options.layout, options.config.capacity, sampler),
         };
         let mut table = table;
         let mut salvaged = false;
-        let wal = match options.checkpoint.as_deref().filter(|_| options.wal) {
+        let wal = match options.checkpoint.as_deref().filter(|_| options.config.wal) {
             Some(ckpt) => {
                 let path = wal_path(ckpt);
                 let restore = |source| StartError::Restore { path: path.display().to_string(), source };
                 let (layout, mut replayed, mut skipped) = (options.layout, 0u64, 0u64);
                 let size = crate::table::record_size(layout);
-                let found = crate::wal::read(&path, layout, options.salvage, |first, count, bytes| {
+                let found = crate::wal::read(&path, layout, options.config.salvage, |first, count, bytes| {
                     for j in 0..count {
                         // Keys the checkpoint already holds are skipped.
                         if first + (j as u64) < table.inserted() {
@@ -480,7 +474,9 @@ impl ReplayCore {
                     tracing::warn!("rate limiter mark beside the checkpoint: {e}");
                 }
             }
-            if self.options.checkpoint.is_some() && last_ckpt.elapsed() >= self.options.checkpoint_every {
+            if self.options.checkpoint.is_some()
+                && last_ckpt.elapsed() >= self.options.config.checkpoint_every()
+            {
                 last_ckpt = Instant::now();
                 let me = Arc::clone(&self);
                 match tokio::task::spawn_blocking(move || me.checkpoint()).await {
@@ -532,10 +528,10 @@ impl ReplayCore {
             samples_per_second: sps,
             insert_blocked_seconds: s.insert_blocked.as_secs_f64(),
             sample_blocked_seconds: s.sample_blocked.as_secs_f64(),
-            samples_per_insert: o.samples_per_insert,
-            min_size: o.min_size,
-            error_buffer: o.error_buffer,
-            prioritized: o.prioritized,
+            samples_per_insert: o.config.samples_per_insert,
+            min_size: o.config.min_size,
+            error_buffer: o.config.error_buffer,
+            prioritized: o.config.prioritized,
             beams: o.layout.beams as u64,
             actions: o.layout.actions as u64,
             checkpoints: s.checkpoints,

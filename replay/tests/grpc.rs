@@ -16,22 +16,24 @@ const LAYOUT: Layout = Layout { beams: 10, actions: 4 };
 
 fn options(dir: &std::path::Path) -> ReplayOptions {
     ReplayOptions {
+        config: escape_replay::ReplayConfig {
+            capacity: 100,
+            min_size: 2,
+            samples_per_insert: 0.0,
+            error_buffer: 0.0,
+            prioritized: false,
+            priority_exponent: 0.6,
+            checkpoint_every_s: 3600,
+            max_insert_batch: 16,
+            wal: true,
+            max_sample_batch: 64,
+            salvage: false,
+        },
         layout: LAYOUT,
-        capacity: 100,
-        min_size: 2,
-        samples_per_insert: 0.0,
-        error_buffer: 0.0,
         batch: 8,
-        prioritized: false,
-        priority_exponent: 0.6,
         checkpoint: Some(dir.join("replay.ckpt")),
-        checkpoint_every: Duration::from_secs(3600),
         seed: 1,
-        max_insert_batch: 16,
-        wal: true,
-        max_sample_batch: 64,
         bounds: escape_replay::FieldBounds { reward: 100.0, target_distance: 30.0 },
-        salvage: false,
     }
 }
 
@@ -172,8 +174,8 @@ async fn bad_transitions_are_named_the_rest_kept_and_the_server_goes_on() {
 async fn the_rate_limiter_holds_samples_until_inserts_come() {
     let dir = tempfile::tempdir().unwrap();
     let mut o = options(dir.path());
-    o.samples_per_insert = 2.0;
-    o.error_buffer = 8.0;
+    o.config.samples_per_insert = 2.0;
+    o.config.error_buffer = 8.0;
     o.checkpoint = None;
     let (addr, shutdown, task) = start(o).await;
     let mut c = ReplayClient::connect(addr.clone()).await.unwrap();
@@ -377,7 +379,7 @@ async fn a_damaged_log_stops_the_replay_unless_salvaged_and_a_torn_tail_does_not
     // Salvaged: a copy of the damaged file kept, the 19 intact batches restored, the log
     // emptied by a checkpoint of them.
     let mut o = options(dir.path());
-    o.salvage = true;
+    o.config.salvage = true;
     let core = ReplayCore::start(o.clone()).unwrap();
     assert_eq!(core.info().size, 76);
     let copies: Vec<_> = std::fs::read_dir(dir.path())
@@ -399,7 +401,7 @@ async fn a_damaged_log_stops_the_replay_unless_salvaged_and_a_torn_tail_does_not
 async fn a_restarted_replay_takes_inserts_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let mut o = options(dir.path());
-    (o.samples_per_insert, o.error_buffer, o.min_size) = (4.0, 16.0, 4);
+    (o.config.samples_per_insert, o.config.error_buffer, o.config.min_size) = (4.0, 16.0, 4);
     let run = |o: ReplayOptions| async move {
         let (core, addr, shutdown, task) = start_core(o).await;
         (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)

@@ -57,7 +57,7 @@ impl Replay for ReplayService {
                                     "insert request: {} (at most {} bytes a message, replay.max_insert_batch {} transitions)",
                                     e.message(),
                                     MAX_MESSAGE_BYTES,
-                                    core.options.max_insert_batch
+                                    core.options.config.max_insert_batch
                                 ))))
                                 .await;
                         } else {
@@ -68,13 +68,13 @@ impl Replay for ReplayService {
                 };
                 core.note_actor(msg.actor_id, &msg.refusing);
                 let layout = core.options.layout;
-                if msg.transitions.len() > core.options.max_insert_batch {
+                if msg.transitions.len() > core.options.config.max_insert_batch {
                     core.note_refused();
                     let _ = acks_tx
                         .send(Err(Status::invalid_argument(format!(
                             "transitions: {} in one request, at most {} (replay.max_insert_batch)",
                             msg.transitions.len(),
-                            core.options.max_insert_batch
+                            core.options.config.max_insert_batch
                         ))))
                         .await;
                     break;
@@ -169,11 +169,11 @@ impl Replay for ReplayService {
         if r.batch_size == 0 {
             return Err(Status::invalid_argument("batch_size: must be at least 1"));
         }
-        if r.batch_size as u64 > self.core.options.max_sample_batch {
+        if r.batch_size as u64 > self.core.options.config.max_sample_batch {
             self.core.note_refused();
             return Err(Status::invalid_argument(format!(
                 "batch_size: {} is more than this replay serves in one request ({}, replay.max_sample_batch)",
-                r.batch_size, self.core.options.max_sample_batch
+                r.batch_size, self.core.options.config.max_sample_batch
             )));
         }
         let max = lock(&self.core.state).limiter.max_batch();

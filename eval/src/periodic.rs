@@ -1,0 +1,148 @@
+//! The periodic evaluation of a training run, the same for every loop of `escape train`
+//! (the services, PPO, `--in-process`): the newest weights on a set of scenes, a line
+//! printed, a row of one `eval.csv` layout, and whether the run reached its `--stop-at`
+//! quality (the time to quality of BENCHMARKS.md). `escape eval --follow` is the same
+//! evaluation as a role of its own, following a learner's broadcast.
+
+use anyhow::{Context, Result, bail};
+use escape_config::Config;
+use escape_policy::PolicyConfig;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// One periodic evaluation of a training run: the set, the mode and the episodes per group,
+/// and the quality that stops the run (`--stop-at`). Every loop (the services, PPO,
+/// `--in-process`) evaluates through [`PeriodicEval::run`], into one `eval.csv` layout.
+#[derive(Clone)]
+pub struct PeriodicEval {
+    dir: Option<PathBuf>,
+    per_group: usize,
+    temperature: Option<f32>,
+    stop_at: Vec<f64>,
+}
+
+/// Where a run stands when it is evaluated.
+#[derive(Clone, Copy)]
+pub struct EvalPoint {
+    /// Seconds of training (a PPO run's across resumes, the evaluation pauses left out).
+    pub trained_s: f64,
+    pub env_steps: u64,
+    pub updates: u64,
+}
+
+const EVAL_CSV_HEADER: &str = "trained_seconds,env_steps,updates,set,mode,episodes,success,spl,groups";
+
+impl PeriodicEval {
+    /// Evaluations on the scenario files under `dir` (None: the test set), `per_group`
+    /// episodes per family or category, greedy at temperature 0 (else sampled at it),
+    /// stopping the run at `stop_at` = [success] or [success, SPL] (empty: never). The
+    /// errors name `escape train`'s flags.
+    pub fn new(dir: Option<PathBuf>, per_group: usize, temperature: f32, stop_at: Vec<f64>) -> Result<Self> {
+        let t = temperature;
+        if !(t.is_finite() && t >= 0.0) {
+            bail!("--eval-temperature {t}: must be 0 (greedy) or above");
+        }
+        if per_group == 0 {
+            bail!("--eval-per-category must be at least 1");
+        }
+        if let Some(d) = &dir
+            && !d.exists()
+        {
+            bail!(
+                "--eval-scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
+                d.display()
+            );
+        }
+        if let Some(bad) = stop_at.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
+            bail!("--stop-at {bad}: success and SPL are between 0 and 1");
+        }
+        Ok(Self { dir, per_group, temperature: (t > 0.0).then_some(t), stop_at })
+    }
+
+    /// Evaluates actor weights `w` (on every core), prints a line, appends the row to
+    /// `<out>/eval.csv`; also whether the run reached `--stop-at`.
+    pub fn run(
+        &self,
+        config: &Config,
+        policy: &PolicyConfig,
+        w: &[u8],
+        out: &std::path::Path,
+        at: EvalPoint,
+    ) -> Result<(crate::policy::SetEval, bool)> {
+        let t = Instant::now();
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let q = crate::policy::eval_set(
+            config,
+            policy,
+            w,
+            self.dir.as_deref(),
+            self.per_group,
+            self.temperature,
+            threads,
+        )?;
+        let spl = q.spl.unwrap_or(f64::NAN);
+        eprintln!(
+            "[{:>6.0} s trained] eval of v{} on {}: success {:.3}, SPL {spl:.3} ({} episodes in {:.0} s; {})",
+            at.trained_s,
+            q.version,
+            self.describe(),
+            q.success,
+            q.episodes,
+            t.elapsed().as_secs_f64(),
+            q.groups.iter().map(|(g, r)| format!("{g} {r:.2}")).collect::<Vec<_>>().join(", ")
+        );
+        let path = out.join("eval.csv");
+        let new = !path.exists();
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        if new {
+            writeln!(f, "{EVAL_CSV_HEADER}")?;
+        }
+        writeln!(
+            f,
+            "{:.1},{},{},{},{},{},{:.4},{spl:.4},{}",
+            at.trained_s,
+            at.env_steps,
+            at.updates,
+            self.dir.as_ref().map_or("test".into(), |d| d.display().to_string()),
+            self.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
+            q.episodes,
+            q.success,
+            q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
+        )?;
+        let goal_success = self.stop_at.first().copied();
+        let goal_spl = self.stop_at.get(1).copied();
+        let reached = goal_success.is_some_and(|g| q.success >= g) && goal_spl.is_none_or(|g| spl >= g);
+        Ok((q, reached))
+    }
+
+    /// The closing line of a run with `--stop-at`: the time to quality, or that it was not reached.
+    pub fn report(&self, reached: Option<(f64, f64, f64)>, trained_s: f64, env_steps: u64) {
+        match reached {
+            Some((t, success, spl)) => eprintln!(
+                "time to quality: success {success:.3} and SPL {spl:.3} on {} after {:.1} min of training ({env_steps} env steps)",
+                self.describe(),
+                t / 60.0,
+            ),
+            None if !self.stop_at.is_empty() => eprintln!(
+                "time to quality: --stop-at {:?} not reached in {:.1} min of training",
+                self.stop_at,
+                trained_s / 60.0
+            ),
+            None => {}
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        format!(
+            "{} ({}/group, {})",
+            self.dir.as_ref().map_or("the test set".into(), |d| d.display().to_string()),
+            self.per_group,
+            self.temperature.map_or("greedy".into(), |t| format!("sampled at T = {t}"))
+        )
+    }
+}
