@@ -48,7 +48,7 @@ pub enum Bench {
     /// clients, and requests/s, with a 500-beam scan.
     Serve {
         /// Weights to serve.
-        #[arg(long, default_value = "checkpoints/ppo-chairs/actor.weights")]
+        #[arg(long, default_value = "checkpoints/ppo-swa/actor.weights")]
         checkpoint: std::path::PathBuf,
         /// Seconds per measurement.
         #[arg(long, default_value_t = 5.0)]

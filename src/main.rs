@@ -5,7 +5,7 @@ use escape::{bench, certs, config, eval, scenarios, services, train};
 use escape_learner::service as learner;
 use escape_serve as serve;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -77,6 +77,34 @@ struct SecurityArgs {
     tls_client_ca: Option<PathBuf>,
 }
 
+#[derive(clap::Args, Debug)]
+struct AverageArgs {
+    /// The actor weights files (`actor.weights` or copies of it), of the network of the
+    /// config in effect (pass the run's `--config`).
+    #[arg(required = true, num_args = 1..)]
+    weights: Vec<std::path::PathBuf>,
+    /// Where to write the mean.
+    #[arg(long)]
+    out: std::path::PathBuf,
+}
+
+/// `escape average`: the parameter-by-parameter mean of weights files.
+fn average(a: &AverageArgs, config: &escape::config::Config) -> Result<ExitCode> {
+    let mut files = Vec::new();
+    for w in &a.weights {
+        files.push((
+            w.display().to_string(),
+            std::fs::read(w).with_context(|| format!("reading {}", w.display()))?,
+        ));
+    }
+    let named: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+    let mean =
+        escape_policy::weights::average_actors(&named, &config.policy, &escape_config::shape_of(config))?;
+    escape_sim::files::write_atomic(&a.out, &mean)?;
+    println!("wrote the mean of {} weights files to {}", files.len(), a.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Train the policy on this machine: a replay, a learner and --actors actors over loopback
@@ -115,6 +143,9 @@ enum Command {
     /// with --token), for a cluster with TLS and tokens without openssl (docs/DISTRIBUTED.md,
     /// "Security").
     Certs(certs::CertsArgs),
+    /// Average actor weights files of one network parameter by parameter (stochastic weight
+    /// averaging over copies of one run; docs/TRAINING.md) into one weights file.
+    Average(AverageArgs),
     /// Benchmarks that print their figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -184,6 +215,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Ros2(a) => escape_ros2::run(a, load()?),
         Command::Scenarios(s) => scenarios::run(s, load()?),
         Command::Certs(a) => certs::run(a),
+        Command::Average(a) => average(a, load()?),
         Command::Bench(b) => bench::run(b, load()?),
         Command::Config(c) => {
             match c {

@@ -8,15 +8,14 @@ use crate::config::Config;
 use anyhow::{Context, Result, bail};
 use escape_actor::TaskPool;
 use escape_actor::remote::{ActorArgs, ActorStats};
-use escape_learner::local::{PpoRunner, SacTrainer};
+use escape_learner::local::{PpoRunner, PpoStart, SacTrainer};
 use escape_learner::service::{LearnerArgs, LearnerStats};
 use escape_policy::PolicyConfig;
-use escape_policy::weights::{Counters, encode_actor};
+use escape_policy::weights::encode_actor;
 use escape_proto::service::Shutdown;
 use escape_replay::ReplayCore;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -25,7 +24,9 @@ use std::time::Duration;
 use std::time::Instant;
 use tokio::net::TcpListener;
 
+mod curve;
 mod periodic;
+use curve::{Curve, Row};
 use escape_eval::periodic::{EvalPoint, PeriodicEval};
 use periodic::signal_stop;
 
@@ -146,78 +147,40 @@ impl TrainArgs {
 /// trained actor weights (the critic learns alone first, `ppo.critic_warmup` rollouts).
 fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &TaskPool) -> Result<ExitCode> {
     let eval = periodic_eval(args)?;
-    let mut runner =
-        PpoRunner::new(config, policy.clone(), args.envs.unwrap_or(config.actor.envs), args.seed)?;
-    let ckpt = args.out.join("ppo.ckpt");
-    let weights = args.out.join("actor.weights");
-    let mut trained_s = 0.0f64;
-    let mut warmup = 0usize;
-    if ckpt.exists() {
-        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        let (ppo, counters) = escape_policy::ppo::Ppo::decode_checkpoint(
-            &bytes,
-            policy.clone(),
-            config.ppo.clone(),
-            runner.ppo.shape,
-            args.seed,
-        )
-        .with_context(|| format!("{} (delete it, or pick another --out, to start afresh)", ckpt.display()))?;
-        runner.ppo = ppo;
-        runner.pool.env_steps = counters.get("env_steps").copied().unwrap_or(0);
-        runner.pool.episodes = counters.get("episodes").copied().unwrap_or(0);
-        trained_s = counters.get("trained_ms").copied().unwrap_or(0) as f64 / 1000.0;
-        eprintln!(
-            "escape train: resuming {} at {} PPO updates, {} env steps, {:.1} min trained{}",
-            ckpt.display(),
-            runner.ppo.updates,
-            runner.pool.env_steps,
-            trained_s / 60.0,
-            if args.init_weights.is_some() {
-                " (--init-weights ignored: the checkpoint goes on)"
-            } else {
-                ""
-            }
-        );
-    } else if let Some(init) = &args.init_weights {
-        let bytes =
-            std::fs::read(init).with_context(|| format!("reading --init-weights {}", init.display()))?;
-        let (actor, version) =
-            escape_policy::weights::decode_actor(&bytes, &policy, &runner.ppo.shape, &runner.ppo.device)
-                .with_context(|| format!("--init-weights {}", init.display()))?;
-        runner.ppo.actor = actor;
-        // The run's versions go on from the weights' own, so that a server holding them
-        // takes the fine-tuned ones as newer.
-        runner.ppo.updates = version;
-        warmup = config.ppo.critic_warmup;
-        eprintln!(
-            "escape train: the actor starts from {} (version {version}); the critic learns alone for {warmup} rollouts",
-            init.display()
-        );
+    let envs = args.envs.unwrap_or(config.actor.envs);
+    let (mut runner, started) =
+        PpoRunner::open(config, policy.clone(), envs, args.seed, &args.out, args.init_weights.as_deref())?;
+    let (ckpt, weights) = (args.out.join("ppo.ckpt"), args.out.join("actor.weights"));
+    let (mut trained_s, mut warmup) = (0.0f64, 0usize);
+    match started {
+        PpoStart::Resumed { trained_s: t } => {
+            trained_s = t;
+            eprintln!(
+                "escape train: resuming {} at {} PPO updates, {} env steps, {:.1} min trained{}",
+                ckpt.display(),
+                runner.ppo.updates,
+                runner.pool.env_steps,
+                trained_s / 60.0,
+                if args.init_weights.is_some() {
+                    " (--init-weights ignored: the checkpoint goes on)"
+                } else {
+                    ""
+                }
+            );
+        }
+        PpoStart::FromWeights { version } => {
+            warmup = config.ppo.critic_warmup;
+            eprintln!(
+                "escape train: the actor starts from {} (version {version}); the critic learns alone for {warmup} rollouts",
+                args.init_weights.as_deref().unwrap_or(std::path::Path::new("?")).display()
+            );
+        }
+        PpoStart::Fresh => {}
     }
-    let curve_path = args.out.join("curve.csv");
-    let new_curve = !curve_path.exists() || runner.ppo.updates == 0 && runner.pool.env_steps == 0;
-    let mut curve = if new_curve {
-        let mut f = std::fs::File::create(&curve_path)?;
-        writeln!(f, "seconds,env_steps,updates,episodes,success_recent,policy_loss,entropy,value_loss")?;
-        f
-    } else {
-        std::fs::OpenOptions::new().append(true).open(&curve_path)?
-    };
+    let mut curve = Curve::open(&args.out, runner.ppo.updates == 0 && runner.pool.env_steps == 0)?;
     let start = Instant::now();
     let limit = args.minutes * 60.0;
-    let save = |runner: &PpoRunner, trained: f64| -> Result<()> {
-        let w = encode_actor(&runner.ppo.actor, &runner.ppo.config, &runner.ppo.shape, runner.ppo.updates)?;
-        escape_sim::files::write_atomic(&weights, &w)?;
-        let counters: Counters = [
-            ("env_steps".to_string(), runner.pool.env_steps),
-            ("episodes".to_string(), runner.pool.episodes),
-            ("trained_ms".to_string(), (trained * 1000.0) as u64),
-        ]
-        .into_iter()
-        .collect();
-        escape_sim::files::write_atomic(&ckpt, &runner.ppo.encode_checkpoint(&counters)?)?;
-        Ok(())
-    };
+    let save = |runner: &PpoRunner, trained: f64| runner.save(&args.out, trained);
     if args.eval_every > 0.0 || !args.stop_at.is_empty() {
         eprintln!("escape train: evaluating every {} min on {}", args.eval_every, eval.describe());
     }
@@ -283,18 +246,17 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             stats.value_loss,
             if critic_only { "  (critic warm-up)" } else { "" }
         );
-        writeln!(
-            curve,
-            "{:.1},{},{updates},{},{:.4},{:.5},{:.4},{:.5}",
-            trained_s + elapsed - paused,
-            pool.env_steps,
-            pool.episodes,
-            pool.recent.success_rate(),
-            stats.policy_loss,
-            stats.entropy,
-            stats.value_loss
-        )?;
-        curve.flush()?;
+        curve.write(&Row {
+            seconds: trained_s + elapsed - paused,
+            env_steps: pool.env_steps,
+            updates,
+            episodes: pool.episodes,
+            success_recent: pool.recent.success_rate(),
+            entropy: stats.entropy,
+            policy_loss: Some(stats.policy_loss),
+            value_loss: Some(stats.value_loss),
+            ..Row::default()
+        })?;
     }
     let trained = trained_s + start.elapsed().as_secs_f64() - paused;
     save(&runner, trained)?;
@@ -358,15 +320,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             trainer.pool().env_steps
         );
     }
-    let curve_path = args.out.join("curve.csv");
-    let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
-    if !resumed || curve.metadata()?.len() == 0 {
-        curve.set_len(0)?;
-        writeln!(
-            curve,
-            "seconds,env_steps,updates,episodes,success_recent,alpha,entropy,critic_loss,guided_fraction"
-        )?;
-    }
+    let mut curve = Curve::open(&args.out, !resumed)?;
     let start = Instant::now();
     let limit = args.minutes * 60.0;
     let mut last_print = 0.0f64;
@@ -429,17 +383,18 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
                 stats.alpha,
                 stats.entropy,
             );
-            writeln!(
-                curve,
-                "{elapsed:.1},{},{updates},{},{:.4},{:.4},{:.4},{:.5},{guided:.4}",
-                pool.env_steps,
-                pool.episodes,
-                pool.recent.success_rate(),
-                stats.alpha,
-                stats.entropy,
-                stats.critic_loss
-            )?;
-            curve.flush()?;
+            curve.write(&Row {
+                seconds: elapsed,
+                env_steps: pool.env_steps,
+                updates,
+                episodes: pool.episodes,
+                success_recent: pool.recent.success_rate(),
+                entropy: stats.entropy,
+                alpha: Some(stats.alpha),
+                critic_loss: Some(stats.critic_loss),
+                guided_fraction: Some(guided),
+                ..Row::default()
+            })?;
         }
     }
     let (env_steps, updates, episodes, success) = {
@@ -544,16 +499,8 @@ fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 stats,
             )));
         }
-        let curve_path = args.out.join("curve.csv");
-        let resumed = curve_path.exists();
-        let mut curve = std::fs::OpenOptions::new().create(true).append(true).open(&curve_path)?;
-        use std::io::Write;
-        if !resumed {
-            writeln!(
-                curve,
-                "seconds,env_steps,updates,episodes,success_recent,alpha,entropy,critic_loss,guided_fraction,staleness,replay_size"
-            )?;
-        }
+        // A resumed run's curve goes on (the learner resumes from the same folder).
+        let mut curve = Curve::open(&args.out, false)?;
         let start = Instant::now();
         let limit = args.minutes * 60.0;
         let mut last_eval = Instant::now();
@@ -594,16 +541,20 @@ fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 100.0 * info.insert_blocked_seconds / elapsed.max(1e-9),
                 100.0 * info.sample_blocked_seconds / elapsed.max(1e-9),
             );
-            writeln!(
-                curve,
-                "{elapsed:.1},{steps},{updates},{episodes},{success:.4},{:.4},{:.4},{:.5},{:.4},{staleness:.1},{}",
-                st.alpha,
-                st.entropy,
-                st.critic_loss,
-                guided as f64 / steps.max(1) as f64,
-                info.size
-            )?;
-            curve.flush()?;
+            curve.write(&Row {
+                seconds: elapsed,
+                env_steps: steps,
+                updates,
+                episodes,
+                success_recent: success,
+                entropy: st.entropy,
+                alpha: Some(st.alpha),
+                critic_loss: Some(st.critic_loss),
+                guided_fraction: Some(guided as f64 / steps.max(1) as f64),
+                staleness: Some(staleness),
+                replay_size: Some(info.size),
+                ..Row::default()
+            })?;
             if args.eval_every > 0.0 && last_eval.elapsed().as_secs_f64() >= args.eval_every * 60.0 {
                 last_eval = Instant::now();
                 // The weights the learner last wrote (every checkpoint), evaluated off the

@@ -303,6 +303,12 @@ fn train_writes_a_run_that_eval_can_load() {
     assert!(nums.len() == 2 && nums[0] == nums[1] && nums[1] > 0, "{line}");
     let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
     assert!(curve.lines().count() >= 2, "a header and at least one row:\n{curve}");
+    // One curve layout for every loop (the in-process one below writes the same header).
+    let header = curve.lines().next().unwrap().to_string();
+    assert!(
+        header.starts_with("seconds,env_steps,updates,episodes,success_recent,entropy,alpha"),
+        "{header}"
+    );
     // The single-loop trainer (and PPO's) still runs with --in-process; this one trains the
     // SAC ablation (no mask token: another network).
     let o = escape(&[
@@ -329,6 +335,8 @@ fn train_writes_a_run_that_eval_can_load() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(dir.path().join("loop/learner.ckpt").exists());
+    let looped = std::fs::read_to_string(dir.path().join("loop/curve.csv")).unwrap();
+    assert_eq!(looped.lines().next(), Some(header.as_str()), "the in-process curve's layout");
     // The old loop's own flags are refused with the config value that replaced them.
     let o = escape(&[
         "train",
@@ -609,7 +617,7 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     child.kill().unwrap();
     let out = child.wait_with_output().unwrap();
     assert!(ok, "serve never became healthy: {}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("embedded:checkpoints/ppo-chairs"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("embedded:checkpoints/ppo-swa"));
     assert!(String::from_utf8_lossy(&status.stdout).contains("weights_version"));
     let o = escape(&["health", "127.0.0.1:1", "--timeout", "1"]);
     assert_eq!(o.status.code(), Some(1));
@@ -949,4 +957,42 @@ fn the_in_process_trainer_resumes_its_learner() {
     assert!(version(&run.join("actor.weights")) > first, "the versions go on:\n{err}");
     let curve = std::fs::read_to_string(run.join("curve.csv")).unwrap();
     assert_eq!(curve.matches("seconds,env_steps").count(), 1, "one header, the curve goes on:\n{curve}");
+}
+
+/// `escape average` writes the mean of weights files that `escape eval` loads, and refuses
+/// a file that is not weights of the network, naming it.
+#[test]
+fn escape_average_writes_weights_that_evaluate_and_names_a_bad_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mean.weights");
+    let (a, b) = ("checkpoints/ppo-chairs/actor.weights", "checkpoints/ppo-swa/actor.weights");
+    let cfg = "checkpoints/ppo-swa/config.toml";
+    let o = escape(&["--config", cfg, "average", "--out", out.to_str().unwrap(), a, b]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("mean of 2 weights files"));
+    let mean = std::fs::read(&out).unwrap();
+    assert_ne!(mean, std::fs::read(a).unwrap());
+    assert_ne!(mean, std::fs::read(b).unwrap());
+    let json = dir.path().join("eval.json");
+    let e = escape(&[
+        "--config",
+        cfg,
+        "eval",
+        "--checkpoint",
+        out.to_str().unwrap(),
+        "--per-category",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+    let bad = dir.path().join("not.weights");
+    std::fs::write(&bad, b"not weights at all").unwrap();
+    let o = escape(&["--config", cfg, "average", "--out", out.to_str().unwrap(), a, bad.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("not.weights"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

@@ -271,7 +271,7 @@ fn sim_and_eval(
     assert!(stop(node).success());
     let eval_json = dir.join("eval.json");
     let eval = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["eval", "--checkpoint", "checkpoints/ppo-chairs/actor.weights", "--policy-mode", "greedy"])
+        .args(["eval", "--checkpoint", "checkpoints/ppo-swa/actor.weights", "--policy-mode", "greedy"])
         .args(["--json", eval_json.to_str().unwrap()])
         .args(eval_args)
         .current_dir(env!("CARGO_MANIFEST_DIR"))

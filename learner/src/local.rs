@@ -205,6 +205,17 @@ impl SacTrainer {
     }
 }
 
+/// How a PPO run began ([`PpoRunner::open`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PpoStart {
+    /// From nothing.
+    Fresh,
+    /// From `ppo.ckpt`, after `trained_s` seconds of training.
+    Resumed { trained_s: f64 },
+    /// The actor from trained weights of `version` (its critic still to learn).
+    FromWeights { version: u64 },
+}
+
 /// PPO's on-policy loop over the same environments (`[ppo]`).
 pub struct PpoRunner {
     pub ppo: escape_policy::ppo::Ppo,
@@ -217,6 +228,68 @@ impl PpoRunner {
         let pool = EnvPool::new(config, &policy, envs, seed)?;
         let ppo = escape_policy::ppo::Ppo::seeded(policy, config.ppo.clone(), pool.shape(), seed);
         Ok(Self { ppo, pool, rng: ChaCha8Rng::seed_from_u64(seed) })
+    }
+
+    /// A PPO run on the folder `out`: resumed from `<out>/ppo.ckpt` (the actor, the critic,
+    /// both optimisers and the counters) when it is there; otherwise, with `init`, the actor
+    /// from those trained weights (fine-tuning: its versions go on from the weights' own, so
+    /// that a server holding them takes the fine-tuned ones as newer); otherwise fresh.
+    pub fn open(
+        config: &Config,
+        policy: PolicyConfig,
+        envs: usize,
+        seed: u64,
+        out: &std::path::Path,
+        init: Option<&std::path::Path>,
+    ) -> Result<(Self, PpoStart)> {
+        let mut runner = Self::new(config, policy.clone(), envs, seed)?;
+        let ckpt = out.join("ppo.ckpt");
+        if ckpt.exists() {
+            let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+            let (ppo, counters) = escape_policy::ppo::Ppo::decode_checkpoint(
+                &bytes,
+                policy,
+                config.ppo.clone(),
+                runner.ppo.shape,
+                seed,
+            )
+            .with_context(|| {
+                format!("{} (delete it, or pick another --out, to start afresh)", ckpt.display())
+            })?;
+            runner.ppo = ppo;
+            runner.pool.env_steps = counters.get("env_steps").copied().unwrap_or(0);
+            runner.pool.episodes = counters.get("episodes").copied().unwrap_or(0);
+            let trained_s = counters.get("trained_ms").copied().unwrap_or(0) as f64 / 1000.0;
+            return Ok((runner, PpoStart::Resumed { trained_s }));
+        }
+        if let Some(init) = init {
+            let bytes =
+                std::fs::read(init).with_context(|| format!("reading --init-weights {}", init.display()))?;
+            let (actor, version) =
+                escape_policy::weights::decode_actor(&bytes, &policy, &runner.ppo.shape, &runner.ppo.device)
+                    .with_context(|| format!("--init-weights {}", init.display()))?;
+            runner.ppo.actor = actor;
+            runner.ppo.updates = version;
+            return Ok((runner, PpoStart::FromWeights { version }));
+        }
+        Ok((runner, PpoStart::Fresh))
+    }
+
+    /// Writes `<out>/actor.weights` (stamped with the update count) and `<out>/ppo.ckpt`
+    /// (with the counters and `trained_s`, the seconds trained), each atomically.
+    pub fn save(&self, out: &std::path::Path, trained_s: f64) -> Result<()> {
+        let p = &self.ppo;
+        let w = escape_policy::weights::encode_actor(&p.actor, &p.config, &p.shape, p.updates)?;
+        escape_sim::files::write_atomic(&out.join("actor.weights"), &w)?;
+        let counters: escape_policy::weights::Counters = [
+            ("env_steps".to_string(), self.pool.env_steps),
+            ("episodes".to_string(), self.pool.episodes),
+            ("trained_ms".to_string(), (trained_s * 1000.0) as u64),
+        ]
+        .into_iter()
+        .collect();
+        escape_sim::files::write_atomic(&out.join("ppo.ckpt"), &p.encode_checkpoint(&counters)?)?;
+        Ok(())
     }
 
     /// Collects `steps` steps of every environment with the current policy.

@@ -176,6 +176,34 @@ pub fn decode_actor(
     }
 }
 
+/// The parameter-by-parameter mean of the actor weights `files`, all of one network
+/// (`config`, `shape`): stochastic weight averaging (Izmailov et al., 2018) over copies of
+/// one run, which lands in the middle of the region the copies wander through instead of at
+/// one end of it. Stamped with the highest input version (a server holding any of them
+/// takes the mean as newer only if it is). An empty list, or any file that does not decode,
+/// is an error naming it.
+pub fn average_actors(
+    files: &[(&str, &[u8])],
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+) -> Result<Vec<u8>, WeightsError> {
+    let device = Device::flex();
+    let mut mean: Option<PolicyNet> = None;
+    let mut version = 0;
+    for (k, (name, bytes)) in files.iter().enumerate() {
+        let (actor, v) = decode_actor(bytes, config, shape, &device)
+            .map_err(|e| WeightsError::Record(format!("{name}: {e}")))?;
+        version = version.max(v);
+        // The running mean: mean_k = mean_(k-1) + (x_k - mean_(k-1)) / k.
+        mean = Some(match mean {
+            None => actor,
+            Some(m) => crate::sac::polyak(m, &actor, 1.0 / (k + 1) as f32),
+        });
+    }
+    let mean = mean.ok_or_else(|| WeightsError::Record("no weights files to average".into()))?;
+    encode_actor(&mean, config, shape, version)
+}
+
 /// Extra counters a checkpoint carries besides the learner's own.
 pub type Counters = BTreeMap<String, u64>;
 
@@ -349,5 +377,56 @@ mod tests {
         let e = decode_actor(&bytes, &config, &shape, &device).err().unwrap();
         assert!(matches!(e, WeightsError::NonFinite { .. }), "{e}");
         assert!(e.to_string().contains("NaN or infinite"), "{e}");
+    }
+
+    /// `average_actors` is the parameter-by-parameter mean, with the highest version; a
+    /// file that does not decode is named.
+    #[test]
+    fn the_average_of_weights_is_their_parameter_mean() {
+        use burn::module::{ModuleVisitor, Param};
+        use burn::tensor::Tensor;
+        struct Flat(Vec<f32>);
+        impl ModuleVisitor for Flat {
+            fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+                self.0.extend(p.val().into_data().iter::<f32>());
+            }
+        }
+        let flat = |a: &PolicyNet| {
+            let mut f = Flat(Vec::new());
+            a.visit(&mut f);
+            f.0
+        };
+        let (config, shape) =
+            (PolicyConfig::default(), ObservationShape { beams: 16, target: 5, actions: 42 });
+        let device = Device::flex();
+        let nets: Vec<PolicyNet> = (0..3).map(|_| PolicyNet::new(&config, &shape, &device)).collect();
+        let files: Vec<Vec<u8>> = nets
+            .iter()
+            .zip([5u64, 9, 7])
+            .map(|(n, v)| encode_actor(n, &config, &shape, v).unwrap())
+            .collect();
+        let named: Vec<(&str, &[u8])> = files.iter().map(|f| ("w", f.as_slice())).collect();
+        let mean = average_actors(&named, &config, &shape).unwrap();
+        let (mean, version) = decode_actor(&mean, &config, &shape, &device).unwrap();
+        assert_eq!(version, 9, "the highest input version");
+        let (m, p): (Vec<f32>, Vec<Vec<f32>>) = (flat(&mean), nets.iter().map(flat).collect());
+        assert_eq!(m.len(), p[0].len());
+        assert!(p[0] != p[1], "the networks differ: the mean says something");
+        for i in 0..m.len() {
+            let want = (p[0][i] + p[1][i] + p[2][i]) / 3.0;
+            assert!(
+                (m[i] - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "parameter {i}: {} against {want}",
+                m[i]
+            );
+        }
+        // One file: itself.
+        let one = average_actors(&named[..1], &config, &shape).unwrap();
+        assert_eq!(flat(&decode_actor(&one, &config, &shape, &device).unwrap().0), p[0]);
+        // Nothing, or a file that is not weights: errors naming it.
+        assert!(average_actors(&[], &config, &shape).is_err());
+        let e = average_actors(&[("good", &files[0]), ("bad.weights", b"ESCWnot weights")], &config, &shape)
+            .unwrap_err();
+        assert!(e.to_string().contains("bad.weights"), "{e}");
     }
 }

@@ -47,7 +47,7 @@ pub const MAX_ANGLE: f32 = escape_sim::laserscan::MAX_ANGLE;
 pub struct ServeArgs {
     /// Actor weights to serve (an `actor.weights` file, or a run folder that holds one),
     /// reloaded when the file changes. Default: the shipped checkpoint embedded in the
-    /// binary (checkpoints/ppo-chairs, with its config.toml), so `escape serve` works
+    /// binary (checkpoints/ppo-swa, with its config.toml), so `escape serve` works
     /// from any folder.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -175,11 +175,11 @@ pub struct Server {
 pub const DEFAULT_TEMPERATURE: f32 = 1.0;
 
 /// The shipped checkpoint, embedded: what `escape serve` answers with by default.
-pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ppo-chairs/actor.weights");
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ppo-swa/actor.weights");
 /// Its run config (the network it trains).
-pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ppo-chairs/config.toml");
+pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ppo-swa/config.toml");
 /// How the embedded checkpoint is named in logs and status (no such file exists).
-pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ppo-chairs/actor.weights";
+pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ppo-swa/actor.weights";
 
 fn weights_path(p: &Path) -> PathBuf {
     if p.is_dir() { p.join("actor.weights") } else { p.to_path_buf() }
