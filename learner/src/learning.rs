@@ -185,14 +185,14 @@ impl Learning {
     /// checkpoint (with the last good weights: never non-finite ones) and the version mark
     /// closed at the last version published.
     pub fn finish(mut self) -> Result<()> {
-        if self.learner.weights()?.is_some_and(|w| w.version > self.published.version) {
-            self.publish_now()?;
+        // Encoded once: published if newer, and what the checkpoint is written with (a
+        // version no newer than the published one is the published weights).
+        if let Some(w) = self.learner.weights()?.filter(|w| w.version > self.published.version) {
+            self.mark.cover(w.version)?;
+            (self.publish)(&w);
+            self.published = w;
         }
-        let w = match self.learner.weights()? {
-            Some(w) if w.version >= self.published.version => w,
-            _ => self.published.clone(),
-        };
-        self.learner.save(&self.ckpt, &self.weights_path, &self.counters, &w)?;
+        self.learner.save(&self.ckpt, &self.weights_path, &self.counters, &self.published)?;
         self.checkpoints += 1;
         self.mark.close(self.learner.version().max(self.published.version))?;
         tracing::info!("final checkpoint at update {} in {}", self.updates(), self.ckpt.display());

@@ -252,15 +252,12 @@ pub async fn run(
             };
             // The first weights are published as it starts, then the go-ahead: the server
             // starts on the go-ahead, and a watcher must never see the placeholder.
-            let started = opened.and_then(|o| {
-                let (updates, resumed) = (o.learner.sac.updates, o.resumed);
-                Learning::start(o, &args.out, &config.learner, args.max_updates, publish)
-                    .map(|l| (l, updates, resumed))
-            });
+            let started = opened
+                .and_then(|o| Learning::start(o, &args.out, &config.learner, args.max_updates, publish));
             let mut learning = match started {
-                Ok((l, updates, _)) => {
-                    stats.resumed_from.store(updates, Ordering::Relaxed);
-                    stats.updates.store(updates, Ordering::Relaxed);
+                Ok(l) => {
+                    stats.resumed_from.store(l.updates(), Ordering::Relaxed);
+                    stats.updates.store(l.updates(), Ordering::Relaxed);
                     let _ = first_tx.send(Ok(l.published.clone()));
                     l
                 }
