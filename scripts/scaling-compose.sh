@@ -23,8 +23,11 @@ PROJECT=escape-scaling
 if docker compose version >/dev/null 2>&1; then DC=(docker compose -p $PROJECT); else DC=(docker-compose -p $PROJECT); fi
 trap '"${DC[@]}" down -v --remove-orphans >/dev/null 2>&1 || true' EXIT
 deploy/build-image.sh "$BIN" "$ESCAPE_IMAGE" >/dev/null
-metric() { # PORT NAME: the first sample of a metric, 0 if absent
-  curl -fsS --max-time 5 "http://127.0.0.1:$1/metrics" 2>/dev/null | awk -v n="$2" '$1 == n {print $2; f=1; exit} END {if (!f) print 0}'
+metric() { # PORT NAME: the first sample of a metric; a metric not served stops the script, named
+  local v
+  v=$(curl -fsS --max-time 5 "http://127.0.0.1:$1/metrics" 2>/dev/null | awk -v n="$2" '$1 == n {print $2; exit}')
+  [ -n "$v" ] || { echo "scaling-compose: no $2 on 127.0.0.1:$1/metrics" >&2; exit 1; }
+  echo "$v"
 }
 snapshot() {
   echo "$(date +%s.%N) $(metric 9102 escape_learner_updates_total) $(metric 9101 escape_replay_inserted_total) \
