@@ -43,6 +43,20 @@ pub enum Bench {
         /// cargo feature (default: the config's learner.device).
         #[arg(long)]
         device: Option<String>,
+        /// Also time the same update in PyTorch (the reference script, PyTorch from PyPI:
+        /// `pip install torch`) after each of escape's measurements, and print the ratio.
+        #[arg(long)]
+        pytorch: bool,
+        /// The Python interpreter that has torch (for --pytorch).
+        #[arg(long, default_value = "python3", requires = "pytorch")]
+        python: String,
+        /// The reference script (for --pytorch): the same network and SAC update in PyTorch.
+        #[arg(long, default_value = "scripts/sac_update_pytorch.py", requires = "pytorch")]
+        pytorch_script: std::path::PathBuf,
+        /// Alternate escape's and PyTorch's measurements this many times per network and
+        /// report the medians (this machine's figures vary by 10-20% from run to run).
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
     },
     /// `escape serve`'s Act latency over loopback gRPC (p50/p99) at 1 and 16 concurrent
     /// clients, and requests/s, with a 500-beam scan.
@@ -84,8 +98,13 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
             escape_eval::bench::sim(config, *steps, *boxes, *discs, *seed)?
         }
         Bench::Astar { inflation, cell } => escape_eval::bench::astar(config, inflation, *cell)?,
-        Bench::Learner { seconds, device } => {
-            escape_learner::bench(config, *seconds, device.as_deref().unwrap_or(&config.learner.device))?
+        Bench::Learner { seconds, device, pytorch, python, pytorch_script, rounds } => {
+            let reference = pytorch.then(|| escape_learner::bench::PyTorchReference {
+                python: python.clone(),
+                script: pytorch_script.clone(),
+            });
+            let device = device.as_deref().unwrap_or(&config.learner.device);
+            escape_learner::bench::run(config, *seconds, device, reference.as_ref(), *rounds)?;
         }
         Bench::Serve { checkpoint, seconds } => return escape_serve::bench(config, checkpoint, *seconds),
         Bench::Replay { fill: Some(n), .. } => {

@@ -25,6 +25,7 @@
 //! `actor.weights` are written atomically (a reader sees the old file or the new one, never
 //! a torn one).
 
+pub mod bench;
 pub mod learning;
 pub mod local;
 pub mod service;
@@ -289,82 +290,4 @@ impl VersionMark {
         self.reserved = reserved;
         Ok(())
     }
-}
-
-/// `escape bench learner`: SAC updates per second at the configured batch (the default
-/// network and the paper-sized one), and actor inference latency at batch 1 and 64.
-pub fn bench(config: &escape_config::Config, seconds: f64, device: &str) -> Result<()> {
-    use escape_policy::inference::Policy;
-    use escape_policy::{ObservationShape, PolicyConfig};
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-    use std::hint::black_box;
-    let shape = ObservationShape {
-        beams: config.lidar.beams,
-        target: escape_sim::observation::TARGET_LEN,
-        actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
-    };
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let dev = escape_policy::device::open_autodiff(device).context("--device")?;
-    println!(
-        "escape bench learner: device {device} ({}), {} CPU threads available",
-        escape_policy::device::describe(&dev),
-        std::thread::available_parallelism().map_or(1, |n| n.get())
-    );
-    for (label, pc) in [("default ([policy])", config.policy.clone()), ("paper-sized", PolicyConfig::paper())]
-    {
-        let b = pc.batch;
-        let mut batch = Batch { size: b, ..Batch::default() };
-        let fill = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random::<f32>()).collect::<Vec<f32>>();
-        batch.lidar = fill(b * shape.beams, &mut rng);
-        batch.next_lidar = fill(b * shape.beams, &mut rng);
-        batch.target = fill(b * shape.target, &mut rng);
-        batch.next_target = fill(b * shape.target, &mut rng);
-        batch.mask =
-            (0..b * shape.actions).map(|_| if rng.random::<f32>() < 0.8 { 1.0 } else { 0.0 }).collect();
-        batch.next_mask = batch.mask.clone();
-        batch.action = (0..b).map(|_| rng.random_range(0..shape.actions) as i64).collect();
-        batch.reward = fill(b, &mut rng);
-        batch.terminated = (0..b).map(|_| (rng.random::<f32>() < 0.05) as u8 as f32).collect();
-        // The learner's update as the services run it: checked, with its state kept to go
-        // back to.
-        let mut learner = SacLearner::new(Sac::seeded_on(pc.clone(), shape, 0, &dev)?);
-        let params = {
-            use burn::module::Module;
-            learner.sac.actor.num_params()
-        };
-        let _ = learner.update(&batch); // warm-up
-        let t = Instant::now();
-        let mut n = 0;
-        while t.elapsed().as_secs_f64() < seconds || n < 3 {
-            let _ = learner.update(&batch);
-            n += 1;
-        }
-        let ups = n as f64 / t.elapsed().as_secs_f64();
-        let policy = Policy::from_actor(&learner.sac.actor, pc.clone(), shape);
-        let lat = |rows: usize| {
-            let (l, tg, m) = (
-                batch.lidar[..rows * shape.beams].to_vec(),
-                batch.target[..rows * shape.target].to_vec(),
-                batch.mask[..rows * shape.actions].to_vec(),
-            );
-            let _ = policy.act_batch::<ChaCha8Rng>(&l, &tg, &m, rows, None);
-            let mut times = Vec::new();
-            let t0 = Instant::now();
-            while t0.elapsed().as_secs_f64() < seconds.min(2.0) || times.len() < 5 {
-                let t = Instant::now();
-                let _ = black_box(policy.act_batch::<ChaCha8Rng>(&l, &tg, &m, rows, None));
-                times.push(t.elapsed().as_secs_f64() * 1e3);
-            }
-            times.sort_by(f64::total_cmp);
-            times[times.len() / 2]
-        };
-        let (l1, l64) = (lat(1), lat(64));
-        println!(
-            "  {label}: d_model {} layers {} heads {} d_ff {} hidden {}, {params} parameters per network: \
-             {ups:.1} SAC updates/s at batch {b}; inference median {l1:.3} ms at batch 1, {l64:.3} ms at batch 64",
-            pc.d_model, pc.layers, pc.heads, pc.d_ff, pc.hidden
-        );
-    }
-    Ok(())
 }
