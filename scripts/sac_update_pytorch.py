@@ -3,9 +3,10 @@
 SAC update, written the way a PyTorch user writes it, timed the same way.
 
 The network (policy/src/network.rs): each observation part (lidar, target, mask) through
-its own two-layer ReLU MLP to a token of width d_model, a learned token-type embedding, a
-pre-norm transformer encoder (nn.TransformerEncoderLayer, norm_first, batch_first, ReLU,
-no dropout, no final norm), mean pooling over the tokens, a two-layer MLP head with one
+its own two-layer MLP (ReLU, or exact GELU with --activation gelu) to a token of
+width d_model, a learned token-type embedding, a pre-norm transformer encoder
+(nn.TransformerEncoderLayer, norm_first, batch_first, the same nonlinearity, no dropout,
+no final norm), mean pooling over the tokens, a two-layer MLP head with one
 output per action. The parameter count is printed and must equal the Rust bench's.
 
 The update (policy/src/sac.rs), per batch: the TD target from the actor and the two target
@@ -40,6 +41,7 @@ def main() -> int:
     p.add_argument("--target", type=int, default=5)
     p.add_argument("--actions", type=int, default=42)
     p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--activation", choices=["relu", "gelu"], default="relu", help="policy.activation")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (default: every core)")
     p.add_argument("--compile", action="store_true", help="torch.compile the networks (inductor)")
@@ -65,7 +67,8 @@ def main() -> int:
             self.b = nn.Linear(hidden, out)
 
         def forward(self, x):
-            return self.b(F.relu(self.a(x)))
+            h = self.a(x)
+            return self.b(F.relu(h) if a.activation == "relu" else F.gelu(h))
 
     class PolicyNet(nn.Module):
         def __init__(self):
@@ -76,7 +79,7 @@ def main() -> int:
             self.mask = TokenMlp(a.actions, a.hidden, d)
             self.token_type = nn.Parameter(torch.randn(3, d) * 0.02)
             layer = nn.TransformerEncoderLayer(
-                d, a.heads, a.d_ff, dropout=0.0, activation="relu", batch_first=True, norm_first=True
+                d, a.heads, a.d_ff, dropout=0.0, activation=a.activation, batch_first=True, norm_first=True
             )
             self.encoder = nn.TransformerEncoder(layer, a.layers, enable_nested_tensor=False)
             self.head = TokenMlp(d, a.hidden, a.actions)

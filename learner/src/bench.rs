@@ -73,6 +73,10 @@ fn pytorch(
     parameters: usize,
     seconds: f64,
 ) -> Result<(f64, String)> {
+    let activation = match pc.activation {
+        escape_policy::Activation::Relu => "relu",
+        escape_policy::Activation::Gelu => "gelu",
+    };
     let out = std::process::Command::new(&reference.python)
         .arg(&reference.script)
         .args(["--d-model", &pc.d_model.to_string(), "--layers", &pc.layers.to_string()])
@@ -80,6 +84,7 @@ fn pytorch(
         .args(["--hidden", &pc.hidden.to_string(), "--beams", &shape.beams.to_string()])
         .args(["--target", &shape.target.to_string(), "--actions", &shape.actions.to_string()])
         .args(["--batch", &pc.batch.to_string(), "--seconds", &seconds.to_string(), "--json"])
+        .args(["--activation", activation])
         .stderr(std::process::Stdio::inherit())
         .output()
         .with_context(|| {
@@ -116,11 +121,7 @@ pub fn run(
     reference: Option<&PyTorchReference>,
     rounds: usize,
 ) -> Result<Vec<Figure>> {
-    let shape = ObservationShape {
-        beams: config.lidar.beams,
-        target: escape_sim::observation::TARGET_LEN,
-        actions: escape_sim::ActionSet::new(&config.robot, &config.actions).len(),
-    };
+    let shape = escape_config::shape_of(config);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let dev = escape_policy::device::open_autodiff(device).context("--device")?;
     println!(
