@@ -57,6 +57,11 @@ pub enum Bench {
         /// report the medians (this machine's figures vary by 10-20% from run to run).
         #[arg(long, default_value_t = 1)]
         rounds: usize,
+        /// Time the update through burn's autodiff instead of the fused CPU passes
+        /// (escape_policy::fused, the CPU's default for ReLU networks without dropout): the
+        /// reference the fused update is tested against, for an A/B.
+        #[arg(long)]
+        autodiff: bool,
     },
     /// `escape serve`'s Act latency over loopback gRPC (p50/p99) at 1 and 16 concurrent
     /// clients, and requests/s, with a 500-beam scan.
@@ -98,13 +103,13 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
             escape_eval::bench::sim(config, *steps, *boxes, *discs, *seed)?
         }
         Bench::Astar { inflation, cell } => escape_eval::bench::astar(config, inflation, *cell)?,
-        Bench::Learner { seconds, device, pytorch, python, pytorch_script, rounds } => {
+        Bench::Learner { seconds, device, pytorch, python, pytorch_script, rounds, autodiff } => {
             let reference = pytorch.then(|| escape_learner::bench::PyTorchReference {
                 python: python.clone(),
                 script: pytorch_script.clone(),
             });
             let device = device.as_deref().unwrap_or(&config.learner.device);
-            escape_learner::bench::run(config, *seconds, device, reference.as_ref(), *rounds)?;
+            escape_learner::bench::run(config, *seconds, device, reference.as_ref(), *rounds, *autodiff)?;
         }
         Bench::Serve { checkpoint, seconds } => return escape_serve::bench(config, checkpoint, *seconds),
         Bench::Replay { fill: Some(n), .. } => {

@@ -120,6 +120,7 @@ pub fn run(
     device: &str,
     reference: Option<&PyTorchReference>,
     rounds: usize,
+    autodiff: bool,
 ) -> Result<Vec<Figure>> {
     let shape = escape_config::shape_of(config);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -137,6 +138,10 @@ pub fn run(
         // The learner's update as the services run it: checked, with its state kept to go
         // back to.
         let mut learner = SacLearner::new(Sac::seeded_on(pc.clone(), shape, 0, &dev)?);
+        if autodiff {
+            learner.sac.fused = false;
+        }
+        let path = if learner.sac.fused { "fused CPU passes" } else { "burn autodiff" };
         let parameters = {
             use burn::module::Module;
             learner.sac.actor.num_params()
@@ -192,7 +197,7 @@ pub fn run(
         let ups = median(&fig.updates_per_s);
         let mut line = format!(
             "  {label}: d_model {} layers {} heads {} d_ff {} hidden {}, {parameters} parameters per network: \
-             {ups:.1} SAC updates/s at batch {b}",
+             {ups:.1} SAC updates/s at batch {b} ({path})",
             pc.d_model, pc.layers, pc.heads, pc.d_ff, pc.hidden
         );
         if let Some(version) = &fig.pytorch_version {

@@ -15,6 +15,8 @@ pub mod config;
 #[cfg(feature = "net")]
 pub mod device;
 #[cfg(feature = "net")]
+pub mod fused;
+#[cfg(feature = "net")]
 pub mod inference;
 pub mod method;
 #[cfg(feature = "net")]

@@ -14,8 +14,8 @@ use burn::tensor::{Device, Distribution, Tensor};
 /// token.
 #[derive(Module, Debug)]
 pub struct TokenMlp {
-    a: Linear,
-    b: Linear,
+    pub(crate) a: Linear,
+    pub(crate) b: Linear,
     /// Stateless, so not in the record (as in burn's own feed-forward layer): weights
     /// written before `activation` existed load unchanged.
     #[module(skip)]
@@ -47,13 +47,13 @@ impl TokenMlp {
 /// Lidar, target and (optionally) mask -> one value per action.
 #[derive(Module, Debug)]
 pub struct PolicyNet {
-    lidar: TokenMlp,
-    target: TokenMlp,
-    mask: Option<TokenMlp>,
+    pub(crate) lidar: TokenMlp,
+    pub(crate) target: TokenMlp,
+    pub(crate) mask: Option<TokenMlp>,
     /// One learned embedding per token type, added to its token.
-    token_type: Param<Tensor<2>>,
-    encoder: TransformerEncoder,
-    head: TokenMlp,
+    pub(crate) token_type: Param<Tensor<2>>,
+    pub(crate) encoder: TransformerEncoder,
+    pub(crate) head: TokenMlp,
 }
 
 impl PolicyNet {
@@ -89,6 +89,11 @@ impl PolicyNet {
             encoder,
             head: TokenMlp::new(d, config.hidden, outputs, act, device),
         }
+    }
+
+    /// The token MLPs in token order (lidar, target, then the mask's where it has one).
+    pub(crate) fn parts(&self) -> impl Iterator<Item = &TokenMlp> {
+        [Some(&self.lidar), Some(&self.target), self.mask.as_ref()].into_iter().flatten()
     }
 
     /// `lidar` [B, beams], `target` [B, 5], `mask` [B, actions] -> [B, outputs].

@@ -208,6 +208,12 @@ pub struct Sac {
     pub alpha_opt: ModuleOptimizer,
     /// Updates done.
     pub updates: u64,
+    /// Whether [`Sac::update`] computes the gradients with [`crate::fused`] (on the CPU,
+    /// for the configs it covers; the default there) rather than burn's autodiff. Both give
+    /// the same update to float rounding (`policy/tests/fused.rs`); `ESCAPE_FUSED=0` in the
+    /// environment turns it off for a process.
+    pub fused: bool,
+    pub(crate) scratch: crate::fused::Scratch,
 }
 
 pub(crate) fn adam(config: &PolicyConfig) -> ModuleOptimizer {
@@ -266,8 +272,17 @@ impl Sac {
             q2: PolicyNet::new(&config, &shape, &device),
         };
         let targets = polyak(fresh, &critics, 1.0);
+        // burn draws a parameter's initial values when it is first read: read the actor's
+        // now, so that they come from the seed in this order whichever update path reads
+        // them first.
+        let _ = non_finite(&actor);
         let temperature = Temperature::new(config.initial_alpha, &device);
+        let fused = crate::fused::supports(&config)
+            && crate::device::is_cpu(&device)
+            && std::env::var("ESCAPE_FUSED").map_or(true, |v| v != "0");
         Self {
+            fused,
+            scratch: Default::default(),
             actor_opt: adam(&config),
             critic_opt: adam(&config),
             alpha_opt: AdamConfig::new().init(),
@@ -291,6 +306,16 @@ impl Sac {
     /// other). The numbers are the same as in the sequential order; on two cores an update
     /// takes 56% as long (BENCHMARKS.md).
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
+        if self.fused
+            && let Some(stats) = crate::fused::update(self, batch)
+        {
+            return stats;
+        }
+        self.update_autodiff(batch)
+    }
+
+    /// [`Sac::update`] through burn's autodiff, whatever [`Sac::fused`] says.
+    pub fn update_autodiff(&mut self, batch: &Batch) -> UpdateStats {
         let (b, shape, dev) = (batch.size, self.shape, self.device.clone());
         let cfg = self.config.clone();
         let alpha = self.temperature.alpha();

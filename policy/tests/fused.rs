@@ -1,0 +1,240 @@
+//! The fused CPU update (`escape_policy::fused`) against burn's autodiff: the same
+//! gradients, parameter by parameter, the same figures, and the same parameters after a run
+//! of updates.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Int, Tensor, TensorData};
+use escape_policy::sac::{ObsTensors, actor_loss, critic_loss, masked_policy, soft_value, td_target};
+use escape_policy::{Activation, Batch, ObservationShape, PolicyConfig, Sac};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// burn's device RNG is global: the tests that build seeded networks take turns.
+static BURN_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn turn() -> std::sync::MutexGuard<'static, ()> {
+    BURN_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+const SHAPE: ObservationShape = ObservationShape { beams: 40, target: 5, actions: 12 };
+
+/// Two layers and four heads, as the paper-sized network, at a test's size.
+fn config(mask_input: bool) -> PolicyConfig {
+    PolicyConfig {
+        d_model: 32,
+        layers: 2,
+        heads: 4,
+        d_ff: 48,
+        hidden: 24,
+        batch: 64,
+        mask_input,
+        ..PolicyConfig::default()
+    }
+}
+
+/// Random observations, a third of the actions masked out, one row with every action
+/// masked out, some terminal rows.
+fn batch(b: usize, rng: &mut ChaCha8Rng) -> Batch {
+    let fill =
+        |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+    let mask = |rng: &mut ChaCha8Rng| {
+        let mut m: Vec<f32> =
+            (0..b * SHAPE.actions).map(|_| if rng.random::<f32>() < 0.67 { 1.0 } else { 0.0 }).collect();
+        m[..SHAPE.actions].fill(0.0);
+        m
+    };
+    Batch {
+        size: b,
+        lidar: fill(b * SHAPE.beams, rng),
+        target: fill(b * SHAPE.target, rng),
+        mask: mask(rng),
+        action: (0..b).map(|_| rng.random_range(0..SHAPE.actions) as i64).collect(),
+        reward: fill(b, rng),
+        terminated: (0..b).map(|i| (i % 7 == 0) as u8 as f32).collect(),
+        next_lidar: fill(b * SHAPE.beams, rng),
+        next_target: fill(b * SHAPE.target, rng),
+        next_mask: mask(rng),
+    }
+}
+
+/// burn's gradients of the update's three losses, written as `Sac::update_autodiff` writes
+/// them, in one thread.
+fn autodiff_gradients(sac: &Sac, batch: &Batch) -> (GradientsParams, GradientsParams, f32) {
+    let (b, dev, cfg) = (batch.size, sac.device.clone(), &sac.config);
+    let alpha = sac.temperature.alpha();
+    let obs = ObsTensors::new(&batch.lidar, &batch.target, &batch.mask, b, &SHAPE, &dev);
+    let next = ObsTensors::new(&batch.next_lidar, &batch.next_target, &batch.next_mask, b, &SHAPE, &dev);
+    let actions: Tensor<1, Int> = Tensor::from_data(TensorData::new(batch.action.clone(), [b]), &dev);
+    let reward: Tensor<1> = Tensor::from_data(TensorData::new(batch.reward.clone(), [b]), &dev);
+    let terminated: Tensor<1> = Tensor::from_data(TensorData::new(batch.terminated.clone(), [b]), &dev);
+    let forward = |net: &escape_policy::network::PolicyNet, o: &ObsTensors| {
+        net.forward(o.lidar.clone(), o.target.clone(), o.mask.clone())
+    };
+    let (np, nlp) = masked_policy(forward(&sac.actor, &next).detach(), Some(next.valid()));
+    let tq = forward(&sac.targets.q1, &next).min_pair(forward(&sac.targets.q2, &next)).detach();
+    let y = td_target(reward, terminated, soft_value(np, nlp, tq, alpha), cfg.gamma).detach();
+    let q1 = forward(&sac.critics.q1, &obs);
+    let q2 = forward(&sac.critics.q2, &obs);
+    let q_min = q1.clone().min_pair(q2.clone()).detach();
+    let c_loss = critic_loss(q1, actions.clone(), y.clone()) + critic_loss(q2, actions, y);
+    let critics = GradientsParams::from_grads(c_loss.backward(), &sac.critics);
+    let (p, lp) = masked_policy(forward(&sac.actor, &obs), Some(obs.valid()));
+    let a_loss = actor_loss(p, lp, q_min, alpha);
+    let a_value = a_loss.clone().into_scalar::<f32>();
+    let actor = GradientsParams::from_grads(a_loss.backward(), &sac.actor);
+    (critics, actor, a_value)
+}
+
+/// Compares two gradients of every parameter of the module visited.
+struct Compare<'a> {
+    expected: &'a GradientsParams,
+    got: &'a GradientsParams,
+    /// (worst relative error, parameters compared).
+    worst: f32,
+    compared: usize,
+    missing: usize,
+}
+
+impl ModuleVisitor for Compare<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let (Some(e), Some(g)) = (self.expected.get::<D>(param.id), self.got.get::<D>(param.id)) else {
+            self.missing += 1;
+            return;
+        };
+        assert_eq!(e.dims(), g.dims(), "a gradient of another shape");
+        let e = e.into_data().try_to_vec::<f32>().unwrap();
+        let g = g.into_data().try_to_vec::<f32>().unwrap();
+        let diff = e.iter().zip(&g).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+        let norm = e.iter().map(|a| a * a).sum::<f32>().sqrt();
+        self.worst = self.worst.max(diff / (norm + 1e-6));
+        self.compared += 1;
+    }
+}
+
+fn compare<M: Module>(m: &M, expected: &GradientsParams, got: &GradientsParams) -> (f32, usize, usize) {
+    let mut c = Compare { expected, got, worst: 0.0, compared: 0, missing: 0 };
+    m.visit(&mut c);
+    (c.worst, c.compared, c.missing)
+}
+
+fn check_gradients(mask_input: bool) {
+    let _turn = turn();
+    let mut sac = Sac::seeded(config(mask_input), SHAPE, 11);
+    assert!(sac.fused, "the fused update is the CPU's default for this config");
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // A few updates first, so that the critics, the actor and the targets differ.
+    for _ in 0..3 {
+        sac.update(&batch(64, &mut rng));
+    }
+    let batch = batch(64, &mut rng);
+    let (stats, fused) =
+        escape_policy::fused::gradients(&mut sac, &batch).expect("the fused path covers this config");
+    let (critics, actor, a_value) = autodiff_gradients(&sac, &batch);
+    let (worst, compared, missing) = compare(&sac.critics, &critics, &fused.critics);
+    let params = sac.critics.num_params();
+    eprintln!("critics: {compared} tensors ({params} parameters), worst relative error {worst:.2e}");
+    assert_eq!(missing, 0, "every critic parameter has a gradient on both paths");
+    assert!(compared >= 2 * 30, "both critics' parameters compared ({compared})");
+    assert!(worst < 2e-3, "critic gradients differ: relative error {worst}");
+    let (worst, compared, missing) = compare(&sac.actor, &actor, &fused.actor);
+    eprintln!("actor: {compared} tensors, worst relative error {worst:.2e}");
+    assert_eq!(missing, 0);
+    assert!(worst < 2e-3, "actor gradients differ: relative error {worst}");
+    assert!(
+        (stats.actor_loss - a_value).abs() <= 1e-4 * (1.0 + a_value.abs()),
+        "{} vs {a_value}",
+        stats.actor_loss
+    );
+    // The temperature's gradient: mean(H - H_target), one number.
+    let g = fused
+        .temperature
+        .get::<1>(sac.temperature.log_alpha.id)
+        .unwrap()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    assert_eq!(g.len(), 1);
+    assert!(g[0].is_finite());
+}
+
+#[test]
+fn fused_gradients_match_autodiff_with_the_mask_token() {
+    check_gradients(true);
+}
+
+#[test]
+fn fused_gradients_match_autodiff_without_the_mask_token() {
+    check_gradients(false);
+}
+
+/// The same updates from the same start on both paths: the same figures, and parameters that
+/// moved the same way.
+#[test]
+fn a_run_of_fused_updates_follows_the_autodiff_run() {
+    let _turn = turn();
+    let mut fused = Sac::seeded(config(true), SHAPE, 21);
+    let mut reference = Sac::seeded(config(true), SHAPE, 21);
+    reference.fused = false;
+    let start = flat(&reference.actor);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for i in 0..8 {
+        let b = batch(64, &mut rng);
+        let (s, r) = (fused.update(&b), reference.update(&b));
+        for (name, x, y) in [
+            ("critic loss", s.critic_loss, r.critic_loss),
+            ("actor loss", s.actor_loss, r.actor_loss),
+            ("entropy", s.entropy, r.entropy),
+            ("alpha", s.alpha, r.alpha),
+            ("mean Q", s.q_mean, r.q_mean),
+        ] {
+            assert!(
+                (x - y).abs() <= 2e-3 * (1.0 + y.abs()),
+                "update {i}: {name} {x} (fused) vs {y} (autodiff)"
+            );
+        }
+    }
+    assert_eq!(fused.updates, 8);
+    let (a, b) = (flat(&fused.actor), flat(&reference.actor));
+    let moved: f32 = b.iter().zip(&start).map(|(x, s)| (x - s).abs()).sum::<f32>() / b.len() as f32;
+    let apart: f32 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f32>() / b.len() as f32;
+    eprintln!("actor parameters moved {moved:.2e} on average; the two runs are {apart:.2e} apart");
+    assert!(moved > 1e-4, "the updates moved the actor");
+    assert!(apart < 0.05 * moved, "the fused run left the autodiff run: {apart} apart after moving {moved}");
+    for (x, y) in [(&fused.critics, &reference.critics), (&fused.targets, &reference.targets)] {
+        let (a, b) = (flat(x), flat(y));
+        let apart: f32 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f32>() / b.len() as f32;
+        assert!(apart < 0.05 * moved, "critics or targets apart by {apart}");
+    }
+}
+
+#[test]
+fn what_the_fused_update_does_not_cover_takes_the_autodiff_path() {
+    let _turn = turn();
+    let gelu = PolicyConfig { activation: Activation::Gelu, ..config(true) };
+    let mut sac = Sac::seeded(gelu, SHAPE, 1);
+    assert!(!sac.fused, "GELU is not fused");
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let b = batch(16, &mut rng);
+    assert!(escape_policy::fused::gradients(&mut sac, &b).is_none());
+    let stats = sac.update(&b);
+    assert!(stats.critic_loss.is_finite());
+    assert_eq!(sac.updates, 1);
+    // A batch whose action is out of range is not the fused path's to judge either.
+    let mut sac = Sac::seeded(config(true), SHAPE, 1);
+    let mut bad = b.clone();
+    bad.action[0] = SHAPE.actions as i64;
+    assert!(escape_policy::fused::gradients(&mut sac, &bad).is_none());
+}
+
+fn flat<M: Module>(m: &M) -> Vec<f32> {
+    struct Flat(Vec<f32>);
+    impl ModuleVisitor for Flat {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.extend(param.val().into_data().try_to_vec::<f32>().unwrap());
+        }
+    }
+    let mut f = Flat(Vec::new());
+    m.visit(&mut f);
+    f.0
+}
