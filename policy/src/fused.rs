@@ -818,15 +818,6 @@ impl Net {
     pub fn register(&self, grad: &[f32], grads: &mut GradientsParams, device: &Device) {
         register(grads, &self.entries, grad, device);
     }
-
-    /// How many parameters.
-    pub fn len(&self) -> usize {
-        self.layout.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.layout.len == 0
-    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1013,7 +1004,8 @@ fn run(
         && batch.terminated.len() == b
         && batch.action.len() == b
         && batch.action.iter().all(|&x| x >= 0 && (x as usize) < a);
-    if !fits || !supports(&cfg) {
+    // A config this module does not cover stops at the first read below.
+    if !fits {
         return None;
     }
     let device = Device::flex();

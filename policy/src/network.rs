@@ -98,10 +98,8 @@ impl PolicyNet {
 
     /// `lidar` [B, beams], `target` [B, 5], `mask` [B, actions] -> [B, outputs].
     pub fn forward(&self, lidar: Tensor<2>, target: Tensor<2>, mask: Tensor<2>) -> Tensor<2> {
-        let mut tokens = vec![self.lidar.forward(lidar), self.target.forward(target)];
-        if let Some(m) = &self.mask {
-            tokens.push(m.forward(mask));
-        }
+        let tokens: Vec<Tensor<2>> =
+            self.parts().zip([lidar, target, mask]).map(|(m, x)| m.forward(x)).collect();
         let x: Tensor<3> = Tensor::stack(tokens, 1);
         let x = x + self.token_type.val().unsqueeze_dim(0);
         let y = self.encoder.forward(TransformerEncoderInput::new(x));

@@ -297,14 +297,8 @@ impl Sac {
         }
     }
 
-    /// One SAC update on `batch`.
-    ///
-    /// The critics' side and the actor's side run on two threads: the actor is trained
-    /// against the critics' values from before this update's critic step, and the TD target
-    /// needs only the pre-update actor and the target critics, so the two halves meet only
-    /// to swap two small tensors (min Q on the batch's states one way, the TD target the
-    /// other). The numbers are the same as in the sequential order; on two cores an update
-    /// takes 56% as long (BENCHMARKS.md).
+    /// One SAC update on `batch`: with [`crate::fused`]'s passes where [`Sac::fused`] is on
+    /// and they cover the batch, else [`Sac::update_autodiff`].
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
         if self.fused
             && let Some(stats) = crate::fused::update(self, batch)
@@ -315,6 +309,13 @@ impl Sac {
     }
 
     /// [`Sac::update`] through burn's autodiff, whatever [`Sac::fused`] says.
+    ///
+    /// The critics' side and the actor's side run on two threads: the actor is trained
+    /// against the critics' values from before this update's critic step, and the TD target
+    /// needs only the pre-update actor and the target critics, so the two halves meet only
+    /// to swap two small tensors (min Q on the batch's states one way, the TD target the
+    /// other). The numbers are the same as in the sequential order; on two cores an update
+    /// takes 56% as long (BENCHMARKS.md).
     pub fn update_autodiff(&mut self, batch: &Batch) -> UpdateStats {
         let (b, shape, dev) = (batch.size, self.shape, self.device.clone());
         let cfg = self.config.clone();
