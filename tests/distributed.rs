@@ -249,6 +249,8 @@ fn replay_learner_and_actors_train_and_survive_faults() {
     wait_for(30, "a learner checkpoint", logs, || (counter(lp, "checkpoints")? >= 2.0).then_some(()));
     let updates = counter(lp, "updates").unwrap();
     let published = counter(lp, "weights_version").unwrap();
+    // Every update of the default network on the CPU took the fused passes.
+    assert_eq!(counter(lp, "fused_fallbacks"), Some(0.0), "learner:\n{}", tail(logs, "learner"));
     learner.kill9();
     let held = counter(a1p, "weights_version").unwrap();
     let learner = Proc::start("learner2", &learner_args, logs);

@@ -43,13 +43,29 @@ fn start_replay(dir: &std::path::Path, port: u16, extra: &[&str]) -> Child {
         .unwrap()
 }
 
-async fn connect(port: u16) -> ReplayClient<tonic::transport::Channel> {
-    let deadline = Instant::now() + Duration::from_secs(30);
+/// A port the kernel has just handed out and taken back. Each start takes a new one: a fixed
+/// port (the pid's) can be another socket's ephemeral port, and a replay that cannot bind
+/// exits and never comes up.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// Connects to the replay the test started, failing at once (with its log) if it exited.
+async fn connect(
+    child: &mut Child,
+    port: u16,
+    dir: &std::path::Path,
+) -> ReplayClient<tonic::transport::Channel> {
+    let log = || std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
+    let deadline = Instant::now() + Duration::from_secs(60);
     loop {
         if let Ok(c) = ReplayClient::connect(format!("http://127.0.0.1:{port}")).await {
             return c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);
         }
-        assert!(Instant::now() < deadline, "the replay did not come up on {port}");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the replay exited ({status}) before it listened on {port}:\n{}", log());
+        }
+        assert!(Instant::now() < deadline, "the replay did not come up on {port} in 60 s:\n{}", log());
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -57,12 +73,12 @@ async fn connect(port: u16) -> ReplayClient<tonic::transport::Channel> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn kill_9_at_random_moments_loses_no_acknowledged_transition() {
     let dir = tempfile::tempdir().unwrap();
-    let port = 46000 + (std::process::id() % 1000) as u16;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
     let mut acked_total = 0u64;
     for round in 0..3 {
+        let port = free_port();
         let mut child = start_replay(dir.path(), port, &[]);
-        let mut c = connect(port).await;
+        let mut c = connect(&mut child, port, dir.path()).await;
         let before = c.info(InfoRequest {}).await.unwrap().into_inner().inserted;
         assert!(
             before >= acked_total,
@@ -102,8 +118,10 @@ async fn kill_9_at_random_moments_loses_no_acknowledged_transition() {
         acked_total = before.max(acked_total) + acked_now;
         eprintln!("round {round}: {acked_now} acknowledged in {kill_after:?}, then SIGKILL");
     }
+    let port = free_port();
     let mut child = start_replay(dir.path(), port, &[]);
-    let size = connect(port).await.info(InfoRequest {}).await.unwrap().into_inner().inserted;
+    let size =
+        connect(&mut child, port, dir.path()).await.info(InfoRequest {}).await.unwrap().into_inner().inserted;
     child.kill().unwrap();
     child.wait().unwrap();
     let log = std::fs::read_to_string(dir.path().join("replay.log")).unwrap_or_default();
@@ -115,8 +133,9 @@ async fn kill_9_at_random_moments_loses_no_acknowledged_transition() {
     eprintln!("after 3 x SIGKILL: {size} transitions held, {acked_total} acknowledged, 0 lost");
 
     // A checkpoint with flipped bytes is refused by name, never loaded.
+    let port = free_port();
     let mut child = start_replay(dir.path(), port, &[]);
-    connect(port).await;
+    connect(&mut child, port, dir.path()).await;
     Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(child.wait().unwrap().success());
     let ckpt = dir.path().join("replay.ckpt");

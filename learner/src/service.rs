@@ -63,6 +63,8 @@ pub struct LearnerStats {
     pub refusing: Mutex<std::collections::BTreeMap<u32, u64>>,
     /// Updates not applied because they were not finite.
     pub skipped: AtomicU64,
+    /// Updates the fused CPU passes left to burn's autodiff (`Sac::fused_fallbacks`).
+    pub fused_fallbacks: AtomicU64,
     /// Weight streams open now (actors and evaluators following the learner).
     pub watchers: AtomicU64,
     /// The update rate over the last seconds.
@@ -119,6 +121,7 @@ impl LearnerStats {
                 if elapsed > 0.0 { (updates - resumed) as f64 / elapsed } else { 0.0 },
             ),
             ("skipped_updates".into(), self.skipped.load(Ordering::Relaxed) as f64),
+            ("fused_fallbacks".into(), self.fused_fallbacks.load(Ordering::Relaxed) as f64),
             ("watchers".into(), self.watchers.load(Ordering::Relaxed) as f64),
             ("checkpoints".into(), self.checkpoints.load(Ordering::Relaxed) as f64),
             ("actors_refusing".into(), self.refusing.lock().unwrap_or_else(|p| p.into_inner()).len() as f64),
@@ -271,6 +274,7 @@ pub async fn run(
             let stopped = learning.run(&mut source, &|| shutdown.is_triggered(), &mut |l: &Learning| {
                 stats.updates.store(l.updates(), Ordering::Relaxed);
                 stats.skipped.store(l.learner.skipped, Ordering::Relaxed);
+                stats.fused_fallbacks.store(l.learner.sac.fused_fallbacks, Ordering::Relaxed);
                 stats.checkpoints.store(l.checkpoints, Ordering::Relaxed);
                 stats.rate.note(l.updates());
                 if let Some(last) = l.last {

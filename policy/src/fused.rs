@@ -952,12 +952,55 @@ fn critic_loss(q: &[f32], action: &[i64], y: &[f32], a: usize) -> (f32, Vec<f32>
     (0.5 * sum / b as f32, dout)
 }
 
+/// Why [`update`] left an update to the autodiff path (nothing changed by it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fallback {
+    /// The batch is not of the shape the networks take: a buffer of another length, or an
+    /// action outside `0..actions`.
+    Batch,
+    /// A network is not one these passes read (GELU, dropout, another layout).
+    Networks,
+}
+
+impl std::fmt::Display for Fallback {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Fallback::Batch => {
+                "the batch is not of the networks' shape (a buffer of another length, or an action out of range)"
+            }
+            Fallback::Networks => "a network is not one the fused passes read (GELU, dropout or another layout)",
+        })
+    }
+}
+
 /// One SAC update of `sac` on `batch` with the gradients computed here, the optimisers'
 /// steps, the temperature's and the Polyak averaging as in [`crate::sac::Sac::update_autodiff`].
-/// `None` (nothing changed) where this module does not cover the networks or the batch is
+/// An error (nothing changed) where this module does not cover the networks or the batch is
 /// not of the shape they take: the caller then takes the autodiff path.
-pub fn update(sac: &mut crate::sac::Sac, batch: &crate::batch::Batch) -> Option<crate::sac::UpdateStats> {
-    run(sac, batch, true).map(|(stats, _)| stats)
+pub fn update(
+    sac: &mut crate::sac::Sac,
+    batch: &crate::batch::Batch,
+) -> Result<crate::sac::UpdateStats, Fallback> {
+    if !fits(&sac.shape, batch) {
+        return Err(Fallback::Batch);
+    }
+    run(sac, batch, true).map(|(stats, _)| stats).ok_or(Fallback::Networks)
+}
+
+/// Whether `batch` has the lengths and the actions networks of `shape` take.
+fn fits(shape: &ObservationShape, batch: &crate::batch::Batch) -> bool {
+    let (b, a) = (batch.size, shape.actions);
+    b > 0
+        && batch.lidar.len() == b * shape.beams
+        && batch.next_lidar.len() == b * shape.beams
+        && batch.target.len() == b * shape.target
+        && batch.next_target.len() == b * shape.target
+        && batch.mask.len() == b * a
+        && batch.next_mask.len() == b * a
+        && batch.reward.len() == b
+        && batch.terminated.len() == b
+        && batch.action.len() == b
+        && batch.action.iter().all(|&x| x >= 0 && (x as usize) < a)
 }
 
 /// The gradients one update would step with, the networks unchanged.
@@ -993,19 +1036,8 @@ fn run(
     use crate::sac::{Critics, UpdateStats, polyak};
     let (b, shape, cfg) = (batch.size, sac.shape, sac.config.clone());
     let a = shape.actions;
-    let fits = b > 0
-        && batch.lidar.len() == b * shape.beams
-        && batch.next_lidar.len() == b * shape.beams
-        && batch.target.len() == b * shape.target
-        && batch.next_target.len() == b * shape.target
-        && batch.mask.len() == b * a
-        && batch.next_mask.len() == b * a
-        && batch.reward.len() == b
-        && batch.terminated.len() == b
-        && batch.action.len() == b
-        && batch.action.iter().all(|&x| x >= 0 && (x as usize) < a);
     // A config this module does not cover stops at the first read below.
-    if !fits {
+    if !fits(&shape, batch) {
         return None;
     }
     let device = Device::flex();

@@ -213,6 +213,10 @@ pub struct Sac {
     /// the same update to float rounding (`policy/tests/fused.rs`); `ESCAPE_FUSED=0` in the
     /// environment turns it off for a process.
     pub fused: bool,
+    /// Updates that took the autodiff path although [`Sac::fused`] was on (the fused
+    /// passes did not cover the batch or the networks: logged, and the learner's
+    /// `fused_fallbacks` metric).
+    pub fused_fallbacks: u64,
     pub(crate) scratch: crate::fused::Scratch,
 }
 
@@ -282,6 +286,7 @@ impl Sac {
             && std::env::var("ESCAPE_FUSED").map_or(true, |v| v != "0");
         Self {
             fused,
+            fused_fallbacks: 0,
             scratch: Default::default(),
             actor_opt: adam(&config),
             critic_opt: adam(&config),
@@ -298,12 +303,23 @@ impl Sac {
     }
 
     /// One SAC update on `batch`: with [`crate::fused`]'s passes where [`Sac::fused`] is on
-    /// and they cover the batch, else [`Sac::update_autodiff`].
+    /// and they cover the batch, else [`Sac::update_autodiff`] (counted in
+    /// [`Sac::fused_fallbacks`] and logged: the first time, then at every power of two).
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
-        if self.fused
-            && let Some(stats) = crate::fused::update(self, batch)
-        {
-            return stats;
+        if self.fused {
+            match crate::fused::update(self, batch) {
+                Ok(stats) => return stats,
+                Err(why) => {
+                    self.fused_fallbacks += 1;
+                    if self.fused_fallbacks.is_power_of_two() {
+                        tracing::warn!(
+                            "update {}: {why}; computed with burn's autodiff instead ({} such updates)",
+                            self.updates + 1,
+                            self.fused_fallbacks
+                        );
+                    }
+                }
+            }
         }
         self.update_autodiff(batch)
     }

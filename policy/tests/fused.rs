@@ -5,6 +5,7 @@
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Int, Tensor, TensorData};
+use escape_policy::fused::Fallback;
 use escape_policy::sac::{ObsTensors, actor_loss, critic_loss, masked_policy, soft_value, td_target};
 use escape_policy::{Activation, Batch, ObservationShape, PolicyConfig, Sac};
 use rand::{Rng, SeedableRng};
@@ -220,11 +221,25 @@ fn what_the_fused_update_does_not_cover_takes_the_autodiff_path() {
     let stats = sac.update(&b);
     assert!(stats.critic_loss.is_finite());
     assert_eq!(sac.updates, 1);
+    assert_eq!(sac.fused_fallbacks, 0, "a config that is not fused is not a fallback");
+    // Forced on, the fused path says why it cannot and Sac::update counts the fallback.
+    sac.fused = true;
+    assert_eq!(escape_policy::fused::update(&mut sac, &b).err(), Some(Fallback::Networks));
+    assert_eq!(sac.updates, 1, "a refused fused update changes nothing");
+    let stats = sac.update(&b);
+    assert!(stats.critic_loss.is_finite());
+    assert_eq!((sac.updates, sac.fused_fallbacks), (2, 1));
     // A batch whose action is out of range is not the fused path's to judge either.
     let mut sac = Sac::seeded(config(true), SHAPE, 1);
     let mut bad = b.clone();
     bad.action[0] = SHAPE.actions as i64;
     assert!(escape_policy::fused::gradients(&mut sac, &bad).is_none());
+    assert_eq!(escape_policy::fused::update(&mut sac, &bad).err(), Some(Fallback::Batch));
+    let mut short = b.clone();
+    short.next_mask.pop();
+    assert_eq!(escape_policy::fused::update(&mut sac, &short).err(), Some(Fallback::Batch));
+    assert_eq!(sac.updates, 0, "a refused fused update changes nothing");
+    assert_eq!(sac.fused_fallbacks, 0, "fused::update itself counts nothing");
 }
 
 fn flat<M: Module>(m: &M) -> Vec<f32> {

@@ -198,6 +198,10 @@ const MONOTONIC: &[(&str, &str)] = &[
         "requests refused as a whole (too large, undecodable, another observation layout, a sample over the bound)",
     ),
     ("skipped_updates", "updates not applied because they were not finite (the last good parameters kept)"),
+    (
+        "fused_fallbacks",
+        "updates the fused CPU passes did not cover (computed with burn's autodiff instead; the reason is logged)",
+    ),
     ("weights_rejected", "weights versions not taken (older than those held, or not loadable)"),
     ("versions_evaluated", "weights versions the evaluator evaluated (a Table I row each)"),
     ("checkpoints", "checkpoints written"),
