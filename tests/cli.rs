@@ -1,5 +1,8 @@
 //! The `escape` binary as a user runs it.
 
+mod common;
+use common::free_port;
+
 use std::process::Command;
 
 fn escape(args: &[&str]) -> std::process::Output {
@@ -563,10 +566,8 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     // No --checkpoint, and a working directory without checkpoints/: the shipped weights are
     // in the binary. `escape health` says SERVING; a wrong address says why and exits 1.
     let dir = tempfile::tempdir().unwrap();
-    // Ports the kernel hands out (a fixed one can be another socket's ephemeral port).
-    let free = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let addr = format!("127.0.0.1:{}", free());
-    let metrics = format!("127.0.0.1:{}", free());
+    let addr = format!("127.0.0.1:{}", free_port());
+    let metrics = format!("127.0.0.1:{}", free_port());
     let mut child = Command::new(env!("CARGO_BIN_EXE_escape"))
         .args(["serve", "--listen", &addr, "--metrics", &metrics])
         .current_dir(dir.path())

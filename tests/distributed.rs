@@ -5,6 +5,9 @@
 //! everything it acknowledged, actors reconnect), the learner killed with SIGKILL and
 //! restarted (it resumes at its checkpointed step, not zero).
 
+mod common;
+use common::free_port;
+
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -92,10 +95,6 @@ impl Drop for Proc {
 fn tail(log: &Path, name: &str) -> String {
     let s = std::fs::read_to_string(log.join(format!("{name}.log"))).unwrap_or_default();
     s.lines().rev().take(20).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n")
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// The counters of the service at `port`, or None if it does not answer.

@@ -3,6 +3,9 @@
 //! acknowledgements; each restart must hold at least every transition acknowledged before
 //! the kill. A corrupted checkpoint is refused, naming the file.
 
+mod common;
+use common::free_port;
+
 use escape_proto::v1::replay_client::ReplayClient;
 use escape_proto::v1::{InfoRequest, InsertRequest, Observation, Transition};
 use rand::{Rng, SeedableRng};
@@ -41,13 +44,6 @@ fn start_replay(dir: &std::path::Path, port: u16, extra: &[&str]) -> Child {
         .stderr(std::fs::OpenOptions::new().create(true).append(true).open(dir.join("replay.log")).unwrap())
         .spawn()
         .unwrap()
-}
-
-/// A port the kernel has just handed out and taken back. Each start takes a new one: a fixed
-/// port (the pid's) can be another socket's ephemeral port, and a replay that cannot bind
-/// exits and never comes up.
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// Connects to the replay the test started, failing at once (with its log) if it exited.

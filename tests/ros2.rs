@@ -7,6 +7,9 @@
 //! Needs `python3 -c 'import cyclonedds'` (eval/tests/requirements.txt, installed by
 //! .ci/run); without it the test says so and passes, except under CI=true where it fails.
 
+mod common;
+use common::free_port;
+
 use escape_proto::v1::policy_client::PolicyClient;
 use escape_proto::v1::{ActMode, ActRequest, LaserScan, Pose2D};
 use std::io::{BufRead, BufReader};
@@ -92,9 +95,9 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
     let dir = tempfile::tempdir().unwrap();
     let d = domain(0);
     let log = dir.path().join("node.log");
-    let metrics = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let metrics = free_port();
     let node = node(d, &log, &["--use-sim-time", "--metrics", &metrics.to_string()]);
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = free_port();
     let _serve = Proc(
         Command::new(env!("CARGO_BIN_EXE_escape"))
             .args(["serve", "--mode", "greedy", "--listen", &port.to_string()])

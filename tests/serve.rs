@@ -2,6 +2,9 @@
 //! client (examples/serve_client.rs) through whole episodes, with bad requests on the same
 //! stream, a hot reload under an open stream, health and reflection.
 
+mod common;
+use common::free_port;
+
 #[path = "../examples/serve_client.rs"]
 #[allow(dead_code)]
 mod client;
@@ -33,7 +36,7 @@ impl Drop for Serve {
 }
 
 async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<escape_proto::service::AuthChannel>, u16) {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = free_port();
     let child = Serve(
         Command::new(env!("CARGO_BIN_EXE_escape"))
             .args(["serve", "--checkpoint", weights.to_str().unwrap(), "--listen", &port.to_string()])

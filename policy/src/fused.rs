@@ -981,10 +981,7 @@ pub fn update(
     sac: &mut crate::sac::Sac,
     batch: &crate::batch::Batch,
 ) -> Result<crate::sac::UpdateStats, Fallback> {
-    if !fits(&sac.shape, batch) {
-        return Err(Fallback::Batch);
-    }
-    run(sac, batch, true).map(|(stats, _)| stats).ok_or(Fallback::Networks)
+    run(sac, batch, true).map(|(stats, _)| stats)
 }
 
 /// Whether `batch` has the lengths and the actions networks of `shape` take.
@@ -1017,8 +1014,21 @@ pub fn gradients(
     sac: &mut crate::sac::Sac,
     batch: &crate::batch::Batch,
 ) -> Option<(crate::sac::UpdateStats, Gradients)> {
-    let (stats, grads) = run(sac, batch, false)?;
+    let (stats, grads) = run(sac, batch, false).ok()?;
     Some((stats, grads?))
+}
+
+/// [`run_fitted`] on a batch of the networks' shape; an error, nothing changed, otherwise or
+/// where a network is not one these passes read.
+fn run(
+    sac: &mut crate::sac::Sac,
+    batch: &crate::batch::Batch,
+    step: bool,
+) -> Result<(crate::sac::UpdateStats, Option<Gradients>), Fallback> {
+    if !fits(&sac.shape, batch) {
+        return Err(Fallback::Batch);
+    }
+    run_fitted(sac, batch, step).ok_or(Fallback::Networks)
 }
 
 /// The update, split over two threads so that both cores stay busy. The critics' side
@@ -1027,8 +1037,9 @@ pub fn gradients(
 /// first critic's backward pass, the critics' optimiser step and the targets' averaging, and
 /// the actor's side the second critic's backward pass (from the forward pass the critics'
 /// side handed over), then the actor's and the temperature's. Both sides do about the same
-/// work; the order of operations on each network is that of the sequential update.
-fn run(
+/// work; the order of operations on each network is that of the sequential update. `batch`
+/// has passed [`fits`]; `None` (nothing changed) where a network is not one these passes read.
+fn run_fitted(
     sac: &mut crate::sac::Sac,
     batch: &crate::batch::Batch,
     step: bool,
@@ -1037,9 +1048,6 @@ fn run(
     let (b, shape, cfg) = (batch.size, sac.shape, sac.config.clone());
     let a = shape.actions;
     // A config this module does not cover stops at the first read below.
-    if !fits(&shape, batch) {
-        return None;
-    }
     let device = Device::flex();
     let alpha = sac.temperature.alpha();
     let s = &mut sac.scratch;

@@ -4,8 +4,12 @@
 //!
 //! ```sh
 //! apt-get install mesa-vulkan-drivers      # lavapipe, where there is no GPU
-//! cargo test --release -p escape-policy --features wgpu --test backend -- --nocapture
+//! cargo test --profile backend-check -p escape-policy --features wgpu --test backend -- --nocapture
 //! ```
+//!
+//! `backend-check` (Cargo.toml) is an unoptimised profile: the feature changes burn's own
+//! features, so `--release` would compile burn's stack a second time at full optimisation
+//! (35 minutes cold on 2 cores, against about 10). `--release` gives the same numbers.
 //!
 //! Built without a GPU feature, or with no device the feature can open, the test says so
 //! and passes; `ESCAPE_REQUIRE_DEVICE=1` (CI, where lavapipe is installed) makes that a
