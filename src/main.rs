@@ -201,7 +201,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Status(_) | Command::Health(_) if cli.config.is_none() && cli.overrides.is_empty() => {
             security(&cli.security, None)?
         }
-        _ => security(&cli.security, Some(load()?))?,
+        _ => {
+            let c = load()?;
+            security(&cli.security, Some(c))?;
+            let sv = &c.server;
+            let secs = |s: u64| (s > 0).then(|| std::time::Duration::from_secs(s));
+            escape_proto::limits::set_limits(escape_proto::limits::ServerLimits {
+                max_connections: sv.max_connections,
+                max_streams_per_connection: sv.max_streams_per_connection,
+                max_watchers: sv.max_watchers,
+                idle_timeout: secs(sv.idle_timeout_s),
+                keepalive: secs(sv.keepalive_s),
+            });
+        }
     }
     match &cli.command {
         Command::Train(a) => train::run(a, load()?),
@@ -234,6 +246,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
     }
 }
 
+/// A panic on any thread of any role stops the whole process, loudly: the panic's message
+/// (Rust's own report), an ERROR line naming the thread, and exit status 101. A worker thread
+/// that dies alone (the learner's update thread, a tokio task) would otherwise leave a process
+/// whose health still says SERVING while nothing moves. A panic a GPU probe expects and catches
+/// (`escape_policy::device::probing`) passes through.
+fn stop_on_panic() {
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        report(info);
+        if escape_policy::device::probing() {
+            return;
+        }
+        let thread = std::thread::current();
+        let name = thread.name().unwrap_or("unnamed");
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        tracing::error!("thread '{name}' panicked{at}; stopping the process (exit status 101)");
+        std::process::exit(101);
+    }));
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // `escape config show | head` should end quietly, as other command-line tools do, rather
@@ -248,6 +280,7 @@ fn main() -> ExitCode {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
     }
+    stop_on_panic();
     match run(cli) {
         Ok(code) => code,
         Err(e) => {

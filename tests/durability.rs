@@ -150,3 +150,102 @@ async fn kill_9_at_random_moments_loses_no_acknowledged_transition() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("replay.ckpt") && err.contains("corrupt"), "{err}");
 }
+
+/// A small filesystem of its own (tmpfs), mounted for one test and unmounted when dropped;
+/// None where this process may not mount (not root, or a container without the right).
+struct SmallDisk {
+    dir: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    fn mount(bytes: usize) -> Option<Self> {
+        let dir = tempfile::tempdir().ok()?;
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
+            .arg(dir.path())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then_some(Self { dir })
+    }
+
+    fn path(&self) -> &std::path::Path {
+        self.dir.path()
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(self.dir.path()).status();
+    }
+}
+
+/// The disk under the write-ahead log fills up: clients are told RESOURCE_EXHAUSTED naming
+/// the disk, the log is left as it was (no torn entry), nothing unacknowledged is sampled,
+/// and once room is made the replay restarts with no --salvage and holds every
+/// acknowledged transition.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_is_a_clear_state_and_a_plain_restart_recovers() {
+    let Some(disk) = SmallDisk::mount(3 << 20) else {
+        eprintln!("skipped: this process cannot mount a tmpfs (needs root)");
+        return;
+    };
+    let dir = disk.path().to_path_buf();
+    // Leave about 1 MB for the log: a few hundred transitions.
+    std::fs::write(dir.join("filler"), vec![7u8; 2 << 20]).unwrap();
+    let port = free_port();
+    let mut child = start_replay(&dir, port, &[]);
+    let mut c = connect(&mut child, port, &dir).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let sender = tokio::spawn(async move {
+        for seq in 1..2000u64 {
+            let batch = (0..32).map(|i| transition((seq * 3 + i) as u8)).collect();
+            if tx.send(InsertRequest { seq, transitions: batch, ..Default::default() }).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut acked = 0u64;
+    let refusal = loop {
+        match tokio::time::timeout(Duration::from_secs(30), acks.next()).await {
+            Ok(Some(Ok(a))) => acked += a.accepted as u64,
+            Ok(Some(Err(status))) => break status,
+            other => panic!("the stream ended without a refusal after {acked} acknowledged: {other:?}"),
+        }
+    };
+    sender.abort();
+    let log = || std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
+    assert_eq!(refusal.code(), tonic::Code::ResourceExhausted, "{refusal:?}\n{}", log());
+    assert!(
+        refusal.message().contains("disk") && refusal.message().contains("full"),
+        "{}",
+        refusal.message()
+    );
+    assert!(acked > 0, "nothing acknowledged before the disk filled");
+    // Only what was acknowledged is in the table.
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.inserted, acked, "the table holds transitions the replay never acknowledged");
+    let status = escape_proto::service::fetch_status(&format!("127.0.0.1:{port}"), Duration::from_secs(5))
+        .await
+        .unwrap();
+    assert_eq!(status.counters.get("wal_disk_full"), Some(&1.0), "{:?}", status.counters);
+    // The replay keeps serving while the disk is full; then it dies at the worst moment.
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // Room is made; a plain restart (no --salvage) holds every acknowledged transition.
+    std::fs::remove_file(dir.join("filler")).unwrap();
+    let mut child = start_replay(&dir, port, &[]);
+    let mut c = connect(&mut child, port, &dir).await;
+    let inserted = c.info(InfoRequest {}).await.unwrap().into_inner().inserted;
+    assert!(inserted >= acked, "after the restart {inserted} held, {acked} were acknowledged:\n{}", log());
+    // And it takes inserts again.
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    tx.send(InsertRequest { seq: 1, transitions: vec![transition(1)], ..Default::default() }).await.unwrap();
+    let mut acks = c.insert(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    assert!(matches!(acks.next().await, Some(Ok(_))), "no insert after room was made");
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!log().contains("refusing to start"), "{}", log());
+    eprintln!("disk full after {acked} acknowledged; restarted with {inserted}, 0 lost");
+}

@@ -34,6 +34,7 @@ pub struct Config {
     pub actor: ActorConfig,
     pub ppo: escape_policy::PpoConfig,
     pub security: SecurityConfig,
+    pub server: ServerConfig,
 }
 
 /// `[security]`: TLS and bearer tokens of every server and client of a process (the global
@@ -98,6 +99,49 @@ impl Default for LearnerConfig {
             prefetch: 4,
             max_skipped_updates: 100,
             device: "cpu".into(),
+        }
+    }
+}
+
+/// The most transitions one insert or sample request may hold (`replay.max_insert_batch`,
+/// `replay.max_sample_batch`, `policy.batch`): 65,536 transitions of the default
+/// observation are about 130 MB in one message.
+pub const MAX_REQUEST_TRANSITIONS: u64 = 65_536;
+/// The most transitions a table may hold (`replay.capacity`, `replay.min_size`).
+pub const MAX_CAPACITY: u64 = 50_000_000;
+
+/// `[server]`: the limits every gRPC server of the project keeps (replay, learner, serve,
+/// the evaluator's status), so that clients that never read, never speak or never leave
+/// cannot exhaust it. Read once at start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Connections open at once; one more is closed as it is accepted (logged, counted in
+    /// `refused_connections`).
+    pub max_connections: usize,
+    /// Concurrent gRPC streams (calls) on one connection (HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS).
+    pub max_streams_per_connection: u32,
+    /// Weights streams (`WatchWeights`) the learner serves at once; one more is answered
+    /// RESOURCE_EXHAUSTED (counted in `refused_watchers`). Each may hold one encoded copy
+    /// of the weights its client has not read yet.
+    pub max_watchers: usize,
+    /// Seconds a connection may go with nothing read from it before it is closed (counted in
+    /// `idle_connections_closed`); a live client always answers the keepalive pings, so only
+    /// a peer that went silent is cut off. 0 = never.
+    pub idle_timeout_s: u64,
+    /// Seconds between HTTP/2 keepalive pings to each client (a client that does not answer
+    /// within as long again is dropped); 0 = none.
+    pub keepalive_s: u64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            max_connections: 1024,
+            max_streams_per_connection: 256,
+            max_watchers: 256,
+            idle_timeout_s: 120,
+            keepalive_s: 30,
         }
     }
 }
@@ -229,6 +273,34 @@ impl Config {
         }
         if r.max_insert_batch == 0 {
             bail!("invalid config: replay.max_insert_batch must be at least 1 (got 0)");
+        }
+        // Upper bounds: a request's size is what the server allocates for it, so a bound
+        // past what a machine holds turns one request into an out-of-memory abort.
+        for (name, v, max) in [
+            ("replay.capacity", r.capacity as u64, MAX_CAPACITY),
+            ("replay.max_insert_batch", r.max_insert_batch as u64, MAX_REQUEST_TRANSITIONS),
+            ("replay.max_sample_batch", r.max_sample_batch, MAX_REQUEST_TRANSITIONS),
+            ("replay.min_size", r.min_size, MAX_CAPACITY),
+            ("policy.batch", self.policy.batch as u64, MAX_REQUEST_TRANSITIONS),
+            ("learner.prefetch", self.learner.prefetch as u64, 64),
+            ("actor.envs", self.actor.envs as u64, 4096),
+            ("actor.max_unacked", self.actor.max_unacked as u64, 1024),
+            ("server.max_connections", self.server.max_connections as u64, 65_536),
+            ("server.max_streams_per_connection", self.server.max_streams_per_connection as u64, 65_536),
+            ("server.max_watchers", self.server.max_watchers as u64, 65_536),
+            ("server.idle_timeout_s", self.server.idle_timeout_s, 86_400),
+            ("server.keepalive_s", self.server.keepalive_s, 3_600),
+        ] {
+            if v > max {
+                bail!("invalid config: {name} is {v}, at most {max}");
+            }
+        }
+        let sv = &self.server;
+        if sv.max_connections == 0 || sv.max_streams_per_connection == 0 || sv.max_watchers == 0 {
+            bail!(
+                "invalid config: server.max_connections, server.max_streams_per_connection and server.max_watchers \
+                 must be at least 1"
+            );
         }
         if r.max_sample_batch < self.policy.batch as u64 {
             bail!(

@@ -52,6 +52,10 @@ pub struct SacLearner {
     pub skipped_in_a_row: u64,
     /// After this many skipped updates in a row the learner gives up (0: never).
     pub max_skipped_in_a_row: u64,
+    /// Batches refused before any of them reached the networks: malformed (size 0, a field
+    /// of the wrong length, an action outside the table, a mask outside [0, 1]). They say
+    /// nothing of the learner's numbers, so they do not count towards giving up.
+    pub refused: u64,
     /// The state before the last update that gave finite numbers: the last one known good.
     good: Option<SacState>,
 }
@@ -70,18 +74,6 @@ pub struct Diverged {
     pub updates: u64,
 }
 
-/// Why a batch cannot be learned from, if it cannot.
-fn batch_problem(b: &Batch) -> Option<String> {
-    let bad = |name: &str, v: &[f32]| {
-        v.iter().position(|x| !x.is_finite()).map(|i| format!("batch {name}[{i}] is {}", v[i]))
-    };
-    bad("reward", &b.reward)
-        .or_else(|| bad("target", &b.target))
-        .or_else(|| bad("next_target", &b.next_target))
-        .or_else(|| bad("lidar", &b.lidar))
-        .or_else(|| bad("next_lidar", &b.next_lidar))
-}
-
 impl SacLearner {
     pub fn new(sac: Sac) -> Self {
         let hash = escape_policy::config_hash(&sac.config, &sac.shape);
@@ -92,6 +84,7 @@ impl SacLearner {
             skipped: 0,
             skipped_in_a_row: 0,
             max_skipped_in_a_row: 100,
+            refused: 0,
             good: None,
         }
     }
@@ -107,10 +100,26 @@ impl SacLearner {
     /// blew up) is not applied: the learner goes back to its last good state (logged,
     /// counted in `skipped`) and answers None. After `max_skipped_in_a_row` of them in a
     /// row it gives up with [`Diverged`].
+    ///
+    /// A malformed batch ([`Batch::check`]: empty, a field of the wrong length, an action
+    /// outside the table) is refused before it reaches burn: logged, counted in `refused`,
+    /// None; it does not count towards giving up.
     pub fn update(&mut self, batch: &Batch) -> Result<Option<UpdateStats>, Diverged> {
-        let problem = match batch_problem(batch) {
-            Some(p) => Some(p),
-            None => {
+        let problem = match batch.check(&self.sac.shape) {
+            Err(e @ escape_policy::BatchError::NotFinite { .. }) => Some(e.to_string()),
+            Err(e) => {
+                self.refused += 1;
+                if self.refused.is_power_of_two() {
+                    tracing::error!(
+                        "batch refused before update {}: {e} ({} refused in all); the replay sent a batch \
+                         these networks cannot take",
+                        self.sac.updates + 1,
+                        self.refused
+                    );
+                }
+                return Ok(None);
+            }
+            Ok(()) => {
                 let before = self.sac.snapshot();
                 let t = Instant::now();
                 let s = self.sac.update(batch);

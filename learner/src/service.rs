@@ -63,10 +63,17 @@ pub struct LearnerStats {
     pub refusing: Mutex<std::collections::BTreeMap<u32, u64>>,
     /// Updates not applied because they were not finite.
     pub skipped: AtomicU64,
+    /// Sampled batches refused as malformed: by the decoder (a field of the wrong length)
+    /// or by the learner (empty, an action outside the table, a mask outside [0, 1]).
+    pub refused_batches: AtomicU64,
+    /// Batches the learner itself refused (`SacLearner::refused`), of those.
+    pub refused_by_learner: AtomicU64,
     /// Updates the fused CPU passes left to burn's autodiff (`Sac::fused_fallbacks`).
     pub fused_fallbacks: AtomicU64,
     /// Weight streams open now (actors and evaluators following the learner).
     pub watchers: AtomicU64,
+    /// Weight streams refused because `server.max_watchers` were open.
+    pub refused_watchers: AtomicU64,
     /// The update rate over the last seconds.
     pub rate: RecentRate,
 }
@@ -121,8 +128,14 @@ impl LearnerStats {
                 if elapsed > 0.0 { (updates - resumed) as f64 / elapsed } else { 0.0 },
             ),
             ("skipped_updates".into(), self.skipped.load(Ordering::Relaxed) as f64),
+            (
+                "refused_batches".into(),
+                (self.refused_batches.load(Ordering::Relaxed)
+                    + self.refused_by_learner.load(Ordering::Relaxed)) as f64,
+            ),
             ("fused_fallbacks".into(), self.fused_fallbacks.load(Ordering::Relaxed) as f64),
             ("watchers".into(), self.watchers.load(Ordering::Relaxed) as f64),
+            ("refused_watchers".into(), self.refused_watchers.load(Ordering::Relaxed) as f64),
             ("checkpoints".into(), self.checkpoints.load(Ordering::Relaxed) as f64),
             ("actors_refusing".into(), self.refusing.lock().unwrap_or_else(|p| p.into_inner()).len() as f64),
             (
@@ -145,7 +158,7 @@ struct Watcher(Arc<LearnerStats>);
 
 impl Drop for Watcher {
     fn drop(&mut self) {
-        self.0.watchers.fetch_sub(1, Ordering::Relaxed);
+        self.0.watchers.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -186,7 +199,22 @@ impl Learner for WeightsSvc {
                 tracing::info!("actor {} now runs this learner's network", req.actor_id);
             }
         }
-        self.stats.watchers.fetch_add(1, Ordering::Relaxed);
+        // Each stream may hold one encoded copy of the weights its client has not read yet:
+        // their number is bounded (server.max_watchers).
+        let max = escape_proto::limits::limits().max_watchers as u64;
+        if self.stats.watchers.fetch_add(1, Ordering::SeqCst) >= max {
+            self.stats.watchers.fetch_sub(1, Ordering::SeqCst);
+            let n = self.stats.refused_watchers.fetch_add(1, Ordering::Relaxed) + 1;
+            if n.is_power_of_two() {
+                tracing::warn!(
+                    "weights stream of actor {} refused: {max} open already (server.max_watchers); {n} refused in all",
+                    req.actor_id
+                );
+            }
+            return Err(Status::resource_exhausted(format!(
+                "this learner serves {max} weights streams already (server.max_watchers): retry later, or raise the limit"
+            )));
+        }
         let open = Watcher(Arc::clone(&self.stats));
         let stream = tokio_stream::wrappers::WatchStream::new(self.rx.clone())
             .filter(move |w| w.version > after || (after == 0 && w.version == 0))
@@ -274,6 +302,7 @@ pub async fn run(
             let stopped = learning.run(&mut source, &|| shutdown.is_triggered(), &mut |l: &Learning| {
                 stats.updates.store(l.updates(), Ordering::Relaxed);
                 stats.skipped.store(l.learner.skipped, Ordering::Relaxed);
+                stats.refused_by_learner.store(l.learner.refused, Ordering::Relaxed);
                 stats.fused_fallbacks.store(l.learner.sac.fused_fallbacks, Ordering::Relaxed);
                 stats.checkpoints.store(l.checkpoints, Ordering::Relaxed);
                 stats.rate.note(l.updates());
@@ -362,10 +391,19 @@ pub async fn run(
                             let b = b.into_inner();
                             let batch = match wire::batch(&b, shape.beams, shape.actions) {
                                 Ok(x) => x,
-                                Err(e) => {
+                                Err(e @ wire::SampleError::Shape { .. }) => {
                                     tracing::error!("{e}; stopping");
                                     shutdown.trigger();
                                     break 'connect;
+                                }
+                                Err(e) => {
+                                    // One malformed answer: refused and counted; the next
+                                    // may be good.
+                                    let n = stats.refused_batches.fetch_add(1, Ordering::Relaxed) + 1;
+                                    if n.is_power_of_two() {
+                                        tracing::error!("sample refused: {e} ({n} refused in all)");
+                                    }
+                                    continue;
                                 }
                             };
                             let version = stats.version.load(Ordering::Relaxed) as f64;

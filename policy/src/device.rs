@@ -103,6 +103,16 @@ fn vulkan() -> Result<Device, DeviceError> {
     Err(not_built("vulkan", "vulkan"))
 }
 
+thread_local! {
+    static PROBING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread is probing a GPU device now, where a panic is expected and caught:
+/// a process-wide panic hook that stops the process on any panic lets this one through.
+pub fn probing() -> bool {
+    PROBING.with(|p| p.get())
+}
+
 /// Runs one small computation on `device`. The GPU runtimes start lazily and panic when
 /// there is no adapter or driver; that panic is caught here and turned into an error (the
 /// one place the crate catches one: a missing GPU is the caller's input, not a bug). The
@@ -111,10 +121,12 @@ fn vulkan() -> Result<Device, DeviceError> {
 fn probe(name: &str, device: Device) -> Result<Device, DeviceError> {
     use burn::tensor::{Tensor, TensorData};
     let dev = device.clone();
+    PROBING.with(|p| p.set(true));
     let outcome = std::panic::catch_unwind(move || {
         let t: Tensor<1> = Tensor::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0], [3]), &dev);
         t.sum().into_scalar::<f32>()
     });
+    PROBING.with(|p| p.set(false));
     match outcome {
         Ok(s) if (s - 6.0).abs() < 1e-6 => Ok(device),
         Ok(s) => Err(DeviceError::Unavailable { name: name.into(), reason: format!("1 + 2 + 3 gave {s}") }),

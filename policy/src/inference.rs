@@ -49,7 +49,41 @@ impl Policy {
         shape: ObservationShape,
     ) -> Result<(Self, u64), crate::weights::WeightsError> {
         let (actor, version) = crate::weights::decode_actor(bytes, &config, &shape, &Device::flex())?;
-        Ok((Self::from_actor(&actor, config, shape), version))
+        let policy = Self::from_actor(&actor, config, shape);
+        policy.probe().map_err(|why| crate::weights::WeightsError::Unusable { why })?;
+        Ok((policy, version))
+    }
+
+    /// Runs probe observations through the network (an open scan, a near wall, a scan at
+    /// mid range; every action valid, then two thirds of them) and checks that every answer
+    /// is a distribution: finite, non-negative, summing to 1. Weights that are finite but
+    /// unusable (scaled past what the layers can hold: every answer NaN) fail it, so they are
+    /// refused when they are loaded instead of failing every request afterwards.
+    pub fn probe(&self) -> Result<(), String> {
+        let (b, t, a) = (self.shape.beams, self.shape.target, self.shape.actions);
+        let rows = 6;
+        let mut lidar = Vec::with_capacity(rows * b);
+        let mut mask = Vec::with_capacity(rows * a);
+        for r in 0..rows {
+            let level = [1.0f32, 0.02, 0.4][r % 3];
+            lidar.extend((0..b).map(|i| level * (1.0 - 0.3 * (i as f32 / b as f32))));
+            mask.extend((0..a).map(|i| if r < 3 || i % 3 != 0 { 1.0f32 } else { 0.0 }));
+        }
+        let target: Vec<f32> =
+            (0..rows * t).map(|i| [0.3f32, 0.1, 0.5, 1.0, 0.0][i % t.clamp(1, 5)]).collect();
+        let decisions = self
+            .act_batch_tempered::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, rows, None, 1.0)
+            .map_err(|e| e.to_string())?;
+        for (r, d) in decisions.iter().enumerate() {
+            let sum: f32 = d.probs.iter().sum();
+            if let Some(p) = d.probs.iter().find(|p| !p.is_finite() || **p < 0.0) {
+                return Err(format!("probe observation {r}: the policy answers a probability of {p}"));
+            }
+            if (sum - 1.0).abs() > 1e-3 {
+                return Err(format!("probe observation {r}: the policy's probabilities sum to {sum}, not 1"));
+            }
+        }
+        Ok(())
     }
 
     fn check(&self, lidar: &[f32], target: &[f32], mask: &[f32], rows: usize) -> Result<(), ShapeError> {

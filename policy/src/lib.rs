@@ -28,7 +28,7 @@ pub mod sac;
 #[cfg(feature = "net")]
 pub mod weights;
 
-pub use batch::Batch;
+pub use batch::{Batch, BatchError};
 pub use config::{Activation, ObservationShape, PolicyConfig, PpoConfig, config_hash};
 pub use method::Method;
 #[cfg(feature = "net")]

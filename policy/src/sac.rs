@@ -187,6 +187,23 @@ pub fn non_finite<M: Module>(m: &M) -> usize {
     v.0
 }
 
+/// Frees what burn's autodiff keeps of parameters that are gone.
+///
+/// Every optimiser step makes new parameters that require a gradient, and burn registers
+/// each as a graph of its own in a process-wide table; graphs whose tensors have been dropped
+/// are swept only inside a `backward()` call. The autodiff update calls `backward()` every
+/// time, the fused one ([`crate::fused`]) never does: without this, each fused update left the
+/// previous parameters' graphs behind (about 410 KB an update on the default network, a
+/// straight line to out-of-memory; `policy/tests/endurance.rs`). A backward pass of one
+/// fresh element runs that sweep and costs microseconds.
+pub fn sweep_graphs(device: &Device) {
+    if !device.is_autodiff() {
+        return;
+    }
+    let leaf: Tensor<1> = Tensor::zeros([1], device).require_grad();
+    let _ = leaf.sum().backward();
+}
+
 /// Moves `target` a step `tau` towards `online`.
 pub fn polyak<M: Module>(target: M, online: &M, tau: f32) -> M {
     let mut c = Collect(Vec::new());
@@ -308,7 +325,10 @@ impl Sac {
     pub fn update(&mut self, batch: &Batch) -> UpdateStats {
         if self.fused {
             match crate::fused::update(self, batch) {
-                Ok(stats) => return stats,
+                Ok(stats) => {
+                    sweep_graphs(&self.device);
+                    return stats;
+                }
                 Err(why) => {
                     self.fused_fallbacks += 1;
                     if self.fused_fallbacks.is_power_of_two() {

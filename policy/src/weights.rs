@@ -63,6 +63,8 @@ pub enum WeightsError {
         "{count} parameters of the {what} are NaN or infinite: refusing to load them (a diverged learner)"
     )]
     NonFinite { what: &'static str, count: usize },
+    #[error("the weights are finite but unusable, refusing to serve them: {why}")]
+    Unusable { why: String },
 }
 
 pub(crate) fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {

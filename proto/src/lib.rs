@@ -13,5 +13,6 @@ pub mod v1 {
 }
 
 pub mod codec;
+pub mod limits;
 pub mod security;
 pub mod service;

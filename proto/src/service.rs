@@ -150,6 +150,7 @@ pub use crate::security::{
 
 /// The counters every role shows beside its own.
 fn common_counters(mut c: Counters) -> Counters {
+    c.extend(crate::limits::counters());
     if has_token() {
         c.push(("unauthenticated_requests".into(), UNAUTHENTICATED.load(Ordering::Relaxed) as f64));
         c.push(("permission_denied_requests".into(), PERMISSION_DENIED.load(Ordering::Relaxed) as f64));
@@ -199,6 +200,13 @@ const MONOTONIC: &[(&str, &str)] = &[
     ),
     ("skipped_updates", "updates not applied because they were not finite (the last good parameters kept)"),
     (
+        "refused_batches",
+        "sampled batches refused as malformed (empty, a field of the wrong length, an action outside the table)",
+    ),
+    ("refused_connections", "connections closed at accept: the server already held its limit of connections"),
+    ("idle_connections_closed", "connections closed after a time with nothing read from them"),
+    ("refused_watchers", "weights streams refused: the learner already served its limit of watchers"),
+    (
         "fused_fallbacks",
         "updates the fused CPU passes did not cover (computed with burn's autodiff instead; the reason is logged)",
     ),
@@ -208,6 +216,10 @@ const MONOTONIC: &[(&str, &str)] = &[
     ("wal_syncs", "write-ahead log syncs (fdatasync)"),
     ("wal_entries", "write-ahead log entries appended"),
     ("wal_errors", "write-ahead log appends or syncs that failed"),
+    (
+        "wal_damaged_entries",
+        "write-ahead log entries found damaged at start (dropped, or skipped by a salvage)",
+    ),
     ("updates", "SAC updates"),
     ("env_steps", "environment steps"),
     ("episodes", "episodes finished"),
@@ -554,9 +566,13 @@ pub fn endpoint(addr: &str) -> Result<tonic::transport::Endpoint, tonic::transpo
 /// A server builder with escape's windows, serving this process's TLS (if any; the
 /// certificate and key were checked when it was set).
 pub fn server() -> Result<tonic::transport::Server, tonic::transport::Error> {
+    let l = crate::limits::limits();
     let s = tonic::transport::Server::builder()
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW)
+        .max_concurrent_streams(l.max_streams_per_connection)
+        .http2_keepalive_interval(l.keepalive)
+        .http2_keepalive_timeout(l.keepalive)
         .tcp_nodelay(true);
     match crate::security::server_tls() {
         Some(tls) => s.tls_config(tls),
@@ -568,17 +584,27 @@ pub fn server() -> Result<tonic::transport::Server, tonic::transport::Error> {
 /// wait for the peer's delayed ACK: 40 ms a call). A server's own `tcp_nodelay` setting
 /// does not reach connections handed to it this way. Warns when the listener is reachable
 /// beyond loopback without TLS or a token.
+///
+/// Each connection holds one of `server.max_connections` slots while it is open (one more
+/// is closed as it is accepted) and is closed after `server.idle_timeout_s` with nothing read
+/// ([`crate::limits`]).
 pub fn incoming(
     listener: TcpListener,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> + Send + 'static {
+) -> impl tokio_stream::Stream<Item = std::io::Result<crate::limits::Limited>> + Send + 'static {
     use tokio_stream::StreamExt;
     if let Ok(a) = listener.local_addr() {
         crate::security::warn_if_exposed(a);
     }
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        let s = s?;
-        s.set_nodelay(true)?;
-        Ok(s)
+    let admission = crate::limits::Admission::new(crate::limits::limits());
+    tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
+        let s = match s {
+            Ok(s) => s,
+            Err(e) => return Some(Err(e)),
+        };
+        if let Err(e) = s.set_nodelay(true) {
+            return Some(Err(e));
+        }
+        admission.admit(s).map(Ok)
     })
 }
 

@@ -175,9 +175,7 @@ pub fn run(
         let t = Instant::now();
         let mut k = 0;
         while t.elapsed().as_secs_f64() < 1.0 {
-            std::hint::black_box(
-                crate::wire::batch(&b, shape.beams, shape.actions).map_err(anyhow::Error::msg)?,
-            );
+            std::hint::black_box(crate::wire::batch(&b, shape.beams, shape.actions)?);
             k += 1;
         }
         println!("decode a sampled batch to floats: {:.3} ms", 1000.0 * t.elapsed().as_secs_f64() / k as f64);

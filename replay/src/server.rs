@@ -43,6 +43,61 @@ pub enum StartError {
     CorruptLog { path: String, damage: crate::wal::Damage },
 }
 
+/// Copies the damaged stretches of the log at `path` into `<log>.corrupt-<unix time>` beside
+/// it, one after another, and returns that file's path.
+fn keep_damage(path: &std::path::Path, damage: &[crate::wal::Damage]) -> std::io::Result<std::path::PathBuf> {
+    use std::io::{Read, Seek, SeekFrom};
+    let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(format!(".corrupt-{stamp}"));
+    let copy = path.with_file_name(name);
+    let mut src = std::fs::File::open(path)?;
+    let mut out = Vec::new();
+    for d in damage {
+        src.seek(SeekFrom::Start(d.offset))?;
+        let start = out.len();
+        out.resize(start + d.bytes as usize, 0);
+        src.read_exact(&mut out[start..])?;
+    }
+    escape_sim::files::write_atomic(&copy, &out)?;
+    Ok(copy)
+}
+
+/// Why an insert was not acknowledged.
+#[derive(Debug, thiserror::Error)]
+pub enum InsertError {
+    #[error("the replay is shutting down")]
+    Closing,
+    /// The write-ahead log could not take the batch (most often the disk is full): nothing
+    /// of it was stored, the log is as it was before it.
+    #[error("write-ahead log {path}: append failed: {source}; the batch is not stored and not acknowledged")]
+    Log { path: String, source: std::io::Error },
+}
+
+impl InsertError {
+    /// The status a client is answered with: RESOURCE_EXHAUSTED naming the disk when it is
+    /// full, UNAVAILABLE otherwise (retry later, or elsewhere).
+    pub fn status(&self) -> Status {
+        match self {
+            InsertError::Log { source, .. } if is_disk_full(source) => Status::resource_exhausted(format!(
+                "{self}: the disk holding the replay's write-ahead log is full; make room there (or point \
+                 replay.checkpoint at a larger disk) and the replay takes inserts again"
+            )),
+            _ => Status::unavailable(self.to_string()),
+        }
+    }
+}
+
+/// Whether `e` says the disk (or a quota) is full.
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    matches!(e.kind(), std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded)
+        || e.raw_os_error() == Some(libc_enospc())
+}
+
+const fn libc_enospc() -> i32 {
+    28 // ENOSPC on Linux and the BSDs
+}
+
 struct State {
     table: Table,
     limiter: RateLimiter,
@@ -54,6 +109,12 @@ struct State {
     last_checkpoint: String,
     /// Write-ahead log appends or syncs that failed (their batches not acknowledged).
     wal_errors: u64,
+    /// Damaged log entries found at start (a whole last entry failing its checksum, or
+    /// stretches a salvage skipped).
+    wal_damaged: u64,
+    /// Whether the last append failed because the disk is full (cleared by the next one
+    /// that succeeds): inserts are refused with RESOURCE_EXHAUSTED meanwhile.
+    disk_full: bool,
     /// Actors that said they refuse the learner's weights: id -> why.
     refusing: std::collections::BTreeMap<u32, String>,
     /// Refusal reports received.
@@ -136,13 +197,28 @@ impl ReplayCore {
         };
         let mut table = table;
         let mut salvaged = false;
+        let mut damaged_entries = 0u64;
         let wal = match options.checkpoint.as_deref().filter(|_| options.config.wal) {
             Some(ckpt) => {
                 let path = wal_path(ckpt);
                 let restore = |source| StartError::Restore { path: path.display().to_string(), source };
                 let (layout, mut replayed, mut skipped) = (options.layout, 0u64, 0u64);
+                let (mut next_key, mut out_of_order) = (None::<u64>, 0u64);
                 let size = crate::table::record_size(layout);
                 let found = crate::wal::read(&path, layout, options.config.salvage, |first, count, bytes| {
+                    // Entries are appended in key order, each starting where the last ended.
+                    if next_key.is_some_and(|k| first != k) {
+                        out_of_order += 1;
+                        if out_of_order == 1 {
+                            tracing::warn!(
+                                "write-ahead log {}: an entry starts at key {first}, the one before it ended at {}: \
+                                 entries out of order (restored as they stand)",
+                                path.display(),
+                                next_key.unwrap_or(0)
+                            );
+                        }
+                    }
+                    next_key = Some(first + count as u64);
                     for j in 0..count {
                         // Keys the checkpoint already holds are skipped.
                         if first + (j as u64) < table.inserted() {
@@ -166,20 +242,31 @@ impl ReplayCore {
                         found.dropped_bytes
                     );
                 }
+                if out_of_order > 1 {
+                    tracing::warn!("write-ahead log {}: {out_of_order} entries out of order", path.display());
+                }
+                if let Some(d) = &found.damaged_tail {
+                    let copy = keep_damage(&path, std::slice::from_ref(d)).map_err(|e| restore(e.into()))?;
+                    tracing::error!(
+                        "write-ahead log {}: its last entry is whole but fails its checksum (bytes changed on \
+                         disk, not a write cut short): {} transitions dropped, which may have been acknowledged; \
+                         its bytes are kept in {}",
+                        path.display(),
+                        d.transitions_after,
+                        copy.display()
+                    );
+                    damaged_entries += 1;
+                }
                 if !found.salvaged.is_empty() {
-                    // Keep the evidence: the damaged file, as it was.
-                    let stamp = std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map_or(0, |d| d.as_secs());
-                    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-                    name.push(format!(".corrupt-{stamp}"));
-                    let copy = path.with_file_name(name);
-                    std::fs::copy(&path, &copy).map_err(|e| restore(e.into()))?;
+                    // Keep the evidence: the damaged stretches, as they were (not the whole
+                    // file: a salvage must work on a disk without room for a second copy).
+                    let copy = keep_damage(&path, &found.salvaged).map_err(|e| restore(e.into()))?;
+                    damaged_entries += found.salvaged.len() as u64;
                     for d in &found.salvaged {
                         tracing::warn!("write-ahead log {}: salvaged past damage: {d}", path.display());
                     }
                     tracing::warn!(
-                        "write-ahead log {}: {} damaged stretches skipped, the intact entries restored; the damaged file is kept as {}",
+                        "write-ahead log {}: {} damaged stretches skipped, the intact entries restored; the damaged bytes are kept in {}",
                         path.display(),
                         found.salvaged.len(),
                         copy.display()
@@ -219,6 +306,8 @@ impl ReplayCore {
                 checkpoints: 0,
                 last_checkpoint: String::new(),
                 wal_errors: 0,
+                wal_damaged: damaged_entries,
+                disk_full: false,
                 refusing: Default::default(),
                 refusals: 0,
                 rejected_by_actor: Default::default(),
@@ -273,8 +362,8 @@ impl ReplayCore {
     /// there is one): returns how long it waited for the rate limiter, or None if the replay
     /// closed (or the log failed) before all were in (they are then not acknowledged).
     pub async fn insert(&self, records: &[Record<'_>]) -> Option<Duration> {
-        let (waited, position) = self.insert_unsynced(records).await?;
-        self.sync(position).await.then_some(waited)
+        let (waited, position) = self.insert_unsynced(records).await.ok()?;
+        self.sync(position).await.ok().map(|()| waited)
     }
 
     /// Notes what an insert request says of its actor: `refusing` non-empty, that it refuses
@@ -294,26 +383,21 @@ impl ReplayCore {
         }
     }
 
-    /// Makes everything the log holds up to `position` durable (group commit). False if
+    /// Makes everything the log holds up to `position` durable (group commit). An error if
     /// the log failed (logged and counted).
-    pub async fn sync(&self, position: u64) -> bool {
-        let Some(wal) = &self.wal else { return true };
-        match wal.sync_through(position).await {
-            Ok(()) => true,
-            Err(e) => {
-                tracing::error!(
-                    "write-ahead log {}: sync failed: {e}; not acknowledging",
-                    wal.path().display()
-                );
-                lock(&self.state).wal_errors += 1;
-                false
-            }
-        }
+    pub async fn sync(&self, position: u64) -> Result<(), InsertError> {
+        let Some(wal) = &self.wal else { return Ok(()) };
+        wal.sync_through(position).await.map_err(|source| {
+            let e = InsertError::Log { path: wal.path().display().to_string(), source };
+            tracing::error!("{e} (the sync failed)");
+            lock(&self.state).wal_errors += 1;
+            e
+        })
     }
 
     /// As [`ReplayCore::insert`], without waiting for the log's sync: returns the wait and
     /// the log position to pass to [`ReplayCore::sync`] before acknowledging.
-    pub async fn insert_unsynced(&self, records: &[Record<'_>]) -> Option<(Duration, u64)> {
+    pub async fn insert_unsynced(&self, records: &[Record<'_>]) -> Result<(Duration, u64), InsertError> {
         let _turn = self.insert_turn.lock().await;
         let mut done = 0;
         let mut waited = Duration::ZERO;
@@ -323,30 +407,39 @@ impl ReplayCore {
             {
                 let mut s = lock(&self.state);
                 if self.is_closing() {
-                    return None;
+                    return Err(InsertError::Closing);
                 }
                 let free = self.unlimited();
                 let first_key = s.table.inserted();
-                while done < records.len() && (free || s.limiter.can_insert()) {
-                    s.table.push(&records[done]);
+                let mut take = 0;
+                while done + take < records.len() && (free || s.limiter.can_insert()) {
                     s.limiter.inserts += 1;
-                    done += 1;
+                    take += 1;
                 }
+                // Into the log first, then the table: a batch the log could not take is never
+                // sampled (nor evicts anything).
                 if let Some(wal) = &self.wal
-                    && done > before
+                    && take > 0
                 {
-                    match wal.append(first_key, &records[before..done]) {
-                        Ok(p) => position = p,
-                        Err(e) => {
-                            tracing::error!(
-                                "write-ahead log {}: append failed: {e}; not acknowledging",
-                                wal.path().display()
-                            );
+                    match wal.append(first_key, &records[done..done + take]) {
+                        Ok(p) => {
+                            position = p;
+                            s.disk_full = false;
+                        }
+                        Err(source) => {
+                            s.limiter.inserts -= take as u64;
                             s.wal_errors += 1;
-                            return None;
+                            s.disk_full = is_disk_full(&source);
+                            let e = InsertError::Log { path: wal.path().display().to_string(), source };
+                            tracing::error!("{e}");
+                            return Err(e);
                         }
                     }
                 }
+                for r in &records[done..done + take] {
+                    s.table.push(r);
+                }
+                done += take;
             }
             if done > before {
                 self.changed.notify_waiters();
@@ -368,7 +461,7 @@ impl ReplayCore {
         if !waited.is_zero() {
             lock(&self.state).insert_blocked += waited;
         }
-        Some((waited, position))
+        Ok((waited, position))
     }
 
     /// Samples `n` transitions once the limiter allows, or fails after `timeout`.
@@ -547,10 +640,12 @@ impl ReplayCore {
     pub fn counters(&self) -> Vec<(String, f64)> {
         let i = self.info();
         // One lock, taken and released here (a guard in the vec! below would live to its end).
-        let (wal_errors, refusing, refusals, streams, refused, by_actor) = {
+        let (wal_errors, wal_damaged, disk_full, refusing, refusals, streams, refused, by_actor) = {
             let s = lock(&self.state);
             (
                 s.wal_errors,
+                s.wal_damaged,
+                s.disk_full,
                 s.refusing.len(),
                 s.refusals,
                 s.streams,
@@ -587,6 +682,8 @@ impl ReplayCore {
             ),
             ("wal_bytes".into(), self.wal.as_ref().map_or(0, |w| w.len()) as f64),
             ("wal_errors".into(), wal_errors as f64),
+            ("wal_damaged_entries".into(), wal_damaged as f64),
+            ("wal_disk_full".into(), disk_full as u8 as f64),
             ("actors_refusing".into(), refusing as f64),
             ("refusals_reported".into(), refusals as f64),
             ("undecodable_requests".into(), escape_proto::codec::undecodable_total() as f64),

@@ -29,6 +29,13 @@ mod sumtree;
 use store::{NO_OWNER, Obs, ObservationStore};
 use sumtree::SumTree;
 
+/// The highest priority an item may have: a larger one (an |TD error| no learner of this
+/// project produces, or a hostile client) is stored as this. With the default exponent 0.6,
+/// one item at the bound against items at 1 is drawn about 250x as often, not always.
+pub const MAX_PRIORITY: f32 = 1.0e4;
+/// The lowest: priorities below it are stored as it, so that no item is never drawn.
+pub const MIN_PRIORITY: f32 = 1.0e-6;
+
 /// Length of the target encoding.
 pub const TARGET_LEN: usize = escape_sim::observation::TARGET_LEN;
 
@@ -254,6 +261,9 @@ impl Table {
     }
 
     fn set_priority_slot(&mut self, i: usize, p: f32) {
+        // Bounded: one item of priority 3e38 would otherwise take every sample from then on
+        // (and its sum tree's totals overflow to infinity).
+        let p = p.clamp(MIN_PRIORITY, MAX_PRIORITY);
         self.priority[i] = p;
         self.max_priority = self.max_priority.max(p);
         if let (Some(tree), Sampler::Prioritized { exponent }) = (self.tree.as_mut(), self.sampler) {

@@ -19,10 +19,13 @@
 //!
 //! # Recovery
 //!
-//! Reading stops at a torn tail: a last entry that the file ends inside or that fails its
-//! checksum with nothing intact after it. Such a tail was never acknowledged (its sync never
-//! returned); the file is cut back to the last good entry before new appends, and the
-//! reader says how many bytes it dropped. An entry that fails its checksum with intact
+//! Reading stops at a torn tail: a last entry that the file ends inside. Such a tail was
+//! never acknowledged (its sync never returned); the file is cut back to the last good entry
+//! before new appends, and the reader says how many bytes it dropped. A last entry that is
+//! whole (its frame ends exactly where the file does) but fails its checksum is not a write
+//! cut short: it is dropped the same way, but as damage, reported at ERROR with the
+//! transitions it held and a copy of its bytes kept ([`Recovered::damaged_tail`]). An append
+//! that fails (the disk full) is cut back at once, so it leaves no torn entry behind. An entry that fails its checksum with intact
 //! entries after it is not a torn write but damage on disk: the replay refuses to start
 //! (naming the file, the offset and what is at stake) unless told to salvage, and then keeps
 //! a copy of the file, skips the damaged bytes and restores the intact entries.
@@ -65,6 +68,10 @@ pub struct Recovered {
     pub dropped_bytes: u64,
     /// With a salvage: the damaged stretches skipped (entries after them were restored).
     pub salvaged: Vec<Damage>,
+    /// A last entry that is whole (its frame ends where the file ends) but fails its
+    /// checksum: not a write cut short, so bytes changed on disk, and its transitions may
+    /// have been acknowledged. Dropped like a torn tail, but reported loudly.
+    pub damaged_tail: Option<Damage>,
 }
 
 /// A stretch of the log that fails its checks with intact entries after it: not a torn
@@ -103,6 +110,30 @@ fn entry_at(bytes: &[u8], at: usize, size: usize) -> Option<(u64, usize, &[u8], 
         return None;
     }
     Some((first, count, &payload[12..], HEADER + len))
+}
+
+/// The bytes from `at` to the end when they are one whole entry frame (magic, a length that
+/// ends exactly at the end of the file, a count that fits it) that fails only its checksum:
+/// a write cut short never leaves that, damage on disk does. The damage names the
+/// transitions the entry held.
+fn whole_frame(bytes: &[u8], at: usize, size: usize) -> Option<Damage> {
+    let header = bytes.get(at..at.checked_add(HEADER)?)?;
+    if &header[..4] != MAGIC {
+        return None;
+    }
+    let len = u32::from_le_bytes(header[4..8].try_into().ok()?) as usize;
+    let payload = bytes.get(at + HEADER..)?;
+    if payload.len() != len || len < 12 {
+        return None;
+    }
+    let count = u32::from_le_bytes(payload[8..12].try_into().ok()?) as u64;
+    let fits = 12u64.checked_add(count.checked_mul(size as u64)?)? == len as u64;
+    Some(Damage {
+        offset: at as u64,
+        bytes: (HEADER + len) as u64,
+        entries_after: 0,
+        transitions_after: if fits { count } else { 0 },
+    })
 }
 
 /// The next intact entry at or after `from`.
@@ -150,6 +181,7 @@ pub fn read(
     let mut at = 0usize;
     let mut good: Vec<(usize, usize)> = Vec::new();
     let mut salvaged = Vec::new();
+    let mut damaged_tail = None;
     loop {
         if let Some((_, _, _, len)) = entry_at(&bytes, at, size) {
             good.push((at, len));
@@ -160,7 +192,10 @@ pub fn read(
             break;
         }
         match next_entry(&bytes, at + 1, size) {
-            None => break, // a torn tail
+            None => {
+                damaged_tail = whole_frame(&bytes, at, size);
+                break; // a torn tail, or a damaged last entry
+            }
             Some(next) => {
                 let (entries_after, transitions_after) = intact_after(&bytes, next, size);
                 let damage =
@@ -183,6 +218,7 @@ pub fn read(
     out.valid_bytes = at as u64;
     out.dropped_bytes = (bytes.len() - at) as u64;
     out.salvaged = salvaged;
+    out.damaged_tail = damaged_tail;
     Ok(Ok(out))
 }
 
@@ -227,7 +263,23 @@ impl Wal {
         entry.extend_from_slice(&(payload.len() as u32).to_le_bytes());
         entry.extend_from_slice(&crc32c::crc32c(&payload).to_le_bytes());
         entry.extend_from_slice(&payload);
-        lock(&self.file).write_all(&entry)?;
+        let mut file = lock(&self.file);
+        let start = file.stream_position()?;
+        if let Err(e) = file.write_all(&entry) {
+            // A write that failed part way (the disk full) would leave a torn entry in the
+            // middle of the log once later appends succeed: cut the file back to where the
+            // entry began, so the log stays as it was and the replay restarts without a
+            // salvage once there is room.
+            let back = file.set_len(start).and_then(|()| file.seek(SeekFrom::Start(start)).map(|_| ()));
+            if let Err(b) = back {
+                tracing::error!(
+                    "write-ahead log {}: could not cut a failed append back to {start} bytes: {b}",
+                    self.path.display()
+                );
+            }
+            return Err(e);
+        }
+        drop(file);
         self.entries.fetch_add(1, Ordering::Relaxed);
         Ok(self.appended.fetch_add(entry.len() as u64, Ordering::SeqCst) + entry.len() as u64)
     }

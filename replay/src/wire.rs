@@ -34,15 +34,32 @@ fn lidar_f32(bytes: &[u8], out: &mut Vec<f32>) {
     out.extend(bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f32 / 65535.0));
 }
 
+/// Why a sampled batch was not decoded.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SampleError {
+    /// The replay holds transitions of another sensor or action table: nothing it sends
+    /// can be learned from.
+    #[error(
+        "the replay holds {beams} beams and {actions} actions, this learner's config has {want_beams} and {want_actions}"
+    )]
+    Shape { beams: u32, actions: u32, want_beams: usize, want_actions: usize },
+    /// One answer is malformed (a field of the wrong length for its size).
+    #[error("sample batch field {field} has {got} values, a batch of {size} wants {want}")]
+    Length { field: &'static str, got: usize, want: usize, size: u32 },
+}
+
 /// A sampled batch as the learner's host vectors; checks the shape against `beams` and
-/// `actions` (a replay configured for another sensor is refused, not misread).
-pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch, String> {
+/// `actions` (a replay configured for another sensor is refused, not misread) and every
+/// field's length against the batch's size.
+pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch, SampleError> {
     let n = b.size as usize;
     if b.beams as usize != beams || b.actions as usize != actions {
-        return Err(format!(
-            "the replay holds {} beams and {} actions, this learner's config has {beams} and {actions}",
-            b.beams, b.actions
-        ));
+        return Err(SampleError::Shape {
+            beams: b.beams,
+            actions: b.actions,
+            want_beams: beams,
+            want_actions: actions,
+        });
     }
     let lens = [
         ("lidar_q16", b.lidar_q16.len(), n * beams * 2),
@@ -55,9 +72,9 @@ pub fn batch(b: &v1::SampleBatch, beams: usize, actions: usize) -> Result<Batch,
         ("reward", b.reward.len(), n),
         ("terminated", b.terminated.len(), n),
     ];
-    for (name, got, want) in lens {
+    for (field, got, want) in lens {
         if got != want {
-            return Err(format!("sample batch field {name} has {got} values, want {want}"));
+            return Err(SampleError::Length { field, got, want, size: b.size });
         }
     }
     Ok(decode(Parts {

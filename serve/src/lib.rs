@@ -169,6 +169,10 @@ pub struct Server {
     pub reloads: AtomicU64,
     /// Weights files that changed (or went away) and could not be loaded.
     pub reload_failures: AtomicU64,
+    /// Set when the weights in use answered an observation with a non-finite output (they
+    /// passed the probe at load, so they fail only on some inputs): health says NOT_SERVING
+    /// until weights that load replace them.
+    pub failing: std::sync::atomic::AtomicBool,
 }
 
 /// The sampling temperature `escape serve` uses unless told: the one that evaluated best.
@@ -258,6 +262,7 @@ impl Server {
             invalid: AtomicU64::new(0),
             reloads: AtomicU64::new(0),
             reload_failures: AtomicU64::new(0),
+            failing: std::sync::atomic::AtomicBool::new(false),
         }))
     }
 
@@ -274,6 +279,7 @@ impl Server {
         }
         *self.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
         *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) = stamp;
+        self.failing.store(false, Ordering::SeqCst);
         Ok(version)
     }
 
@@ -403,6 +409,13 @@ impl Server {
         .remove(0);
         if d.probs.iter().any(|p| !p.is_finite()) {
             self.nonfinite.fetch_add(1, Ordering::Relaxed);
+            if !self.failing.swap(true, Ordering::SeqCst) {
+                tracing::error!(
+                    "weights version {}: the policy's output is not finite for an observation; health is \
+                     NOT_SERVING until weights that load replace them",
+                    loaded.version
+                );
+            }
             return Err(Status::internal("the policy's output is not finite for this observation (counted)"));
         }
         let all_masked = mask.all_invalid();
@@ -532,6 +545,7 @@ impl Server {
             ("reloads".into(), self.reloads.load(Ordering::Relaxed) as f64),
             ("nonfinite_outputs".into(), self.nonfinite.load(Ordering::Relaxed) as f64),
             ("reload_failures".into(), self.reload_failures.load(Ordering::Relaxed) as f64),
+            ("weights_failing".into(), self.failing.load(Ordering::Relaxed) as u8 as f64),
             ("weights_version".into(), self.version() as f64),
         ]
     }
@@ -558,6 +572,28 @@ pub async fn serve(
 ) -> Result<()> {
     let (health, health_svc) = tonic_health::server::health_reporter();
     health.set_serving::<PolicyServer<PolicySvc>>().await;
+    {
+        // Health follows the weights in use: NOT_SERVING while they fail (Server::failing).
+        let (s, stop, health) = (Arc::clone(&server), shutdown.clone(), health.clone());
+        tokio::spawn(async move {
+            let mut shown = false;
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+                    _ = stop.wait() => return,
+                }
+                let failing = s.failing.load(Ordering::SeqCst);
+                if failing != shown {
+                    shown = failing;
+                    if failing {
+                        health.set_not_serving::<PolicyServer<PolicySvc>>().await;
+                    } else {
+                        health.set_serving::<PolicyServer<PolicySvc>>().await;
+                    }
+                }
+            }
+        });
+    }
     // Reflection lists what this port serves (not the Replay and Learner services that
     // share the proto file), in both versions clients use: v1 and v1alpha (grpcurl, and
     // grpcio-reflection's own client, ask v1alpha).

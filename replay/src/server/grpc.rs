@@ -120,9 +120,12 @@ impl Replay for ReplayService {
                     );
                     core.note_rejected(msg.actor_id, rejected.len() as u64);
                 }
-                let Some((_, position)) = core.insert_unsynced(&records).await else {
-                    let _ = acks_tx.send(Err(Status::unavailable("the replay is shutting down"))).await;
-                    break;
+                let position = match core.insert_unsynced(&records).await {
+                    Ok((_, position)) => position,
+                    Err(e) => {
+                        let _ = acks_tx.send(Err(e.status())).await;
+                        break;
+                    }
                 };
                 let table_size = {
                     let mut s = lock(&core.state);
@@ -142,16 +145,13 @@ impl Replay for ReplayService {
         tokio::spawn(async move {
             while let Some(item) = acks_rx.recv().await {
                 let msg = match item {
-                    Ok((ack, position, arrived)) => {
-                        if core.sync(position).await {
+                    Ok((ack, position, arrived)) => match core.sync(position).await {
+                        Ok(()) => {
                             escape_proto::service::REPLAY_INSERT_SECONDS.observe(arrived.elapsed());
                             Ok(ack)
-                        } else {
-                            Err(Status::unavailable(
-                                "the replay could not make the batch durable (write-ahead log)",
-                            ))
                         }
-                    }
+                        Err(e) => Err(e.status()),
+                    },
                     Err(e) => Err(e),
                 };
                 let stop = msg.is_err();

@@ -218,7 +218,16 @@ pub fn load_dir(dir: &Path, footprint: &Footprint) -> Result<Vec<Scenario>, Scen
     }
     let mut paths = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
+    // Each folder is read once, by its canonical path: a symbolic link back up the tree (a
+    // loop) is not followed again, so the walk ends.
+    let mut seen = std::collections::HashSet::new();
     while let Some(d) = stack.pop() {
+        let real = std::fs::canonicalize(&d)
+            .map_err(|source| ScenarioError::Io { path: d.display().to_string(), source })?;
+        if !seen.insert(real) {
+            tracing::warn!("{}: a link to a folder already read (a loop); not followed", d.display());
+            continue;
+        }
         let entries = std::fs::read_dir(&d)
             .map_err(|source| ScenarioError::Io { path: d.display().to_string(), source })?;
         for e in entries.flatten() {
