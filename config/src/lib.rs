@@ -562,6 +562,23 @@ mod tests {
         );
     }
 
+    /// A request size past what a machine holds is refused before anything runs (a
+    /// `max_sample_batch` of 4294967295 once let one Sample abort the replay).
+    #[test]
+    fn sizes_have_upper_bounds() {
+        for (set, what) in [
+            ("replay.max_sample_batch=4294967295", "replay.max_sample_batch is 4294967295, at most 65536"),
+            ("replay.max_insert_batch=100000", "replay.max_insert_batch"),
+            ("replay.capacity=100000000000", "replay.capacity"),
+            ("server.max_watchers=0", "server.max_watchers"),
+            ("learner.prefetch=1000", "learner.prefetch"),
+        ] {
+            let e = Config::load(None, &[set.into()]).unwrap_err();
+            assert!(chain(&e).contains(what), "{set}: {}", chain(&e));
+        }
+        assert!(Config::load(None, &["replay.max_sample_batch=65536".into()]).is_ok());
+    }
+
     #[test]
     fn the_default_file_is_the_default_config() {
         let c = Config::load(None, &[]).unwrap();

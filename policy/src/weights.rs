@@ -359,6 +359,32 @@ mod tests {
         assert_eq!(decode_actor(&v1, &config, &shape, &device).unwrap().1, 7);
     }
 
+    /// Weights that are finite but unusable (every parameter x1e30: every answer NaN) are
+    /// refused by the probe when they are loaded, not served.
+    #[test]
+    fn finite_but_unusable_weights_fail_the_probe() {
+        use burn::module::{ModuleMapper, Param};
+        use burn::tensor::Tensor;
+        struct Scale;
+        impl ModuleMapper for Scale {
+            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                p.map(|t| t.mul_scalar(1.0e30))
+            }
+        }
+        let (config, shape) =
+            (PolicyConfig::default(), ObservationShape { beams: 16, target: 5, actions: 42 });
+        let device = Device::flex();
+        let actor = PolicyNet::new(&config, &shape, &device);
+        let fine = encode_actor(&actor, &config, &shape, 1).unwrap();
+        assert!(crate::inference::Policy::from_weights(&fine, config.clone(), shape).is_ok());
+        let scaled = actor.map(&mut Scale);
+        assert_eq!(crate::sac::non_finite(&scaled), 0, "the parameters themselves are finite");
+        let bytes = encode_actor(&scaled, &config, &shape, 2).unwrap();
+        let e = crate::inference::Policy::from_weights(&bytes, config, shape).err().unwrap();
+        assert!(matches!(e, WeightsError::Unusable { .. }), "{e}");
+        assert!(e.to_string().contains("probe observation"), "{e}");
+    }
+
     /// Weights with a NaN in them (a diverged learner's, checksum and all) are refused.
     #[test]
     fn non_finite_weights_are_refused() {

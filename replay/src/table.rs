@@ -596,6 +596,18 @@ mod tests {
 
     #[test]
     fn prioritised_sampling_follows_the_priorities() {
+        // A priority past the bound is stored at the bound: it does not take every sample.
+        let mut huge = Table::new(L, 64, Sampler::Prioritized { exponent: 0.6 });
+        for v in 0..40 {
+            push(&mut huge, v, 1.0);
+        }
+        push(&mut huge, 200, 3.0e38);
+        let c = huge.sample(20_000, &mut ChaCha8Rng::seed_from_u64(4));
+        let share = c.action.iter().filter(|&&a| a == 200).count() as f64 / 20_000.0;
+        let bound = (MAX_PRIORITY as f64).powf(0.6);
+        assert!((share - bound / (bound + 40.0)).abs() < 0.02, "the 3e38 item drew {share}");
+        assert!(share < 0.9, "one item of priority 3e38 takes {share} of the samples");
+
         let mut t = Table::new(L, 8, Sampler::Prioritized { exponent: 1.0 });
         push(&mut t, 0, 1.0);
         push(&mut t, 1, 3.0);

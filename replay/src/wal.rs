@@ -326,3 +326,60 @@ impl Wal {
         self.len() == 0
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LAYOUT: Layout = Layout { beams: 4, actions: 3 };
+
+    fn record<'a>(lidar: &'a [u8], target: &'a [f32], mask: &'a [u8]) -> Record<'a> {
+        Record {
+            lidar_q16: lidar,
+            target,
+            mask_q8: mask,
+            action: 1,
+            reward: 0.5,
+            terminated: false,
+            next_lidar_q16: lidar,
+            next_target: target,
+            next_mask_q8: mask,
+            weights_version: 3,
+            priority: 0.0,
+        }
+    }
+
+    /// Two entries of 2 and 3 transitions.
+    fn log(dir: &Path) -> PathBuf {
+        let (lidar, target, mask) = ([9u8; 8], [0.1f32, 0.2, 0.3, 0.4, 0.5], [250u8; 3]);
+        let r = record(&lidar, &target, &mask);
+        let path = dir.join("t.wal");
+        let wal = Wal::open(&path, 0, LAYOUT).unwrap();
+        wal.append(0, &[r, r]).unwrap();
+        wal.append(2, &[r, r, r]).unwrap();
+        path
+    }
+
+    #[test]
+    fn a_whole_last_entry_that_fails_its_checksum_is_damage_not_a_torn_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = log(dir.path());
+        let whole = std::fs::read(&path).unwrap();
+        let clean = read(&path, LAYOUT, false, |_, _, _| {}).unwrap().unwrap();
+        assert_eq!((clean.entries, clean.transitions, clean.damaged_tail), (2, 5, None));
+        // A flipped byte inside the last entry's records: its frame is whole.
+        let mut bytes = whole.clone();
+        let n = bytes.len();
+        bytes[n - 10] ^= 0x40;
+        std::fs::write(&path, &bytes).unwrap();
+        let found = read(&path, LAYOUT, false, |_, _, _| {}).unwrap().unwrap();
+        assert_eq!((found.entries, found.transitions), (1, 2));
+        let d = found.damaged_tail.expect("reported as damage");
+        assert_eq!(d.transitions_after, 3, "it names the transitions the entry held: {d:?}");
+        // A write cut short (the file ends inside the entry) is a torn tail, not damage.
+        std::fs::write(&path, &whole[..n - 10]).unwrap();
+        let torn = read(&path, LAYOUT, false, |_, _, _| {}).unwrap().unwrap();
+        assert_eq!((torn.entries, torn.damaged_tail), (1, None));
+        assert!(torn.dropped_bytes > 0);
+    }
+}

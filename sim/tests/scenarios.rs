@@ -218,3 +218,28 @@ fn malformed_files_name_the_file_and_the_field() {
     let e = Scenario::from_json(&out.to_json(), "bad.json", &f).unwrap_err().to_string();
     assert!(e.contains("`target`") && e.contains("outside the bounds"), "{e}");
 }
+
+/// A walk pose that is not finite or lies far outside the scene is refused when the file is
+/// read, naming the pose (a pose of 1e30 once made the renderer panic); a folder of scenes
+/// with a symbolic link back up the tree is read once, not for ever.
+#[test]
+fn walk_poses_are_checked_and_folder_loops_are_not_followed() {
+    let (robot, actions, cfg) = defaults();
+    let footprint = Footprint::from_config(&robot);
+    let dir = tempfile::tempdir().unwrap();
+    let good = generate(Category::Simple, 11, &robot, &actions, &cfg);
+    let mut bad = good.clone();
+    bad.walk.poses[0] = [1.0e30, 0.0, 0.0];
+    let path = dir.path().join("bad.json");
+    std::fs::write(&path, bad.to_json()).unwrap();
+    let e = Scenario::load(&path, &footprint).unwrap_err().to_string();
+    assert!(e.contains("walk.poses[0]") && e.contains("bad.json"), "{e}");
+
+    let scenes = dir.path().join("scenes");
+    std::fs::create_dir_all(scenes.join("room")).unwrap();
+    std::fs::write(scenes.join("room/a.json"), good.to_json()).unwrap();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(&scenes, scenes.join("room/loop")).unwrap();
+    let loaded = sets::load_dir(&scenes, &footprint).unwrap();
+    assert_eq!(loaded.len(), 1, "the scene is read once, the loop not followed");
+}
