@@ -376,7 +376,7 @@ async fn a_damaged_log_stops_the_replay_unless_salvaged_and_a_torn_tail_does_not
     assert!(e.contains("--salvage"), "{e}");
     assert_eq!(std::fs::read(&log_path).unwrap(), bad, "the evidence is kept");
 
-    // Salvaged: a copy of the damaged file kept, the 19 intact batches restored, the log
+    // Salvaged: the damaged bytes kept, the 19 intact batches restored, the log
     // emptied by a checkpoint of them.
     let mut o = options(dir.path());
     o.config.salvage = true;
@@ -388,7 +388,9 @@ async fn a_damaged_log_stops_the_replay_unless_salvaged_and_a_torn_tail_does_not
         .filter(|e| e.file_name().to_string_lossy().starts_with("replay.ckpt.wal.corrupt-"))
         .collect();
     assert_eq!(copies.len(), 1);
-    assert_eq!(std::fs::read(copies[0].path()).unwrap(), bad);
+    // Only the damaged stretch is kept (a salvage must work on a disk without room for a
+    // second copy of the log): entry 5, up to where entry 6 begins.
+    assert_eq!(std::fs::read(copies[0].path()).unwrap(), bad[at[4]..at[5]]);
     assert_eq!(std::fs::metadata(&log_path).unwrap().len(), 0);
     drop(core);
     // And a restart after it starts normally from the checkpoint.
