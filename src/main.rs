@@ -204,15 +204,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         _ => {
             let c = load()?;
             security(&cli.security, Some(c))?;
-            let sv = &c.server;
-            let secs = |s: u64| (s > 0).then(|| std::time::Duration::from_secs(s));
-            escape_proto::limits::set_limits(escape_proto::limits::ServerLimits {
-                max_connections: sv.max_connections,
-                max_streams_per_connection: sv.max_streams_per_connection,
-                max_watchers: sv.max_watchers,
-                idle_timeout: secs(sv.idle_timeout_s),
-                keepalive: secs(sv.keepalive_s),
-            });
+            escape_proto::limits::set_limits(services::server_limits(&c.server));
         }
     }
     match &cli.command {

@@ -75,6 +75,19 @@ pub fn health(args: &HealthArgs) -> Result<ExitCode> {
     }
 }
 
+/// `[server]` as the servers read it (`escape_proto::limits`): set once at start by every
+/// command that reads a config.
+pub fn server_limits(c: &escape_config::ServerConfig) -> escape_proto::limits::ServerLimits {
+    let secs = |s: u64| (s > 0).then(|| Duration::from_secs(s));
+    escape_proto::limits::ServerLimits {
+        max_connections: c.max_connections,
+        max_streams_per_connection: c.max_streams_per_connection,
+        max_watchers: c.max_watchers,
+        idle_timeout: secs(c.idle_timeout_s),
+        keepalive: secs(c.keepalive_s),
+    }
+}
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(escape_proto::service::runtime()?)
 }
@@ -201,4 +214,17 @@ pub fn status(args: &StatusArgs) -> Result<ExitCode> {
         }
         Ok(ExitCode::SUCCESS)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// escape-proto cannot read the config crate (it links no config) and keeps defaults of
+    /// its own for processes that set none: they must be `[server]`'s.
+    #[test]
+    fn the_servers_default_limits_are_the_configs() {
+        assert_eq!(
+            super::server_limits(&escape_config::ServerConfig::default()),
+            escape_proto::limits::ServerLimits::default()
+        );
+    }
 }

@@ -63,10 +63,10 @@ pub struct LearnerStats {
     pub refusing: Mutex<std::collections::BTreeMap<u32, u64>>,
     /// Updates not applied because they were not finite.
     pub skipped: AtomicU64,
-    /// Sampled batches refused as malformed: by the decoder (a field of the wrong length)
-    /// or by the learner (empty, an action outside the table, a mask outside [0, 1]).
+    /// Sampled answers the decoder refused as malformed (a field of the wrong length).
     pub refused_batches: AtomicU64,
-    /// Batches the learner itself refused (`SacLearner::refused`), of those.
+    /// Batches the learner refused (`SacLearner::refused`: empty, an action outside the
+    /// table, a mask outside [0, 1]). Status shows the sum of the two as `refused_batches`.
     pub refused_by_learner: AtomicU64,
     /// Updates the fused CPU passes left to burn's autodiff (`Sac::fused_fallbacks`).
     pub fused_fallbacks: AtomicU64,

@@ -88,14 +88,9 @@ impl InsertError {
     }
 }
 
-/// Whether `e` says the disk (or a quota) is full.
+/// Whether `e` says the disk (ENOSPC) or a quota (EDQUOT) is full.
 pub fn is_disk_full(e: &std::io::Error) -> bool {
     matches!(e.kind(), std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded)
-        || e.raw_os_error() == Some(libc_enospc())
-}
-
-const fn libc_enospc() -> i32 {
-    28 // ENOSPC on Linux and the BSDs
 }
 
 struct State {

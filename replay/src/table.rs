@@ -33,7 +33,7 @@ use sumtree::SumTree;
 /// project produces, or a hostile client) is stored as this. With the default exponent 0.6,
 /// one item at the bound against items at 1 is drawn about 250x as often, not always.
 pub const MAX_PRIORITY: f32 = 1.0e4;
-/// The lowest: priorities below it are stored as it, so that no item is never drawn.
+/// The lowest: priorities below it are stored as it, so that every item can still be drawn.
 pub const MIN_PRIORITY: f32 = 1.0e-6;
 
 /// Length of the target encoding.

@@ -25,7 +25,9 @@
 //! whole (its frame ends exactly where the file does) but fails its checksum is not a write
 //! cut short: it is dropped the same way, but as damage, reported at ERROR with the
 //! transitions it held and a copy of its bytes kept ([`Recovered::damaged_tail`]). An append
-//! that fails (the disk full) is cut back at once, so it leaves no torn entry behind. An entry that fails its checksum with intact
+//! that fails (the disk full) is cut back at once, so it leaves no torn entry behind.
+//!
+//! An entry that fails its checksum with intact
 //! entries after it is not a torn write but damage on disk: the replay refuses to start
 //! (naming the file, the offset and what is at stake) unless told to salvage, and then keeps
 //! a copy of the file, skips the damaged bytes and restores the intact entries.
@@ -92,14 +94,19 @@ fn lock(m: &Mutex<File>) -> std::sync::MutexGuard<'_, File> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// The entry at `at`, if it is whole and intact: (first key, count, records, its length).
-fn entry_at(bytes: &[u8], at: usize, size: usize) -> Option<(u64, usize, &[u8], usize)> {
+/// The frame header at `at`, if its magic is there: (payload length, stored CRC32C).
+fn frame_at(bytes: &[u8], at: usize) -> Option<(usize, u32)> {
     let header = bytes.get(at..at.checked_add(HEADER)?)?;
     if &header[..4] != MAGIC {
         return None;
     }
     let len = u32::from_le_bytes(header[4..8].try_into().ok()?) as usize;
-    let crc = u32::from_le_bytes(header[8..12].try_into().ok()?);
+    Some((len, u32::from_le_bytes(header[8..12].try_into().ok()?)))
+}
+
+/// The entry at `at`, if it is whole and intact: (first key, count, records, its length).
+fn entry_at(bytes: &[u8], at: usize, size: usize) -> Option<(u64, usize, &[u8], usize)> {
+    let (len, crc) = frame_at(bytes, at)?;
     let payload = bytes.get(at + HEADER..(at + HEADER).checked_add(len)?)?;
     if payload.len() < 12 || crc32c::crc32c(payload) != crc {
         return None;
@@ -117,11 +124,7 @@ fn entry_at(bytes: &[u8], at: usize, size: usize) -> Option<(u64, usize, &[u8], 
 /// a write cut short never leaves that, damage on disk does. The damage names the
 /// transitions the entry held.
 fn whole_frame(bytes: &[u8], at: usize, size: usize) -> Option<Damage> {
-    let header = bytes.get(at..at.checked_add(HEADER)?)?;
-    if &header[..4] != MAGIC {
-        return None;
-    }
-    let len = u32::from_le_bytes(header[4..8].try_into().ok()?) as usize;
+    let (len, _) = frame_at(bytes, at)?;
     let payload = bytes.get(at + HEADER..)?;
     if payload.len() != len || len < 12 {
         return None;

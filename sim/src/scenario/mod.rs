@@ -286,8 +286,8 @@ impl Scenario {
                 format!("{} actions but {} poses", self.walk.actions.len(), self.walk.poses.len()),
             ));
         }
-        // The walk is drawn and replayed: every pose finite and inside the bounds (a pose of
-        // 1e30 made the renderer panic), every action an index of the action table's size.
+        // The walk is drawn and replayed: every pose finite and within half a scene of its
+        // bounds (a pose of 1e30 made the renderer panic).
         let (margin_x, margin_y) = ((b.max[0] - b.min[0]) * 0.5, (b.max[1] - b.min[1]) * 0.5);
         for (i, p) in self.walk.poses.iter().enumerate() {
             let inside = (b.min[0] - margin_x..=b.max[0] + margin_x).contains(&p[0])
