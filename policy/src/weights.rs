@@ -11,8 +11,10 @@
 //!
 //! Format 2 (this build writes it) ends both with the CRC32C (u32 LE) of every byte before
 //! it: a file or a broadcast corrupted on the way is refused ("corrupt: ... checksum"),
-//! never loaded. Format 1 (round 1's files, the shipped `ours-80k`) has no checksum and
-//! still reads.
+//! never loaded. Format 1 (round 1's files) had no checksum and is refused, with the
+//! command that upgrades a file in place (`scripts/weights-add-checksum.py`: the same bytes
+//! with the version raised and the checksum appended); the checkpoints in the repository
+//! were upgraded with it.
 
 use crate::config::{ObservationShape, PolicyConfig, config_hash};
 use crate::network::PolicyNet;
@@ -36,8 +38,13 @@ pub const FORMAT_VERSION: u32 = 2;
 pub enum WeightsError {
     #[error("not escape {what} (magic {found:?})")]
     BadMagic { what: &'static str, found: Vec<u8> },
-    #[error("format version {0} is not supported (this build reads versions 1 and {FORMAT_VERSION})")]
+    #[error("format version {0} is not supported (this build reads version {FORMAT_VERSION})")]
     Version(u32),
+    #[error(
+        "{what} of format 1 carry no checksum, so damage to them could not be seen: refusing to load \
+         them; `python3 scripts/weights-add-checksum.py FILE` re-encodes a file as format {FORMAT_VERSION}"
+    )]
+    NoChecksum { what: &'static str },
     #[error(
         "corrupt {what}: the CRC32C of its bytes is {computed:08x}, the file says {stored:08x}; refusing to load it"
     )]
@@ -127,7 +134,7 @@ pub(crate) fn check_header<'a>(
     }
     let version = le_u32(bytes, 4, "format version")?;
     let bytes = match version {
-        1 => bytes,
+        1 => return Err(WeightsError::NoChecksum { what }),
         FORMAT_VERSION => {
             if bytes.len() < 20 {
                 return Err(WeightsError::Truncated("checksum"));
@@ -339,7 +346,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn corrupt_weights_are_refused_and_format_1_still_reads() {
+    fn corrupt_weights_and_format_1_without_a_checksum_are_refused() {
         let (config, shape) =
             (PolicyConfig::default(), ObservationShape { beams: 16, target: 5, actions: 42 });
         let device = Device::flex();
@@ -353,10 +360,12 @@ mod tests {
             let e = decode_actor(&bad, &config, &shape, &device).err().unwrap();
             assert!(e.to_string().contains("corrupt weights") && e.to_string().contains("CRC32C"), "{e}");
         }
-        // Round 1's format (no checksum) still reads.
+        // Round 1's format (no checksum) is refused, naming the command that upgrades it.
         let mut v1 = bytes[..bytes.len() - 4].to_vec();
         v1[4..8].copy_from_slice(&1u32.to_le_bytes());
-        assert_eq!(decode_actor(&v1, &config, &shape, &device).unwrap().1, 7);
+        let e = decode_actor(&v1, &config, &shape, &device).err().unwrap();
+        assert!(matches!(e, WeightsError::NoChecksum { .. }), "{e}");
+        assert!(e.to_string().contains("weights-add-checksum.py"), "{e}");
     }
 
     /// Weights that are finite but unusable (every parameter x1e30: every answer NaN) are
