@@ -212,8 +212,23 @@ async fn the_learner_survives_bad_batches_streams_that_never_read_and_silent_con
     drop(held);
 
     // 400 connections that never send a byte: closed after server.idle_timeout_s.
+    let rss_silent = silent_connections_are_closed(&addr, pid, "learner").await;
+    assert!(rss_silent < rss_before + 256 * 1024, "the learner grew to {} MB", rss_silent / 1024);
+    // Still alive and updating.
+    let updates = counters(&addr).await["updates"];
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let later = counters(&addr).await;
+    assert!(later["updates"] > updates, "the learner stopped updating: {later:?}\n{}", log());
+    assert!(child.0.try_wait().unwrap().is_none(), "the learner exited:\n{}", log());
+}
+
+/// Opens 400 connections to `addr` that never send a byte and waits for the server to close
+/// each (server.idle_timeout_s, 2 s in these tests); checks the count in its status and
+/// returns the process's RSS (kB) afterwards.
+async fn silent_connections_are_closed(addr: &str, pid: u32, role: &str) -> u64 {
+    let before = counters(addr).await.get("idle_connections_closed").copied().unwrap_or(0.0);
     let mut silent: Vec<std::net::TcpStream> =
-        (0..400).map(|_| std::net::TcpStream::connect(&addr).unwrap()).collect();
+        (0..400).map(|_| std::net::TcpStream::connect(addr).unwrap()).collect();
     let t = Instant::now();
     let mut closed = 0;
     for s in &mut silent {
@@ -229,19 +244,52 @@ async fn the_learner_survives_bad_batches_streams_that_never_read_and_silent_con
         closed += 1;
     }
     let waited = t.elapsed();
-    assert!(waited < Duration::from_secs(15), "the silent connections were not closed in 15 s");
-    let c = counters(&addr).await;
-    eprintln!(
-        "400 silent connections closed in {:.1} s; learner RSS {} MB",
-        waited.as_secs_f64(),
-        rss_kb(pid) / 1024
-    );
+    assert!(waited < Duration::from_secs(15), "{role}: the silent connections were not closed in 15 s");
     assert_eq!(closed, 400);
-    assert!(c.get("idle_connections_closed").copied().unwrap_or(0.0) >= 400.0, "{c:?}");
-    // Still alive and updating.
-    let updates = c["updates"];
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    let later = counters(&addr).await;
-    assert!(later["updates"] > updates, "the learner stopped updating: {later:?}\n{}", log());
-    assert!(child.0.try_wait().unwrap().is_none(), "the learner exited:\n{}", log());
+    let c = counters(addr).await;
+    let now = c.get("idle_connections_closed").copied().unwrap_or(0.0);
+    assert!(now - before >= 400.0, "{role}: {c:?}");
+    let rss = rss_kb(pid);
+    eprintln!(
+        "{role}: 400 silent connections closed in {:.1} s; RSS {} MB",
+        waited.as_secs_f64(),
+        rss / 1024
+    );
+    rss
+}
+
+/// The replay and the policy server keep the same limits: 400 silent connections are closed,
+/// the process stays up and within a bound.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_replay_and_serve_close_silent_connections_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = ["--set", "server.idle_timeout_s=2", "--set", "server.keepalive_s=1"];
+    for role in ["replay", "serve"] {
+        let port = free_port();
+        let addr = format!("127.0.0.1:{port}");
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_escape"));
+        cmd.arg(role).args(["--listen", &addr]).args(set);
+        if role == "replay" {
+            cmd.arg("--checkpoint").arg(dir.path().join("replay.ckpt"));
+        }
+        let log_path = dir.path().join(format!("{role}.log"));
+        let child =
+            cmd.stdout(Stdio::null()).stderr(std::fs::File::create(&log_path).unwrap()).spawn().unwrap();
+        let pid = child.id();
+        let mut child = Killed(child);
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while escape_proto::service::fetch_status(&addr, Duration::from_secs(2)).await.is_err() {
+            assert!(
+                child.0.try_wait().unwrap().is_none(),
+                "{role} exited:\n{}",
+                std::fs::read_to_string(&log_path).unwrap_or_default()
+            );
+            assert!(Instant::now() < deadline, "{role} did not come up in 60 s");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        let before = rss_kb(pid);
+        let after = silent_connections_are_closed(&addr, pid, role).await;
+        assert!(after < before + 128 * 1024, "{role} grew from {} to {} MB", before / 1024, after / 1024);
+        assert!(child.0.try_wait().unwrap().is_none(), "{role} exited");
+    }
 }
