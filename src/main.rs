@@ -146,12 +146,25 @@ enum Command {
     /// Average actor weights files of one network parameter by parameter (stochastic weight
     /// averaging over copies of one run; docs/TRAINING.md) into one weights file.
     Average(AverageArgs),
+    /// Export the policy for other runtimes: `escape export onnx` writes the served policy
+    /// and its action mask as ONNX models, for a robot that runs them itself
+    /// (docs/ONROBOT.md).
+    #[command(subcommand)]
+    Export(Export),
     /// Benchmarks that print their figures (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(bench::Bench),
     /// Show the configuration in effect, or check a file.
     #[command(subcommand)]
     Config(ConfigCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum Export {
+    /// The policy (lidar, target, mask -> logits, probabilities) and the mask (ranges in
+    /// metres -> each action's safe fraction) as two ONNX models (opset 17), with the
+    /// config hash, robot, lidar, action table and weights version in their metadata.
+    Onnx(serve::export::ExportArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -220,6 +233,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Scenarios(s) => scenarios::run(s, load()?),
         Command::Certs(a) => certs::run(a),
         Command::Average(a) => average(a, load()?),
+        Command::Export(Export::Onnx(a)) => {
+            let e = serve::export::export_onnx(a, load()?)?;
+            println!(
+                "{}: the policy, weights version {} ({} bytes)\n{}: the action mask ({} bytes)",
+                e.policy.display(),
+                e.weights_version,
+                e.policy_bytes,
+                e.mask.display(),
+                e.mask_bytes
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Bench(b) => bench::run(b, load()?),
         Command::Config(c) => {
             match c {

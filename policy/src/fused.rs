@@ -25,7 +25,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// burn's layer-norm epsilon (the encoder's default, which the network keeps).
-const LN_EPS: f32 = 1e-5;
+pub(crate) const LN_EPS: f32 = 1e-5;
 
 /// Whether this module computes the update for `config`: ReLU, no dropout (the defaults).
 pub fn supports(config: &PolicyConfig) -> bool {

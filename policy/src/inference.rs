@@ -54,6 +54,15 @@ impl Policy {
         Ok((policy, version))
     }
 
+    /// This actor as an ONNX model (`escape export onnx`; [`crate::onnx::actor_model`]).
+    pub fn onnx(
+        &self,
+        version: u64,
+        metadata: &[(String, String)],
+    ) -> Result<crate::onnx::ModelProto, String> {
+        crate::onnx::actor_model(&self.actor, &self.config, &self.shape, version, metadata)
+    }
+
     /// Runs probe observations through the network (an open scan, a near wall, a scan at
     /// mid range; every action valid, then two thirds of them) and checks that every answer
     /// is a distribution: finite, non-negative, summing to 1. Weights that are finite but

@@ -22,6 +22,8 @@ pub mod method;
 #[cfg(feature = "net")]
 pub mod network;
 #[cfg(feature = "net")]
+pub mod onnx;
+#[cfg(feature = "net")]
 pub mod ppo;
 #[cfg(feature = "net")]
 pub mod sac;

@@ -35,6 +35,8 @@ pub use rpc::PolicySvc;
 mod bench;
 pub use bench::bench;
 
+pub mod export;
+
 /// Largest target distance along either axis the policy endpoint accepts, metres: the
 /// network divides it by `observation.distance_scale`, and far beyond the lidar's range
 /// the float arithmetic of its features runs out (1e20 m gave NaN probabilities).
@@ -342,7 +344,7 @@ impl Server {
         // Unseen space (outside the field of view, long NaN runs) is clear only to the
         // circumscribed radius: turning in place and driving forward stay possible, reversing
         // or sweeping into what the lidar cannot see does not.
-        let unknown = self.spec.footprint.circumscribed_radius() + self.spec.config.mask.margin + 0.005;
+        let unknown = self.unknown_range();
         escape_sim::laserscan::read(&s, self.shape.beams, self.spec.config.lidar.range_max, unknown)
             .map_err(|e| bad(e.field, e.why))
     }

@@ -118,6 +118,22 @@ impl MaskTable {
         self.substeps
     }
 
+    pub fn actions(&self) -> usize {
+        self.actions
+    }
+
+    pub fn beams(&self) -> usize {
+        self.beams
+    }
+
+    /// Every threshold, laid out `[action][substep - 1][beam]`: the boundary distance plus
+    /// the margin where the beam meets the footprint swept over sub-steps 1..=k, else 0 (no
+    /// constraint). A sub-step k of action a is safe when every beam reads beyond its
+    /// threshold (what `escape export onnx` writes into the mask model).
+    pub fn thresholds(&self) -> &[f32] {
+        &self.thresholds
+    }
+
     /// The boundary distance `B[a][k][j]` (k in 1..=K), without the margin; 0 where the ray
     /// does not meet the swept footprint.
     pub fn boundary(&self, a: usize, k: usize, j: usize, margin: f32) -> f32 {

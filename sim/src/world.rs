@@ -238,6 +238,12 @@ impl World {
         &self.obstacles
     }
 
+    /// Distance from `p` to the nearest obstacle (0 inside one; infinite in an empty world):
+    /// what a renderer asks of each pixel.
+    pub fn point_distance(&self, p: Vec2) -> f32 {
+        self.bodies.iter().map(|b| b.point_distance(p)).fold(f32::INFINITY, f32::min)
+    }
+
     /// Whether `footprint` placed at `pose` meets any obstacle (touching counts).
     pub fn collides(&self, footprint: &Footprint, pose: &Pose) -> bool {
         let r = footprint.circumscribed_radius();
