@@ -167,11 +167,15 @@ async fn agree(checkpoint: Option<&str>, want: usize) -> String {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut env = Env::new(Arc::clone(&spec), 7);
     let mut lines = String::new();
-    let _ = writeln!(
+    let _ = write!(
         lines,
-        "{{\"config_hash\":\"{:016x}\",\"weights_version\":{}}}",
+        "{{\"config_hash\":\"{:016x}\",\"weights_version\":{},\"action_angular_z\":",
         info.config_hash, info.weights_version
     );
+    list(&mut lines, &info.action_angular_z);
+    lines.push_str(",\"action_linear_x\":");
+    list(&mut lines, &info.action_linear_x);
+    let _ = writeln!(lines, ",\"duration_s\":{:?},\"range_max\":{:?}}}", info.duration_s, info.range_max);
     let (mut recorded, mut scene, mut blind, mut all_masked) = (0usize, 0usize, 0usize, 0usize);
     while recorded < want {
         let s = &scenes[scene % scenes.len()];

@@ -105,7 +105,15 @@ def main():
         sys.exit(f"config_hash: the model says {meta.get('escape.config_hash')}, serve {header['config_hash']}")
     if int(meta["escape.weights_version"]) != header["weights_version"]:
         sys.exit(f"weights_version: the model says {meta['escape.weights_version']}, serve {header['weights_version']}")
+    for key in ("action_angular_z", "action_linear_x"):
+        ours, served = np.array(json.loads(meta[f"escape.{key}"])), np.array(header[key])
+        if ours.shape != served.shape or np.max(np.abs(ours - served)) > 1e-6:
+            sys.exit(f"{key}: the model's action table {ours.tolist()} is not serve's {served.tolist()}")
+    if abs(float(meta["escape.duration_s"]) - header["duration_s"]) > 1e-6:
+        sys.exit(f"duration_s: the model says {meta['escape.duration_s']}, serve {header['duration_s']}")
     lidar_meta = json.loads(meta["escape.lidar"])
+    if abs(lidar_meta["range_max"] - header["range_max"]) > 1e-6:
+        sys.exit(f"range_max: the model says {lidar_meta['range_max']}, serve {header['range_max']}")
     beams, range_max = lidar_meta["beams"], lidar_meta["range_max"]
     unknown = float(meta["escape.mask_unknown_m"])
     scale = float(meta["escape.distance_scale"])
@@ -147,7 +155,8 @@ def main():
                 sys.exit(f"observation {i}: argmax {a}, serve chose {row['action']} (p {probs[0][a]} vs {probs[0][row['action']]})")
             argmax_ok += 1
     times = np.array(times) * 1e6
-    print(f"onnx.checker: both models valid; metadata config_hash {meta['escape.config_hash']}, weights version {meta['escape.weights_version']}")
+    print(f"onnx.checker: both models valid; metadata config_hash {meta['escape.config_hash']}, weights version "
+          f"{meta['escape.weights_version']}, the action table and range_max are serve's")
     print(f"{len(rows)} observations: masks equal (max difference {worst_m:.2e}), {argmax_ok} argmax equal "
           f"({masked} with every action masked: all probabilities 0), probabilities within {worst_p:.2e}")
     print(f"onnxruntime {ort.__version__}, batch 1, one thread, mask + policy: p50 {np.percentile(times, 50):.0f} us, "
