@@ -254,9 +254,20 @@ fn sim_and_eval(
     sim_args: &[&str],
     eval_args: &[&str],
 ) -> (serde_json::Value, serde_json::Value, String) {
+    sim_and_eval_with(dir, offset, &[], sim_args, eval_args)
+}
+
+/// As [`sim_and_eval`], with more flags for the node.
+fn sim_and_eval_with(
+    dir: &std::path::Path,
+    offset: u16,
+    node_args: &[&str],
+    sim_args: &[&str],
+    eval_args: &[&str],
+) -> (serde_json::Value, serde_json::Value, String) {
     let d = domain(offset);
     let log = dir.join("node.log");
-    let node = node(d, &log, &["--use-sim-time"]);
+    let node = node(d, &log, &[&["--use-sim-time"], node_args].concat());
     let sim_json = dir.join("sim.json");
     let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
         .args(["ros2", "sim", "--domain-id", &d.to_string(), "--json", sim_json.to_str().unwrap()])
@@ -322,6 +333,32 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     for l in &logs {
         assert!(std::fs::read(l).unwrap().starts_with(b"\x89MCAP0\r\n"), "{} is not MCAP", l.display());
     }
+}
+
+/// ros2_control's diff_drive_controller on Jazzy and later reads geometry_msgs/TwistStamped:
+/// with `--cmd-vel-stamped` on both ends the episodes are the ones of plain Twists, step for
+/// step (the simulated robot ignores a command stamped in another frame than its own).
+#[test]
+fn twist_stamped_commands_drive_the_same_episodes() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, eval, _) = sim_and_eval_with(
+        dir.path(),
+        102,
+        &["--cmd-vel-stamped"],
+        &["--per-category", "2", "--cmd-vel-stamped"],
+        &["--per-category", "2"],
+    );
+    let sim_results = sim["results"].as_array().unwrap();
+    let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
+    assert_eq!(sim_results.len(), 10);
+    assert_eq!(sim["not_answered"], 0);
+    for (a, b) in sim_results.iter().zip(eval_results) {
+        assert_eq!((&a["outcome"], &a["steps"]), (&b["outcome"], &b["steps"]), "episode {}", a["episode"]);
+    }
+    assert!(sim_results.iter().any(|r| r["outcome"] == "success"), "some episode escapes");
 }
 
 /// A base that holds each Twist for the whole interval, nothing enforcing the mask (`escape

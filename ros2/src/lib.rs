@@ -78,9 +78,15 @@ pub struct BusArgs {
     /// The escape target (geometry_msgs/PoseStamped, in --odom-frame or --base-frame).
     #[arg(long, default_value = "/goal_pose")]
     pub goal_topic: String,
-    /// The velocity command (geometry_msgs/Twist).
+    /// The velocity command (geometry_msgs/Twist; TwistStamped with --cmd-vel-stamped).
     #[arg(long, default_value = "/cmd_vel")]
     pub cmd_vel_topic: String,
+    /// The velocity command as geometry_msgs/TwistStamped: what ros2_control's
+    /// diff_drive_controller takes on Jazzy and later. The header's stamp is the stamp of the
+    /// scan the command answers with --use-sim-time, else the wall clock; its frame is
+    /// --base-frame. `escape ros2 sim` reads the same type with the same flag.
+    #[arg(long)]
+    pub cmd_vel_stamped: bool,
     /// The node's status (std_msgs/String, one JSON object per control interval).
     #[arg(long, default_value = "/escape/status")]
     pub status_topic: String,
@@ -102,24 +108,42 @@ pub struct BusArgs {
     #[arg(long, value_enum, default_value_t = Qos::Reliable)]
     pub goal_qos: Qos,
     /// ROS 2 arguments, as `ros2 run` takes them: `--ros-args -r /scan:=/base_scan
-    /// -p use_sim_time:=true`. Remaps (`-r FROM:=TO`) rename the five topics; parameters
-    /// (`-p NAME:=VALUE`) set the node's flags by name (scan_timeout, use_sim_time,
-    /// odom_frame, ...). Must come last.
+    /// -p use_sim_time:=true --params-file params.yaml`. Remaps (`-r FROM:=TO`) rename the
+    /// five topics; parameters (`-p NAME:=VALUE`, or a ROS 2 parameter file: `NODE:
+    /// ros__parameters: {NAME: VALUE}`, the node's name or `/**`) set the node's flags by name
+    /// (scan_timeout, use_sim_time, odom_frame, cmd_vel_stamped, ...), later ones winning.
+    /// Must come last.
     #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true, value_name = "ARGS")]
     pub ros_args: Vec<String>,
 }
 
 impl BusArgs {
-    /// Applies `--ros-args`: remaps to the topic names; parameters are returned (name,
-    /// value) for the caller's own flags, after the ones this struct owns are applied.
-    pub fn apply_ros_args(&mut self) -> Result<Vec<(String, String)>> {
+    /// Applies `--ros-args` of the node `node_name`: remaps to the topic names; parameters
+    /// (`-p` and `--params-file`, in order) are returned (name, value) for the caller's own
+    /// flags, after the ones this struct owns are applied.
+    pub fn apply_ros_args(&mut self, node_name: &str) -> Result<Vec<(String, String)>> {
         let mut params = Vec::new();
+        let mut args = Vec::new();
         let mut it = std::mem::take(&mut self.ros_args).into_iter();
+        while let Some(a) = it.next() {
+            if a == "--params-file" {
+                let Some(file) = it.next() else { bail!("--ros-args --params-file: missing the file") };
+                for (name, value) in params_file(std::path::Path::new(&file), node_name)? {
+                    args.push("-p".to_string());
+                    args.push(format!("{name}:={value}"));
+                }
+            } else {
+                args.push(a);
+            }
+        }
+        let mut it = args.into_iter();
         while let Some(a) = it.next() {
             let (kind, value) = match a.as_str() {
                 "-r" | "--remap" => ("r", it.next()),
                 "-p" | "--param" => ("p", it.next()),
-                other => bail!("--ros-args {other}: only -r FROM:=TO and -p NAME:=VALUE are understood"),
+                other => bail!(
+                    "--ros-args {other}: only -r FROM:=TO, -p NAME:=VALUE and --params-file FILE are understood"
+                ),
             };
             let Some(value) = value else { bail!("--ros-args {a}: missing its FROM:=TO / NAME:=VALUE") };
             let Some((from, to)) = value.split_once(":=") else {
@@ -158,6 +182,10 @@ impl BusArgs {
                             _ => &mut self.goal_qos,
                         } = q;
                     }
+                    "cmd_vel_stamped" => {
+                        self.cmd_vel_stamped =
+                            to.parse().with_context(|| format!("--ros-args -p {value}: true or false"))?
+                    }
                     "odom_frame" => self.odom_frame = to.to_string(),
                     "base_frame" => self.base_frame = to.to_string(),
                     "domain_id" => {
@@ -174,6 +202,11 @@ impl BusArgs {
     }
 
     /// The DDS participant and a node named `name` on it.
+    /// The type of `cmd_vel_topic`.
+    pub fn cmd_vel_type(&self) -> ros2_client::MessageTypeName {
+        if self.cmd_vel_stamped { msgs::twist_stamped_type() } else { msgs::twist_type() }
+    }
+
     pub fn node(&self, name: &str) -> Result<ros2_client::Node> {
         let context =
             ros2_client::Context::with_options(ros2_client::ContextOptions::new().domain_id(self.domain_id))
@@ -184,6 +217,61 @@ impl BusArgs {
             .new_node(name, ros2_client::NodeOptions::new())
             .map_err(|e| anyhow::anyhow!("creating the ROS 2 node: {e:?}"))
     }
+}
+
+/// The parameters a ROS 2 parameter file gives the node `node` (its name, `/name` or the
+/// wildcard `/**`; sections in file order), nested names joined with `.`, each value as
+/// `-p` would spell it. An error names the file and what is wrong.
+pub fn params_file(path: &std::path::Path, node: &str) -> Result<Vec<(String, String)>> {
+    use serde_yaml_ng::Value;
+    let text = std::fs::read_to_string(path).with_context(|| format!("--params-file {}", path.display()))?;
+    let doc: Value = serde_yaml_ng::from_str(&text)
+        .with_context(|| format!("--params-file {}: not YAML", path.display()))?;
+    let bad = |why: String| anyhow::anyhow!("--params-file {}: {why}", path.display());
+    let Value::Mapping(top) = doc else {
+        return Err(bad("expected `NODE: {ros__parameters: {...}}` at the top".into()));
+    };
+    fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, String)>) -> std::result::Result<(), String> {
+        let text = match v {
+            Value::Mapping(m) => {
+                for (k, v) in m {
+                    let Some(k) = k.as_str() else {
+                        return Err(format!("{prefix}: a parameter name that is not a string"));
+                    };
+                    let name = if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") };
+                    flatten(&name, v, out)?;
+                }
+                return Ok(());
+            }
+            Value::Bool(b) => b.to_string(),
+            Value::Number(n) => n.to_string(),
+            Value::String(s) => s.clone(),
+            _ => {
+                return Err(format!(
+                    "{prefix}: only booleans, numbers and strings are parameters of this node"
+                ));
+            }
+        };
+        out.push((prefix.into(), text));
+        Ok(())
+    }
+    let mut out = Vec::new();
+    let mut matched = false;
+    for (key, section) in &top {
+        let Some(key) = key.as_str() else { continue };
+        if !(key == "/**" || key.trim_start_matches('/') == node.trim_start_matches('/')) {
+            continue;
+        }
+        matched = true;
+        let Some(params) = section.get("ros__parameters") else {
+            return Err(bad(format!("{key}: no ros__parameters")));
+        };
+        flatten("", params, &mut out).map_err(bad)?;
+    }
+    if !matched {
+        return Err(bad(format!("no section for node {node:?} (nor /**)")));
+    }
+    Ok(out)
 }
 
 fn absolute(name: &str) -> String {
@@ -253,7 +341,7 @@ mod tests {
 
     fn bus(args: &[&str]) -> Result<(BusArgs, Vec<(String, String)>)> {
         let mut b = Cli::try_parse_from(std::iter::once("x").chain(args.iter().copied()))?.bus;
-        let p = b.apply_ros_args()?;
+        let p = b.apply_ros_args("escape")?;
         Ok((b, p))
     }
 
@@ -277,6 +365,44 @@ mod tests {
         assert_eq!(b.odom_frame, "odom_combined");
         assert_eq!((b.scan_qos, b.goal_qos), (Qos::SensorData, Qos::SensorData));
         assert_eq!(p, vec![("use_sim_time".to_string(), "true".to_string())]);
+    }
+
+    #[test]
+    fn a_parameter_file_sets_flags_and_later_arguments_win() {
+        let dir = std::env::temp_dir().join(format!("escape-params-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("params.yaml");
+        std::fs::write(
+            &file,
+            "/**:\n  ros__parameters:\n    use_sim_time: true\n    base_frame: base_footprint\n\
+             other_node:\n  ros__parameters:\n    odom_frame: wrong\n\
+             /escape:\n  ros__parameters:\n    cmd_vel_stamped: true\n    scan_timeout: 0.5\n    limits:\n      hz: 2\n",
+        )
+        .unwrap();
+        let f = file.to_str().unwrap();
+        let (b, p) = bus(&["--ros-args", "--params-file", f, "-p", "scan_timeout:=0.8"]).unwrap();
+        assert!(b.cmd_vel_stamped);
+        assert_eq!((b.base_frame.as_str(), b.odom_frame.as_str()), ("base_footprint", "odom"));
+        let p: Vec<(&str, &str)> = p.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+        assert_eq!(
+            p,
+            vec![
+                ("use_sim_time", "true"),
+                ("scan_timeout", "0.5"),
+                ("limits.hz", "2"),
+                ("scan_timeout", "0.8")
+            ]
+        );
+        // No section for this node, a missing file, a list: each named.
+        std::fs::write(&file, "other:\n  ros__parameters:\n    x: 1\n").unwrap();
+        let e = bus(&["--ros-args", "--params-file", f]).unwrap_err().to_string();
+        assert!(e.contains("no section for node \"escape\""), "{e}");
+        std::fs::write(&file, "escape:\n  ros__parameters:\n    x: [1, 2]\n").unwrap();
+        let e = bus(&["--ros-args", "--params-file", f]).unwrap_err().to_string();
+        assert!(e.contains("x: only booleans, numbers and strings"), "{e}");
+        let e = bus(&["--ros-args", "--params-file", "/no/such.yaml"]).unwrap_err().to_string();
+        assert!(e.contains("/no/such.yaml"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

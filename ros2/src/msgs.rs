@@ -1,7 +1,7 @@
 //! The ROS 2 messages the node speaks, as plain serde structs in the field order of their
 //! IDL (that order is the CDR wire layout), each with the type name ROS 2 gives it.
 //! Only what the node and the simulated robot use: `sensor_msgs/LaserScan`,
-//! `nav_msgs/Odometry`, `geometry_msgs/{PoseStamped, Twist}`, `std_msgs/String`.
+//! `nav_msgs/Odometry`, `geometry_msgs/{PoseStamped, Twist, TwistStamped}`, `std_msgs/String`.
 
 use ros2_client::MessageTypeName;
 use serde::{Deserialize, Serialize};
@@ -143,6 +143,14 @@ impl Twist {
     }
 }
 
+/// `geometry_msgs/TwistStamped`: the command as ros2_control's diff_drive_controller takes it
+/// on Jazzy and later (`escape ros2 --cmd-vel-stamped`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistStamped {
+    pub header: Header,
+    pub twist: Twist,
+}
+
 /// `geometry_msgs/TwistWithCovariance`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct TwistWithCovariance {
@@ -177,6 +185,9 @@ pub fn pose_stamped_type() -> MessageTypeName {
 }
 pub fn twist_type() -> MessageTypeName {
     MessageTypeName::new("geometry_msgs", "Twist")
+}
+pub fn twist_stamped_type() -> MessageTypeName {
+    MessageTypeName::new("geometry_msgs", "TwistStamped")
 }
 pub fn string_type() -> MessageTypeName {
     MessageTypeName::new("std_msgs", "String")

@@ -197,7 +197,7 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &bus.scan_qos.profile())?;
     let odom_t = topic(&mut node, &bus.odom_topic, msgs::odometry_type(), &bus.odom_qos.profile())?;
     let goal_t = topic(&mut node, &bus.goal_topic, msgs::pose_stamped_type(), &bus.goal_qos.profile())?;
-    let cmd_t = topic(&mut node, &bus.cmd_vel_topic, msgs::twist_type(), &default_qos())?;
+    let cmd_t = topic(&mut node, &bus.cmd_vel_topic, bus.cmd_vel_type(), &default_qos())?;
     let status_t = topic(&mut node, &bus.status_topic, msgs::string_type(), &default_qos())?;
     let err = |what: &str, e: String| anyhow::anyhow!("{what}: {e}");
     let scans =
@@ -206,7 +206,14 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
         node.create_subscription::<Odometry>(&odom_t, None).map_err(|e| err("odom", format!("{e:?}")))?;
     let goals =
         node.create_subscription::<PoseStamped>(&goal_t, None).map_err(|e| err("goal", format!("{e:?}")))?;
-    let cmd = node.create_publisher::<Twist>(&cmd_t, None).map_err(|e| err("cmd_vel", format!("{e:?}")))?;
+    let cmd = if bus.cmd_vel_stamped {
+        let p = node.create_publisher::<msgs::TwistStamped>(&cmd_t, None);
+        CmdPublisher::Stamped(p.map_err(|e| err("cmd_vel", format!("{e:?}")))?, bus.base_frame.clone())
+    } else {
+        CmdPublisher::Plain(
+            node.create_publisher::<Twist>(&cmd_t, None).map_err(|e| err("cmd_vel", format!("{e:?}")))?,
+        )
+    };
     let status =
         node.create_publisher::<StringMsg>(&status_t, None).map_err(|e| err("status", format!("{e:?}")))?;
 
@@ -258,8 +265,8 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
             throttle.warn("status", &format!("publishing: {e:?}"));
         }
     };
-    let publish = |twist: Twist, st: &Status, throttle: &mut Throttle| {
-        if let Err(e) = cmd.publish(twist) {
+    let publish = |twist: Twist, stamp: msgs::Time, st: &Status, throttle: &mut Throttle| {
+        if let Err(e) = cmd.publish(twist, stamp) {
             throttle.warn("cmd_vel", &format!("publishing: {e:?}"));
         }
         publish_status(st, throttle);
@@ -298,7 +305,7 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                 _ = poll.tick(), if args.use_sim_time => tick = true,
                 _ = reload.tick(), if args.reload_every > 0.0 => server.reload_if_changed(),
                 _ = repeat.tick(), if args.repeat_hz > 0.0 => {
-                    if let Err(e) = cmd.publish(current) {
+                    if let Err(e) = cmd.publish(current, command_stamp(&ctl)) {
                         throttle.warn("cmd_vel", &format!("publishing: {e:?}"));
                     }
                 }
@@ -314,7 +321,7 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
                     }
                     last_state = st.state;
                 }
-                publish(twist, &st, &mut throttle);
+                publish(twist, command_stamp(&ctl), &st, &mut throttle);
                 current = twist;
                 repeat.reset();
             }
@@ -324,7 +331,7 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     let mut st = ctl.status("shutdown", "the node is stopping".into());
     st.ticks = counters.ticks.load(Ordering::Relaxed);
     for _ in 0..2 {
-        publish(Twist::default(), &st, &mut throttle);
+        publish(Twist::default(), command_stamp(&ctl), &st, &mut throttle);
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let summary: Vec<String> =
@@ -334,6 +341,37 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     drop((cmd, status, scans, odoms, goals));
     drop(node);
     Ok(())
+}
+
+/// /cmd_vel's writer: geometry_msgs/Twist, or TwistStamped in the base frame
+/// (`--cmd-vel-stamped`).
+enum CmdPublisher {
+    Plain(ros2_client::Publisher<Twist>),
+    Stamped(ros2_client::Publisher<msgs::TwistStamped>, String),
+}
+
+impl CmdPublisher {
+    fn publish(&self, twist: Twist, stamp: msgs::Time) -> Result<(), String> {
+        match self {
+            Self::Plain(p) => p.publish(twist).map_err(|e| format!("{e:?}")),
+            Self::Stamped(p, frame) => p
+                .publish(msgs::TwistStamped {
+                    header: msgs::Header { stamp, frame_id: frame.clone() },
+                    twist,
+                })
+                .map_err(|e| format!("{e:?}")),
+        }
+    }
+}
+
+/// The stamp of a command: with sim time the stamp of the scan it answers (the clock the
+/// robot runs on), else the wall clock.
+fn command_stamp(ctl: &Controller) -> msgs::Time {
+    if ctl.sim_time {
+        return msgs::Time::from_secs(ctl.last_acted.unwrap_or(0.0));
+    }
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    msgs::Time::from_secs(now.as_secs_f64())
 }
 
 #[cfg(test)]

@@ -112,7 +112,7 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 /// `escape ros2 sim`: runs the episodes through the bus and prints the table.
 pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
-    let params = args.bus.apply_ros_args()?;
+    let params = args.bus.apply_ros_args("escape_sim")?;
     if let Some((n, v)) = params.first() {
         bail!("--ros-args -p {n}:={v}: the simulated robot takes no parameters (only -r remaps)");
     }
@@ -168,7 +168,7 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &sensor_qos())?;
     let odom_t = topic(&mut node, &bus.odom_topic, msgs::odometry_type(), &sensor_qos())?;
     let goal_t = topic(&mut node, &bus.goal_topic, msgs::pose_stamped_type(), &default_qos())?;
-    let cmd_t = topic(&mut node, &bus.cmd_vel_topic, msgs::twist_type(), &default_qos())?;
+    let cmd_t = topic(&mut node, &bus.cmd_vel_topic, bus.cmd_vel_type(), &default_qos())?;
     let status_t = topic(&mut node, &bus.status_topic, msgs::string_type(), &default_qos())?;
     let e = |what: &'static str| move |e: ros2_client::CreateError| anyhow::anyhow!("{what}: {e:?}");
     // The robot's own writers are reliable (a driver on loopback may be); the node reads
@@ -176,7 +176,13 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     let scan_pub = node.create_publisher::<LaserScan>(&scan_t, Some(default_qos())).map_err(e("scan"))?;
     let odom_pub = node.create_publisher::<Odometry>(&odom_t, Some(default_qos())).map_err(e("odom"))?;
     let goal_pub = node.create_publisher::<PoseStamped>(&goal_t, None).map_err(e("goal"))?;
-    let cmd_sub = node.create_subscription::<Twist>(&cmd_t, None).map_err(e("cmd_vel"))?;
+    let cmd_sub = if bus.cmd_vel_stamped {
+        CmdSubscription::Stamped(
+            node.create_subscription::<msgs::TwistStamped>(&cmd_t, None).map_err(e("cmd_vel"))?,
+        )
+    } else {
+        CmdSubscription::Plain(node.create_subscription::<Twist>(&cmd_t, None).map_err(e("cmd_vel"))?)
+    };
     let status_sub = node.create_subscription::<msgs::StringMsg>(&status_t, None).map_err(e("status"))?;
 
     eprintln!(
@@ -314,7 +320,7 @@ struct BusRobot<'a> {
     scan_pub: ros2_client::Publisher<LaserScan>,
     odom_pub: ros2_client::Publisher<Odometry>,
     goal_pub: ros2_client::Publisher<PoseStamped>,
-    cmd_sub: ros2_client::Subscription<Twist>,
+    cmd_sub: CmdSubscription,
     status_sub: ros2_client::Subscription<msgs::StringMsg>,
     latencies: Vec<f64>,
     /// The last Twist received, as the base holds it (`--base hold`).
@@ -330,16 +336,42 @@ struct BusRobot<'a> {
     error: Option<anyhow::Error>,
 }
 
+/// /cmd_vel's reader: geometry_msgs/Twist, or TwistStamped (`--cmd-vel-stamped`; a
+/// stamped command in another frame than the robot's is refused, as ros2_control would).
+enum CmdSubscription {
+    Plain(ros2_client::Subscription<Twist>),
+    Stamped(ros2_client::Subscription<msgs::TwistStamped>),
+}
+
+impl CmdSubscription {
+    /// The next command, if one came: Ok(None) when none is waiting.
+    fn take(&self, base_frame: &str) -> Result<Option<Twist>, String> {
+        match self {
+            Self::Plain(s) => s.take().map(|m| m.map(|(t, _)| t)).map_err(|e| format!("undecodable: {e:?}")),
+            Self::Stamped(s) => match s.take() {
+                Ok(Some((m, _))) if m.header.frame_id != base_frame && !m.header.frame_id.is_empty() => {
+                    Err(format!(
+                        "a TwistStamped in frame {:?}, not the robot's {base_frame:?}: ignored",
+                        m.header.frame_id
+                    ))
+                }
+                Ok(m) => Ok(m.map(|(m, _)| m.twist)),
+                Err(e) => Err(format!("undecodable: {e:?}")),
+            },
+        }
+    }
+}
+
 /// An action index no action has: the episode runner ends the episode (as stuck).
 const NO_ACTION: usize = usize::MAX;
 
 impl BusRobot<'_> {
     fn twist(&self, deadline: Instant) -> Option<Twist> {
         loop {
-            match self.cmd_sub.take() {
-                Ok(Some((t, _))) => return Some(t),
+            match self.cmd_sub.take(&self.args.bus.base_frame) {
+                Ok(Some(t)) => return Some(t),
                 Ok(None) => {}
-                Err(e) => tracing::warn!("cmd_vel: undecodable: {e:?}"),
+                Err(e) => tracing::warn!("cmd_vel: {e}"),
             }
             if Instant::now() >= deadline {
                 return None;
@@ -390,7 +422,7 @@ impl BusRobot<'_> {
         let bus = &self.args.bus;
         let (mut idle, mut tries) = (0u32, 0u32);
         loop {
-            while let Ok(Some(_)) = self.cmd_sub.take() {} // an answer to an earlier scan
+            while let Ok(Some(_)) = self.cmd_sub.take(&self.args.bus.base_frame) {} // an answer to an earlier scan
             let stamp = msgs::Time::from_secs(self.clock);
             self.clock += self.dt;
             self.odom_pub

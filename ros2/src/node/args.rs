@@ -67,7 +67,7 @@ pub struct NodeArgs {
 impl NodeArgs {
     /// Applies `--ros-args` (remaps and parameters) and checks the values.
     pub fn resolve(mut self) -> Result<Self> {
-        for (name, value) in self.bus.apply_ros_args()? {
+        for (name, value) in self.bus.apply_ros_args(&self.node_name.clone())? {
             match name.as_str() {
                 "use_sim_time" => self.use_sim_time = param(&name, &value)?,
                 "scan_timeout" => self.scan_timeout = param(&name, &value)?,
@@ -89,7 +89,7 @@ impl NodeArgs {
                     "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
                      odom_timeout, temperature, repeat_hz, hold_latency, min_valid_fraction, min_beams, \
                      yaw_goal_tolerance, xy_goal_tolerance, ignore_goal_yaw, checkpoint, \
-                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos)"
+                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos, cmd_vel_stamped)"
                 ),
             }
         }
