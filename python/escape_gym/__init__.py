@@ -136,14 +136,23 @@ class EscapeEnv(gym.Env):
 
 
 class EscapeVectorEnv(VectorEnv):
-    """`num_envs` robots stepped together in Rust (the GIL released). Next-step autoreset,
+    """`num_envs` robots stepped together in Rust, the GIL released, split over `threads`
+    threads (1, the default; 0: one per core; worth it for 32 robots and more; the result
+    does not depend on it). Next-step autoreset,
     Gymnasium's default: the step after an episode ends resets that robot (its action is
     ignored, its reward 0). infos: `action_mask` [num_envs, actions] and `outcome`."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 8, scenes: str = "family:room", config: list[str] | None = None, seed: int = 0):
-        self._sim = _escape.VecSim(num_envs, scenes, seed, list(config or []))
+    def __init__(
+        self,
+        num_envs: int = 8,
+        scenes: str = "family:room",
+        config: list[str] | None = None,
+        seed: int = 0,
+        threads: int = 1,
+    ):
+        self._sim = _escape.VecSim(num_envs, scenes, seed, list(config or []), threads)
         probe = _escape.Sim(scenes, 0, list(config or []))
         beams, actions = probe.beams, probe.actions
         self.num_envs = num_envs

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Environment steps per second from Python (BENCHMARKS.md, "From Python"): one EscapeEnv,
-and EscapeVectorEnv at 8 and 32 robots, on family:room, for a few seconds each. The action
+and EscapeVectorEnv at 8 and 32 robots (and 32 on two threads), on family:room, for a few seconds each. The action
 is the first allowed one in the mask (numpy argmax: no per-step Python choice), so the
 figure is the environment's and the binding's, not an agent's.
 
@@ -27,8 +27,8 @@ def single(seconds):
     return n / (time.perf_counter() - t)
 
 
-def vector(num, seconds):
-    env = escape_gym.EscapeVectorEnv(num_envs=num, scenes="family:room", seed=1)
+def vector(num, seconds, threads=1):
+    env = escape_gym.EscapeVectorEnv(num_envs=num, scenes="family:room", seed=1, threads=threads)
     obs, info = env.reset(seed=1)
     n, end = 0, time.perf_counter() + seconds
     t = time.perf_counter()
@@ -46,6 +46,7 @@ def main():
     print(f"| EscapeEnv (one robot) | {single(a.seconds):,.0f} |")
     for num in (8, 32):
         print(f"| EscapeVectorEnv({num}) | {vector(num, a.seconds):,.0f} |")
+    print(f"| EscapeVectorEnv(32, threads=2) | {vector(32, a.seconds, 2):,.0f} |")
 
 
 if __name__ == "__main__":

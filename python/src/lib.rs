@@ -408,27 +408,52 @@ impl Sim {
     }
 }
 
+/// Steps `cores` with `actions` (a finished episode is reset instead: reward 0), returning
+/// each robot's observation and step.
+fn step_chunk(cores: &mut [Core], actions: &[i64]) -> PyResult<Vec<(Vec<f32>, StepOut)>> {
+    let mut out = Vec::with_capacity(cores.len());
+    for (c, &a) in cores.iter_mut().zip(actions) {
+        let s = if c.done {
+            c.reset(None, None)?;
+            StepOut { reward: 0.0, terminated: false, truncated: false, outcome: None, substeps: 0 }
+        } else {
+            c.step(a)?
+        };
+        let mut o = Vec::new();
+        c.obs(&mut o);
+        out.push((o, s));
+    }
+    Ok(out)
+}
+
 /// `n` robots stepped together (the GIL released while they step), each with its own scene
 /// RNG seeded from (seed, its index). An episode that ends is reset on the next `step`
 /// (Gymnasium's next-step autoreset): that step's action is ignored, its reward is 0.
 #[pyclass(module = "escape_gym._escape", unsendable)]
 struct VecSim {
     cores: Vec<Core>,
+    /// Threads a step uses (the robots split between them).
+    threads: usize,
 }
 
 #[pymethods]
 impl VecSim {
+    /// `threads`: how many threads a step uses (1, the default: the calling one; 0: one per
+    /// core). Each step spawns them (scoped), which pays off only when a step is long: many
+    /// robots per call.
     #[new]
-    #[pyo3(signature = (n, scenes, seed=0, overrides=Vec::new()))]
-    fn new(n: usize, scenes: &str, seed: u64, overrides: Vec<String>) -> PyResult<Self> {
+    #[pyo3(signature = (n, scenes, seed=0, overrides=Vec::new(), threads=1))]
+    fn new(n: usize, scenes: &str, seed: u64, overrides: Vec<String>, threads: usize) -> PyResult<Self> {
         if n == 0 {
             return Err(value_err("n: at least one environment"));
         }
+        let threads =
+            if threads == 0 { std::thread::available_parallelism().map_or(1, |t| t.get()) } else { threads };
         let config = config_of(overrides)?;
         let cores = (0..n)
             .map(|i| Core::new(scenes, mix(seed ^ (i as u64) << 32), Arc::clone(&config)))
             .collect::<PyResult<_>>()?;
-        Ok(Self { cores })
+        Ok(Self { cores, threads: threads.min(n) })
     }
 
     /// Resets every environment (with `seed`: environment i from seed + i); returns the
@@ -460,26 +485,42 @@ impl VecSim {
             )));
         }
         let cores = &mut self.cores;
+        let threads = self.threads;
         let result = py.detach(move || -> PyResult<_> {
+            // The robots are independent: chunks of them step on their own threads (the
+            // result does not depend on how they are split).
             let n = cores.len();
+            let chunk = n.div_ceil(threads.clamp(1, n));
+            let parts: Vec<PyResult<Vec<(Vec<f32>, StepOut)>>> = if chunk >= n {
+                vec![step_chunk(cores, &actions)]
+            } else {
+                std::thread::scope(|scope| {
+                    let handles: Vec<_> = cores
+                        .chunks_mut(chunk)
+                        .zip(actions.chunks(chunk))
+                        .map(|(cs, acts)| scope.spawn(move || step_chunk(cs, acts)))
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| {
+                            h.join().unwrap_or_else(|_| {
+                                Err(PyRuntimeError::new_err("a simulator thread panicked"))
+                            })
+                        })
+                        .collect()
+                })
+            };
             let (mut obs, mut rew) = (Vec::new(), Vec::with_capacity(n));
             let (mut term, mut trunc, mut outc) =
                 (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
-            for (c, &a) in cores.iter_mut().zip(&actions) {
-                if c.done {
-                    c.reset(None, None)?;
-                    rew.push(0.0);
-                    term.push(false);
-                    trunc.push(false);
-                    outc.push(None);
-                } else {
-                    let s = c.step(a)?;
+            for part in parts {
+                for (o, s) in part? {
+                    obs.extend_from_slice(&o);
                     rew.push(s.reward);
                     term.push(s.terminated);
                     trunc.push(s.truncated);
                     outc.push(s.outcome);
                 }
-                c.obs(&mut obs);
             }
             Ok((obs, rew, term, trunc, outc))
         })?;
