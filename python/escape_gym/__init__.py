@@ -48,12 +48,10 @@ def _spaces(beams: int, actions: int):
 
 
 def _obs(raw: bytes, n: int | None = None) -> np.ndarray:
+    # A copy (frombuffer's view of the bytes is read-only). The simulator clamps every range
+    # to [range_min, range_max], so the lidar part is within [0, 1] as the space says.
     a = np.frombuffer(raw, dtype="<f4").astype(np.float32)
-    if n is not None:
-        a = a.reshape(n, -1)
-    # The sensor model keeps ranges within [0, range_max]; clip the last ulp so that the
-    # observation is always inside the declared space.
-    return a
+    return a if n is None else a.reshape(n, -1)
 
 
 class EscapeEnv(gym.Env):
