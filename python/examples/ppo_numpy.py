@@ -106,7 +106,9 @@ def train(args):
     steps, it = 0, 0
     ended, successes = 0, 0
     prev_done = np.zeros(N)
-    while time.time() - t0 < args.seconds:
+    # A step budget makes a run repeat exactly (same seed, same steps, same numbers); a wall
+    # time budget depends on the machine.
+    while (steps < args.steps) if args.steps else (time.time() - t0 < args.seconds):
         it += 1
         buf_f, buf_m, buf_a, buf_lp, buf_v, buf_r, buf_d = [], [], [], [], [], [], []
         for _ in range(T):
@@ -205,6 +207,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--family", default="room", help="training family; evaluated on suite:FAMILY")
     ap.add_argument("--seconds", type=float, default=240.0, help="training wall time")
+    ap.add_argument("--steps", type=int, default=0, help="training env steps instead of --seconds (repeatable runs)")
     ap.add_argument("--envs", type=int, default=16)
     ap.add_argument("--rollout", type=int, default=64)
     ap.add_argument("--epochs", type=int, default=4)
@@ -219,7 +222,8 @@ def main():
     ap.add_argument("--check", action="store_true", help="exit 1 unless the trained policy's success beats random's")
     args = ap.parse_args()
 
-    print(f"PPO (NumPy) on family:{args.family}, {args.envs} envs, {args.seconds:.0f} s")
+    budget = f"{args.steps:,} steps" if args.steps else f"{args.seconds:.0f} s"
+    print(f"PPO (NumPy) on family:{args.family}, {args.envs} envs, {budget}")
     actor, steps = train(args)
 
     def trained(obs, mask, rng):
