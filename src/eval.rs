@@ -98,13 +98,21 @@ pub struct EvalArgs {
     /// safe sub-step (the simulator's robot, what training sees); `hold` is a real base —
     /// each command held for the whole interval, nothing enforcing the mask, a collision
     /// ends the episode — with the masked methods' commands as `escape serve` answers them
-    /// (safe to hold: docs/SERVING.md).
+    /// (safe to hold: docs/SERVING.md); `accel` is such a base that also ramps to each
+    /// command at its acceleration limits (--base-accel) from the velocity it has, as a real
+    /// one does; `hold-raw` holds full-speed commands (what serve answered before).
     #[arg(long, value_enum, default_value_t = escape_eval::run::BaseArg::Masked)]
     pub base: escape_eval::run::BaseArg,
-    /// With --base hold: seconds into each interval at which its command takes effect (the
-    /// previous command runs until then), and the latency the commands are made safe for.
+    /// With --base hold / accel: seconds into each interval at which its command takes
+    /// effect (the previous command runs until then), and the latency the commands are made
+    /// safe for (`escape serve --hold-latency`).
     #[arg(long, default_value_t = 0.0)]
     pub latency: f32,
+    /// With --base accel: the base's limits as `LINEAR,ANGULAR` (m/s², rad/s², the same
+    /// speeding up and slowing down), e.g. TurtleBot3's `2.5,3.2`. Default: `[robot]
+    /// max_accel` / `max_decel`, the limits the mask assumes.
+    #[arg(long)]
+    pub base_accel: Option<String>,
 }
 
 /// How `escape eval` runs trained policies.
@@ -174,7 +182,12 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             config.actions.dt
         );
     }
-    let base = args.base.base(args.latency);
+    let limits = escape_eval::run::accel_limits(args.base_accel.as_deref(), &config.robot)
+        .map_err(anyhow::Error::msg)?;
+    if args.base_accel.is_some() && args.base != escape_eval::run::BaseArg::Accel {
+        bail!("--base-accel is the accel base's: add --base accel");
+    }
+    let base = args.base.base(args.latency, limits);
     let specs = Specs::new(&sim_config)?.with_base(base);
     if base != escape_eval::run::Base::Masked {
         eprintln!("base: {base} (commands held for the interval, nothing enforcing the mask)");

@@ -104,9 +104,17 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     )
     .unwrap();
     let local = escape_policy::inference::Policy::from_actor(&actor, policy_config, shape);
-    // The local policy's greedy decision on the simulator's own observation of `env`.
+    // What serve computes for a robot at rest that sends no previous command (the client
+    // sends none): the safe commands swept through the default latency.
+    let safe = |env: &escape_sim::Env| {
+        let motion =
+            escape_sim::Motion { latency: escape_serve::DEFAULT_HOLD_LATENCY, ..escape_sim::Motion::rest() };
+        escape_sim::SafeCommands::of(&spec, env.mask_ranges(), &motion)
+    };
+    // The local policy's greedy decision on the simulator's own observation of `env`, with
+    // the mask serve sweeps for a held base.
     let local_decision = |env: &escape_sim::Env| {
-        let mask: Vec<f32> = env.mask().fractions().collect();
+        let mask: Vec<f32> = safe(env).mask.fractions().collect();
         let lidar: Vec<f32> = env.scan().ranges.iter().map(|r| r / spec.config.lidar.range_max).collect();
         let target = escape_sim::observation::encode_target(&env.pose(), &env.target(), 5.0);
         local.act::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, None).unwrap()
@@ -115,13 +123,14 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
     let mut steps_checked = 0;
     for s in test_scenarios(Category::Simple, 3) {
         client::drive(&mut c, &spec, &s, false, |env, req, resp| {
-            let mask: Vec<f32> = env.mask().fractions().collect();
-            assert_eq!(resp.mask, mask, "served mask = simulator mask at step {}", req.seq);
+            let safe = safe(env);
+            let mask: Vec<f32> = safe.mask.fractions().collect();
+            assert_eq!(resp.mask, mask, "served mask = the sweep's at step {}", req.seq);
             let d = local_decision(env);
             assert_eq!(resp.action as usize, d.action, "step {}", req.seq);
             assert_eq!(resp.weights_version, version);
-            let a = spec.actions.get(d.action).unwrap();
-            assert_eq!((resp.angular_z, resp.linear_x), (a.w, a.v));
+            let (a, f) = safe.command(d.action);
+            assert_eq!((resp.angular_z, resp.linear_x, resp.safe_fraction), (a.w, a.v, f));
             steps_checked += 1;
         })
         .await

@@ -34,25 +34,12 @@ pub trait Method: Send {
     /// methods) or runs it for the whole interval (the map-based baselines, which do not
     /// see the lidar mask and answer for their own collisions).
     fn enforce_mask(&self) -> bool;
-    /// The velocity command a real base gets for `action` (`--base hold`), `previous`
-    /// running until it takes effect `latency` seconds into the interval: for the masked
-    /// methods the command `escape serve --hold-latency` answers — the action slowed along
-    /// its arc to end at its last safe sub-step when held for the interval plus `latency`,
-    /// its safe fraction from the scan with the room `previous` covers in `latency` more
-    /// margin ([`escape_sim::ActionSet::hold_command`], [`escape_sim::ActionSet::latency_margin`]);
-    /// for the others the action itself.
-    fn command(
-        &mut self,
-        env: &Env,
-        action: usize,
-        previous: escape_sim::Action,
-        latency: f32,
-    ) -> escape_sim::Action {
-        let spec = env.spec();
-        if !self.enforce_mask() {
-            return spec.actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
-        }
-        spec.hold_command(env.scan(), env.mask(), action, previous, latency).0
+    /// The velocity command a real base gets for `action` (`--base hold` / `accel`), given
+    /// the safe commands of the robot's state ([`escape_sim::SafeCommands`], what `escape
+    /// serve` answers from): for the masked methods the action's safe command; the others
+    /// are never given one and drive the action itself.
+    fn command(&mut self, _env: &Env, action: usize, safe: &escape_sim::SafeCommands) -> escape_sim::Action {
+        safe.command(action).0
     }
     /// The planned path, for logs and pictures.
     fn planned_path(&self) -> Option<&Path> {

@@ -95,6 +95,11 @@ pub enum Base {
     /// As `Hold`, but each command is the chosen action at full speed — what `escape serve`
     /// answered before its commands were made safe to hold: the "before" of docs/SERVING.md.
     HoldRaw { latency: f32 },
+    /// As `Hold`, on a base that ramps to each command at `limits` from its actual
+    /// velocity, which carries over between intervals ([`escape_sim::Env::step_accel`]);
+    /// the masked methods see the mask swept for it from that velocity
+    /// ([`escape_sim::SafeCommands`]), as `escape serve` computes it from odometry's twist.
+    Accel { latency: f32, limits: escape_sim::base::Limits },
 }
 
 impl std::fmt::Display for Base {
@@ -106,6 +111,15 @@ impl std::fmt::Display for Base {
             Base::HoldRaw { latency } => {
                 write!(f, "hold-raw (full-speed commands, latency {:.0} ms)", latency * 1e3)
             }
+            Base::Accel { latency, limits: l } => write!(
+                f,
+                "accel (up {:.2} m/s² {:.2} rad/s², down {:.2} m/s² {:.2} rad/s²; latency {:.0} ms)",
+                l.accel_v,
+                l.accel_w,
+                l.decel_v,
+                l.decel_w,
+                latency * 1e3
+            ),
         }
     }
 }
@@ -116,15 +130,38 @@ pub enum BaseArg {
     Masked,
     Hold,
     HoldRaw,
+    Accel,
 }
 
 impl BaseArg {
-    pub fn base(self, latency: f32) -> Base {
+    /// The base; `limits` are the accel base's (unused by the others).
+    pub fn base(self, latency: f32, limits: escape_sim::base::Limits) -> Base {
         match self {
             BaseArg::Masked => Base::Masked,
             BaseArg::Hold => Base::Hold { latency },
             BaseArg::HoldRaw => Base::HoldRaw { latency },
+            BaseArg::Accel => Base::Accel { latency, limits },
         }
+    }
+}
+
+/// `--base-accel V,W` of `escape eval` and `escape ros2 sim`: the accel base's limits,
+/// m/s² and rad/s², the same up and down (TurtleBot3's Nav2 values are `2.5,3.2`). None:
+/// `[robot] max_accel` / `max_decel`, the limits the mask assumes.
+pub fn accel_limits(
+    arg: Option<&str>,
+    robot: &escape_sim::config::RobotConfig,
+) -> Result<escape_sim::base::Limits, String> {
+    let Some(text) = arg else { return Ok(escape_sim::base::Limits::from_config(robot)) };
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let parsed: Vec<f32> = parts.iter().filter_map(|p| p.parse::<f32>().ok()).collect();
+    match parsed[..] {
+        [v, w] if parts.len() == 2 && v.is_finite() && w.is_finite() && v > 0.0 && w > 0.0 => {
+            Ok(escape_sim::base::Limits { accel_v: v, accel_w: w, decel_v: v, decel_w: w })
+        }
+        _ => Err(format!(
+            "--base-accel {text:?}: expected two numbers > 0, linear (m/s²) and angular (rad/s²), e.g. 2.5,3.2"
+        )),
     }
 }
 
@@ -203,23 +240,53 @@ pub fn run_episode(
         return (result, tr);
     }
     let mut last = env.pose();
-    let mut prev = escape_sim::Action { w: 0.0, v: 0.0 };
+    let zero = escape_sim::Action { w: 0.0, v: 0.0 };
+    let mut prev = zero;
+    let dynamic = env.spec().config.mask.dynamic;
     loop {
+        // A held base's masked method sees, and is held to, the safe commands of its state.
+        let latency = match specs.base {
+            Base::Hold { latency } | Base::Accel { latency, .. } => Some(latency),
+            Base::Masked | Base::HoldRaw { .. } => None,
+        };
+        let safe = latency.filter(|_| method.enforce_mask()).map(|latency| {
+            let motion = escape_sim::Motion { velocity: env.velocity(), previous: prev, latency };
+            escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion)
+        });
+        if let Some(s) = safe.as_ref().filter(|_| dynamic) {
+            // Nothing may move a robot at rest: the dead end (moving, the zero command
+            // brakes along a stop every earlier command was checked with).
+            if s.mask.all_invalid() && env.velocity() == zero && prev == zero {
+                result.outcome = Some(Outcome::Stuck);
+                break;
+            }
+            obs.mask = s.mask.fractions().collect();
+        }
         let action = method.act(&env, &obs);
         let stepped = match specs.base {
             Base::Masked => env.step(action),
-            Base::Hold { .. } | Base::HoldRaw { .. } if action >= env.spec().actions.len() => {
+            _ if action >= env.spec().actions.len() => {
                 Err(escape_sim::SimError::InvalidAction { index: action, count: env.spec().actions.len() })
             }
-            Base::Hold { latency } | Base::HoldRaw { latency } => {
-                let cmd = match specs.base {
-                    Base::HoldRaw { .. } if !env.mask().all_invalid() => {
-                        env.spec().actions.get(action).unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 })
-                    }
-                    Base::HoldRaw { .. } => escape_sim::Action { w: 0.0, v: 0.0 },
-                    _ => method.command(&env, action, prev, latency),
+            Base::HoldRaw { latency } => {
+                let cmd = if env.mask().all_invalid() {
+                    zero
+                } else {
+                    env.spec().actions.get(action).unwrap_or(zero)
                 };
                 let r = env.step_command(cmd, prev, latency);
+                prev = cmd;
+                r
+            }
+            Base::Hold { latency } | Base::Accel { latency, .. } => {
+                let cmd = match &safe {
+                    Some(s) => method.command(&env, action, s),
+                    None => env.spec().actions.get(action).unwrap_or(zero),
+                };
+                let r = match specs.base {
+                    Base::Accel { limits, .. } => env.step_accel(cmd, prev, latency, &limits),
+                    _ => env.step_command(cmd, prev, latency),
+                };
                 prev = cmd;
                 r
             }

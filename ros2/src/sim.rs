@@ -44,13 +44,19 @@ pub struct SimArgs {
     /// Twist is for and stops it at its last safe sub-step, as training does; `hold`
     /// behaves like a real base — each Twist held for the whole interval (after the
     /// previous one for --latency), nothing enforcing the mask, a collision ends the
-    /// episode. Run the node with the same --hold-latency.
+    /// episode; `accel` is such a base that also ramps to each Twist at its acceleration
+    /// limits (--base-accel) and reports the velocity it has in odometry's twist. Run the
+    /// node with the same --hold-latency.
     #[arg(long, value_enum, default_value_t = BaseArg::Masked)]
     pub base: BaseArg,
-    /// With --base hold: seconds into each interval at which its Twist takes effect (the
-    /// previous Twist runs until then): control latency.
+    /// With --base hold / accel: seconds into each interval at which its Twist takes effect
+    /// (the previous Twist runs until then): control latency.
     #[arg(long, default_value_t = 0.0)]
     pub latency: f32,
+    /// With --base accel: the base's limits as `LINEAR,ANGULAR` (m/s², rad/s²), e.g.
+    /// TurtleBot3's `2.5,3.2`. Default: `[robot] max_accel` / `max_decel`.
+    #[arg(long)]
+    pub base_accel: Option<String>,
     /// Publish scans of this many beams over the turn (another lidar, e.g. 360 or 720; the
     /// node resamples them to the policy's beams as it would a real one's), with the
     /// config's noise and dropout. Default: the simulator's own beams (`lidar.beams`).
@@ -145,7 +151,12 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     {
         bail!("--scan-beams {n}: must be from 1 to {}", escape_sim::laserscan::MAX_BEAMS);
     }
-    let base = args.base.base(args.latency);
+    let limits = escape_eval::run::accel_limits(args.base_accel.as_deref(), &config.robot)
+        .map_err(anyhow::Error::msg)?;
+    if args.base_accel.is_some() && args.base != BaseArg::Accel {
+        bail!("--base-accel is the accel base's: add --base accel");
+    }
+    let base = args.base.base(args.latency, limits);
     let specs = Specs::new(&sim_config)?.with_base(base);
     eprintln!("escape ros2 sim: base {base}");
     if let Some(dir) = &args.mcap {
@@ -426,7 +437,7 @@ impl BusRobot<'_> {
             let stamp = msgs::Time::from_secs(self.clock);
             self.clock += self.dt;
             self.odom_pub
-                .publish(odom_msg(&env.pose(), stamp, bus))
+                .publish(odom_msg(&env.pose(), env.velocity(), stamp, bus))
                 .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
             let scan = self.scan_msg(env, stamp);
             let sent = Instant::now();
@@ -502,8 +513,8 @@ impl Method for BusRobot<'_> {
         true
     }
 
-    /// `--base hold`: the Twist exactly as the node published it.
-    fn command(&mut self, _: &Env, _: usize, _: escape_sim::Action, _: f32) -> escape_sim::Action {
+    /// `--base hold` / `accel`: the Twist exactly as the node published it.
+    fn command(&mut self, _: &Env, _: usize, _: &escape_sim::SafeCommands) -> escape_sim::Action {
         self.last
     }
 }
@@ -515,13 +526,22 @@ fn pose_msg(p: &escape_sim::Pose) -> msgs::Pose {
     }
 }
 
-/// The robot's pose in the odometry frame (the world's frame here: odometry without drift).
-fn odom_msg(p: &escape_sim::Pose, stamp: msgs::Time, bus: &BusArgs) -> Odometry {
+/// The robot's pose in the odometry frame (the world's frame here: odometry without drift)
+/// and its velocity in its own frame (the base's actual one: the ramp's on `--base accel`).
+fn odom_msg(
+    p: &escape_sim::Pose,
+    velocity: escape_sim::Action,
+    stamp: msgs::Time,
+    bus: &BusArgs,
+) -> Odometry {
+    let mut twist = msgs::TwistWithCovariance::default();
+    twist.twist.linear.x = velocity.v as f64;
+    twist.twist.angular.z = velocity.w as f64;
     Odometry {
         header: msgs::Header { stamp, frame_id: bus.odom_frame.clone() },
         child_frame_id: bus.base_frame.clone(),
         pose: msgs::PoseWithCovariance { pose: pose_msg(p), ..Default::default() },
-        ..Default::default()
+        twist,
     }
 }
 

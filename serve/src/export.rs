@@ -80,6 +80,27 @@ impl Server {
             kv("substeps", self.spec.mask_table.substeps().to_string()),
             kv("mask_margin_m", sim.mask.margin.to_string()),
             kv("mask_unknown_m", unknown.to_string()),
+            kv("mask_median", sim.mask.median.to_string()),
+            kv("mask_noise_k", sim.mask.noise_k.to_string()),
+            kv("lidar_noise", {
+                let n = sim.lidar.noise();
+                format!(
+                    "{{\"profile\":\"{}\",\"sigma\":{},\"sigma_near\":{},\"near_range\":{},\"sigma_rel\":{}}}",
+                    sim.lidar.profile.as_str(),
+                    n.sigma,
+                    n.sigma_near,
+                    n.near_range,
+                    n.sigma_rel
+                )
+            }),
+            kv(
+                "mask_dynamic",
+                format!(
+                    "{}: mask.onnx is the ideal base's table (each speed reached at once); escape serve \
+                     sweeps the base's ramp and stop when this is true (docs/SERVING.md)",
+                    sim.mask.dynamic
+                ),
+            ),
             kv("sampling_temperature", self.temperature.to_string()),
             kv(
                 "preprocessing",
@@ -96,7 +117,7 @@ impl Server {
     /// Metres the mask assumes for a beam with no reading near it (`escape serve` reads
     /// unseen sectors as an obstacle just outside the robot's turning circle).
     pub fn unknown_range(&self) -> f32 {
-        self.spec.footprint.circumscribed_radius() + self.spec.config.mask.margin + 0.005
+        escape_sim::sensing::unknown_range(&self.spec.config)
     }
 
     /// The policy and the mask as ONNX models (their bytes).

@@ -88,15 +88,19 @@ pub struct ServeArgs {
 /// What keeps a served command safe on a real base (docs/SERVING.md, "Safe to hold"): the
 /// latency it must tolerate and when a scan is too broken to drive on. Shared by
 /// `escape serve` and `escape ros2`.
+/// `--hold-latency`'s default, seconds.
+pub const DEFAULT_HOLD_LATENCY: f32 = 0.1;
+
 #[derive(clap::Args, Debug, Clone, Copy, PartialEq)]
 pub struct SafetyArgs {
-    /// Seconds a base may run a command beyond its control interval, or start it late
-    /// (control latency, network jitter). The command is slowed so that, held for
-    /// duration_s plus this, it still ends at the last safe sub-step, and its safe fraction
-    /// comes from the scan with latency x (|v| + |w| x circumscribed radius) of the command
-    /// still running (ActRequest.previous_*) more margin. 0: commands run within their
-    /// interval.
-    #[arg(long, default_value_t = 0.0)]
+    /// Seconds from a scan until its command takes effect on the base (scan age, control
+    /// latency, network jitter); the previous command (ActRequest.previous_*) runs
+    /// meanwhile. With `[mask] dynamic` (the default) every command is checked by sweeping
+    /// the footprint through this latency, the ramp to the command at `[robot] max_accel`
+    /// and the stop after it at `max_decel`; with it off, the command is slowed to end at
+    /// its last safe sub-step when held for duration_s plus this. The default, 0.1 s,
+    /// covers a 10 Hz lidar's scan age; 0 assumes none.
+    #[arg(long, default_value_t = DEFAULT_HOLD_LATENCY)]
     pub hold_latency: f32,
     /// A scan with fewer valid readings than this fraction is blind (REP 117: NaN and
     /// values outside [range_min, range_max] are invalid): the command is zero.
@@ -110,7 +114,11 @@ pub struct SafetyArgs {
 impl Default for SafetyArgs {
     fn default() -> Self {
         let rule = escape_sim::laserscan::BlindRule::default();
-        Self { hold_latency: 0.0, min_valid_fraction: rule.min_valid_fraction, min_beams: rule.min_readings }
+        Self {
+            hold_latency: DEFAULT_HOLD_LATENCY,
+            min_valid_fraction: rule.min_valid_fraction,
+            min_beams: rule.min_readings,
+        }
     }
 }
 
@@ -349,6 +357,16 @@ impl Server {
             .map_err(|e| bad(e.field, e.why))
     }
 
+    /// The mask's ranges from a reading: through `[mask] median` and `noise_k` for the
+    /// configured lidar profile ([`escape_sim::sensing::MaskFilter`]), as the simulator's.
+    pub fn mask_ranges(&self, mut ranges: Vec<f32>) -> escape_sim::lidar::Scan {
+        let filter = escape_sim::sensing::MaskFilter::of(&self.spec.config);
+        if !filter.is_identity() {
+            filter.apply(&mut ranges, &mut Vec::new());
+        }
+        escape_sim::lidar::Scan { ranges }
+    }
+
     pub fn act(&self, req: &ActRequest) -> Result<ActResponse, Status> {
         self.requests.fetch_add(1, Ordering::Relaxed);
         let start = std::time::Instant::now();
@@ -383,15 +401,31 @@ impl Server {
             Ok(r) => r,
             Err(blind) => return Ok(blind),
         };
-        let ranges = escape_sim::lidar::Scan { ranges: reading.mask };
-        let mask = self.spec.mask_table.mask(&ranges);
+        let ranges = self.mask_ranges(reading.mask);
+        // Safe to hold: every action's command is swept from what the base is doing — the
+        // previous command through the latency, its measured velocity ramping to the new
+        // one at the configured limits, and the stop after it (docs/SERVING.md).
+        let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
+        let velocity = match (req.measured_linear_x, req.measured_angular_z) {
+            (Some(v), Some(w)) if v.is_finite() && w.is_finite() => escape_sim::Action { w, v },
+            (None, None) => previous,
+            (v, w) => {
+                return Err(bad(
+                    "measured_linear_x / measured_angular_z",
+                    format!("{v:?} / {w:?}: give both, finite, or neither"),
+                ));
+            }
+        };
+        let motion = escape_sim::Motion { velocity, previous, latency: self.safety.hold_latency };
+        let safe = escape_sim::SafeCommands::of(&self.spec, &ranges, &motion);
+        let mask = &safe.mask;
         // The robot is the origin of its own frame, the target is given in it.
         let escape_sim::Observation { lidar, target, mask: mask_f } = escape_sim::Observation::assemble(
             reading.network,
             &Pose::new(0.0, 0.0, 0.0),
             &Pose::new(t.x, t.y, t.theta),
             self.spec.config.observation.distance_scale,
-            &mask,
+            mask,
         );
         let sample = match ActMode::try_from(req.mode) {
             Ok(ActMode::Greedy) => false,
@@ -428,12 +462,7 @@ impl Server {
         self.spec.actions.get(d.action).ok_or_else(|| {
             Status::internal(format!("the policy chose action {} of {}", d.action, self.shape.actions))
         })?;
-        // Safe to hold: the chosen action slowed along its arc to end at its last safe
-        // sub-step when the base holds it for the interval (plus the latency, the running
-        // command covering its reach meanwhile).
-        let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
-        let (cmd, fraction) =
-            self.spec.hold_command(&ranges, &mask, d.action, previous, self.safety.hold_latency);
+        let (cmd, fraction) = safe.command(d.action);
         Ok(ActResponse {
             action: d.action as u32,
             angular_z: cmd.w,
@@ -483,7 +512,12 @@ impl Server {
     /// past its safe sub-step nor past the heading. Used by `escape ros2` to meet a goal's
     /// yaw once the policy has reached its position. Blind scans get the blind answer, a
     /// masked rotation a zero command with `all_masked`.
-    pub fn turn_in_place(&self, scan: &LaserScan, yaw_error: f32) -> Result<ActResponse, Status> {
+    pub fn turn_in_place(
+        &self,
+        scan: &LaserScan,
+        yaw_error: f32,
+        motion: escape_sim::Motion,
+    ) -> Result<ActResponse, Status> {
         if !(yaw_error.is_finite() && yaw_error.abs() <= MAX_ANGLE) {
             return Err(bad("yaw_error", format!("{yaw_error} must be finite and within +-{MAX_ANGLE} rad")));
         }
@@ -492,8 +526,9 @@ impl Server {
             Ok(r) => r,
             Err(blind) => return Ok(blind),
         };
-        let mask = self.spec.mask_table.mask(&escape_sim::lidar::Scan { ranges: reading.mask });
-        let mask_f: Vec<f32> = mask.fractions().collect();
+        let motion = escape_sim::Motion { latency: self.safety.hold_latency, ..motion };
+        let safe = escape_sim::SafeCommands::of(&self.spec, &self.mask_ranges(reading.mask), &motion);
+        let mask_f: Vec<f32> = safe.mask.fractions().collect();
         let index = if yaw_error >= 0.0 { 0 } else { 1 };
         let a =
             self.spec.actions.get(index).ok_or_else(|| Status::internal("no rotation in the action set"))?;
@@ -501,7 +536,13 @@ impl Server {
         let allowed = mask_f.get(index).copied().unwrap_or(0.0);
         let needed = (yaw_error.abs() / (a.w.abs() * dt).max(1e-6)).min(1.0);
         let fraction = allowed.min(needed);
-        let cmd = self.spec.actions.hold_command(a, fraction, self.safety.hold_latency);
+        // Swept (the default): the rotation scaled by the fraction was checked as it is;
+        // the ideal table's command is slowed for the latency.
+        let cmd = if self.spec.config.mask.dynamic {
+            escape_sim::Action { w: a.w * fraction, v: 0.0 }
+        } else {
+            self.spec.actions.hold_command(a, fraction, self.safety.hold_latency)
+        };
         let mut probabilities = vec![0.0; self.shape.actions];
         probabilities[index] = 1.0;
         Ok(ActResponse {

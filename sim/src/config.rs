@@ -53,11 +53,85 @@ pub struct RobotConfig {
     pub v_max: f32,
     /// Largest angular speed, rad/s.
     pub w_max: f32,
+    /// The base's acceleration while speeding up, in Nav2 velocity_smoother's form
+    /// `[x, y, theta]` (m/s², m/s², rad/s²; y is ignored on a differential drive). The safe
+    /// commands of a held base (`[mask] dynamic`) are swept along this ramp and along an
+    /// unlimited one, so they hold for any base that accelerates at least this hard.
+    pub max_accel: [f32; 3],
+    /// The base's deceleration, Nav2's form: negative, `[x, y, theta]`. Every held command
+    /// is checked with the stop after it at this rate, so it holds for a base that brakes
+    /// at least this hard. The defaults (1.0 m/s², 2.0 rad/s²) are gentler than
+    /// TurtleBot3's (2.5, 3.2): set your base's.
+    pub max_decel: [f32; 3],
 }
 
 impl Default for RobotConfig {
     fn default() -> Self {
-        Self { length: 0.35, width: 0.35, v_max: 0.3, w_max: 1.0 }
+        Self {
+            length: 0.35,
+            width: 0.35,
+            v_max: 0.3,
+            w_max: 1.0,
+            max_accel: [1.0, 0.0, 2.0],
+            max_decel: [-1.0, 0.0, -2.0],
+        }
+    }
+}
+
+/// A named lidar: its range noise, dropouts and how it reports a beam without a reading
+/// (docs/SENSORS.md gives the datasheet figures each models).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LidarProfile {
+    /// The fields of `[lidar]` as written (with their defaults: no noise, no dropouts).
+    #[default]
+    Custom,
+    /// No noise, no dropouts, whatever the fields say is refused.
+    Ideal,
+    /// LDS-02-like (TurtleBot3's lidar): ±10 mm below 0.3 m and ±3 % beyond as 2σ, 1 % of
+    /// beams without a reading, reported as 0.
+    Lds02,
+    /// Hokuyo-URG-04LX-like: ±30 mm to 1 m and ±3 % beyond as 2σ, 0.5 % of beams without a
+    /// reading, reported as NaN.
+    Hokuyo,
+}
+
+impl LidarProfile {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Custom => "custom",
+            Self::Ideal => "ideal",
+            Self::Lds02 => "lds02",
+            Self::Hokuyo => "hokuyo",
+        }
+    }
+}
+
+/// How a beam without a reading (a dropout) is reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InvalidReport {
+    /// As `range_max`: no return, free space (the simulator's convention before profiles;
+    /// unsafe on a real robot, where a dropout may be an obstacle).
+    #[default]
+    Max,
+    /// As 0 (below range_min: invalid under REP 117), as LDS-0x drivers do.
+    Zero,
+    /// As NaN (REP 117's "no information").
+    Nan,
+    /// As +inf (REP 117's "no return").
+    Inf,
+}
+
+impl InvalidReport {
+    /// The value written for a beam without a reading.
+    pub fn value(self, range_max: f32) -> f32 {
+        match self {
+            Self::Max => range_max,
+            Self::Zero => 0.0,
+            Self::Nan => f32::NAN,
+            Self::Inf => f32::INFINITY,
+        }
     }
 }
 
@@ -71,15 +145,92 @@ pub struct LidarConfig {
     pub range_min: f32,
     /// Longest range; a beam with no return reads this, metres.
     pub range_max: f32,
-    /// Standard deviation of Gaussian range noise, metres (0 = off).
+    /// A named sensor model that sets the noise, dropout and invalid fields below (which
+    /// must then be left at their defaults); `custom` reads them.
+    pub profile: LidarProfile,
+    /// Standard deviation of Gaussian range noise, metres, at every range (0 = off).
     pub noise_sigma: f32,
-    /// Probability that a beam reads no return (range_max).
+    /// Range-dependent noise: σ(r) = noise_sigma + (sigma_near if r < near_range, else
+    /// sigma_rel · r), metres.
+    pub sigma_near: f32,
+    pub near_range: f32,
+    pub sigma_rel: f32,
+    /// Probability that a beam has no reading.
     pub dropout: f32,
+    /// How a beam without a reading is reported (`max`, `zero`, `nan`, `inf`).
+    pub invalid: InvalidReport,
 }
 
 impl Default for LidarConfig {
     fn default() -> Self {
-        Self { beams: 500, range_min: 0.05, range_max: 8.0, noise_sigma: 0.0, dropout: 0.0 }
+        Self {
+            beams: 500,
+            range_min: 0.05,
+            range_max: 8.0,
+            profile: LidarProfile::Custom,
+            noise_sigma: 0.0,
+            sigma_near: 0.0,
+            near_range: 0.3,
+            sigma_rel: 0.0,
+            dropout: 0.0,
+            invalid: InvalidReport::Max,
+        }
+    }
+}
+
+/// The noise of a lidar, resolved from its profile: σ(r), dropouts and their report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseModel {
+    pub sigma: f32,
+    pub sigma_near: f32,
+    pub near_range: f32,
+    pub sigma_rel: f32,
+    pub dropout: f32,
+    pub invalid: InvalidReport,
+}
+
+impl NoiseModel {
+    /// The standard deviation of a reading at range `r`, metres.
+    #[inline]
+    pub fn sigma_at(&self, r: f32) -> f32 {
+        self.sigma + if r < self.near_range { self.sigma_near } else { self.sigma_rel * r }
+    }
+
+    /// Whether any reading is noisy.
+    pub fn is_noisy(&self) -> bool {
+        self.sigma > 0.0 || self.sigma_near > 0.0 || self.sigma_rel > 0.0
+    }
+
+    /// Whether a scan can carry readings the mask must not take at face value.
+    pub fn has_invalid(&self) -> bool {
+        self.dropout > 0.0 && self.invalid != InvalidReport::Max
+    }
+}
+
+impl LidarConfig {
+    /// The noise this lidar has: its profile's, or the fields' for `custom`.
+    pub fn noise(&self) -> NoiseModel {
+        let preset = |sigma_near, near_range, sigma_rel, dropout, invalid| NoiseModel {
+            sigma: 0.0,
+            sigma_near,
+            near_range,
+            sigma_rel,
+            dropout,
+            invalid,
+        };
+        match self.profile {
+            LidarProfile::Custom => NoiseModel {
+                sigma: self.noise_sigma,
+                sigma_near: self.sigma_near,
+                near_range: self.near_range,
+                sigma_rel: self.sigma_rel,
+                dropout: self.dropout,
+                invalid: self.invalid,
+            },
+            LidarProfile::Ideal => preset(0.0, 0.3, 0.0, 0.0, InvalidReport::Max),
+            LidarProfile::Lds02 => preset(0.005, 0.3, 0.015, 0.01, InvalidReport::Zero),
+            LidarProfile::Hokuyo => preset(0.015, 1.0, 0.015, 0.005, InvalidReport::Nan),
+        }
     }
 }
 
@@ -114,11 +265,25 @@ pub struct MaskConfig {
     /// Whether executing an action stops at its last safe sub-step (the masked methods) or
     /// runs the whole interval whatever the mask says (SAC, SAC-HY).
     pub enforce: bool,
+    /// How a command held by a real base (`escape serve`, `escape ros2`, `escape eval
+    /// --base hold|accel`) is made safe. true: each action's safe fraction is found by
+    /// sweeping the footprint along what the base does from its current velocity — the
+    /// previous command through the latency, the new one ramped at `[robot] max_accel`
+    /// (and unlimited), then a stop at `max_decel` — against the scan's points
+    /// (`escape_sim::safety`). false: the ideal base of the precomputed table (the robot
+    /// reaches each speed at once and stops dead), as before 2026-12-23.
+    pub dynamic: bool,
+    /// Beams in the running median the mask reads the scan through (odd, 1..=15; 1 = off):
+    /// one noisy beam no longer masks every action (`escape_sim::sensing`).
+    pub median: usize,
+    /// Each beam is shortened by this many standard deviations of the lidar's noise at its
+    /// range (`[lidar] profile`) before the mask: the margin for a reading that is long.
+    pub noise_k: f32,
 }
 
 impl Default for MaskConfig {
     fn default() -> Self {
-        Self { margin: 0.01, enforce: true }
+        Self { margin: 0.01, enforce: true, dynamic: true, median: 1, noise_k: 2.0 }
     }
 }
 
@@ -389,6 +554,18 @@ impl SimConfig {
         positive("robot.width", r.width)?;
         positive("robot.v_max", r.v_max)?;
         positive("robot.w_max", r.w_max)?;
+        for (i, axis) in [(0, "x"), (2, "theta")] {
+            positive(&format!("robot.max_accel[{i}] ({axis})"), r.max_accel[i])?;
+            let d = r.max_decel[i];
+            if !(d.is_finite() && d < 0.0) {
+                return Err(err(
+                    &format!("robot.max_decel[{i}] ({axis})"),
+                    format!("must be a finite number < 0, as Nav2 writes decelerations (got {d})"),
+                ));
+            }
+        }
+        finite("robot.max_accel[1] (y)", r.max_accel[1])?;
+        finite("robot.max_decel[1] (y)", r.max_decel[1])?;
 
         let l = &self.lidar;
         if l.beams == 0 || l.beams > MAX_BEAMS {
@@ -403,8 +580,38 @@ impl SimConfig {
             ));
         }
         non_negative("lidar.noise_sigma", l.noise_sigma)?;
+        non_negative("lidar.sigma_near", l.sigma_near)?;
+        non_negative("lidar.near_range", l.near_range)?;
+        non_negative("lidar.sigma_rel", l.sigma_rel)?;
+        if l.sigma_rel > 0.5 {
+            return Err(err(
+                "lidar.sigma_rel",
+                format!("must be at most 0.5, a fraction of the range (got {})", l.sigma_rel),
+            ));
+        }
         if !(l.dropout >= 0.0 && l.dropout < 1.0) {
             return Err(err("lidar.dropout", format!("must be in [0, 1) (got {})", l.dropout)));
+        }
+        if l.profile != LidarProfile::Custom {
+            let d = LidarConfig::default();
+            for (field, set) in [
+                ("noise_sigma", l.noise_sigma != d.noise_sigma),
+                ("sigma_near", l.sigma_near != d.sigma_near),
+                ("near_range", l.near_range != d.near_range),
+                ("sigma_rel", l.sigma_rel != d.sigma_rel),
+                ("dropout", l.dropout != d.dropout),
+                ("invalid", l.invalid != d.invalid),
+            ] {
+                if set {
+                    return Err(err(
+                        &format!("lidar.{field}"),
+                        format!(
+                            "is set by lidar.profile = \"{}\"; leave it out, or use profile = \"custom\" to set every noise field yourself",
+                            l.profile.as_str()
+                        ),
+                    ));
+                }
+            }
         }
 
         let a = &self.actions;
@@ -434,6 +641,11 @@ impl SimConfig {
         }
 
         non_negative("mask.margin", self.mask.margin)?;
+        let m = self.mask.median;
+        if m == 0 || m > 15 || m.is_multiple_of(2) {
+            return Err(err("mask.median", format!("must be odd, from 1 (off) to 15 beams (got {m})")));
+        }
+        non_negative("mask.noise_k", self.mask.noise_k)?;
 
         let o = &self.observation;
         positive("observation.distance_scale", o.distance_scale)?;

@@ -112,9 +112,16 @@ pub struct Env {
     target: Pose,
     steps: u32,
     tracker: RewardTracker,
+    /// The scan as the lidar reports it (noise, dropouts in the profile's convention).
     scan: Scan,
+    /// What the network and the mask take from it ([`crate::sensing`]).
+    perceived: crate::sensing::Perceived,
+    scratch: Vec<f32>,
     mask: ActionMask,
     ended: Option<Outcome>,
+    /// The base's actual velocity (odometry's twist): the command on the ideal bases, the
+    /// ramp's on `step_accel`'s.
+    velocity: Action,
 }
 
 impl Env {
@@ -129,8 +136,11 @@ impl Env {
             steps: 0,
             tracker: RewardTracker::new(0.0, 0.0),
             scan: Scan::default(),
+            perceived: crate::sensing::Perceived::default(),
+            scratch: Vec::new(),
             mask: ActionMask::default(),
             ended: None,
+            velocity: Action { w: 0.0, v: 0.0 },
         }
     }
 
@@ -154,6 +164,7 @@ impl Env {
         self.target = target;
         self.steps = 0;
         self.ended = None;
+        self.velocity = Action { w: 0.0, v: 0.0 };
         let d = start.position().distance(target.position());
         self.tracker = RewardTracker::new(d, self.spec.footprint.iou(&start, &target));
         self.sense();
@@ -178,6 +189,7 @@ impl Env {
             let from = self.pose;
             poses.extend((1..=allowed).map(|k| spec.actions.substep_pose(&from, action, k)));
         }
+        self.velocity = if poses.is_empty() { Action { w: 0.0, v: 0.0 } } else { action };
         // Stuck is the masked robot's dead end: no action may move it. Without the mask the
         // robot can always drive (and answers for its collisions), so it is never stuck.
         Ok(self.drive(&world, &poses, enforce))
@@ -218,8 +230,47 @@ impl Env {
                 }
             })
             .collect();
-        let stuck_counts = self.spec.config.mask.enforce;
+        // With `[mask] dynamic` the caller judges stuck from the safe commands
+        // ([`crate::safety`]), not from the ideal base's table.
+        let stuck_counts = self.spec.config.mask.enforce && !self.spec.config.mask.dynamic;
+        self.velocity = cmd;
         Ok(self.drive(&world, &poses, stuck_counts))
+    }
+
+    /// Drives a velocity command on a base that ramps to it (`--base accel`): as
+    /// [`Self::step_command`] — `prev` for `latency` seconds, then `cmd` — but each axis
+    /// moves towards its command at `limits` ([`crate::base`]) from the base's current
+    /// [`Self::velocity`], which carries over to the next step. Collision is checked at
+    /// every integration step (25 ms), twice as often as the mask's sweep checks; nothing
+    /// enforces the mask. Stuck is the caller's to judge, as with `[mask] dynamic`.
+    pub fn step_accel(
+        &mut self,
+        cmd: Action,
+        prev: Action,
+        latency: f32,
+        limits: &crate::base::Limits,
+    ) -> Result<Step, SimError> {
+        if let Some(o) = self.ended {
+            return Err(SimError::EpisodeOver(o));
+        }
+        let world = self.world.clone().ok_or(SimError::NotReset)?;
+        if !(cmd.w.is_finite() && cmd.v.is_finite() && prev.w.is_finite() && prev.v.is_finite()) {
+            return Err(SimError::NonFiniteCommand { w: cmd.w, v: cmd.v });
+        }
+        let dt = self.spec.actions.dt();
+        let latency = latency.clamp(0.0, dt);
+        let mut state = crate::base::BaseState { pose: self.pose, velocity: self.velocity };
+        let mut poses = Vec::with_capacity(32);
+        state.drive(limits, prev, latency, &mut |s| poses.push(s.pose));
+        state.drive(limits, cmd, dt - latency, &mut |s| poses.push(s.pose));
+        self.velocity = state.velocity;
+        let stuck_counts = self.spec.config.mask.enforce && !self.spec.config.mask.dynamic;
+        Ok(self.drive(&world, &poses, stuck_counts))
+    }
+
+    /// The base's actual velocity now (what odometry's twist reports).
+    pub fn velocity(&self) -> Action {
+        self.velocity
     }
 
     /// Moves through `poses` (the interval's sub-step poses) until the first that collides,
@@ -272,13 +323,13 @@ impl Env {
             return;
         };
         self.spec.lidar.scan(world, &self.pose, &mut self.rng, &mut self.scan);
-        self.spec.mask_table.evaluate(&self.scan, &mut self.mask);
+        crate::sensing::perceive(&self.spec.config, &self.scan, &mut self.perceived, &mut self.scratch);
+        self.spec.mask_table.evaluate(&self.perceived.mask, &mut self.mask);
     }
 
     /// The current observation (with fresh target noise if configured).
     pub fn observation(&mut self) -> Observation {
         let cfg = &self.spec.config;
-        let max = cfg.lidar.range_max;
         let mut target = self.target;
         let o = &cfg.observation;
         // (The config's validation keeps the sigmas finite and >= 0, so `Normal::new` holds.)
@@ -294,7 +345,7 @@ impl Env {
             target.theta += n.sample(&mut self.rng);
         }
         Observation::assemble(
-            self.scan.ranges.iter().map(|r| r / max).collect(),
+            self.perceived.network.clone(),
             &self.pose,
             &target,
             o.distance_scale,
@@ -310,9 +361,16 @@ impl Env {
         self.target
     }
 
-    /// The current scan, metres.
+    /// The current scan as the lidar reports it, metres (a dropout in the profile's
+    /// convention: range_max, 0, NaN or +inf).
     pub fn scan(&self) -> &Scan {
         &self.scan
+    }
+
+    /// The ranges the mask reads, metres: the scan read conservatively and filtered
+    /// ([`crate::sensing`]); the scan itself for an ideal lidar.
+    pub fn mask_ranges(&self) -> &Scan {
+        &self.perceived.mask
     }
 
     pub fn mask(&self) -> &ActionMask {

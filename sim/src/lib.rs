@@ -24,6 +24,7 @@
 //! Frames follow ROS REP 103: x forward, y left, angles counter-clockwise, SI units.
 
 pub mod actions;
+pub mod base;
 pub mod clutter;
 pub mod config;
 pub mod episode;
@@ -38,7 +39,9 @@ pub mod parallel;
 pub mod planning;
 pub mod reward;
 pub mod robot;
+pub mod safety;
 pub mod scenario;
+pub mod sensing;
 pub mod world;
 
 pub use actions::{Action, ActionSet};
@@ -50,4 +53,5 @@ pub use mask::{ActionMask, MaskTable};
 pub use observation::Observation;
 pub use reward::{Outcome, RewardParts};
 pub use robot::{Footprint, arc};
+pub use safety::{Motion, SafeCommands};
 pub use world::{Obstacle, ObstacleError, World};

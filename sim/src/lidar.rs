@@ -11,7 +11,7 @@ use crate::geometry::{Pose, cross, fast_angle};
 use crate::world::World;
 use glam::Vec2;
 use rand::Rng;
-use rand_distr::{Distribution, Normal};
+use rand_distr::Distribution;
 use std::f32::consts::TAU;
 
 /// One lidar reading: a range per beam, metres, in `[range_min, range_max]`.
@@ -171,18 +171,21 @@ impl Lidar {
     /// The scan with the configured noise and dropout drawn from `rng`.
     pub fn scan<R: Rng + ?Sized>(&self, world: &World, pose: &Pose, rng: &mut R, out: &mut Scan) {
         self.scan_exact(world, pose, out);
-        let (sigma, dropout) = (self.config.noise_sigma, self.config.dropout);
-        if sigma <= 0.0 && dropout <= 0.0 {
+        let noise = self.config.noise();
+        let dropout = noise.dropout;
+        if !noise.is_noisy() && dropout <= 0.0 {
             return;
         }
         let (min, max) = (self.config.range_min, self.config.range_max);
-        // None only for a NaN sigma, which the config's validation refuses.
-        let normal = Normal::new(0.0f32, sigma.max(0.0)).ok();
+        let invalid = noise.invalid.value(max);
+        let noisy = noise.is_noisy();
         for r in out.ranges.iter_mut() {
             if dropout > 0.0 && rng.random::<f32>() < dropout {
-                *r = max;
-            } else if let Some(n) = normal.as_ref().filter(|_| sigma > 0.0 && *r < max) {
-                *r = (*r + n.sample(rng)).clamp(min, max);
+                *r = invalid;
+            } else if noisy && *r < max {
+                // sigma * N(0, 1) is what Normal::new(0, sigma) draws, bit for bit.
+                let z: f32 = rand_distr::StandardNormal.sample(rng);
+                *r = (*r + noise.sigma_at(*r) * z).clamp(min, max);
             }
         }
     }

@@ -20,6 +20,9 @@ pub struct Controller {
     pub(super) sim_time: bool,
     pub(super) scan: Option<Received<LaserScan>>,
     pub(super) odom: Option<Received<(Pose2, String)>>,
+    /// The latest odometry's twist (linear x, angular z), when finite: the base's actual
+    /// velocity, which the safe commands are swept from (`ActRequest.measured_*`).
+    pub(super) odom_twist: Option<(f32, f32)>,
     pub(super) goal: Option<Pose2>,
     pub(super) goal_stamp: Option<f64>,
     pub(super) reached: bool,
@@ -51,6 +54,7 @@ impl Controller {
             sim_time: args.use_sim_time,
             scan: None,
             odom: None,
+            odom_twist: None,
             goal: None,
             goal_stamp: None,
             reached: false,
@@ -59,6 +63,15 @@ impl Controller {
             seq: 0,
             counters: Arc::default(),
         }
+    }
+
+    /// What the base is doing, for the safe commands: odometry's twist (else the last
+    /// command) and the last command, which runs through the latency.
+    fn motion(&self) -> escape_sim::Motion {
+        let previous =
+            escape_sim::Action { w: self.last_cmd.angular.z as f32, v: self.last_cmd.linear.x as f32 };
+        let velocity = self.odom_twist.map_or(previous, |(v, w)| escape_sim::Action { w, v });
+        escape_sim::Motion { velocity, previous, latency: 0.0 }
     }
 
     /// The control interval, seconds (`actions.dt`).
@@ -79,6 +92,9 @@ impl Controller {
             return Err(format!("odometry pose {:?} is not finite or not a rotation", odom.pose.pose));
         };
         let stamp = odom.header.stamp.secs();
+        let t = odom.twist.twist;
+        self.odom_twist = (t.linear.x.is_finite() && t.angular.z.is_finite())
+            .then_some((t.linear.x as f32, t.angular.z as f32));
         self.odom = Some(Received { msg: (pose, odom.header.frame_id), stamp, at });
         Ok(())
     }
@@ -254,7 +270,9 @@ impl Controller {
                     let mut st =
                         self.status("aligning", format!("yaw error {:.3} rad (tolerance {tol})", target.yaw));
                     st.target = Some(target);
-                    return match self.server.turn_in_place(&proto_scan(&scan.msg), target.yaw as f32) {
+                    let motion = self.motion();
+                    return match self.server.turn_in_place(&proto_scan(&scan.msg), target.yaw as f32, motion)
+                    {
                         Err(e) => {
                             st.state = "refused";
                             st.detail = e.message().to_string();
@@ -310,6 +328,8 @@ impl Controller {
             mode: pb::ActMode::Default as i32,
             previous_linear_x: self.last_cmd.linear.x as f32,
             previous_angular_z: self.last_cmd.angular.z as f32,
+            measured_linear_x: self.odom_twist.map(|t| t.0),
+            measured_angular_z: self.odom_twist.map(|t| t.1),
         };
         let mut st = self.status("acting", String::new());
         st.target = Some(target);

@@ -1,0 +1,180 @@
+//! From what a lidar reports to what the policy and the mask see: one path for the
+//! simulator's own scans and for real ones (`escape serve`, the ROS 2 node).
+//!
+//! 1. **Reading.** Readings without information (a dropout reported as 0, NaN, ... per
+//!    REP 117) go through [`crate::laserscan::read`], as a real scan does: the network sees
+//!    no return, the mask the nearer of the neighbouring readings (or the `unknown` bound).
+//!    A scan with only valid readings (the simulator's noise-free or Gaussian ones) skips it.
+//! 2. **Noise filter for the mask** ([`MaskFilter`], `[mask] median` and `noise_k`): a
+//!    running median over `median` neighbouring beams, then each beam shortened by
+//!    `noise_k · σ(r)` of the lidar's profile ([`crate::config::NoiseModel`]). One beam that
+//!    reads a few millimetres short no longer masks every action in a tight spot; one that
+//!    reads long is covered by the k·σ margin. With no noise and `median = 1` the mask sees
+//!    the readings as they are.
+
+use crate::config::{NoiseModel, SimConfig};
+use crate::laserscan::{LaserScan, Reading, ScanError};
+use crate::lidar::Scan;
+
+/// The noise filter the mask reads through.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MaskFilter {
+    /// Beams in the running median (odd; 1 = off).
+    pub median: usize,
+    /// Each beam is shortened by this many of its σ(r).
+    pub noise_k: f32,
+    pub noise: NoiseModel,
+}
+
+impl MaskFilter {
+    pub fn of(config: &SimConfig) -> Self {
+        Self { median: config.mask.median, noise_k: config.mask.noise_k, noise: config.lidar.noise() }
+    }
+
+    /// Whether the filter leaves every reading as it is.
+    pub fn is_identity(&self) -> bool {
+        self.median <= 1 && !(self.noise_k > 0.0 && self.noise.is_noisy())
+    }
+
+    /// Filters `ranges` (metres, a full turn, beam 0 ahead) in place; `scratch` is reused.
+    pub fn apply(&self, ranges: &mut [f32], scratch: &mut Vec<f32>) {
+        let n = ranges.len();
+        if self.median > 1 && n >= self.median {
+            let h = self.median / 2;
+            scratch.clear();
+            scratch.extend_from_slice(ranges);
+            let mut window = [0.0f32; 15];
+            let w = (2 * h + 1).min(window.len());
+            let h = w / 2;
+            for (j, r) in ranges.iter_mut().enumerate() {
+                for (i, slot) in window[..w].iter_mut().enumerate() {
+                    *slot = scratch[(j + n + i - h) % n];
+                }
+                window[..w].sort_unstable_by(f32::total_cmp);
+                *r = window[h];
+            }
+        }
+        if self.noise_k > 0.0 && self.noise.is_noisy() {
+            for r in ranges.iter_mut() {
+                *r = (*r - self.noise_k * self.noise.sigma_at(*r)).max(0.0);
+            }
+        }
+    }
+}
+
+/// The range the mask assumes where nothing is known (outside the field of view, a long
+/// run of invalid readings): the circumscribed radius plus the margin and 5 mm, so that the
+/// robot may turn in place and drive where it sees, never sweep into where it does not.
+pub fn unknown_range(config: &SimConfig) -> f32 {
+    let r = &config.robot;
+    0.5 * r.length.hypot(r.width) + config.mask.margin + 0.005
+}
+
+/// What the policy and the mask take from one scan of the simulator's own lidar.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Perceived {
+    /// Ranges / range_max, in [0, 1]: the network's lidar input.
+    pub network: Vec<f32>,
+    /// Metres, for the mask: read conservatively and filtered.
+    pub mask: Scan,
+}
+
+/// Reads `raw` (the simulator's lidar: `config.lidar.beams` beams over a turn) into `out`.
+pub fn perceive(config: &SimConfig, raw: &Scan, out: &mut Perceived, scratch: &mut Vec<f32>) {
+    let max = config.lidar.range_max;
+    let noise = config.lidar.noise();
+    let n = raw.ranges.len();
+    let read = noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());
+    if read {
+        let scan = LaserScan {
+            angle_min: 0.0,
+            angle_max: 0.0,
+            angle_increment: std::f32::consts::TAU / n.max(1) as f32,
+            range_min: config.lidar.range_min,
+            range_max: max,
+            ranges: &raw.ranges,
+        };
+        // The simulator's own geometry is always readable; a failure leaves the mask
+        // blind-safe (everything at 0) rather than free.
+        match crate::laserscan::read(&scan, n, max, unknown_range(config)) {
+            Ok(Reading { network, mask, .. }) => {
+                out.network = network;
+                out.mask.ranges = mask;
+            }
+            Err(ScanError { .. }) => {
+                out.network = vec![0.0; n];
+                out.mask.ranges = vec![0.0; n];
+            }
+        }
+    } else {
+        out.network.clear();
+        out.network.extend(raw.ranges.iter().map(|r| r / max));
+        out.mask.ranges.clear();
+        out.mask.ranges.extend_from_slice(&raw.ranges);
+    }
+    MaskFilter::of(config).apply(&mut out.mask.ranges, scratch);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{InvalidReport, LidarProfile};
+
+    #[test]
+    fn a_median_removes_one_short_beam_and_keeps_a_three_beam_obstacle() {
+        let mut c = SimConfig::default();
+        c.mask.median = 3;
+        let f = MaskFilter::of(&c);
+        let mut r = vec![1.0f32; 20];
+        r[5] = 0.2; // one beam short: noise
+        r[10] = 0.3;
+        r[11] = 0.3;
+        r[12] = 0.3; // a leg three beams wide
+        let mut scratch = Vec::new();
+        f.apply(&mut r, &mut scratch);
+        assert_eq!(r[5], 1.0);
+        assert_eq!(r[11], 0.3);
+        assert!(r[10] == 0.3 && r[12] == 0.3, "{r:?}");
+    }
+
+    #[test]
+    fn the_noise_margin_follows_the_profile() {
+        let mut c = SimConfig::default();
+        c.lidar.profile = LidarProfile::Lds02;
+        c.mask.noise_k = 2.0;
+        let f = MaskFilter::of(&c);
+        let mut r = vec![0.2f32, 1.0];
+        f.apply(&mut r, &mut Vec::new());
+        assert!((r[0] - (0.2 - 0.01)).abs() < 1e-6, "{r:?}");
+        assert!((r[1] - (1.0 - 0.03)).abs() < 1e-6, "{r:?}");
+        // The ideal lidar leaves the readings alone.
+        c.lidar.profile = LidarProfile::Ideal;
+        assert!(MaskFilter::of(&c).is_identity());
+    }
+
+    #[test]
+    fn dropouts_reported_as_zero_are_read_as_a_real_scan_is_never_as_an_obstacle_at_the_lidar() {
+        let mut c = SimConfig::default();
+        c.lidar.dropout = 0.01;
+        c.lidar.invalid = InvalidReport::Zero;
+        let mut raw = Scan { ranges: vec![0.5f32; 500] };
+        raw.ranges[100] = 0.0;
+        raw.ranges[200..208].iter_mut().for_each(|r| *r = 0.0);
+        raw.ranges[300..320].iter_mut().for_each(|r| *r = 0.0);
+        let mut out = Perceived::default();
+        perceive(&c, &raw, &mut out, &mut Vec::new());
+        // One missing beam: its neighbour's reading, for the network and the mask.
+        assert_eq!((out.network[100], out.mask.ranges[100]), (0.5 / 8.0, 0.5));
+        // A run of eight: no return for the network in its middle; the mask bridges it
+        // with the nearer side (laserscan::read's rule), never reads 0 or range_max.
+        assert_eq!(out.network[204], 1.0);
+        assert_eq!(out.mask.ranges[204], 0.5);
+        // A run of twenty is unseen: just outside the turning circle.
+        assert_eq!(out.mask.ranges[310], unknown_range(&c));
+        // The same scan with dropouts at range_max (the old convention) is free space.
+        c.lidar.invalid = InvalidReport::Max;
+        raw.ranges.iter_mut().filter(|r| **r == 0.0).for_each(|r| *r = 8.0);
+        perceive(&c, &raw, &mut out, &mut Vec::new());
+        assert_eq!(out.mask.ranges[310], 8.0);
+    }
+}
