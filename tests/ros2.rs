@@ -96,11 +96,13 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
     let d = domain(0);
     let log = dir.path().join("node.log");
     let metrics = free_port();
-    let node = node(d, &log, &["--use-sim-time", "--metrics", &metrics.to_string()]);
+    // No latency on either side: the answer then depends on the scan and the target only,
+    // not on the command the node holds (its `previous`, which this comparison cannot send).
+    let node = node(d, &log, &["--use-sim-time", "--hold-latency", "0", "--metrics", &metrics.to_string()]);
     let port = free_port();
     let _serve = Proc(
         Command::new(env!("CARGO_BIN_EXE_escape"))
-            .args(["serve", "--mode", "greedy", "--listen", &port.to_string()])
+            .args(["serve", "--mode", "greedy", "--hold-latency", "0", "--listen", &port.to_string()])
             .env_remove("ESCAPE_CONFIG")
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -248,6 +250,11 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
 /// `escape ros2 sim ARGS` against a node on a fresh domain, then `escape eval` of the
 /// shipped checkpoint greedy on the same episodes (`EVAL_ARGS`); both JSON reports and the
 /// sim's stdout. `dir` keeps the node's log and the files.
+/// The node's flags for the simulator's own robot (`--base masked`, what eval's default
+/// base is): the ideal base's mask (each speed reached at once, no latency), so that the
+/// node answers what the masked simulator's policy decides.
+const IDEAL_BASE: &[&str] = &["--set", "mask.dynamic=false", "--hold-latency", "0"];
+
 fn sim_and_eval(
     dir: &std::path::Path,
     offset: u16,
@@ -306,9 +313,10 @@ fn escape_ros2_sim_escapes_as_escape_eval_does_on_the_same_episodes() {
     }
     let dir = tempfile::tempdir().unwrap();
     let mcap = dir.path().join("mcap");
-    let (sim, eval, stdout) = sim_and_eval(
+    let (sim, eval, stdout) = sim_and_eval_with(
         dir.path(),
         100,
+        IDEAL_BASE,
         &["--per-category", "3", "--mcap", mcap.to_str().unwrap()],
         &["--per-category", "3"],
     );
@@ -347,7 +355,7 @@ fn twist_stamped_commands_drive_the_same_episodes() {
     let (sim, eval, _) = sim_and_eval_with(
         dir.path(),
         102,
-        &["--cmd-vel-stamped"],
+        &[IDEAL_BASE, &["--cmd-vel-stamped"]].concat(),
         &["--per-category", "2", "--cmd-vel-stamped"],
         &["--per-category", "2"],
     );
@@ -373,8 +381,8 @@ fn through_the_bus_a_base_that_holds_each_twist_never_collides() {
     let (sim, eval, _) = sim_and_eval(
         dir.path(),
         101,
-        &["--per-category", "4", "--base", "hold"],
-        &["--per-category", "4", "--base", "hold"],
+        &["--per-category", "4", "--base", "hold", "--latency", "0.1"],
+        &["--per-category", "4", "--base", "hold", "--latency", "0.1"],
     );
     let sim_results = sim["results"].as_array().unwrap();
     let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
@@ -386,6 +394,31 @@ fn through_the_bus_a_base_that_holds_each_twist_never_collides() {
         assert_eq!((&a["outcome"], &a["steps"]), (&b["outcome"], &b["steps"]), "episode {}", a["episode"]);
     }
     assert!(sim["report"]["spl"].as_f64().is_some(), "SPL is reported: {}", sim["report"]);
+}
+
+/// A base that ramps at TurtleBot3's limits (2.5 m/s², 3.2 rad/s²) with 100 ms of latency,
+/// behind the bus, driven by `escape ros2` with its defaults (which assume a gentler base,
+/// 1.0 / 2.0, and 0.1 s): no collision, and the same episodes as `escape eval --base accel`
+/// — the node sweeps its commands from odometry's twist as eval does from the base's
+/// velocity.
+#[test]
+fn through_the_bus_a_base_that_ramps_never_collides_and_agrees_with_eval() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let base = ["--per-category", "4", "--base", "accel", "--base-accel", "2.5,3.2", "--latency", "0.1"];
+    let (sim, eval, stdout) = sim_and_eval(dir.path(), 111, &base, &base);
+    assert!(stdout.contains("escape ros2 sim"), "{stdout}");
+    let sim_results = sim["results"].as_array().unwrap();
+    let eval_results = eval["results"].as_object().unwrap().values().next().unwrap().as_array().unwrap();
+    assert_eq!(sim_results.len(), 20);
+    assert_eq!(sim["not_answered"], 0);
+    assert_eq!(sim["report"]["collision"], 0.0, "{}", sim["report"]);
+    for (a, b) in sim_results.iter().zip(eval_results) {
+        assert_eq!((&a["outcome"], &a["steps"]), (&b["outcome"], &b["steps"]), "episode {}", a["episode"]);
+    }
+    assert!(sim["report"]["total"].as_f64().unwrap() > 0.5, "{}", sim["report"]);
 }
 
 #[test]

@@ -254,9 +254,12 @@ pub fn run_episode(
             escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion)
         });
         if let Some(s) = safe.as_ref().filter(|_| dynamic) {
-            // Nothing may move a robot at rest: the dead end (moving, the zero command
-            // brakes along a stop every earlier command was checked with).
-            if s.mask.all_invalid() && env.velocity() == zero && prev == zero {
+            // Nothing may move a robot at rest, even on the mean of the scans it took standing
+            // still: the dead end. Moving, the zero command brakes along a stop every earlier
+            // command was checked with; still, with fewer scans fused, it looks again.
+            let fused_enough = env.fused_scans() >= env.spec().config.mask.fuse
+                || !escape_sim::sensing::Fusion::applies(&env.spec().config);
+            if s.mask.all_invalid() && env.velocity() == zero && prev == zero && fused_enough {
                 result.outcome = Some(Outcome::Stuck);
                 break;
             }

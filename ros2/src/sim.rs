@@ -570,7 +570,7 @@ impl BusRobot<'_> {
             angle_increment: inc,
             time_increment: 0.0,
             scan_time: env.spec().actions.dt(),
-            range_min: 0.0,
+            range_min: lidar.range_min,
             range_max: max,
             ranges: ranges.iter().map(|&r| if r >= max { f32::INFINITY } else { r }).collect(),
             intensities: Vec::new(),

@@ -357,6 +357,11 @@ impl Server {
             .map_err(|e| bad(e.field, e.why))
     }
 
+    /// The simulator's spec this server answers for (its config: robot, lidar, mask).
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
     /// The mask's ranges from a reading: through `[mask] median` and `noise_k` for the
     /// configured lidar profile ([`escape_sim::sensing::MaskFilter`]), as the simulator's.
     pub fn mask_ranges(&self, mut ranges: Vec<f32>) -> escape_sim::lidar::Scan {

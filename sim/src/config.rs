@@ -273,17 +273,23 @@ pub struct MaskConfig {
     /// (`escape_sim::safety`). false: the ideal base of the precomputed table (the robot
     /// reaches each speed at once and stops dead), as before 2026-12-23.
     pub dynamic: bool,
-    /// Beams in the running median the mask reads the scan through (odd, 1..=15; 1 = off):
-    /// one noisy beam no longer masks every action (`escape_sim::sensing`).
+    /// Beams in the running median the mask reads a noisy lidar's scans through (odd,
+    /// 1..=15; 1 = off): one noisy beam no longer masks every action
+    /// (`escape_sim::sensing`). A noise-free lidar's scans are read as they are.
     pub median: usize,
     /// Each beam is shortened by this many standard deviations of the lidar's noise at its
-    /// range (`[lidar] profile`) before the mask: the margin for a reading that is long.
+    /// range (`[lidar] profile`; divided by √n for n fused scans) before the mask: the
+    /// margin for a reading that is long.
     pub noise_k: f32,
+    /// While the robot stands still, the mask reads the mean of its last `fuse` scans (a
+    /// noisy lidar only; 1 = off), and a held base's episode ends as stuck only when
+    /// everything is masked with that many fused (`escape_sim::sensing::Fusion`).
+    pub fuse: usize,
 }
 
 impl Default for MaskConfig {
     fn default() -> Self {
-        Self { margin: 0.01, enforce: true, dynamic: true, median: 1, noise_k: 2.0 }
+        Self { margin: 0.01, enforce: true, dynamic: true, median: 3, noise_k: 1.0, fuse: 8 }
     }
 }
 
@@ -646,6 +652,12 @@ impl SimConfig {
             return Err(err("mask.median", format!("must be odd, from 1 (off) to 15 beams (got {m})")));
         }
         non_negative("mask.noise_k", self.mask.noise_k)?;
+        if self.mask.fuse == 0 || self.mask.fuse > 64 {
+            return Err(err(
+                "mask.fuse",
+                format!("must be from 1 (off) to 64 scans (got {})", self.mask.fuse),
+            ));
+        }
 
         let o = &self.observation;
         positive("observation.distance_scale", o.distance_scale)?;

@@ -117,6 +117,11 @@ pub struct Env {
     /// What the network and the mask take from it ([`crate::sensing`]).
     perceived: crate::sensing::Perceived,
     scratch: Vec<f32>,
+    /// The scans taken while standing still, averaged (`[mask] fuse`), and where the last
+    /// scan was taken.
+    fusion: crate::sensing::Fusion,
+    fused: Scan,
+    sensed_at: Option<Pose>,
     mask: ActionMask,
     ended: Option<Outcome>,
     /// The base's actual velocity (odometry's twist): the command on the ideal bases, the
@@ -138,6 +143,9 @@ impl Env {
             scan: Scan::default(),
             perceived: crate::sensing::Perceived::default(),
             scratch: Vec::new(),
+            fusion: crate::sensing::Fusion::default(),
+            fused: Scan::default(),
+            sensed_at: None,
             mask: ActionMask::default(),
             ended: None,
             velocity: Action { w: 0.0, v: 0.0 },
@@ -165,6 +173,7 @@ impl Env {
         self.steps = 0;
         self.ended = None;
         self.velocity = Action { w: 0.0, v: 0.0 };
+        self.sensed_at = None;
         let d = start.position().distance(target.position());
         self.tracker = RewardTracker::new(d, self.spec.footprint.iou(&start, &target));
         self.sense();
@@ -268,6 +277,11 @@ impl Env {
         Ok(self.drive(&world, &poses, stuck_counts))
     }
 
+    /// How many scans the mask's ranges average now (`[mask] fuse`; 1 while moving).
+    pub fn fused_scans(&self) -> usize {
+        if crate::sensing::Fusion::applies(&self.spec.config) { self.fusion.scans().max(1) } else { 1 }
+    }
+
     /// The base's actual velocity now (what odometry's twist reports).
     pub fn velocity(&self) -> Action {
         self.velocity
@@ -323,7 +337,25 @@ impl Env {
             return;
         };
         self.spec.lidar.scan(world, &self.pose, &mut self.rng, &mut self.scan);
-        crate::sensing::perceive(&self.spec.config, &self.scan, &mut self.perceived, &mut self.scratch);
+        let config = &self.spec.config;
+        let fused = if crate::sensing::Fusion::applies(config) {
+            let still = self.sensed_at == Some(self.pose) && self.velocity == Action { w: 0.0, v: 0.0 };
+            let l = &config.lidar;
+            self.fusion.add(
+                &self.scan.ranges,
+                l.range_min,
+                l.range_max,
+                still,
+                config.mask.fuse,
+                &mut self.fused.ranges,
+            );
+            self.fusion.scans()
+        } else {
+            1
+        };
+        self.sensed_at = Some(self.pose);
+        let raw = if fused > 1 { &self.fused } else { &self.scan };
+        crate::sensing::perceive(config, raw, fused, &mut self.perceived, &mut self.scratch);
         self.spec.mask_table.evaluate(&self.perceived.mask, &mut self.mask);
     }
 

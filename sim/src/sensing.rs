@@ -11,6 +11,11 @@
 //!    reads a few millimetres short no longer masks every action in a tight spot; one that
 //!    reads long is covered by the k·σ margin. With no noise and `median = 1` the mask sees
 //!    the readings as they are.
+//! 0. **Fusion while still** ([`Fusion`], `[mask] fuse`): before all that, while the robot
+//!    stands still the last `fuse` scans are averaged beam by beam (valid readings only), so
+//!    the noise falls as 1/√n — the robot that stopped because noise masked everything
+//!    looks again, and sees better, before it gives up. Only for a noisy lidar: a
+//!    noise-free one reads the same every time.
 
 use crate::config::{NoiseModel, SimConfig};
 use crate::laserscan::{LaserScan, Reading, ScanError};
@@ -31,13 +36,30 @@ impl MaskFilter {
         Self { median: config.mask.median, noise_k: config.mask.noise_k, noise: config.lidar.noise() }
     }
 
+    /// The filter for the mean of `scans` fused scans: the noise margin falls as 1/√n.
+    pub fn fused(mut self, scans: usize) -> Self {
+        if scans > 1 {
+            self.noise_k /= (scans as f32).sqrt();
+        }
+        self
+    }
+
+    /// Whether the lidar is noisy or drops beams: the filter applies only then (a
+    /// noise-free scan is read as it is, so the ideal lidar's mask is the table's).
+    fn noisy(&self) -> bool {
+        self.noise.is_noisy() || self.noise.dropout > 0.0
+    }
+
     /// Whether the filter leaves every reading as it is.
     pub fn is_identity(&self) -> bool {
-        self.median <= 1 && !(self.noise_k > 0.0 && self.noise.is_noisy())
+        !self.noisy() || (self.median <= 1 && !(self.noise_k > 0.0 && self.noise.is_noisy()))
     }
 
     /// Filters `ranges` (metres, a full turn, beam 0 ahead) in place; `scratch` is reused.
     pub fn apply(&self, ranges: &mut [f32], scratch: &mut Vec<f32>) {
+        if self.is_identity() {
+            return;
+        }
         let n = ranges.len();
         if self.median > 1 && n >= self.median {
             let h = self.median / 2;
@@ -62,6 +84,64 @@ impl MaskFilter {
     }
 }
 
+/// The last scans of a robot standing still, averaged (`[mask] fuse`).
+#[derive(Debug, Clone, Default)]
+pub struct Fusion {
+    history: std::collections::VecDeque<Vec<f32>>,
+}
+
+impl Fusion {
+    /// Whether `[mask] fuse` applies to this config: more than one scan, a noisy lidar.
+    pub fn applies(config: &SimConfig) -> bool {
+        let n = config.lidar.noise();
+        config.mask.fuse > 1 && (n.is_noisy() || n.dropout > 0.0)
+    }
+
+    pub fn reset(&mut self) {
+        self.history.clear();
+    }
+
+    /// Scans in the average now.
+    pub fn scans(&self) -> usize {
+        self.history.len()
+    }
+
+    /// Adds a scan (`still`: taken from where the last one was, the robot at rest; else
+    /// the average starts again) and writes the average of the last `limit` into `out`:
+    /// per beam, the mean of its valid readings (finite, within [range_min, range_max)),
+    /// or the newest reading as it is where none is valid. The same arithmetic in the same
+    /// order wherever it runs (the simulator, the ROS 2 node).
+    pub fn add(
+        &mut self,
+        ranges: &[f32],
+        range_min: f32,
+        range_max: f32,
+        still: bool,
+        limit: usize,
+        out: &mut Vec<f32>,
+    ) {
+        if !still || self.history.front().is_some_and(|h| h.len() != ranges.len()) {
+            self.history.clear();
+        }
+        while self.history.len() >= limit.max(1) {
+            self.history.pop_front();
+        }
+        self.history.push_back(ranges.to_vec());
+        out.clear();
+        out.extend(ranges.iter().enumerate().map(|(j, &newest)| {
+            let (mut sum, mut n) = (0.0f32, 0u32);
+            for h in &self.history {
+                let r = h[j];
+                if r.is_finite() && r >= range_min && r < range_max {
+                    sum += r;
+                    n += 1;
+                }
+            }
+            if n == 0 { newest } else { sum / n as f32 }
+        }));
+    }
+}
+
 /// The range the mask assumes where nothing is known (outside the field of view, a long
 /// run of invalid readings): the circumscribed radius plus the margin and 5 mm, so that the
 /// robot may turn in place and drive where it sees, never sweep into where it does not.
@@ -79,8 +159,9 @@ pub struct Perceived {
     pub mask: Scan,
 }
 
-/// Reads `raw` (the simulator's lidar: `config.lidar.beams` beams over a turn) into `out`.
-pub fn perceive(config: &SimConfig, raw: &Scan, out: &mut Perceived, scratch: &mut Vec<f32>) {
+/// Reads `raw` (the simulator's lidar: `config.lidar.beams` beams over a turn, or the
+/// average of `fused` of them) into `out`.
+pub fn perceive(config: &SimConfig, raw: &Scan, fused: usize, out: &mut Perceived, scratch: &mut Vec<f32>) {
     let max = config.lidar.range_max;
     let noise = config.lidar.noise();
     let n = raw.ranges.len();
@@ -112,7 +193,7 @@ pub fn perceive(config: &SimConfig, raw: &Scan, out: &mut Perceived, scratch: &m
         out.mask.ranges.clear();
         out.mask.ranges.extend_from_slice(&raw.ranges);
     }
-    MaskFilter::of(config).apply(&mut out.mask.ranges, scratch);
+    MaskFilter::of(config).fused(fused).apply(&mut out.mask.ranges, scratch);
 }
 
 #[cfg(test)]
@@ -124,6 +205,10 @@ mod tests {
     fn a_median_removes_one_short_beam_and_keeps_a_three_beam_obstacle() {
         let mut c = SimConfig::default();
         c.mask.median = 3;
+        // Noise-free: read as it is.
+        assert!(MaskFilter::of(&c).is_identity());
+        c.lidar.noise_sigma = 0.001;
+        c.mask.noise_k = 0.0;
         let f = MaskFilter::of(&c);
         let mut r = vec![1.0f32; 20];
         r[5] = 0.2; // one beam short: noise
@@ -135,6 +220,23 @@ mod tests {
         assert_eq!(r[5], 1.0);
         assert_eq!(r[11], 0.3);
         assert!(r[10] == 0.3 && r[12] == 0.3, "{r:?}");
+    }
+
+    #[test]
+    fn fusion_averages_valid_readings_while_still_and_starts_again_on_a_move() {
+        let mut f = Fusion::default();
+        let mut out = Vec::new();
+        f.add(&[1.0, 0.0, 8.0, 0.5], 0.05, 8.0, false, 3, &mut out);
+        assert_eq!(out, vec![1.0, 0.0, 8.0, 0.5]);
+        f.add(&[1.2, 0.4, 8.0, f32::NAN], 0.05, 8.0, true, 3, &mut out);
+        // Means of the valid ones; a beam never valid keeps the newest reading.
+        assert!((out[0] - 1.1).abs() < 1e-6 && out[1] == 0.4 && out[2] == 8.0 && out[3] == 0.5, "{out:?}");
+        f.add(&[1.4, 0.4, 8.0, 0.5], 0.05, 8.0, true, 3, &mut out);
+        f.add(&[1.6, 0.4, 8.0, 0.5], 0.05, 8.0, true, 3, &mut out);
+        assert_eq!(f.scans(), 3, "at most `limit`");
+        assert!((out[0] - 1.4).abs() < 1e-6, "the last three: {out:?}");
+        f.add(&[2.0, 0.4, 8.0, 0.5], 0.05, 8.0, false, 3, &mut out);
+        assert_eq!((f.scans(), out[0]), (1, 2.0), "a move starts again");
     }
 
     #[test]
@@ -162,7 +264,7 @@ mod tests {
         raw.ranges[200..208].iter_mut().for_each(|r| *r = 0.0);
         raw.ranges[300..320].iter_mut().for_each(|r| *r = 0.0);
         let mut out = Perceived::default();
-        perceive(&c, &raw, &mut out, &mut Vec::new());
+        perceive(&c, &raw, 1, &mut out, &mut Vec::new());
         // One missing beam: its neighbour's reading, for the network and the mask.
         assert_eq!((out.network[100], out.mask.ranges[100]), (0.5 / 8.0, 0.5));
         // A run of eight: no return for the network in its middle; the mask bridges it
@@ -174,7 +276,7 @@ mod tests {
         // The same scan with dropouts at range_max (the old convention) is free space.
         c.lidar.invalid = InvalidReport::Max;
         raw.ranges.iter_mut().filter(|r| **r == 0.0).for_each(|r| *r = 8.0);
-        perceive(&c, &raw, &mut out, &mut Vec::new());
+        perceive(&c, &raw, 1, &mut out, &mut Vec::new());
         assert_eq!(out.mask.ranges[310], 8.0);
     }
 }

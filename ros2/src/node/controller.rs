@@ -23,6 +23,10 @@ pub struct Controller {
     /// The latest odometry's twist (linear x, angular z), when finite: the base's actual
     /// velocity, which the safe commands are swept from (`ActRequest.measured_*`).
     pub(super) odom_twist: Option<(f32, f32)>,
+    /// The scans of a robot standing still, averaged for the mask (`[mask] fuse`, a noisy
+    /// lidar only), as the simulator does; and the odometry pose of the last decision.
+    pub(super) fusion: escape_sim::sensing::Fusion,
+    pub(super) decided_at: Option<Pose2>,
     pub(super) goal: Option<Pose2>,
     pub(super) goal_stamp: Option<f64>,
     pub(super) reached: bool,
@@ -55,6 +59,8 @@ impl Controller {
             scan: None,
             odom: None,
             odom_twist: None,
+            fusion: escape_sim::sensing::Fusion::default(),
+            decided_at: None,
             goal: None,
             goal_stamp: None,
             reached: false,
@@ -139,6 +145,15 @@ impl Controller {
             );
         };
         self.goal = Some(g);
+        // A new episode: the robot may be anywhere; the scans fused so far are not of it.
+        self.fusion.reset();
+        self.decided_at = None;
+        if self.sim_time {
+            // In simulated time a new goal is a new episode of a simulator that resets the
+            // robot at rest (escape ros2 sim, escape eval). On the wall clock the base keeps
+            // the command it holds, and the next decision must know it.
+            self.last_cmd = Twist::default();
+        }
         self.goal_stamp = Some(goal.header.stamp.secs());
         self.reached = false;
         Ok(())
@@ -257,6 +272,29 @@ impl Controller {
             self.counters.odom_behind.fetch_add(1, Ordering::Relaxed);
         }
         let robot = odom.msg.0;
+        // The scan the server reads: while the robot stands still, the mean of the last
+        // scans (a noisy lidar's), as escape_sim::Env senses.
+        let config = &self.server.spec().config;
+        let mut sent = proto_scan(&scan.msg);
+        if escape_sim::sensing::Fusion::applies(config) {
+            let at_rest = self.odom_twist.is_some_and(|(v, w)| {
+                if self.sim_time { v == 0.0 && w == 0.0 } else { v.abs() < 1e-3 && w.abs() < 2e-3 }
+            });
+            let same_place = self.decided_at.is_some_and(|p| {
+                if self.sim_time {
+                    p == robot
+                } else {
+                    (p.x - robot.x).abs() < 1e-3
+                        && (p.y - robot.y).abs() < 1e-3
+                        && (p.yaw - robot.yaw).abs() < 2e-3
+                }
+            });
+            let mut fused = Vec::new();
+            let (min, max) = (scan.msg.range_min, scan.msg.range_max);
+            self.fusion.add(&scan.msg.ranges, min, max, at_rest && same_place, config.mask.fuse, &mut fused);
+            sent.ranges = fused;
+        }
+        self.decided_at = Some(robot);
         let target = robot.relative(&goal);
         let at_position = if self.xy_tolerance > 0.0 {
             target.x.hypot(target.y) <= self.xy_tolerance
@@ -271,8 +309,7 @@ impl Controller {
                         self.status("aligning", format!("yaw error {:.3} rad (tolerance {tol})", target.yaw));
                     st.target = Some(target);
                     let motion = self.motion();
-                    return match self.server.turn_in_place(&proto_scan(&scan.msg), target.yaw as f32, motion)
-                    {
+                    return match self.server.turn_in_place(&sent, target.yaw as f32, motion) {
                         Err(e) => {
                             st.state = "refused";
                             st.detail = e.message().to_string();
@@ -321,7 +358,7 @@ impl Controller {
         }
         self.seq += 1;
         let req = pb::ActRequest {
-            scan: Some(proto_scan(&scan.msg)),
+            scan: Some(sent),
             target: Some(pb::Pose2D { x: target.x as f32, y: target.y as f32, theta: target.yaw as f32 }),
             stochastic: false,
             seq: self.seq,
