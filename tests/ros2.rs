@@ -421,6 +421,40 @@ fn through_the_bus_a_base_that_ramps_never_collides_and_agrees_with_eval() {
     assert!(sim["report"]["total"].as_f64().unwrap() > 0.5, "{}", sim["report"]);
 }
 
+/// A base written without the project's code (tests/ros2_base.py: Cyclone DDS, its own
+/// chair legs, ray cast and unicycle ramping at TurtleBot3's 2.5 m/s² and 3.2 rad/s², each
+/// Twist 100 ms late), driven by `escape ros2` with its defaults: no collision. With the
+/// ideal base's mask and no latency (what the node did before) every one of these episodes
+/// collided (docs/ROS2.md).
+#[test]
+fn an_independent_base_that_ramps_is_driven_without_a_collision_by_the_defaults() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(120);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &["--use-sim-time"]);
+    let out = dir.path().join("base.json");
+    let run = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_base.py"))
+        .args([&d.to_string(), out.to_str().unwrap(), "10"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(
+        run.status.success(),
+        "ros2_base.py failed:\n{stdout}\n{}\nnode:\n{}",
+        String::from_utf8_lossy(&run.stderr),
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    assert!(stop(node).success());
+    let result: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(result["results"].as_array().unwrap().len(), 10);
+    assert_eq!(result["summary"]["collision"], 0, "{stdout}");
+    assert!(result["summary"]["success"].as_u64().unwrap() >= 6, "{stdout}");
+}
+
 #[test]
 fn on_the_wall_clock_the_node_decides_every_interval_repeats_between_and_stops_when_the_scan_goes_stale() {
     if !cyclone() {

@@ -93,6 +93,29 @@ pub fn sim(config: &Config, steps: u64, boxes: usize, discs: usize, seed: u64) -
         }
     }
     let mask_us = t.elapsed().as_secs_f64() * 1e6 / (repeat * scans.len()) as f64;
+    // The held base's safe commands (escape serve, eval --base hold|accel): the sweep of
+    // escape_sim::safety, from rest and from a random action at full speed with 0.1 s of
+    // latency.
+    let sweep_repeat = (2_000 / scans.len().max(1)).max(1);
+    let mut sweep_us = [0.0f64; 2];
+    for (i, moving) in [false, true].into_iter().enumerate() {
+        let t = Instant::now();
+        for r in 0..sweep_repeat {
+            for (j, s) in scans.iter().enumerate() {
+                let motion = if moving {
+                    let a = spec
+                        .actions
+                        .get((j + r) % spec.actions.len())
+                        .unwrap_or(escape_sim::Action { w: 0.0, v: 0.0 });
+                    escape_sim::Motion { velocity: a, previous: a, latency: 0.1 }
+                } else {
+                    escape_sim::Motion::rest()
+                };
+                black_box(escape_sim::SafeCommands::sweep(&spec, s, &motion));
+            }
+        }
+        sweep_us[i] = t.elapsed().as_secs_f64() * 1e6 / (sweep_repeat * scans.len()) as f64;
+    }
     let k = spec.actions.substeps();
     let t = Instant::now();
     let mut hits = 0usize;
@@ -127,6 +150,13 @@ pub fn sim(config: &Config, steps: u64, boxes: usize, discs: usize, seed: u64) -
         "  parts alone, mean over {} sampled poses: lidar scan {lidar_us:.2} us, action mask {mask_us:.2} us, \
          collision check of one action's {k} sub-steps {collide_us:.2} us",
         sample.len()
+    );
+    println!(
+        "  safe commands for a held base (the sweep over {} bases, [mask] dynamic): from rest {:.1} us, at full \
+         speed with 0.1 s latency {:.1} us",
+        escape_sim::base::SWEPT_BASES,
+        sweep_us[0],
+        sweep_us[1]
     );
     Ok(())
 }
