@@ -561,6 +561,53 @@ fn the_shipped_hand_drawn_rooms_load_and_every_one_has_an_escape() {
     }
 }
 
+/// A slice of docs/SERVING.md's robustness table: a base that ramps (at TurtleBot3's limits,
+/// quicker than the gentler ones the mask assumes, 100 ms late), every lidar profile, a lidar
+/// 5 cm ahead of the centre and a 270-degree one, both modes: no collision; and the ideal
+/// base's mask on the same base does collide (what the sweep is for).
+#[test]
+fn a_base_that_ramps_never_collides_under_every_lidar_profile_mount_and_field_of_view() {
+    let rooms = concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/rooms");
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ppo-swa/actor.weights");
+    let dir = tempfile::tempdir().unwrap();
+    let collisions = |sets: &[&str]| -> Vec<f64> {
+        let out = dir.path().join("accel.json");
+        let mut args = vec!["eval", "--scenarios", rooms, "--checkpoint", weights, "--policy-mode", "both"];
+        args.extend([
+            "--per-category",
+            "4",
+            "--base",
+            "accel",
+            "--base-accel",
+            "2.5,3.2",
+            "--latency",
+            "0.1",
+        ]);
+        args.extend(["--json", out.to_str().unwrap()]);
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        let o = escape(&args);
+        assert!(o.status.success(), "{sets:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        let methods = report["methods"].as_array().unwrap();
+        assert_eq!(methods.len(), 2, "greedy and sampled");
+        methods.iter().map(|m| m["collision"].as_f64().unwrap()).collect()
+    };
+    for sets in [
+        &[][..],
+        &["lidar.profile=\"lds02\""],
+        &["lidar.profile=\"hokuyo\""],
+        &["lidar.mount=[0.05, 0.0, 0.0]"],
+        &["lidar.fov_deg=270.0"],
+    ] {
+        assert_eq!(collisions(sets), vec![0.0, 0.0], "{sets:?}");
+    }
+    let ideal = collisions(&["mask.dynamic=false"]);
+    assert!(ideal.iter().any(|&c| c > 0.0), "the ideal base's mask on a ramping base: {ideal:?}");
+}
+
 #[test]
 fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
     // No --checkpoint, and a working directory without checkpoints/: the shipped weights are

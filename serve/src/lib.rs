@@ -353,7 +353,33 @@ impl Server {
         // circumscribed radius: turning in place and driving forward stay possible, reversing
         // or sweeping into what the lidar cannot see does not.
         let unknown = self.unknown_range();
-        escape_sim::laserscan::read(&s, self.shape.beams, self.spec.config.lidar.range_max, unknown)
+        let lidar = &self.spec.config.lidar;
+        if lidar.is_mounted_off_centre() {
+            // The lidar's mount ([lidar] mount): its scan as a centred lidar would read it,
+            // the robot's own body dropped (escape_sim::laserscan::recentre). The scan's
+            // fields are checked first, as for any scan, and its validity (the blind rule) is
+            // its own, not the re-binned one's.
+            let own = escape_sim::laserscan::read(&s, self.shape.beams, lidar.range_max, unknown)
+                .map_err(|e| bad(e.field, e.why))?;
+            let half = self.spec.footprint.half_extents;
+            let centred = escape_sim::laserscan::recentre(&s, lidar.mount_pose(), half, self.shape.beams);
+            let inc = std::f32::consts::TAU / self.shape.beams as f32;
+            let c = escape_sim::laserscan::LaserScan {
+                angle_min: 0.0,
+                angle_max: 0.0,
+                angle_increment: inc,
+                range_min: 0.0,
+                range_max: 2.0 * lidar.range_max.max(scan.range_max),
+                ranges: &centred,
+            };
+            let mut r = escape_sim::laserscan::read(&c, self.shape.beams, lidar.range_max, unknown)
+                .map_err(|e| bad(e.field, e.why))?;
+            r.readings = own.readings;
+            r.valid = own.valid;
+            r.angle_max_error = own.angle_max_error;
+            return Ok(r);
+        }
+        escape_sim::laserscan::read(&s, self.shape.beams, lidar.range_max, unknown)
             .map_err(|e| bad(e.field, e.why))
     }
 

@@ -159,6 +159,14 @@ pub struct LidarConfig {
     pub dropout: f32,
     /// How a beam without a reading is reported (`max`, `zero`, `nan`, `inf`).
     pub invalid: InvalidReport,
+    /// Field of view, degrees, centred on the lidar's heading (360: all round; 270 and 180
+    /// are common). Beams outside it have no reading (NaN).
+    pub fov_deg: f32,
+    /// Where the lidar sits on the robot: `[x, y, yaw]` from the rotation centre (metres,
+    /// metres, radians; REP 103). Scans are re-centred on the rotation centre before the
+    /// network and the mask see them, readings inside the footprint dropped (the robot's own
+    /// body, as laser_filters' box filter does).
+    pub mount: [f32; 3],
 }
 
 impl Default for LidarConfig {
@@ -174,7 +182,21 @@ impl Default for LidarConfig {
             sigma_rel: 0.0,
             dropout: 0.0,
             invalid: InvalidReport::Max,
+            fov_deg: 360.0,
+            mount: [0.0, 0.0, 0.0],
         }
+    }
+}
+
+impl LidarConfig {
+    /// The lidar's pose in the robot's frame.
+    pub fn mount_pose(&self) -> crate::geometry::Pose {
+        crate::geometry::Pose::new(self.mount[0], self.mount[1], self.mount[2])
+    }
+
+    /// Whether the lidar is away from the rotation centre (or turned).
+    pub fn is_mounted_off_centre(&self) -> bool {
+        self.mount != [0.0, 0.0, 0.0]
     }
 }
 
@@ -597,6 +619,18 @@ impl SimConfig {
         }
         if !(l.dropout >= 0.0 && l.dropout < 1.0) {
             return Err(err("lidar.dropout", format!("must be in [0, 1) (got {})", l.dropout)));
+        }
+        if !(l.fov_deg.is_finite() && l.fov_deg > 0.0 && l.fov_deg <= 360.0) {
+            return Err(err("lidar.fov_deg", format!("must be in (0, 360] degrees (got {})", l.fov_deg)));
+        }
+        for (i, name) in ["x", "y", "yaw"].iter().enumerate() {
+            finite(&format!("lidar.mount[{i}] ({name})"), l.mount[i])?;
+        }
+        if l.mount[0].abs() >= 0.5 * r.length || l.mount[1].abs() >= 0.5 * r.width {
+            return Err(err(
+                "lidar.mount",
+                format!("({}, {}) must be on the robot, inside its footprint", l.mount[0], l.mount[1]),
+            ));
         }
         if l.profile != LidarProfile::Custom {
             let d = LidarConfig::default();

@@ -221,6 +221,56 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
     Ok(Reading { network, mask, readings: n, valid, angle_max_error })
 }
 
+/// A scan of a lidar mounted at `mount` on the robot (its pose from the rotation centre), as
+/// a lidar at the rotation centre would read it: `beams` ranges over a turn from angle 0
+/// (counter-clockwise), each the nearest point of the scan in that direction from the
+/// centre. Readings inside the footprint (`half`: its half-extents; the robot's own posts
+/// and covers, as laser_filters' box filter drops them) are dropped; a beam where only
+/// no-return readings fall reads +inf; one where nothing falls NaN. Feed the result to
+/// [`read`] as a scan from angle 0 with range_min 0: it bridges the gaps as it does a real
+/// scan's, and the network and the mask see the centred scan they were made for. (What the
+/// lidar could not see from its mount — behind a leg, say — reads as the nearest point it
+/// did see in that direction.)
+pub fn recentre(
+    scan: &LaserScan<'_>,
+    mount: crate::geometry::Pose,
+    half: glam::Vec2,
+    beams: usize,
+) -> Vec<f32> {
+    let mut out = vec![f32::NAN; beams.max(1)];
+    let step = TAU / beams.max(1) as f32;
+    let bin = |p: glam::Vec2| ((p.y.atan2(p.x).rem_euclid(TAU) / step).round() as usize) % beams.max(1);
+    let far = scan.range_max.max(0.0);
+    for (j, &r) in scan.ranges.iter().enumerate() {
+        let a = scan.angle_min + j as f32 * scan.angle_increment;
+        let dir = glam::Vec2::new(a.cos(), a.sin());
+        if r == f32::INFINITY {
+            let k = bin(mount.transform_point(dir * far));
+            if out[k].is_nan() {
+                out[k] = f32::INFINITY;
+            }
+            continue;
+        }
+        let d = if r == f32::NEG_INFINITY {
+            scan.range_min
+        } else if r.is_nan() || r < scan.range_min || r > scan.range_max {
+            continue;
+        } else {
+            r
+        };
+        let p = mount.transform_point(dir * d);
+        if p.x.abs() <= half.x && p.y.abs() <= half.y {
+            continue;
+        }
+        let k = bin(p);
+        let l = p.length();
+        if out[k].is_nan() || out[k] == f32::INFINITY || l < out[k] {
+            out[k] = l;
+        }
+    }
+    out
+}
+
 /// Why `angle_max` contradicts the scan's other fields, if it does (0 = unset).
 fn angle_max_error(scan: &LaserScan<'_>) -> Option<String> {
     let n = scan.ranges.len();
@@ -333,5 +383,43 @@ mod tests {
             let b = read(&s, 500, 10.0, 0.0).unwrap().blind(&rule);
             assert_eq!(b.is_none(), ok, "angle_max {angle_max}: {b:?}");
         }
+    }
+
+    #[test]
+    fn a_scan_from_a_lidar_ahead_of_the_centre_is_read_as_from_the_centre_without_the_robots_body() {
+        // A lidar 5 cm ahead of the centre, a wall 1 m ahead of the centre (0.95 m from the
+        // lidar) and a post of the robot's own 0.1 m behind the lidar.
+        let n = 360;
+        let inc = TAU / n as f32;
+        let ranges: Vec<f32> = (0..n)
+            .map(|j| {
+                let a = j as f32 * inc;
+                if j == 180 {
+                    0.1
+                } else if a.cos() > 0.1 {
+                    0.95 / a.cos()
+                } else {
+                    f32::INFINITY
+                }
+            })
+            .collect();
+        let scan = LaserScan {
+            angle_min: 0.0,
+            angle_max: 0.0,
+            angle_increment: inc,
+            range_min: 0.05,
+            range_max: 8.0,
+            ranges: &ranges,
+        };
+        let mount = crate::geometry::Pose::new(0.05, 0.0, 0.0);
+        let out = recentre(&scan, mount, glam::Vec2::new(0.175, 0.175), 500);
+        assert!((out[0] - 1.0).abs() < 1e-4, "ahead of the centre: {}", out[0]);
+        // 30 degrees from the centre, the wall is at 1 / cos 30.
+        let k = 500 / 12;
+        assert!((out[k] - 1.0 / (k as f32 * TAU / 500.0).cos()).abs() < 5e-3, "{}", out[k]);
+        // The post inside the footprint is gone: behind reads no return (or nothing, a gap
+        // `read` bridges), never 0.15 m.
+        assert!(out[250].is_nan() || out[250] == f32::INFINITY, "{}", out[250]);
+        assert!(out[245..256].iter().all(|r| !(*r < 8.0)), "{:?}", &out[245..256]);
     }
 }

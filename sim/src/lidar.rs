@@ -169,8 +169,27 @@ impl Lidar {
     }
 
     /// The scan with the configured noise and dropout drawn from `rng`.
+    /// The scan from the lidar of a robot at `pose`: from its mount (`[lidar] mount`), its
+    /// beams in its own frame, NaN outside its field of view (`fov_deg`).
     pub fn scan<R: Rng + ?Sized>(&self, world: &World, pose: &Pose, rng: &mut R, out: &mut Scan) {
-        self.scan_exact(world, pose, out);
+        if self.config.is_mounted_off_centre() {
+            self.scan_exact(world, &pose.compose(&self.config.mount_pose()), out);
+        } else {
+            self.scan_exact(world, pose, out);
+        }
+        self.add_noise(rng, out);
+        if self.config.fov_deg < 360.0 {
+            let half = 0.5 * self.config.fov_deg.to_radians() + 1e-6;
+            for (j, r) in out.ranges.iter_mut().enumerate() {
+                let a = crate::geometry::wrap_angle(j as f32 * self.increment);
+                if a.abs() > half {
+                    *r = f32::NAN;
+                }
+            }
+        }
+    }
+
+    fn add_noise<R: Rng + ?Sized>(&self, rng: &mut R, out: &mut Scan) {
         let noise = self.config.noise();
         let dropout = noise.dropout;
         if !noise.is_noisy() && dropout <= 0.0 {

@@ -165,15 +165,31 @@ pub fn perceive(config: &SimConfig, raw: &Scan, fused: usize, out: &mut Perceive
     let max = config.lidar.range_max;
     let noise = config.lidar.noise();
     let n = raw.ranges.len();
-    let read = noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());
+    let inc = std::f32::consts::TAU / n.max(1) as f32;
+    // Off the centre: the scan as a centred lidar would read it (its points re-binned by
+    // their direction from the rotation centre, the robot's own body dropped).
+    let recentred = config.lidar.is_mounted_off_centre().then(|| {
+        let scan = LaserScan {
+            angle_min: 0.0,
+            angle_max: 0.0,
+            angle_increment: inc,
+            range_min: config.lidar.range_min,
+            range_max: max,
+            ranges: &raw.ranges,
+        };
+        let half = glam::Vec2::new(0.5 * config.robot.length, 0.5 * config.robot.width);
+        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), half, n)
+    });
+    let ranges = recentred.as_deref().unwrap_or(&raw.ranges);
+    let read = recentred.is_some() || noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());
     if read {
         let scan = LaserScan {
             angle_min: 0.0,
             angle_max: 0.0,
-            angle_increment: std::f32::consts::TAU / n.max(1) as f32,
-            range_min: config.lidar.range_min,
-            range_max: max,
-            ranges: &raw.ranges,
+            angle_increment: inc,
+            range_min: if recentred.is_some() { 0.0 } else { config.lidar.range_min },
+            range_max: if recentred.is_some() { 2.0 * max } else { max },
+            ranges,
         };
         // The simulator's own geometry is always readable; a failure leaves the mask
         // blind-safe (everything at 0) rather than free.
