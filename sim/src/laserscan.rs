@@ -420,6 +420,6 @@ mod tests {
         // The post inside the footprint is gone: behind reads no return (or nothing, a gap
         // `read` bridges), never 0.15 m.
         assert!(out[250].is_nan() || out[250] == f32::INFINITY, "{}", out[250]);
-        assert!(out[245..256].iter().all(|r| !(*r < 8.0)), "{:?}", &out[245..256]);
+        assert!(out[245..256].iter().all(|r| r.is_nan() || *r >= 8.0), "{:?}", &out[245..256]);
     }
 }
