@@ -125,9 +125,13 @@ async fn agree(checkpoint: Option<&str>, want: usize) -> String {
     assert!(mask.exists(), "the mask model is written beside the policy");
 
     let port = free_port();
+    // mask.onnx is the ideal base's table (each speed reached at once, no latency): serve
+    // answers with that mask when told the base is ideal. Its default, the mask swept for a
+    // base that ramps (docs/SERVING.md), depends on the base's state and is not a model.
     let _serve = Proc(
         Command::new(env!("CARGO_BIN_EXE_escape"))
             .args(["serve", "--listen", &port.to_string(), "--mode", "greedy"])
+            .args(["--set", "mask.dynamic=false", "--hold-latency", "0"])
             .args(&from)
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
