@@ -55,8 +55,9 @@ pub struct RobotConfig {
     pub w_max: f32,
     /// The base's acceleration while speeding up, in Nav2 velocity_smoother's form
     /// `[x, y, theta]` (m/s², m/s², rad/s²; y is ignored on a differential drive). The safe
-    /// commands of a held base (`[mask] dynamic`) are swept along this ramp and along an
-    /// unlimited one, so they hold for any base that accelerates at least this hard.
+    /// commands of a held base (`[mask] dynamic`) are swept along this ramp, along
+    /// unlimited ones and along bases 1.5 to 8 times as quick (`escape_sim::base::Limits::swept`):
+    /// exact for those, measured for the bases between (docs/SERVING.md).
     pub max_accel: [f32; 3],
     /// The base's deceleration, Nav2's form: negative, `[x, y, theta]`. Every held command
     /// is checked with the stop after it at this rate, so it holds for a base that brakes

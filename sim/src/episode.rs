@@ -38,33 +38,6 @@ impl EnvSpec {
         Ok(Arc::new(Self { config, footprint, actions, lidar, mask_table }))
     }
 
-    /// The command for action `index` that is safe for a real base to hold (docs/SERVING.md,
-    /// "Safe to hold"), with the fraction it is slowed to: the action's fraction from
-    /// `mask` (of `scan`), or — when it starts `latency` seconds late with `previous`
-    /// running meanwhile — from `scan` with the room `previous` covers in that time more
-    /// margin ([`ActionSet::latency_margin`]); then [`ActionSet::hold_command`]. One code
-    /// path for `escape serve` and `escape eval --base hold`. An index outside the action
-    /// set is a zero command.
-    pub fn hold_command(
-        &self,
-        scan: &Scan,
-        mask: &ActionMask,
-        index: usize,
-        previous: Action,
-        latency: f32,
-    ) -> (Action, f32) {
-        let Some(a) = self.actions.get(index) else { return (Action { w: 0.0, v: 0.0 }, 0.0) };
-        let extra = ActionSet::latency_margin(&self.config.robot, previous, latency);
-        let fraction = if mask.all_invalid() {
-            0.0
-        } else if extra > 0.0 {
-            self.mask_table.mask_with_margin(scan, extra).fraction(index)
-        } else {
-            mask.fraction(index)
-        };
-        (self.actions.hold_command(a, fraction, latency), fraction)
-    }
-
     /// Length of a flattened observation: beams + 5 + actions.
     pub fn observation_len(&self) -> usize {
         self.lidar.beams() + crate::observation::TARGET_LEN + self.actions.len()
@@ -204,14 +177,9 @@ impl Env {
         Ok(self.drive(&world, &poses, enforce))
     }
 
-    /// Drives a velocity command as a real base does (`--base hold`): the base holds each
-    /// command until the next one arrives, and a command computed from this interval's scan
-    /// arrives `latency` seconds into it, so the robot runs `prev` for `latency` seconds and
-    /// then `cmd` for the rest of the interval; nothing enforces the mask. Collision is
-    /// checked at the interval's K sub-steps and at the switch. With `mask.enforce` on (the
-    /// masked methods) the episode ends as stuck when the mask allows nothing (the command
-    /// is then zero, as `escape serve` answers).
-    pub fn step_command(&mut self, cmd: Action, prev: Action, latency: f32) -> Result<Step, SimError> {
+    /// The world of a running episode that may take the commands `cmd` and `prev`: the
+    /// checks [`Self::step_command`] and [`Self::step_accel`] share.
+    fn world_for_command(&self, cmd: Action, prev: Action) -> Result<Arc<World>, SimError> {
         if let Some(o) = self.ended {
             return Err(SimError::EpisodeOver(o));
         }
@@ -219,6 +187,19 @@ impl Env {
         if !(cmd.w.is_finite() && cmd.v.is_finite() && prev.w.is_finite() && prev.v.is_finite()) {
             return Err(SimError::NonFiniteCommand { w: cmd.w, v: cmd.v });
         }
+        Ok(world)
+    }
+
+    /// Drives a velocity command as a real base does (`--base hold`): the base holds each
+    /// command until the next one arrives, and a command computed from this interval's scan
+    /// arrives `latency` seconds into it, so the robot runs `prev` for `latency` seconds and
+    /// then `cmd` for the rest of the interval; nothing enforces the mask. Collision is
+    /// checked at the interval's K sub-steps and at the switch. With `mask.enforce` on (the
+    /// masked methods) and `mask.dynamic` off the episode ends as stuck when the table's
+    /// mask allows nothing (the command is then zero, as `escape serve` answers); with
+    /// `mask.dynamic` on the caller judges stuck from the safe commands.
+    pub fn step_command(&mut self, cmd: Action, prev: Action, latency: f32) -> Result<Step, SimError> {
+        let world = self.world_for_command(cmd, prev)?;
         let dt = self.spec.actions.dt();
         let k = self.spec.actions.substeps();
         let latency = latency.clamp(0.0, dt);
@@ -259,13 +240,7 @@ impl Env {
         latency: f32,
         limits: &crate::base::Limits,
     ) -> Result<Step, SimError> {
-        if let Some(o) = self.ended {
-            return Err(SimError::EpisodeOver(o));
-        }
-        let world = self.world.clone().ok_or(SimError::NotReset)?;
-        if !(cmd.w.is_finite() && cmd.v.is_finite() && prev.w.is_finite() && prev.v.is_finite()) {
-            return Err(SimError::NonFiniteCommand { w: cmd.w, v: cmd.v });
-        }
+        let world = self.world_for_command(cmd, prev)?;
         let dt = self.spec.actions.dt();
         let latency = latency.clamp(0.0, dt);
         let mut state = crate::base::BaseState { pose: self.pose, velocity: self.velocity };

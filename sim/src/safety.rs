@@ -27,7 +27,7 @@
 //! between them, which the margin covers (measured: docs/SERVING.md). What it does not cover, like the
 //! table: obstacles thinner than the beam spacing, and what the scan cannot see.
 
-use crate::actions::Action;
+use crate::actions::{Action, ActionSet};
 use crate::base::{BaseState, Limits};
 use crate::episode::EnvSpec;
 use crate::geometry::Pose;
@@ -89,20 +89,33 @@ impl SafeCommands {
 
     /// The safe commands from `scan` for a base in `motion`: swept along the base's ramp
     /// when `[mask] dynamic` (the default), else the ideal base's table with the latency
-    /// margin ([`EnvSpec::hold_command`]).
+    /// margin ([`ActionSet::latency_margin`], [`ActionSet::hold_command`]).
     pub fn of(spec: &EnvSpec, scan: &Scan, motion: &Motion) -> Self {
         if spec.config.mask.dynamic {
             return Self::sweep(spec, scan, motion);
         }
+        // The ideal base: each action's fraction from the table, with the room the previous
+        // command covers in the latency as more margin (one margin mask for all actions),
+        // the command slowed to end at its last safe sub-step when held for the interval
+        // plus the latency ([`ActionSet::hold_command`]).
         let m = motion.sanitised();
         let mask = spec.mask_table.mask(scan);
-        let (commands, steps): (Vec<Action>, Vec<u8>) = (0..spec.actions.len())
-            .map(|a| {
-                let (c, f) = spec.hold_command(scan, &mask, a, m.previous, m.latency);
-                (c, (f * spec.actions.substeps() as f32).round() as u8)
-            })
-            .unzip();
-        Self { mask: ActionMask { max_step: steps, substeps: mask.substeps }, commands }
+        let extra = ActionSet::latency_margin(&spec.config.robot, m.previous, m.latency);
+        let margined = if mask.all_invalid() {
+            ActionMask { max_step: vec![0; mask.max_step.len()], substeps: mask.substeps }
+        } else if extra > 0.0 {
+            spec.mask_table.mask_with_margin(scan, extra)
+        } else {
+            mask
+        };
+        let commands = spec
+            .actions
+            .actions()
+            .iter()
+            .enumerate()
+            .map(|(a, &action)| spec.actions.hold_command(action, margined.fraction(a), m.latency))
+            .collect();
+        Self { mask: margined, commands }
     }
 
     /// The swept check of the module's documentation.
@@ -111,7 +124,7 @@ impl SafeCommands {
         let k_max = spec.actions.substeps();
         let limits = Limits::from_config(&spec.config.robot);
         let half = spec.footprint.half_extents + Vec2::splat(spec.config.mask.margin);
-        let sweeper = Sweeper::new(spec, scan, &m, half);
+        let sweeper = Sweeper::new(spec, scan, &m, &limits, half);
         let variants = limits.swept();
         // The latency part is the same for every action.
         let mut after_latency = [BaseState::at_rest(Pose::default()); crate::base::SWEPT_BASES];
@@ -197,9 +210,8 @@ struct Sweeper {
 }
 
 impl Sweeper {
-    fn new(spec: &EnvSpec, scan: &Scan, motion: &Motion, half: Vec2) -> Self {
+    fn new(spec: &EnvSpec, scan: &Scan, motion: &Motion, limits: &Limits, half: Vec2) -> Self {
         let r = &spec.config.robot;
-        let limits = Limits::from_config(r);
         // How far any checked pose can get from the scan's origin: the latency, one interval
         // and the stop at the fastest of the current speed and v_max.
         let v = motion.velocity.v.abs().max(motion.previous.v.abs()).max(r.v_max);
