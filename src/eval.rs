@@ -113,6 +113,31 @@ pub struct EvalArgs {
     /// max_accel` / `max_decel`, the limits the mask assumes.
     #[arg(long)]
     pub base_accel: Option<String>,
+    #[command(flatten)]
+    pub bag: escape_ros2::bag::BagArgs,
+}
+
+/// `escape eval --bag`: the shadow evaluation of one policy on a recorded bag, with the
+/// node's defaults (`--latency` sets the hold latency when given).
+fn bag(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
+    if args.checkpoint.len() > 1 {
+        bail!("--bag shadows one policy: give at most one --checkpoint (default: the embedded one)");
+    }
+    if args.follow.is_some() || args.scenarios.is_some() || !args.methods.is_empty() {
+        bail!("--bag runs on the bag alone: drop --follow, --scenarios and --methods");
+    }
+    let mut safety = escape_serve::SafetyArgs::default();
+    if args.latency > 0.0 {
+        safety.hold_latency = args.latency;
+    }
+    escape_ros2::bag::run(
+        &args.bag,
+        config,
+        args.checkpoint.first().map(|p| p.as_path()),
+        args.method,
+        safety,
+        &args.json,
+    )
 }
 
 /// How `escape eval` runs trained policies.
@@ -126,6 +151,9 @@ pub enum PolicyMode {
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     if let Some(addr) = &args.follow {
         return follow(args, addr, config);
+    }
+    if args.bag.bag.is_some() {
+        return bag(args, config);
     }
     // No --methods: the baselines, or with --checkpoint just the policies.
     let mut names = if args.methods.is_empty() {

@@ -506,3 +506,178 @@ fn on_the_wall_clock_the_node_decides_every_interval_repeats_between_and_stops_w
     assert_eq!(stale.last(), Some(&"stale_scan"), "{stale:?}");
     assert_eq!(twists("stale").last(), Some(&(0.0, 0.0)));
 }
+
+/// Whether python3 can write rosbag2 MCAP (mcap_ros2, eval/tests/requirements.txt).
+fn bag_writer() -> bool {
+    let ok =
+        Command::new("python3").args(["-c", "import mcap_ros2.writer"]).status().is_ok_and(|s| s.success());
+    if !ok {
+        assert!(std::env::var("CI").is_err(), "CI: the mcap-ros2-support Python package is missing");
+        eprintln!("skipped: no mcap_ros2 for python3 (pip install -r eval/tests/requirements.txt)");
+    }
+    ok
+}
+
+fn synthetic_bag(dir: &std::path::Path, kind: &str) -> std::path::PathBuf {
+    let out = dir.join(format!("{kind}.mcap"));
+    let run = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_bag.py"))
+        .args(["synthetic", out.to_str().unwrap(), kind])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    out
+}
+
+/// `escape eval --bag BAG EXTRA...`: its output and, when it succeeded, its JSON report.
+fn eval_bag(
+    dir: &std::path::Path,
+    bag: &std::path::Path,
+    extra: &[&str],
+) -> (std::process::Output, serde_json::Value) {
+    let json = dir.join("bag.json");
+    let _ = std::fs::remove_file(&json);
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--bag", bag.to_str().unwrap(), "--json", json.to_str().unwrap()])
+        .args(extra)
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    let report = std::fs::read_to_string(&json)
+        .ok()
+        .map_or(serde_json::Value::Null, |t| serde_json::from_str(&t).unwrap());
+    (out, report)
+}
+
+/// A bag written by another CDR serializer (mcap_ros2) with a real lidar's conventions — 270
+/// degrees, +inf for no return, 0 for a dropout, zstd chunks — reads as the node would read
+/// it: never blind, a corridor never masks everything, the corridor's forward motion is
+/// never refused, and the drive into a wall 0.3 m ahead is refused or cut short at every
+/// scan. A bag that is not one, has no scan, or has two says which.
+#[test]
+fn eval_bag_reads_a_real_lidars_conventions_and_names_the_motion_the_mask_refuses() {
+    if !bag_writer() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let corridor = synthetic_bag(dir.path(), "corridor");
+    let csv = dir.path().join("rows.csv");
+    let (out, r) = eval_bag(dir.path(), &corridor, &["--bag-csv", csv.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("| every action masked |"), "{stdout}");
+    assert_eq!(
+        (r["scans"].as_u64(), r["scan_topic"].as_str(), r["odom_topic"].as_str()),
+        (Some(101), Some("/scan"), Some("/odom"))
+    );
+    assert_eq!(
+        (r["undecodable"].as_u64(), r["refused"].as_u64(), r["blind"].as_u64()),
+        (Some(0), Some(0), Some(0)),
+        "{r}"
+    );
+    assert_eq!(r["all_masked"], 0, "{r}");
+    assert!(r["valid_mean"].as_f64().unwrap() > 20.0, "{r}");
+    assert!(r["moving"].as_u64().unwrap() >= 50, "{r}");
+    assert_eq!((r["real_masked"].as_u64(), r["real_cut_short"].as_u64()), (Some(0), Some(0)), "{r}");
+    let commands: u64 =
+        ["cmd_forward", "cmd_reverse", "cmd_turn", "cmd_stop"].iter().map(|k| r[*k].as_u64().unwrap()).sum();
+    assert_eq!(commands, 101);
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 102, "a header and a row per scan");
+
+    let wall = synthetic_bag(dir.path(), "wall");
+    let (out, r) = eval_bag(dir.path(), &wall, &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let moving = r["moving"].as_u64().unwrap();
+    assert!(moving >= 10, "{r}");
+    assert_eq!(r["real_masked"].as_u64().unwrap() + r["real_cut_short"].as_u64().unwrap(), moving, "{r}");
+
+    let two = synthetic_bag(dir.path(), "two-scans");
+    let (out, _) = eval_bag(dir.path(), &two, &[]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        !out.status.success() && err.contains("--bag-scan-topic") && err.contains("/scan_front"),
+        "{err}"
+    );
+    let (out, r) = eval_bag(dir.path(), &two, &["--bag-scan-topic", "/scan_front"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(r["scan_topic"], "/scan_front");
+
+    let none = synthetic_bag(dir.path(), "no-scan");
+    let (out, _) = eval_bag(dir.path(), &none, &[]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        !out.status.success() && err.contains("sensor_msgs/msg/LaserScan") && err.contains("/odom"),
+        "{err}"
+    );
+
+    let text = dir.path().join("not.mcap");
+    std::fs::write(&text, "a text file").unwrap();
+    let (out, _) = eval_bag(dir.path(), &text, &[]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success() && err.contains("not an MCAP file") && err.contains("not.mcap"), "{err}");
+}
+
+/// `escape ros2 sim` driving the node through five episodes, recorded off the bus by Cyclone
+/// DDS as `ros2 bag record` does (tests/ros2_bag.py record: the CDR bytes as they came),
+/// then shadow-evaluated: every scan read, none blind, and the motion the node really
+/// commanded is (nearly) never what the shadow mask refuses.
+#[test]
+fn eval_bag_shadows_a_recording_of_escape_ros2_sim() {
+    if !cyclone() || !bag_writer() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(130);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &["--use-sim-time"]);
+    let bag = dir.path().join("sim.mcap");
+    let recorder = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_bag.py"))
+        .args(["record", &d.to_string(), bag.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let sim = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["ros2", "sim", "--domain-id", &d.to_string(), "--per-category", "1"])
+        .args(["--json", dir.path().join("sim.json").to_str().unwrap()])
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    assert!(
+        sim.status.success(),
+        "{}\nnode:\n{}",
+        String::from_utf8_lossy(&sim.stderr),
+        std::fs::read_to_string(&log).unwrap_or_default()
+    );
+    assert!(stop(node).success());
+    let rec = recorder.wait_with_output().unwrap();
+    let said = String::from_utf8_lossy(&rec.stdout).into_owned();
+    assert!(rec.status.success(), "{said}\n{}", String::from_utf8_lossy(&rec.stderr));
+    let scans: u64 = said.split_whitespace().nth(1).and_then(|n| n.parse().ok()).unwrap_or(0);
+    assert!(scans >= 20, "{said}");
+    let (out, r) = eval_bag(dir.path(), &bag, &[]);
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    eprintln!("{stdout}");
+    assert_eq!(r["scans"].as_u64(), Some(scans), "{r}");
+    assert_eq!(
+        (r["undecodable"].as_u64(), r["refused"].as_u64(), r["blind"].as_u64()),
+        (Some(0), Some(0), Some(0)),
+        "{r}"
+    );
+    let moving = r["moving"].as_u64().unwrap();
+    assert!(moving >= 10, "{r}");
+    assert!(r["real_masked"].as_u64().unwrap() * 10 <= moving, "{r}");
+    assert!(r["compared"].as_u64().unwrap() > 0, "{r}");
+    // The shadow masks everything where the node did (its counters when it stopped).
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    let node_all_masked: u64 = node_log
+        .split("all_masked ")
+        .last()
+        .and_then(|t| t.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no all_masked counter in the node's log:\n{node_log}"));
+    assert!(r["all_masked"].as_u64().unwrap().abs_diff(node_all_masked) <= 2, "node {node_all_masked}; {r}");
+}

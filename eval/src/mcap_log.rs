@@ -53,12 +53,49 @@ fn json_schema(name: &str, properties: &str) -> Schema {
     Schema::new(name, "jsonschema", text.into_bytes())
 }
 
-fn footprint_cube(f: &Footprint, pose: FgPose, c: Option<Color>) -> CubePrimitive {
-    CubePrimitive {
-        pose: Some(pose),
-        size: Some(Vector3 { x: 2.0 * f.half_extents.x as f64, y: 2.0 * f.half_extents.y as f64, z: 0.1 }),
-        color: c,
+/// The footprint at `pose` as Foxglove draws it: a rectangle as a cube, a circle as a
+/// cylinder, a polygon as a line loop (all posed at `pose`, so a reader takes it from the
+/// primitive).
+fn footprint_entity(
+    f: &Footprint,
+    id: &str,
+    frame: &str,
+    pose: FgPose,
+    c: Option<Color>,
+    t: Timestamp,
+) -> SceneEntity {
+    let mut e = SceneEntity {
+        timestamp: Some(t),
+        frame_id: frame.into(),
+        id: id.into(),
+        frame_locked: frame == "base_link",
+        ..Default::default()
+    };
+    match f.shape() {
+        escape_sim::robot::FootprintShape::Rectangle { half_extents: h } => e.cubes.push(CubePrimitive {
+            pose: Some(pose),
+            size: Some(Vector3 { x: 2.0 * h.x as f64, y: 2.0 * h.y as f64, z: 0.1 }),
+            color: c,
+        }),
+        escape_sim::robot::FootprintShape::Circle { radius } => e.cylinders.push(CylinderPrimitive {
+            pose: Some(pose),
+            size: Some(Vector3 { x: 2.0 * *radius as f64, y: 2.0 * *radius as f64, z: 0.1 }),
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: c,
+        }),
+        escape_sim::robot::FootprintShape::Polygon { points } => e.lines.push(LinePrimitive {
+            r#type: 1, // line loop
+            pose: Some(pose),
+            thickness: 0.02,
+            scale_invariant: false,
+            points: points.iter().map(|p| Point3 { x: p.x as f64, y: p.y as f64, z: 0.05 }).collect(),
+            color: c,
+            colors: vec![],
+            indices: vec![],
+        }),
     }
+    e
 }
 
 /// The static part of the scene: obstacles, the target and the planned path.
@@ -116,25 +153,15 @@ fn scene(
             lines,
             ..Default::default()
         },
-        SceneEntity {
-            timestamp: Some(t),
-            frame_id: "map".into(),
-            id: "target".into(),
-            cubes: vec![footprint_cube(
-                f,
-                fg_pose(target.x as f64, target.y as f64, target.theta as f64),
-                color(0.1, 0.3, 0.9, 0.5),
-            )],
-            ..Default::default()
-        },
-        SceneEntity {
-            timestamp: Some(t),
-            frame_id: "base_link".into(),
-            id: "robot".into(),
-            frame_locked: true,
-            cubes: vec![footprint_cube(f, fg_pose(0.0, 0.0, 0.0), color(0.9, 0.2, 0.1, 0.6))],
-            ..Default::default()
-        },
+        footprint_entity(
+            f,
+            "target",
+            "map",
+            fg_pose(target.x as f64, target.y as f64, target.theta as f64),
+            color(0.1, 0.3, 0.9, 0.5),
+            t,
+        ),
+        footprint_entity(f, "robot", "base_link", fg_pose(0.0, 0.0, 0.0), color(0.9, 0.2, 0.1, 0.6), t),
     ];
     if let Some(path) = path {
         entities.push(SceneEntity {
@@ -317,7 +344,13 @@ pub fn read_episodes(path: &Path) -> Result<Vec<LoggedEpisode>, LogError> {
                 let scene =
                     SceneUpdate::decode(&message.data[..]).map_err(|e| err(format!("/scene: {e}")))?;
                 for e in scene.entities.iter().filter(|e| e.id == "target") {
-                    if let Some(p) = e.cubes.first().and_then(|c| c.pose) {
+                    let pose = e
+                        .cubes
+                        .first()
+                        .and_then(|c| c.pose)
+                        .or_else(|| e.cylinders.first().and_then(|c| c.pose))
+                        .or_else(|| e.lines.first().and_then(|l| l.pose));
+                    if let Some(p) = pose {
                         let (t, r) = (p.position.unwrap_or_default(), p.orientation.unwrap_or_default());
                         current.target = Some(Pose::new(t.x as f32, t.y as f32, yaw(&r)));
                     }

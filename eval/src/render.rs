@@ -159,8 +159,9 @@ pub fn render_episode(
         c.polygon(&footprint.corners(p), None, Some((color, 1.5)));
     }
 
+    let front = footprint.ray_far_exit(&Pose::default(), Vec2::X).unwrap_or(footprint.inscribed_radius());
     let heading = |c: &mut Canvas, p: &Pose, color: Color| {
-        let tip = p.transform_point(Vec2::new(footprint.half_extents.x, 0.0));
+        let tip = p.transform_point(Vec2::new(front, 0.0));
         c.line(p.position(), tip, color, 2.0);
     };
     let red = Color::from_rgba8(220, 30, 30, 255);

@@ -264,18 +264,15 @@ impl Core {
         let fp = &self.spec.footprint;
         let inside = |pose: &Pose, p: Vec2| {
             let q = pose.inverse_transform_point(p);
-            q.x.abs() <= fp.half_extents.x && q.y.abs() <= fp.half_extents.y
+            fp.contains(q, 0.0)
         };
         for row in 0..size {
             for col in 0..size {
                 let p = lo + Vec2::new((col as f32 + 0.5) * res, (size - 1 - row) as f32 * res + 0.5 * res);
                 let c: [u8; 3] = if inside(&robot, p) {
                     let q = robot.inverse_transform_point(p);
-                    if q.x > 0.5 * fp.half_extents.x && q.y.abs() < 0.25 * fp.half_extents.y {
-                        [250, 250, 250]
-                    } else {
-                        [40, 90, 220]
-                    }
+                    let h = fp.half_box();
+                    if q.x > 0.5 * h.x && q.y.abs() < 0.25 * h.y { [250, 250, 250] } else { [40, 90, 220] }
                 } else if inside(&target, p) {
                     [70, 190, 90]
                 } else if world.point_distance(p) <= 0.5 * res {

@@ -19,6 +19,7 @@
 //! scan, no odometry for a goal in the odom frame, every action masked, shutdown) it
 //! publishes a zero Twist, never a stale command.
 
+pub mod bag;
 pub mod msgs;
 pub mod node;
 pub mod sim;

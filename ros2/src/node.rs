@@ -151,7 +151,7 @@ impl NodeCounters {
 }
 
 /// A `sensor_msgs/LaserScan` as `escape serve`'s request carries it.
-fn proto_scan(s: &LaserScan) -> pb::LaserScan {
+pub(crate) fn proto_scan(s: &LaserScan) -> pb::LaserScan {
     pb::LaserScan {
         angle_min: s.angle_min,
         angle_max: s.angle_max,

@@ -432,12 +432,15 @@ impl BusRobot<'_> {
     fn step(&mut self, env: &Env) -> Result<usize> {
         let bus = &self.args.bus;
         let (mut idle, mut tries) = (0u32, 0u32);
+        // What odometry reports: the base's velocity, zero once it has stood still for an
+        // interval (the node not acting).
+        let mut velocity = env.velocity();
         loop {
             while let Ok(Some(_)) = self.cmd_sub.take(&self.args.bus.base_frame) {} // an answer to an earlier scan
             let stamp = msgs::Time::from_secs(self.clock);
             self.clock += self.dt;
             self.odom_pub
-                .publish(odom_msg(&env.pose(), env.velocity(), stamp, bus))
+                .publish(odom_msg(&env.pose(), velocity, stamp, bus))
                 .map_err(|e| anyhow::anyhow!("publishing odometry: {e:?}"))?;
             let scan = self.scan_msg(env, stamp);
             let sent = Instant::now();
@@ -474,6 +477,7 @@ impl BusRobot<'_> {
                 return Ok(0); // the simulator ends the episode as stuck, whatever is asked
             }
             // The node is not acting (no goal yet, say): another interval, the robot still.
+            velocity = escape_sim::Action { w: 0.0, v: 0.0 };
             idle += 1;
             if idle >= self.args.max_idle {
                 self.not_answered += 1;

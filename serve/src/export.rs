@@ -62,8 +62,12 @@ impl Server {
             kv(
                 "robot",
                 format!(
-                    "{{\"length\":{},\"width\":{},\"v_max\":{},\"w_max\":{}}}",
-                    sim.robot.length, sim.robot.width, sim.robot.v_max, sim.robot.w_max
+                    "{{\"length\":{},\"width\":{},\"v_max\":{},\"w_max\":{},\"footprint\":\"{}\"}}",
+                    sim.robot.length,
+                    sim.robot.width,
+                    sim.robot.v_max,
+                    sim.robot.w_max,
+                    escape_sim::Footprint::from_config(&sim.robot).describe()
                 ),
             ),
             kv(

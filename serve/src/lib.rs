@@ -361,8 +361,12 @@ impl Server {
             // its own, not the re-binned one's.
             let own = escape_sim::laserscan::read(&s, self.shape.beams, lidar.range_max, unknown)
                 .map_err(|e| bad(e.field, e.why))?;
-            let half = self.spec.footprint.half_extents;
-            let centred = escape_sim::laserscan::recentre(&s, lidar.mount_pose(), half, self.shape.beams);
+            let centred = escape_sim::laserscan::recentre(
+                &s,
+                lidar.mount_pose(),
+                &self.spec.footprint,
+                self.shape.beams,
+            );
             let inc = std::f32::consts::TAU / self.shape.beams as f32;
             let c = escape_sim::laserscan::LaserScan {
                 angle_min: 0.0,

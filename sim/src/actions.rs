@@ -131,7 +131,7 @@ impl ActionSet {
     /// circumscribed radius. `escape serve --hold-latency` and `escape eval --base hold
     /// --latency` take a command's safe fraction from the scan with this more margin.
     pub fn latency_margin(robot: &RobotConfig, previous: Action, latency: f32) -> f32 {
-        let r = 0.5 * robot.length.hypot(robot.width);
+        let r = robot.circumscribed_radius();
         let l = if latency.is_nan() { 0.0 } else { latency.max(0.0) };
         let (v, w) = (previous.v.abs(), previous.w.abs());
         if !(v.is_finite() && w.is_finite()) {

@@ -64,6 +64,40 @@ pub struct RobotConfig {
     /// at least this hard. The defaults (1.0 m/s², 2.0 rad/s²) are gentler than
     /// TurtleBot3's (2.5, 3.2): set your base's.
     pub max_decel: [f32; 3],
+    /// A round robot, as Nav2's `robot_radius` (metres): the footprint is this circle about
+    /// the rotation centre instead of the `length` x `width` rectangle (leave those unset).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot_radius: Option<f32>,
+    /// A convex polygon footprint, as Nav2's `footprint`: `[[x, y], ...]` in metres about
+    /// the rotation centre (x forward, y left), either way round, as an array or as Nav2's
+    /// string `"[[0.2, 0.15], ...]"`. Instead of the rectangle and of `robot_radius`.
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "polygon_points")]
+    pub footprint: Option<Vec<[f32; 2]>>,
+}
+
+/// `[[x, y], ...]` as an array, or as Nav2's string form of it.
+fn polygon_points<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<[f32; 2]>>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Points {
+        List(Vec<[f32; 2]>),
+        Text(String),
+    }
+    match Points::deserialize(d)? {
+        Points::List(v) => Ok(Some(v)),
+        Points::Text(t) => serde_json::from_str::<Vec<[f32; 2]>>(t.trim()).map(Some).map_err(|e| {
+            serde::de::Error::custom(format!(
+                "robot.footprint {t:?} is not a list of points [[x, y], ...] ({e})"
+            ))
+        }),
+    }
+}
+
+impl RobotConfig {
+    /// The footprint's circumscribed radius about the rotation centre, metres.
+    pub fn circumscribed_radius(&self) -> f32 {
+        crate::robot::Footprint::from_config(self).circumscribed_radius()
+    }
 }
 
 impl Default for RobotConfig {
@@ -75,6 +109,8 @@ impl Default for RobotConfig {
             w_max: 1.0,
             max_accel: [1.0, 0.0, 2.0],
             max_decel: [-1.0, 0.0, -2.0],
+            robot_radius: None,
+            footprint: None,
         }
     }
 }
@@ -581,6 +617,29 @@ impl SimConfig {
         let r = &self.robot;
         positive("robot.length", r.length)?;
         positive("robot.width", r.width)?;
+        let d = RobotConfig::default();
+        let rectangle_set = r.length != d.length || r.width != d.width;
+        if let Some(radius) = r.robot_radius {
+            positive("robot.robot_radius", radius)?;
+            if r.footprint.is_some() {
+                return Err(err("robot.robot_radius", "give robot_radius or footprint, not both"));
+            }
+        }
+        if let Some(points) = &r.footprint
+            && let Some(why) = crate::robot::polygon_error(points)
+        {
+            return Err(err("robot.footprint", why));
+        }
+        if rectangle_set && (r.robot_radius.is_some() || r.footprint.is_some()) {
+            let other = if r.robot_radius.is_some() { "robot_radius" } else { "footprint" };
+            return Err(err(
+                &format!("robot.{other}"),
+                format!(
+                    "is set beside robot.length / robot.width ({} x {}): give one footprint (the rectangle, robot_radius or footprint)",
+                    r.length, r.width
+                ),
+            ));
+        }
         positive("robot.v_max", r.v_max)?;
         positive("robot.w_max", r.w_max)?;
         for (i, axis) in [(0, "x"), (2, "theta")] {
@@ -627,7 +686,8 @@ impl SimConfig {
         for (i, name) in ["x", "y", "yaw"].iter().enumerate() {
             finite(&format!("lidar.mount[{i}] ({name})"), l.mount[i])?;
         }
-        if l.mount[0].abs() >= 0.5 * r.length || l.mount[1].abs() >= 0.5 * r.width {
+        let body = crate::robot::Footprint::from_config(r);
+        if !body.contains(glam::Vec2::new(l.mount[0], l.mount[1]), -1e-4) {
             return Err(err(
                 "lidar.mount",
                 format!("({}, {}) must be on the robot, inside its footprint", l.mount[0], l.mount[1]),
@@ -725,7 +785,7 @@ impl SimConfig {
 
     /// The robot footprint's circumscribed radius, metres.
     pub fn circumscribed_radius(&self) -> f32 {
-        0.5 * self.robot.length.hypot(self.robot.width)
+        self.robot.circumscribed_radius()
     }
 }
 
@@ -737,6 +797,31 @@ mod tests {
     fn defaults_are_valid() {
         SimConfig::default().validate().unwrap();
         assert!((SimConfig::default().circumscribed_radius() - 0.2475).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_footprint_is_read_as_nav2_writes_it() {
+        let round: SimConfig = toml::from_str("[robot]\nrobot_radius = 0.17\n").unwrap();
+        round.validate().unwrap();
+        assert_eq!(crate::robot::Footprint::from_config(&round.robot).kind(), "circle");
+        assert!((round.circumscribed_radius() - 0.17).abs() < 1e-6);
+        // Nav2's string form and TOML's array form are the same polygon.
+        let text: SimConfig = toml::from_str(
+            "[robot]\nfootprint = \"[[0.2, 0.15], [0.2, -0.15], [-0.15, -0.15], [-0.15, 0.15]]\"\n",
+        )
+        .unwrap();
+        let array: SimConfig = toml::from_str(
+            "[robot]\nfootprint = [[0.2, 0.15], [0.2, -0.15], [-0.15, -0.15], [-0.15, 0.15]]\n",
+        )
+        .unwrap();
+        text.validate().unwrap();
+        assert_eq!(text, array);
+        assert_eq!(crate::robot::Footprint::from_config(&text.robot).kind(), "polygon");
+        let bad = toml::from_str::<SimConfig>("[robot]\nfootprint = \"[[0.2, 0.15], oops]\"\n").unwrap_err();
+        assert!(bad.to_string().contains("robot.footprint"), "{bad}");
+        // Unset, they are not written: a default config reads as it did.
+        let written = toml::to_string(&SimConfig::default()).unwrap();
+        assert!(!written.contains("robot_radius") && !written.contains("footprint"), "{written}");
     }
 
     #[test]
@@ -758,6 +843,33 @@ mod tests {
             ("reward.success_iou", Box::new(|c| c.reward.success_iou = 1.5)),
             ("reward.w_iou", Box::new(|c| c.reward.w_iou = f32::NAN)),
             ("episode.max_steps", Box::new(|c| c.episode.max_steps = 0)),
+            ("robot.robot_radius", Box::new(|c| c.robot.robot_radius = Some(-0.1))),
+            ("robot.robot_radius", Box::new(|c| c.robot.robot_radius = Some(f32::NAN))),
+            (
+                "robot.robot_radius",
+                Box::new(|c| {
+                    c.robot.robot_radius = Some(0.17);
+                    c.robot.length = 0.4;
+                }),
+            ),
+            (
+                "robot.robot_radius",
+                Box::new(|c| {
+                    c.robot.robot_radius = Some(0.17);
+                    c.robot.footprint = Some(vec![[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1]]);
+                }),
+            ),
+            (
+                "robot.footprint",
+                Box::new(|c| c.robot.footprint = Some(vec![[0.3, 0.3], [0.4, 0.3], [0.4, 0.4]])),
+            ),
+            (
+                "lidar.mount",
+                Box::new(|c| {
+                    c.robot.robot_radius = Some(0.17);
+                    c.lidar.mount = [0.13, 0.13, 0.0];
+                }),
+            ),
         ];
         for (field, spoil) in cases {
             let mut c = SimConfig::default();

@@ -171,7 +171,11 @@ impl Env {
             let from = self.pose;
             poses.extend((1..=allowed).map(|k| spec.actions.substep_pose(&from, action, k)));
         }
-        self.velocity = if poses.is_empty() { Action { w: 0.0, v: 0.0 } } else { action };
+        // An action run in full leaves the robot at its velocity; one stopped at its last
+        // safe sub-step (or not run) leaves it at rest, as the odometry of `escape ros2 sim`
+        // reports it.
+        self.velocity =
+            if poses.len() < spec.actions.substeps() { Action { w: 0.0, v: 0.0 } } else { action };
         // Stuck is the masked robot's dead end: no action may move it. Without the mask the
         // robot can always drive (and answers for its collisions), so it is never stuck.
         Ok(self.drive(&world, &poses, enforce))

@@ -224,7 +224,7 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
 /// A scan of a lidar mounted at `mount` on the robot (its pose from the rotation centre), as
 /// a lidar at the rotation centre would read it: `beams` ranges over a turn from angle 0
 /// (counter-clockwise), each the nearest point of the scan in that direction from the
-/// centre. Readings inside the footprint (`half`: its half-extents; the robot's own posts
+/// centre. Readings inside the footprint (`body`; the robot's own posts
 /// and covers, as laser_filters' box filter drops them) are dropped; a beam where only
 /// no-return readings fall reads +inf; one where nothing falls NaN. Feed the result to
 /// [`read`] as a scan from angle 0 with range_min 0: it bridges the gaps as it does a real
@@ -234,7 +234,7 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
 pub fn recentre(
     scan: &LaserScan<'_>,
     mount: crate::geometry::Pose,
-    half: glam::Vec2,
+    body: &crate::robot::Footprint,
     beams: usize,
 ) -> Vec<f32> {
     let mut out = vec![f32::NAN; beams.max(1)];
@@ -259,7 +259,7 @@ pub fn recentre(
             r
         };
         let p = mount.transform_point(dir * d);
-        if p.x.abs() <= half.x && p.y.abs() <= half.y {
+        if body.contains(p, 0.0) {
             continue;
         }
         let k = bin(p);
@@ -412,7 +412,8 @@ mod tests {
             ranges: &ranges,
         };
         let mount = crate::geometry::Pose::new(0.05, 0.0, 0.0);
-        let out = recentre(&scan, mount, glam::Vec2::new(0.175, 0.175), 500);
+        let out =
+            recentre(&scan, mount, &crate::robot::Footprint::rectangle(glam::Vec2::new(0.175, 0.175)), 500);
         assert!((out[0] - 1.0).abs() < 1e-4, "ahead of the centre: {}", out[0]);
         // 30 degrees from the centre, the wall is at 1 / cos 30.
         let k = 500 / 12;

@@ -18,7 +18,6 @@ use crate::actions::ActionSet;
 use crate::geometry::Pose;
 use crate::lidar::{Lidar, Scan};
 use crate::robot::Footprint;
-use glam::Vec2;
 
 /// The mask for one scan: for each action, how many of the K sub-steps are safe.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -66,29 +65,6 @@ pub struct MaskTable {
     thresholds: Vec<f32>,
 }
 
-/// Farthest distance along the ray from the origin with direction `d` at which it is inside
-/// the rectangle `half` placed at `pose`, or None when it never is.
-fn ray_far_exit(pose: &Pose, half: Vec2, d: Vec2) -> Option<f32> {
-    // Ray in the rectangle's frame: o + t * dir.
-    let o = pose.inverse_transform_point(Vec2::ZERO);
-    let (s, c) = pose.theta.sin_cos();
-    let dir = Vec2::new(c * d.x + s * d.y, -s * d.x + c * d.y);
-    let (mut t0, mut t1) = (0.0f32, f32::INFINITY);
-    for (oi, di, hi) in [(o.x, dir.x, half.x), (o.y, dir.y, half.y)] {
-        if di.abs() < 1e-12 {
-            if oi.abs() > hi {
-                return None;
-            }
-        } else {
-            let (a, b) = ((-hi - oi) / di, (hi - oi) / di);
-            let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-            t0 = t0.max(lo);
-            t1 = t1.min(hi);
-        }
-    }
-    (t1 >= t0).then_some(t1)
-}
-
 impl MaskTable {
     /// Precomputes the table for this footprint, action set and lidar.
     pub fn new(footprint: &Footprint, actions: &ActionSet, lidar: &Lidar, margin: f32) -> Self {
@@ -101,7 +77,7 @@ impl MaskTable {
             for k in 1..=nk {
                 let pose = actions.substep_pose(&Pose::default(), action, k);
                 for (j, b) in boundary.iter_mut().enumerate() {
-                    if let Some(t) = ray_far_exit(&pose, footprint.half_extents, lidar.beam_direction(j)) {
+                    if let Some(t) = footprint.ray_far_exit(&pose, lidar.beam_direction(j)) {
                         *b = b.max(t);
                     }
                 }
@@ -205,6 +181,7 @@ impl MaskTable {
 mod tests {
     use super::*;
     use crate::config::SimConfig;
+    use glam::Vec2;
 
     #[test]
     fn boundaries_of_the_current_footprint_and_a_forward_move() {

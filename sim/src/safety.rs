@@ -123,8 +123,7 @@ impl SafeCommands {
         let m = motion.sanitised();
         let k_max = spec.actions.substeps();
         let limits = Limits::from_config(&spec.config.robot);
-        let half = spec.footprint.half_extents + Vec2::splat(spec.config.mask.margin);
-        let sweeper = Sweeper::new(spec, scan, &m, &limits, half);
+        let sweeper = Sweeper::new(spec, scan, &m, &limits);
         let variants = limits.swept();
         // The latency part is the same for every action.
         let mut after_latency = [BaseState::at_rest(Pose::default()); crate::base::SWEPT_BASES];
@@ -203,20 +202,26 @@ fn drive_checked(
 }
 
 /// The scan's points near the robot, and the footprint test against them.
-struct Sweeper {
+struct Sweeper<'a> {
     points: Vec<Vec2>,
-    half: Vec2,
+    /// The footprint, grown by `margin` where it is tested.
+    body: &'a crate::robot::Footprint,
+    margin: f32,
     radius2: f32,
 }
 
-impl Sweeper {
-    fn new(spec: &EnvSpec, scan: &Scan, motion: &Motion, limits: &Limits, half: Vec2) -> Self {
+impl<'a> Sweeper<'a> {
+    fn new(spec: &'a EnvSpec, scan: &Scan, motion: &Motion, limits: &Limits) -> Self {
+        let margin = spec.config.mask.margin;
+        let body = &spec.footprint;
+        // The grown footprint's farthest point: its corners grow by the margin on each axis.
+        let radius = body.circumscribed_radius() + margin * std::f32::consts::SQRT_2;
         let r = &spec.config.robot;
         // How far any checked pose can get from the scan's origin: the latency, one interval
         // and the stop at the fastest of the current speed and v_max.
         let v = motion.velocity.v.abs().max(motion.previous.v.abs()).max(r.v_max);
         let travel = v * (motion.latency + spec.actions.dt()) + v * v / (2.0 * limits.decel_v);
-        let reach = half.length() + travel + 0.01;
+        let reach = radius + travel + 0.01;
         let max = spec.config.lidar.range_max;
         let points = scan
             .ranges
@@ -227,7 +232,7 @@ impl Sweeper {
             // everything (the readers of [`crate::laserscan`] never pass one).
             .map(|(j, &d)| spec.lidar.beam_direction(j) * d.max(0.0))
             .collect();
-        Self { points, half, radius2: half.length_squared() }
+        Self { points, body, margin, radius2: radius * radius }
     }
 
     /// Whether the footprint at every pose keeps clear of every point.
@@ -245,7 +250,7 @@ impl Sweeper {
                 }
                 let x = c * d.x + s * d.y;
                 let y = -s * d.x + c * d.y;
-                x.abs() > self.half.x || y.abs() > self.half.y
+                !self.body.contains(Vec2::new(x, y), self.margin)
             })
         })
     }
@@ -333,8 +338,32 @@ mod tests {
     /// (parry), not against the scan points the sweep uses.
     #[test]
     fn allowed_commands_stay_clear_on_every_base_at_least_as_quick_as_configured() {
+        allowed_commands_stay_clear(spec());
+    }
+
+    /// The same guarantee for a round robot (Nav2's robot_radius) and a D-shaped polygon
+    /// (Nav2's footprint) whose rotation centre is behind its middle.
+    #[test]
+    fn the_guarantee_holds_for_round_and_polygon_footprints() {
+        let mut round = SimConfig::default();
+        round.robot.robot_radius = Some(0.17);
+        allowed_commands_stay_clear(EnvSpec::new(round).unwrap());
+        let mut d_shape = SimConfig::default();
+        let mut points = vec![[-0.12, -0.17], [0.05, -0.17]];
+        for i in 1..8 {
+            let a = -std::f32::consts::FRAC_PI_2 + std::f32::consts::PI * i as f32 / 8.0;
+            points.push([0.05 + 0.17 * a.cos(), 0.17 * a.sin()]);
+        }
+        points.push([0.05, 0.17]);
+        points.push([-0.12, 0.17]);
+        d_shape.robot.footprint = Some(points);
+        let spec = EnvSpec::new(d_shape).unwrap();
+        assert_eq!(spec.footprint.kind(), "polygon");
+        allowed_commands_stay_clear(spec);
+    }
+
+    fn allowed_commands_stay_clear(spec: std::sync::Arc<EnvSpec>) {
         use rand::{Rng, SeedableRng};
-        let spec = spec();
         let cfg = Limits::from_config(&spec.config.robot);
         let bases = [
             cfg,

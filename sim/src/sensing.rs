@@ -146,8 +146,7 @@ impl Fusion {
 /// run of invalid readings): the circumscribed radius plus the margin and 5 mm, so that the
 /// robot may turn in place and drive where it sees, never sweep into where it does not.
 pub fn unknown_range(config: &SimConfig) -> f32 {
-    let r = &config.robot;
-    0.5 * r.length.hypot(r.width) + config.mask.margin + 0.005
+    config.circumscribed_radius() + config.mask.margin + 0.005
 }
 
 /// What the policy and the mask take from one scan of the simulator's own lidar.
@@ -177,8 +176,8 @@ pub fn perceive(config: &SimConfig, raw: &Scan, fused: usize, out: &mut Perceive
             range_max: max,
             ranges: &raw.ranges,
         };
-        let half = glam::Vec2::new(0.5 * config.robot.length, 0.5 * config.robot.width);
-        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), half, n)
+        let body = crate::robot::Footprint::from_config(&config.robot);
+        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), &body, n)
     });
     let ranges = recentred.as_deref().unwrap_or(&raw.ranges);
     let read = recentred.is_some() || noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());

@@ -253,7 +253,7 @@ impl World {
         self.bodies.iter().any(|b| {
             let reach = r + b.radius;
             b.centre.distance_squared(centre) <= reach * reach
-                && intersection_test(&robot_pose, &shape, &b.pose, b.shape.as_shape())
+                && intersection_test(&robot_pose, shape, &b.pose, b.shape.as_shape())
                     .map_or(true, |i| i.intersecting)
         })
     }
@@ -270,7 +270,7 @@ impl World {
             if b.centre.distance(centre) - r - b.radius >= best {
                 continue;
             }
-            let d = parry2d::query::distance(&robot_pose, &shape, &b.pose, b.shape.as_shape())
+            let d = parry2d::query::distance(&robot_pose, shape, &b.pose, b.shape.as_shape())
                 .map_or(0.0, |d| d.distance);
             best = best.min(d.max(0.0));
         }

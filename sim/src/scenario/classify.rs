@@ -36,7 +36,10 @@ pub fn classify(
     cfg: &ScenarioConfig,
 ) -> (Vec<Feature>, Measures) {
     let footprint = Footprint::from_config(robot);
-    let width = robot.width.min(robot.length);
+    let width = {
+        let h = footprint.half_box();
+        2.0 * h.x.min(h.y)
+    };
     let diameter = 2.0 * footprint.circumscribed_radius();
 
     let start_clearance = world.clearance(&footprint, start, 1.0);

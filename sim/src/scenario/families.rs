@@ -517,7 +517,7 @@ fn walk_first(
 ) -> Option<Scenario> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let actions = ActionSet::new(robot, actions_cfg);
-    let half = Vec2::new(0.5 * robot.length, 0.5 * robot.width);
+    let half = Footprint::from_config(robot).half_box();
     let Draft { walk, substeps, mut obstacles, margin } = draft(family, &mut rng, &actions, half);
     if walk.actions.is_empty() {
         return None;

@@ -275,7 +275,7 @@ pub fn generate(
     let actions = ActionSet::new(robot, actions_cfg);
     let prof = profile(category);
     let length = uniform(&mut rng, prof.route);
-    let half = Vec2::new(0.5 * robot.length, 0.5 * robot.width);
+    let half = crate::robot::Footprint::from_config(robot).half_box();
     // The narrow window: long enough that its middle is beyond the reach of the wider
     // keep-out on either side (a footprint length plus growth), plus 0.15-0.4 m of narrow.
     let exit_len = prof.c_exit.map(|_| 2.0 * (half.x + LONG_GROWTH) + 0.2 + uniform(&mut rng, (0.15, 0.4)));
