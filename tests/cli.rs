@@ -563,7 +563,8 @@ fn the_shipped_hand_drawn_rooms_load_and_every_one_has_an_escape() {
 
 /// A slice of docs/SERVING.md's robustness table: a base that ramps (at TurtleBot3's limits,
 /// quicker than the gentler ones the mask assumes, 100 ms late), every lidar profile, a lidar
-/// 5 cm ahead of the centre and a 270-degree one, both modes: no collision; and the ideal
+/// 5 cm ahead of the centre and a 270-degree one, a round and a polygon footprint, both
+/// modes: no collision; and the ideal
 /// base's mask on the same base does collide (what the sweep is for).
 #[test]
 fn a_base_that_ramps_never_collides_under_every_lidar_profile_mount_and_field_of_view() {
@@ -601,6 +602,13 @@ fn a_base_that_ramps_never_collides_under_every_lidar_profile_mount_and_field_of
         &["lidar.profile=\"hokuyo\""],
         &["lidar.mount=[0.05, 0.0, 0.0]"],
         &["lidar.fov_deg=270.0"],
+        // A round robot and a D-shaped one (Nav2's string form), the lidar ahead on the flat
+        // front's side, LDS-02 noise.
+        &["robot.robot_radius=0.17", "lidar.profile=\"lds02\""],
+        &[
+            "robot.footprint=\"[[0.22, 0.0], [0.19, 0.11], [0.11, 0.19], [-0.12, 0.17], [-0.12, -0.17], [0.11, -0.19], [0.19, -0.11]]\"",
+            "lidar.mount=[0.05, 0.0, 0.0]",
+        ],
     ] {
         assert_eq!(collisions(sets), vec![0.0, 0.0], "{sets:?}");
     }

@@ -468,13 +468,15 @@ pub fn policy_beside(
 /// The network of run config `run` (read from `file`, for the weights `weights`), refused
 /// when what shapes the network's observations and actions differs from the config in
 /// effect: the robot and the action set, the lidar's beams and ranges (the scan's encoding),
-/// the target's distance scale. Sensor noise and dropout, target noise and the mask margin
-/// are conditions of an evaluation, not of the network: they may differ (an evaluation
-/// under noise names them in its tables).
+/// the target's distance scale. Sensor noise and dropout, target noise, the mask margin,
+/// the robot's footprint and its acceleration limits are conditions of an evaluation, not of
+/// the network (they reach it through the mask): they may differ (an evaluation under them
+/// names them in its tables).
 pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> Result<PolicyConfig> {
     let (a, b) = (&run.lidar, &config.lidar);
+    let (r, c) = (&run.robot, &config.robot);
     let differ: Vec<&str> = [
-        ("[robot]", run.robot != config.robot),
+        ("[robot] v_max/w_max", (r.v_max, r.w_max) != (c.v_max, c.w_max)),
         (
             "[lidar] beams/range_min/range_max",
             (a.beams, a.range_min, a.range_max) != (b.beams, b.range_min, b.range_max),
@@ -534,6 +536,27 @@ mod tests {
 
     fn chain(e: &anyhow::Error) -> String {
         format!("{e:#}")
+    }
+
+    #[test]
+    fn a_run_is_refused_for_what_shapes_its_network_not_for_the_robot_it_drives() {
+        let run = Config::default();
+        let mut other = Config::default();
+        // Another footprint, other limits, a noisy lidar mounted ahead: the same network.
+        other.robot.robot_radius = Some(0.17);
+        other.robot.max_accel = [2.5, 0.0, 3.2];
+        other.lidar.noise_sigma = 0.02;
+        other.lidar.mount = [0.05, 0.0, 0.0];
+        assert!(run_policy(&run, &other, "w", "run.toml").is_ok());
+        other.robot.v_max = 0.25;
+        other.lidar.beams = 360;
+        let e = run_policy(&run, &other, "w", "run.toml").unwrap_err().to_string();
+        assert!(
+            e.contains("[robot] v_max/w_max")
+                && e.contains("[lidar] beams")
+                && e.contains("--config run.toml"),
+            "{e}"
+        );
     }
 
     #[test]

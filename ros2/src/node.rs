@@ -178,6 +178,7 @@ impl Throttle {
 /// `escape ros2`: runs the node until SIGINT/SIGTERM.
 pub fn run_node(args: NodeArgs, config: &Config) -> Result<()> {
     let args = args.resolve()?;
+    let config = &args.config(config)?;
     escape_proto::service::init_logs_or(crate::LOG_FILTER);
     let server = Server::with_mode(
         config,
@@ -550,6 +551,44 @@ mod tests {
         assert!(e.contains("use_sim_time:=maybe"), "{e}");
         let ok = resolve(&["--ros-args", "-p", "repeat_hz:=10", "-p", "mode:=greedy"]).unwrap();
         assert_eq!((ok.repeat_hz, ok.mode), (10.0, ServeMode::Greedy));
+        let e = resolve(&["--ros-args", "-p", "footprint:=[[0.2, 0.1], oops]"]).unwrap_err().to_string();
+        assert!(e.contains("footprint:=") && e.contains("[[x, y], ...]"), "{e}");
+    }
+
+    /// The body as Nav2's parameters write it: a round robot, a polygon (as a string), the
+    /// lidar's mount; each replaces the config's footprint, and a bad one is named.
+    #[test]
+    fn the_body_comes_from_parameters_as_nav2_writes_them() {
+        let resolve = |a: &[&str]| {
+            Cli::try_parse_from(std::iter::once("x").chain(a.iter().copied()))
+                .unwrap()
+                .node
+                .resolve()
+                .unwrap()
+        };
+        let config = Config::load(None, &["robot.length=0.4".into()]).unwrap();
+        let round = resolve(&["--ros-args", "-p", "robot_radius:=0.17", "-p", "lidar_mount:=[0.05, 0, 0]"]);
+        let c = round.config(&config).unwrap();
+        assert_eq!((c.robot.robot_radius, c.lidar.mount), (Some(0.17), [0.05, 0.0, 0.0]));
+        assert_eq!(escape_sim::Footprint::from_config(&c.robot).kind(), "circle");
+        let poly = resolve(&[
+            "--ros-args",
+            "-p",
+            "footprint:=[[0.2, 0.15], [0.2, -0.15], [-0.15, -0.15], [-0.15, 0.15]]",
+        ]);
+        let c = poly.config(&c).unwrap();
+        assert_eq!(
+            (c.robot.robot_radius, escape_sim::Footprint::from_config(&c.robot).kind()),
+            (None, "polygon")
+        );
+        // Unchanged without them.
+        assert_eq!(resolve(&[]).config(&config).unwrap(), config);
+        let off = resolve(&["--ros-args", "-p", "robot_radius:=0.17", "-p", "lidar_mount:=[0.3, 0, 0]"]);
+        let e = format!("{:#}", off.config(&config).unwrap_err());
+        assert!(e.contains("lidar.mount") && e.contains("lidar_mount"), "{e}");
+        let e =
+            format!("{:#}", resolve(&["--ros-args", "-p", "robot_radius:=-1"]).config(&config).unwrap_err());
+        assert!(e.contains("robot.robot_radius"), "{e}");
     }
 
     #[test]

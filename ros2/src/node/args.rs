@@ -62,9 +62,39 @@ pub struct NodeArgs {
     pub safety: escape_serve::SafetyArgs,
     #[command(flatten)]
     pub bus: BusArgs,
+    /// The robot's body from `--ros-args` parameters, as config overrides (`section.key=value`):
+    /// `robot_radius`, `footprint` (Nav2's string `"[[x, y], ...]"`), `lidar_mount` (`[x, y,
+    /// yaw]`). Applied over the config by [`NodeArgs::config`].
+    #[arg(skip)]
+    pub body: Vec<String>,
 }
 
 impl NodeArgs {
+    /// `config` with the body parameters (`robot_radius`, `footprint`, `lidar_mount`) applied
+    /// and validated; `config` itself when there are none.
+    pub fn config(&self, config: &Config) -> Result<Config> {
+        if self.body.is_empty() {
+            return Ok(config.clone());
+        }
+        let mut sets = self.body.clone();
+        // A footprint given here replaces the config's: the rectangle goes back to its
+        // default size (validation refuses two footprints), the other shape is dropped.
+        let default = escape_sim::config::RobotConfig::default();
+        if sets.iter().any(|s| s.starts_with("robot.robot_radius=") || s.starts_with("robot.footprint=")) {
+            sets.insert(0, format!("robot.length={:?}", default.length));
+            sets.insert(1, format!("robot.width={:?}", default.width));
+        }
+        let mut base = config.clone();
+        if sets.iter().any(|s| s.starts_with("robot.robot_radius=")) {
+            base.robot.footprint = None;
+        }
+        if sets.iter().any(|s| s.starts_with("robot.footprint=")) {
+            base.robot.robot_radius = None;
+        }
+        Config::load_text(Some(("the node's config", &base.to_toml())), &sets)
+            .map_err(|e| e.context("--ros-args robot_radius / footprint / lidar_mount"))
+    }
+
     /// Applies `--ros-args` (remaps and parameters) and checks the values.
     pub fn resolve(mut self) -> Result<Self> {
         for (name, value) in self.bus.apply_ros_args(&self.node_name.clone())? {
@@ -81,6 +111,27 @@ impl NodeArgs {
                 "min_valid_fraction" => self.safety.min_valid_fraction = param(&name, &value)?,
                 "min_beams" => self.safety.min_beams = param(&name, &value)?,
                 "checkpoint" => self.checkpoint = Some(PathBuf::from(value)),
+                // The body, as Nav2's costmap parameters write it.
+                "robot_radius" => {
+                    let r: f64 = param(&name, &value)?;
+                    self.body.push(format!("robot.robot_radius={r:?}"));
+                }
+                "footprint" => {
+                    let points: Vec<[f64; 2]> = serde_json::from_str(value.trim()).map_err(|e| {
+                        anyhow::anyhow!(
+                            "--ros-args -p footprint:={value}: not a list of points \"[[x, y], ...]\" ({e})"
+                        )
+                    })?;
+                    let text: Vec<String> =
+                        points.iter().map(|p| format!("[{:?}, {:?}]", p[0], p[1])).collect();
+                    self.body.push(format!("robot.footprint=[{}]", text.join(", ")));
+                }
+                "lidar_mount" => {
+                    let m: [f64; 3] = serde_json::from_str(value.trim()).map_err(|e| {
+                        anyhow::anyhow!("--ros-args -p lidar_mount:={value}: not \"[x, y, yaw]\" ({e})")
+                    })?;
+                    self.body.push(format!("lidar.mount=[{:?}, {:?}, {:?}]", m[0], m[1], m[2]));
+                }
                 "mode" => {
                     self.mode = <ServeMode as clap::ValueEnum>::from_str(&value, true)
                         .map_err(|e| anyhow::anyhow!("--ros-args -p mode:={value}: {e}"))?
@@ -89,7 +140,8 @@ impl NodeArgs {
                     "--ros-args -p {name}:={value}: not a parameter of this node (use_sim_time, scan_timeout, \
                      odom_timeout, temperature, repeat_hz, hold_latency, min_valid_fraction, min_beams, \
                      yaw_goal_tolerance, xy_goal_tolerance, ignore_goal_yaw, checkpoint, \
-                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos, cmd_vel_stamped)"
+                     mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos, cmd_vel_stamped, \
+                     robot_radius, footprint, lidar_mount)"
                 ),
             }
         }
