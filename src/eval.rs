@@ -149,11 +149,11 @@ pub enum PolicyMode {
 }
 
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
-    if let Some(addr) = &args.follow {
-        return follow(args, addr, config);
-    }
     if args.bag.bag.is_some() {
         return bag(args, config);
+    }
+    if let Some(addr) = &args.follow {
+        return follow(args, addr, config);
     }
     // No --methods: the baselines, or with --checkpoint just the policies.
     let mut names = if args.methods.is_empty() {

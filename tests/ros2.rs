@@ -610,6 +610,13 @@ fn eval_bag_reads_a_real_lidars_conventions_and_names_the_motion_the_mask_refuse
         "{err}"
     );
 
+    let (out, _) = eval_bag(dir.path(), &corridor, &["--follow", "127.0.0.1:1"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success() && err.contains("drop --follow"), "{err}");
+    let (out, _) = eval_bag(dir.path(), &corridor, &["--bag-target", "1,x"]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success() && err.contains("--bag-target 1,x"), "{err}");
+
     let text = dir.path().join("not.mcap");
     std::fs::write(&text, "a text file").unwrap();
     let (out, _) = eval_bag(dir.path(), &text, &[]);

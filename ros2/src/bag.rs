@@ -40,15 +40,15 @@ pub struct BagArgs {
     #[arg(long, value_name = "FILE.mcap")]
     pub bag: Option<PathBuf>,
     /// With --bag: the LaserScan topic (default: the bag's only one).
-    #[arg(long, value_name = "TOPIC")]
+    #[arg(long, requires = "bag", value_name = "TOPIC")]
     pub bag_scan_topic: Option<String>,
     /// With --bag: the Odometry topic (default: the bag's only one; none: the mask is swept
     /// from rest and the target is 1 m ahead).
-    #[arg(long, value_name = "TOPIC")]
+    #[arg(long, requires = "bag", value_name = "TOPIC")]
     pub bag_odom_topic: Option<String>,
     /// With --bag: the policy's target, `X,Y[,YAW]` in odometry's frame. Default: where the
     /// robot really was --bag-horizon seconds later.
-    #[arg(long, value_name = "X,Y[,YAW]")]
+    #[arg(long, requires = "bag", value_name = "X,Y[,YAW]")]
     pub bag_target: Option<String>,
     /// With --bag: seconds ahead in odometry that give the target (see --bag-target).
     #[arg(long, default_value_t = 3.0, value_name = "SECONDS")]
@@ -56,7 +56,7 @@ pub struct BagArgs {
     /// With --bag: write one row per scan here (CSV): time, blind, all-masked, valid
     /// actions, the real motion, its nearest action and that action's safe fraction, the
     /// policy's command.
-    #[arg(long, value_name = "FILE.csv")]
+    #[arg(long, requires = "bag", value_name = "FILE.csv")]
     pub bag_csv: Option<PathBuf>,
 }
 
