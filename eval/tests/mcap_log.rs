@@ -34,13 +34,34 @@ fn python_mcap_reads_what_we_wrote() {
         traces.push(trace.expect("traced"));
     }
     assert!(traces.iter().all(|t| !t.steps.is_empty()), "every traced episode drove");
+    // The same episodes logged with each footprint shape: the robot and the target are
+    // drawn as a cube, a cylinder or a line loop of the polygon's outline.
+    let d_shape =
+        Footprint::polygon(&[[0.22, 0.0], [0.11, 0.19], [-0.12, 0.17], [-0.12, -0.17], [0.11, -0.19]]);
+    let outline: Vec<f32> = d_shape.outline_local().iter().flat_map(|p| [p.x, p.y]).collect();
+    for (shape, drawn) in [
+        (footprint.clone(), serde_json::json!(["cube", [0.35, 0.35]])),
+        (Footprint::circle(0.17), serde_json::json!(["cylinder", [0.34]])),
+        (d_shape, serde_json::json!(["line_loop", outline])),
+    ] {
+        logged_and_read_back(&test, &traces, &shape, drawn);
+    }
+}
+
+fn logged_and_read_back(
+    test: &[escape_sim::scenario::Scenario],
+    traces: &[escape_eval::run::EpisodeTrace],
+    footprint: &Footprint,
+    drawn: serde_json::Value,
+) {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("episodes.mcap");
-    escape_eval::mcap_log::write_episodes(&log, &test, &traces, &footprint, &SimConfig::default()).unwrap();
+    escape_eval::mcap_log::write_episodes(&log, test, traces, footprint, &SimConfig::default()).unwrap();
     let expected = serde_json::json!({
         "steps": traces.iter().map(|t| t.steps.len()).collect::<Vec<_>>(),
         "first_scan": traces[0].ranges0,
         "beams": 500,
+        "footprint": drawn,
     });
     let exp = dir.path().join("expected.json");
     std::fs::write(&exp, expected.to_string()).unwrap();
@@ -54,7 +75,7 @@ fn python_mcap_reads_what_we_wrote() {
             "SKIPPED the independent read-back: the Python packages `mcap` and `mcap-protobuf-support` \
              are not installed (pip install -r eval/tests/requirements.txt); CI requires them"
         );
-        own_reader_reads_back(&log, &traces);
+        own_reader_reads_back(&log, traces);
         return;
     }
     let out = Command::new("python3").arg(script).arg(&log).arg(&exp).output().expect("python3 runs");
@@ -67,8 +88,9 @@ fn python_mcap_reads_what_we_wrote() {
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     println!("python mcap summary: {summary}");
     assert_eq!(summary["schemas"]["/scan"], "foxglove.LaserScan");
+    assert_eq!(summary["footprint"][0], expected["footprint"][0], "{summary}");
 
-    own_reader_reads_back(&log, &traces);
+    own_reader_reads_back(&log, traces);
 }
 
 /// Our own reader gives the trajectories back (for `escape scenarios render --mcap`).

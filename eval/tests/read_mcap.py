@@ -2,7 +2,8 @@
 decoder of `mcap-protobuf-support`) and checks it against what the simulator wrote.
 
 usage: python3 read_mcap.py LOG.mcap EXPECTED.json
-EXPECTED: {"steps": [n per episode], "first_scan": [500 ranges], "beams": 500}
+EXPECTED: {"steps": [n per episode], "first_scan": [500 ranges], "beams": 500,
+           "footprint": ["cube" | "cylinder" | "line_loop", [numbers]] (optional)}
 Prints a JSON summary on success; exits non-zero with a message on any mismatch.
 """
 import json
@@ -23,6 +24,19 @@ class JsonDecoderFactory(McapDecoderFactory):
         return lambda data: json.loads(data)
 
 
+def footprint_of(entity):
+    """("cube", [x, y]) / ("cylinder", [diameter]) / ("line_loop", [x0, y0, x1, y1, ...])."""
+    if entity.cubes:
+        return ("cube", [entity.cubes[0].size.x, entity.cubes[0].size.y])
+    if entity.cylinders:
+        return ("cylinder", [entity.cylinders[0].size.x])
+    if entity.lines:
+        line = entity.lines[0]
+        kind = "line_loop" if line.type == 1 else f"line type {line.type}"
+        return (kind, [c for p in line.points for c in (p.x, p.y)])
+    return ("nothing", [])
+
+
 def main() -> int:
     path, expected_path = sys.argv[1], sys.argv[2]
     expected = json.load(open(expected_path))
@@ -33,6 +47,7 @@ def main() -> int:
     tf_parent = set()
     scene_ids = set()
     rewards = []
+    shapes = {}
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
         summary = reader.get_summary()
@@ -52,6 +67,8 @@ def main() -> int:
             elif channel.topic == "/scene":
                 for e in decoded.entities:
                     scene_ids.add(e.id)
+                    if e.id in ("robot", "target"):
+                        shapes[e.id] = footprint_of(e)
             elif channel.topic == "/reward":
                 rewards.append(decoded["total"])
             elif channel.topic == "/mask":
@@ -102,7 +119,18 @@ def main() -> int:
         if needed not in scene_ids:
             print(f"scene entity {needed!r} missing: {scene_ids}", file=sys.stderr)
             return 1
-    print(json.dumps({"counts": counts, "schemas": schemas, "scan_max_diff": worst, "rewards": len(rewards)}))
+    # The footprint, as the robot and the target are drawn: a cube (rectangle, its size), a
+    # cylinder (circle, its diameter) or a line loop (polygon, its points).
+    want_shape = expected.get("footprint")
+    if want_shape is not None:
+        for who in ["robot", "target"]:
+            got = shapes.get(who)
+            if got is None or got[0] != want_shape[0] or max(abs(a - b) for a, b in zip(got[1], want_shape[1])) > 1e-5 \
+                    or len(got[1]) != len(want_shape[1]):
+                print(f"{who}'s footprint {got}, expected {want_shape}", file=sys.stderr)
+                return 1
+    print(json.dumps({"counts": counts, "schemas": schemas, "scan_max_diff": worst, "rewards": len(rewards),
+                      "footprint": shapes.get("robot")}))
     return 0
 
 
