@@ -94,9 +94,18 @@ fn polygon_points<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<[
 }
 
 impl RobotConfig {
-    /// The footprint's circumscribed radius about the rotation centre, metres.
+    /// The footprint's circumscribed radius about the rotation centre, metres: what
+    /// [`crate::robot::Footprint::from_config`]'s would say, without building it for the
+    /// rectangle and the circle (this is asked on every step: the unknown range, the latency
+    /// margin).
     pub fn circumscribed_radius(&self) -> f32 {
-        crate::robot::Footprint::from_config(self).circumscribed_radius()
+        if self.footprint.as_ref().is_some_and(|p| p.len() >= 3) {
+            return crate::robot::Footprint::from_config(self).circumscribed_radius();
+        }
+        match self.robot_radius {
+            Some(r) if r > 0.0 && r.is_finite() => r,
+            _ => glam::Vec2::new(0.5 * self.length, 0.5 * self.width).length(),
+        }
     }
 }
 
