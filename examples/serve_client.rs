@@ -21,7 +21,8 @@ use escape_sim::scenario::{Category, Scenario};
 use escape_sim::{Env, EnvSpec, Outcome, SimConfig};
 use std::sync::Arc;
 
-/// The robot's lidar as a LaserScan: beam 0 ahead, counter-clockwise, metres.
+/// The robot's lidar as a LaserScan: beam 0 ahead, counter-clockwise, metres; a rotating
+/// lidar's time between readings (`[lidar] scan_time` / beams), as a driver reports it.
 pub fn laser_scan(env: &Env) -> LaserScan {
     let l = &env.spec().config.lidar;
     let n = env.scan().ranges.len();
@@ -33,6 +34,7 @@ pub fn laser_scan(env: &Env) -> LaserScan {
         range_min: l.range_min,
         range_max: l.range_max,
         ranges: env.scan().ranges.clone(),
+        time_increment: l.noise().scan_time / n as f32,
     }
 }
 

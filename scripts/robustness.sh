@@ -10,7 +10,8 @@
 #
 # ESCAPE (the binary, default target/release/escape), CHECKPOINT (checkpoints/ppo-swa),
 # SUITE (a folder from `escape scenarios suite`; made in a temporary folder if unset), OUT
-# (where each cell's JSON goes, default a temporary folder). About 25 min on 2 cores.
+# (where each cell's JSON goes, default a temporary folder), PROFILES (default "ideal lds02
+# hokuyo"), BASES (default "hold accel"). About 25 min on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ESCAPE=${ESCAPE:-target/release/escape}
@@ -23,14 +24,14 @@ fi
 sets=()
 for s in "$@"; do sets+=(--set "$s"); done
 echo "robot: ${*:-the default}; checkpoint $CHECKPOINT; latency 0.1 s; eval seed 7"
-for base in hold accel; do
+for base in ${BASES:-hold accel}; do
   for scenes in suite test rooms; do
     case $scenes in
       suite) sc=(--scenarios "$SUITE" --per-category 40) ;;
       test) sc=(--per-category 100) ;;
       rooms) sc=(--scenarios scenarios/rooms --per-category 60) ;;
     esac
-    for profile in ideal lds02 hokuyo; do
+    for profile in ${PROFILES:-ideal lds02 hokuyo}; do
       out=$OUT/$base-$scenes-$profile.json
       "$ESCAPE" "${sets[@]}" --set "lidar.profile=\"$profile\"" eval "${sc[@]}" --checkpoint "$CHECKPOINT" \
         --base "$base" --latency 0.1 --policy-mode both --json "$out" >/dev/null

@@ -106,6 +106,7 @@ fn as_lidar(r: &[f32], kind: usize, rng: &mut impl Rng) -> LaserScan {
         range_min: 0.05,
         range_max: 8.0,
         ranges,
+        time_increment: 0.0,
     }
 }
 

@@ -168,6 +168,7 @@ async fn cyclone_dds_peer_gets_the_twists_escape_serve_answers() {
                         range_min: f("range_min"),
                         range_max: f("range_max"),
                         ranges,
+                        time_increment: 0.0,
                     }),
                     target: Some(target(&v("odom"), &v("goal"))),
                     mode: ActMode::Greedy as i32,
@@ -453,6 +454,85 @@ fn an_independent_base_that_ramps_is_driven_without_a_collision_by_the_defaults(
     assert_eq!(result["results"].as_array().unwrap().len(), 10);
     assert_eq!(result["summary"]["collision"], 0, "{stdout}");
     assert!(result["summary"]["success"].as_u64().unwrap() >= 6, "{stdout}");
+}
+
+/// The same independent base with its lidar where real ones sit and turning as they do:
+/// 6 cm ahead of the rotation centre and mounted backwards (yaw pi, so the scan's seam is
+/// ahead), its mount only on `/tf_static` (base_link -> lidar_mount -> laser, turned a
+/// quarter and back, as a robot description chains links), one turn in 0.1 s with the beams
+/// cast from where the base was when each was taken (stamped at the first, `time_increment`
+/// set). `escape ros2 --mount-from-tf` takes the mount from the transforms and undoes the
+/// motion from odometry: no collision (measured: 0 in 120; with `--set lidar.deskew=false` a
+/// 5 Hz lidar collides in 26 of 60; docs/SENSORS.md).
+#[test]
+fn an_independent_base_with_a_turning_lidar_ahead_is_driven_with_its_mount_from_tf_static() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = domain(140);
+    let log = dir.path().join("node.log");
+    let node = node(d, &log, &["--use-sim-time", "--mount-from-tf"]);
+    let out = dir.path().join("base.json");
+    let run = Command::new("python3")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_base.py"))
+        .args([
+            &d.to_string(),
+            out.to_str().unwrap(),
+            "10",
+            "5",
+            "--mount",
+            "0.06,0.0,3.14159265",
+            "--scan-time",
+            "0.1",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+    let node_log = || std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        run.status.success(),
+        "ros2_base.py failed:\n{stdout}\n{}\nnode:\n{}",
+        String::from_utf8_lossy(&run.stderr),
+        node_log()
+    );
+    assert!(stop(node).success());
+    let text = node_log();
+    assert!(
+        text.contains("lidar mount from /tf_static: base_link -> laser = [0.0600, 0.0000, 3.1416]"),
+        "{text}"
+    );
+    let result: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(result["results"].as_array().unwrap().len(), 10);
+    assert_eq!(result["summary"]["collision"], 0, "{stdout}");
+    assert!(result["summary"]["success"].as_u64().unwrap() >= 4, "{stdout}");
+}
+
+/// Without the transforms the node does not drive: it says what it waited for.
+#[test]
+fn mount_from_tf_without_a_transform_refuses_to_start_and_names_what_is_missing() {
+    if !cyclone() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("node.log");
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["ros2", "--domain-id", &domain(150).to_string(), "--mount-from-tf", "--tf-timeout", "1"])
+        .env_remove("ESCAPE_CONFIG")
+        .env_remove("RUST_LOG")
+        .stderr(std::fs::File::create(&log).unwrap())
+        .output()
+        .unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(!out.status.success(), "{text}");
+    assert!(text.contains("no scan on /scan") && text.contains("--tf-timeout"), "{text}");
+    let out = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["ros2", "--mount-from-tf", "--ros-args", "-p", "lidar_mount:=[0.05, 0.0, 0.0]"])
+        .env_remove("ESCAPE_CONFIG")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success() && err.contains("give one"), "{err}");
 }
 
 #[test]

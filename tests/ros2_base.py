@@ -12,11 +12,20 @@ around, a goal 1.0-1.4 m away in a random direction; in simulated time (the node
 twist) and a scan, waits for /cmd_vel, and drives it. It writes every episode's outcome
 and step count as JSON and prints one line per episode and a summary.
 
-usage: ros2_base.py DOMAIN OUT.json [EPISODES] [SEED]
+With --mount X,Y,YAW the lidar sits there on the robot (frame "laser", latched on /tf_static
+as base_link -> lidar_mount (turned a quarter further) -> laser (turned back), the way a
+robot description chains links), and with
+--scan-time T it turns once in T seconds: beam i is cast from where the robot was when the
+beam was taken, the scan stamped at its first beam, time_increment = T / beams (what a
+rotating lidar's driver reports).
+
+usage: ros2_base.py DOMAIN OUT.json [EPISODES] [SEED] [--mount X,Y,YAW] [--scan-time T]
 """
 
+import argparse
 import json
 import math
+from dataclasses import dataclass
 import random
 import sys
 import time
@@ -28,8 +37,29 @@ from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-from ros2_peer import (Header, LaserScan, Odometry, PoseStamped, PoseWithCovariance, String, Twist,
-                       TwistWithCovariance, Vector3, pose, stamp, wait_for)
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import sequence
+
+from ros2_peer import (Header, LaserScan, Odometry, PoseStamped, PoseWithCovariance, Quaternion, String, Twist,
+                       TwistWithCovariance, Vector3, pose, quat, stamp, wait_for)
+
+
+@dataclass
+class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
+    translation: Vector3
+    rotation: Quaternion
+
+
+@dataclass
+class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
+    header: Header
+    child_frame_id: str
+    transform: Transform
+
+
+@dataclass
+class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
+    transforms: sequence[TransformStamped]
 
 HALF = 0.175  # the robot: a 0.35 m square, rotation centre at its middle
 ACCEL_V, ACCEL_W = 2.5, 3.2  # TurtleBot3's velocity_smoother limits, m/s² and rad/s²
@@ -63,29 +93,38 @@ def collides(x, y, yaw, legs):
     return False
 
 
-def scan(x, y, yaw, legs, t):
+def cast(x, y, a, legs):
+    dx, dy = math.cos(a), math.sin(a)
+    best = math.inf
+    for lx, ly, r in legs:  # ray-circle
+        fx, fy = x - lx, y - ly
+        b = fx * dx + fy * dy
+        q = b * b - (fx * fx + fy * fy - r * r)
+        if q >= 0:
+            d = -b - math.sqrt(q)
+            if d > 0:
+                best = min(best, d)
+    for o, dd in ((x, dx), (y, dy)):  # the room's walls
+        if abs(dd) > 1e-9:
+            d = ((ROOM if dd > 0 else -ROOM) - o) / dd
+            best = min(best, d)
+    return best if RANGE_MIN <= best <= RANGE_MAX else math.inf
+
+
+def scan(path, legs, t, mount, scan_time):
+    """The scan finished at time t; path(tau) is the robot's pose tau seconds before."""
     amin, inc = -math.pi, 2 * math.pi / BEAMS
+    mx, my, myaw = mount
     ranges = []
     for i in range(BEAMS):
-        a = yaw + amin + i * inc
-        dx, dy = math.cos(a), math.sin(a)
-        best = math.inf
-        for lx, ly, r in legs:  # ray-circle
-            fx, fy = x - lx, y - ly
-            b = fx * dx + fy * dy
-            q = b * b - (fx * fx + fy * fy - r * r)
-            if q >= 0:
-                d = -b - math.sqrt(q)
-                if d > 0:
-                    best = min(best, d)
-        for axis, (o, dd) in enumerate(((x, dx), (y, dy))):  # the room's walls
-            if abs(dd) > 1e-9:
-                d = ((ROOM if dd > 0 else -ROOM) - o) / dd
-                best = min(best, d)
-        ranges.append(best if RANGE_MIN <= best <= RANGE_MAX else math.inf)
-    return LaserScan(header=Header(stamp=stamp(t), frame_id="base_scan"), angle_min=amin,
-                     angle_max=amin + (BEAMS - 1) * inc, angle_increment=inc, time_increment=0.0,
-                     scan_time=DT, range_min=RANGE_MIN, range_max=RANGE_MAX, ranges=ranges, intensities=[])
+        x, y, yaw = path(scan_time * (BEAMS - 1 - i) / BEAMS)
+        c, s = math.cos(yaw), math.sin(yaw)
+        ranges.append(cast(x + c * mx - s * my, y + s * mx + c * my, yaw + myaw + amin + i * inc, legs))
+    first = t - scan_time * (BEAMS - 1) / BEAMS
+    return LaserScan(header=Header(stamp=stamp(first), frame_id="laser" if any(mount) else "base_scan"),
+                     angle_min=amin, angle_max=amin + (BEAMS - 1) * inc, angle_increment=inc,
+                     time_increment=scan_time / BEAMS, scan_time=DT, range_min=RANGE_MIN, range_max=RANGE_MAX,
+                     ranges=ranges, intensities=[]), first
 
 
 def toward(cur, target, rate, h):
@@ -93,10 +132,30 @@ def toward(cur, target, rate, h):
 
 
 def main():
-    domain, out = int(sys.argv[1]), sys.argv[2]
-    episodes = int(sys.argv[3]) if len(sys.argv) > 3 else 16
-    rng = random.Random(int(sys.argv[4]) if len(sys.argv) > 4 else 11)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("domain", type=int)
+    ap.add_argument("out")
+    ap.add_argument("episodes", type=int, nargs="?", default=16)
+    ap.add_argument("seed", type=int, nargs="?", default=11)
+    ap.add_argument("--mount", default="0,0,0")
+    ap.add_argument("--scan-time", type=float, default=0.0)
+    opts = ap.parse_args()
+    domain, out, episodes = opts.domain, opts.out, opts.episodes
+    rng = random.Random(opts.seed)
+    mount = tuple(float(v) for v in opts.mount.split(","))
     dp = DomainParticipant(domain)
+    if any(mount):
+        latched = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(seconds=1)),
+                      Policy.Durability.TransientLocal, Policy.History.KeepLast(1))
+        tf_w = DataWriter(dp, Topic(dp, "rt/tf_static", TFMessage), qos=latched)
+        zero = Vector3(x=0.0, y=0.0, z=0.0)
+        tf_w.write(TFMessage(transforms=[
+            TransformStamped(header=Header(stamp=stamp(0.0), frame_id="base_link"), child_frame_id="lidar_mount",
+                             transform=Transform(translation=Vector3(x=mount[0], y=mount[1], z=0.15),
+                                                 rotation=quat(mount[2] + math.pi / 2))),
+            TransformStamped(header=Header(stamp=stamp(0.0), frame_id="lidar_mount"), child_frame_id="laser",
+                             transform=Transform(translation=zero, rotation=quat(-math.pi / 2))),
+        ]))
     reliable = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(seconds=1)), Policy.History.KeepLast(10))
     scan_w = DataWriter(dp, Topic(dp, "rt/scan", LaserScan), qos=reliable)
     odom_w = DataWriter(dp, Topic(dp, "rt/odom", Odometry), qos=reliable)
@@ -108,9 +167,13 @@ def main():
         wait_for(lambda: e.get_publication_matched_status().current_count > 0, name)
     for name, e in [("the node's cmd_vel writer", cmd_r), ("its status writer", status_r)]:
         wait_for(lambda: e.get_subscription_matched_status().current_count > 0, name)
+    t = 10.0
+    if any(mount):
+        # A real lidar streams from boot: one scan of the empty room before the first episode
+        # (a node that takes its mount from /tf_static learns the lidar's frame from it).
+        scan_w.write(scan(lambda tau: (0.0, 0.0, 0.0), [], t - DT, mount, opts.scan_time)[0])
     time.sleep(0.5)
 
-    t = 10.0
     results = []
     for ep in range(episodes):
         legs = world(rng)
@@ -122,6 +185,7 @@ def main():
                 break
         v = w = 0.0  # the base's actual velocity
         prev = (0.0, 0.0)  # the Twist it holds
+        trail = [(x, y, yaw)]  # the last interval's poses, H apart, the newest last
         status_r.take(N=100)
         goal_w.write(PoseStamped(header=Header(stamp=stamp(t), frame_id="odom"), pose=pose(*goal)))
         t0 = time.time()
@@ -144,7 +208,9 @@ def main():
                                   pose=PoseWithCovariance(pose=pose(x, y, yaw), covariance=[0.0] * 36),
                                   twist=TwistWithCovariance(twist=twist if steps else Twist(linear=zero, angular=zero),
                                                             covariance=[0.0] * 36)))
-            scan_w.write(scan(x, y, yaw, legs, t))
+            path = lambda tau: trail[max(0, len(trail) - 1 - round(tau / H))]
+            msg, scan_stamp = scan(path, legs, t, mount, opts.scan_time)
+            scan_w.write(msg)
             got, state, t0 = None, None, time.time()
             while got is None or state is None:
                 if time.time() - t0 > 10:
@@ -154,7 +220,7 @@ def main():
                     got = (g[0].linear.x, g[0].angular.z) if g else None
                 for s in status_r.take(N=10):
                     st = json.loads(s.data)
-                    if st.get("scan_stamp") is not None and abs(st["scan_stamp"] - t) < 1e-6:
+                    if st.get("scan_stamp") is not None and abs(st["scan_stamp"] - scan_stamp) < 1e-6:
                         state = st["state"]
                 time.sleep(0.0005)
             if state == "reached":
@@ -162,6 +228,7 @@ def main():
                 break
             steps += 1
             hit = False
+            trail = [(x, y, yaw)]
             for i in range(round(DT / H)):
                 target = prev if i * H < LATENCY else got
                 nv, nw = toward(v, target[0], ACCEL_V, H), toward(w, target[1], ACCEL_W, H)
@@ -170,6 +237,7 @@ def main():
                 y += vm * math.sin(yaw + 0.5 * wm * H) * H
                 yaw += wm * H
                 v, w = nv, nw
+                trail.append((x, y, yaw))
                 if collides(x, y, yaw, legs):
                     hit = True
                     break

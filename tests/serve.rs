@@ -79,6 +79,7 @@ fn scan(ranges: Vec<f32>) -> LaserScan {
         range_min: 0.05,
         range_max: 6.0,
         ranges,
+        time_increment: 0.0,
     }
 }
 
@@ -251,6 +252,7 @@ async fn a_robot_escapes_through_serve_and_bad_requests_do_not_stop_it() {
         range_min: 0.05,
         range_max: 12.0,
         ranges: vec![3.0; 720],
+        time_increment: 0.0,
     });
     assert!(c.act(half).await.is_ok());
     // Oversized messages are refused, and the server keeps serving.

@@ -23,6 +23,7 @@ pub mod bag;
 pub mod msgs;
 pub mod node;
 pub mod sim;
+pub mod tf;
 
 pub use node::{Controller, NodeArgs, run_node};
 pub use sim::{SimArgs, run_sim};

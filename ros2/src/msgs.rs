@@ -1,7 +1,8 @@
 //! The ROS 2 messages the node speaks, as plain serde structs in the field order of their
 //! IDL (that order is the CDR wire layout), each with the type name ROS 2 gives it.
 //! Only what the node and the simulated robot use: `sensor_msgs/LaserScan`,
-//! `nav_msgs/Odometry`, `geometry_msgs/{PoseStamped, Twist, TwistStamped}`, `std_msgs/String`.
+//! `nav_msgs/Odometry`, `geometry_msgs/{PoseStamped, Twist, TwistStamped}`, `std_msgs/String`,
+//! `tf2_msgs/TFMessage`.
 
 use ros2_client::MessageTypeName;
 use serde::{Deserialize, Serialize};
@@ -174,6 +175,30 @@ pub struct StringMsg {
     pub data: String,
 }
 
+/// `geometry_msgs/Transform`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    pub translation: Vector3,
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/TransformStamped`: `child_frame_id`'s pose in `header.frame_id`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/TFMessage` (what `/tf_static` carries).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TfMessage {
+    pub transforms: Vec<TransformStamped>,
+}
+
+pub fn tf_message_type() -> MessageTypeName {
+    MessageTypeName::new("tf2_msgs", "TFMessage")
+}
 pub fn laser_scan_type() -> MessageTypeName {
     MessageTypeName::new("sensor_msgs", "LaserScan")
 }

@@ -159,6 +159,7 @@ pub(crate) fn proto_scan(s: &LaserScan) -> pb::LaserScan {
         range_min: s.range_min,
         range_max: s.range_max,
         ranges: s.ranges.clone(),
+        time_increment: s.time_increment,
     }
 }
 
@@ -178,21 +179,14 @@ impl Throttle {
 /// `escape ros2`: runs the node until SIGINT/SIGTERM.
 pub fn run_node(args: NodeArgs, config: &Config) -> Result<()> {
     let args = args.resolve()?;
-    let config = &args.config(config)?;
+    // The body parameters are checked before anything starts.
+    let config = args.config(config)?;
     escape_proto::service::init_logs_or(crate::LOG_FILTER);
-    let server = Server::with_mode(
-        config,
-        args.method,
-        args.checkpoint.as_deref(),
-        args.mode,
-        args.temperature,
-        args.safety,
-    )?;
     let rt = escape_proto::service::runtime()?;
-    rt.block_on(node_loop(args, config, server))
+    rt.block_on(node_loop(args, config))
 }
 
-async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Result<()> {
+async fn node_loop(args: NodeArgs, config: Config) -> Result<()> {
     let bus = &args.bus;
     let mut node = bus.node(&args.node_name)?;
     let scan_t = topic(&mut node, &bus.scan_topic, msgs::laser_scan_type(), &bus.scan_qos.profile())?;
@@ -218,7 +212,37 @@ async fn node_loop(args: NodeArgs, config: &Config, server: Arc<Server>) -> Resu
     let status =
         node.create_publisher::<StringMsg>(&status_t, None).map_err(|e| err("status", format!("{e:?}")))?;
 
+    // --mount-from-tf: the node is on the bus (its readers and writers matched) but drives
+    // nothing until the mount is known; the scan and odometry it read meanwhile are handed on.
+    let (config, waited) = if args.mount_from_tf {
+        let timeout = Duration::from_secs_f64(args.tf_timeout);
+        let got = crate::tf::wait_for_mount(&mut node, bus, &scans, &odoms, timeout).await?;
+        let mut with = args.clone();
+        with.body.push(format!("lidar.mount=[{:?}, {:?}, {:?}]", got.mount[0], got.mount[1], got.mount[2]));
+        (with.config(&config).map_err(|e| e.context("the lidar mount from /tf_static"))?, Some(got))
+    } else {
+        (config, None)
+    };
+    let config = &config;
+    let server = Server::with_mode(
+        config,
+        args.method,
+        args.checkpoint.as_deref(),
+        args.mode,
+        args.temperature,
+        args.safety,
+    )?;
     let mut ctl = Controller::new(Arc::clone(&server), config, &args);
+    if let Some(got) = waited {
+        if let Some(odom) = got.odom
+            && let Err(e) = ctl.on_odom(odom, Instant::now())
+        {
+            tracing::warn!("odometry: {e}");
+        }
+        if let Some(scan) = got.scan {
+            ctl.on_scan(scan, Instant::now());
+        }
+    }
     let counters = Arc::clone(&ctl.counters);
     let shutdown = escape_proto::service::Shutdown::new();
     shutdown.on_signals();

@@ -195,6 +195,15 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
         CmdSubscription::Plain(node.create_subscription::<Twist>(&cmd_t, None).map_err(e("cmd_vel"))?)
     };
     let status_sub = node.create_subscription::<msgs::StringMsg>(&status_t, None).map_err(e("status"))?;
+    // Where the lidar sits, latched on /tf_static as robot_state_publisher does
+    // (`escape ros2 --mount-from-tf` reads it).
+    let tf_t = topic(&mut node, "/tf_static", msgs::tf_message_type(), &crate::tf::static_qos())?;
+    let tf_pub = node
+        .create_publisher::<msgs::TfMessage>(&tf_t, Some(crate::tf::static_qos()))
+        .map_err(e("tf_static"))?;
+    tf_pub
+        .publish(crate::tf::mount_message(&bus.base_frame, "base_scan", sim_config.lidar.mount, 0.1))
+        .map_err(|e| anyhow::anyhow!("/tf_static: {e:?}"))?;
 
     eprintln!(
         "escape ros2 sim on domain {}: {} episodes of {scenes}; waiting for a node on {} ...",
@@ -572,7 +581,8 @@ impl BusRobot<'_> {
             angle_min: 0.0,
             angle_max: inc * (n.saturating_sub(1)) as f32,
             angle_increment: inc,
-            time_increment: 0.0,
+            // The simulator's own scan is taken over a turn of `[lidar] scan_time`.
+            time_increment: if other.is_none() { lidar.noise().scan_time / n.max(1) as f32 } else { 0.0 },
             scan_time: env.spec().actions.dt(),
             range_min: lidar.range_min,
             range_max: max,

@@ -17,6 +17,7 @@ pub fn bench(config: &Config, checkpoint: &Path, seconds: f64) -> Result<std::pr
         range_min: config.lidar.range_min,
         range_max: config.lidar.range_max,
         ranges: (0..beams).map(|_| rng.random_range(0.3..4.0)).collect(),
+        time_increment: 0.0,
     };
     let req = ActRequest {
         scan: Some(scan),

@@ -339,8 +339,28 @@ impl Server {
     }
 
     /// The scan read for the network and, conservatively, for the mask, with its quality
-    /// ([`escape_sim::laserscan::read`]); errors name the field.
+    /// ([`escape_sim::laserscan::read`]); errors name the field. The robot is taken to be
+    /// at rest while the scan was taken (see [`Self::read_moving`]).
     pub fn read(&self, scan: &LaserScan) -> Result<escape_sim::laserscan::Reading, Status> {
+        self.read_moving(scan, &escape_sim::Motion::rest())
+    }
+
+    /// As [`Self::read`] for a robot moving (`motion`: its velocity, ramping towards the
+    /// previous command) while its lidar turned: with the scan's `time_increment` set, each
+    /// reading is moved to where the robot is at the last one
+    /// ([`escape_sim::laserscan::Deskew`]).
+    pub fn read_moving(
+        &self,
+        scan: &LaserScan,
+        motion: &escape_sim::Motion,
+    ) -> Result<escape_sim::laserscan::Reading, Status> {
+        let velocity = motion.velocity;
+        let ramp = escape_sim::laserscan::Ramp::of(&self.spec.config.robot, motion.previous);
+        let motion =
+            escape_sim::laserscan::Deskew::of(velocity.v, velocity.w, scan.time_increment, scan.ranges.len())
+                .map_err(|e| bad(e.field, e.why))?
+                .filter(|_| self.spec.config.lidar.deskew)
+                .map(|d| d.ramping(ramp));
         let s = escape_sim::laserscan::LaserScan {
             angle_min: scan.angle_min,
             angle_max: scan.angle_max,
@@ -354,11 +374,11 @@ impl Server {
         // or sweeping into what the lidar cannot see does not.
         let unknown = self.unknown_range();
         let lidar = &self.spec.config.lidar;
-        if lidar.is_mounted_off_centre() {
+        if lidar.is_mounted_off_centre() || motion.is_some() {
             // The lidar's mount ([lidar] mount): its scan as a centred lidar would read it,
-            // the robot's own body dropped (escape_sim::laserscan::recentre). The scan's
-            // fields are checked first, as for any scan, and its validity (the blind rule) is
-            // its own, not the re-binned one's.
+            // the robot's own body dropped (escape_sim::laserscan::recentre), its motion
+            // distortion corrected. The scan's fields are checked first, as for any scan,
+            // and its validity (the blind rule) is its own, not the re-binned one's.
             let own = escape_sim::laserscan::read(&s, self.shape.beams, lidar.range_max, unknown)
                 .map_err(|e| bad(e.field, e.why))?;
             let centred = escape_sim::laserscan::recentre(
@@ -366,6 +386,7 @@ impl Server {
                 lidar.mount_pose(),
                 &self.spec.footprint,
                 self.shape.beams,
+                motion,
             );
             let inc = std::f32::consts::TAU / self.shape.beams as f32;
             let c = escape_sim::laserscan::LaserScan {
@@ -378,6 +399,10 @@ impl Server {
             };
             let mut r = escape_sim::laserscan::read(&c, self.shape.beams, lidar.range_max, unknown)
                 .map_err(|e| bad(e.field, e.why))?;
+            // What no reading of a turning robot looked along is unseen, not bridged.
+            for k in escape_sim::laserscan::unseen_wedge(&s, lidar.mount_pose(), self.shape.beams, motion) {
+                r.mask[k] = r.mask[k].min(unknown);
+            }
             r.readings = own.readings;
             r.valid = own.valid;
             r.angle_max_error = own.angle_max_error;
@@ -431,15 +456,9 @@ impl Server {
                 return Err(bad(name, format!("{v} is beyond +-{limit} (no real target is that far)")));
             }
         }
-        let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
-        let reading = match self.sense(scan, req.seq, loaded.version)? {
-            Ok(r) => r,
-            Err(blind) => return Ok(blind),
-        };
-        let ranges = self.mask_ranges(reading.mask);
-        // Safe to hold: every action's command is swept from what the base is doing — the
-        // previous command through the latency, its measured velocity ramping to the new
-        // one at the configured limits, and the stop after it (docs/SERVING.md).
+        // What the base is doing: the previous command through the latency, its measured
+        // velocity (else the previous command) — for the scan's motion distortion and the
+        // safe commands.
         let previous = escape_sim::Action { w: req.previous_angular_z, v: req.previous_linear_x };
         let velocity = match (req.measured_linear_x, req.measured_angular_z) {
             (Some(v), Some(w)) if v.is_finite() && w.is_finite() => escape_sim::Action { w, v },
@@ -451,7 +470,16 @@ impl Server {
                 ));
             }
         };
+        let loaded = Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
         let motion = escape_sim::Motion { velocity, previous, latency: self.safety.hold_latency };
+        let reading = match self.sense(scan, &motion, req.seq, loaded.version)? {
+            Ok(r) => r,
+            Err(blind) => return Ok(blind),
+        };
+        let ranges = self.mask_ranges(reading.mask);
+        // Safe to hold: every action's command is swept from what the base is doing — the
+        // previous command through the latency, its measured velocity ramping to the new
+        // one at the configured limits, and the stop after it (docs/SERVING.md).
         let safe = escape_sim::SafeCommands::of(&self.spec, &ranges, &motion);
         let mask = &safe.mask;
         // The robot is the origin of its own frame, the target is given in it.
@@ -520,10 +548,11 @@ impl Server {
     fn sense(
         &self,
         scan: &LaserScan,
+        motion: &escape_sim::Motion,
         seq: u64,
         version: u64,
     ) -> Result<Result<escape_sim::laserscan::Reading, ActResponse>, Status> {
-        let reading = self.read(scan)?;
+        let reading = self.read_moving(scan, motion)?;
         let Some(why) = reading.blind(&self.safety.rule()) else { return Ok(Ok(reading)) };
         // A blind scan stops the robot: nothing is known about what a command would hit.
         let n = self.blind.fetch_add(1, Ordering::Relaxed) + 1;
@@ -557,7 +586,7 @@ impl Server {
             return Err(bad("yaw_error", format!("{yaw_error} must be finite and within +-{MAX_ANGLE} rad")));
         }
         let version = self.version();
-        let reading = match self.sense(scan, 0, version)? {
+        let reading = match self.sense(scan, &motion, 0, version)? {
             Ok(r) => r,
             Err(blind) => return Ok(blind),
         };
@@ -823,9 +852,11 @@ mod tests {
                     0.01f32..1e6,
                     (-MAX_TARGET_M..MAX_TARGET_M, -MAX_TARGET_M..MAX_TARGET_M, -MAX_ANGLE..MAX_ANGLE),
                     0i32..3,
+                    // A rotating lidar's turn (0 to 1 s) and the base's motion meanwhile.
+                    (0.0f32..1.0, -0.5f32..0.5, -2.0f32..2.0),
                 )
             })
-            .prop_map(|(ranges, angle_min, frac, ccw, range_min, span, (x, y, theta), mode)| {
+            .prop_map(|(ranges, angle_min, frac, ccw, range_min, span, (x, y, theta), mode, (turn, v, w))| {
                 let n = ranges.len() as f32;
                 let inc = std::f32::consts::TAU / n * frac * if ccw { 1.0 } else { -1.0 };
                 ActRequest {
@@ -836,12 +867,53 @@ mod tests {
                         range_min,
                         range_max: range_min + span,
                         ranges,
+                        time_increment: turn / n,
                     }),
                     target: Some(Pose2D { x, y, theta }),
                     mode,
+                    measured_linear_x: Some(v),
+                    measured_angular_z: Some(w),
                     ..ActRequest::default()
                 }
             })
+    }
+
+    #[test]
+    fn a_scans_time_increment_moves_its_readings_and_a_bad_one_is_refused() {
+        let s = server();
+        let n = 500;
+        let inc = std::f32::consts::TAU / n as f32;
+        // A wall 0.6 m ahead, read by a 5 Hz lidar while driving at it at 0.3 m/s: beam 0,
+        // the oldest, saw it 6 cm further than it is now.
+        let mut ranges: Vec<f32> = (0..n)
+            .map(|j| {
+                let c = (j as f32 * inc).cos();
+                if c > 0.1 { 0.6 / c } else { 5.0 }
+            })
+            .collect();
+        ranges[0] = 0.66;
+        let scan = LaserScan {
+            angle_increment: inc,
+            range_min: 0.05,
+            range_max: 8.0,
+            ranges,
+            time_increment: 0.2 / n as f32,
+            ..LaserScan::default()
+        };
+        let still = s.read(&scan).unwrap();
+        let driving = escape_sim::Motion {
+            velocity: escape_sim::Action { w: 0.0, v: 0.3 },
+            previous: escape_sim::Action { w: 0.0, v: 0.3 },
+            latency: 0.0,
+        };
+        let moving = s.read_moving(&scan, &driving).unwrap();
+        assert!((still.mask[0] - 0.66).abs() < 1e-4, "{}", still.mask[0]);
+        assert!((moving.mask[0] - 0.6).abs() < 0.005, "moved to where the robot is: {}", moving.mask[0]);
+        for bad in [-1e-3, f32::NAN, 0.01] {
+            let e = s.read_moving(&LaserScan { time_increment: bad, ..scan.clone() }, &driving);
+            let e = e.unwrap_err();
+            assert!(e.message().contains("scan.time_increment"), "{e:?}");
+        }
     }
 
     proptest! {
@@ -894,6 +966,7 @@ mod tests {
                     range_min: 0.0,
                     range_max: 12.0,
                     ranges: vec![3.0; 500],
+                    time_increment: 0.0,
                 }),
                 target: Some(Pose2D { x, y: 0.0, theta: 0.0 }),
                 ..ActRequest::default()

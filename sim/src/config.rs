@@ -135,10 +135,11 @@ pub enum LidarProfile {
     /// No noise, no dropouts, whatever the fields say is refused.
     Ideal,
     /// LDS-02-like (TurtleBot3's lidar): ±10 mm below 0.3 m and ±3 % beyond as 2σ, 1 % of
-    /// beams without a reading, reported as 0.
+    /// beams without a reading, reported as 0; 5 turns a second (the scan distorted while
+    /// the robot moves), mixed pixels at 20 % of edges.
     Lds02,
     /// Hokuyo-URG-04LX-like: ±30 mm to 1 m and ±3 % beyond as 2σ, 0.5 % of beams without a
-    /// reading, reported as NaN.
+    /// reading, reported as NaN; 10 scans a second, mixed pixels at half the edges.
     Hokuyo,
 }
 
@@ -205,6 +206,20 @@ pub struct LidarConfig {
     pub dropout: f32,
     /// How a beam without a reading is reported (`max`, `zero`, `nan`, `inf`).
     pub invalid: InvalidReport,
+    /// Seconds one turn of the lidar takes (0: every beam at the same instant, the paper's
+    /// simulator). Beam j is measured `(beams - 1 - j) / beams` of it before the last, from
+    /// where the robot was then: the motion distortion of a rotating scan
+    /// (`sensor_msgs/LaserScan.time_increment` = scan_time / beams).
+    pub scan_time: f32,
+    /// Probability that a depth edge (neighbouring beams more than 5 cm apart) gives a
+    /// mixed pixel: one of its two beams reads a range between the two surfaces, as when
+    /// the beam's spot straddles the edge (0: never).
+    pub mixed_pixels: f32,
+    /// Undo the motion distortion of a rotating scan (each reading moved to where the robot
+    /// is at the scan's last, from the base's twist and the scan's time increment; the
+    /// simulator's, `escape serve`'s and the ROS 2 node's scans alike). Off for a driver that
+    /// already compensates its scans' motion but still reports a time increment.
+    pub deskew: bool,
     /// Field of view, degrees, centred on the lidar's heading (360: all round; 270 and 180
     /// are common). Beams outside it have no reading (NaN).
     pub fov_deg: f32,
@@ -228,6 +243,9 @@ impl Default for LidarConfig {
             sigma_rel: 0.0,
             dropout: 0.0,
             invalid: InvalidReport::Max,
+            scan_time: 0.0,
+            mixed_pixels: 0.0,
+            deskew: true,
             fov_deg: 360.0,
             mount: [0.0, 0.0, 0.0],
         }
@@ -246,7 +264,8 @@ impl LidarConfig {
     }
 }
 
-/// The noise of a lidar, resolved from its profile: σ(r), dropouts and their report.
+/// The noise of a lidar, resolved from its profile: σ(r), dropouts and their report, the
+/// time a turn takes and the mixed pixels at edges.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NoiseModel {
     pub sigma: f32,
@@ -255,6 +274,8 @@ pub struct NoiseModel {
     pub sigma_rel: f32,
     pub dropout: f32,
     pub invalid: InvalidReport,
+    pub scan_time: f32,
+    pub mixed_pixels: f32,
 }
 
 impl NoiseModel {
@@ -278,14 +299,17 @@ impl NoiseModel {
 impl LidarConfig {
     /// The noise this lidar has: its profile's, or the fields' for `custom`.
     pub fn noise(&self) -> NoiseModel {
-        let preset = |sigma_near, near_range, sigma_rel, dropout, invalid| NoiseModel {
-            sigma: 0.0,
-            sigma_near,
-            near_range,
-            sigma_rel,
-            dropout,
-            invalid,
-        };
+        let preset =
+            |sigma_near, near_range, sigma_rel, dropout, invalid, scan_time, mixed_pixels| NoiseModel {
+                sigma: 0.0,
+                sigma_near,
+                near_range,
+                sigma_rel,
+                dropout,
+                invalid,
+                scan_time,
+                mixed_pixels,
+            };
         match self.profile {
             LidarProfile::Custom => NoiseModel {
                 sigma: self.noise_sigma,
@@ -294,10 +318,12 @@ impl LidarConfig {
                 sigma_rel: self.sigma_rel,
                 dropout: self.dropout,
                 invalid: self.invalid,
+                scan_time: self.scan_time,
+                mixed_pixels: self.mixed_pixels,
             },
-            LidarProfile::Ideal => preset(0.0, 0.3, 0.0, 0.0, InvalidReport::Max),
-            LidarProfile::Lds02 => preset(0.005, 0.3, 0.015, 0.01, InvalidReport::Zero),
-            LidarProfile::Hokuyo => preset(0.015, 1.0, 0.015, 0.005, InvalidReport::Nan),
+            LidarProfile::Ideal => preset(0.0, 0.3, 0.0, 0.0, InvalidReport::Max, 0.0, 0.0),
+            LidarProfile::Lds02 => preset(0.005, 0.3, 0.015, 0.01, InvalidReport::Zero, 0.2, 0.2),
+            LidarProfile::Hokuyo => preset(0.015, 1.0, 0.015, 0.005, InvalidReport::Nan, 0.1, 0.5),
         }
     }
 }
@@ -345,6 +371,11 @@ pub struct MaskConfig {
     /// 1..=15; 1 = off): one noisy beam no longer masks every action
     /// (`escape_sim::sensing`). A noise-free lidar's scans are read as they are.
     pub median: usize,
+    /// After the median, each beam reads the nearest of the `erode` beams around it (odd,
+    /// 1..=15; 1 = off), for a noisy lidar: an obstacle's edge read too far (a mixed pixel, a
+    /// reading re-binned between two beams) no longer trims it; obstacles look one beam
+    /// wider on each side (4 mm at 0.3 m with 500 beams).
+    pub erode: usize,
     /// Each beam is shortened by this many standard deviations of the lidar's noise at its
     /// range (`[lidar] profile`; divided by √n for n fused scans) before the mask: the
     /// margin for a reading that is long.
@@ -357,7 +388,7 @@ pub struct MaskConfig {
 
 impl Default for MaskConfig {
     fn default() -> Self {
-        Self { margin: 0.01, enforce: true, dynamic: true, median: 3, noise_k: 1.0, fuse: 8 }
+        Self { margin: 0.01, enforce: true, dynamic: true, median: 3, erode: 3, noise_k: 1.0, fuse: 8 }
     }
 }
 
@@ -689,6 +720,15 @@ impl SimConfig {
         if !(l.dropout >= 0.0 && l.dropout < 1.0) {
             return Err(err("lidar.dropout", format!("must be in [0, 1) (got {})", l.dropout)));
         }
+        if !(l.scan_time >= 0.0 && l.scan_time <= 1.0) {
+            return Err(err(
+                "lidar.scan_time",
+                format!("must be in [0, 1] seconds a turn (got {}; 0 = every beam at once)", l.scan_time),
+            ));
+        }
+        if !(l.mixed_pixels >= 0.0 && l.mixed_pixels <= 1.0) {
+            return Err(err("lidar.mixed_pixels", format!("must be in [0, 1] (got {})", l.mixed_pixels)));
+        }
         if !(l.fov_deg.is_finite() && l.fov_deg > 0.0 && l.fov_deg <= 360.0) {
             return Err(err("lidar.fov_deg", format!("must be in (0, 360] degrees (got {})", l.fov_deg)));
         }
@@ -711,6 +751,8 @@ impl SimConfig {
                 ("sigma_rel", l.sigma_rel != d.sigma_rel),
                 ("dropout", l.dropout != d.dropout),
                 ("invalid", l.invalid != d.invalid),
+                ("scan_time", l.scan_time != d.scan_time),
+                ("mixed_pixels", l.mixed_pixels != d.mixed_pixels),
             ] {
                 if set {
                     return Err(err(
@@ -754,6 +796,10 @@ impl SimConfig {
         let m = self.mask.median;
         if m == 0 || m > 15 || m.is_multiple_of(2) {
             return Err(err("mask.median", format!("must be odd, from 1 (off) to 15 beams (got {m})")));
+        }
+        let m = self.mask.erode;
+        if m == 0 || m > 15 || m.is_multiple_of(2) {
+            return Err(err("mask.erode", format!("must be odd, from 1 (off) to 15 beams (got {m})")));
         }
         non_negative("mask.noise_k", self.mask.noise_k)?;
         if self.mask.fuse == 0 || self.mask.fuse > 64 {
@@ -844,6 +890,8 @@ mod tests {
             ("lidar.range_max", Box::new(|c| c.lidar.range_max = 0.01)),
             ("lidar.noise_sigma", Box::new(|c| c.lidar.noise_sigma = f32::INFINITY)),
             ("lidar.dropout", Box::new(|c| c.lidar.dropout = 1.0)),
+            ("lidar.scan_time", Box::new(|c| c.lidar.scan_time = f32::NAN)),
+            ("lidar.mixed_pixels", Box::new(|c| c.lidar.mixed_pixels = 1.5)),
             ("actions.radius_growth", Box::new(|c| c.actions.radius_growth = 1.0)),
             ("actions.substeps", Box::new(|c| c.actions.substeps = 0)),
             ("actions.dt", Box::new(|c| c.actions.dt = f32::NAN)),
@@ -877,6 +925,20 @@ mod tests {
                 Box::new(|c| {
                     c.robot.robot_radius = Some(0.17);
                     c.lidar.mount = [0.13, 0.13, 0.0];
+                }),
+            ),
+            (
+                "lidar.scan_time",
+                Box::new(|c| {
+                    c.lidar.profile = LidarProfile::Lds02;
+                    c.lidar.scan_time = 0.1;
+                }),
+            ),
+            (
+                "lidar.mixed_pixels",
+                Box::new(|c| {
+                    c.lidar.profile = LidarProfile::Hokuyo;
+                    c.lidar.mixed_pixels = 0.1;
                 }),
             ),
         ];

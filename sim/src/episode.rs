@@ -100,6 +100,35 @@ pub struct Env {
     /// The base's actual velocity (odometry's twist): the command on the ideal bases, the
     /// ramp's on `step_accel`'s.
     velocity: Action,
+    /// Where the robot was during the last interval: (seconds from its start, pose), from
+    /// its start pose to where it stopped; and the interval's length (the scan is taken at
+    /// its end). A rotating lidar's beams are measured along it ([`Lidar::scan_along`]).
+    trail: Vec<(f32, Pose)>,
+    trail_end: f32,
+    /// The command the base was ramping towards at the end of the last interval.
+    commanded: Action,
+}
+
+/// Where the robot on `trail` was at time `t` (linear between its samples; before the first
+/// at the first, after the last at the last, where it stopped).
+fn pose_on(trail: &[(f32, Pose)], t: f32) -> Pose {
+    let Some(&(t0, p0)) = trail.first() else { return Pose::default() };
+    if t <= t0 {
+        return p0;
+    }
+    for w in trail.windows(2) {
+        let ((ta, a), (tb, b)) = (w[0], w[1]);
+        if t <= tb {
+            let f = if tb > ta { (t - ta) / (tb - ta) } else { 1.0 };
+            let turn = crate::geometry::wrap_angle(b.theta - a.theta);
+            return Pose::new(
+                a.x + f * (b.x - a.x),
+                a.y + f * (b.y - a.y),
+                crate::geometry::wrap_angle(a.theta + f * turn),
+            );
+        }
+    }
+    trail[trail.len() - 1].1
 }
 
 impl Env {
@@ -122,6 +151,9 @@ impl Env {
             mask: ActionMask::default(),
             ended: None,
             velocity: Action { w: 0.0, v: 0.0 },
+            trail: Vec::new(),
+            trail_end: 0.0,
+            commanded: Action { w: 0.0, v: 0.0 },
         }
     }
 
@@ -147,6 +179,10 @@ impl Env {
         self.ended = None;
         self.velocity = Action { w: 0.0, v: 0.0 };
         self.sensed_at = None;
+        self.trail.clear();
+        self.trail.push((0.0, start));
+        self.trail_end = 0.0;
+        self.commanded = Action { w: 0.0, v: 0.0 };
         let d = start.position().distance(target.position());
         self.tracker = RewardTracker::new(d, self.spec.footprint.iou(&start, &target));
         self.sense();
@@ -165,20 +201,24 @@ impl Env {
             spec.actions.get(index).ok_or(SimError::InvalidAction { index, count: spec.actions.len() })?;
 
         let enforce = spec.config.mask.enforce;
-        let mut poses = Vec::with_capacity(spec.actions.substeps());
+        let k = spec.actions.substeps();
+        let mut poses = Vec::with_capacity(k);
         if !(enforce && self.mask.all_invalid()) {
-            let allowed = if enforce { self.mask.max_step[index] as usize } else { spec.actions.substeps() };
+            let allowed = if enforce { self.mask.max_step[index] as usize } else { k };
             let from = self.pose;
             poses.extend((1..=allowed).map(|k| spec.actions.substep_pose(&from, action, k)));
         }
+        let dt = spec.actions.dt();
+        let times: Vec<f32> = (1..=poses.len()).map(|i| dt * i as f32 / k as f32).collect();
         // An action run in full leaves the robot at its velocity; one stopped at its last
         // safe sub-step (or not run) leaves it at rest, as the odometry of `escape ros2 sim`
         // reports it.
         self.velocity =
             if poses.len() < spec.actions.substeps() { Action { w: 0.0, v: 0.0 } } else { action };
+        self.commanded = self.velocity;
         // Stuck is the masked robot's dead end: no action may move it. Without the mask the
         // robot can always drive (and answers for its collisions), so it is never stuck.
-        Ok(self.drive(&world, &poses, enforce))
+        Ok(self.drive(&world, &poses, &times, enforce))
     }
 
     /// The world of a running episode that may take the commands `cmd` and `prev`: the
@@ -228,7 +268,8 @@ impl Env {
         // ([`crate::safety`]), not from the ideal base's table.
         let stuck_counts = self.spec.config.mask.enforce && !self.spec.config.mask.dynamic;
         self.velocity = cmd;
-        Ok(self.drive(&world, &poses, stuck_counts))
+        self.commanded = cmd;
+        Ok(self.drive(&world, &poses, &times, stuck_counts))
     }
 
     /// Drives a velocity command on a base that ramps to it (`--base accel`): as
@@ -250,10 +291,18 @@ impl Env {
         let mut state = crate::base::BaseState { pose: self.pose, velocity: self.velocity };
         let mut poses = Vec::with_capacity(32);
         state.drive(limits, prev, latency, &mut |s| poses.push(s.pose));
+        let before = poses.len();
         state.drive(limits, cmd, dt - latency, &mut |s| poses.push(s.pose));
+        // The base integrates each part in equal steps.
+        let after = poses.len() - before;
+        let times: Vec<f32> = (1..=before)
+            .map(|i| latency * i as f32 / before as f32)
+            .chain((1..=after).map(|i| latency + (dt - latency) * i as f32 / after as f32))
+            .collect();
         self.velocity = state.velocity;
+        self.commanded = cmd;
         let stuck_counts = self.spec.config.mask.enforce && !self.spec.config.mask.dynamic;
-        Ok(self.drive(&world, &poses, stuck_counts))
+        Ok(self.drive(&world, &poses, &times, stuck_counts))
     }
 
     /// How many scans the mask's ranges average now (`[mask] fuse`; 1 while moving).
@@ -269,13 +318,17 @@ impl Env {
     /// Moves through `poses` (the interval's sub-step poses) until the first that collides,
     /// then senses, scores and ends the step. `stuck_counts`: a mask that allows nothing
     /// ends the episode as stuck.
-    fn drive(&mut self, world: &World, poses: &[Pose], stuck_counts: bool) -> Step {
+    fn drive(&mut self, world: &World, poses: &[Pose], times: &[f32], stuck_counts: bool) -> Step {
         let spec = Arc::clone(&self.spec);
         let mut collided = false;
         let mut driven = 0u8;
         let stuck_before = stuck_counts && self.mask.all_invalid();
-        for p in poses {
+        self.trail.clear();
+        self.trail.push((0.0, self.pose));
+        self.trail_end = spec.actions.dt();
+        for (p, &t) in poses.iter().zip(times) {
             self.pose = *p;
+            self.trail.push((t, *p));
             driven = driven.saturating_add(1);
             if world.collides(&spec.footprint, p) {
                 collided = true;
@@ -315,7 +368,8 @@ impl Env {
         let Some(world) = self.world.as_ref() else {
             return;
         };
-        self.spec.lidar.scan(world, &self.pose, &mut self.rng, &mut self.scan);
+        let (trail, end) = (&self.trail, self.trail_end);
+        self.spec.lidar.scan_along(world, &|tau| pose_on(trail, end - tau), &mut self.rng, &mut self.scan);
         let config = &self.spec.config;
         let fused = if crate::sensing::Fusion::applies(config) {
             let still = self.sensed_at == Some(self.pose) && self.velocity == Action { w: 0.0, v: 0.0 };
@@ -334,7 +388,14 @@ impl Env {
         };
         self.sensed_at = Some(self.pose);
         let raw = if fused > 1 { &self.fused } else { &self.scan };
-        crate::sensing::perceive(config, raw, fused, &mut self.perceived, &mut self.scratch);
+        crate::sensing::perceive(
+            config,
+            raw,
+            fused,
+            (self.velocity, self.commanded),
+            &mut self.perceived,
+            &mut self.scratch,
+        );
         self.spec.mask_table.evaluate(&self.perceived.mask, &mut self.mask);
     }
 

@@ -221,6 +221,120 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
     Ok(Reading { network, mask, readings: n, valid, angle_max_error })
 }
 
+/// How the robot moved while a rotating lidar took its scan: odometry's twist and the time
+/// between two readings (`sensor_msgs/LaserScan.time_increment`, seconds; reading j is taken
+/// `j · time_increment` after the first). [`recentre`] moves each reading to where the
+/// robot is at the scan's last reading, assuming the twist held for the scan (as
+/// laser_geometry does with a fixed frame): the scan's motion distortion corrected.
+///
+/// While the robot turns against the lidar's sense of rotation, the turn covers less than a
+/// full circle: a wedge as wide as the robot's rotation during the scan (|w|·scan time) next
+/// to the first reading is seen by no reading. It reads as unseen space does (bridged at
+/// its edges, else `unknown`; docs/SENSORS.md says what that leaves open).
+///
+/// A base that ramps ([`Ramp`]) was, while it had not reached the command in force, further
+/// from it a moment earlier: with one, the twist is followed back along that ramp (at the
+/// base's limits) instead of held.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Deskew {
+    /// Linear velocity, m/s.
+    pub v: f32,
+    /// Angular velocity, rad/s.
+    pub w: f32,
+    pub time_increment: f32,
+    pub ramp: Option<Ramp>,
+}
+
+/// The command a base was ramping towards during a scan, its limits and its top speeds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ramp {
+    pub toward: crate::actions::Action,
+    pub limits: crate::base::Limits,
+    pub max: crate::actions::Action,
+}
+
+/// One axis a step `h` back in time: where it was before moving towards `target` at its
+/// rates (held once it has reached it), within `[-max, max]`.
+fn back(x: f32, target: f32, accel: f32, decel: f32, max: f32, h: f32) -> f32 {
+    if x == target || !accel.is_finite() || !decel.is_finite() {
+        return x;
+    }
+    let speeding_up = x * target >= 0.0 && target.abs() > x.abs();
+    let rate = if speeding_up { accel } else { decel };
+    (x - (target - x).signum() * rate * h).clamp(-max, max)
+}
+
+impl Deskew {
+    /// Where the robot was τ = k·`h` seconds before the scan's end, in its frame then, for
+    /// k in 0..=`steps`: along the held twist, or back along its ramp.
+    fn trail(&self, h: f32, steps: usize) -> Vec<crate::geometry::Pose> {
+        let mut pose = crate::geometry::Pose::default();
+        let mut out = Vec::with_capacity(steps + 1);
+        out.push(pose);
+        let (mut v, mut w) = (self.v, self.w);
+        for _ in 0..steps {
+            let (pv, pw) = match self.ramp {
+                Some(r) => (
+                    back(v, r.toward.v, r.limits.accel_v, r.limits.decel_v, r.max.v, h),
+                    back(w, r.toward.w, r.limits.accel_w, r.limits.decel_w, r.max.w, h),
+                ),
+                None => (v, w),
+            };
+            // The step's mean velocity, driven backwards.
+            pose = crate::robot::arc(&pose, 0.5 * (w + pw), 0.5 * (v + pv), -h);
+            out.push(pose);
+            (v, w) = (pv, pw);
+        }
+        out
+    }
+}
+
+impl Ramp {
+    /// A base of `robot`'s limits and top speeds, ramping towards `toward`.
+    pub fn of(robot: &crate::config::RobotConfig, toward: crate::actions::Action) -> Self {
+        Self {
+            toward,
+            limits: crate::base::Limits::from_config(robot),
+            max: crate::actions::Action { v: robot.v_max, w: robot.w_max },
+        }
+    }
+}
+
+impl Deskew {
+    /// The same, followed back along `ramp`.
+    pub fn ramping(self, ramp: Ramp) -> Self {
+        Self { ramp: Some(ramp), ..self }
+    }
+
+    /// Longest a scan may take for its readings to be moved, seconds: a real lidar turns at
+    /// 5 Hz or faster; beyond, the twist is not the motion of the scan.
+    pub const MAX_SCAN_TIME: f32 = 1.0;
+
+    /// The correction for a scan of `readings` readings, if it changes anything: the robot
+    /// moves and the lidar reports its time increment. A time increment that is not finite,
+    /// negative, or makes the scan longer than [`Self::MAX_SCAN_TIME`] is an error naming
+    /// `scan.time_increment`.
+    pub fn of(v: f32, w: f32, time_increment: f32, readings: usize) -> Result<Option<Self>, ScanError> {
+        let total = time_increment * readings as f32;
+        if !(time_increment.is_finite() && time_increment >= 0.0 && total <= Self::MAX_SCAN_TIME) {
+            return Err(bad(
+                "scan.time_increment",
+                format!(
+                    "{time_increment} s x {readings} readings = {total} s: must be finite, >= 0 and the scan at most {} s",
+                    Self::MAX_SCAN_TIME
+                ),
+            ));
+        }
+        let moving = v.is_finite() && w.is_finite() && (v != 0.0 || w != 0.0);
+        Ok((moving && time_increment > 0.0 && readings > 1).then_some(Self {
+            v,
+            w,
+            time_increment,
+            ramp: None,
+        }))
+    }
+}
+
 /// A scan of a lidar mounted at `mount` on the robot (its pose from the rotation centre), as
 /// a lidar at the rotation centre would read it: `beams` ranges over a turn from angle 0
 /// (counter-clockwise), each the nearest point of the scan in that direction from the
@@ -230,22 +344,47 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
 /// [`read`] as a scan from angle 0 with range_min 0: it bridges the gaps as it does a real
 /// scan's, and the network and the mask see the centred scan they were made for. (What the
 /// lidar could not see from its mount — behind a leg, say — reads as the nearest point it
-/// did see in that direction.)
+/// did see in that direction.) With `motion`, each reading is first moved to where the
+/// robot is at the last reading ([`Deskew`]); the body test is made where the robot was
+/// when the reading was taken.
 pub fn recentre(
     scan: &LaserScan<'_>,
     mount: crate::geometry::Pose,
     body: &crate::robot::Footprint,
     beams: usize,
+    motion: Option<Deskew>,
 ) -> Vec<f32> {
     let mut out = vec![f32::NAN; beams.max(1)];
     let step = TAU / beams.max(1) as f32;
     let bin = |p: glam::Vec2| ((p.y.atan2(p.x).rem_euclid(TAU) / step).round() as usize) % beams.max(1);
     let far = scan.range_max.max(0.0);
+    let n = scan.ranges.len();
+    let origin = crate::geometry::Pose::default();
+    // Where the robot was at reading j, in its frame at the last reading: its trail back
+    // through the scan in 32 steps, each reading between two of them.
+    const STEPS: usize = 32;
+    let total = motion.map_or(0.0, |m| n.saturating_sub(1) as f32 * m.time_increment);
+    let h = total / STEPS as f32;
+    let trail = motion.filter(|_| h > 0.0).map(|m| m.trail(h, STEPS));
+    let then = |j: usize| match &trail {
+        Some(t) => {
+            let x = (n - 1 - j) as f32 * motion.map_or(0.0, |m| m.time_increment) / h;
+            let i = (x.floor() as usize).min(STEPS - 1);
+            let f = x - i as f32;
+            let (a, b) = (t[i], t[i + 1]);
+            crate::geometry::Pose::new(
+                a.x + f * (b.x - a.x),
+                a.y + f * (b.y - a.y),
+                a.theta + f * crate::geometry::wrap_angle(b.theta - a.theta),
+            )
+        }
+        None => origin,
+    };
     for (j, &r) in scan.ranges.iter().enumerate() {
         let a = scan.angle_min + j as f32 * scan.angle_increment;
         let dir = glam::Vec2::new(a.cos(), a.sin());
         if r == f32::INFINITY {
-            let k = bin(mount.transform_point(dir * far));
+            let k = bin(then(j).transform_point(mount.transform_point(dir * far)));
             if out[k].is_nan() {
                 out[k] = f32::INFINITY;
             }
@@ -258,14 +397,57 @@ pub fn recentre(
         } else {
             r
         };
-        let p = mount.transform_point(dir * d);
-        if body.contains(p, 0.0) {
+        let q = mount.transform_point(dir * d);
+        if body.contains(q, 0.0) {
             continue;
         }
+        let p = if motion.is_some() { then(j).transform_point(q) } else { q };
         let k = bin(p);
         let l = p.length();
         if out[k].is_nan() || out[k] == f32::INFINITY || l < out[k] {
             out[k] = l;
+        }
+    }
+    out
+}
+
+/// The beams (of `beams` over a turn, from angle 0) that no reading of a moving robot's scan
+/// looked along: while the robot turns against the lidar's rotation, the scan covers less
+/// than a turn, and after [`recentre`] moves its readings, a wedge as wide as the robot's
+/// turn during the scan lies between the newest reading and the oldest, one bin wider on
+/// each side. Empty for a robot that does not turn that way, and for a scan of less than
+/// a turn (its unseen sector is read as such anyway). The mask must read these as unseen,
+/// never bridge them with their neighbours: a chair leg may stand in the wedge.
+pub fn unseen_wedge(
+    scan: &LaserScan<'_>,
+    mount: crate::geometry::Pose,
+    beams: usize,
+    motion: Option<Deskew>,
+) -> Vec<usize> {
+    let n = scan.ranges.len();
+    let inc = scan.angle_increment;
+    let Some(m) = motion else { return Vec::new() };
+    if n < 2 || beams == 0 || !inc.is_finite() || (n as f32 * inc.abs()) < TAU - 1.5 * inc.abs() {
+        return Vec::new();
+    }
+    // The robot's heading at the first reading, relative to now.
+    let total = (n - 1) as f32 * m.time_increment;
+    let turn = m.trail(total / 32.0, 32)[32].theta;
+    let s = inc.signum();
+    // What the readings cover, from the first to the newest, in the scan's direction.
+    let covered = (n - 1) as f32 * inc.abs() - s * turn;
+    let missing = TAU - covered - inc.abs();
+    let step = TAU / beams as f32;
+    if missing <= 0.25 * step {
+        return Vec::new();
+    }
+    let newest = scan.angle_min + (n - 1) as f32 * inc + mount.theta;
+    let mut out = Vec::new();
+    for k in 0..beams {
+        // How far past the newest reading, in the scan's direction, bin k lies.
+        let past = (s * (k as f32 * step - newest)).rem_euclid(TAU);
+        if past < missing + inc.abs() + step || past > TAU - step {
+            out.push(k);
         }
     }
     out
@@ -412,8 +594,13 @@ mod tests {
             ranges: &ranges,
         };
         let mount = crate::geometry::Pose::new(0.05, 0.0, 0.0);
-        let out =
-            recentre(&scan, mount, &crate::robot::Footprint::rectangle(glam::Vec2::new(0.175, 0.175)), 500);
+        let out = recentre(
+            &scan,
+            mount,
+            &crate::robot::Footprint::rectangle(glam::Vec2::new(0.175, 0.175)),
+            500,
+            None,
+        );
         assert!((out[0] - 1.0).abs() < 1e-4, "ahead of the centre: {}", out[0]);
         // 30 degrees from the centre, the wall is at 1 / cos 30.
         let k = 500 / 12;
@@ -422,5 +609,53 @@ mod tests {
         // `read` bridges), never 0.15 m.
         assert!(out[250].is_nan() || out[250] == f32::INFINITY, "{}", out[250]);
         assert!(out[245..256].iter().all(|r| r.is_nan() || *r >= 8.0), "{:?}", &out[245..256]);
+    }
+
+    #[test]
+    fn a_scans_time_increment_is_checked_and_applies_only_while_moving() {
+        assert_eq!(Deskew::of(0.0, 0.0, 0.0004, 500), Ok(None), "at rest");
+        assert_eq!(Deskew::of(0.2, 0.0, 0.0, 500), Ok(None), "no time increment");
+        let d = Deskew::of(0.2, -0.5, 0.0004, 500).unwrap().unwrap();
+        assert_eq!((d.v, d.w, d.time_increment), (0.2, -0.5, 0.0004));
+        for bad in [f32::NAN, -0.001, 0.01] {
+            let e = Deskew::of(0.2, 0.0, bad, 500).unwrap_err();
+            assert_eq!(e.field, "scan.time_increment", "{e}");
+        }
+        // Driving 0.5 m/s straight at a wall 1 m ahead with a 0.2 s scan, the wall read by
+        // the first beam (measured 0.2 s before the last) is 10 cm nearer now.
+        let ranges = [1.0f32, 1.0];
+        let s = LaserScan { angle_increment: 0.001, ..scan(0.0, 0.001, &ranges) };
+        let body = crate::robot::Footprint::rectangle(glam::Vec2::new(0.175, 0.175));
+        let out =
+            recentre(&s, crate::geometry::Pose::default(), &body, 500, Deskew::of(0.5, 0.0, 0.2, 2).unwrap());
+        assert!((out[0] - 0.9).abs() < 1e-4, "{}", out[0]);
+    }
+
+    #[test]
+    fn a_robot_turning_against_the_lidar_leaves_a_wedge_no_reading_saw() {
+        let ranges = vec![1.0f32; 500];
+        let s = LaserScan { angle_max: 0.0, ..scan(0.0, TAU / 500.0, &ranges) };
+        let ti = 0.2 / 500.0;
+        let pose = crate::geometry::Pose::default();
+        // Turning clockwise at 1 rad/s against a counter-clockwise lidar: 0.2 rad unseen,
+        // just before beam 0 (the first reading, taken 0.2 s ago from 0.2 rad further left).
+        let wedge = unseen_wedge(&s, pose, 500, Deskew::of(0.0, -1.0, ti, 500).unwrap());
+        let width = wedge.len() as f32 * TAU / 500.0;
+        assert!((0.2..0.3).contains(&width), "{} bins", wedge.len());
+        assert!(
+            wedge.contains(&0) && wedge.contains(&10) && !wedge.contains(&40) && !wedge.contains(&480),
+            "{wedge:?}"
+        );
+        // Turning with it, the scan overlaps itself: nothing unseen. At rest, nothing.
+        assert!(unseen_wedge(&s, pose, 500, Deskew::of(0.0, 1.0, ti, 500).unwrap()).is_empty());
+        assert!(unseen_wedge(&s, pose, 500, None).is_empty());
+        // A clockwise lidar: the other way round.
+        let cw = LaserScan { ..scan(0.0, -TAU / 500.0, &ranges) };
+        assert!(unseen_wedge(&cw, pose, 500, Deskew::of(0.0, -1.0, ti, 500).unwrap()).is_empty());
+        assert!(!unseen_wedge(&cw, pose, 500, Deskew::of(0.0, 1.0, ti, 500).unwrap()).is_empty());
+        // A 270-degree lidar has its own unseen sector.
+        let part = vec![1.0f32; 375];
+        let s = scan(-2.356, TAU / 500.0, &part);
+        assert!(unseen_wedge(&s, pose, 500, Deskew::of(0.0, -1.0, ti, 375).unwrap()).is_empty());
     }
 }

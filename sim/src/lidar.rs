@@ -14,6 +14,12 @@ use rand::Rng;
 use rand_distr::Distribution;
 use std::f32::consts::TAU;
 
+/// A moving scan ([`Lidar::scan_along`]) holds the robot's pose for each this many parts
+/// of the turn.
+const MOVING_CHUNKS: usize = 16;
+/// A depth edge for mixed pixels: neighbouring beams this far apart, metres.
+pub const MIXED_PIXEL_EDGE: f32 = 0.05;
+
 /// One lidar reading: a range per beam, metres, in `[range_min, range_max]`.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Scan {
@@ -64,10 +70,17 @@ impl Lidar {
     /// The noise-free scan of `world` from `pose`, written into `out`.
     pub fn scan_exact(&self, world: &World, pose: &Pose, out: &mut Scan) {
         let n = self.dirs.len();
-        let max = self.config.range_max;
         out.ranges.clear();
-        out.ranges.resize(n, max);
-        let ranges = &mut out.ranges[..];
+        out.ranges.resize(n, self.config.range_max);
+        self.scan_window(world, pose, 0, n, &mut out.ranges);
+    }
+
+    /// The noise-free ranges of beams `lo..hi` from `pose`, written into `ranges` (one per
+    /// beam; the others are left alone).
+    fn scan_window(&self, world: &World, pose: &Pose, lo: usize, hi: usize, ranges: &mut [f32]) {
+        let n = self.dirs.len();
+        let max = self.config.range_max;
+        ranges[lo..hi].iter_mut().for_each(|r| *r = max);
         let origin = pose.position();
         let (s, c) = pose.theta.sin_cos();
         // World -> robot frame.
@@ -110,6 +123,9 @@ impl Lidar {
                     let ae = cross(a, e);
                     for i in first..=last {
                         let j = i.rem_euclid(ni) as usize;
+                        if j < lo || j >= hi {
+                            continue;
+                        }
                         let d = self.dirs[j];
                         let denom = cross(d, e);
                         if denom == 0.0 {
@@ -135,7 +151,7 @@ impl Lidar {
             }
             if dist <= radius {
                 // Sensor inside the disc: every beam starts in it.
-                ranges.iter_mut().for_each(|r| *r = 0.0);
+                ranges[lo..hi].iter_mut().for_each(|r| *r = 0.0);
                 continue;
             }
             let half = (radius / dist).asin();
@@ -147,6 +163,9 @@ impl Lidar {
             let (first, last) = beam_span(a0, 2.0 * half);
             for i in first..=last {
                 let j = i.rem_euclid(ni) as usize;
+                if j < lo || j >= hi {
+                    continue;
+                }
                 let d = self.dirs[j];
                 let along = d.dot(p);
                 // Distance of the centre from the beam line, from the cross product: the
@@ -163,19 +182,53 @@ impl Lidar {
         }
 
         let min = self.config.range_min;
-        for r in ranges.iter_mut() {
+        for r in ranges[lo..hi].iter_mut() {
             *r = r.clamp(min, max);
         }
     }
 
-    /// The scan with the configured noise and dropout drawn from `rng`.
     /// The scan from the lidar of a robot at `pose`: from its mount (`[lidar] mount`), its
-    /// beams in its own frame, NaN outside its field of view (`fov_deg`).
+    /// beams in its own frame, with the profile's mixed pixels, noise and dropouts drawn from
+    /// `rng`, NaN outside its field of view (`fov_deg`).
     pub fn scan<R: Rng + ?Sized>(&self, world: &World, pose: &Pose, rng: &mut R, out: &mut Scan) {
-        if self.config.is_mounted_off_centre() {
-            self.scan_exact(world, &pose.compose(&self.config.mount_pose()), out);
+        self.scan_along(world, &|_| *pose, rng, out);
+    }
+
+    /// As [`Self::scan`] for a robot that moves while the lidar turns (`[lidar] scan_time`):
+    /// `path(τ)` is where the robot was τ seconds before the scan's last beam, and beam j
+    /// is measured from there at τ = (beams − 1 − j) / beams · scan_time, in the lidar's
+    /// frame then — the motion distortion a rotating scan has. The pose is held for each
+    /// sixteenth of the turn (12.5 ms at 5 Hz). With `scan_time` 0, or a robot that did not move
+    /// during the turn, this is [`Self::scan`] from `path(0)`.
+    pub fn scan_along<R: Rng + ?Sized>(
+        &self,
+        world: &World,
+        path: &dyn Fn(f32) -> Pose,
+        rng: &mut R,
+        out: &mut Scan,
+    ) {
+        let mount = self.config.is_mounted_off_centre().then(|| self.config.mount_pose());
+        let at = |p: Pose| mount.map_or(p, |m| p.compose(&m));
+        let noise = self.config.noise();
+        let now = path(0.0);
+        if noise.scan_time > 0.0 && path(noise.scan_time) != now {
+            let n = self.dirs.len();
+            out.ranges.clear();
+            out.ranges.resize(n, self.config.range_max);
+            for c in 0..MOVING_CHUNKS {
+                let (lo, hi) = (c * n / MOVING_CHUNKS, (c + 1) * n / MOVING_CHUNKS);
+                if lo == hi {
+                    continue;
+                }
+                let mid = (lo + hi - 1) / 2;
+                let tau = (n - 1 - mid) as f32 / n as f32 * noise.scan_time;
+                self.scan_window(world, &at(path(tau)), lo, hi, &mut out.ranges);
+            }
         } else {
-            self.scan_exact(world, pose, out);
+            self.scan_exact(world, &at(now), out);
+        }
+        if noise.mixed_pixels > 0.0 {
+            self.add_mixed_pixels(noise.mixed_pixels, rng, out);
         }
         self.add_noise(rng, out);
         if self.config.fov_deg < 360.0 {
@@ -186,6 +239,37 @@ impl Lidar {
                     *r = f32::NAN;
                 }
             }
+        }
+    }
+
+    /// Mixed pixels: at each depth edge (neighbouring beams more than [`MIXED_PIXEL_EDGE`]
+    /// apart, both with a return), with probability `p` one of the two beams reads a range
+    /// drawn uniformly between the two surfaces — the spot straddled the edge and the
+    /// sensor averaged them (the "veil" points laser_filters' shadow filter removes, and
+    /// the edge of an obstacle read too far).
+    fn add_mixed_pixels<R: Rng + ?Sized>(&self, p: f32, rng: &mut R, out: &mut Scan) {
+        let r = &mut out.ranges;
+        let n = r.len();
+        if n < 2 {
+            return;
+        }
+        let max = self.config.range_max;
+        let first = r[0];
+        // `a`: beam j's reading before this pass changed it.
+        let mut a = first;
+        for j in 0..n {
+            let k = (j + 1) % n;
+            let b = if k == 0 { first } else { r[k] };
+            if a < max && b < max && (a - b).abs() > MIXED_PIXEL_EDGE && rng.random::<f32>() < p {
+                let u: f32 = rng.random();
+                let mixed = a.min(b) + u * (a - b).abs();
+                if rng.random::<bool>() {
+                    r[j] = mixed;
+                } else {
+                    r[k] = mixed;
+                }
+            }
+            a = b;
         }
     }
 
@@ -379,5 +463,101 @@ mod tests {
             a.ranges.iter().zip(&exact.ranges).filter(|(r, _)| **r < 8.0).map(|(r, e)| r - e).collect();
         let sd = (diffs.iter().map(|d| d * d).sum::<f32>() / diffs.len() as f32).sqrt();
         assert!((0.015..0.025).contains(&sd), "noise sd {sd}");
+    }
+
+    /// The scan of a robot that moved while its lidar turned, and
+    /// [`crate::laserscan::recentre`] with [`crate::laserscan::Deskew`] undoing it.
+    fn moving_scan(v: f32, w: f32) -> (Scan, Scan, Vec<f32>) {
+        let cfg = LidarConfig { scan_time: 0.2, ..LidarConfig::default() };
+        let lidar = Lidar::new(&cfg);
+        let world = World::new(room(1.0, 1.5)).unwrap();
+        let now = Pose::new(0.4, -0.2, 0.3);
+        let origin = Pose::default();
+        // Where the robot was tau seconds ago, on its arc.
+        let path = |tau: f32| now.compose(&crate::robot::arc(&origin, w, v, -tau));
+        let (mut moving, mut still) = (Scan::default(), Scan::default());
+        lidar.scan_along(&world, &path, &mut ChaCha8Rng::seed_from_u64(1), &mut moving);
+        lidar.scan_exact(&world, &now, &mut still);
+        let scan = crate::laserscan::LaserScan {
+            angle_min: 0.0,
+            angle_max: 0.0,
+            angle_increment: lidar.angle_increment(),
+            range_min: cfg.range_min,
+            range_max: cfg.range_max,
+            ranges: &moving.ranges,
+        };
+        let deskew = crate::laserscan::Deskew::of(v, w, 0.2 / 500.0, 500).unwrap();
+        let body = crate::robot::Footprint::rectangle(Vec2::new(0.175, 0.175));
+        let fixed = crate::laserscan::recentre(&scan, Pose::default(), &body, 500, deskew);
+        (moving, still, fixed)
+    }
+
+    #[test]
+    fn a_rotating_scan_is_distorted_by_the_motion_and_the_twist_undoes_it() {
+        // Driving at 0.3 m/s towards the wall ahead: beam 0, the oldest, was measured 0.19 s
+        // ago and reads about 6 cm long; the newest beam (499, just right of ahead) reads
+        // where the robot is.
+        let (moving, still, fixed) = moving_scan(0.3, 0.0);
+        let long = moving.ranges[0] - still.ranges[0];
+        assert!((0.05..0.065).contains(&long), "beam 0 reads {long} long");
+        assert!((moving.ranges[499] - still.ranges[499]).abs() < 0.005);
+        // Corrected with the twist: beam 0 within the 12.5 ms the simulator holds each pose
+        // for; the rest within re-binning's error (each reading moved to between two beams
+        // is binned to the nearer, off by up to half a beam: 1 % of the range at 45° to a wall).
+        assert!(
+            (fixed[0] - still.ranges[0]).abs() < 0.004,
+            "beam 0 deskewed: {} vs {}",
+            fixed[0],
+            still.ranges[0]
+        );
+        // The relative error of the q-quantile beam.
+        let off = |a: &[f32], still: &[f32], q: f32| {
+            let mut d: Vec<f32> =
+                a.iter().zip(still).filter(|(r, _)| r.is_finite()).map(|(r, e)| (r - e).abs() / e).collect();
+            d.sort_by(f32::total_cmp);
+            d[((d.len() - 1) as f32 * q) as usize]
+        };
+        let (before, after) = (off(&moving.ranges, &still.ranges, 0.9), off(&fixed, &still.ranges, 0.9));
+        assert!(before > 0.02 && after < 0.006, "p90 relative error: distorted {before}, deskewed {after}");
+        // Turning at 1 rad/s: the oldest beams are 11 degrees off, the corrected ones not.
+        let (moving, still, fixed) = moving_scan(0.1, 1.0);
+        let (before, after) = (off(&moving.ranges, &still.ranges, 0.9), off(&fixed, &still.ranges, 0.9));
+        assert!(before > 0.05 && after < 0.01, "p90 relative error: distorted {before}, deskewed {after}");
+        // A robot at rest: one scan, as the instantaneous lidar takes it.
+        let lidar = Lidar::new(&LidarConfig { scan_time: 0.2, ..LidarConfig::default() });
+        let world = World::new(room(1.0, 1.5)).unwrap();
+        let (mut a, mut b) = (Scan::default(), Scan::default());
+        let p = Pose::new(0.1, 0.0, 0.0);
+        lidar.scan_along(&world, &|_| p, &mut ChaCha8Rng::seed_from_u64(1), &mut a);
+        lidar.scan_exact(&world, &p, &mut b);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn mixed_pixels_fall_between_the_surfaces_of_an_edge() {
+        // A leg at 0.5 m in front of a wall 1.5 m ahead: two depth edges.
+        let world = World::new(
+            room(1.5, 1.5).into_iter().chain([Obstacle::disc(Vec2::new(0.5, 0.0), 0.03)]).collect(),
+        )
+        .unwrap();
+        let pose = Pose::default();
+        let clean = Lidar::new(&LidarConfig::default());
+        let mut exact = Scan::default();
+        clean.scan_exact(&world, &pose, &mut exact);
+        let lidar = Lidar::new(&LidarConfig { mixed_pixels: 1.0, ..LidarConfig::default() });
+        let (mut a, mut b) = (Scan::default(), Scan::default());
+        lidar.scan(&world, &pose, &mut ChaCha8Rng::seed_from_u64(3), &mut a);
+        lidar.scan(&world, &pose, &mut ChaCha8Rng::seed_from_u64(3), &mut b);
+        assert_eq!(a, b, "seeded");
+        let changed: Vec<usize> = (0..500).filter(|&j| a.ranges[j] != exact.ranges[j]).collect();
+        assert_eq!(changed.len(), 2, "one mixed pixel at each edge of the leg: {changed:?}");
+        for &j in &changed {
+            let (lo, hi) = (exact.ranges[j].min(exact.ranges[(j + 1) % 500]), 1.5);
+            let lo = lo.min(exact.ranges[(j + 499) % 500]);
+            assert!(a.ranges[j] > lo && a.ranges[j] < hi, "beam {j}: {} not in ({lo}, {hi})", a.ranges[j]);
+        }
+        // Off: the scan is exact.
+        clean.scan(&world, &pose, &mut ChaCha8Rng::seed_from_u64(3), &mut b);
+        assert_eq!(b, exact);
     }
 }

@@ -26,6 +26,8 @@ use crate::lidar::Scan;
 pub struct MaskFilter {
     /// Beams in the running median (odd; 1 = off).
     pub median: usize,
+    /// Beams of the running minimum after it (odd; 1 = off).
+    pub erode: usize,
     /// Each beam is shortened by this many of its σ(r).
     pub noise_k: f32,
     pub noise: NoiseModel,
@@ -33,7 +35,12 @@ pub struct MaskFilter {
 
 impl MaskFilter {
     pub fn of(config: &SimConfig) -> Self {
-        Self { median: config.mask.median, noise_k: config.mask.noise_k, noise: config.lidar.noise() }
+        Self {
+            median: config.mask.median,
+            erode: config.mask.erode,
+            noise_k: config.mask.noise_k,
+            noise: config.lidar.noise(),
+        }
     }
 
     /// The filter for the mean of `scans` fused scans: the noise margin falls as 1/√n.
@@ -52,7 +59,8 @@ impl MaskFilter {
 
     /// Whether the filter leaves every reading as it is.
     pub fn is_identity(&self) -> bool {
-        !self.noisy() || (self.median <= 1 && !(self.noise_k > 0.0 && self.noise.is_noisy()))
+        !self.noisy()
+            || (self.median <= 1 && self.erode <= 1 && !(self.noise_k > 0.0 && self.noise.is_noisy()))
     }
 
     /// Filters `ranges` (metres, a full turn, beam 0 ahead) in place; `scratch` is reused.
@@ -74,6 +82,14 @@ impl MaskFilter {
                 }
                 window[..w].sort_unstable_by(f32::total_cmp);
                 *r = window[h];
+            }
+        }
+        if self.erode > 1 && n >= self.erode {
+            let h = self.erode.min(15) / 2;
+            scratch.clear();
+            scratch.extend_from_slice(ranges);
+            for (j, r) in ranges.iter_mut().enumerate() {
+                *r = (0..=2 * h).map(|i| scratch[(j + n + i - h) % n]).fold(f32::INFINITY, f32::min);
             }
         }
         if self.noise_k > 0.0 && self.noise.is_noisy() {
@@ -159,26 +175,45 @@ pub struct Perceived {
 }
 
 /// Reads `raw` (the simulator's lidar: `config.lidar.beams` beams over a turn, or the
-/// average of `fused` of them) into `out`.
-pub fn perceive(config: &SimConfig, raw: &Scan, fused: usize, out: &mut Perceived, scratch: &mut Vec<f32>) {
+/// average of `fused` of them) into `out`; `velocity` is the base's (odometry's twist) and
+/// `commanded` the command it was ramping towards, for a rotating lidar's motion distortion
+/// ([`crate::laserscan::Deskew`]).
+pub fn perceive(
+    config: &SimConfig,
+    raw: &Scan,
+    fused: usize,
+    (velocity, commanded): (crate::actions::Action, crate::actions::Action),
+    out: &mut Perceived,
+    scratch: &mut Vec<f32>,
+) {
     let max = config.lidar.range_max;
     let noise = config.lidar.noise();
     let n = raw.ranges.len();
     let inc = std::f32::consts::TAU / n.max(1) as f32;
+    // A moving robot's rotating scan, moved to where the robot is at its last beam.
+    let motion = if fused > 1 || !config.lidar.deskew {
+        None
+    } else {
+        crate::laserscan::Deskew::of(velocity.v, velocity.w, noise.scan_time / n.max(1) as f32, n)
+            .ok()
+            .flatten()
+            .map(|d| d.ramping(crate::laserscan::Ramp::of(&config.robot, commanded)))
+    };
     // Off the centre: the scan as a centred lidar would read it (its points re-binned by
     // their direction from the rotation centre, the robot's own body dropped).
-    let recentred = config.lidar.is_mounted_off_centre().then(|| {
-        let scan = LaserScan {
-            angle_min: 0.0,
-            angle_max: 0.0,
-            angle_increment: inc,
-            range_min: config.lidar.range_min,
-            range_max: max,
-            ranges: &raw.ranges,
-        };
+    let scan = LaserScan {
+        angle_min: 0.0,
+        angle_max: 0.0,
+        angle_increment: inc,
+        range_min: config.lidar.range_min,
+        range_max: max,
+        ranges: &raw.ranges,
+    };
+    let recentred = (config.lidar.is_mounted_off_centre() || motion.is_some()).then(|| {
         let body = crate::robot::Footprint::from_config(&config.robot);
-        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), &body, n)
+        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), &body, n, motion)
     });
+    let unseen = crate::laserscan::unseen_wedge(&scan, config.lidar.mount_pose(), n, motion);
     let ranges = recentred.as_deref().unwrap_or(&raw.ranges);
     let read = recentred.is_some() || noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());
     if read {
@@ -193,7 +228,12 @@ pub fn perceive(config: &SimConfig, raw: &Scan, fused: usize, out: &mut Perceive
         // The simulator's own geometry is always readable; a failure leaves the mask
         // blind-safe (everything at 0) rather than free.
         match crate::laserscan::read(&scan, n, max, unknown_range(config)) {
-            Ok(Reading { network, mask, .. }) => {
+            Ok(Reading { network, mut mask, .. }) => {
+                // What no reading of a turning robot looked along is unseen, not bridged.
+                let unknown = unknown_range(config);
+                for &k in &unseen {
+                    mask[k] = mask[k].min(unknown);
+                }
                 out.network = network;
                 out.mask.ranges = mask;
             }
@@ -235,6 +275,19 @@ mod tests {
         assert_eq!(r[5], 1.0);
         assert_eq!(r[11], 0.3);
         assert!(r[10] == 0.3 && r[12] == 0.3, "{r:?}");
+        // Eroded by one beam on each side (`[mask] erode = 3`), and no further.
+        assert!(r[9] == 0.3 && r[13] == 0.3 && r[8] == 1.0 && r[14] == 1.0, "{r:?}");
+        // A mixed pixel at the leg's edge (read half way to the wall) does not trim it.
+        let mut r = vec![1.0f32; 20];
+        r[10..13].iter_mut().for_each(|x| *x = 0.3);
+        r[12] = 0.65;
+        f.apply(&mut r, &mut scratch);
+        assert!(r[12] <= 0.3 && r[11] == 0.3, "{r:?}");
+        c.mask.erode = 1;
+        let mut r = vec![1.0f32; 20];
+        r[10..13].iter_mut().for_each(|x| *x = 0.3);
+        MaskFilter::of(&c).apply(&mut r, &mut scratch);
+        assert_eq!((r[9], r[13]), (1.0, 1.0), "erode = 1 is off");
     }
 
     #[test]
@@ -278,8 +331,17 @@ mod tests {
         raw.ranges[100] = 0.0;
         raw.ranges[200..208].iter_mut().for_each(|r| *r = 0.0);
         raw.ranges[300..320].iter_mut().for_each(|r| *r = 0.0);
+        // The reading alone (the erosion after it would spread the unseen bins by one).
+        c.mask.erode = 1;
         let mut out = Perceived::default();
-        perceive(&c, &raw, 1, &mut out, &mut Vec::new());
+        perceive(
+            &c,
+            &raw,
+            1,
+            (crate::actions::Action { w: 0.0, v: 0.0 }, crate::actions::Action { w: 0.0, v: 0.0 }),
+            &mut out,
+            &mut Vec::new(),
+        );
         // One missing beam: its neighbour's reading, for the network and the mask.
         assert_eq!((out.network[100], out.mask.ranges[100]), (0.5 / 8.0, 0.5));
         // A run of eight: no return for the network in its middle; the mask bridges it
@@ -291,7 +353,14 @@ mod tests {
         // The same scan with dropouts at range_max (the old convention) is free space.
         c.lidar.invalid = InvalidReport::Max;
         raw.ranges.iter_mut().filter(|r| **r == 0.0).for_each(|r| *r = 8.0);
-        perceive(&c, &raw, 1, &mut out, &mut Vec::new());
+        perceive(
+            &c,
+            &raw,
+            1,
+            (crate::actions::Action { w: 0.0, v: 0.0 }, crate::actions::Action { w: 0.0, v: 0.0 }),
+            &mut out,
+            &mut Vec::new(),
+        );
         assert_eq!(out.mask.ranges[310], 8.0);
     }
 }

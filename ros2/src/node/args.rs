@@ -58,6 +58,16 @@ pub struct NodeArgs {
     /// about 0.09 m at the goal's heading).
     #[arg(long, default_value_t = 0.0)]
     pub xy_goal_tolerance: f64,
+    /// Take the lidar's mount (`[lidar] mount`) from `/tf_static`: before it drives, the node
+    /// waits for a scan (its `header.frame_id` names the lidar's frame) and the static
+    /// transforms from `--base-frame` to that frame (robot_state_publisher's, a
+    /// static_transform_publisher's), and refuses to start without them. Not with
+    /// `-p lidar_mount` (give one).
+    #[arg(long)]
+    pub mount_from_tf: bool,
+    /// How long `--mount-from-tf` waits, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub tf_timeout: f64,
     #[command(flatten)]
     pub safety: escape_serve::SafetyArgs,
     #[command(flatten)]
@@ -111,6 +121,8 @@ impl NodeArgs {
                 "min_valid_fraction" => self.safety.min_valid_fraction = param(&name, &value)?,
                 "min_beams" => self.safety.min_beams = param(&name, &value)?,
                 "checkpoint" => self.checkpoint = Some(PathBuf::from(value)),
+                "mount_from_tf" => self.mount_from_tf = param(&name, &value)?,
+                "tf_timeout" => self.tf_timeout = param(&name, &value)?,
                 // The body, as Nav2's costmap parameters write it.
                 "robot_radius" => {
                     let r: f64 = param(&name, &value)?;
@@ -141,9 +153,15 @@ impl NodeArgs {
                      odom_timeout, temperature, repeat_hz, hold_latency, min_valid_fraction, min_beams, \
                      yaw_goal_tolerance, xy_goal_tolerance, ignore_goal_yaw, checkpoint, \
                      mode, odom_frame, base_frame, domain_id, scan_qos, odom_qos, goal_qos, cmd_vel_stamped, \
-                     robot_radius, footprint, lidar_mount)"
+                     robot_radius, footprint, lidar_mount, mount_from_tf, tf_timeout)"
                 ),
             }
+        }
+        if self.mount_from_tf && self.body.iter().any(|s| s.starts_with("lidar.mount=")) {
+            bail!("--mount-from-tf and -p lidar_mount: the mount comes from one of them; give one");
+        }
+        if !(self.tf_timeout.is_finite() && self.tf_timeout > 0.0 && self.tf_timeout <= 3600.0) {
+            bail!("--tf-timeout {}: must be a positive number of seconds, at most 3600", self.tf_timeout);
         }
         if !(self.repeat_hz.is_finite() && (0.0..=1000.0).contains(&self.repeat_hz)) {
             bail!("--repeat-hz {}: must be from 0 (off) to 1000", self.repeat_hz);
