@@ -25,7 +25,6 @@ usage: ros2_base.py DOMAIN OUT.json [EPISODES] [SEED] [--mount X,Y,YAW] [--scan-
 import argparse
 import json
 import math
-from dataclasses import dataclass
 import random
 import sys
 import time
@@ -37,29 +36,9 @@ from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.types import sequence
+from ros2_peer import (Header, LaserScan, Odometry, PoseStamped, PoseWithCovariance, String, TFMessage, Transform,
+                       TransformStamped, Twist, TwistWithCovariance, Vector3, pose, quat, stamp, wait_for)
 
-from ros2_peer import (Header, LaserScan, Odometry, PoseStamped, PoseWithCovariance, Quaternion, String, Twist,
-                       TwistWithCovariance, Vector3, pose, quat, stamp, wait_for)
-
-
-@dataclass
-class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
-    translation: Vector3
-    rotation: Quaternion
-
-
-@dataclass
-class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
-    header: Header
-    child_frame_id: str
-    transform: Transform
-
-
-@dataclass
-class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
-    transforms: sequence[TransformStamped]
 
 HALF = 0.175  # the robot: a 0.35 m square, rotation centre at its middle
 ACCEL_V, ACCEL_W = 2.5, 3.2  # TurtleBot3's velocity_smoother limits, m/s² and rad/s²

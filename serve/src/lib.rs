@@ -376,33 +376,22 @@ impl Server {
         let lidar = &self.spec.config.lidar;
         if lidar.is_mounted_off_centre() || motion.is_some() {
             // The lidar's mount ([lidar] mount): its scan as a centred lidar would read it,
-            // the robot's own body dropped (escape_sim::laserscan::recentre), its motion
-            // distortion corrected. The scan's fields are checked first, as for any scan,
-            // and its validity (the blind rule) is its own, not the re-binned one's.
+            // the robot's own body dropped, its motion distortion corrected and the wedge a
+            // turning robot missed unseen (escape_sim::laserscan::read_recentred). The scan's
+            // fields are checked first, as for any scan, and its validity (the blind rule)
+            // is its own, not the re-binned one's.
             let own = escape_sim::laserscan::read(&s, self.shape.beams, lidar.range_max, unknown)
                 .map_err(|e| bad(e.field, e.why))?;
-            let centred = escape_sim::laserscan::recentre(
+            let mut r = escape_sim::laserscan::read_recentred(
                 &s,
                 lidar.mount_pose(),
                 &self.spec.footprint,
                 self.shape.beams,
                 motion,
-            );
-            let inc = std::f32::consts::TAU / self.shape.beams as f32;
-            let c = escape_sim::laserscan::LaserScan {
-                angle_min: 0.0,
-                angle_max: 0.0,
-                angle_increment: inc,
-                range_min: 0.0,
-                range_max: 2.0 * lidar.range_max.max(scan.range_max),
-                ranges: &centred,
-            };
-            let mut r = escape_sim::laserscan::read(&c, self.shape.beams, lidar.range_max, unknown)
-                .map_err(|e| bad(e.field, e.why))?;
-            // What no reading of a turning robot looked along is unseen, not bridged.
-            for k in escape_sim::laserscan::unseen_wedge(&s, lidar.mount_pose(), self.shape.beams, motion) {
-                r.mask[k] = r.mask[k].min(unknown);
-            }
+                lidar.range_max,
+                unknown,
+            )
+            .map_err(|e| bad(e.field, e.why))?;
             r.readings = own.readings;
             r.valid = own.valid;
             r.angle_max_error = own.angle_max_error;

@@ -101,10 +101,9 @@ pub struct Env {
     /// ramp's on `step_accel`'s.
     velocity: Action,
     /// Where the robot was during the last interval: (seconds from its start, pose), from
-    /// its start pose to where it stopped; and the interval's length (the scan is taken at
-    /// its end). A rotating lidar's beams are measured along it ([`Lidar::scan_along`]).
+    /// its start pose to where it stopped (the scan is taken at the interval's end). A
+    /// rotating lidar's beams are measured along it ([`Lidar::scan_along`]).
     trail: Vec<(f32, Pose)>,
-    trail_end: f32,
     /// The command the base was ramping towards at the end of the last interval.
     commanded: Action,
 }
@@ -119,13 +118,7 @@ fn pose_on(trail: &[(f32, Pose)], t: f32) -> Pose {
     for w in trail.windows(2) {
         let ((ta, a), (tb, b)) = (w[0], w[1]);
         if t <= tb {
-            let f = if tb > ta { (t - ta) / (tb - ta) } else { 1.0 };
-            let turn = crate::geometry::wrap_angle(b.theta - a.theta);
-            return Pose::new(
-                a.x + f * (b.x - a.x),
-                a.y + f * (b.y - a.y),
-                crate::geometry::wrap_angle(a.theta + f * turn),
-            );
+            return a.lerp(&b, if tb > ta { (t - ta) / (tb - ta) } else { 1.0 });
         }
     }
     trail[trail.len() - 1].1
@@ -152,7 +145,6 @@ impl Env {
             ended: None,
             velocity: Action { w: 0.0, v: 0.0 },
             trail: Vec::new(),
-            trail_end: 0.0,
             commanded: Action { w: 0.0, v: 0.0 },
         }
     }
@@ -181,7 +173,6 @@ impl Env {
         self.sensed_at = None;
         self.trail.clear();
         self.trail.push((0.0, start));
-        self.trail_end = 0.0;
         self.commanded = Action { w: 0.0, v: 0.0 };
         let d = start.position().distance(target.position());
         self.tracker = RewardTracker::new(d, self.spec.footprint.iou(&start, &target));
@@ -325,7 +316,6 @@ impl Env {
         let stuck_before = stuck_counts && self.mask.all_invalid();
         self.trail.clear();
         self.trail.push((0.0, self.pose));
-        self.trail_end = spec.actions.dt();
         for (p, &t) in poses.iter().zip(times) {
             self.pose = *p;
             self.trail.push((t, *p));
@@ -368,7 +358,8 @@ impl Env {
         let Some(world) = self.world.as_ref() else {
             return;
         };
-        let (trail, end) = (&self.trail, self.trail_end);
+        // A fresh episode's trail is its start pose alone: the same wherever it is read.
+        let (trail, end) = (&self.trail, self.spec.actions.dt());
         self.spec.lidar.scan_along(world, &|tau| pose_on(trail, end - tau), &mut self.rng, &mut self.scan);
         let config = &self.spec.config;
         let fused = if crate::sensing::Fusion::applies(config) {
@@ -390,6 +381,7 @@ impl Env {
         let raw = if fused > 1 { &self.fused } else { &self.scan };
         crate::sensing::perceive(
             config,
+            &self.spec.footprint,
             raw,
             fused,
             (self.velocity, self.commanded),

@@ -54,6 +54,16 @@ impl Pose {
         Pose::new(p.x, p.y, wrap_angle(other.theta - self.theta))
     }
 
+    /// The pose a fraction `f` of the way from `self` to `b` (positions linear, the heading
+    /// along the shorter turn).
+    pub fn lerp(&self, b: &Pose, f: f32) -> Pose {
+        Pose::new(
+            self.x + f * (b.x - self.x),
+            self.y + f * (b.y - self.y),
+            wrap_angle(self.theta + f * wrap_angle(b.theta - self.theta)),
+        )
+    }
+
     pub fn is_finite(&self) -> bool {
         self.x.is_finite() && self.y.is_finite() && self.theta.is_finite()
     }

@@ -229,8 +229,9 @@ pub fn read(scan: &LaserScan<'_>, beams: usize, range_max: f32, unknown: f32) ->
 ///
 /// While the robot turns against the lidar's sense of rotation, the turn covers less than a
 /// full circle: a wedge as wide as the robot's rotation during the scan (|w|·scan time) next
-/// to the first reading is seen by no reading. It reads as unseen space does (bridged at
-/// its edges, else `unknown`; docs/SENSORS.md says what that leaves open).
+/// to the first reading is seen by no reading ([`unseen_wedge`]); [`read_recentred`] reads
+/// it as unseen space, never bridged with its neighbours (docs/SENSORS.md says what that
+/// leaves open).
 ///
 /// A base that ramps ([`Ramp`]) was, while it had not reached the command in force, further
 /// from it a moment earlier: with one, the twist is followed back along that ramp (at the
@@ -264,6 +265,17 @@ fn back(x: f32, target: f32, accel: f32, decel: f32, max: f32, h: f32) -> f32 {
     (x - (target - x).signum() * rate * h).clamp(-max, max)
 }
 
+impl Ramp {
+    /// A base of `robot`'s limits and top speeds, ramping towards `toward`.
+    pub fn of(robot: &crate::config::RobotConfig, toward: crate::actions::Action) -> Self {
+        Self {
+            toward,
+            limits: crate::base::Limits::from_config(robot),
+            max: crate::actions::Action { v: robot.v_max, w: robot.w_max },
+        }
+    }
+}
+
 impl Deskew {
     /// Where the robot was τ = k·`h` seconds before the scan's end, in its frame then, for
     /// k in 0..=`steps`: along the held twist, or back along its ramp.
@@ -287,20 +299,7 @@ impl Deskew {
         }
         out
     }
-}
 
-impl Ramp {
-    /// A base of `robot`'s limits and top speeds, ramping towards `toward`.
-    pub fn of(robot: &crate::config::RobotConfig, toward: crate::actions::Action) -> Self {
-        Self {
-            toward,
-            limits: crate::base::Limits::from_config(robot),
-            max: crate::actions::Action { v: robot.v_max, w: robot.w_max },
-        }
-    }
-}
-
-impl Deskew {
     /// The same, followed back along `ramp`.
     pub fn ramping(self, ramp: Ramp) -> Self {
         Self { ramp: Some(ramp), ..self }
@@ -335,6 +334,38 @@ impl Deskew {
     }
 }
 
+/// A moving robot's trail back through a scan of `n` readings: where it was at each
+/// reading, in its frame at the last one, in 32 steps.
+struct Trail {
+    poses: Vec<crate::geometry::Pose>,
+    /// Seconds per step of the trail, and between two readings.
+    h: f32,
+    time_increment: f32,
+}
+
+impl Trail {
+    const STEPS: usize = 32;
+
+    fn of(motion: Option<Deskew>, n: usize) -> Option<Self> {
+        let m = motion?;
+        let h = n.saturating_sub(1) as f32 * m.time_increment / Self::STEPS as f32;
+        (h > 0.0).then(|| Self { poses: m.trail(h, Self::STEPS), h, time_increment: m.time_increment })
+    }
+
+    /// Where the robot was at reading `j` of `n`.
+    fn at(&self, j: usize, n: usize) -> crate::geometry::Pose {
+        let x = (n - 1 - j) as f32 * self.time_increment / self.h;
+        let i = (x.floor() as usize).min(Self::STEPS - 1);
+        let (a, b) = (self.poses[i], self.poses[i + 1]);
+        a.lerp(&b, x - i as f32)
+    }
+
+    /// The robot's heading at the first reading, relative to now.
+    fn turn(&self) -> f32 {
+        self.poses[Self::STEPS].theta
+    }
+}
+
 /// A scan of a lidar mounted at `mount` on the robot (its pose from the rotation centre), as
 /// a lidar at the rotation centre would read it: `beams` ranges over a turn from angle 0
 /// (counter-clockwise), each the nearest point of the scan in that direction from the
@@ -354,32 +385,23 @@ pub fn recentre(
     beams: usize,
     motion: Option<Deskew>,
 ) -> Vec<f32> {
+    recentre_on(scan, mount, body, beams, Trail::of(motion, scan.ranges.len()).as_ref())
+}
+
+fn recentre_on(
+    scan: &LaserScan<'_>,
+    mount: crate::geometry::Pose,
+    body: &crate::robot::Footprint,
+    beams: usize,
+    trail: Option<&Trail>,
+) -> Vec<f32> {
     let mut out = vec![f32::NAN; beams.max(1)];
     let step = TAU / beams.max(1) as f32;
     let bin = |p: glam::Vec2| ((p.y.atan2(p.x).rem_euclid(TAU) / step).round() as usize) % beams.max(1);
     let far = scan.range_max.max(0.0);
     let n = scan.ranges.len();
-    let origin = crate::geometry::Pose::default();
-    // Where the robot was at reading j, in its frame at the last reading: its trail back
-    // through the scan in 32 steps, each reading between two of them.
-    const STEPS: usize = 32;
-    let total = motion.map_or(0.0, |m| n.saturating_sub(1) as f32 * m.time_increment);
-    let h = total / STEPS as f32;
-    let trail = motion.filter(|_| h > 0.0).map(|m| m.trail(h, STEPS));
-    let then = |j: usize| match &trail {
-        Some(t) => {
-            let x = (n - 1 - j) as f32 * motion.map_or(0.0, |m| m.time_increment) / h;
-            let i = (x.floor() as usize).min(STEPS - 1);
-            let f = x - i as f32;
-            let (a, b) = (t[i], t[i + 1]);
-            crate::geometry::Pose::new(
-                a.x + f * (b.x - a.x),
-                a.y + f * (b.y - a.y),
-                a.theta + f * crate::geometry::wrap_angle(b.theta - a.theta),
-            )
-        }
-        None => origin,
-    };
+    // Where the robot was at reading j, in its frame at the last reading.
+    let then = |j: usize| trail.map_or(crate::geometry::Pose::default(), |t| t.at(j, n));
     for (j, &r) in scan.ranges.iter().enumerate() {
         let a = scan.angle_min + j as f32 * scan.angle_increment;
         let dir = glam::Vec2::new(a.cos(), a.sin());
@@ -401,7 +423,7 @@ pub fn recentre(
         if body.contains(q, 0.0) {
             continue;
         }
-        let p = if motion.is_some() { then(j).transform_point(q) } else { q };
+        let p = if trail.is_some() { then(j).transform_point(q) } else { q };
         let k = bin(p);
         let l = p.length();
         if out[k].is_nan() || out[k] == f32::INFINITY || l < out[k] {
@@ -409,6 +431,36 @@ pub fn recentre(
         }
     }
     out
+}
+
+/// The scan of a lidar at `mount`, moved by `motion`, as a centred lidar's in `beams` beams
+/// ([`recentre`]), then read ([`read`]) with the mask's `unknown` bound in the wedge a
+/// turning robot's scan missed ([`unseen_wedge`]). The counts of readings are the
+/// re-binned scan's; the caller keeps the scan's own where it reports them.
+pub fn read_recentred(
+    scan: &LaserScan<'_>,
+    mount: crate::geometry::Pose,
+    body: &crate::robot::Footprint,
+    beams: usize,
+    motion: Option<Deskew>,
+    range_max: f32,
+    unknown: f32,
+) -> Result<Reading, ScanError> {
+    let trail = Trail::of(motion, scan.ranges.len());
+    let centred = recentre_on(scan, mount, body, beams, trail.as_ref());
+    let c = LaserScan {
+        angle_min: 0.0,
+        angle_max: 0.0,
+        angle_increment: TAU / beams.max(1) as f32,
+        range_min: 0.0,
+        range_max: 2.0 * range_max.max(scan.range_max),
+        ranges: &centred,
+    };
+    let mut r = read(&c, beams, range_max, unknown)?;
+    for k in wedge_on(scan, mount, beams, trail.as_ref()) {
+        r.mask[k] = r.mask[k].min(unknown);
+    }
+    Ok(r)
 }
 
 /// The beams (of `beams` over a turn, from angle 0) that no reading of a moving robot's scan
@@ -424,15 +476,22 @@ pub fn unseen_wedge(
     beams: usize,
     motion: Option<Deskew>,
 ) -> Vec<usize> {
+    wedge_on(scan, mount, beams, Trail::of(motion, scan.ranges.len()).as_ref())
+}
+
+fn wedge_on(
+    scan: &LaserScan<'_>,
+    mount: crate::geometry::Pose,
+    beams: usize,
+    trail: Option<&Trail>,
+) -> Vec<usize> {
     let n = scan.ranges.len();
     let inc = scan.angle_increment;
-    let Some(m) = motion else { return Vec::new() };
+    let Some(trail) = trail else { return Vec::new() };
     if n < 2 || beams == 0 || !inc.is_finite() || (n as f32 * inc.abs()) < TAU - 1.5 * inc.abs() {
         return Vec::new();
     }
-    // The robot's heading at the first reading, relative to now.
-    let total = (n - 1) as f32 * m.time_increment;
-    let turn = m.trail(total / 32.0, 32)[32].theta;
+    let turn = trail.turn();
     let s = inc.signum();
     // What the readings cover, from the first to the newest, in the scan's direction.
     let covered = (n - 1) as f32 * inc.abs() - s * turn;

@@ -175,11 +175,12 @@ pub struct Perceived {
 }
 
 /// Reads `raw` (the simulator's lidar: `config.lidar.beams` beams over a turn, or the
-/// average of `fused` of them) into `out`; `velocity` is the base's (odometry's twist) and
-/// `commanded` the command it was ramping towards, for a rotating lidar's motion distortion
-/// ([`crate::laserscan::Deskew`]).
+/// average of `fused` of them) of a robot of footprint `body` into `out`; `velocity` is the
+/// base's (odometry's twist) and `commanded` the command it was ramping towards, for a
+/// rotating lidar's motion distortion ([`crate::laserscan::Deskew`]).
 pub fn perceive(
     config: &SimConfig,
+    body: &crate::robot::Footprint,
     raw: &Scan,
     fused: usize,
     (velocity, commanded): (crate::actions::Action, crate::actions::Action),
@@ -199,8 +200,6 @@ pub fn perceive(
             .flatten()
             .map(|d| d.ramping(crate::laserscan::Ramp::of(&config.robot, commanded)))
     };
-    // Off the centre: the scan as a centred lidar would read it (its points re-binned by
-    // their direction from the rotation centre, the robot's own body dropped).
     let scan = LaserScan {
         angle_min: 0.0,
         angle_max: 0.0,
@@ -209,44 +208,42 @@ pub fn perceive(
         range_max: max,
         ranges: &raw.ranges,
     };
-    let recentred = (config.lidar.is_mounted_off_centre() || motion.is_some()).then(|| {
-        let body = crate::robot::Footprint::from_config(&config.robot);
-        crate::laserscan::recentre(&scan, config.lidar.mount_pose(), &body, n, motion)
-    });
-    let unseen = crate::laserscan::unseen_wedge(&scan, config.lidar.mount_pose(), n, motion);
-    let ranges = recentred.as_deref().unwrap_or(&raw.ranges);
-    let read = recentred.is_some() || noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite());
-    if read {
-        let scan = LaserScan {
-            angle_min: 0.0,
-            angle_max: 0.0,
-            angle_increment: inc,
-            range_min: if recentred.is_some() { 0.0 } else { config.lidar.range_min },
-            range_max: if recentred.is_some() { 2.0 * max } else { max },
-            ranges,
-        };
+    let unknown = unknown_range(config);
+    // Off the centre or moving: the scan as a centred lidar at rest would read it (its
+    // points re-binned by their direction from the rotation centre, the robot's own body
+    // dropped); else read as it is where it has invalid readings.
+    let reading = if config.lidar.is_mounted_off_centre() || motion.is_some() {
+        Some(crate::laserscan::read_recentred(
+            &scan,
+            config.lidar.mount_pose(),
+            body,
+            n,
+            motion,
+            max,
+            unknown,
+        ))
+    } else if noise.has_invalid() || raw.ranges.iter().any(|r| !r.is_finite()) {
+        Some(crate::laserscan::read(&scan, n, max, unknown))
+    } else {
+        None
+    };
+    match reading {
+        Some(Ok(Reading { network, mask, .. })) => {
+            out.network = network;
+            out.mask.ranges = mask;
+        }
         // The simulator's own geometry is always readable; a failure leaves the mask
         // blind-safe (everything at 0) rather than free.
-        match crate::laserscan::read(&scan, n, max, unknown_range(config)) {
-            Ok(Reading { network, mut mask, .. }) => {
-                // What no reading of a turning robot looked along is unseen, not bridged.
-                let unknown = unknown_range(config);
-                for &k in &unseen {
-                    mask[k] = mask[k].min(unknown);
-                }
-                out.network = network;
-                out.mask.ranges = mask;
-            }
-            Err(ScanError { .. }) => {
-                out.network = vec![0.0; n];
-                out.mask.ranges = vec![0.0; n];
-            }
+        Some(Err(ScanError { .. })) => {
+            out.network = vec![0.0; n];
+            out.mask.ranges = vec![0.0; n];
         }
-    } else {
-        out.network.clear();
-        out.network.extend(raw.ranges.iter().map(|r| r / max));
-        out.mask.ranges.clear();
-        out.mask.ranges.extend_from_slice(&raw.ranges);
+        None => {
+            out.network.clear();
+            out.network.extend(raw.ranges.iter().map(|r| r / max));
+            out.mask.ranges.clear();
+            out.mask.ranges.extend_from_slice(&raw.ranges);
+        }
     }
     MaskFilter::of(config).fused(fused).apply(&mut out.mask.ranges, scratch);
 }
@@ -334,14 +331,9 @@ mod tests {
         // The reading alone (the erosion after it would spread the unseen bins by one).
         c.mask.erode = 1;
         let mut out = Perceived::default();
-        perceive(
-            &c,
-            &raw,
-            1,
-            (crate::actions::Action { w: 0.0, v: 0.0 }, crate::actions::Action { w: 0.0, v: 0.0 }),
-            &mut out,
-            &mut Vec::new(),
-        );
+        let body = crate::robot::Footprint::from_config(&c.robot);
+        let rest = (crate::actions::Action { w: 0.0, v: 0.0 }, crate::actions::Action { w: 0.0, v: 0.0 });
+        perceive(&c, &body, &raw, 1, rest, &mut out, &mut Vec::new());
         // One missing beam: its neighbour's reading, for the network and the mask.
         assert_eq!((out.network[100], out.mask.ranges[100]), (0.5 / 8.0, 0.5));
         // A run of eight: no return for the network in its middle; the mask bridges it
@@ -353,14 +345,7 @@ mod tests {
         // The same scan with dropouts at range_max (the old convention) is free space.
         c.lidar.invalid = InvalidReport::Max;
         raw.ranges.iter_mut().filter(|r| **r == 0.0).for_each(|r| *r = 8.0);
-        perceive(
-            &c,
-            &raw,
-            1,
-            (crate::actions::Action { w: 0.0, v: 0.0 }, crate::actions::Action { w: 0.0, v: 0.0 }),
-            &mut out,
-            &mut Vec::new(),
-        );
+        perceive(&c, &body, &raw, 1, rest, &mut out, &mut Vec::new());
         assert_eq!(out.mask.ranges[310], 8.0);
     }
 }
