@@ -7,7 +7,7 @@ use escape_eval::episodes::episodes;
 use escape_eval::files::EpisodeFiles;
 use escape_eval::method::{Baseline, GuideMethod, Method};
 use escape_eval::policy::{PolicyMethod, eval_weights};
-use escape_eval::report::{MethodReport, summarize, table_i, table_ii, table_spl};
+use escape_eval::report::{MethodReport, summarize, table_i, table_ii, table_reverse, table_spl};
 use escape_eval::run::{EpisodeTrace, Specs, Workload, evaluate};
 use escape_sim::{ActionSet, Footprint};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -278,7 +278,12 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     }
 
     let lidar = &config.lidar;
-    let conditions = format!("base {base}, lidar noise {} m, dropout {}", lidar.noise_sigma, lidar.dropout);
+    let conditions = format!(
+        "base {base}, lidar profile {}, noise {} m, dropout {}",
+        lidar.profile.as_str(),
+        lidar.noise_sigma,
+        lidar.dropout
+    );
     println!(
         "## Table I — success rate per category ({per_category} episodes each, eval seed {}; {conditions})\n",
         config.eval.seed
@@ -288,6 +293,8 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         "## SPL per category (success weighted by path length against the reference path; docs/EVALUATION.md)\n"
     );
     println!("{}", table_spl(&reports));
+    println!("## Reverse share per category (of the distance driven, the part driven backwards)\n");
+    println!("{}", table_reverse(&reports));
     println!("## Table II — planning, control and total success ({} episodes)\n", eps.len());
     println!("{}", table_ii(&reports));
     let json = escape_eval::report::to_json(

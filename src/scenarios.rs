@@ -2,6 +2,7 @@
 
 use crate::config::Config;
 use anyhow::{Context, Result, bail};
+use escape_sim::scenario::families::Family;
 use escape_sim::scenario::sets::{self, SetName};
 use escape_sim::scenario::{Category, Scenario, rosmap};
 use escape_sim::{Footprint, Pose};
@@ -43,13 +44,34 @@ pub enum Scenarios {
         #[arg(long, default_value = "families")]
         out: PathBuf,
     },
-    /// Write the out-of-distribution suite: `[families] suite_per_family` scenes of every
-    /// family from seeds the training pool never uses, the held-out families (doorway, bed,
+    /// Write the out-of-distribution suite: `[families] suite_per_family` scenes of each of
+    /// its twelve families (fixed: the walk-first families of before issue #42's `slot`)
+    /// from seeds the training pool never uses, the held-out families (doorway, bed,
     /// dense) among them, into `<out>/<family>/`. `escape eval --scenarios <out>` reports a
     /// row per family. The hand-drawn rooms shipped in `scenarios/rooms/` are a separate
     /// folder of the same kind.
     Suite {
         #[arg(long, default_value = "suite")]
+        out: PathBuf,
+        /// Worker threads (0 = one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Write the narrow-passage set: `[families] suite_per_family` scenes of each narrow
+    /// family (`slot`: dead-end slots to reverse or turn out of), from the suite's seeds
+    /// (never a training scene), one folder per family. Reported beside the suite.
+    Narrow {
+        #[arg(long, default_value = "narrow")]
+        out: PathBuf,
+        /// Worker threads (0 = one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Write the validation set: `[families] suite_per_family` mazes (a procedure no
+    /// training family uses), from seeds of their own. Fixed, never trained on, and used
+    /// only to report: never to choose a checkpoint or a recipe (docs/TRAINING.md).
+    Validation {
+        #[arg(long, default_value = "validation")]
         out: PathBuf,
         /// Worker threads (0 = one per core).
         #[arg(long, default_value_t = 0)]
@@ -116,21 +138,33 @@ pub enum Which {
 }
 
 /// Writes `count` scenes of each family under `out/<family>/`.
+/// Which seeds a set of family scenes is drawn from: no two share one.
+#[derive(Debug, Clone, Copy)]
+enum Set {
+    Training,
+    Suite,
+    Validation,
+}
+
 fn write_families(
     config: &Config,
     families: &[escape_sim::scenario::families::Family],
     count: usize,
-    suite: bool,
+    set: Set,
     out: &Path,
     threads: usize,
 ) -> Result<ExitCode> {
-    use escape_sim::scenario::families::{Configs, SUITE_SALT, TRAIN_SALT, family_set};
+    use escape_sim::scenario::families::{Configs, SUITE_SALT, TRAIN_SALT, VALIDATION_SALT, family_set};
     if count == 0 {
         bail!("--count must be at least 1");
     }
     let threads =
         if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-    let salt = if suite { SUITE_SALT } else { TRAIN_SALT };
+    let salt = match set {
+        Set::Training => TRAIN_SALT,
+        Set::Suite => SUITE_SALT,
+        Set::Validation => VALIDATION_SALT,
+    };
     let t = Instant::now();
     for f in families {
         let dir = out.join(f.as_str());
@@ -141,7 +175,13 @@ fn write_families(
         for s in &scenes {
             s.save(&dir.join(format!("{}.json", s.name)))?;
         }
-        let held = if f.held_out() { " (held out: never trained on)" } else { "" };
+        let held = if Family::VALIDATION.contains(f) {
+            " (validation: never trained on, never chosen by)"
+        } else if f.held_out() {
+            " (held out: never trained on)"
+        } else {
+            ""
+        };
         eprintln!("{:>8}: {} scenes in {}{held}", f.as_str(), scenes.len(), dir.display());
         if scenes.len() < count {
             eprintln!(
@@ -171,11 +211,11 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
     match cmd {
         Scenarios::Generate { out, only, threads } => generate(config, out, *only, *threads),
         Scenarios::Families { family, count, suite, out } => {
-            use escape_sim::scenario::families::Family;
             let families: Vec<Family> = if family.is_empty() {
                 Family::TRAINING
                     .into_iter()
                     .chain(Family::HELD_OUT)
+                    .chain(Family::VALIDATION)
                     .filter(|f| *f != Family::Corridor)
                     .collect()
             } else {
@@ -184,22 +224,34 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
                     .map(|f| {
                         Family::parse(f).filter(|f| *f != Family::Corridor).with_context(|| {
                             format!(
-                                "unknown family {f:?}: one of room, clutter, pocket, deadend, ring, mix, doorway, bed, dense (the corridors are `scenarios generate`)"
+                                "unknown family {f:?}: one of room, clutter, pocket, deadend, ring, mix, partition, dining, chairs, slot, doorway, bed, dense, maze (the corridors are `scenarios generate`)"
                             )
                         })
                     })
                     .collect::<Result<_>>()?
             };
-            write_families(config, &families, *count, *suite, out, 0)
+            let set = if *suite { Set::Suite } else { Set::Training };
+            write_families(config, &families, *count, set, out, 0)
         }
-        Scenarios::Suite { out, threads } => {
-            use escape_sim::scenario::families::Family;
-            let families: Vec<Family> = Family::TRAINING
-                .into_iter()
-                .chain(Family::HELD_OUT)
-                .filter(|f| *f != Family::Corridor)
-                .collect();
-            write_families(config, &families, config.families.suite_per_family, true, out, *threads)
+        Scenarios::Suite { out, threads } => write_families(
+            config,
+            &Family::SUITE,
+            config.families.suite_per_family,
+            Set::Suite,
+            out,
+            *threads,
+        ),
+        Scenarios::Narrow { out, threads } => write_families(
+            config,
+            &Family::NARROW,
+            config.families.suite_per_family,
+            Set::Suite,
+            out,
+            *threads,
+        ),
+        Scenarios::Validation { out, threads } => {
+            let n = config.families.suite_per_family;
+            write_families(config, &Family::VALIDATION, n, Set::Validation, out, *threads)
         }
         Scenarios::Sample { category, seed, out } => {
             let c = Category::parse(category).with_context(|| {

@@ -96,6 +96,12 @@ pub struct TrainArgs {
     /// (--method ppo).
     #[arg(long, value_name = "FILE")]
     pub init_weights: Option<PathBuf>,
+    /// Weight averaging (PPO): keep a copy of the actor weights at every checkpoint
+    /// (`learner.checkpoint_every_s`) and at the end in `<out>/copies/`, and write
+    /// `<out>/average.weights`, the parameter-by-parameter mean of the last N copies, with
+    /// the inputs listed in `<out>/average.txt` (0 = off). The shipped recipe uses 8.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub average: usize,
     /// Train in one loop without the services: the environments, a replay table in memory
     /// and the learner take turns on one thread, at the ratio of the same rate limiter
     /// ([replay] min_size, samples_per_insert, error_buffer, capacity; the [actor] guide
@@ -180,7 +186,13 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
     let mut curve = Curve::open(&args.out, runner.ppo.updates == 0 && runner.pool.env_steps == 0)?;
     let start = Instant::now();
     let limit = args.minutes * 60.0;
-    let save = |runner: &PpoRunner, trained: f64| runner.save(&args.out, trained);
+    let save = |runner: &PpoRunner, trained: f64| -> Result<()> {
+        runner.save(&args.out, trained)?;
+        if args.average > 0 {
+            escape_learner::local::keep_copy(&args.out, runner.ppo.updates)?;
+        }
+        Ok(())
+    };
     if args.eval_every > 0.0 || !args.stop_at.is_empty() {
         eprintln!("escape train: evaluating every {} min on {}", args.eval_every, eval.describe());
     }
@@ -268,6 +280,9 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         weights.display(),
         ckpt.display()
     );
+    if args.average > 0 {
+        escape_learner::local::write_average(&args.out, args.average, config, &policy)?;
+    }
     eval.report(reached, trained, runner.pool.env_steps);
     Ok(ExitCode::SUCCESS)
 }
@@ -283,6 +298,12 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     if !args.method.on_policy() && args.init_weights.is_some() {
         bail!(
             "--init-weights works with --method ppo only (method {} here; a SAC run resumes from its learner.ckpt)",
+            args.method
+        );
+    }
+    if args.average > 0 && !args.method.on_policy() {
+        bail!(
+            "--average works with --method ppo only (method {} here); average a SAC run's copies with `escape average`",
             args.method
         );
     }

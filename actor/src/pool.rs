@@ -266,8 +266,45 @@ struct Slot {
     env: Env,
     /// The observation to act on; empty when the episode has ended (reset before the next step).
     obs: Observation,
+    /// The ramping base of this episode, if it drew one (`[randomise] accel`).
+    ramp: Option<Ramping>,
     guide: Option<Guide>,
     category: Option<Category>,
+}
+
+/// An episode on a base that ramps at its limits and holds each command for the interval:
+/// the policy acts on the safe commands' mask (`escape serve`'s), and the base gets the
+/// action's safe command, as on a robot.
+struct Ramping {
+    base: escape_sim::randomise::DrawnBase,
+    /// The command the base holds (it runs `latency` into the next interval).
+    previous: escape_sim::Action,
+    /// The safe commands of the state the observation describes.
+    safe: escape_sim::SafeCommands,
+}
+
+impl Ramping {
+    fn new(env: &Env, base: escape_sim::randomise::DrawnBase) -> Self {
+        let previous = escape_sim::Action { w: 0.0, v: 0.0 };
+        let motion = escape_sim::Motion { velocity: env.velocity(), previous, latency: base.latency };
+        Self { base, previous, safe: escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion) }
+    }
+
+    /// The safe commands of the state `env` is in now, and whether the robot is stuck: at
+    /// rest, nothing running, nothing safe, with every scan fused that standing still gives
+    /// (as `escape eval --base accel` and serve judge it).
+    fn sense(&mut self, env: &Env) -> bool {
+        let motion = escape_sim::Motion {
+            velocity: env.velocity(),
+            previous: self.previous,
+            latency: self.base.latency,
+        };
+        self.safe = escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion);
+        let zero = escape_sim::Action { w: 0.0, v: 0.0 };
+        let config = &env.spec().config;
+        let fused = env.fused_scans() >= config.mask.fuse || !escape_sim::sensing::Fusion::applies(config);
+        self.safe.mask.all_invalid() && env.velocity() == zero && self.previous == zero && fused
+    }
 }
 
 /// One environment step, as the learners want it.
@@ -295,6 +332,8 @@ pub struct Stepped {
 /// masks them; seeded, so the same seed and the same actions give the same episodes.
 pub struct EnvPool {
     spec: Arc<EnvSpec>,
+    /// The simulators episodes draw from (`[randomise]`; the one `spec` when off).
+    variants: escape_sim::randomise::Variants,
     shape: ObservationShape,
     slots: Vec<Slot>,
     guide: GuideConfig,
@@ -311,6 +350,7 @@ impl EnvPool {
     pub fn new(config: &Config, policy: &PolicyConfig, envs: usize, seed: u64) -> Result<Self> {
         let mut sim = config.sim();
         sim.mask.enforce = policy.masking;
+        let variants = escape_sim::randomise::Variants::new(&sim, &config.randomise)?;
         let spec = EnvSpec::new(sim)?;
         let shape = ObservationShape {
             beams: spec.lidar.beams(),
@@ -321,12 +361,14 @@ impl EnvPool {
             .map(|i| Slot {
                 env: Env::new(Arc::clone(&spec), seed.wrapping_mul(1000) + i as u64),
                 obs: Observation::default(),
+                ramp: None,
                 guide: None,
                 category: None,
             })
             .collect();
         Ok(Self {
             spec,
+            variants,
             shape,
             slots,
             guide: config.guide.clone(),
@@ -368,10 +410,20 @@ impl EnvPool {
             }
             let task = next_task(rng);
             let guided = guide.is_some_and(|p| rng.random::<f64>() < p);
+            let mut base = None;
+            if !self.variants.is_off() {
+                let draw = self.variants.draw(rng);
+                s.env.set_spec(draw.spec);
+                base = draw.base;
+            }
             s.obs = s
                 .env
                 .reset(Arc::clone(&task.world), task.start, task.target)
                 .map_err(|e| anyhow::anyhow!("a training task starts in collision: {e}"))?;
+            s.ramp = base.map(|b| Ramping::new(&s.env, b));
+            if let Some(r) = &s.ramp {
+                s.obs.mask = r.safe.mask.fractions().collect();
+            }
             s.category = task.category;
             s.guide =
                 guided.then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &self.guide));
@@ -398,7 +450,33 @@ impl EnvPool {
             let pose = s.env.pose();
             let guided = s.guide.as_mut().and_then(|g| g.act(&pose, &self.spec.actions, &s.obs.mask));
             let action = guided.unwrap_or(d.action);
-            let step = s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let step = match s.ramp.as_mut() {
+                None => s.env.step(action).map_err(|e| anyhow::anyhow!("{e}"))?,
+                Some(r) => {
+                    let cmd = r.safe.command(action).0;
+                    let (previous, b) = (r.previous, r.base);
+                    r.previous = cmd;
+                    let mut step = s
+                        .env
+                        .step_accel(cmd, previous, b.latency, &b.limits)
+                        .map_err(|e| anyhow::anyhow!("{e}"))?;
+                    if step.outcome.is_none() {
+                        let stuck = r.sense(&s.env);
+                        step.observation.mask = r.safe.mask.fractions().collect();
+                        if stuck {
+                            // Nothing may move the robot: the episode ends as stuck here.
+                            let reward = &s.env.spec().config.reward;
+                            step.reward.terminal = reward.reward_scale * reward.stuck;
+                            step.outcome = Some(Outcome::Stuck);
+                            step.terminated = true;
+                        }
+                    }
+                    step
+                }
+            };
+            if step.outcome.is_some() {
+                s.ramp = None;
+            }
             self.env_steps += 1;
             self.guided_steps += guided.is_some() as u64;
             let obs = std::mem::take(&mut s.obs);
@@ -469,5 +547,49 @@ mod tests {
         assert!(!cached);
         assert_eq!(summary(&fresh), summary(&made));
         assert!(training_tasks_cached(&config, &cats, 2, Some(dir.path())).unwrap().1);
+    }
+
+    /// `[randomise]`: episodes on a ramping base act on the safe commands' mask (the
+    /// observation's mask is theirs, never the table's), the robot never collides there,
+    /// and the same seed steps the same episodes.
+    #[test]
+    fn ramping_episodes_act_on_the_safe_commands_and_repeat() {
+        use rand::SeedableRng;
+        let mut config = small();
+        config.randomise.accel = 1.0;
+        config.randomise.latency = [0.05, 0.1];
+        config.randomise.profiles =
+            vec![escape_sim::config::LidarProfile::Ideal, escape_sim::config::LidarProfile::Lds02];
+        let cats = vec!["simple".to_string()];
+        let tasks = training_tasks(&config, &cats, 2).unwrap();
+        let shape = ObservationShape { beams: 500, target: 5, actions: 42 };
+        // The shipped policy (its network is the default one).
+        let weights =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/ppo-swa/actor.weights"))
+                .expect("the shipped checkpoint");
+        let (policy, _) = Policy::from_weights(&weights, config.policy.clone(), shape).unwrap();
+        let run = || {
+            let mut pool = EnvPool::new(&config, &config.policy, 4, 9).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
+            let mut rewards = Vec::new();
+            let mut outcomes = Vec::new();
+            for _ in 0..60 {
+                pool.reset_finished(&mut rng, &mut next, None).unwrap();
+                for s in &pool.slots {
+                    let r = s.ramp.as_ref().expect("every episode ramps at accel = 1");
+                    let safe: Vec<f32> = r.safe.mask.fractions().collect();
+                    assert_eq!(s.obs.mask, safe, "the observation's mask is the safe commands'");
+                }
+                for st in pool.step(&policy, &mut rng).unwrap() {
+                    rewards.push(st.reward);
+                    outcomes.extend(st.outcome);
+                }
+            }
+            (rewards, outcomes)
+        };
+        let (a, outcomes) = run();
+        assert!(!outcomes.contains(&Outcome::Collision), "{outcomes:?}");
+        assert_eq!(a, run().0, "the same seed steps the same episodes");
     }
 }

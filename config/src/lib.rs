@@ -26,6 +26,7 @@ pub struct Config {
     pub episode: sim::EpisodeConfig,
     pub scenarios: sim::ScenarioConfig,
     pub families: sim::FamiliesConfig,
+    pub randomise: escape_sim::randomise::RandomiseConfig,
     pub guide: escape_sim::planning::guide::GuideConfig,
     pub eval: EvalConfig,
     pub policy: escape_policy::PolicyConfig,
@@ -239,6 +240,7 @@ impl Config {
     }
 
     fn validate_rest(&self) -> Result<()> {
+        self.randomise.validate(&self.sim()).map_err(|e| anyhow!("invalid config: {e}"))?;
         let g = &self.guide;
         for (name, v) in [
             ("guide.inflation", g.inflation),

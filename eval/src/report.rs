@@ -14,6 +14,9 @@ pub struct CategoryStats {
     /// SPL over the group's episodes with a reference path (None: none has one).
     #[serde(default)]
     pub spl: Option<f64>,
+    /// The share of the group's driven distance driven in reverse (None: nothing moved).
+    #[serde(default)]
+    pub reverse: Option<f64>,
 }
 
 /// Everything the tables say about one method.
@@ -46,6 +49,10 @@ pub struct MethodReport {
     /// Episodes with no reference path (no collision-free path exists), left out of SPL.
     #[serde(default)]
     pub no_reference: usize,
+    /// The share of the distance driven (every episode's) that was driven in reverse;
+    /// None when nothing moved.
+    #[serde(default)]
+    pub reverse: Option<f64>,
 }
 
 /// Mean of the values `f` gives (None when it gives none).
@@ -55,6 +62,13 @@ fn mean_of<'a>(
 ) -> Option<f64> {
     let (sum, n) = rs.filter_map(f).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| sum / n as f64)
+}
+
+/// The share of the distance driven by `rs` that was driven in reverse.
+pub fn reverse_share<'a>(rs: impl Iterator<Item = &'a EpisodeResult>) -> Option<f64> {
+    let (back, all) =
+        rs.fold((0.0f64, 0.0f64), |(b, a), r| (b + r.reverse_length as f64, a + r.path_length as f64));
+    (all > 0.0).then(|| back / all)
 }
 
 /// Summarises one method's results.
@@ -70,6 +84,7 @@ pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
                 episodes: rs.len(),
                 success: rs.iter().filter(|r| r.success()).count() as f64 / rs.len() as f64,
                 spl: mean_of(rs.iter().copied(), EpisodeResult::spl),
+                reverse: reverse_share(rs.iter().copied()),
             }
         })
         .collect();
@@ -95,6 +110,7 @@ pub fn summarize(name: &str, results: &[EpisodeResult]) -> MethodReport {
         spl: mean_of(results.iter(), EpisodeResult::spl),
         time_ratio: mean_of(results.iter(), EpisodeResult::time_ratio),
         no_reference: results.iter().filter(|r| r.reference_length.is_none()).count(),
+        reverse: reverse_share(results.iter()),
     }
 }
 
@@ -145,6 +161,11 @@ pub fn table_spl(reports: &[MethodReport]) -> String {
     per_group_table(reports, &|x| x.spl, &|r| r.spl)
 }
 
+/// The share of the driven distance driven in reverse, per group (rows) for every method.
+pub fn table_reverse(reports: &[MethodReport]) -> String {
+    per_group_table(reports, &|x| x.reverse, &|r| r.reverse)
+}
+
 /// A row per group, a column per method, `cell` of each group's stats and `total` of each
 /// method in the last row ("–" where there is none).
 fn per_group_table(
@@ -189,18 +210,19 @@ fn per_group_table(
 pub fn table_ii(reports: &[MethodReport]) -> String {
     let opt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
     let mut s = String::from(
-        "| method | planning | control | total | paper total | SPL | time ratio | collision | stuck | timeout | no path | mean steps | mean path (m) |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| method | planning | control | total | paper total | SPL | reverse | time ratio | collision | stuck | timeout | no path | mean steps | mean path (m) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in reports {
         s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
+            "| {} | {} | {} | {:.3} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {} | {} |\n",
             r.name,
             opt(r.planning),
             opt(r.control),
             r.total,
             opt(paper_total(&r.name)),
             opt(r.spl),
+            opt(r.reverse),
             r.time_ratio.map_or("–".into(), |v| format!("{v:.2}")),
             r.collision,
             r.stuck,
@@ -247,6 +269,7 @@ mod tests {
             planned,
             steps: 10,
             path_length: 1.0,
+            reverse_length: 0.25,
             total_reward: 0.0,
             reference_length: Some(0.5),
             reference_steps: Some(4),
@@ -278,8 +301,33 @@ mod tests {
         assert_eq!(m.per_category[0].spl, Some(0.25));
         assert_eq!(m.no_reference, 0);
         let t2 = table_ii(std::slice::from_ref(&m));
-        assert!(t2.contains("| ros-nav@0.20 | 0.750 | 0.667 | 0.500 | 0.203 | 0.250 | 2.50 |"), "{t2}");
-        let t3 = table_spl(&[m]);
+        assert!(
+            t2.contains("| ros-nav@0.20 | 0.750 | 0.667 | 0.500 | 0.203 | 0.250 | 0.250 | 2.50 |"),
+            "{t2}"
+        );
+        let t3 = table_spl(std::slice::from_ref(&m));
         assert!(t3.contains("| simple | 0.250 |") && t3.contains("**0.250**"), "{t3}");
+        // A quarter of each path driven in reverse: the share of the distance, per group too.
+        assert_eq!(m.reverse, Some(0.25));
+        assert_eq!(m.per_category[1].reverse, Some(0.25));
+        let t4 = table_reverse(&[m]);
+        assert!(t4.contains("| simple | 0.250 |") && t4.contains("**0.250**"), "{t4}");
+    }
+
+    #[test]
+    fn the_reverse_share_weighs_by_distance() {
+        // 2 m forwards in one episode, 1 m all in reverse in another: a third of the way.
+        let mut a = r(Category::Simple, Some(Outcome::Success), None);
+        (a.path_length, a.reverse_length) = (2.0, 0.0);
+        let mut b = r(Category::N, Some(Outcome::Timeout), None);
+        (b.path_length, b.reverse_length) = (1.0, 1.0);
+        let mut still = r(Category::N, Some(Outcome::Stuck), None);
+        (still.path_length, still.reverse_length) = (0.0, 0.0);
+        let m = summarize("policy", &[a, b, still.clone()]);
+        assert!((m.reverse.unwrap() - 1.0 / 3.0).abs() < 1e-9);
+        assert_eq!(m.per_category[0].reverse, Some(0.0));
+        assert_eq!(m.per_category[1].reverse, Some(1.0));
+        // Nothing driven: no share, not a division by zero.
+        assert_eq!(summarize("policy", &[still]).reverse, None);
     }
 }

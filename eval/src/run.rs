@@ -22,6 +22,10 @@ pub struct EpisodeResult {
     pub steps: u32,
     /// Distance driven by the robot centre, metres.
     pub path_length: f32,
+    /// The part of `path_length` driven in reverse (the centre moving against the robot's
+    /// heading), metres.
+    #[serde(default)]
+    pub reverse_length: f32,
     /// Sum of the rewards.
     pub total_reward: f32,
     /// Length of the episode's reference path, m ([`crate::efficiency`]); None when it has
@@ -211,6 +215,7 @@ pub fn run_episode(
         planned,
         steps: 0,
         path_length: 0.0,
+        reverse_length: 0.0,
         total_reward: 0.0,
         reference_length: None,
         reference_steps: None,
@@ -303,7 +308,11 @@ pub fn run_episode(
             }
         };
         result.steps += 1;
-        result.path_length += env.pose().position().distance(last.position());
+        let (moved, heading) = (env.pose().position() - last.position(), last.lerp(&env.pose(), 0.5).theta);
+        result.path_length += moved.length();
+        if moved.dot(glam::Vec2::from_angle(heading)) < 0.0 {
+            result.reverse_length += moved.length();
+        }
         result.total_reward += step.reward.total();
         last = env.pose();
         if let Some(t) = tr.as_mut() {

@@ -326,3 +326,47 @@ impl PpoRunner {
         Ok(r)
     }
 }
+
+/// `--average`: a copy of `<out>/actor.weights` as `<out>/copies/actor-<updates>.weights`.
+pub fn keep_copy(out: &std::path::Path, updates: u64) -> Result<()> {
+    let dir = out.join("copies");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let from = out.join("actor.weights");
+    let bytes = std::fs::read(&from).with_context(|| format!("reading {}", from.display()))?;
+    escape_sim::files::write_atomic(&dir.join(format!("actor-{updates:010}.weights")), &bytes)?;
+    Ok(())
+}
+
+/// `--average N`: the mean of the last `n` copies into `<out>/average.weights`.
+pub fn write_average(out: &std::path::Path, n: usize, config: &Config, policy: &PolicyConfig) -> Result<()> {
+    let dir = out.join("copies");
+    let mut copies: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "weights"))
+        .collect();
+    // The names carry the update count, zero-padded: their order is the run's.
+    copies.sort();
+    let last = &copies[copies.len().saturating_sub(n)..];
+    let mut files = Vec::with_capacity(last.len());
+    for p in last {
+        files.push((
+            p.display().to_string(),
+            std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+        ));
+    }
+    let named: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+    let mean = escape_policy::weights::average_actors(&named, policy, &escape_config::shape_of(config))?;
+    escape_sim::files::write_atomic(&out.join("average.weights"), &mean)?;
+    let list: String = last.iter().map(|p| format!("{}\n", p.display())).collect();
+    escape_sim::files::write_atomic(&out.join("average.txt"), list.as_bytes())?;
+    if last.len() < n {
+        eprintln!("escape train: --average {n}: the run wrote {} copies; averaged them all", last.len());
+    }
+    eprintln!(
+        "escape train: wrote {} (the mean of the last {} copies; average.txt lists them)",
+        out.join("average.weights").display(),
+        last.len()
+    );
+    Ok(())
+}

@@ -330,3 +330,40 @@ fn the_in_process_trainer_runs_the_learner_loop_of_the_services() {
     assert_eq!(again.learner().version(), max + 1);
     assert_eq!((again.pool().env_steps, again.pool().episodes), (steps, episodes));
 }
+
+/// `escape train --average N`: every checkpoint's weights kept in `copies/`, the mean of the
+/// last N written beside the run, the inputs listed; N above the copies averages them all.
+#[test]
+fn the_run_averages_its_last_copies() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path();
+    let config = Config::default();
+    let shape = escape_config::shape_of(&config);
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints");
+    let a = std::fs::read(format!("{root}/ppo-chairs/actor.weights")).unwrap();
+    let b = std::fs::read(format!("{root}/ppo-swa/actor.weights")).unwrap();
+    for (updates, w) in [(9u64, &a), (120, &b)] {
+        std::fs::write(out.join("actor.weights"), w).unwrap();
+        escape_learner::local::keep_copy(out, updates).unwrap();
+    }
+    let mean = |files: &[&[u8]]| {
+        let named: Vec<(&str, &[u8])> = files.iter().map(|f| ("copy", *f)).collect();
+        escape_policy::weights::average_actors(&named, &config.policy, &shape).unwrap()
+    };
+    // The last one: the newest copy (by update count, not by name's digits alone).
+    escape_learner::local::write_average(out, 1, &config, &config.policy).unwrap();
+    assert_eq!(std::fs::read(out.join("average.weights")).unwrap(), mean(&[&b]));
+    let listed = std::fs::read_to_string(out.join("average.txt")).unwrap();
+    assert_eq!(listed.lines().count(), 1);
+    assert!(listed.contains("actor-0000000120.weights"), "{listed}");
+    // More than there are: all of them, in the run's order.
+    escape_learner::local::write_average(out, 8, &config, &config.policy).unwrap();
+    assert_eq!(std::fs::read(out.join("average.weights")).unwrap(), mean(&[&a, &b]));
+    assert_eq!(std::fs::read_to_string(out.join("average.txt")).unwrap().lines().count(), 2);
+    // A damaged copy is an error naming it, and the mean is not rewritten.
+    let before = std::fs::read(out.join("average.weights")).unwrap();
+    std::fs::write(out.join("copies/actor-0000000200.weights"), b"not weights").unwrap();
+    let e = escape_learner::local::write_average(out, 8, &config, &config.policy).unwrap_err();
+    assert!(format!("{e:#}").contains("actor-0000000200.weights"), "{e:#}");
+    assert_eq!(std::fs::read(out.join("average.weights")).unwrap(), before);
+}

@@ -1,6 +1,6 @@
 //! The simulator's part of the configuration: robot, lidar, actions, mask, observation,
 //! reward and episode. Each section is one TOML table of `config/default.toml`; every
-//! field has the default of SPEC.md, and [`SimConfig::validate`] rejects impossible values
+//! field has the default of docs/SPEC.md, and [`SimConfig::validate`] rejects impossible values
 //! with the dotted name of the field (`lidar.beams`), so a bad file never reaches a run.
 
 use serde::{Deserialize, Serialize};
@@ -434,6 +434,10 @@ pub struct RewardConfig {
     pub timeout: f32,
     /// IoU(robot, target) at or above this is a success.
     pub success_iou: f32,
+    /// Weight of the prefer-forward term: -w_reverse per metre the centre drives against
+    /// the heading (issue #42; not the paper's reward, 0 gives SPEC's). A config file
+    /// written before it existed reads this default.
+    pub w_reverse: f32,
 }
 
 impl Default for RewardConfig {
@@ -449,6 +453,7 @@ impl Default for RewardConfig {
             stuck: -50.0,
             timeout: -1.0,
             success_iou: 0.6,
+            w_reverse: 1.0,
         }
     }
 }
@@ -583,6 +588,9 @@ pub struct FamiliesConfig {
     /// `dining` packed tight (issue #24's kitchen). A config file written before this family
     /// existed reads it as this default.
     pub chairs: f64,
+    /// Dead-end slots to reverse or turn out of (issue #42). A config file written before
+    /// this family existed reads it as this default.
+    pub slot: f64,
 }
 
 impl Default for FamiliesConfig {
@@ -601,13 +609,14 @@ impl Default for FamiliesConfig {
             partition: 0.1,
             dining: 0.1,
             chairs: 0.1,
+            slot: 0.1,
         }
     }
 }
 
 impl FamiliesConfig {
     /// The weight of each training family, in [`crate::scenario::family::Family::TRAINING`] order.
-    pub fn weights(&self) -> [(crate::scenario::family::Family, f64); 10] {
+    pub fn weights(&self) -> [(crate::scenario::family::Family, f64); 11] {
         use crate::scenario::family::Family::*;
         [
             (Corridor, self.corridor),
@@ -620,6 +629,7 @@ impl FamiliesConfig {
             (Partition, self.partition),
             (Dining, self.dining),
             (Chairs, self.chairs),
+            (Slot, self.slot),
         ]
     }
 

@@ -153,6 +153,16 @@ impl Env {
         &self.spec
     }
 
+    /// Moves this environment onto another simulator of the same robot and action set
+    /// (domain randomisation, [`crate::randomise`]: another lidar model, mount or field of
+    /// view) for the episodes from the next [`Self::reset`] on; the noise stream goes on.
+    pub fn set_spec(&mut self, spec: Arc<EnvSpec>) {
+        self.spec = spec;
+        self.fusion = crate::sensing::Fusion::default();
+        self.fused = Scan::default();
+        self.world = None;
+    }
+
     /// Starts an episode at `start`, to reach `target`.
     pub fn reset(&mut self, world: Arc<World>, start: Pose, target: Pose) -> Result<Observation, SimError> {
         if !start.is_finite() {
@@ -341,7 +351,9 @@ impl Env {
         } else {
             None
         };
-        let reward = self.tracker.step(&spec.config.reward, self.steps, distance, iou, outcome);
+        let reversed = crate::reward::reversed_metres(self.trail[0].1, &poses[..driven as usize]);
+        let reward =
+            self.tracker.step_driven(&spec.config.reward, self.steps, (distance, iou), outcome, reversed);
         self.ended = outcome;
         Step {
             observation: self.observation(),

@@ -2,7 +2,7 @@
 //!
 //! The 2D world of `escape`: a square differential-drive robot with a 2D lidar in a world of
 //! boxes, convex polygons and discs; the paper's 42-action set with its precomputed action
-//! mask; the observation, reward and episode of `SPEC.md`. Pure Rust — no async, no gRPC —
+//! mask; the observation, reward and episode of `docs/SPEC.md`. Pure Rust — no async, no gRPC —
 //! so that it can be used on its own (a notebook-style experiment, a benchmark, a robot's
 //! own safety check).
 //!
@@ -37,6 +37,7 @@ pub mod mask;
 pub mod observation;
 pub mod parallel;
 pub mod planning;
+pub mod randomise;
 pub mod reward;
 pub mod robot;
 pub mod safety;

@@ -46,12 +46,30 @@ pub struct RewardParts {
     pub iou: f32,
     /// The terminal reward of the outcome, if the episode ended.
     pub terminal: f32,
+    /// -w_reverse * the metres driven in reverse this step (the prefer-forward term).
+    #[serde(default)]
+    pub reverse: f32,
 }
 
 impl RewardParts {
     pub fn total(&self) -> f32 {
-        self.time + self.distance + self.iou + self.terminal
+        self.time + self.distance + self.iou + self.terminal + self.reverse
     }
+}
+
+/// The metres of `poses` (one interval's, from `from`) the centre drove against the
+/// heading: each sub-step's displacement counted where it points behind the robot.
+pub fn reversed_metres(from: crate::geometry::Pose, poses: &[crate::geometry::Pose]) -> f32 {
+    let mut last = from;
+    let mut back = 0.0;
+    for p in poses {
+        let d = p.position() - last.position();
+        if d.dot(glam::Vec2::from_angle(last.lerp(p, 0.5).theta)) < 0.0 {
+            back += d.length();
+        }
+        last = *p;
+    }
+    back
 }
 
 /// The per-episode state the reward needs: the first distance, the last one and the best IoU.
@@ -90,7 +108,27 @@ impl RewardTracker {
             Some(Outcome::Stuck) => cfg.stuck,
             Some(Outcome::Timeout) => cfg.timeout,
         };
-        RewardParts { time: s * time, distance: s * progress, iou: s * gain, terminal: s * terminal }
+        RewardParts {
+            time: s * time,
+            distance: s * progress,
+            iou: s * gain,
+            terminal: s * terminal,
+            reverse: 0.0,
+        }
+    }
+
+    /// As [`Self::step`], with the prefer-forward term for `reversed` metres driven in reverse.
+    pub fn step_driven(
+        &mut self,
+        cfg: &RewardConfig,
+        t: u32,
+        (distance, iou): (f32, f32),
+        outcome: Option<Outcome>,
+        reversed: f32,
+    ) -> RewardParts {
+        let mut parts = self.step(cfg, t, distance, iou, outcome);
+        parts.reverse = -cfg.reward_scale * cfg.w_reverse * reversed;
+        parts
     }
 }
 
@@ -120,5 +158,30 @@ mod tests {
         let mut short = RewardTracker::new(0.5, 0.0);
         assert!((short.step(&cfg, 1, 0.4, 0.0, None).distance - 0.1 * 5.0 * 0.1).abs() < 1e-6);
         assert!(Outcome::Collision.terminated() && !Outcome::Timeout.terminated());
+    }
+
+    #[test]
+    fn reversing_costs_what_the_weight_says() {
+        use crate::geometry::Pose;
+        let cfg = RewardConfig { w_reverse: 2.0, ..RewardConfig::default() };
+        let from = Pose::new(0.0, 0.0, 0.0);
+        // 0.3 m backwards in three sub-steps, then 0.1 m forwards: 0.3 m reversed.
+        let poses = [-0.1f32, -0.2, -0.3, -0.2].map(|x| Pose::new(x, 0.0, 0.0));
+        assert!((reversed_metres(from, &poses) - 0.3).abs() < 1e-6);
+        // Turning in place drives nothing in reverse; a forward arc neither.
+        assert_eq!(reversed_metres(from, &[Pose::new(0.0, 0.0, 0.5), Pose::new(0.0, 0.0, 1.0)]), 0.0);
+        assert_eq!(reversed_metres(from, &[Pose::new(0.1, 0.02, 0.2), Pose::new(0.2, 0.06, 0.4)]), 0.0);
+        let mut r = RewardTracker::new(2.0, 0.0);
+        let p = r.step_driven(&cfg, 1, (2.0, 0.0), None, 0.3);
+        assert!((p.reverse - -0.1 * 2.0 * 0.3).abs() < 1e-6);
+        assert!((p.total() - (p.time + p.reverse)).abs() < 1e-7);
+        // Weight 0: the paper's reward, bit for bit.
+        let mut a = RewardTracker::new(2.0, 0.0);
+        let mut b = RewardTracker::new(2.0, 0.0);
+        let zero = RewardConfig { w_reverse: 0.0, ..RewardConfig::default() };
+        assert_eq!(
+            a.step_driven(&zero, 1, (1.9, 0.1), None, 0.3).total(),
+            b.step(&zero, 1, 1.9, 0.1, None).total()
+        );
     }
 }

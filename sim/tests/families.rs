@@ -38,7 +38,12 @@ fn replay(s: &Scenario, spec: &Arc<EnvSpec>) -> Result<usize, String> {
 fn every_family_scene_escapes_along_its_walk_in_the_simulator() {
     let spec = EnvSpec::new(SimConfig::default()).unwrap();
     let footprint = Footprint::from_config(&RobotConfig::default());
-    for f in Family::TRAINING.into_iter().chain(Family::HELD_OUT).filter(|f| *f != Family::Corridor) {
+    for f in Family::TRAINING
+        .into_iter()
+        .chain(Family::HELD_OUT)
+        .chain(Family::VALIDATION)
+        .filter(|f| *f != Family::Corridor)
+    {
         let t = std::time::Instant::now();
         let scenes = set(f, TRAIN_SALT, 16);
         assert_eq!(scenes.len(), 16, "{}: some members could not be generated", f.as_str());
@@ -112,4 +117,53 @@ fn the_chairs_family_leaves_kitchen_wide_ways_out() {
     let (tight, wide) = (median(Family::Chairs), median(Family::Dining));
     assert!((0.38..=0.55).contains(&tight), "chairs: median way out {tight} m");
     assert!(wide > tight + 0.1, "dining {wide} m, chairs {tight} m");
+}
+
+/// `slot` (issue #42): as wide as the robot + 0.08-0.40 m and 0.6-3 m deep, the robot deep
+/// inside; where the slot is too narrow to turn in, the way out is a reverse the whole way.
+#[test]
+fn slots_are_narrow_and_the_narrow_ones_are_reversed_out_of() {
+    let robot = RobotConfig::default();
+    let half = Footprint::from_config(&robot).half_box();
+    let scenes = set(Family::Slot, TRAIN_SALT, 40);
+    assert_eq!(scenes.len(), 40);
+    let spec = EnvSpec::new(SimConfig::default()).unwrap();
+    let (mut reversed, mut turned, mut deep) = (0, 0, 0);
+    for s in &scenes {
+        // The first action of the walk: a straight run backwards (arcs 2+4r+2, 2+4r+3) or
+        // a turn in place (0, 1) or forwards.
+        let first = s.walk.actions[0] as usize;
+        let backwards = first >= 2 && (first - 2) % 4 >= 2;
+        reversed += backwards as usize;
+        turned += (first < 2) as usize;
+        let d = s.start.position().distance(s.target.position());
+        deep += (d > 1.0) as usize;
+        // The walls: two sides and an end, within the robot's width + 0.08-0.40 m.
+        let w = s.measures.exit_width.unwrap_or(f32::NAN);
+        assert!(w.is_nan() || w <= 2.0 * half.y + 0.45, "{}: way out {w} m wide", s.name);
+        // The walk is an escape in the simulator (as for every family).
+        let mut env = Env::new(Arc::clone(&spec), 1);
+        env.reset(Arc::new(s.world().unwrap()), s.start, s.target).unwrap();
+    }
+    assert!(reversed >= 10, "only {reversed} of 40 reverse out");
+    assert!(turned >= 5, "only {turned} of 40 turn in place first");
+    assert!(deep >= 30, "only {deep} of 40 end more than 1 m away");
+}
+
+/// The validation family is none of the training families: its own salt and its own
+/// generator, and a maze's scenes are named and labelled as such.
+#[test]
+fn the_validation_family_is_never_a_training_family() {
+    assert!(Family::VALIDATION.iter().all(|f| !Family::TRAINING.contains(f) && f.held_out()));
+    assert!(Family::SUITE.iter().all(|f| !Family::VALIDATION.contains(f)));
+    let v = set(Family::Maze, escape_sim::scenario::families::VALIDATION_SALT, 6);
+    let t = set(Family::Maze, TRAIN_SALT, 6);
+    assert_eq!(v.len(), 6);
+    assert!(v.iter().zip(&t).all(|(a, b)| a.seed != b.seed));
+    // Many walls: a maze of 3-5 by 3-5 cells has at least a dozen wall pieces.
+    assert!(
+        v.iter().all(|s| s.obstacles.len() >= 12),
+        "{:?}",
+        v.iter().map(|s| s.obstacles.len()).collect::<Vec<_>>()
+    );
 }

@@ -29,7 +29,7 @@
 use super::{Bounds, Scenario, ScenarioError, Walk};
 use crate::actions::ActionSet;
 use crate::config::{ActionsConfig, RobotConfig, ScenarioConfig};
-use crate::geometry::Pose;
+use crate::geometry::{Pose, wrap_angle};
 use crate::robot::Footprint;
 use crate::world::{Obstacle, World};
 use glam::Vec2;
@@ -155,6 +155,8 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
             Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.5)) }
         }
         Family::Pocket | Family::Ring => trap(rng, actions, half, family, false),
+        Family::Slot => slot(rng, actions, half),
+        Family::Maze => maze(rng, actions, half),
         Family::DeadEnd => {
             // Deep in a dead end, facing its end: reverse out the whole way.
             let width = uniform(rng, (0.40, 0.50));
@@ -415,6 +417,234 @@ fn draft(family: Family, rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) 
     }
 }
 
+/// A dead-end slot the robot starts deep inside (`slot`): the robot's width + 0.08-0.40 m
+/// wide, 0.6-3 m deep, walls 2-20 cm thick, facing the end, sideways or out. Too narrow to
+/// turn in (under the footprint's diagonal plus the clearance) it reverses the whole way
+/// out; wide enough, it turns in place and drives out forwards half the time. The target
+/// lies 0.3-6 m behind the mouth, among 0-12 pieces of furniture.
+fn slot(rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) -> Draft {
+    let start = Pose::new(0.0, 0.0, rng.random_range(-PI..PI));
+    let circ = half.length();
+    let width = 2.0 * half.y + uniform(rng, (0.08, 0.40));
+    let t = uniform(rng, (0.02, 0.2));
+    let turnable = width >= 2.0 * circ + 4.0 * MIN_CLEARANCE;
+    let r: f32 = rng.random();
+    let turn = turnable && r < 0.6;
+    // The centre's distance to the end wall: the footprint's half length and a gap, or the
+    // circumscribed radius and a gap where it turns in place.
+    let end = if turn { circ + 2.0 * MIN_CLEARANCE } else { half.x } + uniform(rng, (0.02, 0.15));
+    let depth = uniform(rng, (0.6, 3.0)).max(end + circ + 0.05);
+    // The slot's frame is the start's: its end at +x, its mouth at x = mouth.
+    let mouth = end - depth;
+    let out_heading = start.theta + PI;
+    // How far the centre drives to clear the mouth by 0.3 m.
+    let out = -mouth + circ + 0.3;
+    let mut w = Walker::new(actions, start);
+    if turn && r < 0.25 {
+        // Sideways (the slot is wide enough to turn in): turn to face out and drive.
+        let side = if rng.random::<bool>() { FRAC_PI_2 } else { -FRAC_PI_2 };
+        w = Walker::new(actions, Pose::new(0.0, 0.0, start.theta + side + uniform(rng, (-0.3, 0.3))));
+        w.face(out_heading);
+        w.straight(out, true);
+    } else if turn {
+        w.face(out_heading);
+        w.straight(out, true);
+    } else {
+        // Facing the end: reverse out the whole way.
+        w.straight(out, false);
+    }
+    // Behind the mouth: on to a target 0.3-6 m away, at any heading.
+    let heading = w.pose().theta;
+    let forward = wrap_angle(heading - out_heading).abs() < FRAC_PI_2;
+    if !forward && rng.random_bool(0.7) {
+        w.face(out_heading + uniform(rng, (-1.5, 1.5)));
+    }
+    let len = uniform(rng, (0.3, 6.0));
+    w.wander(rng, len, out_heading);
+    if rng.random_bool(0.5) {
+        w.rotate(rng.random_range(1..=4), rng.random::<bool>());
+    }
+    let f = start;
+    let hl = 0.5 * (end - mouth);
+    let cx = mouth + hl;
+    let mut obstacles = Vec::new();
+    for s in [1.0f32, -1.0] {
+        obstacles.push(Obstacle::rect(
+            f.transform_point(Vec2::new(cx, s * (0.5 * width + 0.5 * t))),
+            Vec2::new(hl, 0.5 * t),
+            f.theta,
+        ));
+    }
+    obstacles.push(Obstacle::rect(
+        f.transform_point(Vec2::new(end + 0.5 * t, 0.0)),
+        Vec2::new(0.5 * t, 0.5 * width + t),
+        f.theta,
+    ));
+    furnish(rng, w, half, obstacles, (0.05, 0.3), 0..13, &[0, 1, 2, 3, 4], (0.3, 1.5))
+}
+
+/// A maze of square cells (`maze`, the validation family: a grid and a spanning tree, the
+/// layout first and the walk read off it, unlike every training family): 3-5 by 3-5 cells
+/// of the circumscribed diameter + 0.25-0.6 m, walls 3-8 cm thick, one opening in the outer
+/// wall. The robot starts in a dead-end cell facing its closed end, turns, and drives the
+/// tree's path from cell centre to cell centre out of the maze, to a target 0.3-2.5 m
+/// outside.
+fn maze(rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2) -> Draft {
+    let circ = half.length();
+    let (nx, ny) = (rng.random_range(3..=5usize), rng.random_range(3..=5usize));
+    let cell = 2.0 * circ + uniform(rng, (0.25, 0.6));
+    let t = uniform(rng, (0.03, 0.08));
+    let n = nx * ny;
+    let id = |i: usize, j: usize| j * nx + i;
+    let neighbours = |c: usize| {
+        let (i, j) = (c % nx, c / nx);
+        let mut v = Vec::with_capacity(4);
+        if i > 0 {
+            v.push(c - 1);
+        }
+        if i + 1 < nx {
+            v.push(c + 1);
+        }
+        if j > 0 {
+            v.push(c - nx);
+        }
+        if j + 1 < ny {
+            v.push(c + nx);
+        }
+        v
+    };
+    // The spanning tree: a randomised depth-first search.
+    let mut parent = vec![usize::MAX; n];
+    let mut seen = vec![false; n];
+    let mut open = std::collections::HashSet::new();
+    let root = rng.random_range(0..n);
+    let mut stack = vec![root];
+    seen[root] = true;
+    while let Some(&c) = stack.last() {
+        let mut next: Vec<usize> = neighbours(c).into_iter().filter(|d| !seen[*d]).collect();
+        if next.is_empty() {
+            stack.pop();
+            continue;
+        }
+        next.shuffle(rng);
+        let d = next[0];
+        seen[d] = true;
+        parent[d] = c;
+        open.insert((c.min(d), c.max(d)));
+        stack.push(d);
+    }
+    let degree =
+        |c: usize| neighbours(c).into_iter().filter(|d| open.contains(&(c.min(*d), c.max(*d)))).count();
+    // The exit: a cell on the outer wall, and the side it opens to.
+    let border: Vec<(usize, (i32, i32))> = (0..n)
+        .flat_map(|c| {
+            let (i, j) = (c % nx, c / nx);
+            let mut v = Vec::new();
+            if i == 0 {
+                v.push((c, (-1, 0)));
+            }
+            if i + 1 == nx {
+                v.push((c, (1, 0)));
+            }
+            if j == 0 {
+                v.push((c, (0, -1)));
+            }
+            if j + 1 == ny {
+                v.push((c, (0, 1)));
+            }
+            v
+        })
+        .collect();
+    let (exit, exit_dir) = border[rng.random_range(0..border.len())];
+    let leaves: Vec<usize> = (0..n).filter(|c| *c != exit && degree(*c) == 1).collect();
+    let Some(&start_cell) = leaves.get(rng.random_range(0..leaves.len().max(1))) else {
+        return Draft { walk: Walk::default(), substeps: Vec::new(), obstacles: Vec::new(), margin: 0.0 };
+    };
+    // The tree's path from the start to the exit: up from both to their common ancestor.
+    let up = |mut c: usize| {
+        let mut v = vec![c];
+        while parent[c] != usize::MAX {
+            c = parent[c];
+            v.push(c);
+        }
+        v
+    };
+    let (a, b) = (up(start_cell), up(exit));
+    let common = a.iter().find(|c| b.contains(c)).copied().unwrap_or(root);
+    let mut path: Vec<usize> = a.iter().copied().take_while(|c| *c != common).collect();
+    path.push(common);
+    let down: Vec<usize> = b.iter().copied().take_while(|c| *c != common).collect();
+    path.extend(down.into_iter().rev());
+    // The maze's frame: the start cell's centre at the origin, rotated at random.
+    let rot = rng.random_range(-PI..PI);
+    let frame = Pose::new(0.0, 0.0, rot);
+    let (si, sj) = ((start_cell % nx) as f32, (start_cell / nx) as f32);
+    let at = |x: f32, y: f32| frame.transform_point(Vec2::new((x - si) * cell, (y - sj) * cell));
+    let centre = |c: usize| at((c % nx) as f32, (c / nx) as f32);
+    // Facing the start cell's closed end: away from its one opening.
+    let opening = path.get(1).map_or(Vec2::X, |c| centre(*c) - centre(start_cell));
+    let heading = opening.y.atan2(opening.x) + PI + uniform(rng, (-0.6, 0.6));
+    let mut w = Walker::new(actions, Pose::new(0.0, 0.0, heading));
+    let step = actions.get(actions.len() - 4).map_or(0.15, |x| x.v.abs() * actions.dt());
+    let drive_to = |w: &mut Walker, goal: Vec2| {
+        let d = goal - w.pose().position();
+        w.face(d.y.atan2(d.x));
+        w.straight((d.length() - 0.5 * step).max(0.0), true);
+    };
+    for c in path.iter().skip(1) {
+        drive_to(&mut w, centre(*c));
+    }
+    let (ei, ej) = ((exit % nx) as f32, (exit / nx) as f32);
+    let outside = at(ei + exit_dir.0 as f32, ej + exit_dir.1 as f32);
+    drive_to(&mut w, outside);
+    let away = w.pose().theta;
+    let len = uniform(rng, (0.3, 2.5));
+    w.wander(rng, len, away);
+    if rng.random_bool(0.5) {
+        w.rotate(rng.random_range(1..=4), rng.random::<bool>());
+    }
+    // The walls: every cell edge the tree does not pass, the exit's left open.
+    let mut obstacles = Vec::new();
+    let mut wall = |x: f32, y: f32, vertical: bool| {
+        let half_extent = if vertical {
+            Vec2::new(0.5 * t, 0.5 * (cell + t))
+        } else {
+            Vec2::new(0.5 * (cell + t), 0.5 * t)
+        };
+        obstacles.push(Obstacle::rect(at(x, y), half_extent, rot));
+    };
+    for j in 0..ny {
+        for i in 0..=nx {
+            let (l, r) = (i.checked_sub(1).map(|i| id(i, j)), (i < nx).then(|| id(i, j)));
+            let passage = match (l, r) {
+                (Some(l), Some(r)) => open.contains(&(l.min(r), l.max(r))),
+                (None, Some(c)) => c == exit && exit_dir == (-1, 0),
+                (Some(c), None) => c == exit && exit_dir == (1, 0),
+                _ => false,
+            };
+            if !passage {
+                wall(i as f32 - 0.5, j as f32, true);
+            }
+        }
+    }
+    for i in 0..nx {
+        for j in 0..=ny {
+            let (d, u) = (j.checked_sub(1).map(|j| id(i, j)), (j < ny).then(|| id(i, j)));
+            let passage = match (d, u) {
+                (Some(d), Some(u)) => open.contains(&(d.min(u), d.max(u))),
+                (None, Some(c)) => c == exit && exit_dir == (0, -1),
+                (Some(c), None) => c == exit && exit_dir == (0, 1),
+                _ => false,
+            };
+            if !passage {
+                wall(i as f32, j as f32 - 0.5, false);
+            }
+        }
+    }
+    let (walk, substeps) = w.into_walk();
+    Draft { walk, substeps, obstacles, margin: uniform(rng, (0.3, 1.0)) }
+}
+
 /// A pocket or a ring around the start, in a room (with clutter when `cluttered`).
 fn trap(rng: &mut ChaCha8Rng, actions: &ActionSet, half: Vec2, family: Family, cluttered: bool) -> Draft {
     let start = Pose::new(0.0, 0.0, rng.random_range(-PI..PI));
@@ -630,3 +860,5 @@ pub fn family_set(
 /// The salt of the training pool and of the held-out suite: the two never share a seed.
 pub const TRAIN_SALT: u64 = 0x6661_6d2d_7472_6169;
 pub const SUITE_SALT: u64 = 0x6661_6d2d_6f6f_6421;
+/// The salt of the validation set (`escape scenarios validation`).
+pub const VALIDATION_SALT: u64 = 0x6661_6d2d_7661_6c69;

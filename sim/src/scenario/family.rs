@@ -25,11 +25,17 @@ pub enum Family {
     Dining = 11,
     /// The dining corner packed tight: chairs centimetres apart, the way out 0.4-0.6 m wide.
     Chairs = 12,
+    /// A dead-end slot the robot's width + 0.08-0.40 m wide, 0.6-3 m deep, the robot deep
+    /// inside facing the end or sideways: reverse out, or turn where it is wide enough.
+    Slot = 13,
+    /// The validation family: a maze of square cells out of a spanning tree, the start in a
+    /// dead end. Never trained on, never chosen by (docs/TRAINING.md).
+    Maze = 14,
 }
 
 impl Family {
     /// The families `escape train` draws from.
-    pub const TRAINING: [Family; 10] = [
+    pub const TRAINING: [Family; 11] = [
         Family::Corridor,
         Family::Room,
         Family::Clutter,
@@ -40,7 +46,31 @@ impl Family {
         Family::Partition,
         Family::Dining,
         Family::Chairs,
+        Family::Slot,
     ];
+    /// The families of the out-of-distribution suite (`escape scenarios suite`), fixed so
+    /// that its figures stay comparable from one round to the next: every walk-first
+    /// family that existed when it was first reported. It has been tuned on.
+    pub const SUITE: [Family; 12] = [
+        Family::Room,
+        Family::Clutter,
+        Family::Pocket,
+        Family::DeadEnd,
+        Family::Ring,
+        Family::Mix,
+        Family::Partition,
+        Family::Dining,
+        Family::Chairs,
+        Family::Doorway,
+        Family::Bed,
+        Family::Dense,
+    ];
+    /// The narrow-passage families of issue #42 (`escape scenarios narrow`): trained on,
+    /// reported on their own.
+    pub const NARROW: [Family; 1] = [Family::Slot];
+    /// The validation family (`escape scenarios validation`): never trained on, never used
+    /// to choose a checkpoint or a recipe.
+    pub const VALIDATION: [Family; 1] = [Family::Maze];
     /// The out-of-distribution families: never in training.
     pub const HELD_OUT: [Family; 3] = [Family::Doorway, Family::Bed, Family::Dense];
 
@@ -59,15 +89,22 @@ impl Family {
             Family::Dense => "dense",
             Family::Dining => "dining",
             Family::Chairs => "chairs",
+            Family::Slot => "slot",
+            Family::Maze => "maze",
         }
     }
 
     pub fn parse(s: &str) -> Option<Family> {
-        Self::TRAINING.into_iter().chain(Self::HELD_OUT).find(|f| f.as_str().eq_ignore_ascii_case(s))
+        Self::TRAINING
+            .into_iter()
+            .chain(Self::HELD_OUT)
+            .chain(Self::VALIDATION)
+            .find(|f| f.as_str().eq_ignore_ascii_case(s))
     }
 
+    /// Never trained on: the out-of-distribution families and the validation family.
     pub fn held_out(self) -> bool {
-        Self::HELD_OUT.contains(&self)
+        Self::HELD_OUT.contains(&self) || Self::VALIDATION.contains(&self)
     }
 }
 
@@ -92,6 +129,8 @@ mod tests {
             (Family::Partition, 10),
             (Family::Dining, 11),
             (Family::Chairs, 12),
+            (Family::Slot, 13),
+            (Family::Maze, 14),
         ];
         for (f, n) in want {
             assert_eq!(f as u64, n, "{f:?}");
