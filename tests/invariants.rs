@@ -55,6 +55,50 @@ fn crates_link_only_what_their_invariants_allow() {
 
 /// The library sources of every crate of the workspace (each crate's `src/`, without the
 /// generated protobuf code), with each file's text up to its `#[cfg(test)]` module.
+/// `text` without its `#[cfg(test)] mod … { … }` blocks, wherever they stand: library code
+/// after a mid-file test module is read too (braces counted; string literals with
+/// unbalanced braces in test modules would fool it, and the test below checks it on itself).
+fn without_test_modules(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(at) = rest.find("#[cfg(test)]") {
+        out.push_str(&rest[..at]);
+        let after = &rest[at..];
+        let Some(open) = after.find('{') else { return out };
+        if !after[..open].contains("mod ") {
+            // Another item under the attribute (a use, a fn): left in, the attribute dropped.
+            rest = &after["#[cfg(test)]".len()..];
+            continue;
+        }
+        let mut depth = 0usize;
+        let mut end = after.len();
+        for (i, c) in after[open..].char_indices() {
+            match c {
+                '{' => depth += 1,
+                '}' => {
+                    depth -= 1;
+                    if depth == 0 {
+                        end = open + i + 1;
+                        break;
+                    }
+                }
+                _ => {}
+            }
+        }
+        rest = &after[end..];
+    }
+    out.push_str(rest);
+    out
+}
+
+#[test]
+fn the_ratchet_reads_library_code_after_a_test_module() {
+    let text = "fn a() { x.expect(\"1\"); }\n#[cfg(test)]\nmod tests {\n fn t() { y.expect(\"t\"); { } }\n}\nfn b() { z.expect(\"2\"); }\n";
+    let lib = without_test_modules(text);
+    assert_eq!(lib.matches(".expect(").count(), 2, "{lib}");
+    assert!(lib.contains("fn b()") && !lib.contains("fn t()"));
+}
+
 fn library_sources() -> Vec<(std::path::PathBuf, String)> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut dirs = vec![root.join("src")];
@@ -71,8 +115,7 @@ fn library_sources() -> Vec<(std::path::PathBuf, String)> {
                 }
             } else if p.extension().is_some_and(|x| x == "rs") {
                 let text = std::fs::read_to_string(&p).unwrap();
-                let lib = text.split("#[cfg(test)]").next().unwrap_or("").to_string();
-                out.push((p, lib));
+                out.push((p, without_test_modules(&text)));
             }
         }
     }
