@@ -453,7 +453,7 @@ impl Default for RewardConfig {
             stuck: -50.0,
             timeout: -1.0,
             success_iou: 0.6,
-            w_reverse: 5.0,
+            w_reverse: 0.0,
         }
     }
 }
