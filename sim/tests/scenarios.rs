@@ -243,3 +243,18 @@ fn walk_poses_are_checked_and_folder_loops_are_not_followed() {
     let loaded = sets::load_dir(&scenes, &footprint).unwrap();
     assert_eq!(loaded.len(), 1, "the scene is read once, the loop not followed");
 }
+
+/// A measure too large for an f32 reads as infinite and would be written back as null, a
+/// file that does not load: it is refused, naming the field (found by the fuzzer).
+#[test]
+fn a_scenario_with_an_infinite_measure_is_refused() {
+    let (robot, actions, cfg) = defaults();
+    let s = escape_sim::scenario::generate::generate(Category::N, 3, &robot, &actions, &cfg);
+    let footprint = escape_sim::Footprint::from_config(&robot);
+    let mut v: serde_json::Value = serde_json::from_str(&s.to_json()).unwrap();
+    v["measures"]["exit_at"] = serde_json::json!([1.0, 1e39]);
+    let text = v.to_string();
+    let e = Scenario::from_json(&text, "x.json", &footprint).unwrap_err().to_string();
+    assert!(e.contains("measures.exit_at[1]"), "{e}");
+    assert!(Scenario::from_json(&s.to_json(), "x.json", &footprint).is_ok());
+}

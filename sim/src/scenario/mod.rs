@@ -252,6 +252,20 @@ impl Scenario {
                 return Err((field.into(), format!("not finite: {p:?}")));
             }
         }
+        // The measures are written back as JSON, where a non-finite number is null: refuse
+        // one here rather than write a file that does not load (found by the fuzzer).
+        let m = &self.measures;
+        for (field, v) in [
+            ("measures.exit_width", m.exit_width),
+            ("measures.exit_at[0]", m.exit_at.map(|p| p[0])),
+            ("measures.exit_at[1]", m.exit_at.map(|p| p[1])),
+            ("measures.start_clearance", Some(m.start_clearance)),
+            ("measures.route_length", m.route_length),
+        ] {
+            if let Some(v) = v.filter(|v| !v.is_finite()) {
+                return Err((field.into(), format!("not finite: {v}")));
+            }
+        }
         let b = self.bounds;
         if !(b.min.iter().chain(&b.max).all(|v| v.is_finite()) && b.min[0] < b.max[0] && b.min[1] < b.max[1])
         {
