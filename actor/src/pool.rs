@@ -286,24 +286,19 @@ struct Ramping {
 impl Ramping {
     fn new(env: &Env, base: escape_sim::randomise::DrawnBase) -> Self {
         let previous = escape_sim::Action { w: 0.0, v: 0.0 };
-        let motion = escape_sim::Motion { velocity: env.velocity(), previous, latency: base.latency };
-        Self { base, previous, safe: escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion) }
+        Self { base, previous, safe: Self::safe(env, previous, base.latency) }
     }
 
-    /// The safe commands of the state `env` is in now, and whether the robot is stuck: at
-    /// rest, nothing running, nothing safe, with every scan fused that standing still gives
-    /// (as `escape eval --base accel` and serve judge it).
+    fn safe(env: &Env, previous: escape_sim::Action, latency: f32) -> escape_sim::SafeCommands {
+        let motion = escape_sim::Motion { velocity: env.velocity(), previous, latency };
+        escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion)
+    }
+
+    /// The safe commands of the state `env` is in now, and whether the robot is stuck
+    /// there ([`escape_sim::SafeCommands::stuck`], as `escape eval --base accel` judges it).
     fn sense(&mut self, env: &Env) -> bool {
-        let motion = escape_sim::Motion {
-            velocity: env.velocity(),
-            previous: self.previous,
-            latency: self.base.latency,
-        };
-        self.safe = escape_sim::SafeCommands::of(env.spec(), env.mask_ranges(), &motion);
-        let zero = escape_sim::Action { w: 0.0, v: 0.0 };
-        let config = &env.spec().config;
-        let fused = env.fused_scans() >= config.mask.fuse || !escape_sim::sensing::Fusion::applies(config);
-        self.safe.mask.all_invalid() && env.velocity() == zero && self.previous == zero && fused
+        self.safe = Self::safe(env, self.previous, self.base.latency);
+        self.safe.stuck(env, self.previous)
     }
 }
 

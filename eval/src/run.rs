@@ -262,9 +262,7 @@ pub fn run_episode(
             // Nothing may move a robot at rest, even on the mean of the scans it took standing
             // still: the dead end. Moving, the zero command brakes along a stop every earlier
             // command was checked with; still, with fewer scans fused, it looks again.
-            let fused_enough = env.fused_scans() >= env.spec().config.mask.fuse
-                || !escape_sim::sensing::Fusion::applies(&env.spec().config);
-            if s.mask.all_invalid() && env.velocity() == zero && prev == zero && fused_enough {
+            if s.stuck(&env, prev) {
                 result.outcome = Some(Outcome::Stuck);
                 break;
             }

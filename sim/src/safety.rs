@@ -77,6 +77,18 @@ pub struct SafeCommands {
 const CHECK_STRIDE: usize = 2;
 
 impl SafeCommands {
+    /// Whether the robot of `env` is stuck on these safe commands: nothing is safe, the
+    /// base is at rest, `previous` (the command it holds) is zero, and every scan standing
+    /// still gives is fused. Moving, the zero command brakes along a stop every earlier
+    /// command was checked with; still, with fewer scans fused, it looks again. The one
+    /// rule of `escape eval --base hold|accel` and of training on a ramping base.
+    pub fn stuck(&self, env: &crate::episode::Env, previous: Action) -> bool {
+        let zero = Action { w: 0.0, v: 0.0 };
+        let config = &env.spec().config;
+        let fused = env.fused_scans() >= config.mask.fuse || !crate::sensing::Fusion::applies(config);
+        self.mask.all_invalid() && env.velocity() == zero && previous == zero && fused
+    }
+
     /// The fraction of action `a` that is safe.
     pub fn fraction(&self, a: usize) -> f32 {
         if a < self.mask.max_step.len() { self.mask.fraction(a) } else { 0.0 }
