@@ -16,7 +16,7 @@ RUN cargo build --release --locked --bin escape && strip target/release/escape
 
 FROM ${RUNTIME_IMAGE}
 RUN useradd --uid 10001 --user-group --no-create-home --home-dir /data escape \
- && mkdir -p /data/run /data/replay /data/logs /data/scenes /data/secrets /etc/escape \
+ && mkdir -p /data/run /data/replay /data/logs /data/gate /data/scenes /data/secrets /etc/escape \
  && chown -R 10001:10001 /data
 COPY --from=build_needs_a_registry_without_one_run_deploy_build_image_sh /src/target/release/escape /usr/local/bin/escape
 COPY config/default.toml /etc/escape/default.toml

@@ -7,12 +7,18 @@
 #
 # Services: replay (the transitions), learner (SAC updates, weights, checkpoints), actor
 # (xN: simulated episodes, scale with --scale actor=N), evaluator (follows the learner's
-# weights: a Table I row and an MCAP log per version), serve (the policy for robots,
-# hot-reloading the learner's weights). Every service binds 0.0.0.0 inside the `escape`
+# weights: a Table I row and an MCAP log per version, and the promotion gate: each version
+# scored on the gate set as robots get it, promoted only when at least as good as the
+# shipped checkpoint and every earlier promotion), serve (the policy for robots: the shipped
+# checkpoint until the gate promotes a version, then each promoted one; never weights
+# nobody evaluated — docs/DISTRIBUTED.md, "The promotion gate"). Every service binds 0.0.0.0 inside the `escape`
 # network only; the only ports published to the host are the policy endpoint (50061) and
 # Prometheus metrics of replay (9101), learner (9102) and serve (9105), on 127.0.0.1.
-# Volumes: `run` (learner checkpoint and actor.weights; serve reads it read-only),
-# `replay` (replay snapshots), `logs` (the evaluator's follow.csv and MCAP logs).
+# Volumes: `run` (learner checkpoint and actor.weights), `replay` (replay snapshots),
+# `logs` (the evaluator's follow.csv and MCAP logs), `gate` (the gate's scenes, its record
+# promotions.jsonl and the promoted weights; serve reads it read-only). Roll back:
+# `docker-compose run serve serve --promoted /data/gate --pin VERSION ...`, or set the
+# command's --pin.
 # The config is deploy/cluster.toml (ESCAPE_CLUSTER_CONFIG picks another file).
 #
 # Security: TLS, mutual TLS and bearer tokens on every gRPC port. The one-shot `certs`
@@ -111,10 +117,11 @@ services:
 
   evaluator:
     <<: *escape
-    command: [eval, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1", --keep-mcap, "50"]
+    command: [eval, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1", --keep-mcap, "50", --promote, /data/gate, --listen, "0.0.0.0:50054"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - logs:/data/logs
+      - gate:/data/gate
       - secrets:/data/secrets:ro
     environment:
       <<: *env
@@ -125,10 +132,10 @@ services:
 
   serve:
     <<: *escape
-    command: [serve, --checkpoint, /data/run/actor.weights, --wait, --listen, "0.0.0.0:50061", --metrics, "0.0.0.0:9105"]
+    command: [serve, --promoted, /data/gate, --listen, "0.0.0.0:50061", --metrics, "0.0.0.0:9105"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
-      - run:/data/run:ro
+      - gate:/data/gate:ro
       - secrets:/data/secrets:ro
     ports: ["127.0.0.1:50061:50061", "127.0.0.1:9105:9105"]
     depends_on:
@@ -144,6 +151,7 @@ volumes:
   run:
   replay:
   logs:
+  gate:
   scenes:
   secrets:
 

@@ -13,7 +13,7 @@ TAG=${2:-escape:local}
 CTX=$(mktemp -d)
 trap 'rm -rf "$CTX"' EXIT
 mkdir -p "$CTX/rootfs/usr/local/bin" "$CTX/rootfs/etc/escape" "$CTX/rootfs/usr/share/escape" \
-  "$CTX/rootfs/tmp" "$CTX/data/run" "$CTX/data/replay" "$CTX/data/logs" "$CTX/data/scenes" "$CTX/data/secrets"
+  "$CTX/rootfs/tmp" "$CTX/data/run" "$CTX/data/replay" "$CTX/data/logs" "$CTX/data/gate" "$CTX/data/scenes" "$CTX/data/secrets"
 chmod 1777 "$CTX/rootfs/tmp"
 strip -o "$CTX/rootfs/usr/local/bin/escape" "$BIN"
 # The libraries the binary links, at the paths the loader looks for them.

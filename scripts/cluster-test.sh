@@ -4,6 +4,8 @@
 # containers, each with its figure:
 #   1. transitions flow, learner updates rise, both actors' weights versions rise, a
 #      checkpoint and an MCAP log appear on the volumes, the policy server answers Act;
+#      the evaluator's promotion gate refuses the barely trained versions and serve answers
+#      with the shipped checkpoint throughout;
 #   2. `kill` the replay and start it again (default checkpoint interval: what it holds is
 #      in its write-ahead log): nothing acknowledged is lost, the rate limiter's state comes
 #      back with it, and the actors are acknowledged again within 5 s of it serving;
@@ -104,6 +106,19 @@ served() {
 }
 wait_for 120 "an Act answer from the policy server on 127.0.0.1:50061" served
 say "serve (mutual TLS, the actors' token): $(tail -1 "$tmp/act.txt")"
+# The promotion gate: the evaluator scores the shipped checkpoint (its baseline), then
+# judges the barely trained versions and refuses them; serve answers with the shipped
+# checkpoint all along (checked again at the end).
+ev=$(cid evaluator)
+judged() { [ "$(counter "$ev" 50054 gate_refused)" -ge 1 ]; }
+wait_for 420 "the evaluator's promotion gate to judge a version" judged
+[ "$(counter "$ev" 50054 gate_promoted)" -eq 0 ] || fail "the gate promoted a barely trained version"
+served_version() { counter "$(cid serve)" 50061 weights_version; }
+shipped=$(served_version)
+[ "$(counter "$(cid serve)" 50061 promoted_version)" -eq 0 ] && [ "$shipped" -gt 0 ] ||
+  fail "serve does not answer with the shipped checkpoint (weights version $shipped, promoted $(counter "$(cid serve)" 50061 promoted_version))"
+gate_line=$(docker logs "$ev" 2>&1 | grep "gate: version" | tail -1 | sed 's/.*gate: /gate: /')
+say "promotion gate: $(counter "$ev" 50054 gate_refused) version(s) refused, none promoted ($gate_line); serve answers with the shipped checkpoint (weights version $shipped)"
 
 # 2. Kill the replay, start it again.
 before=$(counter "$(replay)" 50051 size)
@@ -209,6 +224,8 @@ if python3 -c "import grpc" 2>/dev/null; then
   say "policy port, independent grpcio client: $matrix"
 fi
 [ "$(counter "$(replay)" 50051 tls)" -eq 2 ] || fail "the replay does not report mutual TLS (tls=2)"
+[ "$(served_version)" -eq "$shipped" ] ||
+  fail "serve moved off the shipped checkpoint (weights version $shipped -> $(served_version)) with nothing promoted"
 
 "${DC[@]}" down -v --remove-orphans >/dev/null 2>&1
 trap - EXIT

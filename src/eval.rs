@@ -91,6 +91,31 @@ pub struct EvalArgs {
     /// policy itself, column `sampled:RUN`). `escape serve` samples at `--temperature`.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub temperature: Vec<f32>,
+    /// With --follow: the promotion gate in front of the robots. Each evaluated version is
+    /// also scored on the gate set (--gate-scenarios) as `escape serve` answers — sampled at
+    /// its temperature, on a base that ramps at `[robot] max_accel` with its hold latency —
+    /// and promoted into DIR (its weights `v<VERSION>.weights`, a line in
+    /// `promotions.jsonl`) only when at least as good as the shipped checkpoint and every
+    /// version promoted before, within --gate-margin. `escape serve --promoted DIR` serves
+    /// only promoted versions (docs/DISTRIBUTED.md, "The promotion gate"). Without
+    /// --follow: judges each --checkpoint file in order (exit status 3 when one is refused).
+    #[arg(long, value_name = "DIR")]
+    pub promote: Option<PathBuf>,
+    /// With --promote: the gate's scene set. Default: `DIR/scenes`, written on the first
+    /// start as `escape scenarios gate --count <--gate-per-group>` writes it (the suite's
+    /// and the narrow families from seeds of their own: no recipe was tuned on them).
+    #[arg(long, value_name = "DIR")]
+    pub gate_scenarios: Option<PathBuf>,
+    /// With --promote: episodes per family of the gate set (13 families: 5 gives 65).
+    #[arg(long, default_value_t = 5)]
+    pub gate_per_group: usize,
+    /// With --promote: how far below the reference's success and SPL a version may score
+    /// and still be promoted; it may never collide more often.
+    #[arg(long, default_value_t = escape_eval::gate::Rule::default().margin)]
+    pub gate_margin: f64,
+    /// With --promote: the fewest gate episodes a promotion may rest on.
+    #[arg(long, default_value_t = escape_eval::gate::Rule::default().min_episodes)]
+    pub gate_min_episodes: usize,
     /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
     #[arg(long, default_value = "ours")]
     pub method: escape_policy::Method,
@@ -154,6 +179,9 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     }
     if let Some(addr) = &args.follow {
         return follow(args, addr, config);
+    }
+    if let Some(dir) = &args.promote {
+        return promote(args, dir, config);
     }
     // No --methods: the baselines, or with --checkpoint just the policies.
     let mut names = if args.methods.is_empty() {
@@ -340,6 +368,13 @@ struct FollowStats {
     /// f64 bits.
     success: AtomicU64,
     spl: AtomicU64,
+    /// With --promote: versions promoted and refused, the last promoted (0: none yet), and
+    /// the reference (f64 bits) a version is held to.
+    promoted: AtomicU64,
+    refused: AtomicU64,
+    promoted_version: AtomicU64,
+    reference_success: AtomicU64,
+    reference_spl: AtomicU64,
 }
 
 impl FollowStats {
@@ -357,8 +392,201 @@ impl FollowStats {
             ("weights_version".into(), self.version.load(Ordering::Relaxed) as f64),
             ("success".into(), f(&self.success)),
             ("spl".into(), f(&self.spl)),
+            ("gate_promoted".into(), self.promoted.load(Ordering::Relaxed) as f64),
+            ("gate_refused".into(), self.refused.load(Ordering::Relaxed) as f64),
+            ("gate_promoted_version".into(), self.promoted_version.load(Ordering::Relaxed) as f64),
+            ("gate_reference_success".into(), f(&self.reference_success)),
+            ("gate_reference_spl".into(), f(&self.reference_spl)),
         ]
     }
+
+    fn reference(&self, records: &[escape_eval::gate::Record]) {
+        if let Some(r) = escape_eval::gate::reference(records) {
+            self.reference_success.store(r.success.to_bits(), Ordering::Relaxed);
+            self.reference_spl.store(r.spl.unwrap_or(f64::NAN).to_bits(), Ordering::Relaxed);
+        }
+    }
+}
+
+/// The promotion gate of `escape eval --follow --promote`.
+struct Promoter {
+    gate: escape_eval::gate::Gate,
+    rule: escape_eval::gate::Rule,
+    episodes: escape_eval::gate::Episodes,
+    /// The config the gate's episodes run in ([`gate_config`]).
+    config: Config,
+}
+
+/// The gate judges on a noisy lidar, as safety is judged: the config's own sensor when it
+/// names one (`[lidar] profile`, or noise fields of its own), else LDS-02's (1-3 cm of
+/// range noise, dropouts, a rolling scan, mixed pixels).
+fn gate_config(config: &Config) -> Config {
+    let mut c = config.clone();
+    if !c.lidar.names_a_sensor() {
+        c.lidar = c.lidar.with_profile(escape_sim::config::LidarProfile::Lds02);
+    }
+    c
+}
+
+impl Promoter {
+    /// The gate folder, its scene set (written when missing) and its baseline (the shipped
+    /// checkpoint, scored when the record has none).
+    fn start(
+        args: &EvalArgs,
+        dir: &std::path::Path,
+        config: &Config,
+        threads: usize,
+        stats: &FollowStats,
+    ) -> Result<Self> {
+        let rule = escape_eval::gate::Rule { margin: args.gate_margin, min_episodes: args.gate_min_episodes };
+        rule.validate()?;
+        if args.gate_per_group == 0 {
+            bail!("--gate-per-group must be at least 1");
+        }
+        let gate = escape_eval::gate::Gate::create(dir)?;
+        let scenes = match &args.gate_scenarios {
+            Some(s) => s.clone(),
+            None => {
+                let s = dir.join("scenes");
+                if !s.exists() {
+                    tracing::info!("gate: writing the gate set into {}", s.display());
+                    let tmp = dir.join("scenes.partial");
+                    let _ = std::fs::remove_dir_all(&tmp);
+                    crate::scenarios::write_families(
+                        config,
+                        &escape_sim::scenario::families::Family::GATE,
+                        args.gate_per_group,
+                        crate::scenarios::Set::Gate,
+                        &tmp,
+                        threads,
+                    )?;
+                    std::fs::rename(&tmp, &s)
+                        .with_context(|| format!("moving the gate set to {}", s.display()))?;
+                }
+                s
+            }
+        };
+        let limits = escape_sim::base::Limits::from_config(&config.robot);
+        let base = escape_eval::run::Base::Accel { latency: escape_serve::DEFAULT_HOLD_LATENCY, limits };
+        let episodes = escape_eval::gate::Episodes {
+            scenes,
+            per_group: args.gate_per_group,
+            temperature: escape_serve::DEFAULT_TEMPERATURE,
+            base,
+        };
+        let p = Self { gate, rule, episodes, config: gate_config(config) };
+        let (records, unreadable) = p.gate.read()?;
+        if unreadable > 0 {
+            tracing::warn!(
+                "gate: {unreadable} line(s) of {} do not read (cut short by a crash): left out",
+                escape_eval::gate::RECORD
+            );
+        }
+        if !records.iter().any(|r| r.kind == escape_eval::gate::Kind::Baseline) {
+            let policy = escape_serve::embedded_policy(config)?;
+            let (score, set) = p.score(&policy, escape_serve::EMBEDDED_WEIGHTS, threads)?;
+            tracing::info!(
+                "gate: the shipped checkpoint ({}, version {}) on {set}: success {:.3}, SPL {}, {} collision(s) in {} episodes",
+                escape_serve::EMBEDDED_NAME,
+                score.version,
+                score.success,
+                score.spl.map_or("–".into(), |v| format!("{v:.3}")),
+                score.collisions,
+                score.episodes
+            );
+            p.gate.baseline(score, &set)?;
+        }
+        let records = p.gate.records()?;
+        stats.reference(&records);
+        let promoted: Vec<_> =
+            records.iter().filter(|r| r.kind == escape_eval::gate::Kind::Promoted).collect();
+        stats.promoted.store(promoted.len() as u64, Ordering::Relaxed);
+        stats.refused.store(
+            records.iter().filter(|r| r.kind == escape_eval::gate::Kind::Refused).count() as u64,
+            Ordering::Relaxed,
+        );
+        if let Some(last) = promoted.last() {
+            stats.promoted_version.store(last.score.version, Ordering::Relaxed);
+        }
+        Ok(p)
+    }
+
+    fn score(
+        &self,
+        policy: &escape_policy::PolicyConfig,
+        bytes: &[u8],
+        threads: usize,
+    ) -> Result<(escape_eval::gate::Score, String)> {
+        escape_eval::policy::gate_score(&self.config, policy, bytes, &self.episodes, threads)
+    }
+
+    /// Scores and judges one version; the record's line.
+    fn judge(
+        &self,
+        policy: &escape_policy::PolicyConfig,
+        bytes: &[u8],
+        threads: usize,
+        stats: &FollowStats,
+    ) -> Result<escape_eval::gate::Record> {
+        let (score, set) = self.score(policy, bytes, threads)?;
+        let r = self.gate.judge(&self.rule, bytes, score, &set)?;
+        let s = &r.score;
+        let figures = format!(
+            "success {:.3}, SPL {}, {} collision(s) in {} episodes",
+            s.success,
+            s.spl.map_or("–".into(), |v| format!("{v:.3}")),
+            s.collisions,
+            s.episodes
+        );
+        match &r.reason {
+            None => {
+                stats.promoted.fetch_add(1, Ordering::Relaxed);
+                stats.promoted_version.store(s.version, Ordering::Relaxed);
+                tracing::info!(
+                    "gate: version {} promoted ({figures}): {}",
+                    s.version,
+                    self.gate.weights(s.version).display()
+                );
+            }
+            Some(why) => {
+                stats.refused.fetch_add(1, Ordering::Relaxed);
+                tracing::info!("gate: version {} refused ({figures}): {why}", s.version);
+            }
+        }
+        stats.reference(&self.gate.records()?);
+        Ok(r)
+    }
+}
+
+/// `escape eval --promote DIR --checkpoint W...`: the gate's verdict on each weights file,
+/// in order (a model trained elsewhere, before robots get it). Exit status 0 when every
+/// one was promoted, 3 when one was refused.
+fn promote(args: &EvalArgs, dir: &std::path::Path, config: &Config) -> Result<ExitCode> {
+    escape_proto::service::init_logs();
+    if args.checkpoint.is_empty() {
+        bail!("--promote without --follow judges weights files: give them with --checkpoint");
+    }
+    let threads = if args.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        args.threads
+    };
+    let stats = FollowStats::default();
+    let gate = Promoter::start(args, dir, config, threads, &stats)?;
+    let mut refused = false;
+    for path in &args.checkpoint {
+        let path = if path.is_dir() { path.join("actor.weights") } else { path.clone() };
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let policy = match escape_config::policy_beside(&path, config)? {
+            Some((policy, _)) => policy,
+            None => escape_config::policy_for(config, args.method)?,
+        };
+        let r = gate.judge(&policy, &bytes, threads, &stats).with_context(|| path.display().to_string())?;
+        let verdict = r.reason.as_deref().map_or("promoted".to_string(), |why| format!("refused: {why}"));
+        println!("{}: version {} {verdict}", path.display(), r.score.version);
+        refused |= r.reason.is_some();
+    }
+    Ok(if refused { ExitCode::from(3) } else { ExitCode::SUCCESS })
 }
 
 /// `escape eval --follow ADDR`: evaluates each newest version the learner publishes.
@@ -385,6 +613,9 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
         "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total | SPL |\n|---|---|---|---|---|---|---|---|"
     );
     let stats = std::sync::Arc::new(FollowStats::default());
+    if args.promote.is_none() && args.gate_scenarios.is_some() {
+        bail!("--gate-scenarios is the gate's: add --promote DIR");
+    }
     escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
         shutdown.on_signals();
@@ -402,6 +633,14 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
             .await;
             tracing::info!("evaluator: health and status on {a}");
         }
+        // The gate starts once health answers (its set and the shipped checkpoint's baseline
+        // take a minute or so the first time).
+        let promoter = match &args.promote {
+            Some(dir) => Some(std::sync::Arc::new(tokio::task::block_in_place(|| {
+                Promoter::start(args, dir, config, threads, &stats)
+            })?)),
+            None => None,
+        };
         let (tx, mut rx) = tokio::sync::watch::channel(None);
         let (url, stop) = (escape_proto::service::endpoint_url(addr), shutdown.clone());
         tokio::spawn(async move {
@@ -430,14 +669,25 @@ fn follow(args: &EvalArgs, addr: &str, config: &Config) -> Result<ExitCode> {
             }
             let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
             let (keep, version) = (args.keep_mcap, w.version);
-            let q = tokio::task::spawn_blocking(move || {
+            let (gate, s) = (promoter.clone(), std::sync::Arc::clone(&stats));
+            let (q, judged) = tokio::task::spawn_blocking(move || {
                 let q = eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref());
                 if let (Some(dir), true) = (mcap.as_deref(), keep > 0) {
                     prune_mcap(dir, keep);
                 }
-                q
+                // Weights that load are judged by the gate too.
+                let judged = match (&gate, &q) {
+                    (Some(g), Ok(_)) => Some(g.judge(&policy, &w.data, threads, &s)),
+                    _ => None,
+                };
+                (q, judged)
             })
             .await?;
+            if let Some(Err(e)) = judged {
+                // The gate folder cannot be written or was scored on another set: nothing
+                // can be promoted, so the evaluator stops and says why.
+                return Err(e.context(format!("gate: version {version}")));
+            }
             let q = match q {
                 Ok(q) => q,
                 Err(e) => {

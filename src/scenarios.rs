@@ -67,6 +67,19 @@ pub enum Scenarios {
         #[arg(long, default_value_t = 0)]
         threads: usize,
     },
+    /// Write the promotion gate's set (`escape eval --follow --promote`): COUNT scenes of
+    /// each suite and narrow family from seeds of their own, that no recipe was tuned on,
+    /// one folder per family (docs/DISTRIBUTED.md, "The promotion gate").
+    Gate {
+        #[arg(long, default_value = "gate")]
+        out: PathBuf,
+        /// Scenes per family.
+        #[arg(long, default_value_t = 5)]
+        count: usize,
+        /// Worker threads (0 = one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
     /// Write the validation set: `[families] suite_per_family` mazes (a procedure no
     /// training family uses), from seeds of their own. Fixed, never trained on, and used
     /// only to report: never to choose a checkpoint or a recipe (docs/TRAINING.md).
@@ -140,13 +153,14 @@ pub enum Which {
 /// Writes `count` scenes of each family under `out/<family>/`.
 /// Which seeds a set of family scenes is drawn from: no two share one.
 #[derive(Debug, Clone, Copy)]
-enum Set {
+pub(crate) enum Set {
     Training,
     Suite,
     Validation,
+    Gate,
 }
 
-fn write_families(
+pub(crate) fn write_families(
     config: &Config,
     families: &[escape_sim::scenario::families::Family],
     count: usize,
@@ -154,7 +168,9 @@ fn write_families(
     out: &Path,
     threads: usize,
 ) -> Result<ExitCode> {
-    use escape_sim::scenario::families::{Configs, SUITE_SALT, TRAIN_SALT, VALIDATION_SALT, family_set};
+    use escape_sim::scenario::families::{
+        Configs, GATE_SALT, SUITE_SALT, TRAIN_SALT, VALIDATION_SALT, family_set,
+    };
     if count == 0 {
         bail!("--count must be at least 1");
     }
@@ -164,6 +180,7 @@ fn write_families(
         Set::Training => TRAIN_SALT,
         Set::Suite => SUITE_SALT,
         Set::Validation => VALIDATION_SALT,
+        Set::Gate => GATE_SALT,
     };
     let t = Instant::now();
     for f in families {
@@ -249,6 +266,9 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
             out,
             *threads,
         ),
+        Scenarios::Gate { out, count, threads } => {
+            write_families(config, &Family::GATE, *count, Set::Gate, out, *threads)
+        }
         Scenarios::Validation { out, threads } => {
             let n = config.families.suite_per_family;
             write_families(config, &Family::VALIDATION, n, Set::Validation, out, *threads)

@@ -248,7 +248,7 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
         let elapsed = start.elapsed().as_secs_f64();
         let (pool, updates) = (&runner.pool, runner.ppo.updates);
         eprintln!(
-            "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {updates:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}{}",
+            "[{elapsed:>6.0} s] env steps {:>8} ({:.0}/s)  updates {updates:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}  KL {:.4}  clipped {:.2}  expl. var {:.2}{}",
             pool.env_steps,
             pool.env_steps as f64 / (trained_s + elapsed - paused).max(1e-9),
             pool.episodes,
@@ -256,6 +256,9 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             pool.recent.success_rate(),
             stats.entropy,
             stats.value_loss,
+            stats.approx_kl,
+            stats.clip_fraction,
+            stats.explained_variance,
             if critic_only { "  (critic warm-up)" } else { "" }
         );
         curve.write(&Row {
@@ -267,6 +270,10 @@ fn run_ppo(args: &TrainArgs, config: &Config, policy: PolicyConfig, tasks: &Task
             entropy: stats.entropy,
             policy_loss: Some(stats.policy_loss),
             value_loss: Some(stats.value_loss),
+            approx_kl: (!critic_only).then_some(stats.approx_kl),
+            clip_fraction: (!critic_only).then_some(stats.clip_fraction),
+            explained_variance: Some(stats.explained_variance),
+            episode_return: pool.recent.mean_return(),
             ..Row::default()
         })?;
     }
@@ -389,7 +396,9 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
             }
         }
         let elapsed = start.elapsed().as_secs_f64();
-        if elapsed - last_print >= 5.0 {
+        // A row every 5 s, and the last one when the run reaches its --env-steps.
+        let finishing = args.env_steps > 0 && trainer.pool().env_steps >= args.env_steps;
+        if elapsed - last_print >= 5.0 || finishing {
             last_print = elapsed;
             let (pool, updates) = (trainer.pool(), trainer.learner().sac.updates);
             let guided = pool.guided_steps as f64 / pool.env_steps.max(1) as f64;
@@ -414,6 +423,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
                 alpha: Some(stats.alpha),
                 critic_loss: Some(stats.critic_loss),
                 guided_fraction: Some(guided),
+                episode_return: pool.recent.mean_return(),
                 ..Row::default()
             })?;
         }
@@ -495,6 +505,17 @@ fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
             learner_sd.clone(),
             Arc::clone(&lstats),
         ));
+        // The periodic evaluation follows the learner's published weights, as an actor does.
+        let (live_tx, live) = tokio::sync::watch::channel(None);
+        if args.eval_every > 0.0 {
+            let (url, stop) = (escape_proto::service::endpoint_url(&learner_addr), actors_sd.clone());
+            tokio::spawn(async move {
+                if let Some(why) = escape_proto::service::follow_weights(&url, (0, 0), &live_tx, &stop, |_| {}).await
+                {
+                    tracing::warn!("periodic evaluation: {why}");
+                }
+            });
+        }
         let mut actor_tasks = Vec::new();
         let mut astats = Vec::new();
         for id in 0..args.actors {
@@ -574,25 +595,22 @@ fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
                 guided_fraction: Some(guided as f64 / steps.max(1) as f64),
                 staleness: Some(staleness),
                 replay_size: Some(info.size),
+                episode_return: {
+                    let r: Vec<f64> = astats.iter().filter_map(|s| s.mean_return()).collect();
+                    (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
+                },
                 ..Row::default()
             })?;
             if args.eval_every > 0.0 && last_eval.elapsed().as_secs_f64() >= args.eval_every * 60.0 {
                 last_eval = Instant::now();
-                // The weights the learner last wrote (every checkpoint), evaluated off the
+                // The learner's live weights (as its actors get them: at most
+                // `learner.publish_every` updates behind the counters the row is stamped
+                // with), never a checkpoint file that may be minutes old; evaluated off the
                 // runtime's threads while the parts keep training.
-                let weights = args.out.join("actor.weights");
-                let read = match std::fs::read(&weights) {
-                    Ok(w) => Some(w),
-                    // None written yet (the learner's first checkpoint is still to come).
-                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                        eprintln!("escape train: periodic evaluation skipped: no {} yet", weights.display());
-                        None
-                    }
-                    Err(e) => {
-                        tracing::warn!("periodic evaluation skipped: reading {}: {e}", weights.display());
-                        None
-                    }
-                };
+                let read = live.borrow().as_ref().map(|w| w.data.to_vec());
+                if read.is_none() {
+                    eprintln!("escape train: periodic evaluation skipped: the learner has published no weights yet");
+                }
                 if let Some(w) = read {
                     let (config, eval, out) = (config.clone(), eval.clone(), args.out.clone());
                     let policy = plan.policy.clone();

@@ -1053,3 +1053,117 @@ fn escape_average_writes_weights_that_evaluate_and_names_a_bad_file() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// The curves of a live run in TensorBoard: `escape train` (PPO, and SAC in one process)
+/// writes event files under `<out>/tensorboard/` that TensorBoard's own reader
+/// (tests/read_tensorboard.py) reads back with PPO's KL, clip fraction and explained
+/// variance, SAC's temperature, the rates, the episode return and the periodic evaluation,
+/// each at the env steps of its curve.csv row.
+#[test]
+fn training_curves_read_back_in_tensorboard() {
+    let has = Command::new("python3")
+        .args(["-c", "import tensorboard.backend.event_processing.event_accumulator"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI: tensorboard is missing (pip install -r eval/tests/requirements.txt)"
+        );
+        eprintln!("skipped: no tensorboard for python3 (pip install -r eval/tests/requirements.txt)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = dir.path().join("scenes");
+    let o = escape(&[
+        "scenarios",
+        "families",
+        "--out",
+        scenes.to_str().unwrap(),
+        "--family",
+        "room",
+        "--count",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let read = |run: &std::path::Path| -> serde_json::Value {
+        let out = Command::new("python3")
+            .args(["tests/read_tensorboard.py", run.join("tensorboard").to_str().unwrap()])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let steps = |tags: &serde_json::Value, tag: &str| -> Vec<u64> {
+        tags[tag]
+            .as_array()
+            .unwrap_or_else(|| panic!("no {tag} in {tags}"))
+            .iter()
+            .map(|p| p[0].as_u64().unwrap())
+            .collect()
+    };
+    let curve_steps = |run: &std::path::Path| -> Vec<u64> {
+        let text = std::fs::read_to_string(run.join("curve.csv")).unwrap();
+        text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect()
+    };
+
+    let ppo = dir.path().join("ppo");
+    let mut a = vec!["train", "--method", "ppo", "--out", ppo.to_str().unwrap(), "--env-steps", "96"];
+    a.extend(["--envs", "2", "--categories", "simple", "--eval-every", "0.0001"]);
+    a.extend(["--eval-scenarios", scenes.to_str().unwrap(), "--eval-per-category", "1"]);
+    for kv in [
+        "scenarios.train=10",
+        "families.per_family=3",
+        "ppo.rollout=16",
+        "ppo.minibatch=16",
+        "ppo.critic_warmup=0",
+    ] {
+        a.extend(["--set", kv]);
+    }
+    let o = escape(&a);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let tags = read(&ppo);
+    for t in [
+        "ppo/approx_kl",
+        "ppo/clip_fraction",
+        "ppo/explained_variance",
+        "ppo/value_loss",
+        "train/success_recent",
+        "train/entropy",
+        "eval/success",
+        "eval/spl",
+    ] {
+        assert!(tags.get(t).is_some(), "PPO: no {t} in {tags}");
+    }
+    assert_eq!(
+        steps(&tags, "train/entropy"),
+        curve_steps(&ppo),
+        "one event per curve.csv row, at its env steps"
+    );
+    assert!(tags.get("perf/env_steps_per_s").is_some(), "the rate from the second row on: {tags}");
+    let clip = tags["ppo/clip_fraction"][0][1].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&clip), "{clip}");
+    assert!(tags.get("sac/alpha").is_none(), "PPO has no temperature");
+
+    let sac = dir.path().join("sac");
+    let mut a =
+        vec!["train", "--in-process", "--method", "sac-am", "--env-steps", "400", "--eval-every", "0"];
+    for kv in [
+        "replay.min_size=100",
+        "replay.error_buffer=64",
+        "policy.batch=32",
+        "scenarios.train=20",
+        "families.per_family=5",
+    ] {
+        a.extend(["--set", kv]);
+    }
+    a.extend(["--envs", "2", "--categories", "simple", "--out", sac.to_str().unwrap()]);
+    let o = escape(&a);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let tags = read(&sac);
+    for t in ["sac/alpha", "sac/critic_loss", "train/success_recent"] {
+        assert!(tags.get(t).is_some(), "SAC: no {t} in {tags}");
+    }
+    assert_eq!(steps(&tags, "sac/alpha"), curve_steps(&sac));
+}

@@ -88,15 +88,16 @@ impl TaskPool {
     }
 }
 
-/// The last 200 episode endings, for the progress line and the curve.
+/// The last 200 episode endings (category, success, return), for the progress line and
+/// the curve.
 #[derive(Debug, Default)]
-pub struct Outcomes(VecDeque<(Option<Category>, bool)>);
+pub struct Outcomes(VecDeque<(Option<Category>, bool, f32)>);
 
 impl Outcomes {
     const KEEP: usize = 200;
 
-    pub fn record(&mut self, category: Option<Category>, outcome: Outcome) {
-        self.0.push_back((category, outcome == Outcome::Success));
+    pub fn record(&mut self, category: Option<Category>, outcome: Outcome, episode_return: f32) {
+        self.0.push_back((category, outcome == Outcome::Success, episode_return));
         if self.0.len() > Self::KEEP {
             self.0.pop_front();
         }
@@ -116,6 +117,11 @@ impl Outcomes {
         } else {
             self.0.iter().filter(|r| r.1).count() as f64 / self.0.len() as f64
         }
+    }
+
+    /// The mean return of the episodes held (None: none yet).
+    pub fn mean_return(&self) -> Option<f64> {
+        (!self.0.is_empty()).then(|| self.0.iter().map(|r| r.2 as f64).sum::<f64>() / self.0.len() as f64)
     }
 }
 
@@ -270,6 +276,8 @@ struct Slot {
     ramp: Option<Ramping>,
     guide: Option<Guide>,
     category: Option<Category>,
+    /// The rewards of the episode so far.
+    ret: f32,
 }
 
 /// An episode on a base that ramps at its limits and holds each command for the interval:
@@ -321,6 +329,8 @@ pub struct Stepped {
     pub outcome: Option<Outcome>,
     /// The training category of the episode's scenario (corridors only).
     pub category: Option<Category>,
+    /// The sum of the episode's rewards, at its last step (else 0).
+    pub episode_return: f32,
 }
 
 /// `envs` environments on the simulator of a config, executing actions as the network
@@ -359,6 +369,7 @@ impl EnvPool {
                 ramp: None,
                 guide: None,
                 category: None,
+                ret: 0.0,
             })
             .collect();
         Ok(Self {
@@ -420,6 +431,7 @@ impl EnvPool {
                 s.obs.mask = r.safe.mask.fractions().collect();
             }
             s.category = task.category;
+            s.ret = 0.0;
             s.guide =
                 guided.then(|| Guide::plan(&task.world, task.bounds, &task.start, &task.target, &self.guide));
         }
@@ -475,9 +487,10 @@ impl EnvPool {
             self.env_steps += 1;
             self.guided_steps += guided.is_some() as u64;
             let obs = std::mem::take(&mut s.obs);
+            s.ret += step.reward.total();
             if let Some(o) = step.outcome {
                 self.episodes += 1;
-                self.recent.record(s.category, o);
+                self.recent.record(s.category, o, s.ret);
             } else {
                 s.obs = step.observation.clone();
             }
@@ -492,6 +505,7 @@ impl EnvPool {
                 guided: guided.is_some(),
                 outcome: step.outcome,
                 category: s.category,
+                episode_return: if step.outcome.is_some() { s.ret } else { 0.0 },
             });
         }
         Ok(out)

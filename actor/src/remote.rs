@@ -91,6 +91,10 @@ impl ActorStats {
         let r = self.recent.lock().unwrap_or_else(|p| p.into_inner());
         (r.len(), r.success_rate())
     }
+    /// The mean return of the last episodes (None: none yet).
+    pub fn mean_return(&self) -> Option<f64> {
+        self.recent.lock().unwrap_or_else(|p| p.into_inner()).mean_return()
+    }
     pub fn counters(&self) -> Vec<(String, f64)> {
         let g = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64;
         let (n, rate) = self.success_rate();
@@ -540,7 +544,11 @@ pub async fn run(
                     stats.guided_steps.fetch_add(st.guided as u64, Ordering::Relaxed);
                     if let Some(o) = st.outcome {
                         stats.episodes.fetch_add(1, Ordering::Relaxed);
-                        stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(st.category, o);
+                        stats.recent.lock().unwrap_or_else(|p| p.into_inner()).record(
+                            st.category,
+                            o,
+                            st.episode_return,
+                        );
                     }
                 }
                 if args.max_steps > 0 && steps >= args.max_steps {

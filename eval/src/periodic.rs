@@ -20,6 +20,9 @@ pub struct PeriodicEval {
     per_group: usize,
     temperature: Option<f32>,
     stop_at: Vec<f64>,
+    /// The run's TensorBoard events for the evaluations (`<out>/tensorboard/`), opened at
+    /// the first one.
+    events: std::sync::Arc<std::sync::Mutex<Option<crate::tensorboard::EventWriter>>>,
 }
 
 /// Where a run stands when it is evaluated.
@@ -57,7 +60,7 @@ impl PeriodicEval {
         if let Some(bad) = stop_at.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
             bail!("--stop-at {bad}: success and SPL are between 0 and 1");
         }
-        Ok(Self { dir, per_group, temperature: (t > 0.0).then_some(t), stop_at })
+        Ok(Self { dir, per_group, temperature: (t > 0.0).then_some(t), stop_at, events: Default::default() })
     }
 
     /// Evaluates actor weights `w` (on every core), prints a line, appends the row to
@@ -114,6 +117,25 @@ impl PeriodicEval {
             q.success,
             q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
         )?;
+        {
+            let mut events = self.events.lock().unwrap_or_else(|p| p.into_inner());
+            if events.is_none() {
+                match crate::tensorboard::EventWriter::create(&out.join("tensorboard")) {
+                    Ok(w) => *events = Some(w),
+                    Err(e) => eprintln!("no TensorBoard events for the evaluations: {e}"),
+                }
+            }
+            if let Some(w) = events.as_mut() {
+                let groups: Vec<(String, f64)> =
+                    q.groups.iter().map(|(g, r)| (format!("eval/success/{g}"), *r)).collect();
+                let mut scalars: Vec<(&str, f64)> = vec![("eval/success", q.success), ("eval/spl", spl)];
+                scalars.extend(groups.iter().map(|(g, r)| (g.as_str(), *r)));
+                if let Err(e) = w.scalars(at.env_steps, &scalars) {
+                    eprintln!("TensorBoard events for the evaluations stopped: {e}");
+                    *events = None;
+                }
+            }
+        }
         let goal_success = self.stop_at.first().copied();
         let goal_spl = self.stop_at.get(1).copied();
         let reached = goal_success.is_some_and(|g| q.success >= g) && goal_spl.is_none_or(|g| spl >= g);

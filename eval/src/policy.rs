@@ -5,7 +5,7 @@
 
 use crate::episodes::episodes;
 use crate::method::Method;
-use crate::run::{EpisodeResult, EpisodeTrace, Specs, Workload, evaluate};
+use crate::run::{Base, EpisodeResult, EpisodeTrace, Specs, Workload, evaluate};
 use anyhow::{Context, Result};
 use escape_config::Config;
 use escape_sim::{ActionSet, Footprint};
@@ -108,7 +108,7 @@ pub fn eval_weights(
         }
     };
     let (version, test, results) =
-        run_weights(config, policy, bytes, None, per_category, None, threads, &traced, &keep)?;
+        run_weights(config, policy, bytes, None, per_category, None, Base::Masked, threads, &traced, &keep)?;
     if let Some(dir) = mcap {
         let mut traces = traces.into_inner().unwrap_or_else(|p| p.into_inner());
         traces.sort_by_key(|t| t.result.episode);
@@ -180,6 +180,46 @@ pub struct SetEval {
     pub episodes: usize,
 }
 
+/// The promotion gate's score of actor weights `bytes` on its episodes ([`crate::gate`]),
+/// with the set's fingerprint.
+pub fn gate_score(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    set: &crate::gate::Episodes,
+    threads: usize,
+) -> Result<(crate::gate::Score, String)> {
+    let (version, test, results) = run_weights(
+        config,
+        policy,
+        bytes,
+        Some(&set.scenes),
+        set.per_group,
+        Some(set.temperature),
+        set.base,
+        threads,
+        &|_| false,
+        &|_, _| {},
+    )?;
+    let collisions =
+        results.iter().filter(|r| r.outcome == Some(escape_sim::reward::Outcome::Collision)).count();
+    let score = crate::gate::Score {
+        version,
+        success: success_rate(results.iter()),
+        spl: crate::report::summarize("policy", &results).spl,
+        collisions,
+        episodes: results.len(),
+    };
+    let name = format!(
+        "{}, sampled at T={}, lidar profile {}, on {}",
+        crate::gate::fingerprint(&test, set.per_group, config.eval.seed),
+        set.temperature,
+        config.lidar.profile.as_str(),
+        set.base
+    );
+    Ok((score, name))
+}
+
 /// Actor weights `bytes` on `per_group` episodes per group of the scenario files under
 /// `dir` (the test set when None), greedy or sampled at `sample`, on `threads` threads —
 /// what `escape train --eval-scenarios` runs periodically, and the same numbers
@@ -193,8 +233,18 @@ pub fn eval_set(
     sample: Option<f32>,
     threads: usize,
 ) -> Result<SetEval> {
-    let (version, test, results) =
-        run_weights(config, policy, bytes, dir, per_group, sample, threads, &|_| false, &|_, _| {})?;
+    let (version, test, results) = run_weights(
+        config,
+        policy,
+        bytes,
+        dir,
+        per_group,
+        sample,
+        Base::Masked,
+        threads,
+        &|_| false,
+        &|_, _| {},
+    )?;
     let groups = crate::episodes::groups(&test)
         .into_iter()
         .map(|g| {
@@ -220,7 +270,7 @@ fn success_rate<'a>(results: impl Iterator<Item = &'a EpisodeResult>) -> f64 {
 
 /// The one runner of an evaluation of actor weights `bytes`: `per_group` episodes per group
 /// of the scenario files under `dir` (the test set when None), greedy or sampled at
-/// `sample`, on `threads` threads (the results do not depend on them), each result with
+/// `sample`, on `base`, on `threads` threads (the results do not depend on them), each result with
 /// its reference path attached for SPL; `traced` and `keep` as in [`evaluate`]. The
 /// weights' version, the scenario set and the results in episode order.
 #[allow(clippy::too_many_arguments)]
@@ -231,6 +281,7 @@ fn run_weights(
     dir: Option<&std::path::Path>,
     per_group: usize,
     sample: Option<f32>,
+    base: Base,
     threads: usize,
     traced: &(dyn Fn(usize) -> bool + Sync),
     keep: &(dyn Fn(&EpisodeResult, Option<EpisodeTrace>) + Sync),
@@ -242,7 +293,7 @@ fn run_weights(
     let p = Arc::new(p);
     let (test, worlds) = crate::episodes::test_set(config, dir, threads)?;
     let eps = episodes(&test, per_group, config.eval.seed, &actions, &footprint);
-    let specs = Specs::new(&config.sim())?;
+    let specs = Specs::new(&config.sim())?.with_base(base);
     let make = || -> Box<dyn Method> { Box::new(PolicyMethod::new("policy".into(), Arc::clone(&p), sample)) };
     let work = Workload { specs: &specs, test: &test, worlds: &worlds, episodes: &eps };
     let mut results = evaluate(&make, &work, threads, traced, keep);

@@ -269,6 +269,7 @@ fn the_in_process_replay_checks_what_it_stores_as_the_server_does() {
         guided: true,
         outcome: None,
         category: None,
+        episode_return: 0.0,
     };
     replay.add(&s, 7).unwrap();
     assert_eq!((replay.len(), replay.guided, replay.truncated), (1, 1, 1));

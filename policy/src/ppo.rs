@@ -57,6 +57,33 @@ pub struct PpoStats {
     pub policy_loss: f32,
     pub value_loss: f32,
     pub entropy: f32,
+    /// The approximate KL divergence of the new policy from the acting one on the last
+    /// minibatch, E[(r - 1) - log r] (Schulman's k3 estimator, CleanRL's `approx_kl`).
+    pub approx_kl: f32,
+    /// The share of the update's ratios outside [1 - clip, 1 + clip], over every minibatch.
+    pub clip_fraction: f32,
+    /// 1 - Var(returns - values) / Var(returns) of the rollout, with the values it was
+    /// collected with (1: the critic explains the returns; 0 or below: no better than their mean).
+    pub explained_variance: f32,
+}
+
+/// 1 - Var(returns - values) / Var(returns) (NaN when the returns do not vary).
+pub fn explained_variance(returns: &[f32], values: &[f32]) -> f32 {
+    let n = returns.len().min(values.len());
+    if n == 0 {
+        return f32::NAN;
+    }
+    let var = |v: &mut dyn Iterator<Item = f32>| {
+        let v: Vec<f64> = v.map(f64::from).collect();
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64
+    };
+    let vr = var(&mut returns[..n].iter().copied());
+    if vr <= 0.0 {
+        return f32::NAN;
+    }
+    let vd = var(&mut returns[..n].iter().zip(&values[..n]).map(|(r, v)| r - v));
+    (1.0 - vd / vr) as f32
 }
 
 /// The PPO learner.
@@ -157,7 +184,9 @@ impl Ppo {
         let adv: Vec<f32> = adv.iter().map(|a| (a - mean) / sd).collect();
         let (b, t, a) = (self.shape.beams, self.shape.target, self.shape.actions);
         let mut order: Vec<usize> = (0..n).collect();
-        let mut stats = PpoStats::default();
+        let mut stats =
+            PpoStats { explained_variance: explained_variance(&ret, &rollout.value), ..PpoStats::default() };
+        let (mut clipped_n, mut ratios_n) = (0f64, 0usize);
         let dev = self.device.clone();
         for _ in 0..self.ppo.epochs {
             order.shuffle(rng);
@@ -196,7 +225,16 @@ impl Ppo {
                         valid,
                     );
                     let lp_a: Tensor<1> = lp.clone().gather(1, actions.reshape([m, 1])).reshape([m]);
-                    let ratio = (lp_a - old).exp();
+                    let log_ratio = lp_a - old;
+                    let ratio = log_ratio.clone().exp();
+                    {
+                        // Diagnostics, outside the graph.
+                        let (lr, r) = (log_ratio.detach(), ratio.clone().detach());
+                        stats.approx_kl = (r.clone().sub_scalar(1.0) - lr).mean().into_scalar::<f32>();
+                        let out = r.sub_scalar(1.0).abs().greater_elem(self.ppo.clip).float().sum();
+                        clipped_n += out.into_scalar::<f32>() as f64;
+                        ratios_n += m;
+                    }
                     let clipped = ratio.clone().clamp(1.0 - self.ppo.clip, 1.0 + self.ppo.clip);
                     let surrogate = (ratio * advantage.clone()).min_pair(clipped * advantage);
                     let h = entropy(p, lp).mean();
@@ -215,6 +253,9 @@ impl Ppo {
                 self.updates += 1;
             }
         }
+        if ratios_n > 0 {
+            stats.clip_fraction = (clipped_n / ratios_n as f64) as f32;
+        }
         stats
     }
 }
@@ -222,6 +263,18 @@ impl Ppo {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn explained_variance_by_hand() {
+        let ret = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(explained_variance(&ret, &ret), 1.0, "values that are the returns explain all");
+        let mean = [2.5; 4];
+        assert!(explained_variance(&ret, &mean).abs() < 1e-6, "their mean explains none");
+        // Residuals 0.5 each way: Var = 0.25 against Var(ret) = 1.25.
+        let v = [0.5, 2.5, 2.5, 4.5];
+        assert!((explained_variance(&ret, &v) - 0.8).abs() < 1e-6);
+        assert!(explained_variance(&[1.0, 1.0], &[0.0, 0.0]).is_nan(), "constant returns");
+    }
 
     #[test]
     fn gae_by_hand() {

@@ -78,9 +78,20 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = DEFAULT_TEMPERATURE)]
     pub temperature: f32,
     /// Wait for the weights file to appear (a learner that has not written its first
-    /// weights yet, as in `docker compose up`) instead of exiting.
+    /// weights yet) instead of exiting.
     #[arg(long)]
     pub wait: bool,
+    /// Serve only what the promotion gate promoted (`escape eval --follow ADDR --promote
+    /// DIR`): the shipped checkpoint until DIR's `promotions.jsonl` names a promoted
+    /// version, then each newly promoted version (`DIR/v<VERSION>.weights`), checked every
+    /// --reload-every seconds. A robot never gets weights nobody evaluated
+    /// (docs/DISTRIBUTED.md, "The promotion gate").
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["checkpoint", "wait"])]
+    pub promoted: Option<PathBuf>,
+    /// With --promoted: serve this promoted version and no other (a rollback: any version
+    /// the record promoted, whatever was promoted after it); never reloads.
+    #[arg(long, value_name = "VERSION", requires = "promoted")]
+    pub pin: Option<u64>,
     #[command(flatten)]
     pub safety: SafetyArgs,
 }
@@ -157,6 +168,28 @@ struct Loaded {
     version: u64,
 }
 
+/// `escape serve --promoted DIR`: what the promotion gate's record says and what of it is
+/// served.
+struct Promotions {
+    gate: escape_eval::gate::Gate,
+    pin: Option<u64>,
+    state: Mutex<PromotedState>,
+}
+
+#[derive(Default)]
+struct PromotedState {
+    /// The record line of the version served from the gate (None: the shipped checkpoint).
+    serving: Option<escape_eval::gate::Record>,
+    /// Promotions the record holds.
+    promotions: u64,
+    /// Record lines that do not read (cut short by a crash).
+    unreadable: u64,
+    /// A promoted version whose weights did not load: not retried until another is promoted.
+    failed: Option<u64>,
+    /// The record could not be read: said once until it reads again.
+    unreadable_file: bool,
+}
+
 /// The serving state: the simulator's sensor and mask model, and the current weights.
 pub struct Server {
     spec: Arc<EnvSpec>,
@@ -183,6 +216,7 @@ pub struct Server {
     /// passed the probe at load, so they fail only on some inputs): health says NOT_SERVING
     /// until weights that load replace them.
     pub failing: std::sync::atomic::AtomicBool,
+    promoted: Option<Promotions>,
 }
 
 /// The sampling temperature `escape serve` uses unless told: the one that evaluated best.
@@ -194,6 +228,13 @@ pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../checkpoints/ppo-swa/ac
 pub const EMBEDDED_CONFIG: &str = include_str!("../../checkpoints/ppo-swa/config.toml");
 /// How the embedded checkpoint is named in logs and status (no such file exists).
 pub const EMBEDDED_NAME: &str = "embedded:checkpoints/ppo-swa/actor.weights";
+
+/// The network of the embedded checkpoint, from its embedded config.toml, checked against
+/// the config in effect (the sensor and the actions it was trained for).
+pub fn embedded_policy(config: &Config) -> Result<PolicyConfig> {
+    let run = Config::load_text(Some((EMBEDDED_NAME, EMBEDDED_CONFIG)), &[])?;
+    escape_config::run_policy(&run, config, EMBEDDED_NAME, "its embedded config.toml")
+}
 
 fn weights_path(p: &Path) -> PathBuf {
     if p.is_dir() { p.join("actor.weights") } else { p.to_path_buf() }
@@ -247,9 +288,7 @@ impl Server {
                 (path, policy, loaded, stamp)
             }
             None => {
-                let run = Config::load_text(Some((EMBEDDED_NAME, EMBEDDED_CONFIG)), &[])?;
-                let policy =
-                    escape_config::run_policy(&run, config, EMBEDDED_NAME, "its embedded config.toml")?;
+                let policy = embedded_policy(config)?;
                 let (p, version) = Policy::from_weights(EMBEDDED_WEIGHTS, policy.clone(), shape)
                     .with_context(|| EMBEDDED_NAME.to_string())?;
                 (PathBuf::from(EMBEDDED_NAME), policy, Loaded { policy: p, version }, None)
@@ -273,7 +312,136 @@ impl Server {
             reloads: AtomicU64::new(0),
             reload_failures: AtomicU64::new(0),
             failing: std::sync::atomic::AtomicBool::new(false),
+            promoted: None,
         }))
+    }
+
+    /// `escape serve --promoted DIR [--pin VERSION]`: the shipped checkpoint (embedded),
+    /// or the version the gate's record promoted last (a restart goes on serving it), or the
+    /// pinned one; later promotions are picked up by [`Server::reload_if_changed`]. A pin to
+    /// a version the record never promoted is an error.
+    pub fn with_promotions(
+        config: &Config,
+        dir: &Path,
+        pin: Option<u64>,
+        mode: ServeMode,
+        temperature: f32,
+        safety: SafetyArgs,
+    ) -> Result<Arc<Self>> {
+        let mut s = Self::with_mode(config, escape_policy::Method::Ours, None, mode, temperature, safety)?;
+        let gate = escape_eval::gate::Gate::open(dir);
+        let server = Arc::get_mut(&mut s).context("a new server is not shared")?;
+        server.path = dir.join(escape_eval::gate::RECORD);
+        if let Some(v) = pin {
+            let records = gate.records()?;
+            let Some(r) =
+                records.iter().find(|r| r.kind == escape_eval::gate::Kind::Promoted && r.score.version == v)
+            else {
+                let promoted: Vec<String> = records
+                    .iter()
+                    .filter(|r| r.kind == escape_eval::gate::Kind::Promoted)
+                    .map(|r| r.score.version.to_string())
+                    .collect();
+                bail!(
+                    "--pin {v}: {} never promoted version {v} (promoted: {})",
+                    server.path.display(),
+                    if promoted.is_empty() { "none".to_string() } else { promoted.join(", ") }
+                );
+            };
+            let loaded = server.load_promoted(&gate, r)?;
+            *server.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
+            let state = PromotedState { serving: Some(r.clone()), ..Default::default() };
+            server.promoted = Some(Promotions { gate, pin, state: Mutex::new(state) });
+            return Ok(s);
+        }
+        server.promoted = Some(Promotions { gate, pin, state: Mutex::new(PromotedState::default()) });
+        s.sync_promotions(true)?;
+        Ok(s)
+    }
+
+    /// The weights of a promoted version, checked to be the version its record names.
+    fn load_promoted(&self, gate: &escape_eval::gate::Gate, r: &escape_eval::gate::Record) -> Result<Loaded> {
+        let path = gate.weights(r.score.version);
+        let (loaded, _) = load_weights(&path, &self.config, &self.shape)?;
+        if loaded.version != r.score.version {
+            bail!(
+                "{}: holds weights version {}, the record promoted {}: not served",
+                path.display(),
+                loaded.version,
+                r.score.version
+            );
+        }
+        Ok(loaded)
+    }
+
+    /// Reads the gate's record and serves its last promoted version if another is served;
+    /// weights that do not load (or are not the version the record names) are refused and
+    /// counted, and what is served stays. `first`: at start, where a record that cannot be
+    /// read at all is an error.
+    fn sync_promotions(&self, first: bool) -> Result<()> {
+        let Some(p) = &self.promoted else { return Ok(()) };
+        if p.pin.is_some() {
+            return Ok(());
+        }
+        let mut state = p.state.lock().unwrap_or_else(|e| e.into_inner());
+        let (records, unreadable) = match p.gate.read() {
+            Ok(r) => {
+                state.unreadable_file = false;
+                r
+            }
+            Err(e) if first => return Err(e),
+            Err(e) => {
+                if !state.unreadable_file {
+                    state.unreadable_file = true;
+                    self.reload_failures.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("not reloading: {e:#}; still serving weights version {}", self.version());
+                }
+                return Ok(());
+            }
+        };
+        if unreadable as u64 > state.unreadable {
+            tracing::warn!(
+                "{}: {unreadable} line(s) do not read (cut short by a crash): never acted on",
+                self.path.display()
+            );
+        }
+        state.unreadable = unreadable as u64;
+        let promoted: Vec<&escape_eval::gate::Record> =
+            records.iter().filter(|r| r.kind == escape_eval::gate::Kind::Promoted).collect();
+        state.promotions = promoted.len() as u64;
+        let Some(last) = promoted.last().copied() else { return Ok(()) };
+        let version = last.score.version;
+        if state.serving.as_ref().is_some_and(|s| s == last) || state.failed == Some(version) {
+            return Ok(());
+        }
+        let old = self.version();
+        match self.load_promoted(&p.gate, last) {
+            Ok(loaded) => {
+                *self.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
+                self.failing.store(false, Ordering::SeqCst);
+                state.serving = Some(last.clone());
+                state.failed = None;
+                if !first {
+                    self.reloads.fetch_add(1, Ordering::Relaxed);
+                }
+                tracing::info!(
+                    "serving promoted version {version} (gate: success {:.3}, SPL {} on {} episodes); was version {old}",
+                    last.score.success,
+                    last.score.spl.map_or("–".into(), |v| format!("{v:.3}")),
+                    last.score.episodes
+                );
+            }
+            Err(e) => {
+                // At start too: the shipped checkpoint (the gate's baseline) is served
+                // rather than none, and the refusal is counted.
+                state.failed = Some(version);
+                self.reload_failures.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(
+                    "not reloading promoted version {version}: {e:#}; still serving version {old}"
+                );
+            }
+        }
+        Ok(())
     }
 
     fn load(&self) -> Result<u64> {
@@ -293,8 +461,13 @@ impl Server {
         Ok(version)
     }
 
-    /// Reloads the weights if the file changed; a bad file is logged and the old weights stay.
+    /// Reloads the weights if the file changed (with --promoted: if the gate promoted
+    /// another version); a bad file is logged and the old weights stay.
     pub fn reload_if_changed(&self) {
+        if self.promoted.is_some() {
+            let _ = self.sync_promotions(false);
+            return;
+        }
         let stamp = std::fs::metadata(&self.path).and_then(|m| m.modified()).ok();
         let mut last = self.stamp.lock().unwrap_or_else(|p| p.into_inner());
         if stamp.is_none() {
@@ -326,6 +499,13 @@ impl Server {
                 tracing::warn!("not reloading: {e:#}; still serving version {old}");
             }
         }
+    }
+
+    /// With --promoted: whether a promoted version is served (not the shipped checkpoint).
+    pub fn version_is_promoted(&self) -> bool {
+        self.promoted
+            .as_ref()
+            .is_some_and(|p| p.state.lock().unwrap_or_else(|e| e.into_inner()).serving.is_some())
     }
 
     pub fn version(&self) -> u64 {
@@ -628,7 +808,7 @@ impl Server {
     }
 
     pub fn counters(&self) -> Vec<(String, f64)> {
-        vec![
+        let mut c: Vec<(String, f64)> = vec![
             ("requests".into(), self.requests.load(Ordering::Relaxed) as f64),
             ("invalid_requests".into(), self.invalid.load(Ordering::Relaxed) as f64),
             ("blind_scans".into(), self.blind.load(Ordering::Relaxed) as f64),
@@ -643,7 +823,21 @@ impl Server {
             ("reload_failures".into(), self.reload_failures.load(Ordering::Relaxed) as f64),
             ("weights_failing".into(), self.failing.load(Ordering::Relaxed) as u8 as f64),
             ("weights_version".into(), self.version() as f64),
-        ]
+        ];
+        if let Some(p) = &self.promoted {
+            let state = p.state.lock().unwrap_or_else(|e| e.into_inner());
+            let s = state.serving.as_ref();
+            c.extend([
+                ("gate_promotions".into(), state.promotions as f64),
+                ("gate_unreadable_lines".into(), state.unreadable as f64),
+                ("promoted_version".into(), s.map_or(0.0, |r| r.score.version as f64)),
+                ("promoted_success".into(), s.map_or(f64::NAN, |r| r.score.success)),
+                ("promoted_spl".into(), s.and_then(|r| r.score.spl).unwrap_or(f64::NAN)),
+                ("promoted_unix_seconds".into(), s.map_or(0.0, |r| r.unix_seconds as f64)),
+                ("pinned_version".into(), p.pin.map_or(0.0, |v| v as f64)),
+            ]);
+        }
+        c
     }
 }
 
@@ -758,14 +952,19 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
             std::thread::sleep(Duration::from_millis(500));
         }
     }
-    let server = Server::with_mode(
-        config,
-        args.method,
-        args.checkpoint.as_deref(),
-        args.mode,
-        args.temperature,
-        args.safety,
-    )?;
+    let server = match &args.promoted {
+        Some(dir) => {
+            Server::with_promotions(config, dir, args.pin, args.mode, args.temperature, args.safety)?
+        }
+        None => Server::with_mode(
+            config,
+            args.method,
+            args.checkpoint.as_deref(),
+            args.mode,
+            args.temperature,
+            args.safety,
+        )?,
+    };
     escape_proto::service::runtime()?.block_on(async {
         let addr = escape_proto::service::parse_listen(&args.listen)
             .map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
@@ -783,12 +982,27 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
         )
         .await
         .map_err(anyhow::Error::msg)?;
-        tracing::info!(
-            "serving {} (weights version {}) on {}",
-            server.path.display(),
-            server.version(),
-            listener.local_addr()?
-        );
+        match (&args.promoted, args.pin) {
+            (Some(dir), Some(v)) => tracing::info!(
+                "serving promoted version {v}, pinned, from {} on {}",
+                dir.display(),
+                listener.local_addr()?
+            ),
+            (Some(_), None) => tracing::info!(
+                "serving weights version {} ({}) on {}; promotions from {}",
+                server.version(),
+                if server.version_is_promoted() { "promoted" } else { "the shipped checkpoint" },
+                listener.local_addr()?,
+                server.path.display()
+            ),
+            (None, _) => tracing::info!(
+                "serving {} (weights version {}) on {}",
+                server.path.display(),
+                server.version(),
+                listener.local_addr()?
+            ),
+        }
+
         serve(server, listener, shutdown, args.reload_every).await?;
         Ok(std::process::ExitCode::SUCCESS)
     })

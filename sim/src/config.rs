@@ -297,6 +297,49 @@ impl NoiseModel {
 }
 
 impl LidarConfig {
+    /// The noise fields of `[lidar]` set away from their defaults (what a profile other
+    /// than `custom` sets itself, so these must be left out with one).
+    pub fn noise_fields_set(&self) -> Vec<&'static str> {
+        let d = LidarConfig::default();
+        [
+            ("noise_sigma", self.noise_sigma != d.noise_sigma),
+            ("sigma_near", self.sigma_near != d.sigma_near),
+            ("near_range", self.near_range != d.near_range),
+            ("sigma_rel", self.sigma_rel != d.sigma_rel),
+            ("dropout", self.dropout != d.dropout),
+            ("invalid", self.invalid != d.invalid),
+            ("scan_time", self.scan_time != d.scan_time),
+            ("mixed_pixels", self.mixed_pixels != d.mixed_pixels),
+        ]
+        .into_iter()
+        .filter_map(|(f, set)| set.then_some(f))
+        .collect()
+    }
+
+    /// This lidar with `profile`'s noise: a named profile sets the noise fields itself (so
+    /// they go back to their defaults); `custom` keeps the fields as they are.
+    pub fn with_profile(&self, profile: LidarProfile) -> LidarConfig {
+        let d = LidarConfig::default();
+        let mut l = self.clone();
+        if profile != LidarProfile::Custom {
+            l.noise_sigma = d.noise_sigma;
+            l.sigma_near = d.sigma_near;
+            l.near_range = d.near_range;
+            l.sigma_rel = d.sigma_rel;
+            l.dropout = d.dropout;
+            l.invalid = d.invalid;
+            l.scan_time = d.scan_time;
+            l.mixed_pixels = d.mixed_pixels;
+        }
+        l.profile = profile;
+        l
+    }
+
+    /// Whether the config names a sensor of its own: a profile, or noise fields set.
+    pub fn names_a_sensor(&self) -> bool {
+        self.profile != LidarProfile::Custom || !self.noise_fields_set().is_empty()
+    }
+
     /// The noise this lidar has: its profile's, or the fields' for `custom`.
     pub fn noise(&self) -> NoiseModel {
         let preset =
@@ -752,28 +795,16 @@ impl SimConfig {
                 format!("({}, {}) must be on the robot, inside its footprint", l.mount[0], l.mount[1]),
             ));
         }
-        if l.profile != LidarProfile::Custom {
-            let d = LidarConfig::default();
-            for (field, set) in [
-                ("noise_sigma", l.noise_sigma != d.noise_sigma),
-                ("sigma_near", l.sigma_near != d.sigma_near),
-                ("near_range", l.near_range != d.near_range),
-                ("sigma_rel", l.sigma_rel != d.sigma_rel),
-                ("dropout", l.dropout != d.dropout),
-                ("invalid", l.invalid != d.invalid),
-                ("scan_time", l.scan_time != d.scan_time),
-                ("mixed_pixels", l.mixed_pixels != d.mixed_pixels),
-            ] {
-                if set {
-                    return Err(err(
-                        &format!("lidar.{field}"),
-                        format!(
-                            "is set by lidar.profile = \"{}\"; leave it out, or use profile = \"custom\" to set every noise field yourself",
-                            l.profile.as_str()
-                        ),
-                    ));
-                }
-            }
+        if l.profile != LidarProfile::Custom
+            && let Some(field) = l.noise_fields_set().first()
+        {
+            return Err(err(
+                &format!("lidar.{field}"),
+                format!(
+                    "is set by lidar.profile = \"{}\"; leave it out, or use profile = \"custom\" to set every noise field yourself",
+                    l.profile.as_str()
+                ),
+            ));
         }
 
         let a = &self.actions;

@@ -135,19 +135,7 @@ impl RandomiseConfig {
     fn variant(&self, base: &SimConfig, profile: LidarProfile, fov: f32, offset: [f32; 3]) -> SimConfig {
         let mut c = base.clone();
         if profile != base.lidar.profile {
-            let d = crate::config::LidarConfig::default();
-            let l = &mut c.lidar;
-            if profile != LidarProfile::Custom {
-                l.noise_sigma = d.noise_sigma;
-                l.sigma_near = d.sigma_near;
-                l.near_range = d.near_range;
-                l.sigma_rel = d.sigma_rel;
-                l.dropout = d.dropout;
-                l.invalid = d.invalid;
-                l.scan_time = d.scan_time;
-                l.mixed_pixels = d.mixed_pixels;
-            }
-            l.profile = profile;
+            c.lidar = c.lidar.with_profile(profile);
         }
         c.lidar.fov_deg = fov;
         for (m, o) in c.lidar.mount.iter_mut().zip(offset) {

@@ -1,6 +1,8 @@
 //! `curve.csv`: one layout for every loop of `escape train` (the services, `--in-process`
 //! and PPO), a cell left empty where a loop has no such figure (PPO has no temperature, SAC
-//! no value loss, only the services a staleness and a replay size).
+//! no value loss, only the services a staleness and a replay size). The same rows go to
+//! TensorBoard event files in `<out>/tensorboard/` (`tensorboard --logdir <out>`), with
+//! env steps and updates per second beside them, stepped by env steps.
 
 use anyhow::{Context, Result};
 use std::io::Write;
@@ -8,7 +10,8 @@ use std::path::Path;
 
 /// The header, and with it the columns.
 pub(super) const HEADER: &str = "seconds,env_steps,updates,episodes,success_recent,entropy,alpha,critic_loss,\
-guided_fraction,staleness,replay_size,policy_loss,value_loss";
+guided_fraction,staleness,replay_size,policy_loss,value_loss,approx_kl,clip_fraction,explained_variance,\
+episode_return";
 
 /// One row: where the run is, and the figures of its last update.
 #[derive(Debug, Clone, Default)]
@@ -26,10 +29,22 @@ pub(super) struct Row {
     pub replay_size: Option<u64>,
     pub policy_loss: Option<f32>,
     pub value_loss: Option<f32>,
+    /// PPO: the approximate KL of the last minibatch, the share of ratios clipped, and the
+    /// share of the returns' variance the values explain.
+    pub approx_kl: Option<f32>,
+    pub clip_fraction: Option<f32>,
+    pub explained_variance: Option<f32>,
+    /// The mean return of the last episodes (the same ones as success_recent).
+    pub episode_return: Option<f64>,
 }
 
-/// `curve.csv` of a run folder, appended to.
-pub(super) struct Curve(std::fs::File);
+/// `curve.csv` of a run folder, appended to, and its TensorBoard events.
+pub(super) struct Curve {
+    csv: std::fs::File,
+    events: Option<escape_eval::tensorboard::EventWriter>,
+    /// (seconds, env steps, updates) of the last row, for the rates.
+    last: Option<(f64, u64, u64)>,
+}
 
 impl Curve {
     /// Opens `<out>/curve.csv`: a new file with the header when `fresh` (a run that starts
@@ -63,7 +78,18 @@ impl Curve {
         if start {
             writeln!(f, "{HEADER}")?;
         }
-        Ok(Self(f))
+        let dir = out.join("tensorboard");
+        let events = match escape_eval::tensorboard::EventWriter::create(&dir) {
+            Ok(w) => Some(w),
+            Err(e) => {
+                eprintln!(
+                    "escape train: no TensorBoard events ({}: {e}); curve.csv is written",
+                    dir.display()
+                );
+                None
+            }
+        };
+        Ok(Self { csv: f, events, last: None })
     }
 
     /// Appends `r` (and flushes: a curve is read while the run goes on).
@@ -72,8 +98,8 @@ impl Curve {
             v.map(f).unwrap_or_default()
         }
         writeln!(
-            self.0,
-            "{:.1},{},{},{},{:.4},{:.4},{},{},{},{},{},{},{}",
+            self.csv,
+            "{:.1},{},{},{},{:.4},{:.4},{},{},{},{},{},{},{},{},{},{},{}",
             r.seconds,
             r.env_steps,
             r.updates,
@@ -87,8 +113,48 @@ impl Curve {
             cell(r.replay_size, |v| v.to_string()),
             cell(r.policy_loss, |v| format!("{v:.5}")),
             cell(r.value_loss, |v| format!("{v:.5}")),
+            cell(r.approx_kl, |v| format!("{v:.5}")),
+            cell(r.clip_fraction, |v| format!("{v:.4}")),
+            cell(r.explained_variance, |v| format!("{v:.4}")),
+            cell(r.episode_return, |v| format!("{v:.3}")),
         )?;
-        self.0.flush()?;
+        self.csv.flush()?;
+        let rates = match self.last.replace((r.seconds, r.env_steps, r.updates)) {
+            Some((s, e, u)) if r.seconds > s => {
+                let dt = r.seconds - s;
+                Some(((r.env_steps.saturating_sub(e)) as f64 / dt, (r.updates.saturating_sub(u)) as f64 / dt))
+            }
+            _ => None,
+        };
+        if let Some(w) = &mut self.events {
+            let o = |v: Option<f32>| v.map_or(f64::NAN, f64::from);
+            let scalars = [
+                ("train/success_recent", r.success_recent),
+                ("train/episode_return", r.episode_return.unwrap_or(f64::NAN)),
+                ("train/episodes", r.episodes as f64),
+                ("train/updates", r.updates as f64),
+                ("train/entropy", r.entropy as f64),
+                ("sac/alpha", o(r.alpha)),
+                ("sac/critic_loss", o(r.critic_loss)),
+                ("sac/guided_fraction", r.guided_fraction.unwrap_or(f64::NAN)),
+                ("ppo/policy_loss", o(r.policy_loss)),
+                ("ppo/value_loss", o(r.value_loss)),
+                ("ppo/approx_kl", o(r.approx_kl)),
+                ("ppo/clip_fraction", o(r.clip_fraction)),
+                ("ppo/explained_variance", o(r.explained_variance)),
+                ("cluster/staleness", r.staleness.unwrap_or(f64::NAN)),
+                ("cluster/replay_size", r.replay_size.map_or(f64::NAN, |v| v as f64)),
+                ("perf/env_steps_per_s", rates.map_or(f64::NAN, |r| r.0)),
+                ("perf/updates_per_s", rates.map_or(f64::NAN, |r| r.1)),
+            ];
+            if let Err(e) = w.scalars(r.env_steps, &scalars) {
+                eprintln!(
+                    "escape train: TensorBoard events stopped ({}: {e}); curve.csv goes on",
+                    w.path().display()
+                );
+                self.events = None;
+            }
+        }
         Ok(())
     }
 }

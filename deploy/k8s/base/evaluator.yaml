@@ -1,6 +1,9 @@
 # The evaluator: follows the learner's weights; a Table I row (follow.csv) and an MCAP log
 # per evaluated version on its volume claim. --keep-mcap 200 keeps the newest 200 logs (5
-# episodes each, at most ~10 MB: ~2 GB), well inside the 10Gi claim.
+# episodes each, at most ~10 MB: ~2 GB), well inside the 10Gi claim. It is also the
+# promotion gate (--promote /data/logs/gate): each version scored on 260 gate episodes as
+# robots get it, promoted only when at least as good as the shipped checkpoint and every
+# earlier promotion (docs/DISTRIBUTED.md, "The promotion gate").
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -33,7 +36,7 @@ spec:
       containers:
         - name: evaluator
           image: escape
-          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200", --listen, "0.0.0.0:50054"]
+          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200", --listen, "0.0.0.0:50054", --promote, /data/logs/gate, --gate-per-group, "20"]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

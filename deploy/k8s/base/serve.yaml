@@ -1,6 +1,8 @@
 # The policy server for robots, behind a ClusterIP Service. It serves the shipped weights
-# embedded in the binary; add `--checkpoint PATH` on a volume holding a learner's
-# actor.weights (a ReadWriteMany claim, or a copy) to serve and hot-reload a run of your own.
+# embedded in the binary and never a learner's: to serve what the evaluator's promotion
+# gate promoted, put the gate folder on a ReadWriteMany claim mounted by both and add
+# `--promoted /data/logs/gate` here (docs/DISTRIBUTED.md, "The promotion gate"). Never
+# `--checkpoint` on the learner's actor.weights: that serves weights nobody evaluated.
 apiVersion: v1
 kind: Service
 metadata:

@@ -862,3 +862,6 @@ pub const TRAIN_SALT: u64 = 0x6661_6d2d_7472_6169;
 pub const SUITE_SALT: u64 = 0x6661_6d2d_6f6f_6421;
 /// The salt of the validation set (`escape scenarios validation`).
 pub const VALIDATION_SALT: u64 = 0x6661_6d2d_7661_6c69;
+/// The salt of the promotion gate's set (`escape scenarios gate`, `escape eval --promote`):
+/// the training families drawn from seeds no training pool, suite or recipe ever saw.
+pub const GATE_SALT: u64 = 0x6661_6d2d_6761_7465;

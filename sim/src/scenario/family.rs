@@ -68,6 +68,24 @@ impl Family {
     /// The narrow-passage families of issue #42 (`escape scenarios narrow`): trained on,
     /// reported on their own.
     pub const NARROW: [Family; 1] = [Family::Slot];
+    /// The promotion gate's families (`escape scenarios gate`): the suite's and the narrow
+    /// ones, drawn from seeds of their own (`GATE_SALT`), so that no recipe was tuned on
+    /// its scenes.
+    pub const GATE: [Family; 13] = [
+        Family::Room,
+        Family::Clutter,
+        Family::Pocket,
+        Family::DeadEnd,
+        Family::Ring,
+        Family::Mix,
+        Family::Partition,
+        Family::Dining,
+        Family::Chairs,
+        Family::Doorway,
+        Family::Bed,
+        Family::Dense,
+        Family::Slot,
+    ];
     /// The validation family (`escape scenarios validation`): never trained on, never used
     /// to choose a checkpoint or a recipe.
     pub const VALIDATION: [Family; 1] = [Family::Maze];
