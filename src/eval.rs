@@ -400,11 +400,9 @@ impl FollowStats {
         ]
     }
 
-    fn reference(&self, records: &[escape_eval::gate::Record]) {
-        if let Some(r) = escape_eval::gate::reference(records) {
-            self.reference_success.store(r.success.to_bits(), Ordering::Relaxed);
-            self.reference_spl.store(r.spl.unwrap_or(f64::NAN).to_bits(), Ordering::Relaxed);
-        }
+    fn reference(&self, r: &escape_eval::gate::Score) {
+        self.reference_success.store(r.success.to_bits(), Ordering::Relaxed);
+        self.reference_spl.store(r.spl.unwrap_or(f64::NAN).to_bits(), Ordering::Relaxed);
     }
 }
 
@@ -497,7 +495,9 @@ impl Promoter {
             p.gate.baseline(score, &set)?;
         }
         let records = p.gate.records()?;
-        stats.reference(&records);
+        if let Some(r) = escape_eval::gate::reference(&records) {
+            stats.reference(&r);
+        }
         let promoted: Vec<_> =
             records.iter().filter(|r| r.kind == escape_eval::gate::Kind::Promoted).collect();
         stats.promoted.store(promoted.len() as u64, Ordering::Relaxed);
@@ -529,7 +529,8 @@ impl Promoter {
         stats: &FollowStats,
     ) -> Result<escape_eval::gate::Record> {
         let (score, set) = self.score(policy, bytes, threads)?;
-        let r = self.gate.judge(&self.rule, bytes, score, &set)?;
+        let escape_eval::gate::Judged { record: r, reference } =
+            self.gate.judge(&self.rule, bytes, score, &set)?;
         let s = &r.score;
         let figures = format!(
             "success {:.3}, SPL {}, {} collision(s) in {} episodes",
@@ -553,7 +554,7 @@ impl Promoter {
                 tracing::info!("gate: version {} refused ({figures}): {why}", s.version);
             }
         }
-        stats.reference(&self.gate.records()?);
+        stats.reference(&reference);
         Ok(r)
     }
 }

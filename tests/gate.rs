@@ -5,13 +5,12 @@
 //! naming weights that are not what it promoted is refused, and `--pin` holds a version.
 
 mod common;
-use common::free_port;
+use common::{free_port, policy_client, spawn_serve};
 
 use escape_policy::{ObservationShape, PolicyConfig};
 use escape_proto::v1::PolicyInfoRequest;
-use escape_proto::v1::policy_client::PolicyClient;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 const SHIPPED_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ppo-swa/config.toml");
@@ -86,41 +85,9 @@ fn judge(gate: &Path, scenes: &Path, weights: &Path) -> (i32, String) {
     (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
-struct Serve(Child);
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn serve(extra: &[&str]) -> (Serve, u16) {
-    let port = free_port();
-    let child = Command::new(env!("CARGO_BIN_EXE_escape"))
-        .args(["serve", "--listen", &port.to_string(), "--reload-every", "0.2"])
-        .args(extra)
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    (Serve(child), port)
-}
-
 /// The weights version `escape serve` on `port` answers with (waits for it to come up).
 async fn served(port: u16) -> u64 {
-    let t = Instant::now();
-    loop {
-        if let Ok(ch) = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))
-            .unwrap()
-            .connect()
-            .await
-        {
-            let mut c = PolicyClient::new(escape_proto::service::authed(ch));
-            return c.info(PolicyInfoRequest {}).await.unwrap().into_inner().weights_version;
-        }
-        assert!(t.elapsed() < Duration::from_secs(30), "escape serve did not come up");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    policy_client(port).await.info(PolicyInfoRequest {}).await.unwrap().into_inner().weights_version
 }
 
 /// Waits up to 10 s for `port` to serve `version`.
@@ -147,7 +114,7 @@ async fn an_untrained_or_mislabelled_version_is_never_served_a_promoted_one_is()
 
     // Before any promotion (the folder does not exist yet): the shipped checkpoint.
     let gate_arg = gate.to_str().unwrap();
-    let (_serve, port) = serve(&["--promoted", gate_arg]);
+    let (_serve, port) = spawn_serve(&["--promoted", gate_arg]);
     assert_eq!(served(port).await, shipped_version);
 
     // An untrained version: refused, its weights not kept, serve unmoved.
@@ -192,12 +159,12 @@ async fn an_untrained_or_mislabelled_version_is_never_served_a_promoted_one_is()
 
     // A restart with that line last: its weights do not load as version 90, so the fresh
     // server serves the shipped checkpoint (the gate's baseline) rather than them.
-    let (restarted, port) = serve(&["--promoted", gate_arg]);
+    let (restarted, port) = spawn_serve(&["--promoted", gate_arg]);
     assert_eq!(served(port).await, shipped_version);
     drop(restarted);
 
     // --pin: a rollback to a promoted version; a version never promoted is refused by name.
-    let (_pinned, port) = serve(&["--promoted", gate_arg, "--pin", "60"]);
+    let (_pinned, port) = spawn_serve(&["--promoted", gate_arg, "--pin", "60"]);
     assert_eq!(served(port).await, 60);
     let out = escape(&["serve", "--promoted", gate_arg, "--pin", "50", "--listen", &free_port().to_string()]);
     assert!(!out.status.success());

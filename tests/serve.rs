@@ -3,7 +3,7 @@
 //! stream, a hot reload under an open stream, health and reflection.
 
 mod common;
-use common::free_port;
+use common::{Killed, policy_client, spawn_serve};
 
 #[path = "../examples/serve_client.rs"]
 #[allow(dead_code)]
@@ -14,7 +14,7 @@ use escape_proto::v1::{ActMode, ActRequest, LaserScan, PolicyInfoRequest, Pose2D
 use escape_sim::scenario::sets::{SetName, generate_set};
 use escape_sim::scenario::{Category, Scenario};
 use escape_sim::{EnvSpec, Outcome, SimConfig};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/ours-80k/actor.weights");
@@ -27,37 +27,9 @@ fn shipped_policy() -> escape_policy::PolicyConfig {
     table["policy"].clone().try_into().unwrap()
 }
 
-struct Serve(Child);
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-async fn start(weights: &std::path::Path) -> (Serve, PolicyClient<escape_proto::service::AuthChannel>, u16) {
-    let port = free_port();
-    let child = Serve(
-        Command::new(env!("CARGO_BIN_EXE_escape"))
-            .args(["serve", "--checkpoint", weights.to_str().unwrap(), "--listen", &port.to_string()])
-            .args(["--reload-every", "0.2"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap(),
-    );
-    let t = Instant::now();
-    loop {
-        if let Ok(ch) = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))
-            .unwrap()
-            .connect()
-            .await
-        {
-            return (child, PolicyClient::new(escape_proto::service::authed(ch)), port);
-        }
-        assert!(t.elapsed() < Duration::from_secs(30), "escape serve did not come up");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+async fn start(weights: &std::path::Path) -> (Killed, PolicyClient<escape_proto::service::AuthChannel>, u16) {
+    let (child, port) = spawn_serve(&["--checkpoint", weights.to_str().unwrap()]);
+    (child, policy_client(port).await, port)
 }
 
 fn test_scenarios(category: Category, n: usize) -> Vec<Scenario> {

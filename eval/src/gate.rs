@@ -244,9 +244,8 @@ impl Gate {
             .with_context(|| format!("opening {}", path.display()))?;
         // A line cut short by a crash before this one is ended first, so that it stays one
         // unreadable line (counted by `read`) and this one reads.
-        let len = f.metadata().map(|m| m.len()).unwrap_or(0);
         let mut line = String::new();
-        if len > 0 && !std::fs::read(&path).map(|b| b.ends_with(b"\n")).unwrap_or(true) {
+        if !ends_with_newline(&path) {
             line.push('\n');
         }
         line.push_str(&serde_json::to_string(record)?);
@@ -266,8 +265,8 @@ impl Gate {
     /// Judges `score` of the weights `bytes` against the record by `rule`: a promoted
     /// version's weights are written (atomically, synced) before the record line that
     /// promotes them. Errors when the folder has no baseline or was scored on another set.
-    pub fn judge(&self, rule: &Rule, bytes: &[u8], score: Score, set: &str) -> Result<Record> {
-        let records = self.records()?;
+    pub fn judge(&self, rule: &Rule, bytes: &[u8], score: Score, set: &str) -> Result<Judged> {
+        let mut records = self.records()?;
         let Some(first) = records.iter().find(|r| r.kind == Kind::Baseline) else {
             bail!("{}: no baseline record (the shipped checkpoint's scores) to judge by", self.dir.display());
         };
@@ -289,10 +288,20 @@ impl Gate {
             }
             Verdict::Refuse(why) => (Kind::Refused, Some(why)),
         };
-        let r = Record { kind, score, unix_seconds: now(), set: set.into(), reason };
-        self.append(&r)?;
-        Ok(r)
+        let record = Record { kind, score, unix_seconds: now(), set: set.into(), reason };
+        self.append(&record)?;
+        records.push(record.clone());
+        let reference = self::reference(&records).unwrap_or(reference);
+        Ok(Judged { record, reference })
     }
+}
+
+/// What [`Gate::judge`] decided: the record's new line, and the reference it sets for the
+/// next version (the running best, this version included when it was promoted).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Judged {
+    pub record: Record,
+    pub reference: Score,
 }
 
 /// Names a gate set by what decides its figures: the scenes (names, in order), the
@@ -307,6 +316,18 @@ pub fn fingerprint(scenes: &[escape_sim::scenario::Scenario], per_group: usize, 
         }
     }
     format!("{} scenes, {per_group} episodes per group, eval seed {seed}, #{h:016x}", scenes.len())
+}
+
+/// Whether the file at `path` is empty, missing or ends with a line break: its last byte
+/// only, read with a seek (the record grows by a line per version judged).
+fn ends_with_newline(path: &Path) -> bool {
+    use std::io::{Read, Seek, SeekFrom};
+    let Ok(mut f) = std::fs::File::open(path) else { return true };
+    if f.seek(SeekFrom::End(-1)).is_err() {
+        return true;
+    }
+    let mut last = [0u8; 1];
+    f.read_exact(&mut last).map(|_| last[0] == b'\n').unwrap_or(true)
 }
 
 #[cfg(test)]
@@ -369,11 +390,17 @@ mod tests {
         assert!(gate.judge(&rule, b"w", score(2, 1.0, 1.0, 0), "s").is_err(), "no baseline yet");
         gate.baseline(score(100, 0.90, 0.80, 0), "s").unwrap();
         assert!(gate.judge(&rule, b"w", score(2, 1.0, 1.0, 0), "other").is_err(), "another set");
-        let r = gate.judge(&rule, b"worse", score(2, 0.5, 0.5, 0), "s").unwrap();
+        let r = gate.judge(&rule, b"worse", score(2, 0.5, 0.5, 0), "s").unwrap().record;
         assert_eq!(r.kind, Kind::Refused);
         assert!(!gate.weights(2).exists(), "a refused version's weights are not kept");
         assert_eq!(gate.current().unwrap(), None);
-        let r = gate.judge(&rule, b"better", score(3, 0.95, 0.85, 0), "s").unwrap();
+        let j = gate.judge(&rule, b"better", score(3, 0.95, 0.85, 0), "s").unwrap();
+        assert_eq!(
+            (j.reference.version, j.reference.success),
+            (3, 0.95),
+            "the promoted version is the reference"
+        );
+        let r = j.record;
         assert_eq!(r.kind, Kind::Promoted);
         assert_eq!(std::fs::read(gate.weights(3)).unwrap(), b"better");
         assert_eq!(gate.current().unwrap().map(|r| r.score.version), Some(3));

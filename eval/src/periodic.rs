@@ -22,7 +22,16 @@ pub struct PeriodicEval {
     stop_at: Vec<f64>,
     /// The run's TensorBoard events for the evaluations (`<out>/tensorboard/`), opened at
     /// the first one.
-    events: std::sync::Arc<std::sync::Mutex<Option<crate::tensorboard::EventWriter>>>,
+    events: std::sync::Arc<std::sync::Mutex<Events>>,
+}
+
+/// The evaluations' TensorBoard file: not yet opened, written, or given up on (said once).
+#[derive(Default)]
+enum Events {
+    #[default]
+    Unopened,
+    Open(crate::tensorboard::EventWriter),
+    Off,
 }
 
 /// Where a run stands when it is evaluated.
@@ -119,20 +128,23 @@ impl PeriodicEval {
         )?;
         {
             let mut events = self.events.lock().unwrap_or_else(|p| p.into_inner());
-            if events.is_none() {
-                match crate::tensorboard::EventWriter::create(&out.join("tensorboard")) {
-                    Ok(w) => *events = Some(w),
-                    Err(e) => eprintln!("no TensorBoard events for the evaluations: {e}"),
-                }
+            if matches!(*events, Events::Unopened) {
+                *events = match crate::tensorboard::EventWriter::create(&out.join("tensorboard")) {
+                    Ok(w) => Events::Open(w),
+                    Err(e) => {
+                        eprintln!("no TensorBoard events for the evaluations: {e}");
+                        Events::Off
+                    }
+                };
             }
-            if let Some(w) = events.as_mut() {
+            if let Events::Open(w) = &mut *events {
                 let groups: Vec<(String, f64)> =
                     q.groups.iter().map(|(g, r)| (format!("eval/success/{g}"), *r)).collect();
                 let mut scalars: Vec<(&str, f64)> = vec![("eval/success", q.success), ("eval/spl", spl)];
                 scalars.extend(groups.iter().map(|(g, r)| (g.as_str(), *r)));
                 if let Err(e) = w.scalars(at.env_steps, &scalars) {
                     eprintln!("TensorBoard events for the evaluations stopped: {e}");
-                    *events = None;
+                    *events = Events::Off;
                 }
             }
         }

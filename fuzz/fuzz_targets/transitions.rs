@@ -2,7 +2,8 @@
 //! sample batch as the learner decodes it. Any bytes give a result or an error, never a panic.
 #![no_main]
 use escape_proto::v1::{InsertRequest, SampleBatch};
-use escape_replay::server::{FieldBounds, validate};
+use escape_replay::FieldBounds;
+use escape_replay::codec::validate;
 use escape_replay::table::Layout;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;

@@ -3,17 +3,17 @@
 //! ([`validate`], what the server runs on every Insert), and a record's bytes in
 //! checkpoints and the write-ahead log ([`encode_record`], [`decode_record`]). The record
 //! bytes are built without the `grpc` feature (the table's checkpoints use them); the
-//! checks of a wire transition need it.
+//! checks of a wire transition need the `wire` feature (which `grpc` turns on).
 
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 use crate::options::FieldBounds;
 use crate::table::{Layout, Record, TARGET_LEN};
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 use escape_proto::v1::{Observation, Rejected, Transition};
 
 /// Checks transition `index` of an insert against the table's layout and the run's bounds;
 /// what the table stores of it, or the first field that is wrong.
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 pub fn validate(
     t: &Transition,
     index: usize,
@@ -116,7 +116,7 @@ pub fn validate(
     })
 }
 
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 pub fn describe(l: Layout) -> String {
     format!("{} lidar beams, {TARGET_LEN} target values and {} actions", l.beams, l.actions)
 }
@@ -124,7 +124,7 @@ pub fn describe(l: Layout) -> String {
 /// The layout of a batch whose every transition is shaped for another table than `layout`
 /// (another lidar, action set or target encoding): a misconfigured actor, refused as a whole.
 /// A batch of mixed shapes is not a layout: its odd transitions are rejected one by one.
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 pub fn foreign_layout(ts: &[Transition], layout: Layout) -> Option<String> {
     let shape =
         |t: &Transition| t.observation.as_ref().map(|o| (o.lidar_q16.len(), o.target.len(), o.mask_q8.len()));

@@ -27,7 +27,7 @@ pub mod server;
 pub mod table;
 #[cfg(feature = "grpc")]
 pub mod wal;
-#[cfg(feature = "grpc")]
+#[cfg(feature = "wire")]
 pub mod wire;
 
 #[cfg(feature = "grpc")]

@@ -188,6 +188,9 @@ struct PromotedState {
     failed: Option<u64>,
     /// The record could not be read: said once until it reads again.
     unreadable_file: bool,
+    /// The record's modification time and length when last read: an unchanged record is
+    /// not read again (serve polls every 2 s).
+    seen: Option<(SystemTime, u64)>,
 }
 
 /// The serving state: the simulator's sensor and mask model, and the current weights.
@@ -266,6 +269,18 @@ impl Server {
         temperature: f32,
         safety: SafetyArgs,
     ) -> Result<Arc<Self>> {
+        Self::build(config, method, checkpoint, mode, temperature, safety).map(Arc::new)
+    }
+
+    /// [`Server::with_mode`], not yet shared.
+    fn build(
+        config: &Config,
+        method: escape_policy::Method,
+        checkpoint: Option<&Path>,
+        mode: ServeMode,
+        temperature: f32,
+        safety: SafetyArgs,
+    ) -> Result<Self> {
         if !(temperature.is_finite() && temperature > 0.0) {
             bail!("--temperature {temperature}: must be finite and above 0");
         }
@@ -294,7 +309,7 @@ impl Server {
                 (PathBuf::from(EMBEDDED_NAME), policy, Loaded { policy: p, version }, None)
             }
         };
-        Ok(Arc::new(Self {
+        Ok(Self {
             spec,
             config: policy,
             shape,
@@ -313,7 +328,7 @@ impl Server {
             reload_failures: AtomicU64::new(0),
             failing: std::sync::atomic::AtomicBool::new(false),
             promoted: None,
-        }))
+        })
     }
 
     /// `escape serve --promoted DIR [--pin VERSION]`: the shipped checkpoint (embedded),
@@ -328,9 +343,8 @@ impl Server {
         temperature: f32,
         safety: SafetyArgs,
     ) -> Result<Arc<Self>> {
-        let mut s = Self::with_mode(config, escape_policy::Method::Ours, None, mode, temperature, safety)?;
+        let mut server = Self::build(config, escape_policy::Method::Ours, None, mode, temperature, safety)?;
         let gate = escape_eval::gate::Gate::open(dir);
-        let server = Arc::get_mut(&mut s).context("a new server is not shared")?;
         server.path = dir.join(escape_eval::gate::RECORD);
         if let Some(v) = pin {
             let records = gate.records()?;
@@ -352,11 +366,11 @@ impl Server {
             *server.loaded.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(loaded);
             let state = PromotedState { serving: Some(r.clone()), ..Default::default() };
             server.promoted = Some(Promotions { gate, pin, state: Mutex::new(state) });
-            return Ok(s);
+            return Ok(Arc::new(server));
         }
         server.promoted = Some(Promotions { gate, pin, state: Mutex::new(PromotedState::default()) });
-        s.sync_promotions(true)?;
-        Ok(s)
+        server.sync_promotions(true)?;
+        Ok(Arc::new(server))
     }
 
     /// The weights of a promoted version, checked to be the version its record names.
@@ -384,9 +398,14 @@ impl Server {
             return Ok(());
         }
         let mut state = p.state.lock().unwrap_or_else(|e| e.into_inner());
+        let stamp = std::fs::metadata(&self.path).ok().and_then(|m| Some((m.modified().ok()?, m.len())));
+        if stamp.is_some() && stamp == state.seen {
+            return Ok(());
+        }
         let (records, unreadable) = match p.gate.read() {
             Ok(r) => {
                 state.unreadable_file = false;
+                state.seen = stamp;
                 r
             }
             Err(e) if first => return Err(e),

@@ -71,21 +71,19 @@ impl Family {
     /// The promotion gate's families (`escape scenarios gate`): the suite's and the narrow
     /// ones, drawn from seeds of their own (`GATE_SALT`), so that no recipe was tuned on
     /// its scenes.
-    pub const GATE: [Family; 13] = [
-        Family::Room,
-        Family::Clutter,
-        Family::Pocket,
-        Family::DeadEnd,
-        Family::Ring,
-        Family::Mix,
-        Family::Partition,
-        Family::Dining,
-        Family::Chairs,
-        Family::Doorway,
-        Family::Bed,
-        Family::Dense,
-        Family::Slot,
-    ];
+    pub const GATE: [Family; Family::SUITE.len() + Family::NARROW.len()] = {
+        let mut all = [Family::Room; Family::SUITE.len() + Family::NARROW.len()];
+        let mut i = 0;
+        while i < all.len() {
+            all[i] = if i < Family::SUITE.len() {
+                Family::SUITE[i]
+            } else {
+                Family::NARROW[i - Family::SUITE.len()]
+            };
+            i += 1;
+        }
+        all
+    };
     /// The validation family (`escape scenarios validation`): never trained on, never used
     /// to choose a checkpoint or a recipe.
     pub const VALIDATION: [Family; 1] = [Family::Maze];
