@@ -264,6 +264,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         );
         bar.set_prefix(name.clone());
         let t = Instant::now();
+        #[expect(clippy::expect_used, reason = "every name was parsed once above")]
         let make = || -> Box<dyn Method> {
             match policies.get(name) {
                 Some((p, sampled)) => Box::new(PolicyMethod::new(name.clone(), Arc::clone(p), *sampled)),

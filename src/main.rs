@@ -283,6 +283,19 @@ fn stop_on_panic() {
     }));
 }
 
+/// The default disposition of SIGPIPE (the process ends quietly on a closed pipe).
+#[cfg(unix)]
+#[expect(unsafe_code, reason = "libc's signal(); called before any thread starts")]
+fn default_sigpipe() {
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn default_sigpipe() {}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // `escape config show | head` should end quietly, as other command-line tools do, rather
@@ -291,11 +304,7 @@ fn main() -> ExitCode {
     // silently (a learner died that way when a watcher was killed mid-stream), so every
     // command that serves or talks gRPC keeps Rust's default (SIGPIPE ignored, EPIPE errors).
     if matches!(cli.command, Command::Config(_) | Command::Scenarios(_)) {
-        #[cfg(unix)]
-        // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-        unsafe {
-            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-        }
+        default_sigpipe();
     }
     stop_on_panic();
     match run(cli) {

@@ -1,5 +1,6 @@
 //! ARCHITECTURE.md's dependency invariants, read from `cargo tree`: a crate that gains a
 //! dependency its invariant forbids fails here, not in a reviewer's reading.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use std::process::Command;
 
@@ -45,6 +46,11 @@ fn crates_link_only_what_their_invariants_allow() {
             "the wire knows nothing of burn or of the simulator",
         ),
         ("escape-replay", &["burn"][..], "the replay stores bytes and floats, never a network"),
+        (
+            "escape",
+            &["tempfile", "proptest"][..],
+            "test-only crates are dev-dependencies: the binary and its images never link them",
+        ),
     ] {
         let linked = tree(krate);
         assert!(linked.iter().any(|n| n == krate), "cargo tree -p {krate} lists {krate}: {linked:?}");
@@ -54,55 +60,11 @@ fn crates_link_only_what_their_invariants_allow() {
 }
 
 /// The library sources of every crate of the workspace (each crate's `src/`, without the
-/// generated protobuf code), with each file's text up to its `#[cfg(test)]` module.
-/// `text` without its `#[cfg(test)] mod … { … }` blocks, wherever they stand: library code
-/// after a mid-file test module is read too (braces counted; string literals with
-/// unbalanced braces in test modules would fool it, and the test below checks it on itself).
-fn without_test_modules(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut rest = text;
-    while let Some(at) = rest.find("#[cfg(test)]") {
-        out.push_str(&rest[..at]);
-        let after = &rest[at..];
-        let Some(open) = after.find('{') else { return out };
-        if !after[..open].contains("mod ") {
-            // Another item under the attribute (a use, a fn): left in, the attribute dropped.
-            rest = &after["#[cfg(test)]".len()..];
-            continue;
-        }
-        let mut depth = 0usize;
-        let mut end = after.len();
-        for (i, c) in after[open..].char_indices() {
-            match c {
-                '{' => depth += 1,
-                '}' => {
-                    depth -= 1;
-                    if depth == 0 {
-                        end = open + i + 1;
-                        break;
-                    }
-                }
-                _ => {}
-            }
-        }
-        rest = &after[end..];
-    }
-    out.push_str(rest);
-    out
-}
-
-#[test]
-fn the_ratchet_reads_library_code_after_a_test_module() {
-    let text = "fn a() { x.expect(\"1\"); }\n#[cfg(test)]\nmod tests {\n fn t() { y.expect(\"t\"); { } }\n}\nfn b() { z.expect(\"2\"); }\n";
-    let lib = without_test_modules(text);
-    assert_eq!(lib.matches(".expect(").count(), 2, "{lib}");
-    assert!(lib.contains("fn b()") && !lib.contains("fn t()"));
-}
-
+/// generated protobuf code).
 fn library_sources() -> Vec<(std::path::PathBuf, String)> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut dirs = vec![root.join("src")];
-    for c in ["sim", "policy", "replay", "config", "eval", "proto", "actor", "learner", "serve", "ros2"] {
+    for c in MEMBERS {
         dirs.push(root.join(c).join("src"));
     }
     let mut out = Vec::new();
@@ -115,29 +77,65 @@ fn library_sources() -> Vec<(std::path::PathBuf, String)> {
                 }
             } else if p.extension().is_some_and(|x| x == "rs") {
                 let text = std::fs::read_to_string(&p).unwrap();
-                out.push((p, without_test_modules(&text)));
+                out.push((p, text));
             }
         }
     }
     out
 }
 
-/// Library code states its invariants as errors or handled cases; `.expect(` is kept only
-/// where an invariant truly holds (each says why), at most 15 in all (issue #28).
+const MEMBERS: [&str; 10] =
+    ["sim", "policy", "replay", "config", "eval", "proto", "actor", "learner", "serve", "ros2"];
+
+/// The lints are configuration (`[workspace.lints]`: `unsafe_code` denied, clippy's
+/// `expect_used`), and every crate takes them: a crate that drops `[lints] workspace = true`
+/// would leave the compiler's checks, which this test cannot replace, blind to it.
+#[test]
+fn every_crate_takes_the_workspace_lints() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let top = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    for needle in
+        ["[workspace.lints.rust]\nunsafe_code = \"deny\"", "[workspace.lints.clippy]\nexpect_used = \"warn\""]
+    {
+        assert!(top.contains(needle), "Cargo.toml has lost {needle:?}");
+    }
+    for c in std::iter::once(".").chain(MEMBERS) {
+        let manifest = std::fs::read_to_string(root.join(c).join("Cargo.toml")).unwrap();
+        assert!(
+            manifest.contains("[lints]\nworkspace = true"),
+            "{c}/Cargo.toml does not take the workspace lints"
+        );
+    }
+}
+
+/// Library code states its invariants as errors or handled cases: clippy refuses `.expect(`
+/// (`-D warnings` in CI) but where an invariant truly holds, each site an
+/// `#[expect(clippy::expect_used, reason = "...")]` that says which, at most 15 in all; and
+/// `unsafe` is in the two places that need it only (gemm's kernels, SIGPIPE's disposition).
 #[test]
 fn library_code_expects_only_where_an_invariant_holds() {
-    let mut found = Vec::new();
-    for (path, lib) in library_sources() {
-        for (n, line) in lib.lines().enumerate() {
-            if line.contains(".expect(") && !line.trim_start().starts_with("//") {
-                found.push(format!("{}:{}: {}", path.display(), n + 1, line.trim()));
+    let (mut expects, mut unsafes) = (Vec::new(), Vec::new());
+    for (path, text) in library_sources() {
+        let rel = path.strip_prefix(env!("CARGO_MANIFEST_DIR")).unwrap().display().to_string();
+        // Without whitespace: rustfmt may break an attribute over lines.
+        let compact: String = text.split_whitespace().collect();
+        for kept in ["#[expect(clippy::expect_used", "#[allow(clippy::expect_used"] {
+            for (at, _) in compact.match_indices(kept) {
+                let rest = &compact[at + kept.len()..];
+                assert!(rest.starts_with(",reason=\""), "{rel}: a kept .expect( says why (reason = ...)");
+                expects.push(format!("{rel}: {}", &rest[..rest.find(')').unwrap_or(rest.len())]));
             }
+        }
+        if compact.contains("expect(unsafe_code") || compact.contains("allow(unsafe_code") {
+            unsafes.push(rel.clone());
         }
     }
     assert!(
-        found.len() <= 15,
-        "{} `.expect(` in library code (at most 15):\n{}",
-        found.len(),
-        found.join("\n")
+        expects.len() <= 15,
+        "{} kept `.expect(` sites (at most 15):\n{}",
+        expects.len(),
+        expects.join("\n")
     );
+    unsafes.sort();
+    assert_eq!(unsafes, ["policy/src/fused.rs", "src/main.rs"], "unsafe code outside its two places");
 }

@@ -209,6 +209,7 @@ impl Config {
 
     /// As [`Config::load`], the file given as (name, text): a run config embedded in the
     /// binary reads the same way as one on disk.
+    #[expect(clippy::expect_used, reason = "the embedded default config is tested to parse")]
     pub fn load_text(file: Option<(&str, &str)>, overrides: &[String]) -> Result<Self> {
         let mut table: toml::Table = DEFAULT_TOML.parse().expect("the embedded default config parses");
         if let Some((name, text)) = file {
@@ -350,6 +351,7 @@ impl Config {
     }
 
     /// The configuration as TOML.
+    #[expect(clippy::expect_used, reason = "every config field serialises to TOML")]
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("the config serialises")
     }

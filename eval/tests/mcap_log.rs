@@ -3,6 +3,7 @@
 //! skipped with a message saying how to enable it (`pip install -r eval/tests/requirements.txt`),
 //! so that the README's test command passes with only the Rust toolchain; under CI
 //! (`CI` set, as .ci/run runs) it is required and fails without them.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use escape_eval::episodes::episodes;
 use escape_eval::method::{Baseline, Method};

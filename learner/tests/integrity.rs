@@ -2,6 +2,7 @@
 //! numbers so absurd (rewards of 3e38) that the update is not finite. Neither is applied:
 //! the parameters stay the last good ones, nothing non-finite is published or written,
 //! versions keep rising, and a long run of them stops the learner with a clear error.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use escape_learner::{SacLearner, VersionMark};
 use escape_policy::weights::decode_actor;

@@ -71,6 +71,7 @@ impl<'a> View<'a> {
 }
 
 /// `out` (rows of stride `ld`) = a b, or += a b when `acc`.
+#[expect(unsafe_code, reason = "gemm's raw-pointer API; the views are bounds-checked above")]
 fn matmul(a: View, b: View, out: &mut [f32], ld: usize, acc: bool) {
     assert_eq!(a.cols, b.rows, "matmul: inner dimensions differ");
     let (m, k, n) = (a.rows, a.cols, b.cols);

@@ -125,6 +125,7 @@ impl Policy {
     /// `temperature`: p_i^(1/T), renormalised (T = 1 is the policy itself; T -> 0 tends to
     /// greedy). `Decision::probs` is always the policy's own distribution. A temperature
     /// that is not finite and positive samples at 1.
+    #[expect(clippy::expect_used, reason = "the policy's outputs are f32 tensors")]
     pub fn act_batch_tempered<R: Rng + ?Sized>(
         &self,
         lidar: &[f32],

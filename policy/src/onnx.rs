@@ -317,6 +317,7 @@ impl ModelProto {
 // ---------------------------------------------------------------------------------------
 // The policy network.
 
+#[expect(clippy::expect_used, reason = "the network's parameters are f32 tensors")]
 fn values<const D: usize>(p: &Param<Tensor<D>>) -> (Vec<usize>, Vec<f32>) {
     let data = p.val().into_data();
     let shape = data.shape().to_vec();

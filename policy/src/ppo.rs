@@ -166,6 +166,7 @@ impl Ppo {
     }
 
     /// V(s) for `rows` observations (no gradient).
+    #[expect(clippy::expect_used, reason = "the critic's outputs are f32 tensors")]
     pub fn values(&self, lidar: &[f32], target: &[f32], mask: &[f32], rows: usize) -> Vec<f32> {
         let critic = burn::module::Module::valid(&self.critic);
         let dev = Device::flex();

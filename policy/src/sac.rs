@@ -161,6 +161,7 @@ struct Polyak {
     tau: f32,
 }
 impl ModuleMapper for Polyak {
+    #[expect(clippy::expect_used, reason = "the target network is a copy of the online one")]
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let online = self.online.next().expect("target and online have the same parameters");
         let tau = self.tau;
@@ -352,6 +353,7 @@ impl Sac {
     /// to swap two small tensors (min Q on the batch's states one way, the TD target the
     /// other). The numbers are the same as in the sequential order; on two cores an update
     /// takes 56% as long (BENCHMARKS.md).
+    #[expect(clippy::expect_used, reason = "both sides are computed from one batch")]
     pub fn update_autodiff(&mut self, batch: &Batch) -> UpdateStats {
         let (b, shape, dev) = (batch.size, self.shape, self.device.clone());
         let cfg = self.config.clone();

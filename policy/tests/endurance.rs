@@ -5,6 +5,7 @@
 //! `backward()` the fused path never called: `escape_policy::sac::sweep_graphs`). The leak
 //! grows with the number of parameter tensors, not their size, so a test-sized network shows
 //! it as clearly as the default one: here about 0.2 MB an update, 600 MB over this test.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
 use rand::{Rng, SeedableRng};

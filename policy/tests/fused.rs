@@ -1,6 +1,7 @@
 //! The fused CPU update (`escape_policy::fused`) against burn's autodiff: the same
 //! gradients, parameter by parameter, the same figures, and the same parameters after a run
 //! of updates.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;

@@ -147,6 +147,7 @@ fn next_entry(bytes: &[u8], from: usize, size: usize) -> Option<usize> {
 }
 
 /// The entries and transitions intact from `from` on, skipping damage.
+#[expect(clippy::expect_used, reason = "the entry was found intact by the scan above")]
 fn intact_after(bytes: &[u8], mut from: usize, size: usize) -> (u64, u64) {
     let (mut entries, mut transitions) = (0, 0);
     while let Some(i) = next_entry(bytes, from, size) {
@@ -165,6 +166,7 @@ fn intact_after(bytes: &[u8], mut from: usize, size: usize) -> (u64, u64) {
 /// never finished, so it was never acknowledged): reading stops there. One with intact
 /// entries after it is damage: without `salvage` the read fails with a [`Damage`] (and
 /// hands nothing to `f`); with it, the damaged bytes are skipped and the rest restored.
+#[expect(clippy::expect_used, reason = "the entry was found intact by the scan above")]
 pub fn read(
     path: &Path,
     layout: Layout,

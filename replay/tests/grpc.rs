@@ -1,5 +1,6 @@
 //! The replay server over real loopback gRPC: validation with named fields, the rest of a
 //! batch kept, limits, sampling, the rate limiter's wait, checkpoint and restore.
+#![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
 use escape_proto::service::Shutdown;
 use escape_proto::v1::replay_client::ReplayClient;

@@ -81,6 +81,7 @@ pub fn grow_to_obstacles(world: &World, mut lo: Vec2, mut hi: Vec2) -> (Vec2, Ve
 
 impl Clutter {
     /// A walled room with the clutter scattered uniformly (obstacles may overlap).
+    #[expect(clippy::expect_used, reason = "the generator builds valid obstacles only")]
     pub fn world<R: Rng + ?Sized>(&self, rng: &mut R) -> World {
         let h = self.half_size;
         let mut obstacles = walls(h);

@@ -467,6 +467,7 @@ pub fn generate(
     } else {
         (seq.clone(), poses.clone(), start)
     };
+    #[expect(clippy::expect_used, reason = "the walk starts with its first pose")]
     let target = *walk_poses.last().expect("the walk has at least one action");
 
     // The room.
@@ -477,6 +478,7 @@ pub fn generate(
         lo = lo.min(st.pose.position() - Vec2::splat(r));
         hi = hi.max(st.pose.position() + Vec2::splat(r));
     }
+    #[expect(clippy::expect_used, reason = "the generator builds valid obstacles only")]
     let world_so_far = World::new(obstacles.clone()).expect("generated obstacles are valid");
     let (mut lo, mut hi) = crate::clutter::grow_to_obstacles(&world_so_far, lo, hi);
     lo -= Vec2::splat(ROOM_MARGIN);
@@ -486,6 +488,7 @@ pub fn generate(
     // The bounds take in the room walls (0.1 m thick).
     lo -= Vec2::splat(0.1);
     hi += Vec2::splat(0.1);
+    #[expect(clippy::expect_used, reason = "the generator builds valid obstacles only")]
     let world = World::new(obstacles.clone()).expect("generated obstacles are valid");
     let (labels, measures) = super::classify::classify(&world, (lo, hi), &start_pose, &target, robot, cfg);
     Scenario {

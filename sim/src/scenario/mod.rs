@@ -318,6 +318,7 @@ impl Scenario {
 
     /// The scenario as pretty-printed JSON (deterministic: the same scenario gives the same
     /// bytes).
+    #[expect(clippy::expect_used, reason = "a scenario's fields all serialise to JSON")]
     pub fn to_json(&self) -> String {
         let mut s = serde_json::to_string_pretty(self).expect("a scenario serialises");
         s.push('\n');
