@@ -184,9 +184,7 @@ fn security(flags: &SecurityArgs, config: Option<&config::Config>) -> Result<()>
     };
     let sec = config.map(|c| &c.security);
     if let Some(path) = pick(&flags.token_file, sec.map(|s| &s.token_file)) {
-        escape_proto::service::set_token(
-            escape_proto::service::read_token_file(&path).map_err(anyhow::Error::msg)?,
-        );
+        escape_proto::service::set_token(escape_proto::service::read_token_file(&path)?);
     }
     let files = escape_proto::security::TlsFiles {
         cert: pick(&flags.tls_cert, sec.map(|s| &s.tls_cert)),

@@ -62,13 +62,40 @@ fn valid_token(t: &str) -> bool {
 /// to 4096 printable characters without spaces. The first token is the one this process's
 /// clients send; its servers accept every token of the file. A one-line file shared by
 /// every role is the simple case; docs/DISTRIBUTED.md shows scoped files.
-pub fn read_token_file(path: &Path) -> Result<Tokens, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("--token-file {}: {e}", path.display()))?;
-    parse_tokens(&text).map_err(|e| format!("--token-file {}: {e}", path.display()))
+pub fn read_token_file(path: &Path) -> Result<Tokens, TokenFileError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|error| TokenFileError::Read { path: path.to_path_buf(), error })?;
+    parse_tokens(&text).map_err(|problem| TokenFileError::Parse { path: path.to_path_buf(), problem })
+}
+
+/// Why a token file was refused ([`read_token_file`]): it could not be read, or a line of
+/// it is not a token ([`TokensError`]). Both name the file as `--token-file` gave it.
+#[derive(Debug, thiserror::Error)]
+pub enum TokenFileError {
+    #[error("--token-file {}: {error}", path.display())]
+    Read { path: PathBuf, error: std::io::Error },
+    #[error("--token-file {}: {problem}", path.display())]
+    Parse { path: PathBuf, problem: TokensError },
+}
+
+/// What is wrong with a token file's text ([`parse_tokens`]), by line (counted from 1).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum TokensError {
+    #[error("line {line}: scope {scope:?} is not `full` or `actor`")]
+    Scope { line: usize, scope: String },
+    #[error("line {line}: words after the scope (a line is `TOKEN` or `TOKEN SCOPE`)")]
+    WordsAfterScope { line: usize },
+    #[error(
+        "line {line}: a token must be 16 to 4096 printable characters without spaces \
+         (e.g. `escape certs --token`, or `head -c 32 /dev/urandom | base64 > token`)"
+    )]
+    Token { line: usize },
+    #[error("no token in the file (one token a line: `TOKEN` or `TOKEN SCOPE`)")]
+    Empty,
 }
 
 /// [`read_token_file`] on the file's text.
-pub fn parse_tokens(text: &str) -> Result<Tokens, String> {
+pub fn parse_tokens(text: &str) -> Result<Tokens, TokensError> {
     let mut accepted = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -79,31 +106,19 @@ pub fn parse_tokens(text: &str) -> Result<Tokens, String> {
         let token = words.next().unwrap_or("");
         let scope = match words.next() {
             None => Scope::Full,
-            Some(s) => Scope::parse(s).ok_or_else(|| {
-                format!(
-                    "line {}: scope {:?} is not `full` or `actor`",
-                    i + 1,
-                    s.chars().take(40).collect::<String>()
-                )
-            })?,
+            Some(s) => Scope::parse(s)
+                .ok_or_else(|| TokensError::Scope { line: i + 1, scope: s.chars().take(40).collect() })?,
         };
         if words.next().is_some() {
-            return Err(format!(
-                "line {}: words after the scope (a line is `TOKEN` or `TOKEN SCOPE`)",
-                i + 1
-            ));
+            return Err(TokensError::WordsAfterScope { line: i + 1 });
         }
         if !valid_token(token) {
-            return Err(format!(
-                "line {}: a token must be 16 to 4096 printable characters without spaces \
-                 (e.g. `escape certs --token`, or `head -c 32 /dev/urandom | base64 > token`)",
-                i + 1
-            ));
+            return Err(TokensError::Token { line: i + 1 });
         }
         accepted.push((token.to_string(), scope));
     }
     let Some((own, _)) = accepted.first().cloned() else {
-        return Err("no token in the file (one token a line: `TOKEN` or `TOKEN SCOPE`)".into());
+        return Err(TokensError::Empty);
     };
     Ok(Tokens { own, accepted })
 }
@@ -410,12 +425,19 @@ mod tests {
         assert_eq!(t.own, "abcdefghijklmnop0123");
         assert_eq!(t.accepted[1], ("qrstuvwxyz0123456789".to_string(), Scope::Actor));
         assert!(
-            parse_tokens("abcdefghijklmnop0123 admin\n").unwrap_err().contains("line 1: scope \"admin\"")
+            parse_tokens("abcdefghijklmnop0123 admin\n")
+                .unwrap_err()
+                .to_string()
+                .contains("line 1: scope \"admin\"")
         );
-        assert!(parse_tokens("short\n").unwrap_err().contains("16 to 4096"));
+        assert_eq!(parse_tokens("short\n").unwrap_err(), TokensError::Token { line: 1 });
+        assert!(parse_tokens("short\n").unwrap_err().to_string().contains("16 to 4096"));
         assert!(
-            parse_tokens("abcdefghijklmnop0123 actor x\n").unwrap_err().contains("words after the scope")
+            parse_tokens("abcdefghijklmnop0123 actor x\n")
+                .unwrap_err()
+                .to_string()
+                .contains("words after the scope")
         );
-        assert!(parse_tokens("# only a comment\n").unwrap_err().contains("no token"));
+        assert_eq!(parse_tokens("# only a comment\n").unwrap_err(), TokensError::Empty);
     }
 }

@@ -471,11 +471,19 @@ impl Default for Backoff {
 }
 
 /// `host:port` or a bare port (then 127.0.0.1) to a socket address, with a clear error.
-pub fn parse_listen(s: &str) -> Result<SocketAddr, String> {
+pub fn parse_listen(s: &str) -> Result<SocketAddr, ListenError> {
     if let Ok(port) = s.parse::<u16>() {
         return Ok(SocketAddr::from(([127, 0, 0, 1], port)));
     }
-    s.parse().map_err(|e| format!("{s:?} is not an address like 127.0.0.1:50051 ({e})"))
+    s.parse().map_err(|error| ListenError { given: s.to_string(), error })
+}
+
+/// A listen address that is neither `host:port` with an IP host nor a bare port.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{given:?} is not an address like 127.0.0.1:50051 ({error})")]
+pub struct ListenError {
+    pub given: String,
+    pub error: std::net::AddrParseError,
 }
 
 /// A client endpoint URL from `host:port` or a URL: `https://` when this process's clients
@@ -536,7 +544,7 @@ mod tests {
         );
         assert_eq!(parse_listen("9000").unwrap().to_string(), "127.0.0.1:9000");
         assert_eq!(parse_listen("0.0.0.0:1").unwrap().to_string(), "0.0.0.0:1");
-        assert!(parse_listen("localhost").unwrap_err().contains("localhost"));
+        assert!(parse_listen("localhost").unwrap_err().to_string().contains("localhost"));
         assert_eq!(endpoint_url("127.0.0.1:5"), "http://127.0.0.1:5");
     }
 }
