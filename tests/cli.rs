@@ -9,6 +9,21 @@ fn escape(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_escape")).args(args).env_remove("ESCAPE_CONFIG").output().unwrap()
 }
 
+/// `escape scenarios families --family FAMILY --count COUNT --out OUT`, which must succeed.
+fn write_family(out: &std::path::Path, family: &str, count: &str) {
+    let o = escape(&[
+        "scenarios",
+        "families",
+        "--out",
+        out.to_str().unwrap(),
+        "--family",
+        family,
+        "--count",
+        count,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 #[test]
 fn help_lists_every_role() {
     let out = escape(&["--help"]);
@@ -771,17 +786,7 @@ fn ppo_resumes_fine_tunes_and_stops_at_a_quality() {
     let weights = run.join("actor.weights");
     let tuned = dir.path().join("tuned");
     let suite = dir.path().join("suite");
-    let o = escape(&[
-        "scenarios",
-        "families",
-        "--out",
-        suite.to_str().unwrap(),
-        "--family",
-        "dining",
-        "--count",
-        "2",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    write_family(&suite, "dining", "2");
     let mut a = vec![
         "train",
         "--method",
@@ -836,17 +841,7 @@ fn ppo_resumes_fine_tunes_and_stops_at_a_quality() {
 fn sac_evaluates_on_a_scenario_set_and_stops_at_a_quality_in_both_loops() {
     let dir = tempfile::tempdir().unwrap();
     let suite = dir.path().join("suite");
-    let o = escape(&[
-        "scenarios",
-        "families",
-        "--out",
-        suite.to_str().unwrap(),
-        "--family",
-        "room",
-        "--count",
-        "2",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    write_family(&suite, "room", "2");
     for (name, extra) in [("in-process", &["--in-process"][..]), ("services", &[][..])] {
         let run = dir.path().join(name);
         let mut a = vec![
@@ -1075,17 +1070,7 @@ fn training_curves_read_back_in_tensorboard() {
     }
     let dir = tempfile::tempdir().unwrap();
     let scenes = dir.path().join("scenes");
-    let o = escape(&[
-        "scenarios",
-        "families",
-        "--out",
-        scenes.to_str().unwrap(),
-        "--family",
-        "room",
-        "--count",
-        "1",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    write_family(&scenes, "room", "1");
     let read = |run: &std::path::Path| -> serde_json::Value {
         let out = Command::new("python3")
             .args(["tests/read_tensorboard.py", run.join("tensorboard").to_str().unwrap()])
