@@ -21,7 +21,7 @@ echo "| actors | env steps/s | SAC updates/s | staleness (versions) | inserts he
 echo "|---|---|---|---|---|---|"
 for n in "${ACTORS[@]}"; do
   out="$work/a$n"
-  "$BIN" train --actors "$n" --minutes "$MIN" --eval-every 0 --seed 1 --out "$out" > "$work/a$n.log" 2>&1 \
+  "$BIN" train --method ours --actors "$n" --minutes "$MIN" --eval-every 0 --seed 1 --out "$out" > "$work/a$n.log" 2>&1 \
     || { echo "| $n | failed: see below | | | | |"; tail -5 "$work/a$n.log"; continue; }
   last=$(grep "rate limiter:" "$work/a$n.log" | tail -1)
   blocked=$(sed -E 's/.*inserts held ([0-9]+)%.*/\1/' <<<"$last")

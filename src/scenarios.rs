@@ -1,15 +1,14 @@
 //! `escape scenarios ...`: generate the fixed sets, inspect, render and import scenarios.
 
 use crate::config::Config;
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
+use escape_eval::scenes::{Set, generate_sets, write_families};
 use escape_sim::scenario::families::Family;
-use escape_sim::scenario::sets::{self, SetName};
+use escape_sim::scenario::sets::SetName;
 use escape_sim::scenario::{Category, Scenario, rosmap};
 use escape_sim::{Footprint, Pose};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum Scenarios {
@@ -150,68 +149,6 @@ pub enum Which {
     Both,
 }
 
-/// Writes `count` scenes of each family under `out/<family>/`.
-/// Which seeds a set of family scenes is drawn from: no two share one.
-#[derive(Debug, Clone, Copy)]
-pub(crate) enum Set {
-    Training,
-    Suite,
-    Validation,
-    Gate,
-}
-
-pub(crate) fn write_families(
-    config: &Config,
-    families: &[escape_sim::scenario::families::Family],
-    count: usize,
-    set: Set,
-    out: &Path,
-    threads: usize,
-) -> Result<ExitCode> {
-    use escape_sim::scenario::families::{
-        Configs, GATE_SALT, SUITE_SALT, TRAIN_SALT, VALIDATION_SALT, family_set,
-    };
-    if count == 0 {
-        bail!("--count must be at least 1");
-    }
-    let threads =
-        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-    let salt = match set {
-        Set::Training => TRAIN_SALT,
-        Set::Suite => SUITE_SALT,
-        Set::Validation => VALIDATION_SALT,
-        Set::Gate => GATE_SALT,
-    };
-    let t = Instant::now();
-    for f in families {
-        let dir = out.join(f.as_str());
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let configs =
-            Configs { robot: &config.robot, actions: &config.actions, scenarios: &config.scenarios };
-        let scenes = family_set(*f, config.families.seed, salt, count, configs, threads)?;
-        for s in &scenes {
-            s.save(&dir.join(format!("{}.json", s.name)))?;
-        }
-        let held = if Family::VALIDATION.contains(f) {
-            " (validation: never trained on, never chosen by)"
-        } else if f.held_out() {
-            " (held out: never trained on)"
-        } else {
-            ""
-        };
-        eprintln!("{:>8}: {} scenes in {}{held}", f.as_str(), scenes.len(), dir.display());
-        if scenes.len() < count {
-            eprintln!(
-                "warning: {}: {} of {count} scenes could not be generated",
-                f.as_str(),
-                count - scenes.len()
-            );
-        }
-    }
-    eprintln!("done in {:.1} s (families seed {})", t.elapsed().as_secs_f64(), config.families.seed);
-    Ok(ExitCode::SUCCESS)
-}
-
 fn parse_pose(s: &str) -> Result<Pose, String> {
     let v: Vec<f32> = s
         .split(',')
@@ -225,8 +162,19 @@ fn parse_pose(s: &str) -> Result<Pose, String> {
 
 pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
     let footprint = Footprint::from_config(&config.robot);
+    let write = |families: &[Family], count: usize, set: Set, out: &Path, threads: usize| {
+        write_families(config, families, count, set, out, threads).map(|()| ExitCode::SUCCESS)
+    };
+    let per_family = config.families.suite_per_family;
     match cmd {
-        Scenarios::Generate { out, only, threads } => generate(config, out, *only, *threads),
+        Scenarios::Generate { out, only, threads } => {
+            let sets = match only {
+                Which::Train => &[SetName::Train][..],
+                Which::Test => &[SetName::Test],
+                Which::Both => &[SetName::Train, SetName::Test],
+            };
+            generate_sets(config, out, sets, *threads).map(|()| ExitCode::SUCCESS)
+        }
         Scenarios::Families { family, count, suite, out } => {
             let families: Vec<Family> = if family.is_empty() {
                 Family::TRAINING
@@ -247,31 +195,13 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
                     })
                     .collect::<Result<_>>()?
             };
-            let set = if *suite { Set::Suite } else { Set::Training };
-            write_families(config, &families, *count, set, out, 0)
+            write(&families, *count, if *suite { Set::Suite } else { Set::Training }, out, 0)
         }
-        Scenarios::Suite { out, threads } => write_families(
-            config,
-            &Family::SUITE,
-            config.families.suite_per_family,
-            Set::Suite,
-            out,
-            *threads,
-        ),
-        Scenarios::Narrow { out, threads } => write_families(
-            config,
-            &Family::NARROW,
-            config.families.suite_per_family,
-            Set::Suite,
-            out,
-            *threads,
-        ),
-        Scenarios::Gate { out, count, threads } => {
-            write_families(config, &Family::GATE, *count, Set::Gate, out, *threads)
-        }
+        Scenarios::Suite { out, threads } => write(&Family::SUITE, per_family, Set::Suite, out, *threads),
+        Scenarios::Narrow { out, threads } => write(&Family::NARROW, per_family, Set::Suite, out, *threads),
+        Scenarios::Gate { out, count, threads } => write(&Family::GATE, *count, Set::Gate, out, *threads),
         Scenarios::Validation { out, threads } => {
-            let n = config.families.suite_per_family;
-            write_families(config, &Family::VALIDATION, n, Set::Validation, out, *threads)
+            write(&Family::VALIDATION, per_family, Set::Validation, out, *threads)
         }
         Scenarios::Sample { category, seed, out } => {
             let c = Category::parse(category).with_context(|| {
@@ -353,69 +283,4 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
 
 fn print_scenario(s: &Scenario, path: &Path) {
     println!("{}: {}", path.display(), s.summary());
-}
-
-fn generate(config: &Config, out: &Path, which: Which, threads: usize) -> Result<ExitCode> {
-    let threads =
-        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-    let sets: Vec<SetName> = match which {
-        Which::Train => vec![SetName::Train],
-        Which::Test => vec![SetName::Test],
-        Which::Both => vec![SetName::Train, SetName::Test],
-    };
-    let cfg = &config.scenarios;
-    let mut manifest = serde_json::Map::new();
-    manifest.insert("format".into(), "escape-scenario-sets".into());
-    manifest.insert("version".into(), 1.into());
-    manifest.insert("seed".into(), cfg.seed.into());
-    let mut failures = 0;
-    for set in sets {
-        let count = set.count(cfg);
-        if count == 0 {
-            continue;
-        }
-        let bar = ProgressBar::new(count as u64).with_style(
-            ProgressStyle::with_template("{prefix:>6} [{bar:40}] {pos}/{len} scenarios {per_sec} eta {eta}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        bar.set_prefix(set.as_str());
-        let t = Instant::now();
-        let members = sets::generate_set(set, &config.robot, &config.actions, cfg, threads, &|_| bar.inc(1));
-        bar.finish_and_clear();
-        let secs = t.elapsed().as_secs_f64();
-        sets::write_set(out, set, &members)?;
-
-        let st = sets::SetStats::of(&members);
-        for (name, labels, attempts) in &st.mismatched {
-            eprintln!("warning: {name} still has labels {labels} after {attempts} attempts");
-        }
-        failures += st.mismatched.len();
-        let (first, attempts) = st.totals();
-        println!(
-            "{}: {count} scenarios in {secs:.1} s on {threads} thread(s) ({:.1} ms each, {attempts} generated), \
-             written to {}",
-            set.as_str(),
-            1e3 * secs * threads as f64 / attempts as f64,
-            out.join(set.as_str()).display()
-        );
-        println!(
-            "  first-attempt agreement of requested category and classifier labels: {first}/{count} ({:.1}%)",
-            100.0 * first as f64 / count as f64
-        );
-        for (c, ok, n, a) in &st.per {
-            println!(
-                "    {:8} {ok:4}/{n:<4} first try, {:.2} attempts on average",
-                c.as_str(),
-                *a as f64 / *n as f64
-            );
-        }
-        manifest.insert(set.as_str().into(), st.manifest(count));
-    }
-    let text = serde_json::to_string_pretty(&serde_json::Value::Object(manifest))? + "\n";
-    escape_sim::files::write_atomic(&out.join("manifest.json"), text.as_bytes())?;
-    if failures > 0 {
-        bail!("{failures} scenario(s) did not reach their category's labels within scenarios.max_attempts");
-    }
-    Ok(ExitCode::SUCCESS)
 }

@@ -290,6 +290,8 @@ fn train_writes_a_run_that_eval_can_load() {
     let run = dir.path().join("run");
     let o = escape(&[
         "train",
+        "--method",
+        "ours",
         "--env-steps",
         "400",
         "--eval-every",
@@ -313,6 +315,15 @@ fn train_writes_a_run_that_eval_can_load() {
     for f in ["learner.ckpt", "actor.weights", "curve.csv", "config.toml"] {
         assert!(run.join(f).exists(), "{f} missing");
     }
+    // The default method (PPO) never trains over a SAC run's folder: refused by name.
+    let before = std::fs::read(run.join("actor.weights")).unwrap();
+    let r = escape(&["train", "--env-steps", "16", "--out", run.to_str().unwrap()]);
+    let refusal = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        !r.status.success() && refusal.contains("holds a SAC run") && refusal.contains("--method ours"),
+        "{refusal}"
+    );
+    assert_eq!(std::fs::read(run.join("actor.weights")).unwrap(), before, "the SAC run's weights untouched");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("done:") && err.contains("env steps"), "{err}");
     // The actors stop first, while the replay still runs: everything they sent is acknowledged.
@@ -704,10 +715,11 @@ fn train_killed_early_resumes_its_learner() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let args = |limit: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = ["train", "--eval-every", "0", "--envs", "2", "--categories", "simple"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut v: Vec<String> =
+            ["train", "--method", "ours", "--eval-every", "0", "--envs", "2", "--categories", "simple"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
         v.extend(limit.iter().map(|s| s.to_string()));
         for kv in ["replay.min_size=200", "policy.batch=32", "scenarios.train=20", "families.per_family=5"] {
             v.extend(["--set".to_string(), kv.to_string()]);

@@ -84,8 +84,8 @@ fn library_sources() -> Vec<(std::path::PathBuf, String)> {
     out
 }
 
-const MEMBERS: [&str; 10] =
-    ["sim", "policy", "replay", "config", "eval", "proto", "actor", "learner", "serve", "ros2"];
+const MEMBERS: [&str; 11] =
+    ["sim", "policy", "replay", "config", "eval", "proto", "actor", "learner", "serve", "evaluator", "ros2"];
 
 /// The lints are configuration (`[workspace.lints]`: `unsafe_code` denied, clippy's
 /// `expect_used`), and every crate takes them: a crate that drops `[lints] workspace = true`
@@ -138,4 +138,37 @@ fn library_code_expects_only_where_an_invariant_holds() {
     );
     unsafes.sort();
     assert_eq!(unsafes, ["policy/src/fused.rs", "src/main.rs"], "unsafe code outside its two places");
+}
+
+/// The binary is argument parsing and wiring (issue #44 item 5): every training loop runs in
+/// escape-learner (`Training`, `Learning`), the evaluator role in escape-evaluator, the
+/// evaluation pipeline and the scene sets in escape-eval. A ratchet on `src/`'s size (it
+/// only comes down; the issue's target is under 1,200 lines) and no learner loop in it.
+#[test]
+fn the_binary_stays_thin() {
+    const MAX_LINES: usize = 1_700;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut dirs = vec![root];
+    let (mut lines, mut loops) = (0, Vec::new());
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())) {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                lines += text.lines().count();
+                for needle in ["Learning::start", ".update(&", "fn drive", "collect_rollout"] {
+                    if text.contains(needle) {
+                        loops.push(format!("{}: {needle}", p.display()));
+                    }
+                }
+            }
+        }
+    }
+    assert!(
+        lines <= MAX_LINES,
+        "src/ is {lines} lines, over the ratchet's {MAX_LINES}: move the logic into a crate"
+    );
+    assert!(loops.is_empty(), "a learner loop in the binary: {loops:?}");
 }

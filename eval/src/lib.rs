@@ -22,4 +22,6 @@ pub mod policy;
 pub mod render;
 pub mod report;
 pub mod run;
+pub mod scenes;
+pub mod tables;
 pub mod tensorboard;

@@ -4,7 +4,7 @@
 //! (`scripts/sac_update_pytorch.py`: the same layout, parameter count checked, the same
 //! batch), so the ratio is between two figures of one machine at one moment.
 
-use crate::SacLearner;
+use crate::{Learner, SacLearner};
 use anyhow::{Context, Result, bail};
 use escape_policy::inference::Policy;
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};

@@ -1,30 +1,32 @@
-//! The one learner loop (Acme's `Learner.step()` run in a loop): batches from a
+//! The one learner loop (Acme's `Learner.step()` run in a loop), for every [`Learner`]: data from a
 //! [`BatchSource`] — the replay server over gRPC ([`crate::service`]) or the table in
 //! memory of `escape train --in-process` ([`crate::local::LocalReplay`]) — through
-//! [`SacLearner::update`], with everything a run does around its updates: the weights
+//! [`Learner::update`] (SAC's batches; PPO's rollouts, [`crate::local::PpoTrainer`]), with everything a run does around its updates: the weights
 //! published every `learner.publish_every` updates (after the version mark covers them),
 //! checkpoints with the run's counters (the first one early, then every
 //! `learner.checkpoint_every_s`), a stop at `max_updates`, and one last publication and
 //! checkpoint when it ends ([`Learning::finish`]). `escape learner`, `escape train` (the
-//! one-machine cluster) and `escape train --in-process` are this loop with another source
-//! and another place for the weights to go; each resumes through [`SacLearner::open`].
+//! one-machine cluster), `escape train --in-process` and `escape train --method ppo` are
+//! this loop with another learner, another source and another place for the weights to go;
+//! each resumes through its learner's `open` ([`crate::SacLearner::open`],
+//! [`crate::ppo::PpoLearner::open`]).
 
-use crate::{Opened, SacLearner};
+use crate::{Learner, Opened, RunCounters, SacLearner};
 use anyhow::{Result, anyhow};
 use escape_config::LearnerConfig;
-use escape_policy::weights::Counters;
-use escape_policy::{Batch, UpdateStats};
+use escape_policy::Batch;
 use escape_proto::v1::Weights;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-/// Where a learner's batches come from (Acme's dataset iterator).
-pub trait BatchSource {
+/// Where a learner's data comes from (Acme's dataset iterator): SAC's batches (the
+/// default), PPO's rollouts.
+pub trait BatchSource<D = Batch> {
     /// The next batch and its staleness (the learner's weights version `version` minus the
     /// mean version of the weights that stepped its transitions), or None: no batch now (a
     /// local table whose rate limiter wants environment steps first) or never again (the
     /// stream from the replay ended).
-    fn next_batch(&mut self, version: u64) -> Option<(Batch, f64)>;
+    fn next_batch(&mut self, version: u64) -> Option<(D, f64)>;
 }
 
 /// Where published weights go: the watch channel every actor and evaluator follows, or
@@ -42,22 +44,24 @@ pub enum Stopped {
     Asked,
 }
 
-/// A learner running: [`SacLearner`], its version mark, the counters of its checkpoints,
+/// A learner running: the [`Learner`], its version mark, the counters of its checkpoints,
 /// and the publication and checkpoint schedule.
-pub struct Learning {
-    pub learner: SacLearner,
+pub struct Learning<L: Learner = SacLearner> {
+    pub learner: L,
     mark: crate::VersionMark,
-    /// Written with every checkpoint: those it resumed with (`env_steps`, `episodes`, ...),
-    /// kept up to date by the caller where it counts them.
-    pub counters: Counters,
+    /// Written with every checkpoint: those it resumed with, kept up to date by the caller
+    /// where it counts them (environment steps, episodes, seconds trained).
+    pub counters: RunCounters,
     /// Whether it resumed from a checkpoint.
     pub resumed: bool,
     /// The weights published last.
     pub published: Weights,
     /// The last applied update's figures and its batch's staleness.
-    pub last: Option<(UpdateStats, f64)>,
+    pub last: Option<(L::Stats, f64)>,
     /// Checkpoints written by this run.
     pub checkpoints: u64,
+    /// Whether the last checkpoint was the early first one (before `checkpoint_every_s`).
+    pub last_was_early: bool,
     publish: Publish,
     publish_every: u64,
     max_updates: u64,
@@ -68,11 +72,11 @@ pub struct Learning {
     last_ckpt: Instant,
 }
 
-impl Learning {
-    /// Starts `opened` on the run folder `out` (`learner.ckpt` and `actor.weights` are
-    /// written there): its first weights covered by the mark and published at once.
+impl<L: Learner> Learning<L> {
+    /// Starts `opened` on the run folder `out` (its checkpoint, [`Learner::CHECKPOINT`], and
+    /// `actor.weights` are written there): its first weights covered by the mark and published at once.
     pub fn start(
-        opened: Opened,
+        opened: Opened<L>,
         out: &Path,
         config: &LearnerConfig,
         max_updates: u64,
@@ -92,10 +96,11 @@ impl Learning {
             published: first,
             last: None,
             checkpoints: 0,
+            last_was_early: false,
             publish,
             publish_every: config.publish_every.max(1),
             max_updates,
-            ckpt: out.join("learner.ckpt"),
+            ckpt: out.join(L::CHECKPOINT),
             weights_path: out.join("actor.weights"),
             every,
             // The first checkpoint comes early (a crash in the first minutes then loses
@@ -107,7 +112,12 @@ impl Learning {
 
     /// The updates in all (those it resumed with included).
     pub fn updates(&self) -> u64 {
-        self.learner.sac.updates
+        self.learner.updates()
+    }
+
+    /// Where its checkpoint is written.
+    pub fn checkpoint_path(&self) -> &Path {
+        &self.ckpt
     }
 
     /// Whether `max_updates` (0: none) is reached.
@@ -115,17 +125,20 @@ impl Learning {
         self.max_updates > 0 && self.updates() >= self.max_updates
     }
 
-    /// One update on `batch` (of `staleness`), then what follows it: the weights published
-    /// every `publish_every` updates, a checkpoint when one is due. None when the update was
-    /// not applied (not finite); an error once the learner gives up on such updates.
-    pub fn step(&mut self, batch: &Batch, staleness: f64) -> Result<Option<UpdateStats>> {
-        let Some(s) = self.learner.update(batch)? else { return Ok(None) };
+    /// One update on `data` (of `staleness`), then what follows it: the weights published
+    /// each time the updates pass a multiple of `publish_every` (a PPO update is many
+    /// minibatch updates), a checkpoint when one is due. None when the update was not
+    /// applied (not finite); an error once the learner gives up on such updates.
+    pub fn step(&mut self, data: &L::Data, staleness: f64) -> Result<Option<L::Stats>> {
+        let before = self.updates();
+        let Some(s) = self.learner.update(data)? else { return Ok(None) };
         self.last = Some((s, staleness));
-        if self.updates().is_multiple_of(self.publish_every) {
+        if self.updates() / self.publish_every > before / self.publish_every {
             self.publish_now()?;
         }
         if self.last_ckpt.elapsed() >= self.next_every {
             self.last_ckpt = Instant::now();
+            self.last_was_early = self.next_every < self.every;
             self.next_every = self.every;
             self.checkpoint()?;
         }
@@ -137,9 +150,9 @@ impl Learning {
     /// or not: the counters a status shows).
     pub fn run(
         &mut self,
-        source: &mut dyn BatchSource,
+        source: &mut dyn BatchSource<L::Data>,
         stop: &dyn Fn() -> bool,
-        after: &mut dyn FnMut(&Learning),
+        after: &mut dyn FnMut(&Learning<L>),
     ) -> Result<Stopped> {
         loop {
             if self.reached_max() {
@@ -169,7 +182,7 @@ impl Learning {
         Ok(())
     }
 
-    /// Writes `learner.ckpt` and `actor.weights` now (nothing while the weights are not
+    /// Writes the checkpoint and `actor.weights` now (nothing while the weights are not
     /// finite: the last good files stay).
     pub fn checkpoint(&mut self) -> Result<()> {
         if let Some(w) = self.learner.weights()? {

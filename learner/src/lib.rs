@@ -1,13 +1,18 @@
 //! # escape-learner
 //!
-//! What a learner does, as a library. [`SacLearner`] is discrete SAC with what every
-//! learner of this project does around an update: time it (the
-//! `escape_learner_update_seconds` histogram), say when a loss is not finite, publish
-//! versioned actor weights ([`SacLearner::weights`]: version = updates, with the network's
-//! config hash) and write the checkpoint beside `actor.weights` ([`SacLearner::save`]).
-//! [`learning::Learning`] is the one learner loop every run of it goes through (publish,
-//! checkpoint with the run's counters, `max_updates`, the final checkpoint), over a
-//! [`learning::BatchSource`]; it learns from one of two:
+//! What a learner does, as a library. [`Learner`] is the seam (Acme's `Learner`): an
+//! update on what the method learns from, the version of its weights, the weights, a
+//! checkpoint with the typed [`RunCounters`]. Two methods stand behind it:
+//! [`SacLearner`], discrete SAC on replay batches, and [`ppo::PpoLearner`], PPO on
+//! rollouts. Each does what every learner of this project does around an update: time it
+//! (the `escape_learner_update_seconds` histogram), refuse non-finite numbers, publish
+//! versioned actor weights (version = updates + an offset that only grows, with the
+//! network's config hash) and write its checkpoint beside `actor.weights`.
+//! [`learning::Learning`] is the one learner loop every run goes through (publish,
+//! checkpoint with the run's counters, `max_updates`, the final checkpoint), generic over
+//! the [`Learner`]; [`training::Training`] is the one driver of `escape train` (stop
+//! conditions, the periodic evaluation of the live weights, progress lines, `curve.csv` and
+//! TensorBoard rows) over a [`training::Run`]. SAC learns from one of two sources:
 //!
 //! - [`service`]: the distributed learner (`escape learner`): batches sampled from the
 //!   replay server over gRPC and prefetched while an update computes; weights broadcast to
@@ -26,9 +31,13 @@
 //! a torn one).
 
 pub mod bench;
+pub mod cluster;
+pub mod curve;
 pub mod learning;
 pub mod local;
+pub mod ppo;
 pub mod service;
+pub mod training;
 
 use anyhow::{Context, Result};
 use escape_policy::sac::SacState;
@@ -37,6 +46,75 @@ use escape_policy::{Batch, Sac, UpdateStats};
 use escape_proto::v1::Weights;
 use std::path::Path;
 use std::time::Instant;
+pub use training::Training;
+
+/// What a learner is to the loop that runs it ([`learning::Learning`]): Acme's `Learner`
+/// (an update, the weights, a checkpoint) with this project's version rule.
+pub trait Learner {
+    /// What one update learns from: a replay batch (SAC) or a rollout (PPO).
+    type Data;
+    /// The figures of one update.
+    type Stats: Copy + std::fmt::Debug;
+    /// The checkpoint's file name in the run folder.
+    const CHECKPOINT: &'static str;
+    /// One update on `data`: None when it was not applied (refused, or not finite and taken
+    /// back); [`Diverged`] once the learner gives up on such updates.
+    fn update(&mut self, data: &Self::Data) -> Result<Option<Self::Stats>, Diverged>;
+    /// The updates applied, in all (those it resumed with included).
+    fn updates(&self) -> u64;
+    /// The version its weights have now: updates plus an offset that only grows.
+    fn version(&self) -> u64;
+    /// The actor's weights now, stamped with [`Self::version`]; None if any is not finite
+    /// (then nothing is published).
+    fn weights(&self) -> Result<Option<Weights>>;
+    /// Writes the checkpoint (with `counters` and the version offset) to `ckpt` and
+    /// `weights` to `weights_path`, each atomically; a learner with non-finite parameters
+    /// writes nothing (an error).
+    fn save(&self, ckpt: &Path, weights_path: &Path, counters: &RunCounters, weights: &Weights)
+    -> Result<()>;
+}
+
+/// The counters a run keeps in its checkpoint, typed (on disk a name → number map,
+/// [`Counters`]; the names are spelled here only). A checkpoint of an older build that lacks
+/// one reads 0.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunCounters {
+    /// Environment steps taken, in all.
+    pub env_steps: u64,
+    /// Episodes finished, in all.
+    pub episodes: u64,
+    /// Milliseconds of training, the pauses for evaluation left out.
+    pub trained_ms: u64,
+    /// The learner's version offset (see [`SacLearner::version_offset`]).
+    pub version_offset: u64,
+}
+
+impl RunCounters {
+    const NAMES: [&'static str; 4] = ["env_steps", "episodes", "trained_ms", "version_offset"];
+
+    /// The counters of a checkpoint's map (names it does not know are left: a newer
+    /// build's).
+    pub fn of(map: &Counters) -> Self {
+        let g = |k: &str| map.get(k).copied().unwrap_or(0);
+        Self {
+            env_steps: g(Self::NAMES[0]),
+            episodes: g(Self::NAMES[1]),
+            trained_ms: g(Self::NAMES[2]),
+            version_offset: g(Self::NAMES[3]),
+        }
+    }
+
+    /// The map a checkpoint stores.
+    pub fn to_map(&self) -> Counters {
+        let values = [self.env_steps, self.episodes, self.trained_ms, self.version_offset];
+        Self::NAMES.iter().zip(values).map(|(k, v)| (k.to_string(), v)).collect()
+    }
+
+    /// Seconds of training.
+    pub fn trained_s(&self) -> f64 {
+        self.trained_ms as f64 / 1000.0
+    }
+}
 
 /// Discrete SAC and its bookkeeping, the same for both batch sources.
 pub struct SacLearner {
@@ -88,9 +166,18 @@ impl SacLearner {
             good: None,
         }
     }
+}
 
-    /// The version the weights have now.
-    pub fn version(&self) -> u64 {
+impl Learner for SacLearner {
+    type Data = Batch;
+    type Stats = UpdateStats;
+    const CHECKPOINT: &'static str = "learner.ckpt";
+
+    fn updates(&self) -> u64 {
+        self.sac.updates
+    }
+
+    fn version(&self) -> u64 {
         self.sac.updates + self.version_offset
     }
 
@@ -104,7 +191,7 @@ impl SacLearner {
     /// A malformed batch ([`Batch::check`]: empty, a field of the wrong length, an action
     /// outside the table) is refused before it reaches burn: logged, counted in `refused`,
     /// None; it does not count towards giving up.
-    pub fn update(&mut self, batch: &Batch) -> Result<Option<UpdateStats>, Diverged> {
+    fn update(&mut self, batch: &Batch) -> Result<Option<UpdateStats>, Diverged> {
         let problem = match batch.check(&self.sac.shape) {
             Err(e @ escape_policy::BatchError::NotFinite { .. }) => Some(e.to_string()),
             Err(e) => {
@@ -163,49 +250,59 @@ impl SacLearner {
 
     /// The actor's weights now, as the learner publishes them (version = updates + offset);
     /// None if any of them is not finite (then nothing is published).
-    pub fn weights(&self) -> Result<Option<Weights>> {
+    fn weights(&self) -> Result<Option<Weights>> {
         let s = &self.sac;
-        let bad = escape_policy::sac::non_finite(&s.actor);
-        if bad > 0 {
-            tracing::error!("not publishing update {}: {bad} actor parameters are not finite", s.updates);
-            return Ok(None);
-        }
-        let version = self.version();
-        let data = encode_actor(&s.actor, &s.config, &s.shape, version)?;
-        Ok(Some(Weights { version, config_hash: self.hash, data: data.into() }))
+        publishable(&s.actor, &s.config, &s.shape, (self.version(), self.hash, s.updates))
     }
 
-    /// Writes the checkpoint (with `counters` and the version offset) to `ckpt` and
-    /// `weights` (as from [`Self::weights`]) to `weights_path`, each atomically. A learner
-    /// with non-finite parameters writes nothing (an error).
-    pub fn save(
+    fn save(
         &self,
         ckpt: &Path,
         weights_path: &Path,
-        counters: &Counters,
+        counters: &RunCounters,
         weights: &Weights,
     ) -> Result<()> {
         let bad = self.sac.non_finite_parameters();
         if bad > 0 {
             anyhow::bail!("not checkpointing update {}: {bad} parameters are not finite", self.sac.updates);
         }
-        let mut counters = counters.clone();
-        counters.insert("version_offset".into(), self.version_offset);
-        escape_sim::files::write_atomic(ckpt, &encode_checkpoint(&self.sac, &counters)?)
-            .with_context(|| format!("writing {}", ckpt.display()))?;
-        escape_sim::files::write_atomic(weights_path, &weights.data)?;
-        Ok(())
+        let counters = RunCounters { version_offset: self.version_offset, ..*counters }.to_map();
+        write_checkpoint((ckpt, &encode_checkpoint(&self.sac, &counters)?), weights_path, weights)
     }
 }
 
-/// A SAC learner opened on its run folder: the one way both batch sources start one.
-pub struct Opened {
-    pub learner: SacLearner,
+/// `actor`'s weights at `version` (with the network's config `hash`) as a learner publishes
+/// them; None, logged, if any parameter is not finite (at update `updates`).
+fn publishable(
+    actor: &escape_policy::network::PolicyNet,
+    config: &escape_policy::PolicyConfig,
+    shape: &escape_policy::ObservationShape,
+    (version, hash, updates): (u64, u64, u64),
+) -> Result<Option<Weights>> {
+    let bad = escape_policy::sac::non_finite(actor);
+    if bad > 0 {
+        tracing::error!("not publishing update {updates}: {bad} actor parameters are not finite");
+        return Ok(None);
+    }
+    let data = encode_actor(actor, config, shape, version)?;
+    Ok(Some(Weights { version, config_hash: hash, data: data.into() }))
+}
+
+/// A checkpoint's bytes to their file, then the weights beside it, each atomically.
+fn write_checkpoint((ckpt, bytes): (&Path, &[u8]), weights_path: &Path, weights: &Weights) -> Result<()> {
+    escape_sim::files::write_atomic(ckpt, bytes).with_context(|| format!("writing {}", ckpt.display()))?;
+    escape_sim::files::write_atomic(weights_path, &weights.data)?;
+    Ok(())
+}
+
+/// A learner opened on its run folder: the one way every run starts one.
+pub struct Opened<L> {
+    pub learner: L,
     /// The folder's version mark, to cover every version before it is published.
     pub mark: VersionMark,
-    /// The counters of the checkpoint it resumed (`env_steps`, `episodes`, ...; empty when
-    /// fresh), to be written back with the next checkpoint.
-    pub counters: Counters,
+    /// The counters of the checkpoint it resumed (zero when fresh), to be written back,
+    /// kept up to date, with the next checkpoint.
+    pub counters: RunCounters,
     /// Whether it resumed from `<out>/learner.ckpt`.
     pub resumed: bool,
 }
@@ -221,33 +318,24 @@ impl SacLearner {
         seed: u64,
         max_skipped_in_a_row: u64,
         device: &str,
-    ) -> Result<Opened> {
-        let ckpt = out.join("learner.ckpt");
+    ) -> Result<Opened<Self>> {
+        let ckpt = out.join(<Self as Learner>::CHECKPOINT);
         let resumed = ckpt.exists();
         let dev = escape_policy::device::open_autodiff(device).context("learner.device")?;
         if !escape_policy::device::is_cpu(&dev) {
             tracing::info!("learner on device {device} ({})", escape_policy::device::describe(&dev));
         }
-        let (sac, mut counters) = if resumed {
-            escape_policy::weights::load_checkpoint(&ckpt, policy, &shape, &dev)
-                .with_context(|| format!("resuming from {}", ckpt.display()))?
+        let (sac, counters) = if resumed {
+            let (sac, map) = escape_policy::weights::load_checkpoint(&ckpt, policy, &shape, &dev)
+                .with_context(|| format!("resuming from {}", ckpt.display()))?;
+            (sac, RunCounters::of(&map))
         } else {
-            (Sac::seeded_on(policy.clone(), shape, seed, &dev)?, Counters::new())
+            (Sac::seeded_on(policy.clone(), shape, seed, &dev)?, RunCounters::default())
         };
         let mut learner = SacLearner::new(sac);
         learner.max_skipped_in_a_row = max_skipped_in_a_row;
-        let (mark, marked) = VersionMark::open(out)?;
-        let saved_offset = counters.remove("version_offset").unwrap_or(0);
-        let floor = marked.map_or(0, |m| m + 1);
-        learner.version_offset = saved_offset.max(floor.saturating_sub(learner.sac.updates));
-        if learner.version_offset > saved_offset {
-            tracing::warn!(
-                "resuming at update {} below version mark {}: versions continue from {} (none is issued twice)",
-                learner.sac.updates,
-                marked.unwrap_or(0),
-                learner.version()
-            );
-        }
+        let (mark, offset) = VersionMark::open_above(out, learner.sac.updates, counters.version_offset)?;
+        learner.version_offset = offset;
         Ok(Opened { learner, mark, counters, resumed })
     }
 }
@@ -265,6 +353,23 @@ pub struct VersionMark {
 
 impl VersionMark {
     pub const STEP: u64 = 1000;
+
+    /// The mark in `dir` and the version offset a learner resumed at `updates` with
+    /// `saved_offset` takes: raised so that its versions continue above every one the folder
+    /// may have published (warned when raised: a crash lost updates after the checkpoint).
+    pub fn open_above(dir: &Path, updates: u64, saved_offset: u64) -> Result<(Self, u64)> {
+        let (mark, marked) = Self::open(dir)?;
+        let floor = marked.map_or(0, |m| m + 1);
+        let offset = saved_offset.max(floor.saturating_sub(updates));
+        if offset > saved_offset {
+            tracing::warn!(
+                "resuming at update {updates} below version mark {}: versions continue from {} (none is issued twice)",
+                marked.unwrap_or(0),
+                updates + offset
+            );
+        }
+        Ok((mark, offset))
+    }
 
     /// The mark in `dir` (none yet: 0) and whether there was one.
     pub fn open(dir: &Path) -> Result<(Self, Option<u64>)> {

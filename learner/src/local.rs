@@ -9,10 +9,13 @@
 //! `min_size` transitions are in, after a first run of updates as wide as the band
 //! (`error_buffer`) allows — as a learner does that finds a full enough server table.
 
-use crate::SacLearner;
+use crate::curve::Row;
 use crate::learning::{BatchSource, Learning};
+use crate::ppo::{PpoLearner, PpoStart, PpoUpdate};
+use crate::training::{At, Run, Stop, Turn};
+use crate::{Learner, SacLearner};
 use anyhow::{Context, Result};
-use escape_actor::{Actor, Adder, EnvPool, Stepped, Task, WeightsSource};
+use escape_actor::{Actor, Adder, EnvPool, Stepped, Task, TaskPool, WeightsSource};
 use escape_config::{Config, ReplayConfig};
 use escape_policy::inference::Policy;
 use escape_policy::{Batch, ObservationShape, PolicyConfig, UpdateStats};
@@ -160,8 +163,8 @@ impl SacTrainer {
             config.learner.max_skipped_updates,
             &config.learner.device,
         )?;
-        pool.env_steps = o.counters.get("env_steps").copied().unwrap_or(0);
-        pool.episodes = o.counters.get("episodes").copied().unwrap_or(0);
+        pool.env_steps = o.counters.env_steps;
+        pool.episodes = o.counters.episodes;
         let learning = Learning::start(o, out, &config.learner, max_updates, Box::new(|_| {}))?;
         Ok(Self { learning, replay, actor: Actor::new(pool, seed, guided, config.actor.clone()) })
     }
@@ -184,8 +187,8 @@ impl SacTrainer {
     pub fn step(&mut self, next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task) -> Result<usize> {
         let steps = self.actor.step(&mut Current(&self.learning.learner), next_task, &mut self.replay)?;
         let pool = &self.actor.pool;
-        self.learning.counters.insert("env_steps".into(), pool.env_steps);
-        self.learning.counters.insert("episodes".into(), pool.episodes);
+        self.learning.counters.env_steps = pool.env_steps;
+        self.learning.counters.episodes = pool.episodes;
         Ok(steps.map_or(0, |s| s.len()))
     }
 
@@ -205,18 +208,98 @@ impl SacTrainer {
     }
 }
 
-/// How a PPO run began ([`PpoRunner::open`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum PpoStart {
-    /// From nothing.
-    Fresh,
-    /// From `ppo.ckpt`, after `trained_s` seconds of training.
-    Resumed { trained_s: f64 },
-    /// The actor from trained weights of `version` (its critic still to learn).
-    FromWeights { version: u64 },
+/// `escape train --in-process`: a [`SacTrainer`] on tasks drawn from `tasks`, as a [`Run`]
+/// of the one driver (a progress line every 5 s).
+pub struct SacRun {
+    pub trainer: SacTrainer,
+    tasks: std::sync::Arc<TaskPool>,
+    stats: UpdateStats,
 }
 
-/// PPO's on-policy loop over the same environments (`[ppo]`).
+impl SacRun {
+    pub fn new(trainer: SacTrainer, tasks: std::sync::Arc<TaskPool>) -> Self {
+        Self { trainer, tasks, stats: UpdateStats::default() }
+    }
+
+    /// The end of the run (`trained_s` in all; None: as the last turn counted it): the final
+    /// checkpoint, and a closing line.
+    pub fn finish(mut self, trained_s: Option<f64>) -> Result<()> {
+        let t = &mut self.trainer;
+        if let Some(s) = trained_s {
+            t.learning.counters.trained_ms = (s * 1000.0) as u64;
+        }
+        let trained_s = t.learning.counters.trained_s();
+        let (env_steps, updates, episodes) = (t.pool().env_steps, t.learning.updates(), t.pool().episodes);
+        let success = t.pool().recent.success_rate();
+        let ckpt = t.learning.checkpoint_path().to_path_buf();
+        self.trainer.finish()?;
+        eprintln!(
+            "done: {env_steps} env steps, {updates} updates, {episodes} episodes in {trained_s:.0} s of training; recent success {success:.2}; checkpoint {}",
+            ckpt.display()
+        );
+        Ok(())
+    }
+}
+
+impl Run for SacRun {
+    fn at(&self) -> At {
+        At { env_steps: self.trainer.pool().env_steps, updates: self.trainer.learning.updates() }
+    }
+
+    fn trained_before_s(&self) -> f64 {
+        self.trainer.learning.counters.trained_s()
+    }
+
+    fn turn(&mut self, trained_s: f64) -> Result<Turn> {
+        if self.trainer.learning.reached_max() {
+            return Ok(Turn::Done(Stop::MaxUpdates));
+        }
+        self.trainer.learning.counters.trained_ms = (trained_s * 1000.0) as u64;
+        let tasks = std::sync::Arc::clone(&self.tasks);
+        let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
+        self.trainer.step(&mut next)?;
+        if let Some(s) = self.trainer.train()? {
+            self.stats = s;
+        }
+        Ok(Turn::Go)
+    }
+
+    fn print_every_s(&self) -> f64 {
+        5.0
+    }
+
+    fn progress(&mut self, elapsed_s: f64, trained_s: f64) -> (String, Row) {
+        let (pool, updates) = (self.trainer.pool(), self.trainer.learning.updates());
+        let guided = pool.guided_steps as f64 / pool.env_steps.max(1) as f64;
+        let s = &self.stats;
+        let line = format!(
+            "env steps {:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  episodes {:>5}  success(last {}) {:.2}  alpha {:.3}  entropy {:.2}  guided {guided:.2}",
+            pool.env_steps,
+            pool.env_steps as f64 / elapsed_s.max(1e-9),
+            updates as f64 / elapsed_s.max(1e-9),
+            pool.episodes,
+            pool.recent.len(),
+            pool.recent.success_rate(),
+            s.alpha,
+            s.entropy,
+        );
+        let row = Row {
+            alpha: Some(s.alpha),
+            critic_loss: Some(s.critic_loss),
+            guided_fraction: Some(guided),
+            ..pool_row(pool, updates, trained_s, s.entropy)
+        };
+        (line, row)
+    }
+
+    fn live_weights(&self) -> Result<Option<Vec<u8>>> {
+        Ok(self.trainer.learner().weights()?.map(|w| w.data.to_vec()))
+    }
+}
+
+/// PPO's collector over the environments of an [`EnvPool`]: rollouts of `steps` steps of
+/// every environment with a PPO actor (the tests' loop without a run folder; a run is a
+/// [`PpoTrainer`]).
 pub struct PpoRunner {
     pub ppo: escape_policy::ppo::Ppo,
     pub pool: EnvPool,
@@ -230,10 +313,74 @@ impl PpoRunner {
         Ok(Self { ppo, pool, rng: ChaCha8Rng::seed_from_u64(seed) })
     }
 
-    /// A PPO run on the folder `out`: resumed from `<out>/ppo.ckpt` (the actor, the critic,
-    /// both optimisers and the counters) when it is there; otherwise, with `init`, the actor
-    /// from those trained weights (fine-tuning: its versions go on from the weights' own, so
-    /// that a server holding them takes the fine-tuned ones as newer); otherwise fresh.
+    /// Collects `steps` steps of every environment with the current policy.
+    pub fn collect(
+        &mut self,
+        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+        steps: usize,
+    ) -> Result<escape_policy::ppo::Rollout> {
+        collect(&self.ppo, &mut self.pool, &mut self.rng, next_task, steps)
+    }
+}
+
+/// `steps` steps of every environment of `pool` with `ppo`'s actor, as a rollout.
+pub fn collect(
+    ppo: &escape_policy::ppo::Ppo,
+    pool: &mut EnvPool,
+    rng: &mut ChaCha8Rng,
+    next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
+    steps: usize,
+) -> Result<escape_policy::ppo::Rollout> {
+    let n = pool.len();
+    let shape = ppo.shape;
+    let mut r = escape_policy::ppo::Rollout { envs: n, steps, ..Default::default() };
+    for _ in 0..steps {
+        pool.reset_finished(rng, next_task, None)?;
+        let policy = Policy::from_actor(&ppo.actor, ppo.config.clone(), shape);
+        let (l, t, m) = pool.observations();
+        let values = ppo.values(&l, &t, &m, n);
+        r.lidar.extend(l);
+        r.target.extend(t);
+        r.mask.extend(m);
+        let stepped = pool.step(&policy, rng)?;
+        for (i, s) in stepped.iter().enumerate() {
+            r.action.push(s.action as i64);
+            r.log_prob.push(s.prob.max(1e-12).ln());
+            r.value.push(values[i]);
+            r.reward.push(s.reward);
+            r.done.push(s.outcome.is_some());
+        }
+        let (l, t, m) = escape_actor::pool::flatten(stepped.iter().map(|s| &s.next));
+        let next_values = ppo.values(&l, &t, &m, n);
+        for (i, s) in stepped.iter().enumerate() {
+            r.next_value.push(if s.terminated { 0.0 } else { next_values[i] });
+        }
+    }
+    Ok(r)
+}
+
+/// `escape train --method ppo`: rollouts of `[ppo] rollout` steps per environment, each
+/// an update of [`PpoLearner`] through the one learner loop ([`Learning`]: the version
+/// mark, checkpoints every `learner.checkpoint_every_s` with the run's counters, the final
+/// one), as a [`Run`] of the one driver. With `average > 0`, a copy of the weights at every
+/// regular checkpoint and at the end (`<out>/copies/`, see [`keep_copy`]).
+pub struct PpoTrainer {
+    pub learning: Learning<PpoLearner>,
+    pub pool: EnvPool,
+    /// How it began.
+    pub start: PpoStart,
+    rng: ChaCha8Rng,
+    tasks: std::sync::Arc<TaskPool>,
+    rollout: usize,
+    average: usize,
+    out: std::path::PathBuf,
+    last: Option<PpoUpdate>,
+}
+
+impl PpoTrainer {
+    /// A PPO run on the folder `out` ([`PpoLearner::open`]: resumed from `<out>/ppo.ckpt`, or
+    /// the actor from `init`, or fresh), `envs` environments on tasks drawn from `tasks`.
+    #[expect(clippy::too_many_arguments, reason = "a run's parts, each named at its one caller")]
     pub fn open(
         config: &Config,
         policy: PolicyConfig,
@@ -241,89 +388,124 @@ impl PpoRunner {
         seed: u64,
         out: &std::path::Path,
         init: Option<&std::path::Path>,
-    ) -> Result<(Self, PpoStart)> {
-        let mut runner = Self::new(config, policy.clone(), envs, seed)?;
-        let ckpt = out.join("ppo.ckpt");
-        if ckpt.exists() {
-            let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-            let (ppo, counters) = escape_policy::ppo::Ppo::decode_checkpoint(
-                &bytes,
-                policy,
-                config.ppo.clone(),
-                runner.ppo.shape,
-                seed,
-            )
-            .with_context(|| {
-                format!("{} (delete it, or pick another --out, to start afresh)", ckpt.display())
-            })?;
-            runner.ppo = ppo;
-            runner.pool.env_steps = counters.get("env_steps").copied().unwrap_or(0);
-            runner.pool.episodes = counters.get("episodes").copied().unwrap_or(0);
-            let trained_s = counters.get("trained_ms").copied().unwrap_or(0) as f64 / 1000.0;
-            return Ok((runner, PpoStart::Resumed { trained_s }));
-        }
-        if let Some(init) = init {
-            let bytes =
-                std::fs::read(init).with_context(|| format!("reading --init-weights {}", init.display()))?;
-            let (actor, version) =
-                escape_policy::weights::decode_actor(&bytes, &policy, &runner.ppo.shape, &runner.ppo.device)
-                    .with_context(|| format!("--init-weights {}", init.display()))?;
-            runner.ppo.actor = actor;
-            runner.ppo.updates = version;
-            return Ok((runner, PpoStart::FromWeights { version }));
-        }
-        Ok((runner, PpoStart::Fresh))
+        tasks: std::sync::Arc<TaskPool>,
+        (max_updates, average): (u64, usize),
+    ) -> Result<Self> {
+        let mut pool = EnvPool::new(config, &policy, envs, seed)?;
+        let (opened, start) = PpoLearner::open(out, config, policy, pool.shape(), seed, init)?;
+        pool.env_steps = opened.counters.env_steps;
+        pool.episodes = opened.counters.episodes;
+        let learning = Learning::start(opened, out, &config.learner, max_updates, Box::new(|_| {}))?;
+        Ok(Self {
+            learning,
+            pool,
+            start,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            tasks,
+            rollout: config.ppo.rollout,
+            average,
+            out: out.to_path_buf(),
+            last: None,
+        })
     }
 
-    /// Writes `<out>/actor.weights` (stamped with the update count) and `<out>/ppo.ckpt`
-    /// (with the counters and `trained_s`, the seconds trained), each atomically.
-    pub fn save(&self, out: &std::path::Path, trained_s: f64) -> Result<()> {
-        let p = &self.ppo;
-        let w = escape_policy::weights::encode_actor(&p.actor, &p.config, &p.shape, p.updates)?;
-        escape_sim::files::write_atomic(&out.join("actor.weights"), &w)?;
-        let counters: escape_policy::weights::Counters = [
-            ("env_steps".to_string(), self.pool.env_steps),
-            ("episodes".to_string(), self.pool.episodes),
-            ("trained_ms".to_string(), (trained_s * 1000.0) as u64),
-        ]
-        .into_iter()
-        .collect();
-        escape_sim::files::write_atomic(&out.join("ppo.ckpt"), &p.encode_checkpoint(&counters)?)?;
+    /// The end of the run (`trained_s` in all; None: as the last turn counted it): the final
+    /// checkpoint, and with `average` the last copy and `<out>/average.weights`.
+    pub fn finish(mut self, trained_s: Option<f64>, config: &Config) -> Result<()> {
+        if let Some(s) = trained_s {
+            self.learning.counters.trained_ms = (s * 1000.0) as u64;
+        }
+        let trained_s = self.learning.counters.trained_s();
+        let (env_steps, updates) = (self.pool.env_steps, self.learning.updates());
+        let policy = self.learning.learner.ppo.config.clone();
+        self.learning.finish()?;
+        eprintln!(
+            "done: {env_steps} env steps, {updates} PPO minibatch updates, {:.1} min trained; weights {}, checkpoint {} (resume: run the same command again)",
+            trained_s / 60.0,
+            self.out.join("actor.weights").display(),
+            self.out.join(PpoLearner::CHECKPOINT).display()
+        );
+        if self.average > 0 {
+            keep_copy(&self.out, updates)?;
+            write_average(&self.out, self.average, config, &policy)?;
+        }
         Ok(())
     }
+}
 
-    /// Collects `steps` steps of every environment with the current policy.
-    pub fn collect(
-        &mut self,
-        next_task: &mut dyn FnMut(&mut ChaCha8Rng) -> Task,
-        steps: usize,
-    ) -> Result<escape_policy::ppo::Rollout> {
-        let n = self.pool.len();
-        let shape = self.ppo.shape;
-        let mut r = escape_policy::ppo::Rollout { envs: n, steps, ..Default::default() };
-        for _ in 0..steps {
-            self.pool.reset_finished(&mut self.rng, next_task, None)?;
-            let policy = Policy::from_actor(&self.ppo.actor, self.ppo.config.clone(), shape);
-            let (l, t, m) = self.pool.observations();
-            let values = self.ppo.values(&l, &t, &m, n);
-            r.lidar.extend(l);
-            r.target.extend(t);
-            r.mask.extend(m);
-            let stepped = self.pool.step(&policy, &mut self.rng)?;
-            for (i, s) in stepped.iter().enumerate() {
-                r.action.push(s.action as i64);
-                r.log_prob.push(s.prob.max(1e-12).ln());
-                r.value.push(values[i]);
-                r.reward.push(s.reward);
-                r.done.push(s.outcome.is_some());
-            }
-            let (l, t, m) = escape_actor::pool::flatten(stepped.iter().map(|s| &s.next));
-            let next_values = self.ppo.values(&l, &t, &m, n);
-            for (i, s) in stepped.iter().enumerate() {
-                r.next_value.push(if s.terminated { 0.0 } else { next_values[i] });
-            }
+impl Run for PpoTrainer {
+    fn at(&self) -> At {
+        At { env_steps: self.pool.env_steps, updates: self.learning.updates() }
+    }
+
+    fn trained_before_s(&self) -> f64 {
+        self.learning.counters.trained_s()
+    }
+
+    fn turn(&mut self, trained_s: f64) -> Result<Turn> {
+        if self.learning.reached_max() {
+            return Ok(Turn::Done(Stop::MaxUpdates));
         }
-        Ok(r)
+        let tasks = std::sync::Arc::clone(&self.tasks);
+        let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
+        let ppo = &self.learning.learner.ppo;
+        let rollout = collect(ppo, &mut self.pool, &mut self.rng, &mut next, self.rollout)?;
+        let c = &mut self.learning.counters;
+        (c.env_steps, c.episodes, c.trained_ms) =
+            (self.pool.env_steps, self.pool.episodes, (trained_s * 1000.0) as u64);
+        let checkpoints = self.learning.checkpoints;
+        self.last = self.learning.step(&rollout, 0.0)?;
+        if self.average > 0 && self.learning.checkpoints > checkpoints && !self.learning.last_was_early {
+            keep_copy(&self.out, self.learning.updates())?;
+        }
+        Ok(Turn::Go)
+    }
+
+    fn progress(&mut self, _elapsed_s: f64, trained_s: f64) -> (String, Row) {
+        let (pool, updates) = (&self.pool, self.learning.updates());
+        let PpoUpdate { stats, critic_only } = self.last.unwrap_or_default();
+        let line = format!(
+            "env steps {:>8} ({:.0}/s)  updates {updates:>6}  episodes {:>5}  success(last {}) {:.2}  entropy {:.2}  value loss {:.4}  KL {:.4}  clipped {:.2}  expl. var {:.2}{}",
+            pool.env_steps,
+            pool.env_steps as f64 / trained_s.max(1e-9),
+            pool.episodes,
+            pool.recent.len(),
+            pool.recent.success_rate(),
+            stats.entropy,
+            stats.value_loss,
+            stats.approx_kl,
+            stats.clip_fraction,
+            stats.explained_variance,
+            if critic_only { "  (critic warm-up)" } else { "" }
+        );
+        let row = Row {
+            policy_loss: Some(stats.policy_loss),
+            value_loss: Some(stats.value_loss),
+            approx_kl: (!critic_only).then_some(stats.approx_kl),
+            clip_fraction: (!critic_only).then_some(stats.clip_fraction),
+            explained_variance: Some(stats.explained_variance),
+            ..pool_row(pool, updates, trained_s, stats.entropy)
+        };
+        (line, row)
+    }
+
+    fn live_weights(&self) -> Result<Option<Vec<u8>>> {
+        Ok(self.learning.learner.weights()?.map(|w| w.data.to_vec()))
+    }
+}
+
+/// The curve row of a run in one process: where its pool stands, `updates`, `seconds`
+/// trained, and its last update's `entropy`.
+fn pool_row(pool: &EnvPool, updates: u64, seconds: f64, entropy: f32) -> Row {
+    Row {
+        seconds,
+        env_steps: pool.env_steps,
+        updates,
+        episodes: pool.episodes,
+        success_recent: pool.recent.success_rate(),
+        entropy,
+        episode_return: pool.recent.mean_return(),
+        ..Row::default()
     }
 }
 

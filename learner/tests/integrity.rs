@@ -4,7 +4,7 @@
 //! versions keep rising, and a long run of them stops the learner with a clear error.
 #![allow(clippy::expect_used, reason = "a test's helpers state what the test needs")]
 
-use escape_learner::{SacLearner, VersionMark};
+use escape_learner::{Learner, SacLearner, VersionMark};
 use escape_policy::weights::decode_actor;
 use escape_policy::{Batch, ObservationShape, PolicyConfig, Sac};
 use rand::{Rng, SeedableRng};

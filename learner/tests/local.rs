@@ -3,6 +3,7 @@
 
 use escape_actor::Task;
 use escape_config::Config;
+use escape_learner::Learner;
 use escape_learner::local::{PpoRunner, SacTrainer};
 use escape_policy::inference::Policy;
 use escape_policy::{ObservationShape, PolicyConfig};

@@ -1,15 +1,14 @@
-//! The three roles as libraries in one runtime, no processes: a replay server, the learner
-//! (`escape_learner::service`) and an actor (`escape_actor::remote`) over loopback gRPC,
-//! until the learner reaches its update budget.
+//! The three roles as libraries in one runtime, no processes, wired as `escape train` wires
+//! them (`escape_learner::cluster`): a replay server, the learner (`escape_learner::service`)
+//! and an actor (`escape_actor::remote`) over loopback gRPC, until the learner reaches its
+//! update budget; then stopped in order.
 
-use escape_actor::remote::{ActorArgs, ActorStats};
 use escape_config::Config;
-use escape_learner::service::{LearnerArgs, LearnerStats};
+use escape_learner::cluster::{Cluster, ClusterArgs};
 use escape_proto::service::Shutdown;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
-use tokio::net::TcpListener;
 
 #[test]
 fn a_replay_a_learner_and_an_actor_train_together_as_libraries() {
@@ -33,75 +32,51 @@ fn a_replay_a_learner_and_an_actor_train_together_as_libraries() {
     )
     .unwrap();
     let updates = 40u64;
+    let categories = vec!["simple".to_string()];
+    let args = ClusterArgs {
+        out: dir.path().to_path_buf(),
+        seed: 1,
+        actors: 1,
+        envs: 4,
+        categories: categories.clone(),
+        max_updates: updates,
+        follow_weights: false,
+    };
+    let plan = escape_config::Plan::of(&config, escape_policy::Method::Ours).unwrap();
+    let tasks = Arc::new(escape_actor::training_tasks(&config, &categories, 1).unwrap());
     let rt = escape_proto::service::runtime().unwrap();
     let (learner_stats, actor_stats, replay) = rt.block_on(async {
-        let shutdown = Shutdown::new();
-        let options = escape_config::replay_options(&config, None, 1).unwrap();
-        let core = escape_replay::ReplayCore::start(options).unwrap();
-        let rl = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let ll = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let (raddr, laddr) = (rl.local_addr().unwrap().to_string(), ll.local_addr().unwrap().to_string());
-        let replay = tokio::spawn(escape_replay::serve(Arc::clone(&core), rl, shutdown.clone()));
-        let learner_stats = Arc::new(LearnerStats::default());
-        let learner = tokio::spawn(escape_learner::service::run(
-            LearnerArgs {
-                replay: raddr.clone(),
-                listen: laddr.clone(),
-                metrics: None,
-                out: dir.path().to_path_buf(),
-                method: escape_policy::Method::Ours,
-                max_updates: updates,
-                seed: 1,
-            },
-            config.clone(),
-            escape_config::Plan::of(&config, escape_policy::Method::Ours).unwrap(),
-            ll,
-            shutdown.clone(),
-            Arc::clone(&learner_stats),
-        ));
-        let actor_stats = Arc::new(ActorStats::default());
-        let actor = tokio::spawn(escape_actor::remote::run(
-            ActorArgs {
-                replay: raddr,
-                learner: laddr,
-                id: 3,
-                method: escape_policy::Method::Ours,
-                categories: vec!["simple".into()],
-                envs: Some(4),
-                metrics: None,
-                max_steps: 0,
-                seed: 1,
-                scene_cache: None,
-            },
-            config.clone(),
-            escape_config::Plan::of(&config, escape_policy::Method::Ours).unwrap(),
-            None,
-            shutdown.clone(),
-            Arc::clone(&actor_stats),
-        ));
-        // The learner triggers the shared shutdown at its budget; a bound on the wait.
-        let all = async {
-            learner.await.unwrap().unwrap();
-            actor.await.unwrap().unwrap();
-            replay.await.unwrap().unwrap();
+        let cluster = Cluster::start(&args, &config, &plan, tasks, Shutdown::new()).await.unwrap();
+        // The learner stops at its budget; a bound on the wait.
+        let wait = async {
+            while !cluster.part_stopped() {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
         };
-        tokio::time::timeout(Duration::from_secs(300), all).await.expect("the roles stop by themselves");
-        (learner_stats, actor_stats, core)
+        tokio::time::timeout(Duration::from_secs(300), wait).await.expect("the learner stops by itself");
+        let stats = (
+            Arc::clone(cluster.learner_stats()),
+            Arc::clone(&cluster.actor_stats()[0]),
+            Arc::clone(cluster.replay()),
+        );
+        tokio::time::timeout(Duration::from_secs(60), cluster.stop())
+            .await
+            .expect("the parts stop in order")
+            .unwrap();
+        stats
     });
     let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     assert_eq!(g(&learner_stats.updates), updates);
     assert_eq!(g(&learner_stats.version), updates, "the last published version is the update count");
     assert!(dir.path().join("learner.ckpt").exists() && dir.path().join("actor.weights").exists());
-    // The actor followed the weights, and every transition the replay acknowledged is in its
-    // table (the batches the rate limiter still held at the shared shutdown were never
-    // acknowledged: the actor keeps those, and says so).
+    assert!(dir.path().join("replay.ckpt").exists(), "the replay's final checkpoint");
+    // The actor followed the weights, and everything it sent was acknowledged: the actors
+    // stop first, while the replay still runs.
     assert!(g(&actor_stats.weights_updates) >= 2, "the actor saw new weights");
     assert!(g(&actor_stats.weights_version) > 0);
     let (sent, acked) = (g(&actor_stats.sent), g(&actor_stats.acked));
-    assert!(acked >= 200 && acked <= sent, "sent {sent}, acknowledged {acked}");
+    assert!(acked >= 200 && acked == sent, "sent {sent}, acknowledged {acked}");
     let counters: std::collections::HashMap<String, f64> = replay.counters().into_iter().collect();
-    // Acknowledged means inserted (a batch inserted as everything stopped may have lost its
-    // acknowledgement on the way: the actor would have sent it again).
     assert!(counters["inserted"] as u64 >= acked, "{counters:?}");
     assert_eq!(counters["evicted"], 0.0);
 }

@@ -1,4 +1,4 @@
-//! `curve.csv`: one layout for every loop of `escape train` (the services, `--in-process`
+//! `curve.csv`: one layout for every run of [`crate::Training`] (the services, `--in-process`
 //! and PPO), a cell left empty where a loop has no such figure (PPO has no temperature, SAC
 //! no value loss, only the services a staleness and a replay size). The same rows go to
 //! TensorBoard event files in `<out>/tensorboard/` (`tensorboard --logdir <out>`), with
@@ -9,13 +9,13 @@ use std::io::Write;
 use std::path::Path;
 
 /// The header, and with it the columns.
-pub(super) const HEADER: &str = "seconds,env_steps,updates,episodes,success_recent,entropy,alpha,critic_loss,\
+pub const HEADER: &str = "seconds,env_steps,updates,episodes,success_recent,entropy,alpha,critic_loss,\
 guided_fraction,staleness,replay_size,policy_loss,value_loss,approx_kl,clip_fraction,explained_variance,\
 episode_return";
 
 /// One row: where the run is, and the figures of its last update.
 #[derive(Debug, Clone, Default)]
-pub(super) struct Row {
+pub struct Row {
     pub seconds: f64,
     pub env_steps: u64,
     pub updates: u64,
@@ -39,7 +39,7 @@ pub(super) struct Row {
 }
 
 /// `curve.csv` of a run folder, appended to, and its TensorBoard events.
-pub(super) struct Curve {
+pub struct Curve {
     csv: std::fs::File,
     events: Option<escape_eval::tensorboard::EventWriter>,
     /// (seconds, env steps, updates) of the last row, for the rates.
@@ -50,7 +50,7 @@ impl Curve {
     /// Opens `<out>/curve.csv`: a new file with the header when `fresh` (a run that starts
     /// from nothing) or there is none; otherwise appends (a resumed run's curve goes on). A
     /// curve of an older layout is kept beside it as `curve.before.csv` and a new one begun.
-    pub(super) fn open(out: &Path, fresh: bool) -> Result<Self> {
+    pub fn open(out: &Path, fresh: bool) -> Result<Self> {
         let path = out.join("curve.csv");
         let header = std::fs::read_to_string(&path).ok().and_then(|t| t.lines().next().map(str::to_string));
         let start = match header {
@@ -93,7 +93,7 @@ impl Curve {
     }
 
     /// Appends `r` (and flushes: a curve is read while the run goes on).
-    pub(super) fn write(&mut self, r: &Row) -> Result<()> {
+    pub fn write(&mut self, r: &Row) -> Result<()> {
         fn cell<T>(v: Option<T>, f: impl Fn(T) -> String) -> String {
             v.map(f).unwrap_or_default()
         }
