@@ -41,7 +41,7 @@ use tokio::net::TcpListener;
 
 pub use options::{FieldBounds, ReplayConfig, ReplayOptions};
 #[cfg(feature = "grpc")]
-pub use server::{ReplayCore, ReplayService, StartError};
+pub use server::{CheckpointError, Checkpointed, ReplayCore, ReplayService, StartError};
 
 /// Serves `core` on `listener` (Replay, Status and gRPC health) until `shutdown`, then
 /// writes a final checkpoint (if the replay has a checkpoint path).
@@ -81,7 +81,9 @@ pub async fn serve(
     if core.options.checkpoint.is_some() {
         let c = Arc::clone(&core);
         match tokio::task::spawn_blocking(move || c.checkpoint()).await {
-            Ok(Ok((path, items, _))) => tracing::info!("final checkpoint: {items} transitions in {path}"),
+            Ok(Ok(server::Checkpointed { path, items, .. })) => {
+                tracing::info!("final checkpoint: {items} transitions in {path}")
+            }
             Ok(Err(e)) => tracing::error!("final checkpoint failed: {e}"),
             Err(e) => tracing::error!("final checkpoint task failed: {e}"),
         }

@@ -129,6 +129,28 @@ struct State {
     history: VecDeque<(Instant, u64, u64)>,
 }
 
+/// A replay checkpoint written: where, how many transitions, how many bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Checkpointed {
+    pub path: String,
+    pub items: u64,
+    pub bytes: u64,
+}
+
+/// Why a replay checkpoint was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The replay was started without a checkpoint path: a caller's mistake, not a fault.
+    #[error("this replay has no --checkpoint path")]
+    NoPath,
+    /// The table could not be written (the old checkpoint stays).
+    #[error("{}: {error}", path.display())]
+    Write { path: std::path::PathBuf, error: std::io::Error },
+    /// Written, but the write-ahead log could not be emptied after it.
+    #[error("{}: emptying after the checkpoint: {error}", path.display())]
+    EmptyLog { path: std::path::PathBuf, error: std::io::Error },
+}
+
 /// The replay's shared state: what the gRPC service, the checkpointer and the metrics read.
 pub struct ReplayCore {
     state: Mutex<State>,
@@ -322,7 +344,7 @@ impl ReplayCore {
         if salvaged {
             // The log held damage: a checkpoint of what was restored empties it.
             match core.checkpoint() {
-                Ok((path, items, _)) => {
+                Ok(Checkpointed { path, items, .. }) => {
                     tracing::info!("checkpoint after the salvage: {items} transitions in {path}")
                 }
                 Err(e) => tracing::error!("checkpoint after the salvage failed: {e}"),
@@ -568,7 +590,7 @@ impl ReplayCore {
                 last_ckpt = Instant::now();
                 let me = Arc::clone(&self);
                 match tokio::task::spawn_blocking(move || me.checkpoint()).await {
-                    Ok(Ok((path, items, bytes))) => {
+                    Ok(Ok(Checkpointed { path, items, bytes })) => {
                         tracing::info!("checkpoint: {items} transitions, {bytes} bytes, {path}")
                     }
                     Ok(Err(e)) => tracing::error!("checkpoint failed: {e}"),
@@ -580,19 +602,20 @@ impl ReplayCore {
 
     /// Writes the table to the checkpoint path atomically (a temporary file, fsync, rename).
     /// Inserts and samples wait while it writes.
-    pub fn checkpoint(&self) -> Result<(String, u64, u64), String> {
-        let path = self.options.checkpoint.as_deref().ok_or("this replay has no --checkpoint path")?;
+    pub fn checkpoint(&self) -> Result<Checkpointed, CheckpointError> {
+        let path = self.options.checkpoint.as_deref().ok_or(CheckpointError::NoPath)?;
         let mut s = lock(&self.state);
-        let (items, bytes) = write_checkpoint(path, &s).map_err(|e| format!("{}: {e}", path.display()))?;
+        let (items, bytes) = write_checkpoint(path, &s)
+            .map_err(|error| CheckpointError::Write { path: path.to_path_buf(), error })?;
         // The checkpoint (synced, renamed) holds everything the log does: empty it, with
         // the lock still held so that no insert lands in between.
         if let Some(wal) = &self.wal {
             wal.truncate()
-                .map_err(|e| format!("{}: emptying after the checkpoint: {e}", wal.path().display()))?;
+                .map_err(|error| CheckpointError::EmptyLog { path: wal.path().to_path_buf(), error })?;
         }
         s.checkpoints += 1;
         s.last_checkpoint = path.display().to_string();
-        Ok((path.display().to_string(), items, bytes))
+        Ok(Checkpointed { path: path.display().to_string(), items, bytes })
     }
 
     pub fn info(&self) -> ReplayInfo {

@@ -180,6 +180,10 @@ async fn the_rate_limiter_holds_samples_until_inserts_come() {
     o.checkpoint = None;
     let (addr, shutdown, task) = start(o).await;
     let mut c = ReplayClient::connect(addr.clone()).await.unwrap();
+    // A checkpoint asked of a replay without a path: the caller's precondition, named.
+    let e = c.checkpoint(CheckpointRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert!(e.message().contains("no --checkpoint path"), "{}", e.message());
     // Nothing in the table: the sample times out with what it was waiting for.
     let e = c.sample(SampleRequest { batch_size: 4, timeout_ms: 200 }).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::DeadlineExceeded);

@@ -246,8 +246,12 @@ impl Replay for ReplayService {
             .await
             .map_err(|e| Status::internal(format!("checkpoint task: {e}")))?;
         match r {
-            Ok((path, items, bytes)) => Ok(Response::new(CheckpointResponse { path, items, bytes })),
-            Err(e) => Err(Status::failed_precondition(e)),
+            Ok(super::Checkpointed { path, items, bytes }) => {
+                Ok(Response::new(CheckpointResponse { path, items, bytes }))
+            }
+            // Asked of a replay without a path: the caller's precondition; the disk: ours.
+            Err(e @ super::CheckpointError::NoPath) => Err(Status::failed_precondition(e.to_string())),
+            Err(e) => Err(Status::internal(e.to_string())),
         }
     }
 }
