@@ -192,7 +192,7 @@ fn security(flags: &SecurityArgs, config: Option<&config::Config>) -> Result<()>
         ca: pick(&flags.tls_ca, sec.map(|s| &s.tls_ca)),
         client_ca: pick(&flags.tls_client_ca, sec.map(|s| &s.tls_client_ca)),
     };
-    escape_proto::security::set_tls(&files).map_err(anyhow::Error::msg)
+    Ok(escape_proto::security::set_tls(&files)?)
 }
 
 fn run(cli: Cli) -> Result<ExitCode> {

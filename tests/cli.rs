@@ -685,6 +685,8 @@ fn serve_runs_from_any_folder_on_the_embedded_checkpoint() {
             "escape_serve_reload_failures",
             "escape_serve_invalid_requests",
             "escape_serve_undecodable_requests",
+            // Once a gauge: it only grows.
+            "escape_serve_blind_scans",
         ] {
             assert_eq!(m[c][0], "counter", "{c}: {m}");
             assert_eq!(m[c][2], true, "{c} has no HELP: {m}");

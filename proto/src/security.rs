@@ -270,14 +270,35 @@ impl TlsMode {
 
 static TLS: OnceLock<Tls> = OnceLock::new();
 
-fn read_pem(flag: &str, path: &Path, what: &str) -> Result<Vec<u8>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{flag} {}: {e}", path.display()))?;
+/// Why this process's TLS could not be set ([`set_tls`]): each names the flag and the file.
+#[derive(Debug, thiserror::Error)]
+pub enum TlsError {
+    /// A file that cannot be read.
+    #[error("{flag} {}: {error}", path.display())]
+    Unreadable { flag: &'static str, path: PathBuf, error: std::io::Error },
+    /// A file that is not PEM with the block it should hold.
+    #[error("{flag} {}: not a PEM file with a {what} (`-----BEGIN {what}-----`; `escape certs` writes them)", path.display())]
+    NotPem { flag: &'static str, path: PathBuf, what: &'static str },
+    /// A flag given without the one it needs.
+    #[error("{flag} needs {needs}")]
+    Needs { flag: &'static str, needs: &'static str },
+    /// The key is not the certificate's.
+    #[error("--tls-key is not the private key of --tls-cert")]
+    KeyMismatch,
+    /// rustls refused what the files hold (the flags and the causes).
+    #[error("{flags}: {causes}")]
+    Refused { flags: &'static str, causes: String },
+}
+
+fn read_pem(flag: &'static str, path: &Path, what: &'static str) -> Result<Vec<u8>, TlsError> {
+    let bytes = std::fs::read(path).map_err(|error| TlsError::Unreadable {
+        flag,
+        path: path.to_path_buf(),
+        error,
+    })?;
     let text = String::from_utf8_lossy(&bytes);
     if !text.contains("-----BEGIN ") || !text.contains(what) {
-        return Err(format!(
-            "{flag} {}: not a PEM file with a {what} (`-----BEGIN {what}-----`; `escape certs` writes them)",
-            path.display()
-        ));
+        return Err(TlsError::NotPem { flag, path: path.to_path_buf(), what });
     }
     Ok(bytes)
 }
@@ -286,15 +307,25 @@ fn read_pem(flag: &str, path: &Path, what: &str) -> Result<Vec<u8>, String> {
 /// only TLS (with `client_ca`, only to clients with a certificate it signed); with `ca` its
 /// clients speak only TLS (`https://`), presenting `cert` if given. Set once, before any
 /// server or client starts. The error names the flag and the file.
-pub fn set_tls(files: &TlsFiles) -> Result<(), String> {
+pub fn set_tls(files: &TlsFiles) -> Result<(), TlsError> {
     let identity = match (&files.cert, &files.key) {
         (Some(c), Some(k)) => Some(Identity::from_pem(
             read_pem("--tls-cert", c, "CERTIFICATE")?,
             read_pem("--tls-key", k, "PRIVATE KEY")?,
         )),
         (None, None) => None,
-        (Some(_), None) => return Err("--tls-cert needs --tls-key (the certificate's private key)".into()),
-        (None, Some(_)) => return Err("--tls-key needs --tls-cert (the certificate of the key)".into()),
+        (Some(_), None) => {
+            return Err(TlsError::Needs {
+                flag: "--tls-cert",
+                needs: "--tls-key (the certificate's private key)",
+            });
+        }
+        (None, Some(_)) => {
+            return Err(TlsError::Needs {
+                flag: "--tls-key",
+                needs: "--tls-cert (the certificate of the key)",
+            });
+        }
     };
     let server = match (&identity, &files.client_ca) {
         (Some(id), ca) => {
@@ -305,16 +336,17 @@ pub fn set_tls(files: &TlsFiles) -> Result<(), String> {
             // Parses the certificate and key now, so that a bad file stops the process at start.
             tonic::transport::Server::builder().tls_config(s.clone()).map_err(|e| {
                 match source_chain(&e) {
-                    c if c.contains("KeyMismatch") => {
-                        "--tls-key is not the private key of --tls-cert".to_string()
-                    }
-                    c => format!("--tls-cert / --tls-key: {c}"),
+                    c if c.contains("KeyMismatch") => TlsError::KeyMismatch,
+                    causes => TlsError::Refused { flags: "--tls-cert / --tls-key", causes },
                 }
             })?;
             Some(s)
         }
         (None, Some(_)) => {
-            return Err("--tls-client-ca needs --tls-cert and --tls-key (mutual TLS is TLS first)".into());
+            return Err(TlsError::Needs {
+                flag: "--tls-client-ca",
+                needs: "--tls-cert and --tls-key (mutual TLS is TLS first)",
+            });
         }
         (None, None) => None,
     };
@@ -330,7 +362,7 @@ pub fn set_tls(files: &TlsFiles) -> Result<(), String> {
             }
             tonic::transport::Endpoint::from_static("https://localhost")
                 .tls_config(c.clone())
-                .map_err(|e| format!("--tls-ca: {}", source_chain(&e)))?;
+                .map_err(|e| TlsError::Refused { flags: "--tls-ca", causes: source_chain(&e) })?;
             Some(c)
         }
         None => None,
@@ -418,6 +450,34 @@ pub fn warn_if_exposed(addr: SocketAddr) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each refusal of the TLS files is its own variant, naming the flag and the file; none
+    /// sets this process's TLS (the checks come before the one `set`).
+    #[test]
+    fn tls_files_are_refused_by_kind() {
+        let dir = std::env::temp_dir().join(format!("escape-tls-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let junk = dir.join("junk.pem");
+        std::fs::write(&junk, "not a certificate").unwrap();
+        let files = |cert: Option<&Path>, key: Option<&Path>, client_ca: Option<&Path>| TlsFiles {
+            cert: cert.map(Path::to_path_buf),
+            key: key.map(Path::to_path_buf),
+            ca: None,
+            client_ca: client_ca.map(Path::to_path_buf),
+        };
+        let e = set_tls(&files(Some(&junk), None, None)).unwrap_err();
+        assert!(matches!(e, TlsError::Needs { flag: "--tls-cert", .. }), "{e}");
+        let e = set_tls(&files(None, None, Some(&junk))).unwrap_err();
+        assert!(matches!(e, TlsError::Needs { flag: "--tls-client-ca", .. }), "{e}");
+        let e = set_tls(&files(Some(&junk), Some(&junk), None)).unwrap_err();
+        assert!(matches!(e, TlsError::NotPem { flag: "--tls-cert", what: "CERTIFICATE", .. }), "{e}");
+        assert!(e.to_string().contains("junk.pem: not a PEM file with a CERTIFICATE"), "{e}");
+        let missing = dir.join("missing.pem");
+        let e = set_tls(&files(Some(&missing), Some(&junk), None)).unwrap_err();
+        assert!(matches!(e, TlsError::Unreadable { flag: "--tls-cert", .. }), "{e}");
+        assert!(TLS.get().is_none(), "nothing refused was set");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn token_files_take_scopes_and_name_bad_lines() {

@@ -240,6 +240,22 @@ const MONOTONIC: &[(&str, &str)] = &[
         "requests refused because the token's scope does not allow them (PERMISSION_DENIED)",
     ),
     ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
+    // Seconds and counts that only grow, exported as counters (they were gauges; issue #44).
+    (
+        "insert_blocked_seconds",
+        "seconds inserts were held back by the rate limiter (the actors waiting for the learner)",
+    ),
+    (
+        "sample_blocked_seconds",
+        "seconds samples were held back by the rate limiter (the learner waiting for the actors)",
+    ),
+    ("sample_wait_seconds", "seconds the learner waited for sampled batches"),
+    (
+        "blind_scans",
+        "scans answered with a zero command as blind (too few valid readings or beams, a contradicting angle_max)",
+    ),
+    ("gate_promoted", "versions the promotion gate promoted"),
+    ("gate_refused", "versions the promotion gate refused"),
     // escape ros2
     ("ticks", "control intervals published (a Twist and a status each)"),
     ("actions", "control intervals that drove an action"),
@@ -542,6 +558,10 @@ mod tests {
             "# HELP escape_replay_size replay size (as `escape status` shows it).\n# TYPE escape_replay_size gauge\nescape_replay_size 3\n\
              # HELP escape_replay_inserted_total transitions inserted into the table.\n# TYPE escape_replay_inserted_total counter\nescape_replay_inserted_total 7\n"
         );
+        // Seconds that only grow are counters too (the limiter's waits: rate() is the share held).
+        let t = prometheus_text("replay", &vec![("insert_blocked_seconds".into(), 1.5)]);
+        assert!(t.contains("# TYPE escape_replay_insert_blocked_seconds_total counter\n"), "{t}");
+        assert!(t.contains("escape_replay_insert_blocked_seconds_total 1.5\n"), "{t}");
         assert_eq!(parse_listen("9000").unwrap().to_string(), "127.0.0.1:9000");
         assert_eq!(parse_listen("0.0.0.0:1").unwrap().to_string(), "0.0.0.0:1");
         assert!(parse_listen("localhost").unwrap_err().to_string().contains("localhost"));
