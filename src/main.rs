@@ -107,10 +107,11 @@ fn average(a: &AverageArgs, config: &escape::config::Config) -> Result<ExitCode>
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Train the policy on this machine: a replay, a learner and --actors actors over loopback
-    /// gRPC in one process (the same parts as `escape replay | learner | actor`), with a
-    /// progress line, periodic evaluation, a learning-curve CSV and checkpoints in --out;
-    /// Ctrl-C stops it cleanly and running it again resumes.
+    /// Train the policy on this machine: PPO (the shipped method) in one process, or with a
+    /// SAC --method a replay, a learner and --actors actors over loopback gRPC (the same parts
+    /// as `escape replay | learner | actor`); a progress line, periodic evaluation, a
+    /// learning-curve CSV and checkpoints in --out; Ctrl-C stops it cleanly and running it
+    /// again resumes.
     Train(train::TrainArgs),
     /// Run the replay server (gRPC): a table with FIFO eviction, uniform or prioritised
     /// sampling, a samples-per-insert rate limiter and checkpoints ([replay] in the config).

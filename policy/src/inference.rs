@@ -17,6 +17,20 @@ pub struct ShapeError {
     pub expected: usize,
 }
 
+/// Why weights failed [`Policy::probe`]: what the network answered a probe observation.
+#[derive(Debug, thiserror::Error)]
+pub enum ProbeError {
+    /// The probe batch did not fit the network (a shape the loader should have refused).
+    #[error("the probe observations: {0}")]
+    Shape(#[from] ShapeError),
+    /// A probability that is not finite or is negative.
+    #[error("probe observation {row}: the policy answers a probability of {p}")]
+    Probability { row: usize, p: f32 },
+    /// Probabilities that do not sum to 1.
+    #[error("probe observation {row}: the policy's probabilities sum to {sum}, not 1")]
+    Sum { row: usize, sum: f32 },
+}
+
 /// The actor, ready to act.
 pub struct Policy {
     pub config: PolicyConfig,
@@ -68,7 +82,7 @@ impl Policy {
     /// is a distribution: finite, non-negative, summing to 1. Weights that are finite but
     /// unusable (scaled past what the layers can hold: every answer NaN) fail it, so they are
     /// refused when they are loaded instead of failing every request afterwards.
-    pub fn probe(&self) -> Result<(), String> {
+    pub fn probe(&self) -> Result<(), ProbeError> {
         let (b, t, a) = (self.shape.beams, self.shape.target, self.shape.actions);
         let rows = 6;
         let mut lidar = Vec::with_capacity(rows * b);
@@ -80,16 +94,15 @@ impl Policy {
         }
         let target: Vec<f32> =
             (0..rows * t).map(|i| [0.3f32, 0.1, 0.5, 1.0, 0.0][i % t.clamp(1, 5)]).collect();
-        let decisions = self
-            .act_batch_tempered::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, rows, None, 1.0)
-            .map_err(|e| e.to_string())?;
-        for (r, d) in decisions.iter().enumerate() {
+        let decisions =
+            self.act_batch_tempered::<rand_chacha::ChaCha8Rng>(&lidar, &target, &mask, rows, None, 1.0)?;
+        for (row, d) in decisions.iter().enumerate() {
             let sum: f32 = d.probs.iter().sum();
-            if let Some(p) = d.probs.iter().find(|p| !p.is_finite() || **p < 0.0) {
-                return Err(format!("probe observation {r}: the policy answers a probability of {p}"));
+            if let Some(&p) = d.probs.iter().find(|p| !p.is_finite() || **p < 0.0) {
+                return Err(ProbeError::Probability { row, p });
             }
             if (sum - 1.0).abs() > 1e-3 {
-                return Err(format!("probe observation {r}: the policy's probabilities sum to {sum}, not 1"));
+                return Err(ProbeError::Sum { row, sum });
             }
         }
         Ok(())

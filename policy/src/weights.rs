@@ -71,7 +71,7 @@ pub enum WeightsError {
     )]
     NonFinite { what: &'static str, count: usize },
     #[error("the weights are finite but unusable, refusing to serve them: {why}")]
-    Unusable { why: String },
+    Unusable { why: crate::inference::ProbeError },
 }
 
 pub(crate) fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
