@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 mod args;
 mod controller;
 pub use args::NodeArgs;
-pub use controller::{Controller, ODOM_WAIT};
+pub use controller::{Controller, ODOM_WAIT, Refused};
 
 /// A pose in the plane, in some frame: metres and radians (REP 103).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -313,7 +313,7 @@ async fn node_loop(args: NodeArgs, config: Config) -> Result<()> {
                 m = odom_s.next() => match m {
                     Some(Ok((odom, _))) => match ctl.on_odom(odom, Instant::now()) {
                         Ok(()) => tick = args.use_sim_time,
-                        Err(e) => throttle.warn("odom", &e),
+                        Err(e) => throttle.warn("odom", &e.to_string()),
                     },
                     Some(Err(e)) => throttle.warn("odom", &format!("undecodable: {e:?}")),
                     None => bail!("the odometry subscription ended"),
@@ -775,17 +775,24 @@ mod tests {
         let mut c = controller(&[]);
         let t = Instant::now();
         let e = c.on_goal(goal("base_link", 1.0, 0.0, 0.0)).unwrap_err();
-        assert!(e.contains("no odometry yet"), "{e}");
+        assert!(matches!(e, controller::Refused::NoOdometryYet { .. }), "{e}");
+        assert!(e.to_string().contains("no odometry yet"), "{e}");
         c.on_odom(odom(1.0, 2.0, std::f64::consts::FRAC_PI_2, 0.0), t).unwrap();
         // One metre ahead of a robot facing +y at (1, 2): (1, 3) in odom.
         c.on_goal(goal("base_link", 1.0, 0.0, 0.0)).unwrap();
         let g = c.goal.unwrap();
         assert!((g.x - 1.0).abs() < 1e-9 && (g.y - 3.0).abs() < 1e-9, "{g:?}");
         let e = c.on_goal(goal("map", 1.0, 0.0, 0.0)).unwrap_err();
+        assert!(matches!(&e, controller::Refused::NoTf { frame, .. } if frame == "map"), "{e}");
+        let e = e.to_string();
         assert!(e.contains("no TF") && e.contains("'map'"), "{e}");
         let mut q = goal("odom", 1.0, 0.0, 0.0);
         q.pose.orientation = msgs::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 0.0 };
-        assert!(c.on_goal(q).unwrap_err().contains("not a rotation"));
+        let e = c.on_goal(q).unwrap_err();
+        assert!(
+            matches!(e, controller::Refused::GoalPose(_)) && e.to_string().contains("not a rotation"),
+            "{e}"
+        );
         assert_eq!(c.counters.refused_goals.load(Ordering::Relaxed), 3);
         // Odometry in another frame: goals in that frame are accepted as odom goals.
         let mut o = odom(0.0, 0.0, 0.0, 0.0);

@@ -3,6 +3,26 @@
 
 use super::*;
 
+/// An input the controller refused, and why (counted, and said in the status and the log).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refused {
+    /// An odometry pose that is not finite or whose orientation is not a rotation.
+    #[error("odometry pose {0} is not finite or not a rotation")]
+    OdometryPose(String),
+    /// A goal pose that is not finite or whose orientation is not a rotation.
+    #[error("goal pose {0} is not finite or not a rotation")]
+    GoalPose(String),
+    /// A goal in the robot's frame before any odometry places the robot.
+    #[error("goal in {frame}: no odometry yet to place it in {odom_frame}")]
+    NoOdometryYet { frame: String, odom_frame: String },
+    /// A goal in a frame this node cannot transform from (it has no TF).
+    #[error(
+        "goal in frame '{frame}': this node has no TF; publish goals in '{odom_frame}' or '{base_frame}' (or pass \
+         --odom-frame {frame} if the odometry is in it)"
+    )]
+    NoTf { frame: String, odom_frame: String, base_frame: String },
+}
+
 /// The node's decisions, without the bus.
 pub struct Controller {
     pub(super) server: Arc<Server>,
@@ -91,11 +111,11 @@ impl Controller {
         self.scan = Some(Received { msg: scan, stamp, at });
     }
 
-    pub fn on_odom(&mut self, odom: Odometry, at: Instant) -> Result<(), String> {
+    pub fn on_odom(&mut self, odom: Odometry, at: Instant) -> Result<(), Refused> {
         self.counters.odoms.fetch_add(1, Ordering::Relaxed);
         let Some(pose) = Pose2::of(&odom.pose.pose) else {
             self.counters.refused_odoms.fetch_add(1, Ordering::Relaxed);
-            return Err(format!("odometry pose {:?} is not finite or not a rotation", odom.pose.pose));
+            return Err(Refused::OdometryPose(format!("{:?}", odom.pose.pose)));
         };
         let stamp = odom.header.stamp.secs();
         let t = odom.twist.twist;
@@ -107,17 +127,14 @@ impl Controller {
 
     /// A new goal: kept in the odometry frame. Stamped in the robot's frame, it is placed
     /// in the odometry frame at the robot's latest pose.
-    pub fn on_goal(&mut self, goal: PoseStamped) -> Result<(), String> {
+    pub fn on_goal(&mut self, goal: PoseStamped) -> Result<(), Refused> {
         self.counters.goals.fetch_add(1, Ordering::Relaxed);
-        let refuse = |c: &NodeCounters, why: String| {
+        let refuse = |c: &NodeCounters, why: Refused| {
             c.refused_goals.fetch_add(1, Ordering::Relaxed);
             Err(why)
         };
         let Some(p) = Pose2::of(&goal.pose) else {
-            return refuse(
-                &self.counters,
-                format!("goal pose {:?} is not finite or not a rotation", goal.pose),
-            );
+            return refuse(&self.counters, Refused::GoalPose(format!("{:?}", goal.pose)));
         };
         let frame = goal.header.frame_id.trim_start_matches('/');
         let odom_frame = self.odom.as_ref().map(|o| o.msg.1.trim_start_matches('/'));
@@ -128,21 +145,14 @@ impl Controller {
             match &self.odom {
                 Some(o) => o.msg.0.compose(&p),
                 None => {
-                    return refuse(
-                        &self.counters,
-                        format!("goal in {frame}: no odometry yet to place it in {}", self.odom_frame),
-                    );
+                    let (frame, odom_frame) = (frame.to_string(), self.odom_frame.clone());
+                    return refuse(&self.counters, Refused::NoOdometryYet { frame, odom_frame });
                 }
             }
         } else {
-            return refuse(
-                &self.counters,
-                format!(
-                    "goal in frame '{frame}': this node has no TF; publish goals in '{}' or '{}' (or pass \
-                     --odom-frame {frame} if the odometry is in it)",
-                    self.odom_frame, self.base_frame
-                ),
-            );
+            let (frame, odom_frame, base_frame) =
+                (frame.to_string(), self.odom_frame.clone(), self.base_frame.clone());
+            return refuse(&self.counters, Refused::NoTf { frame, odom_frame, base_frame });
         };
         self.goal = Some(g);
         // A new episode: the robot may be anywhere; the scans fused so far are not of it.
@@ -177,6 +187,7 @@ impl Controller {
                 self.status("new_goal", String::new())
             }
             Err(e) => {
+                let e = e.to_string();
                 throttle.warn("goal", &e);
                 let mut st = self.status("goal_refused", e);
                 st.goal_stamp = Some(stamp);
