@@ -194,21 +194,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     }
     let policy = args.method.policy(config.policy.clone());
     let training = training(args, config, policy.clone())?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let t0 = Instant::now();
-    let tasks = Arc::new(escape_actor::training_tasks(config, &args.categories, 2)?);
-    eprintln!(
-        "escape train: method {}, {} training scenarios ({}), generated in {:.1} s; writing to {}",
-        args.method,
-        tasks.len(),
-        tasks.describe(),
-        t0.elapsed().as_secs_f64(),
-        args.out.display()
-    );
-    escape_sim::files::write_atomic(
-        &args.out.join("config.toml"),
-        config.run_toml(args.method.name(), policy.clone()).as_bytes(),
-    )?;
+    let tasks = prepare(args, config, &policy, "")?;
     let stop = signal_stop();
     if args.method.on_policy() {
         let limits = (args.max_updates, args.average);
@@ -263,6 +249,32 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
     finish(&training, outcome, |t| run.finish(t))
 }
 
+/// What every run starts with: the run folder, its `config.toml` (with the network `policy`
+/// the method trains) and the training tasks, said in a line (`parts` ends it: how it trains).
+fn prepare(
+    args: &TrainArgs,
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    parts: &str,
+) -> Result<Arc<escape_actor::TaskPool>> {
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    escape_sim::files::write_atomic(
+        &args.out.join("config.toml"),
+        config.run_toml(args.method.name(), policy.clone()).as_bytes(),
+    )?;
+    let t0 = Instant::now();
+    let tasks = Arc::new(escape_actor::training_tasks(config, &args.categories, 2)?);
+    eprintln!(
+        "escape train: method {}, {} training scenarios ({}) in {:.1} s{parts}; writing to {}",
+        args.method,
+        tasks.len(),
+        tasks.describe(),
+        t0.elapsed().as_secs_f64(),
+        args.out.display()
+    );
+    Ok(tasks)
+}
+
 /// The end of a run in one process: its final checkpoint (also after a failure: a diverged
 /// SAC learner writes its last good parameters), then the time to quality.
 fn finish(
@@ -294,26 +306,11 @@ fn train_cluster(args: &TrainArgs, envs: usize, config: &Config) -> Result<ExitC
     if args.actors == 0 {
         bail!("--actors must be at least 1");
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // What every role derives from the config and the method, derived once here.
     let plan = escape_config::Plan::of(config, args.method)?;
     let training = training(args, config, plan.policy.clone())?;
-    escape_sim::files::write_atomic(
-        &args.out.join("config.toml"),
-        config.run_toml(args.method.name(), plan.policy.clone()).as_bytes(),
-    )?;
-    let t0 = Instant::now();
-    let tasks = Arc::new(escape_actor::training_tasks(config, &args.categories, 2)?);
-    eprintln!(
-        "escape train: method {}, {} training scenarios ({}) in {:.1} s; 1 replay, 1 learner, {} actor(s) x {} envs on loopback; writing to {}",
-        args.method,
-        tasks.len(),
-        tasks.describe(),
-        t0.elapsed().as_secs_f64(),
-        args.actors,
-        envs,
-        args.out.display()
-    );
+    let parts = format!("; 1 replay, 1 learner, {} actor(s) x {envs} envs on loopback", args.actors);
+    let tasks = prepare(args, config, &plan.policy, &parts)?;
     let cargs = ClusterArgs {
         out: args.out.clone(),
         seed: args.seed,

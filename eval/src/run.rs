@@ -343,6 +343,11 @@ pub struct Workload<'a> {
     pub episodes: &'a [EvalEpisode],
 }
 
+/// The thread count a `--threads` flag means: every core for 0, else the number given.
+pub fn threads_or_all(threads: usize) -> usize {
+    if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads }
+}
+
 /// Runs every episode with a fresh method from `make` per thread; `on_done` sees each
 /// result (and its trace when `traced(index)`) as it finishes. Results are in episode order.
 pub fn evaluate(

@@ -36,8 +36,7 @@ pub fn write_families(
     if count == 0 {
         bail!("--count must be at least 1");
     }
-    let threads =
-        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let threads = crate::run::threads_or_all(threads);
     let salt = match set {
         Set::Training => TRAIN_SALT,
         Set::Suite => SUITE_SALT,
@@ -78,8 +77,7 @@ pub fn write_families(
 /// with a progress bar, per-category statistics and `manifest.json`; an error when a
 /// scenario did not reach its category's labels.
 pub fn generate_sets(config: &Config, out: &Path, sets: &[SetName], threads: usize) -> Result<()> {
-    let threads =
-        if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let threads = crate::run::threads_or_all(threads);
     let cfg = &config.scenarios;
     let mut manifest = serde_json::Map::new();
     manifest.insert("format".into(), "escape-scenario-sets".into());

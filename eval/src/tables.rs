@@ -48,11 +48,7 @@ pub fn run(args: &Tables, config: &Config) -> Result<()> {
         names.push(name.clone());
         policies.insert(name, (policy, t));
     }
-    let threads = if args.threads == 0 {
-        std::thread::available_parallelism().map_or(1, |n| n.get())
-    } else {
-        args.threads
-    };
+    let threads = crate::run::threads_or_all(args.threads);
     let per_category = args.per_category;
     let (base_arg, latency, base_accel) = (&args.base.0, args.base.1, args.base.2.as_deref());
     if per_category == 0 {

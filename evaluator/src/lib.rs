@@ -54,10 +54,6 @@ pub struct GateArgs {
     pub scenarios: Option<PathBuf>,
 }
 
-fn all_cores(threads: usize) -> usize {
-    if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads }
-}
-
 /// Deletes the oldest `v<VERSION>.mcap` files in `dir` beyond the newest `keep` (by version).
 pub fn prune_mcap(dir: &std::path::Path, keep: usize) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
@@ -288,7 +284,7 @@ pub fn promote(
     if files.is_empty() {
         bail!("--promote without --follow judges weights files: give them with --checkpoint");
     }
-    let threads = all_cores(threads);
+    let threads = escape_eval::run::threads_or_all(threads);
     let stats = FollowStats::default();
     let gate = Promoter::start(args, config, threads, &stats)?;
     let mut refused = false;
@@ -316,7 +312,7 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
     escape_proto::service::init_logs();
     let policy = escape_config::policy_for(config, args.method)?;
     let per = args.per_category;
-    let threads = all_cores(args.threads);
+    let threads = escape_eval::run::threads_or_all(args.threads);
     let new = !args.csv.exists();
     let mut csv = std::fs::OpenOptions::new()
         .create(true)

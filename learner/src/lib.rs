@@ -114,6 +114,11 @@ impl RunCounters {
     pub fn trained_s(&self) -> f64 {
         self.trained_ms as f64 / 1000.0
     }
+
+    /// Sets the seconds of training (kept in milliseconds).
+    pub fn set_trained_s(&mut self, seconds: f64) {
+        self.trained_ms = (seconds * 1000.0) as u64;
+    }
 }
 
 /// Discrete SAC and its bookkeeping, the same for both batch sources.

@@ -226,7 +226,7 @@ impl SacRun {
     pub fn finish(mut self, trained_s: Option<f64>) -> Result<()> {
         let t = &mut self.trainer;
         if let Some(s) = trained_s {
-            t.learning.counters.trained_ms = (s * 1000.0) as u64;
+            t.learning.counters.set_trained_s(s);
         }
         let trained_s = t.learning.counters.trained_s();
         let (env_steps, updates, episodes) = (t.pool().env_steps, t.learning.updates(), t.pool().episodes);
@@ -254,7 +254,7 @@ impl Run for SacRun {
         if self.trainer.learning.reached_max() {
             return Ok(Turn::Done(Stop::MaxUpdates));
         }
-        self.trainer.learning.counters.trained_ms = (trained_s * 1000.0) as u64;
+        self.trainer.learning.counters.set_trained_s(trained_s);
         let tasks = std::sync::Arc::clone(&self.tasks);
         let mut next = |rng: &mut ChaCha8Rng| tasks.pick(rng).clone();
         self.trainer.step(&mut next)?;
@@ -413,7 +413,7 @@ impl PpoTrainer {
     /// checkpoint, and with `average` the last copy and `<out>/average.weights`.
     pub fn finish(mut self, trained_s: Option<f64>, config: &Config) -> Result<()> {
         if let Some(s) = trained_s {
-            self.learning.counters.trained_ms = (s * 1000.0) as u64;
+            self.learning.counters.set_trained_s(s);
         }
         let trained_s = self.learning.counters.trained_s();
         let (env_steps, updates) = (self.pool.env_steps, self.learning.updates());
@@ -451,8 +451,8 @@ impl Run for PpoTrainer {
         let ppo = &self.learning.learner.ppo;
         let rollout = collect(ppo, &mut self.pool, &mut self.rng, &mut next, self.rollout)?;
         let c = &mut self.learning.counters;
-        (c.env_steps, c.episodes, c.trained_ms) =
-            (self.pool.env_steps, self.pool.episodes, (trained_s * 1000.0) as u64);
+        (c.env_steps, c.episodes) = (self.pool.env_steps, self.pool.episodes);
+        c.set_trained_s(trained_s);
         let checkpoints = self.learning.checkpoints;
         self.last = self.learning.step(&rollout, 0.0)?;
         if self.average > 0 && self.learning.checkpoints > checkpoints && !self.learning.last_was_early {

@@ -71,7 +71,8 @@ impl PpoLearner {
         init: Option<&Path>,
     ) -> Result<(Opened<Self>, PpoStart)> {
         let ckpt = out.join(Self::CHECKPOINT);
-        let fresh = Ppo::seeded(policy.clone(), config.ppo.clone(), shape, seed);
+        // A fresh network only where one is kept (decoding a checkpoint seeds its own).
+        let fresh = |policy: &PolicyConfig| Ppo::seeded(policy.clone(), config.ppo.clone(), shape, seed);
         let (mut learner, counters, start) = if ckpt.exists() {
             let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
             let (ppo, map) = Ppo::decode_checkpoint(&bytes, policy, config.ppo.clone(), shape, seed)
@@ -82,7 +83,7 @@ impl PpoLearner {
         } else if let Some(init) = init {
             let bytes =
                 std::fs::read(init).with_context(|| format!("reading --init-weights {}", init.display()))?;
-            let mut ppo = fresh;
+            let mut ppo = fresh(&policy);
             let (actor, version) = escape_policy::weights::decode_actor(&bytes, &policy, &shape, &ppo.device)
                 .with_context(|| format!("--init-weights {}", init.display()))?;
             ppo.actor = actor;
@@ -91,7 +92,7 @@ impl PpoLearner {
             l.warmup = config.ppo.critic_warmup;
             (l, RunCounters::default(), PpoStart::FromWeights { version })
         } else {
-            (Self::new(fresh, seed), RunCounters::default(), PpoStart::Fresh)
+            (Self::new(fresh(&policy), seed), RunCounters::default(), PpoStart::Fresh)
         };
         let (mark, offset) = VersionMark::open_above(out, learner.ppo.updates, counters.version_offset)?;
         learner.version_offset = offset;
