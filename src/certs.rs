@@ -1,12 +1,8 @@
-//! `escape certs`: a CA, a certificate for the services and one for clients, and bearer
-//! tokens, so that a cluster with TLS and tokens needs nothing else installed (no openssl,
-//! no cfssl). docs/DISTRIBUTED.md, "Security".
+//! `escape certs`: the cluster's certificates (made by `escape_proto::certs`) and bearer
+//! tokens, written where the roles read them. docs/DISTRIBUTED.md, "Security".
 
 use anyhow::{Context, Result, bail};
-use rcgen::{
-    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
-    KeyUsagePurpose,
-};
+use escape_proto::certs::{FILES, issue};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -36,21 +32,6 @@ pub struct CertsArgs {
     pub if_missing: bool,
 }
 
-/// What `escape certs` writes, in order.
-pub const FILES: [&str; 6] =
-    ["ca.pem", "ca-key.pem", "server.pem", "server-key.pem", "client.pem", "client-key.pem"];
-
-fn params(names: Vec<String>, cn: &str, days: u32) -> Result<CertificateParams> {
-    let mut p = CertificateParams::new(names).context("the host names")?;
-    p.distinguished_name.push(DnType::CommonName, cn);
-    p.distinguished_name.push(DnType::OrganizationName, "escape");
-    let now = time::OffsetDateTime::now_utc();
-    // An hour back, for clocks a little behind this one.
-    p.not_before = now - time::Duration::hours(1);
-    p.not_after = now + time::Duration::days(i64::from(days));
-    Ok(p)
-}
-
 /// Writes `dir/name`, durably: keys and tokens for the owner only from the first byte.
 fn write(dir: &Path, name: &str, text: &str, secret: bool) -> Result<()> {
     let path = dir.join(name);
@@ -58,21 +39,7 @@ fn write(dir: &Path, name: &str, text: &str, secret: bool) -> Result<()> {
     write(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
-/// A token: 32 random bytes, hex (64 characters).
-fn new_token() -> String {
-    use rand::RngCore;
-    let mut b = [0u8; 32];
-    rand::rng().fill_bytes(&mut b);
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}
-
 pub fn run(args: &CertsArgs) -> Result<ExitCode> {
-    if args.hosts.iter().all(|h| h.trim().is_empty()) {
-        bail!("--hosts: give at least one name the services are reached by (e.g. replay,learner,localhost)");
-    }
-    if args.days == 0 {
-        bail!("--days: must be at least 1");
-    }
     let hosts: Vec<String> =
         args.hosts.iter().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()).collect();
     let ca_path = args.out.join("ca.pem");
@@ -92,46 +59,15 @@ pub fn run(args: &CertsArgs) -> Result<ExitCode> {
             args.out.join(f).display()
         );
     }
+    let pems = issue(&hosts, args.days)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("making {}", args.out.display()))?;
-
-    let mut ca = params(Vec::new(), "escape CA", args.days)?;
-    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.key_usages =
-        vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
-    let ca_key = KeyPair::generate()?;
-    let ca_cert = ca.self_signed(&ca_key)?;
-    let issuer = Issuer::new(ca, &ca_key);
-
-    let mut server = params(hosts.clone(), &hosts[0], args.days)?;
-    server.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    server.extended_key_usages =
-        vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
-    let server_key = KeyPair::generate()?;
-    let server_cert = server.signed_by(&server_key, &issuer)?;
-
-    let mut client = params(Vec::new(), "escape client", args.days)?;
-    client.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    client.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
-    let client_key = KeyPair::generate()?;
-    let client_cert = client.signed_by(&client_key, &issuer)?;
-
-    write(&args.out, "ca.pem", &ca_cert.pem(), false)?;
-    write(&args.out, "ca-key.pem", &ca_key.serialize_pem(), true)?;
-    write(&args.out, "server.pem", &server_cert.pem(), false)?;
-    write(&args.out, "server-key.pem", &server_key.serialize_pem(), true)?;
-    write(&args.out, "client.pem", &client_cert.pem(), false)?;
-    write(&args.out, "client-key.pem", &client_key.serialize_pem(), true)?;
+    for p in &pems {
+        write(&args.out, p.name, &p.text, p.secret)?;
+    }
     if args.token {
-        let (full, actor) = (new_token(), new_token());
-        write(
-            &args.out,
-            "token",
-            &format!(
-                "# escape certs: the servers' tokens (the first is sent by this file's clients)\n{full}\n{actor} actor\n"
-            ),
-            true,
-        )?;
-        write(&args.out, "actor-token", &format!("{actor} actor\n"), true)?;
+        let (servers, actors) = escape_proto::certs::tokens()?;
+        write(&args.out, "token", &servers, true)?;
+        write(&args.out, "actor-token", &actors, true)?;
     }
     println!(
         "wrote {} in {} (valid {} days; server.pem for {})",

@@ -4,6 +4,7 @@
 use crate::config::Config;
 use anyhow::{Result, bail};
 use escape_eval::method::Baseline;
+use escape_eval::policy::PolicyMode;
 use escape_eval::tables::Tables;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -133,35 +134,12 @@ pub struct EvalArgs {
     pub bag: escape_ros2::bag::BagArgs,
 }
 
-/// `escape eval --bag`: the shadow evaluation of one policy on a recorded bag, with the
-/// node's defaults (`--latency` sets the hold latency when given).
+/// `escape eval --bag`: the shadow evaluation of one policy on a recorded bag.
 fn bag(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
-    if args.checkpoint.len() > 1 {
-        bail!("--bag shadows one policy: give at most one --checkpoint (default: the embedded one)");
-    }
     if args.follow.is_some() || args.scenarios.is_some() || !args.methods.is_empty() {
         bail!("--bag runs on the bag alone: drop --follow, --scenarios and --methods");
     }
-    let mut safety = escape_serve::SafetyArgs::default();
-    if args.latency > 0.0 {
-        safety.hold_latency = args.latency;
-    }
-    escape_ros2::bag::run(
-        &args.bag,
-        config,
-        args.checkpoint.first().map(|p| p.as_path()),
-        args.method,
-        safety,
-        &args.json,
-    )
-}
-
-/// How `escape eval` runs trained policies.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PolicyMode {
-    Greedy,
-    Sample,
-    Both,
+    escape_ros2::bag::run(&args.bag, config, &args.checkpoint, args.method, args.latency, &args.json)
 }
 
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
@@ -202,10 +180,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     } else {
         escape_eval::method::expand_names(&args.methods).map_err(anyhow::Error::msg)?
     };
-    let greedy = matches!(args.policy_mode, PolicyMode::Greedy | PolicyMode::Both);
-    let sampled =
-        matches!(args.policy_mode, PolicyMode::Sample | PolicyMode::Both).then_some(&args.temperature[..]);
-    let policies = escape_eval::policy::columns(config, &args.checkpoint, greedy, sampled)?;
+    let policies = args.policy_mode.columns(config, &args.checkpoint, &args.temperature)?;
     let tables = Tables {
         names,
         policies,

@@ -5,7 +5,7 @@ use escape::{bench, certs, config, eval, scenarios, services, train};
 use escape_learner::service as learner;
 use escape_serve as serve;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -90,18 +90,10 @@ struct AverageArgs {
 
 /// `escape average`: the parameter-by-parameter mean of weights files.
 fn average(a: &AverageArgs, config: &escape::config::Config) -> Result<ExitCode> {
-    let mut files = Vec::new();
-    for w in &a.weights {
-        files.push((
-            w.display().to_string(),
-            std::fs::read(w).with_context(|| format!("reading {}", w.display()))?,
-        ));
-    }
-    let named: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
-    let mean =
-        escape_policy::weights::average_actors(&named, &config.policy, &escape_config::shape_of(config))?;
+    let shape = escape_config::shape_of(config);
+    let mean = escape_policy::weights::average_files(&a.weights, &config.policy, &shape)?;
     escape_sim::files::write_atomic(&a.out, &mean)?;
-    println!("wrote the mean of {} weights files to {}", files.len(), a.out.display());
+    println!("wrote the mean of {} weights files to {}", a.weights.len(), a.out.display());
     Ok(ExitCode::SUCCESS)
 }
 
@@ -233,15 +225,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Certs(a) => certs::run(a),
         Command::Average(a) => average(a, load()?),
         Command::Export(Export::Onnx(a)) => {
-            let e = serve::export::export_onnx(a, load()?)?;
-            println!(
-                "{}: the policy, weights version {} ({} bytes)\n{}: the action mask ({} bytes)",
-                e.policy.display(),
-                e.weights_version,
-                e.policy_bytes,
-                e.mask.display(),
-                e.mask_bytes
-            );
+            println!("{}", serve::export::export_onnx(a, load()?)?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench(b) => bench::run(b, load()?),

@@ -1,12 +1,11 @@
 //! `escape scenarios ...`: generate the fixed sets, inspect, render and import scenarios.
 
 use crate::config::Config;
-use anyhow::{Context, Result};
-use escape_eval::scenes::{Set, generate_sets, write_families};
+use anyhow::Result;
+use escape_eval::scenes::{self, Set, generate_sets, write_families};
+use escape_sim::Pose;
 use escape_sim::scenario::families::Family;
 use escape_sim::scenario::sets::SetName;
-use escape_sim::scenario::{Category, Scenario, rosmap};
-use escape_sim::{Footprint, Pose};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -127,10 +126,10 @@ pub enum Scenarios {
         /// The map's YAML file.
         map: PathBuf,
         /// Start pose in the map frame: x,y,theta (metres, radians).
-        #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
+        #[arg(long, allow_hyphen_values = true)]
         start: Pose,
         /// Target pose in the map frame: x,y,theta.
-        #[arg(long, value_parser = parse_pose, allow_hyphen_values = true)]
+        #[arg(long, allow_hyphen_values = true)]
         target: Pose,
         /// The scene's family: its row in `escape eval --scenarios` (default: none, so the
         /// row is its folder's name).
@@ -149,23 +148,12 @@ pub enum Which {
     Both,
 }
 
-fn parse_pose(s: &str) -> Result<Pose, String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f32>().map_err(|e| format!("{p:?}: {e}")))
-        .collect::<Result<_, _>>()?;
-    match v[..] {
-        [x, y, theta] if v.iter().all(|x| x.is_finite()) => Ok(Pose::new(x, y, theta)),
-        _ => Err(format!("expected x,y,theta (three finite numbers), got {s:?}")),
-    }
-}
-
 pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
-    let footprint = Footprint::from_config(&config.robot);
     let write = |families: &[Family], count: usize, set: Set, out: &Path, threads: usize| {
         write_families(config, families, count, set, out, threads).map(|()| ExitCode::SUCCESS)
     };
     let per_family = config.families.suite_per_family;
+    let done = |r: Result<()>| r.map(|()| ExitCode::SUCCESS);
     match cmd {
         Scenarios::Generate { out, only, threads } => {
             let sets = match only {
@@ -173,29 +161,11 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
                 Which::Test => &[SetName::Test],
                 Which::Both => &[SetName::Train, SetName::Test],
             };
-            generate_sets(config, out, sets, *threads).map(|()| ExitCode::SUCCESS)
+            done(generate_sets(config, out, sets, *threads))
         }
         Scenarios::Families { family, count, suite, out } => {
-            let families: Vec<Family> = if family.is_empty() {
-                Family::TRAINING
-                    .into_iter()
-                    .chain(Family::HELD_OUT)
-                    .chain(Family::VALIDATION)
-                    .filter(|f| *f != Family::Corridor)
-                    .collect()
-            } else {
-                family
-                    .iter()
-                    .map(|f| {
-                        Family::parse(f).filter(|f| *f != Family::Corridor).with_context(|| {
-                            format!(
-                                "unknown family {f:?}: one of room, clutter, pocket, deadend, ring, mix, partition, dining, chairs, slot, doorway, bed, dense, maze (the corridors are `scenarios generate`)"
-                            )
-                        })
-                    })
-                    .collect::<Result<_>>()?
-            };
-            write(&families, *count, if *suite { Set::Suite } else { Set::Training }, out, 0)
+            let set = if *suite { Set::Suite } else { Set::Training };
+            write(&scenes::named_families(family)?, *count, set, out, 0)
         }
         Scenarios::Suite { out, threads } => write(&Family::SUITE, per_family, Set::Suite, out, *threads),
         Scenarios::Narrow { out, threads } => write(&Family::NARROW, per_family, Set::Suite, out, *threads),
@@ -203,84 +173,17 @@ pub fn run(cmd: &Scenarios, config: &Config) -> Result<ExitCode> {
         Scenarios::Validation { out, threads } => {
             write(&Family::VALIDATION, per_family, Set::Validation, out, *threads)
         }
-        Scenarios::Sample { category, seed, out } => {
-            let c = Category::parse(category).with_context(|| {
-                format!("unknown category {category:?}: one of simple, N, N+C, N+C+S, N+C+S+L")
-            })?;
-            let s = escape_sim::scenario::generate::generate(
-                c,
-                *seed,
-                &config.robot,
-                &config.actions,
-                &config.scenarios,
-            );
-            s.save(out)?;
-            print_scenario(&s, out);
-            Ok(ExitCode::SUCCESS)
-        }
+        Scenarios::Sample { category, seed, out } => done(scenes::sample(config, category, *seed, out)),
         Scenarios::Show { files } => {
-            let mut failed = false;
-            for f in files {
-                match Scenario::load(f, &footprint) {
-                    Ok(s) => {
-                        print_scenario(&s, f);
-                        let world = s.world()?;
-                        let (labels, measures) = escape_sim::scenario::classify::classify(
-                            &world,
-                            (s.bounds.min.into(), s.bounds.max.into()),
-                            &s.start,
-                            &s.target,
-                            &config.robot,
-                            &config.scenarios,
-                        );
-                        if labels != s.labels || measures != s.measures {
-                            println!(
-                                "  re-measured now: labels {} {}",
-                                escape_sim::scenario::labels_string(&labels),
-                                measures
-                            );
-                        }
-                    }
-                    Err(e) => {
-                        eprintln!("error: {e}");
-                        failed = true;
-                    }
-                }
-            }
-            Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+            Ok(if scenes::show(files, config)? { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
         Scenarios::Render { file, out, mcap, episode } => {
-            let mut s = Scenario::load(file, &footprint)?;
-            let out = out.clone().unwrap_or_else(|| file.with_extension("png"));
-            match mcap {
-                None => escape_eval::render::render(&s, &footprint, &out)?,
-                Some(log) => {
-                    let episodes = escape_eval::mcap_log::read_episodes(log)?;
-                    let e = episodes.get(*episode).with_context(|| {
-                        format!("{} has {} episode(s), not {}", log.display(), episodes.len(), episode + 1)
-                    })?;
-                    if let Some(first) = e.poses.first() {
-                        s.start = *first;
-                    }
-                    if let Some(t) = e.target {
-                        s.target = t;
-                    }
-                    escape_eval::render::render_episode(&s, &footprint, &e.poses, None, &out)?;
-                }
-            }
+            let out = scenes::render(config, file, out.as_deref(), mcap.as_deref(), *episode)?;
             println!("{}", out.display());
             Ok(ExitCode::SUCCESS)
         }
         Scenarios::ImportMap { map, start, target, family, out } => {
-            let mut s = rosmap::import(map, *start, *target, &config.robot, &config.scenarios)?;
-            s.family = family.clone();
-            s.save(out)?;
-            print_scenario(&s, out);
-            Ok(ExitCode::SUCCESS)
+            done(scenes::import_map(config, map, *start, *target, family.clone(), out))
         }
     }
-}
-
-fn print_scenario(s: &Scenario, path: &Path) {
-    println!("{}: {}", path.display(), s.summary());
 }

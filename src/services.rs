@@ -2,16 +2,12 @@
 //! with its flags, logs, signals, metrics and health) and the clients `status` and `health`.
 
 use crate::config::Config;
-use anyhow::{Context, Result};
-use escape_actor::remote::{ActorArgs, ActorStats};
-use escape_learner::service::{LearnerArgs, LearnerStats};
-use escape_proto::service::{CounterFn, Shutdown, parse_listen};
-use escape_replay::ReplayCore;
+use anyhow::Result;
+use escape_actor::remote::ActorArgs;
+use escape_learner::service::LearnerArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::time::Duration;
-use tokio::net::TcpListener;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ReplayArgs {
@@ -62,17 +58,9 @@ pub struct HealthArgs {
 /// `escape health ADDR`: the grpc.health.v1 Check of one service; exit 0 if SERVING.
 pub fn health(args: &HealthArgs) -> Result<ExitCode> {
     let timeout = Duration::from_secs_f64(args.timeout.clamp(0.1, 600.0));
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    match rt.block_on(escape_proto::service::check_health(&args.addr, &args.service, timeout)) {
-        Ok(s) => {
-            println!("{}: {s}", args.addr);
-            Ok(if s == "SERVING" { ExitCode::SUCCESS } else { ExitCode::FAILURE })
-        }
-        Err(e) => {
-            println!("{e}");
-            Ok(ExitCode::FAILURE)
-        }
-    }
+    let (line, serving) = escape_proto::service::health_line(&args.addr, &args.service, timeout);
+    println!("{line}");
+    Ok(if serving { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 /// `[server]` as the servers read it (`escape_proto::limits`): set once at start by every
@@ -88,65 +76,19 @@ pub fn server_limits(c: &escape_config::ServerConfig) -> escape_proto::limits::S
     }
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(escape_proto::service::runtime()?)
-}
-
-async fn bind(addr: &str, what: &str) -> Result<TcpListener> {
-    let a = parse_listen(addr).map_err(|e| anyhow::anyhow!("--listen: {e}"))?;
-    TcpListener::bind(a).await.with_context(|| format!("{what}: binding {a}"))
-}
-
 pub use escape_config::replay_options;
 
-fn counter_fn<T: Send + Sync + 'static>(x: &Arc<T>, f: fn(&T) -> Vec<(String, f64)>) -> CounterFn {
-    let x = Arc::clone(x);
-    Arc::new(move || f(&x))
-}
-
 pub fn replay(args: &ReplayArgs, config: &Config) -> Result<ExitCode> {
-    escape_proto::service::init_logs();
     let checkpoint = (args.checkpoint != "none").then(|| PathBuf::from(&args.checkpoint));
     let mut options = replay_options(config, checkpoint, args.seed)?;
     options.config.salvage |= args.salvage;
-    runtime()?.block_on(async {
-        let core = ReplayCore::start(options)?;
-        let listener = bind(&args.listen, "escape replay").await?;
-        let shutdown = Shutdown::new();
-        shutdown.on_signals();
-        let counters = counter_fn(&core, ReplayCore::counters);
-        escape_proto::service::metrics_flag(args.metrics.as_deref(), "replay", counters, shutdown.clone())
-            .await
-            .map_err(anyhow::Error::msg)?;
-        tracing::info!(
-            "replay on {} (capacity {}, min_size {}, samples_per_insert {})",
-            listener.local_addr()?,
-            config.replay.capacity,
-            config.replay.min_size,
-            config.replay.samples_per_insert
-        );
-        escape_replay::serve(core, listener, shutdown).await?;
-        Ok(ExitCode::SUCCESS)
-    })
+    escape_replay::run_service(&args.listen, args.metrics.as_deref(), options)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn learner(args: &LearnerArgs, config: &Config) -> Result<ExitCode> {
-    escape_proto::service::init_logs();
-    runtime()?.block_on(async {
-        let listener = bind(&args.listen, "escape learner").await?;
-        let shutdown = Shutdown::new();
-        shutdown.on_signals();
-        escape_learner::service::run(
-            args.clone(),
-            config.clone(),
-            escape_config::Plan::of(config, args.method)?,
-            listener,
-            shutdown,
-            Arc::new(LearnerStats::default()),
-        )
-        .await?;
-        Ok(ExitCode::SUCCESS)
-    })
+    escape_learner::service::run_service(args, config)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -164,56 +106,18 @@ pub struct ActorCmd {
 }
 
 pub fn actor(args: &ActorCmd, config: &Config) -> Result<ExitCode> {
-    escape_proto::service::init_logs();
-    let mut actor_args = args.actor.clone();
-    if args.id_from_host {
-        actor_args.id = escape_actor::remote::host_id()?;
-        tracing::info!("actor id {} from the host name", actor_args.id);
-    }
-    let rt = runtime()?;
-    let r = rt.block_on(async {
-        let shutdown = Shutdown::new();
-        shutdown.on_signals();
-        let stats = Arc::new(ActorStats::default());
-        let counters = counter_fn(&stats, ActorStats::counters);
-        let metrics = args.actor.metrics.as_deref();
-        escape_proto::service::metrics_flag(metrics, "actor", counters.clone(), shutdown.clone())
-            .await
-            .map_err(anyhow::Error::msg)?;
-        if let Some(l) = &args.listen {
-            let listener = bind(l, "escape actor").await?;
-            escape_proto::service::spawn_health_status(listener, "actor", counters, shutdown.clone()).await;
-        }
-        let plan = escape_config::Plan::of(config, actor_args.method)?;
-        escape_actor::remote::run(actor_args, config.clone(), plan, None, shutdown, stats).await?;
-        Ok(ExitCode::SUCCESS)
-    });
-    // An actor that stops early (refused weights) does not wait for its scenes to be made.
-    rt.shutdown_timeout(Duration::from_secs(1));
-    r
+    escape_actor::remote::run_service(&args.actor, args.listen.as_deref(), args.id_from_host, config)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `escape status ADDR`: the counters of any escape service.
 pub fn status(args: &StatusArgs) -> Result<ExitCode> {
-    runtime()?.block_on(async {
-        let s = escape_proto::service::fetch_status(&args.addr, Duration::from_secs(5)).await?;
-        let mut counters: Vec<_> = s.counters.into_iter().collect();
-        counters.sort_by(|a, b| a.0.cmp(&b.0));
-        if args.json {
-            let map: serde_json::Map<String, serde_json::Value> =
-                counters.iter().map(|(k, v)| (k.clone(), serde_json::json!(v))).collect();
-            println!(
-                "{}",
-                serde_json::json!({"role": s.role, "uptime_seconds": s.uptime_seconds, "version": s.version, "counters": map})
-            );
-        } else {
-            println!("{} at {} (escape {}, up {:.0} s)", s.role, args.addr, s.version, s.uptime_seconds);
-            for (k, v) in counters {
-                println!("  {k:<28} {v}");
-            }
-        }
-        Ok(ExitCode::SUCCESS)
-    })
+    let rt = escape_proto::service::runtime()?;
+    println!(
+        "{}",
+        rt.block_on(escape_proto::service::status_text(&args.addr, args.json, Duration::from_secs(5)))?
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 #[cfg(test)]

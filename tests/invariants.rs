@@ -137,16 +137,16 @@ fn library_code_expects_only_where_an_invariant_holds() {
         expects.join("\n")
     );
     unsafes.sort();
-    assert_eq!(unsafes, ["policy/src/fused.rs", "src/main.rs"], "unsafe code outside its two places");
+    assert_eq!(unsafes, ["policy/src/fused/kernels.rs", "src/main.rs"], "unsafe code outside its two places");
 }
 
 /// The binary is argument parsing and wiring (issue #44 item 5): every training loop runs in
 /// escape-learner (`Training`, `Learning`), the evaluator role in escape-evaluator, the
 /// evaluation pipeline and the scene sets in escape-eval. A ratchet on `src/`'s size (it
-/// only comes down; the issue's target is under 1,200 lines) and no learner loop in it.
+/// only comes down: the issue's target, under 1,200 lines, is met) and no learner loop in it.
 #[test]
 fn the_binary_stays_thin() {
-    const MAX_LINES: usize = 1_700;
+    const MAX_LINES: usize = 1_199;
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut dirs = vec![root];
     let (mut lines, mut loops) = (0, Vec::new());
@@ -171,4 +171,94 @@ fn the_binary_stays_thin() {
         "src/ is {lines} lines, over the ratchet's {MAX_LINES}: move the logic into a crate"
     );
     assert!(loops.is_empty(), "a learner loop in the binary: {loops:?}");
+}
+
+/// `text` without its `#[cfg(test)] mod ... { ... }` blocks (each ends at the first `}` in
+/// column 0 after it, as rustfmt writes them) and without comments.
+fn library_code(text: &str) -> String {
+    let mut out = String::new();
+    let mut rest = text;
+    while let Some(at) = rest.find("#[cfg(test)]\nmod ") {
+        out.push_str(&rest[..at]);
+        rest = rest[at..].find("\n}\n").map_or("", |end| &rest[at + end + 3..]);
+    }
+    out.push_str(rest);
+    out.lines()
+        .map(|l| l.split("//").next().unwrap_or(""))
+        .filter(|l| !l.trim().is_empty())
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// escape-policy's modules and the files of each (`src/x.rs`, or every file under `src/x/`).
+fn policy_modules() -> std::collections::BTreeMap<String, Vec<std::path::PathBuf>> {
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policy/src");
+    let mut mods = std::collections::BTreeMap::<String, Vec<std::path::PathBuf>>::new();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_stem().unwrap().to_string_lossy().to_string();
+        if p.is_dir() {
+            let files = std::fs::read_dir(&p).unwrap().map(|e| e.unwrap().path()).filter(|f| f.is_file());
+            mods.entry(name).or_default().extend(files);
+        } else if name != "lib" && p.extension().is_some_and(|x| x == "rs") {
+            mods.entry(name).or_default().push(p);
+        }
+    }
+    mods
+}
+
+/// Issue #44 item 1: the policy's modules import in one direction (the fused passes know
+/// networks, not SAC; SAC knows no weights format), and no file of it holds more than 800
+/// lines of library code (tests and comments aside), so the SAC update reads in one place.
+#[test]
+fn the_policy_crate_imports_in_one_direction_and_its_files_stay_small() {
+    let mods = policy_modules();
+    assert!(mods.contains_key("sac") && mods.contains_key("fused"), "{:?}", mods.keys());
+    let mut uses = std::collections::BTreeMap::<&str, std::collections::BTreeSet<&str>>::new();
+    let mut big = Vec::new();
+    for (m, files) in &mods {
+        for f in files {
+            let code = library_code(&std::fs::read_to_string(f).unwrap());
+            if code.lines().count() > 800 {
+                big.push(format!("{}: {} lines", f.display(), code.lines().count()));
+            }
+            for (at, _) in code.match_indices("crate::") {
+                let name: String =
+                    code[at + 7..].chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+                if let Some((other, _)) = mods.get_key_value(&name)
+                    && other != m
+                {
+                    uses.entry(m.as_str()).or_default().insert(other.as_str());
+                }
+            }
+        }
+    }
+    assert!(big.is_empty(), "policy files over 800 lines of library code: {big:?}");
+    // Depth-first: a module met again while still on the path closes a circle.
+    fn visit<'a>(
+        m: &'a str,
+        uses: &std::collections::BTreeMap<&'a str, std::collections::BTreeSet<&'a str>>,
+        path: &mut Vec<&'a str>,
+        done: &mut std::collections::BTreeSet<&'a str>,
+    ) {
+        if let Some(at) = path.iter().position(|p| *p == m) {
+            panic!("escape-policy's modules import in a circle: {} -> {m}", path[at..].join(" -> "));
+        }
+        if !done.insert(m) {
+            return;
+        }
+        path.push(m);
+        for next in uses.get(m).into_iter().flatten() {
+            visit(next, uses, path, done);
+        }
+        path.pop();
+    }
+    let mut done = std::collections::BTreeSet::new();
+    for m in mods.keys() {
+        visit(m, &uses, &mut Vec::new(), &mut done);
+    }
+    // The direction itself: the passes know no losses, SAC no weights format.
+    for (from, to) in [("fused", "sac"), ("sac", "weights"), ("sac", "inference"), ("weights", "inference")] {
+        assert!(!uses.get(from).is_some_and(|u| u.contains(to)), "escape-policy's {from} imports {to}");
+    }
 }

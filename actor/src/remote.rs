@@ -426,6 +426,41 @@ impl Adder for GrpcAdder {
     }
 }
 
+/// `escape actor`: one actor until SIGINT, SIGTERM or `--max-steps` ([`run`] on a runtime
+/// of its own), with gRPC health and status on `listen` when given and metrics on
+/// `args.metrics`; logs to stderr. `id_from_host` takes the id from the host name.
+pub fn run_service(
+    args: &ActorArgs,
+    listen: Option<&str>,
+    id_from_host: bool,
+    config: &Config,
+) -> Result<()> {
+    use escape_proto::service;
+    service::init_logs();
+    let mut args = args.clone();
+    if id_from_host {
+        args.id = host_id()?;
+        tracing::info!("actor id {} from the host name", args.id);
+    }
+    let rt = service::runtime()?;
+    let r = rt.block_on(async {
+        let shutdown = Shutdown::new();
+        shutdown.on_signals();
+        let stats = Arc::new(ActorStats::default());
+        let counters = service::counter_fn(&stats, ActorStats::counters);
+        service::metrics_flag(args.metrics.as_deref(), "actor", counters.clone(), shutdown.clone()).await?;
+        if let Some(l) = listen {
+            let listener = service::bind(l, "escape actor").await?;
+            service::spawn_health_status(listener, "actor", counters, shutdown.clone()).await;
+        }
+        let plan = Plan::of(config, args.method)?;
+        run(args, config.clone(), plan, None, shutdown, stats).await
+    });
+    // An actor that stops early (refused weights) does not wait for its scenes to be made.
+    rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    r
+}
+
 /// Runs one actor of `plan` (derived from `config` and `args.method` by the caller, once)
 /// until `shutdown` or `--max-steps`.
 pub async fn run(

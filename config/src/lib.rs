@@ -90,6 +90,11 @@ pub struct LearnerConfig {
     /// `wgpu`, `vulkan` in a binary built with that cargo feature (escape_policy::device).
     /// Weights and checkpoints are the same files whatever the device.
     pub device: String,
+    /// On the CPU, compute the SAC update with the hand-written network passes
+    /// (`escape_policy::sac::fused`) where they cover the network (ReLU, no dropout);
+    /// false: burn's autodiff, the reference they are tested against. The same update to
+    /// float rounding either way.
+    pub fused: bool,
 }
 
 impl Default for LearnerConfig {
@@ -100,6 +105,7 @@ impl Default for LearnerConfig {
             prefetch: 4,
             max_skipped_updates: 100,
             device: "cpu".into(),
+            fused: true,
         }
     }
 }

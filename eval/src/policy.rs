@@ -302,3 +302,26 @@ fn run_weights(
     crate::efficiency::attach(&mut results, &refs);
     Ok((version, test, results))
 }
+
+/// How `escape eval` runs trained policies.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyMode {
+    Greedy,
+    Sample,
+    Both,
+}
+
+impl PolicyMode {
+    /// [`columns`] of `checkpoints` in this mode: greedy, sampled at each of `temperatures`,
+    /// or both.
+    pub fn columns(
+        self,
+        config: &escape_config::Config,
+        checkpoints: &[std::path::PathBuf],
+        temperatures: &[f32],
+    ) -> Result<Vec<Column>> {
+        let greedy = matches!(self, PolicyMode::Greedy | PolicyMode::Both);
+        let sampled = matches!(self, PolicyMode::Sample | PolicyMode::Both).then_some(temperatures);
+        columns(config, checkpoints, greedy, sampled)
+    }
+}

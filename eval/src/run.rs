@@ -149,13 +149,20 @@ impl BaseArg {
     }
 }
 
+/// `--base-accel` that is not two positive numbers ([`accel_limits`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("--base-accel {given:?}: expected two numbers > 0, linear (m/s²) and angular (rad/s²), e.g. 2.5,3.2")]
+pub struct BaseAccelError {
+    pub given: String,
+}
+
 /// `--base-accel V,W` of `escape eval` and `escape ros2 sim`: the accel base's limits,
 /// m/s² and rad/s², the same up and down (TurtleBot3's Nav2 values are `2.5,3.2`). None:
 /// `[robot] max_accel` / `max_decel`, the limits the mask assumes.
 pub fn accel_limits(
     arg: Option<&str>,
     robot: &escape_sim::config::RobotConfig,
-) -> Result<escape_sim::base::Limits, String> {
+) -> Result<escape_sim::base::Limits, BaseAccelError> {
     let Some(text) = arg else { return Ok(escape_sim::base::Limits::from_config(robot)) };
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     let parsed: Vec<f32> = parts.iter().filter_map(|p| p.parse::<f32>().ok()).collect();
@@ -163,9 +170,7 @@ pub fn accel_limits(
         [v, w] if parts.len() == 2 && v.is_finite() && w.is_finite() && v > 0.0 && w > 0.0 => {
             Ok(escape_sim::base::Limits { accel_v: v, accel_w: w, decel_v: v, decel_w: w })
         }
-        _ => Err(format!(
-            "--base-accel {text:?}: expected two numbers > 0, linear (m/s²) and angular (rad/s²), e.g. 2.5,3.2"
-        )),
+        _ => Err(BaseAccelError { given: text.to_string() }),
     }
 }
 

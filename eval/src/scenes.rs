@@ -7,8 +7,10 @@ use anyhow::{Context, Result, bail};
 use escape_config::Config;
 use escape_sim::scenario::families::Family;
 use escape_sim::scenario::sets::{self, SetName};
+use escape_sim::scenario::{Category, Scenario};
+use escape_sim::{Footprint, Pose};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Which seeds a set of family scenes is drawn from: no two share one.
@@ -132,5 +134,121 @@ pub fn generate_sets(config: &Config, out: &Path, sets: &[SetName], threads: usi
     if failures > 0 {
         bail!("{failures} scenario(s) did not reach their category's labels within scenarios.max_attempts");
     }
+    Ok(())
+}
+
+/// The walk-first families `escape scenarios families` writes by default (every one but the
+/// corridors, which are `scenarios generate`'s), or those named in `names`.
+pub fn named_families(names: &[String]) -> Result<Vec<Family>> {
+    if names.is_empty() {
+        return Ok(Family::TRAINING
+            .into_iter()
+            .chain(Family::HELD_OUT)
+            .chain(Family::VALIDATION)
+            .filter(|f| *f != Family::Corridor)
+            .collect());
+    }
+    names
+        .iter()
+        .map(|f| {
+            Family::parse(f).filter(|f| *f != Family::Corridor).with_context(|| {
+                format!(
+                    "unknown family {f:?}: one of room, clutter, pocket, deadend, ring, mix, partition, dining, chairs, slot, doorway, bed, dense, maze (the corridors are `scenarios generate`)"
+                )
+            })
+        })
+        .collect()
+}
+
+/// `escape scenarios sample`: one scene of `category` from `seed`, written to `out`.
+pub fn sample(config: &Config, category: &str, seed: u64, out: &Path) -> Result<()> {
+    let c = Category::parse(category)
+        .with_context(|| format!("unknown category {category:?}: one of simple, N, N+C, N+C+S, N+C+S+L"))?;
+    let s =
+        escape_sim::scenario::generate::generate(c, seed, &config.robot, &config.actions, &config.scenarios);
+    s.save(out)?;
+    println!("{}: {}", out.display(), s.summary());
+    Ok(())
+}
+
+/// `escape scenarios show`: each file's summary, and its labels measured again where they
+/// differ from those it carries; false where a file could not be read (said on stderr).
+pub fn show(files: &[PathBuf], config: &Config) -> Result<bool> {
+    let footprint = Footprint::from_config(&config.robot);
+    let mut all = true;
+    for f in files {
+        let s = match Scenario::load(f, &footprint) {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("error: {e}");
+                all = false;
+                continue;
+            }
+        };
+        println!("{}: {}", f.display(), s.summary());
+        let world = s.world()?;
+        let (labels, measures) = escape_sim::scenario::classify::classify(
+            &world,
+            (s.bounds.min.into(), s.bounds.max.into()),
+            &s.start,
+            &s.target,
+            &config.robot,
+            &config.scenarios,
+        );
+        if labels != s.labels || measures != s.measures {
+            println!(
+                "  re-measured now: labels {} {}",
+                escape_sim::scenario::labels_string(&labels),
+                measures
+            );
+        }
+    }
+    Ok(all)
+}
+
+/// `escape scenarios render`: a picture of `file` (default: beside it, `.png`), or of
+/// episode `episode` of the MCAP log `mcap` driven in it; returns where it went.
+pub fn render(
+    config: &Config,
+    file: &Path,
+    out: Option<&Path>,
+    mcap: Option<&Path>,
+    episode: usize,
+) -> Result<PathBuf> {
+    let footprint = Footprint::from_config(&config.robot);
+    let mut s = Scenario::load(file, &footprint)?;
+    let out = out.map_or_else(|| file.with_extension("png"), Path::to_path_buf);
+    match mcap {
+        None => crate::render::render(&s, &footprint, &out)?,
+        Some(log) => {
+            let episodes = crate::mcap_log::read_episodes(log)?;
+            let e = episodes.get(episode).with_context(|| {
+                format!("{} has {} episode(s), not {}", log.display(), episodes.len(), episode + 1)
+            })?;
+            if let Some(first) = e.poses.first() {
+                s.start = *first;
+            }
+            if let Some(t) = e.target {
+                s.target = t;
+            }
+            crate::render::render_episode(&s, &footprint, &e.poses, None, &out)?;
+        }
+    }
+    Ok(out)
+}
+
+/// `escape scenarios import-map`: a ROS map (YAML + image) as a scene, written to `out`.
+pub fn import_map(
+    config: &Config,
+    map: &Path,
+    start: Pose,
+    target: Pose,
+    family: Option<String>,
+    out: &Path,
+) -> Result<()> {
+    let mut s = escape_sim::scenario::rosmap::import(map, start, target, &config.robot, &config.scenarios)?;
+    s.family = family;
+    s.save(out)?;
+    println!("{}: {}", out.display(), s.summary());
     Ok(())
 }

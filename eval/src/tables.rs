@@ -85,7 +85,7 @@ pub fn run(args: &Tables, config: &Config) -> Result<()> {
             config.actions.dt
         );
     }
-    let limits = crate::run::accel_limits(base_accel, &config.robot).map_err(anyhow::Error::msg)?;
+    let limits = crate::run::accel_limits(base_accel, &config.robot)?;
     if base_accel.is_some() && *base_arg != crate::run::BaseArg::Accel {
         bail!("--base-accel is the accel base's: add --base accel");
     }

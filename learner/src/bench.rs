@@ -138,7 +138,7 @@ pub fn run(
         // The learner's update as the services run it: checked, with its state kept to go
         // back to.
         let mut learner = SacLearner::new(Sac::seeded_on(pc.clone(), shape, 0, &dev)?);
-        if autodiff {
+        if autodiff || !config.learner.fused {
             learner.sac.fused = false;
         }
         let path = if learner.sac.fused { "fused CPU passes" } else { "burn autodiff" };

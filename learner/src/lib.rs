@@ -37,6 +37,7 @@ pub mod learning;
 pub mod local;
 pub mod ppo;
 pub mod service;
+pub mod train;
 pub mod training;
 
 use anyhow::{Context, Result};
@@ -316,14 +317,16 @@ impl SacLearner {
     /// Resumes from `<out>/learner.ckpt` when it is there, otherwise a fresh network of
     /// `policy` from `seed`; its versions continue above every one this folder's learner may
     /// have published, those a crash lost after the checkpoint included (`<out>/versions`).
+    /// `learner` gives the device, the fused update's switch and the bound on skipped
+    /// updates.
     pub fn open(
         out: &Path,
         policy: &escape_policy::PolicyConfig,
         shape: escape_policy::ObservationShape,
         seed: u64,
-        max_skipped_in_a_row: u64,
-        device: &str,
+        learner: &escape_config::LearnerConfig,
     ) -> Result<Opened<Self>> {
+        let (max_skipped_in_a_row, device) = (learner.max_skipped_updates, learner.device.as_str());
         let ckpt = out.join(<Self as Learner>::CHECKPOINT);
         let resumed = ckpt.exists();
         let dev = escape_policy::device::open_autodiff(device).context("learner.device")?;
@@ -337,7 +340,9 @@ impl SacLearner {
         } else {
             (Sac::seeded_on(policy.clone(), shape, seed, &dev)?, RunCounters::default())
         };
+        let fused = sac.fused && learner.fused;
         let mut learner = SacLearner::new(sac);
+        learner.sac.fused = fused;
         learner.max_skipped_in_a_row = max_skipped_in_a_row;
         let (mark, offset) = VersionMark::open_above(out, learner.sac.updates, counters.version_offset)?;
         learner.version_offset = offset;

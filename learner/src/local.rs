@@ -155,14 +155,7 @@ impl SacTrainer {
         let shape = pool.shape();
         let replay =
             LocalReplay::new(&config.replay, policy.batch, shape, escape_config::field_bounds(config))?;
-        let o = SacLearner::open(
-            out,
-            &policy,
-            shape,
-            seed,
-            config.learner.max_skipped_updates,
-            &config.learner.device,
-        )?;
+        let o = SacLearner::open(out, &policy, shape, seed, &config.learner)?;
         pool.env_steps = o.counters.env_steps;
         pool.episodes = o.counters.episodes;
         let learning = Learning::start(o, out, &config.learner, max_updates, Box::new(|_| {}))?;

@@ -240,6 +240,20 @@ impl BatchSource for Prefetched {
     }
 }
 
+/// `escape learner`: the learner of `args.method` served on `args.listen` until SIGINT or
+/// SIGTERM ([`run`] on a runtime of its own); logs to stderr.
+pub fn run_service(args: &LearnerArgs, config: &Config) -> Result<()> {
+    use escape_proto::service;
+    service::init_logs();
+    service::runtime()?.block_on(async {
+        let listener = service::bind(&args.listen, "escape learner").await?;
+        let shutdown = Shutdown::new();
+        shutdown.on_signals();
+        let plan = Plan::of(config, args.method)?;
+        run(args.clone(), config.clone(), plan, listener, shutdown, Arc::new(LearnerStats::default())).await
+    })
+}
+
 /// Runs the learner of `plan` (derived from `config` and `args.method` by the caller, once)
 /// until `shutdown` (or `max_updates`), serving weights on `listener`.
 pub async fn run(
@@ -265,14 +279,7 @@ pub async fn run(
         let (stats, shutdown, config, args) =
             (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let opened = SacLearner::open(
-                &args.out,
-                &policy,
-                shape,
-                args.seed,
-                config.learner.max_skipped_updates,
-                &config.learner.device,
-            );
+            let opened = SacLearner::open(&args.out, &policy, shape, args.seed, &config.learner);
             // Published weights go to every watcher: the version first, then the weights.
             let publish: Publish = {
                 let stats = Arc::clone(&stats);
@@ -450,8 +457,7 @@ pub async fn run(
         counters.clone(),
         shutdown.clone(),
     )
-    .await
-    .map_err(anyhow::Error::msg)?;
+    .await?;
     let s = shutdown.clone();
     let server = escape_proto::service::server()?
         .add_service(health_svc)

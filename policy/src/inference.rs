@@ -8,28 +8,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 use rand::Rng;
 
-/// A wrong-sized observation.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("observation field `{field}` has {got} values, expected {expected}")]
-pub struct ShapeError {
-    pub field: &'static str,
-    pub got: usize,
-    pub expected: usize,
-}
-
-/// Why weights failed [`Policy::probe`]: what the network answered a probe observation.
-#[derive(Debug, thiserror::Error)]
-pub enum ProbeError {
-    /// The probe batch did not fit the network (a shape the loader should have refused).
-    #[error("the probe observations: {0}")]
-    Shape(#[from] ShapeError),
-    /// A probability that is not finite or is negative.
-    #[error("probe observation {row}: the policy answers a probability of {p}")]
-    Probability { row: usize, p: f32 },
-    /// Probabilities that do not sum to 1.
-    #[error("probe observation {row}: the policy's probabilities sum to {sum}, not 1")]
-    Sum { row: usize, sum: f32 },
-}
+pub use crate::errors::{ProbeError, ShapeError};
 
 /// The actor, ready to act.
 pub struct Policy {
@@ -73,7 +52,7 @@ impl Policy {
         &self,
         version: u64,
         metadata: &[(String, String)],
-    ) -> Result<crate::onnx::ModelProto, String> {
+    ) -> Result<crate::onnx::ModelProto, crate::onnx::OnnxError> {
         crate::onnx::actor_model(&self.actor, &self.config, &self.shape, version, metadata)
     }
 

@@ -1,8 +1,10 @@
 //! # escape-policy
 //!
 //! The escape policy and its learning: the transformer network of the paper
-//! ([`network`]), discrete soft actor-critic with action masking ([`sac`]), inference
-//! ([`inference`]), and the byte formats of weights and checkpoints ([`weights`]). Built on
+//! ([`network`]), its forward and backward passes written out for the CPU ([`fused`]),
+//! discrete soft actor-critic with action masking ([`sac`]: the losses once, the update on
+//! autodiff or on the fused passes), PPO ([`ppo`]), inference ([`inference`]), the byte
+//! formats of weights and checkpoints ([`weights`]) and ONNX export ([`onnx`]). Built on
 //! burn with the CPU `flex` backend; GPU backends are features. It knows nothing of gRPC or
 //! of the simulator: observations come in as flat vectors.
 //!
@@ -14,6 +16,8 @@ pub mod batch;
 pub mod config;
 #[cfg(feature = "net")]
 pub mod device;
+#[cfg(feature = "net")]
+pub mod errors;
 #[cfg(feature = "net")]
 pub mod fused;
 #[cfg(feature = "net")]

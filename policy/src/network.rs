@@ -42,6 +42,11 @@ impl TokenMlp {
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         self.b.forward(self.activation.forward(self.a.forward(x)))
     }
+
+    /// Whether its nonlinearity is the ReLU (what the fused passes compute).
+    pub(crate) fn is_relu(&self) -> bool {
+        matches!(self.activation, activation::Activation::Relu(_))
+    }
 }
 
 /// Lidar, target and (optionally) mask -> one value per action.

@@ -396,6 +396,13 @@ pub const POLICY_OUTPUTS: [&str; 2] = ["logits", "probabilities"];
 /// [batch, actions] (invalid actions at -1e9 when the config masks) and `probabilities`
 /// (their softmax, every entry 0 where the mask allows no action, as `escape serve`
 /// answers). Returns an error for an encoder layer this writer does not know (post-norm or
+/// A network the ONNX writer does not write.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OnnxError {
+    #[error("encoder layer {layer}: only pre-norm layers with the usual softmax are written")]
+    Layer { layer: usize },
+}
+
 /// quiet softmax; the project's networks have neither).
 pub fn actor_model(
     net: &PolicyNet,
@@ -403,7 +410,7 @@ pub fn actor_model(
     shape: &ObservationShape,
     version: u64,
     metadata: &[(String, String)],
-) -> Result<ModelProto, String> {
+) -> Result<ModelProto, OnnxError> {
     let mut b = Builder { g: Graph::default(), activation: config.activation };
     if config.activation == Activation::Gelu {
         b.g.constant("gelu_inv_sqrt2", &[], &[std::f32::consts::FRAC_1_SQRT_2]);
@@ -450,9 +457,7 @@ pub fn actor_model(
     let scale = b.g.constant("attention_scale", &[], &[1.0 / (dk as f32).sqrt()]);
     for (li, layer) in net.encoder.layers.iter().enumerate() {
         if !layer.norm_first || layer.mha.quiet_softmax {
-            return Err(format!(
-                "encoder layer {li}: only pre-norm layers with the usual softmax are written"
-            ));
+            return Err(OnnxError::Layer { layer: li });
         }
         let p = format!("encoder.{li}");
         let n = b.norm(&format!("{p}.norm_2"), &layer.norm_2, &x);

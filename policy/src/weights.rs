@@ -71,7 +71,7 @@ pub enum WeightsError {
     )]
     NonFinite { what: &'static str, count: usize },
     #[error("the weights are finite but unusable, refusing to serve them: {why}")]
-    Unusable { why: crate::inference::ProbeError },
+    Unusable { why: crate::errors::ProbeError },
 }
 
 pub(crate) fn record_bytes<M: Module>(m: &M) -> Result<Vec<u8>, WeightsError> {
@@ -339,6 +339,45 @@ pub fn load_checkpoint(
         .map_err(|source| WeightsError::Io { path: path.display().to_string(), source })?;
     decode_checkpoint(&bytes, config, shape, device)
         .map_err(|e| WeightsError::InFile { path: path.display().to_string(), source: Box::new(e) })
+}
+
+/// [`average_actors`] of weights files (`escape average`): each read and named by its path.
+pub fn average_files(
+    paths: &[std::path::PathBuf],
+    config: &PolicyConfig,
+    shape: &ObservationShape,
+) -> Result<Vec<u8>, WeightsError> {
+    let mut files = Vec::new();
+    for p in paths {
+        let bytes =
+            std::fs::read(p).map_err(|source| WeightsError::Io { path: p.display().to_string(), source })?;
+        files.push((p.display().to_string(), bytes));
+    }
+    let named: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+    average_actors(&named, config, shape)
+}
+
+impl Sac {
+    /// Fresh networks from `seed` as [`Sac::seeded`] makes them on the CPU, then moved to
+    /// `device` (an autodiff device from [`crate::device::open_autodiff`]): the same seed
+    /// gives the same initial weights whatever the device.
+    pub fn seeded_on(
+        config: PolicyConfig,
+        shape: ObservationShape,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, WeightsError> {
+        let sac = Self::seeded(config, shape, seed);
+        if *device == sac.device { Ok(sac) } else { sac.to_device(device) }
+    }
+
+    /// This learner's whole state (networks, optimisers, temperature, update count) on
+    /// another device, through the checkpoint's bytes (so it lives beside the format).
+    pub fn to_device(&self, device: &Device) -> Result<Self, WeightsError> {
+        let bytes = encode_checkpoint(self, &Default::default())?;
+        let (sac, _) = decode_checkpoint(&bytes, &self.config, &self.shape, device)?;
+        Ok(sac)
+    }
 }
 
 #[cfg(test)]

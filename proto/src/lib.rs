@@ -16,9 +16,13 @@ pub mod v1 {
 }
 
 #[cfg(feature = "grpc")]
+pub mod certs;
+#[cfg(feature = "grpc")]
 pub mod codec;
 #[cfg(feature = "grpc")]
 pub mod limits;
+#[cfg(feature = "grpc")]
+pub mod metrics;
 #[cfg(feature = "grpc")]
 pub mod security;
 #[cfg(feature = "grpc")]

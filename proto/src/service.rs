@@ -5,9 +5,8 @@ use crate::v1::status_service_server::{StatusService, StatusServiceServer};
 use crate::v1::{Status, StatusRequest};
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
@@ -149,7 +148,7 @@ pub use crate::security::{
 };
 
 /// The counters every role shows beside its own.
-fn common_counters(mut c: Counters) -> Counters {
+pub(crate) fn common_counters(mut c: Counters) -> Counters {
     c.extend(crate::limits::counters());
     if has_token() {
         c.push(("unauthenticated_requests".into(), UNAUTHENTICATED.load(Ordering::Relaxed) as f64));
@@ -174,288 +173,10 @@ impl StatusService for StatusSvc {
     }
 }
 
-/// The status counters that only ever grow (Prometheus counters, exported with `_total`);
-/// every other one is a gauge. With the help line of each.
-const MONOTONIC: &[(&str, &str)] = &[
-    ("requests", "Act requests answered or refused"),
-    ("invalid_requests", "requests refused as invalid (INVALID_ARGUMENT)"),
-    ("reloads", "weights files reloaded"),
-    ("reload_failures", "weights files that changed but could not be loaded (the old weights stay)"),
-    ("nonfinite_outputs", "answers refused because the network's output was not finite"),
-    ("inserted", "transitions inserted into the table"),
-    ("sampled", "transitions sampled from the table"),
-    ("evicted", "transitions evicted (FIFO)"),
-    (
-        "evicted_early",
-        "transitions evicted before capacity newer ones came (observation ring full: observations not shared)",
-    ),
-    ("observations_stored", "observations written into the observation ring"),
-    ("guided_inserted", "accepted transitions whose action the A* guide chose"),
-    ("truncated_inserted", "accepted transitions whose episode the step limit cut"),
-    ("rejected", "transitions rejected by validation"),
-    ("rejected_by_actor", "transitions rejected by validation, by the actor that sent them"),
-    (
-        "refused_requests",
-        "requests refused as a whole (too large, undecodable, another observation layout, a sample over the bound)",
-    ),
-    ("skipped_updates", "updates not applied because they were not finite (the last good parameters kept)"),
-    (
-        "refused_batches",
-        "sampled batches refused as malformed (empty, a field of the wrong length, an action outside the table)",
-    ),
-    ("refused_connections", "connections closed at accept: the server already held its limit of connections"),
-    ("idle_connections_closed", "connections closed after a time with nothing read from them"),
-    ("refused_watchers", "weights streams refused: the learner already served its limit of watchers"),
-    (
-        "fused_fallbacks",
-        "updates the fused CPU passes did not cover (computed with burn's autodiff instead; the reason is logged)",
-    ),
-    ("weights_rejected", "weights versions not taken (older than those held, or not loadable)"),
-    ("versions_evaluated", "weights versions the evaluator evaluated (a Table I row each)"),
-    ("checkpoints", "checkpoints written"),
-    ("wal_syncs", "write-ahead log syncs (fdatasync)"),
-    ("wal_entries", "write-ahead log entries appended"),
-    ("wal_errors", "write-ahead log appends or syncs that failed"),
-    (
-        "wal_damaged_entries",
-        "write-ahead log entries found damaged at start (dropped, or skipped by a salvage)",
-    ),
-    ("updates", "SAC updates"),
-    ("env_steps", "environment steps"),
-    ("episodes", "episodes finished"),
-    ("guided_steps", "steps taken by the A* guide"),
-    ("weights_updates", "weights versions received"),
-    ("transitions_sent", "transitions sent to the replay"),
-    ("transitions_acked", "transitions acknowledged by the replay"),
-    ("transitions_rejected", "transitions the replay rejected"),
-    ("reconnects", "reconnections after a lost connection"),
-    ("weights_refused", "weights versions refused (another network config)"),
-    (
-        "undecodable_requests",
-        "request bodies that were not a valid protobuf message of their type, or too large (INVALID_ARGUMENT)",
-    ),
-    ("unauthenticated_requests", "requests refused for a missing or wrong bearer token (UNAUTHENTICATED)"),
-    (
-        "permission_denied_requests",
-        "requests refused because the token's scope does not allow them (PERMISSION_DENIED)",
-    ),
-    ("refusals_reported", "reports from actors that refuse the learner's weights (another network config)"),
-    // Seconds and counts that only grow, exported as counters (they were gauges; issue #44).
-    (
-        "insert_blocked_seconds",
-        "seconds inserts were held back by the rate limiter (the actors waiting for the learner)",
-    ),
-    (
-        "sample_blocked_seconds",
-        "seconds samples were held back by the rate limiter (the learner waiting for the actors)",
-    ),
-    ("sample_wait_seconds", "seconds the learner waited for sampled batches"),
-    (
-        "blind_scans",
-        "scans answered with a zero command as blind (too few valid readings or beams, a contradicting angle_max)",
-    ),
-    ("gate_promoted", "versions the promotion gate promoted"),
-    ("gate_refused", "versions the promotion gate refused"),
-    // escape ros2
-    ("ticks", "control intervals published (a Twist and a status each)"),
-    ("actions", "control intervals that drove an action"),
-    ("zero_twists", "zero Twists published (no goal, stale input, every action masked, goal reached)"),
-    ("scans", "scans received"),
-    ("odometry", "odometry messages received"),
-    ("goals", "goals received"),
-    ("refused_inputs", "control intervals whose scan or target the policy endpoint refused"),
-    ("refused_odometry", "odometry messages refused (pose not finite or not a rotation)"),
-    ("refused_goals", "goals refused (frame without TF, pose not finite)"),
-    ("stale_inputs", "control intervals with a stale scan or odometry"),
-    ("all_masked", "control intervals with every action masked"),
-    ("goals_reached", "goals reached"),
-    ("odometry_behind", "sim-time intervals acted on odometry older than the scan"),
-];
-
-/// A latency histogram in seconds, exported as a Prometheus histogram (`_bucket{le=..}`,
-/// `_sum`, `_count`). Lock-free: an observation is two atomic adds.
-pub struct Histogram {
-    /// The full metric name, `escape_<role>_<what>_seconds`.
-    pub name: &'static str,
-    pub help: &'static str,
-    counts: [AtomicU64; BOUNDS.len()],
-    count: AtomicU64,
-    sum_ns: AtomicU64,
-}
-
-/// Bucket upper bounds in seconds, 100 us to 10 s: one set for every histogram, so that
-/// dashboards can compare them.
-pub const BOUNDS: [f64; 16] =
-    [0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
-
-impl Histogram {
-    pub const fn new(name: &'static str, help: &'static str) -> Self {
-        Self {
-            name,
-            help,
-            counts: [const { AtomicU64::new(0) }; BOUNDS.len()],
-            count: AtomicU64::new(0),
-            sum_ns: AtomicU64::new(0),
-        }
-    }
-
-    pub fn observe(&self, d: Duration) {
-        let s = d.as_secs_f64();
-        if let Some(i) = BOUNDS.iter().position(|&b| s <= b) {
-            self.counts[i].fetch_add(1, Ordering::Relaxed);
-        }
-        self.sum_ns.fetch_add(d.as_nanos().min(u64::MAX as u128) as u64, Ordering::Relaxed);
-        self.count.fetch_add(1, Ordering::Relaxed);
-    }
-
-    pub fn count(&self) -> u64 {
-        self.count.load(Ordering::Relaxed)
-    }
-
-    /// The upper bound of the bucket holding quantile `q` (0..1), or None if empty.
-    pub fn quantile(&self, q: f64) -> Option<f64> {
-        let n = self.count();
-        if n == 0 {
-            return None;
-        }
-        let want = (q * n as f64).ceil().max(1.0) as u64;
-        let mut seen = 0;
-        for (i, c) in self.counts.iter().enumerate() {
-            seen += c.load(Ordering::Relaxed);
-            if seen >= want {
-                return Some(BOUNDS[i]);
-            }
-        }
-        Some(f64::INFINITY)
-    }
-
-    /// The Prometheus text of this histogram.
-    pub fn text(&self) -> String {
-        let n = self.name;
-        let mut s = format!("# HELP {n} {}.\n# TYPE {n} histogram\n", self.help);
-        let mut cum = 0;
-        for (b, c) in BOUNDS.iter().zip(&self.counts) {
-            cum += c.load(Ordering::Relaxed);
-            s.push_str(&format!("{n}_bucket{{le=\"{b}\"}} {cum}\n"));
-        }
-        let count = self.count();
-        s.push_str(&format!("{n}_bucket{{le=\"+Inf\"}} {count}\n"));
-        s.push_str(&format!("{n}_sum {}\n", self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9));
-        s.push_str(&format!("{n}_count {count}\n"));
-        s
-    }
-}
-
-/// Time to answer one `Act` request (or one request of an `ActStream`), scan resampling,
-/// mask and network included.
-pub static SERVE_ACT_SECONDS: Histogram =
-    Histogram::new("escape_serve_act_seconds", "Time to answer one Act request, in seconds");
-/// Time of one learner update (a SAC gradient step on one batch).
-pub static LEARNER_UPDATE_SECONDS: Histogram =
-    Histogram::new("escape_learner_update_seconds", "Time of one SAC update, in seconds");
-/// Time from an insert batch's arrival to its acknowledgement (rate limiter waits and the
-/// write-ahead log's sync included).
-pub static REPLAY_INSERT_SECONDS: Histogram = Histogram::new(
-    "escape_replay_insert_seconds",
-    "Time from an insert batch's arrival to its acknowledgement (limiter and log sync included), in seconds",
-);
-/// Time to answer one Sample request (rate limiter waits included).
-pub static REPLAY_SAMPLE_SECONDS: Histogram = Histogram::new(
-    "escape_replay_sample_seconds",
-    "Time to answer one Sample request (limiter waits included), in seconds",
-);
-
-/// Every histogram; a role's metrics page shows those named `escape_<role>_...`.
-pub static HISTOGRAMS: [&Histogram; 4] =
-    [&SERVE_ACT_SECONDS, &LEARNER_UPDATE_SECONDS, &REPLAY_INSERT_SECONDS, &REPLAY_SAMPLE_SECONDS];
-
-/// Counters in the Prometheus text exposition format, as `escape_<role>_<name>`: a HELP
-/// and a TYPE line each, monotonic counts as counters named `..._total`, the rest gauges.
-pub fn prometheus_text(role: &str, counters: &Counters) -> String {
-    let mut s = String::new();
-    let mut described = std::collections::BTreeSet::new();
-    for (name, v) in counters {
-        // `name{label="value"}`: one series of a family, described once.
-        let (base, labels) = name.split_at(name.find('{').unwrap_or(name.len()));
-        match MONOTONIC.iter().find(|(m, _)| *m == base) {
-            Some((_, help)) => {
-                let n = format!("escape_{role}_{base}_total");
-                if described.insert(n.clone()) {
-                    s.push_str(&format!("# HELP {n} {help}.\n# TYPE {n} counter\n"));
-                }
-                s.push_str(&format!("{n}{labels} {v}\n"));
-            }
-            None => {
-                let n = format!("escape_{role}_{base}");
-                if described.insert(n.clone()) {
-                    let help = base.replace('_', " ");
-                    s.push_str(&format!(
-                        "# HELP {n} {role} {help} (as `escape status` shows it).\n# TYPE {n} gauge\n"
-                    ));
-                }
-                s.push_str(&format!("{n}{labels} {v}\n"));
-            }
-        }
-    }
-    let prefix = format!("escape_{role}_");
-    for h in HISTOGRAMS.iter().filter(|h| h.name.starts_with(&prefix)) {
-        s.push_str(&h.text());
-    }
-    s
-}
-
-/// Serves `GET /metrics` (Prometheus text) and `GET /healthz` on `listener` until
-/// `shutdown`. A tiny HTTP/1.1 responder: one request per connection.
-pub async fn serve_metrics(listener: TcpListener, role: String, counters: CounterFn, shutdown: Shutdown) {
-    loop {
-        let (mut sock, _) = tokio::select! {
-            r = listener.accept() => match r {
-                Ok(c) => c,
-                Err(e) => {
-                    tracing::warn!("metrics: accept failed: {e}");
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                    continue;
-                }
-            },
-            _ = shutdown.wait() => return,
-        };
-        let (role, counters) = (role.clone(), counters.clone());
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 4096];
-            let n = match tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf)).await {
-                Ok(Ok(n)) => n,
-                _ => return,
-            };
-            let req = String::from_utf8_lossy(&buf[..n]);
-            let path = req.split_whitespace().nth(1).unwrap_or("/");
-            let (code, body) = match path {
-                "/metrics" => ("200 OK", prometheus_text(&role, &common_counters(counters()))),
-                "/healthz" => ("200 OK", "ok\n".to_string()),
-                _ => ("404 Not Found", "try /metrics or /healthz\n".to_string()),
-            };
-            let resp = format!(
-                "HTTP/1.1 {code}\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-        });
-    }
-}
-
-/// Binds the metrics listener (if an address is given) and serves it in the background.
-pub async fn spawn_metrics(
-    addr: Option<SocketAddr>,
-    role: &str,
-    counters: CounterFn,
-    shutdown: Shutdown,
-) -> std::io::Result<Option<SocketAddr>> {
-    let Some(addr) = addr else { return Ok(None) };
-    let listener = TcpListener::bind(addr).await?;
-    let local = listener.local_addr()?;
-    tokio::spawn(serve_metrics(listener, role.to_string(), counters, shutdown));
-    tracing::info!("metrics on http://{local}/metrics");
-    Ok(Some(local))
-}
+pub use crate::metrics::{
+    BOUNDS, HISTOGRAMS, Histogram, LEARNER_UPDATE_SECONDS, REPLAY_INSERT_SECONDS, REPLAY_SAMPLE_SECONDS,
+    SERVE_ACT_SECONDS, prometheus_text, serve_metrics, spawn_metrics,
+};
 
 /// Exponential backoff with a cap, for reconnecting to a server that is away.
 #[derive(Debug, Clone)]
@@ -528,40 +249,7 @@ mod tests {
     }
 
     #[test]
-    fn histogram_buckets_are_cumulative_and_quantiles_read_them() {
-        let h = Histogram::new("escape_test_seconds", "a test");
-        assert_eq!(h.quantile(0.5), None);
-        for ms in [0.05, 0.3, 0.3, 2.0, 20_000.0] {
-            h.observe(Duration::from_secs_f64(ms * 1e-3));
-        }
-        let t = h.text();
-        assert!(t.contains("escape_test_seconds_bucket{le=\"0.0001\"} 1\n"), "{t}");
-        assert!(t.contains("escape_test_seconds_bucket{le=\"0.0005\"} 3\n"), "{t}");
-        assert!(t.contains("escape_test_seconds_bucket{le=\"10\"} 4\n"), "{t}");
-        assert!(t.contains("escape_test_seconds_bucket{le=\"+Inf\"} 5\n"), "{t}");
-        assert!(t.contains("escape_test_seconds_count 5\n"), "{t}");
-        assert_eq!(h.quantile(0.5), Some(0.0005));
-        assert_eq!(h.quantile(0.8), Some(0.0025));
-        assert_eq!(h.quantile(1.0), Some(f64::INFINITY));
-    }
-
-    #[test]
-    fn prometheus_names_and_addresses() {
-        let t = prometheus_text("replay", &vec![("size".into(), 3.0), ("inserted".into(), 7.0)]);
-        // The replay's two histograms follow its counters; the other roles' do not.
-        let (t, hist) =
-            t.split_at(t.find("# HELP escape_replay_insert_seconds").expect("the insert histogram"));
-        assert!(hist.contains("# TYPE escape_replay_sample_seconds histogram"));
-        assert!(!hist.contains("escape_serve_act_seconds"));
-        assert_eq!(
-            t,
-            "# HELP escape_replay_size replay size (as `escape status` shows it).\n# TYPE escape_replay_size gauge\nescape_replay_size 3\n\
-             # HELP escape_replay_inserted_total transitions inserted into the table.\n# TYPE escape_replay_inserted_total counter\nescape_replay_inserted_total 7\n"
-        );
-        // Seconds that only grow are counters too (the limiter's waits: rate() is the share held).
-        let t = prometheus_text("replay", &vec![("insert_blocked_seconds".into(), 1.5)]);
-        assert!(t.contains("# TYPE escape_replay_insert_blocked_seconds_total counter\n"), "{t}");
-        assert!(t.contains("escape_replay_insert_blocked_seconds_total 1.5\n"), "{t}");
+    fn listen_addresses_and_urls() {
         assert_eq!(parse_listen("9000").unwrap().to_string(), "127.0.0.1:9000");
         assert_eq!(parse_listen("0.0.0.0:1").unwrap().to_string(), "0.0.0.0:1");
         assert!(parse_listen("localhost").unwrap_err().to_string().contains("localhost"));
@@ -699,6 +387,42 @@ pub async fn fetch_status(addr: &str, timeout: Duration) -> Result<Status, Clien
         .into_inner())
 }
 
+/// `escape status ADDR`: the counters of the service at `addr`, sorted by name, as a table
+/// (or one JSON object with `json`).
+pub async fn status_text(addr: &str, json: bool, timeout: Duration) -> Result<String, ClientError> {
+    let s = fetch_status(addr, timeout).await?;
+    let mut counters: Vec<_> = s.counters.into_iter().collect();
+    counters.sort_by(|a, b| a.0.cmp(&b.0));
+    if json {
+        let map: serde_json::Map<String, serde_json::Value> =
+            counters.iter().map(|(k, v)| (k.clone(), serde_json::json!(v))).collect();
+        let all = serde_json::json!({"role": s.role, "uptime_seconds": s.uptime_seconds, "version": s.version, "counters": map});
+        return Ok(all.to_string());
+    }
+    let mut out = format!("{} at {addr} (escape {}, up {:.0} s)", s.role, s.version, s.uptime_seconds);
+    for (k, v) in counters {
+        out.push_str(&format!("\n  {k:<28} {v}"));
+    }
+    Ok(out)
+}
+
+/// `escape health ADDR`: the grpc.health.v1 answer of `service` at `addr` as a line, and
+/// whether it is SERVING (a line naming the failure otherwise).
+pub fn health_line(addr: &str, service: &str, timeout: Duration) -> (String, bool) {
+    let answer = runtime().map_err(|e| e.to_string()).and_then(|rt| {
+        rt.block_on(check_health(
+            addr,
+            service,
+            timeout.clamp(Duration::from_millis(100), Duration::from_secs(600)),
+        ))
+        .map_err(|e| e.to_string())
+    });
+    match answer {
+        Ok(s) => (format!("{addr}: {s}"), s == "SERVING"),
+        Err(e) => (e, false),
+    }
+}
+
 /// What [`follow_weights`] saw, for the follower's counters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FollowEvent {
@@ -788,10 +512,42 @@ pub async fn metrics_flag(
     role: &str,
     counters: CounterFn,
     shutdown: Shutdown,
-) -> Result<Option<SocketAddr>, String> {
+) -> Result<Option<SocketAddr>, MetricsFlagError> {
     let Some(m) = addr else { return Ok(None) };
-    let a = parse_listen(m).map_err(|e| format!("--metrics {m}: {e}"))?;
-    spawn_metrics(Some(a), role, counters, shutdown).await.map_err(|e| format!("--metrics {m}: binding: {e}"))
+    let a = parse_listen(m).map_err(|e| MetricsFlagError::Address { given: m.to_string(), source: e })?;
+    spawn_metrics(Some(a), role, counters, shutdown)
+        .await
+        .map_err(|e| MetricsFlagError::Bind { given: m.to_string(), source: e })
+}
+
+/// Binds `--listen ADDR` for `what` (a role's name, in the error).
+pub async fn bind(addr: &str, what: &str) -> Result<TcpListener, BindError> {
+    let a = parse_listen(addr).map_err(|e| BindError::Address { what: what.to_string(), source: e })?;
+    TcpListener::bind(a).await.map_err(|e| BindError::Bind { what: what.to_string(), addr: a, source: e })
+}
+
+/// Why a role could not listen ([`bind`]).
+#[derive(Debug, thiserror::Error)]
+pub enum BindError {
+    #[error("{what}: --listen: {source}")]
+    Address { what: String, source: ListenError },
+    #[error("{what}: binding {addr}: {source}")]
+    Bind { what: String, addr: SocketAddr, source: std::io::Error },
+}
+
+/// A [`CounterFn`] reading `f` of a shared value (a role's stats, a core).
+pub fn counter_fn<T: Send + Sync + 'static>(x: &Arc<T>, f: fn(&T) -> Vec<(String, f64)>) -> CounterFn {
+    let x = Arc::clone(x);
+    Arc::new(move || f(&x))
+}
+
+/// Why `--metrics ADDR` could not be served ([`metrics_flag`]).
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsFlagError {
+    #[error("--metrics {given}: {source}")]
+    Address { given: String, source: ListenError },
+    #[error("--metrics {given}: binding: {source}")]
+    Bind { given: String, source: std::io::Error },
 }
 
 /// gRPC health (the server as a whole SERVING) and the status RPC of `role` on `listener`,

@@ -90,3 +90,29 @@ pub async fn serve(
     }
     result
 }
+
+/// `escape replay`: a replay of `options` served on `listen` (metrics on `metrics` when
+/// given) until SIGINT or SIGTERM, then its final checkpoint; logs to stderr.
+#[cfg(feature = "grpc")]
+pub fn run_service(listen: &str, metrics: Option<&str>, options: ReplayOptions) -> anyhow::Result<()> {
+    use escape_proto::service;
+    service::init_logs();
+    let c = options.config.clone();
+    service::runtime()?.block_on(async {
+        let core = ReplayCore::start(options)?;
+        let listener = service::bind(listen, "escape replay").await?;
+        let shutdown = Shutdown::new();
+        shutdown.on_signals();
+        let counters = service::counter_fn(&core, ReplayCore::counters);
+        service::metrics_flag(metrics, "replay", counters, shutdown.clone()).await?;
+        tracing::info!(
+            "replay on {} (capacity {}, min_size {}, samples_per_insert {})",
+            listener.local_addr()?,
+            c.capacity,
+            c.min_size,
+            c.samples_per_insert
+        );
+        serve(core, listener, shutdown).await?;
+        Ok(())
+    })
+}

@@ -72,18 +72,29 @@ pub struct Bag {
     pub first_error: Option<String>,
 }
 
+/// Why a message of a bag did not decode ([`decode_cdr`]).
+#[derive(Debug, thiserror::Error)]
+pub enum CdrError {
+    #[error("{len} bytes: shorter than the 4-byte CDR encapsulation header")]
+    Short { len: usize },
+    #[error("encapsulation {kind:#06x} is not plain CDR (0x0000 / 0x0001)")]
+    Encapsulation { kind: u16 },
+    #[error("{0}")]
+    Body(String),
+}
+
 /// Decodes one CDR message (its 4-byte encapsulation header first: CDR, either byte order).
-pub fn decode_cdr<T: serde::de::DeserializeOwned>(data: &[u8]) -> Result<T, String> {
+pub fn decode_cdr<T: serde::de::DeserializeOwned>(data: &[u8]) -> Result<T, CdrError> {
     if data.len() < 4 {
-        return Err(format!("{} bytes: shorter than the 4-byte CDR encapsulation header", data.len()));
+        return Err(CdrError::Short { len: data.len() });
     }
     let (kind, body) = (u16::from_be_bytes([data[0], data[1]]), &data[4..]);
     let r = match kind {
         0x0001 => cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(body),
         0x0000 => cdr_encoding::from_bytes::<T, byteorder::BigEndian>(body),
-        k => return Err(format!("encapsulation {k:#06x} is not plain CDR (0x0000 / 0x0001)")),
+        kind => return Err(CdrError::Encapsulation { kind }),
     };
-    r.map(|(m, _)| m).map_err(|e| e.to_string())
+    r.map(|(m, _)| m).map_err(|e| CdrError::Body(e.to_string()))
 }
 
 fn choose(
@@ -524,11 +535,20 @@ fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
 pub fn run(
     args: &BagArgs,
     config: &Config,
-    checkpoint: Option<&Path>,
+    checkpoints: &[std::path::PathBuf],
     method: escape_policy::Method,
-    safety: SafetyArgs,
+    latency: f32,
     json: &Path,
 ) -> Result<std::process::ExitCode> {
+    if checkpoints.len() > 1 {
+        bail!("--bag shadows one policy: give at most one --checkpoint (default: the embedded one)");
+    }
+    let checkpoint = checkpoints.first().map(|p| p.as_path());
+    // The node's safety defaults; `--latency` sets the hold latency when given.
+    let mut safety = SafetyArgs::default();
+    if latency > 0.0 {
+        safety.hold_latency = latency;
+    }
     let Some(path) = &args.bag else { bail!("--bag: no file given") };
     let bag = read(path, args.bag_scan_topic.as_deref(), args.bag_odom_topic.as_deref())?;
     if bag.undecodable > 0 {

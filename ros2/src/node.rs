@@ -253,9 +253,7 @@ async fn node_loop(args: NodeArgs, config: Config) -> Result<()> {
             v.extend(server.counters());
             v
         });
-        escape_proto::service::metrics_flag(args.metrics.as_deref(), "ros2", f, shutdown.clone())
-            .await
-            .map_err(anyhow::Error::msg)?
+        escape_proto::service::metrics_flag(args.metrics.as_deref(), "ros2", f, shutdown.clone()).await?
     };
     let info = server.info();
     tracing::info!(

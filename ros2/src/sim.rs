@@ -151,8 +151,7 @@ pub fn run_sim(mut args: SimArgs, config: &Config) -> Result<()> {
     {
         bail!("--scan-beams {n}: must be from 1 to {}", escape_sim::laserscan::MAX_BEAMS);
     }
-    let limits = escape_eval::run::accel_limits(args.base_accel.as_deref(), &config.robot)
-        .map_err(anyhow::Error::msg)?;
+    let limits = escape_eval::run::accel_limits(args.base_accel.as_deref(), &config.robot)?;
     if args.base_accel.is_some() && args.base != BaseArg::Accel {
         bail!("--base-accel is the accel base's: add --base accel");
     }

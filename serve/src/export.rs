@@ -39,6 +39,21 @@ pub struct Exported {
     pub weights_version: u64,
 }
 
+impl std::fmt::Display for Exported {
+    /// What `escape export onnx` prints: the two files, the weights version and the sizes.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: the policy, weights version {} ({} bytes)\n{}: the action mask ({} bytes)",
+            self.policy.display(),
+            self.weights_version,
+            self.policy_bytes,
+            self.mask.display(),
+            self.mask_bytes
+        )
+    }
+}
+
 fn json_list(v: impl Iterator<Item = f32>) -> String {
     let items: Vec<String> = v.map(|x| format!("{x}")).collect();
     format!("[{}]", items.join(","))
@@ -128,7 +143,7 @@ impl Server {
     pub fn onnx_models(&self) -> Result<(Vec<u8>, Vec<u8>)> {
         let meta = self.onnx_metadata();
         let loaded = std::sync::Arc::clone(&self.loaded.read().unwrap_or_else(|p| p.into_inner()));
-        let policy = loaded.policy.onnx(loaded.version, &meta).map_err(anyhow::Error::msg)?.to_bytes();
+        let policy = loaded.policy.onnx(loaded.version, &meta)?.to_bytes();
         let t = &self.spec.mask_table;
         let mask =
             escape_policy::onnx::mask_model(t.thresholds(), t.actions(), t.substeps(), t.beams(), &meta)

@@ -999,8 +999,7 @@ pub fn run(args: &ServeArgs, config: &Config) -> Result<std::process::ExitCode> 
             Arc::new(move || s.counters()),
             shutdown.clone(),
         )
-        .await
-        .map_err(anyhow::Error::msg)?;
+        .await?;
         match (&args.promoted, args.pin) {
             (Some(dir), Some(v)) => tracing::info!(
                 "serving promoted version {v}, pinned, from {} on {}",

@@ -14,6 +14,22 @@ pub struct Pose {
     pub theta: f32,
 }
 
+/// `x,y,theta` (metres, radians): three finite numbers, as a command line gives a pose.
+impl std::str::FromStr for Pose {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let v: Vec<f32> = s
+            .split(',')
+            .map(|p| p.trim().parse::<f32>().map_err(|e| format!("{p:?}: {e}")))
+            .collect::<Result<_, _>>()?;
+        match v[..] {
+            [x, y, theta] if v.iter().all(|x| x.is_finite()) => Ok(Pose::new(x, y, theta)),
+            _ => Err(format!("expected x,y,theta (three finite numbers), got {s:?}")),
+        }
+    }
+}
+
 impl Pose {
     pub const fn new(x: f32, y: f32, theta: f32) -> Self {
         Self { x, y, theta }
