@@ -19,39 +19,43 @@ use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::StreamExt;
 
-#[derive(clap::Args, Debug, Clone)]
+#[derive(Debug, Clone)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct ActorArgs {
     /// Address of the replay server.
-    #[arg(long, default_value = "127.0.0.1:50051")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "127.0.0.1:50051"))]
     pub replay: String,
     /// Address of the learner (weights).
-    #[arg(long, default_value = "127.0.0.1:50052")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "127.0.0.1:50052"))]
     pub learner: String,
     /// This actor's id: its seeds derive from --seed and the id, and it tags its transitions.
-    #[arg(long, default_value_t = 0)]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub id: u32,
     /// Method: ours, sac-am, sac-hy, sac (must match the learner's).
-    #[arg(long, default_value = "ours")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "ours"))]
     pub method: escape_policy::Method,
     /// Train on these categories of the training set (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "simple,N,N+C,N+C+S,N+C+S+L")]
+    #[cfg_attr(
+        feature = "cli",
+        arg(long, value_delimiter = ',', default_value = "simple,N,N+C,N+C+S,N+C+S+L")
+    )]
     pub categories: Vec<String>,
     /// Environments (overrides actor.envs).
-    #[arg(long)]
+    #[cfg_attr(feature = "cli", arg(long))]
     pub envs: Option<usize>,
     /// Serve Prometheus metrics on this address (GET /metrics).
-    #[arg(long)]
+    #[cfg_attr(feature = "cli", arg(long))]
     pub metrics: Option<String>,
     /// Stop after this many environment steps (0 = run until SIGINT/SIGTERM).
-    #[arg(long, default_value_t = 0)]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub max_steps: u64,
     /// Seed of the run.
-    #[arg(long, default_value_t = 1)]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 1))]
     pub seed: u64,
     /// Keep the training scenes in this folder (`scenes-<key>.json`, the key a hash of what
     /// they depend on) and read them back on the next start instead of making them again
     /// (about a minute for the default set). Replicas may share it.
-    #[arg(long, value_name = "DIR")]
+    #[cfg_attr(feature = "cli", arg(long, value_name = "DIR"))]
     pub scene_cache: Option<std::path::PathBuf>,
 }
 

@@ -94,7 +94,7 @@ impl Cluster {
                 max_updates: args.max_updates,
                 seed: args.seed,
             },
-            config.clone(),
+            config.learner.clone(),
             plan.clone(),
             learner_listener,
             learner_sd.clone(),

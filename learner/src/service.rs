@@ -23,28 +23,29 @@ use tokio::sync::{mpsc, watch};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-#[derive(clap::Args, Debug, Clone)]
+#[derive(Debug, Clone)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct LearnerArgs {
     /// Address of the replay server.
-    #[arg(long, default_value = "127.0.0.1:50051")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "127.0.0.1:50051"))]
     pub replay: String,
     /// Where to serve the weights (host:port, or a port on 127.0.0.1).
-    #[arg(long, default_value = "127.0.0.1:50052")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "127.0.0.1:50052"))]
     pub listen: String,
     /// Serve Prometheus metrics on this address (GET /metrics).
-    #[arg(long)]
+    #[cfg_attr(feature = "cli", arg(long))]
     pub metrics: Option<String>,
     /// Folder of learner.ckpt (resumed from if present) and actor.weights.
-    #[arg(long, default_value = "runs/default")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "runs/default"))]
     pub out: PathBuf,
     /// Method: ours, sac-am, sac-hy, sac (must match the actors').
-    #[arg(long, default_value = "ours")]
+    #[cfg_attr(feature = "cli", arg(long, default_value = "ours"))]
     pub method: escape_policy::Method,
     /// Stop after this many updates in all (0 = run until SIGINT/SIGTERM).
-    #[arg(long, default_value_t = 0)]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub max_updates: u64,
     /// Seed of the initial weights (ignored when resuming).
-    #[arg(long, default_value_t = 1)]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 1))]
     pub seed: u64,
 }
 
@@ -250,15 +251,17 @@ pub fn run_service(args: &LearnerArgs, config: &Config) -> Result<()> {
         let shutdown = Shutdown::new();
         shutdown.on_signals();
         let plan = Plan::of(config, args.method)?;
-        run(args.clone(), config.clone(), plan, listener, shutdown, Arc::new(LearnerStats::default())).await
+        let stats = Arc::new(LearnerStats::default());
+        run(args.clone(), config.learner.clone(), plan, listener, shutdown, stats).await
     })
 }
 
-/// Runs the learner of `plan` (derived from `config` and `args.method` by the caller, once)
-/// until `shutdown` (or `max_updates`), serving weights on `listener`.
+/// Runs the learner of `plan` (derived from the config and `args.method` by the caller,
+/// once) with the config's `[learner]` section, until `shutdown` (or `max_updates`),
+/// serving weights on `listener`.
 pub async fn run(
     args: LearnerArgs,
-    config: Config,
+    learner: escape_config::LearnerConfig,
     plan: Plan,
     listener: TcpListener,
     shutdown: Shutdown,
@@ -268,18 +271,19 @@ pub async fn run(
         anyhow::bail!("the learner's plan is for method {}, its --method is {}", plan.method, args.method);
     }
     let Plan { policy, shape, hash, .. } = plan;
+    let batch_size = policy.batch as u32;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
 
     // The learner state lives on its own thread (burn is synchronous); it reports its
     // first weights before it starts.
     let (first_tx, first_rx) = std::sync::mpsc::channel::<Result<Weights, String>>();
-    let (batch_tx, batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(config.learner.prefetch);
+    let (batch_tx, batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(learner.prefetch);
     let (weights_tx, weights_rx) = watch::channel(Arc::new(Weights::default()));
     let thread = {
-        let (stats, shutdown, config, args) =
-            (Arc::clone(&stats), shutdown.clone(), config.clone(), args.clone());
+        let (stats, shutdown, learner, args) =
+            (Arc::clone(&stats), shutdown.clone(), learner.clone(), args.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let opened = SacLearner::open(&args.out, &policy, shape, args.seed, &config.learner);
+            let opened = SacLearner::open(&args.out, &policy, shape, args.seed, &learner);
             // Published weights go to every watcher: the version first, then the weights.
             let publish: Publish = {
                 let stats = Arc::clone(&stats);
@@ -290,8 +294,8 @@ pub async fn run(
             };
             // The first weights are published as it starts, then the go-ahead: the server
             // starts on the go-ahead, and a watcher must never see the placeholder.
-            let started = opened
-                .and_then(|o| Learning::start(o, &args.out, &config.learner, args.max_updates, publish));
+            let started =
+                opened.and_then(|o| Learning::start(o, &args.out, &learner, args.max_updates, publish));
             let mut learning = match started {
                 Ok(l) => {
                     stats.resumed_from.store(l.updates(), Ordering::Relaxed);
@@ -359,7 +363,7 @@ pub async fn run(
     // Prefetch: batches are sampled and decoded while the update thread computes.
     let prefetch = {
         let (shutdown, stats) = (shutdown.clone(), Arc::clone(&stats));
-        let (url, batch_size) = (endpoint_url(&args.replay), config.policy.batch as u32);
+        let url = endpoint_url(&args.replay);
         tokio::spawn(async move {
             let mut backoff = Backoff::default();
             let mut warned = Instant::now() - Duration::from_secs(60);
