@@ -5,7 +5,9 @@
 #   docker compose logs -f learner             # progress; `escape status` works inside any container
 #   docker compose down                        # keeps the volumes; `down -v` deletes them
 #
-# Services: replay (the transitions), learner (SAC updates, weights, checkpoints), actor
+# Services: replay (the transitions: a queue, each learned from once), learner (PPO, the
+# shipped method: updates, weights, checkpoints; `--method ours` on learner, actor and
+# evaluator and `replay.queue = false` in the config train the paper's SAC), actor
 # (xN: simulated episodes, scale with --scale actor=N), evaluator (follows the learner's
 # weights: a Table I row and an MCAP log per version, and the promotion gate: each version
 # scored on the gate set as robots get it, promoted only when at least as good as the
@@ -75,7 +77,7 @@ services:
 
   learner:
     <<: *escape
-    command: [learner, --replay, "replay:50051", --listen, "0.0.0.0:50052", --out, /data/run, --metrics, "0.0.0.0:9102"]
+    command: [learner, --method, ppo, --replay, "replay:50051", --listen, "0.0.0.0:50052", --out, /data/run, --metrics, "0.0.0.0:9102"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - run:/data/run
@@ -96,7 +98,7 @@ services:
     # Each replica takes its id (and so its seeds) from its container's host name.
     # The training scenes are made by the first actor and read back by every later one
     # (replicas added with --scale, restarts) from the shared scenes volume.
-    command: [actor, --replay, "replay:50051", --learner, "learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /data/scenes]
+    command: [actor, --method, ppo, --replay, "replay:50051", --learner, "learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /data/scenes]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - scenes:/data/scenes
@@ -117,7 +119,7 @@ services:
 
   evaluator:
     <<: *escape
-    command: [eval, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1", --keep-mcap, "50", --promote, /data/gate, --listen, "0.0.0.0:50054"]
+    command: [eval, --method, ppo, --follow, "learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "5", --threads, "1", --keep-mcap, "50", --promote, /data/gate, --listen, "0.0.0.0:50054"]
     volumes:
       - ${ESCAPE_CLUSTER_CONFIG:-./deploy/cluster.toml}:/etc/escape/cluster.toml:ro
       - logs:/data/logs

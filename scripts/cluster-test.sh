@@ -7,8 +7,9 @@
 #      the evaluator's promotion gate refuses the barely trained versions and serve answers
 #      with the shipped checkpoint throughout;
 #   2. `kill` the replay and start it again (default checkpoint interval: what it holds is
-#      in its write-ahead log): nothing acknowledged is lost, the rate limiter's state comes
-#      back with it, and the actors are acknowledged again within 5 s of it serving;
+#      in its write-ahead log): nothing acknowledged is lost, the rate limiter's (or the
+#      queue's) state comes back with it, and the actors are acknowledged again within 5 s
+#      of it serving (15 s for PPO's queue, which waits for the learner to take a batch);
 #   3. `docker network disconnect` one actor for 20 s: it catches up after reconnecting;
 #   4. `kill` (SIGKILL) the learner and start it again: it resumes from its checkpoint and
 #      issues no weights version twice (its versions start above every one published);
@@ -80,11 +81,11 @@ tmp=$(mktemp -d)
 has_files() {
   rm -rf "$tmp/run" "$tmp/logs"
   docker cp "$(learner):/data/run" "$tmp/run" 2>/dev/null && docker cp "$(cid evaluator):/data/logs" "$tmp/logs" 2>/dev/null &&
-    [ -s "$tmp/run/learner.ckpt" ] && [ -s "$tmp/run/actor.weights" ] && ls "$tmp"/logs/*.mcap >/dev/null 2>&1
+    [ -s "$tmp/run/ppo.ckpt" ] && [ -s "$tmp/run/actor.weights" ] && ls "$tmp"/logs/*.mcap >/dev/null 2>&1
 }
-wait_for 300 "learner.ckpt and actor.weights on the run volume and an MCAP log on the logs volume" has_files
+wait_for 300 "ppo.ckpt and actor.weights on the run volume and an MCAP log on the logs volume" has_files
 mcap=$(ls "$tmp"/logs/*.mcap | head -1)
-say "volumes: learner.ckpt $(stat -c %s "$tmp/run/learner.ckpt") B, actor.weights $(stat -c %s "$tmp/run/actor.weights") B, $(ls "$tmp"/logs/*.mcap | wc -l) MCAP log(s), $(basename "$mcap") $(stat -c %s "$mcap") B"
+say "volumes: ppo.ckpt $(stat -c %s "$tmp/run/ppo.ckpt") B, actor.weights $(stat -c %s "$tmp/run/actor.weights") B, $(ls "$tmp"/logs/*.mcap | wc -l) MCAP log(s), $(basename "$mcap") $(stat -c %s "$mcap") B"
 if python3 -c "import mcap" 2>/dev/null; then
   python3 - "$mcap" <<'PY' || fail "the evaluator's MCAP log does not read back"
 import sys
@@ -161,8 +162,12 @@ t = [datetime.fromisoformat(s.rstrip("Z")[:26]) for s in sys.argv[1:]]
 print(f"{max((x - t[0]).total_seconds() for x in t[1:]):.2f}")
 PY
 )
-python3 -c "import sys; sys.exit(0 if float('$acked_after') <= 5.0 else 1)" ||
-  fail "the actors were acknowledged again only $acked_after s after the restarted replay served (at most 5 s: the rate limiter's state must survive the restart)"
+# A queue (PPO) restored full holds the actors until the learner has reconnected and taken
+# an update's rows (its reconnect backs off up to a few seconds); a replay's rate limiter
+# admits them at once.
+if grep -q "^queue = true" "$ESCAPE_CLUSTER_CONFIG"; then bound=15; else bound=5; fi
+python3 -c "import sys; sys.exit(0 if float('$acked_after') <= $bound else 1)" ||
+  fail "the actors were acknowledged again only $acked_after s after the restarted replay served (at most $bound s: the rate limiter's state must survive the restart)"
 limiter_line=$("${DC[@]}" logs replay 2>/dev/null | { grep "rate limiter after restore" || true; } | tail -1 | sed 's/.*rate limiter/rate limiter/')
 say "replay killed (SIGKILL) with $before transitions, $acked_before acknowledged to the actors, and restarted: $restored_line, then the write-ahead log: $wal_line; ${limiter_line:-rate limiter state restored as it was}; $inserted_after inserted after the restart, 0 acknowledged lost; both actors acknowledged again $acked_after s after it served ($((SECONDS - t_start)) s after the start; reconnects: $(counter "$a1" 50053 reconnects), $(counter "$a2" 50053 reconnects))"
 

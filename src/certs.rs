@@ -42,6 +42,7 @@ fn write(dir: &Path, name: &str, text: &str, secret: bool) -> Result<()> {
 pub fn run(args: &CertsArgs) -> Result<ExitCode> {
     let hosts: Vec<String> =
         args.hosts.iter().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()).collect();
+    escape_proto::certs::check(&hosts, args.days)?;
     let ca_path = args.out.join("ca.pem");
     if ca_path.exists() && args.if_missing {
         println!("{} exists: kept ({} and the rest as they are)", ca_path.display(), args.out.display());
@@ -69,22 +70,12 @@ pub fn run(args: &CertsArgs) -> Result<ExitCode> {
         write(&args.out, "token", &servers, true)?;
         write(&args.out, "actor-token", &actors, true)?;
     }
-    println!(
-        "wrote {} in {} (valid {} days; server.pem for {})",
-        names.join(", "),
-        args.out.display(),
-        args.days,
-        hosts.join(", ")
-    );
+    let (d, days, hosts) = (args.out.display(), args.days, hosts.join(", "));
+    println!("wrote {} in {d} (valid {days} days; server.pem for {hosts})", names.join(", "));
+    let t = if args.token { format!(" --token-file {d}/token (actors: actor-token)") } else { String::new() };
     println!(
         "every role: --tls-cert {d}/server.pem --tls-key {d}/server-key.pem --tls-ca {d}/ca.pem \
-         --tls-client-ca {d}/ca.pem{t}",
-        d = args.out.display(),
-        t = if args.token {
-            format!(" --token-file {}/token (actors: actor-token)", args.out.display())
-        } else {
-            String::new()
-        }
+         --tls-client-ca {d}/ca.pem{t}"
     );
     Ok(ExitCode::SUCCESS)
 }

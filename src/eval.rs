@@ -108,7 +108,8 @@ pub struct EvalArgs {
     /// With --promote: the fewest gate episodes a promotion may rest on.
     #[arg(long, default_value_t = escape_eval::gate::Rule::default().min_episodes)]
     pub gate_min_episodes: usize,
-    /// With --follow: the method the learner trains (ours, sac-am, sac-hy, sac).
+    /// With --follow: the method the learner trains (ppo, as the cluster does; ours, sac-am,
+    /// sac-hy, sac).
     #[arg(long, default_value = "ours")]
     pub method: escape_policy::Method,
     /// How the simulated robot executes commands: `masked` stops each action at its last

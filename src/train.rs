@@ -14,7 +14,8 @@ use std::process::ExitCode;
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
     /// Method: ppo (the shipped method: on-policy, the transformer network, mask on; [ppo]
-    /// in the config; trains in one process), or discrete SAC on the services: ours (mask +
+    /// in the config; trains in one process, or on the services with --services), or discrete
+    /// SAC on the services: ours (mask +
     /// guide, the paper's), sac-am (mask only), sac-hy (guide only), sac (neither).
     #[arg(long, default_value = "ppo")]
     pub method: escape_policy::Method,
@@ -77,9 +78,14 @@ pub struct TrainArgs {
     /// Train in one loop without the services: the environments, a replay table in memory
     /// and the learner take turns on one thread, at the ratio of the same rate limiter
     /// ([replay] min_size, samples_per_insert, error_buffer, capacity; the [actor] guide
-    /// schedule). PPO always trains this way.
+    /// schedule). PPO trains this way unless --services.
     #[arg(long)]
     pub in_process: bool,
+    /// PPO on the services, as the cluster trains it: a replay as a queue (`replay.queue`),
+    /// a learner and --actors actors over loopback gRPC (docs/DISTRIBUTED.md, "PPO across
+    /// processes"). SAC methods train on the services unless --in-process.
+    #[arg(long)]
+    pub services: bool,
     /// Flags of the old in-process loop, now config values: refused with the `--set` to use.
     #[arg(long = "learning-starts", hide = true)]
     pub old_learning_starts: Option<String>,
@@ -140,6 +146,7 @@ pub fn run(args: &TrainArgs, config: &Config) -> Result<ExitCode> {
         stop_at: args.stop_at.clone(),
         init_weights: args.init_weights.clone(),
         average: args.average,
+        services: args.services,
         in_process: args.in_process,
     };
     escape_learner::train::run(&plan, config)?;

@@ -44,6 +44,20 @@ fn bad_tls_and_token_files_stop_the_process_naming_the_flag() {
     std::fs::write(p("short"), "abc\n").unwrap();
     let made = escape(&["certs", "--out", &p("c"), "--hosts", "localhost"]);
     assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    // A bad option is named before the folder is looked at: --if-missing on a folder that
+    // has its files does not hide a --days or --hosts nobody could use.
+    let out_dir = p("c");
+    for (flag, value) in [("--days", "0"), ("--hosts", " ")] {
+        let mut args = vec!["certs", "--out", &out_dir, "--if-missing"];
+        args.extend([flag, value]);
+        if flag == "--days" {
+            args.extend(["--hosts", "localhost"]);
+        }
+        let out = escape(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(flag), "{args:?}: {err}");
+    }
     let (cert, key, other_key) = (p("c/server.pem"), p("c/server-key.pem"), p("c/client-key.pem"));
     let (junk, missing, short) = (p("junk.pem"), p("missing.pem"), p("short"));
     let cases: [(Vec<&str>, &str); 7] = [

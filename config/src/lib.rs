@@ -200,6 +200,13 @@ impl ActorConfig {
 }
 
 impl Config {
+    /// The rows one PPO update of the distributed learner takes from the replay's queue:
+    /// `ppo.rollout` steps of `actor.envs` environments (one actor's rollout of
+    /// `escape train --method ppo`), in one sample request.
+    pub fn queue_rows(&self) -> u64 {
+        (self.ppo.rollout as u64).saturating_mul(self.actor.envs as u64)
+    }
+
     /// The default, overlaid with the file at `path` (if any), then with `overrides`
     /// (`section.key=value`, the value in TOML syntax; a bare word is a string), then
     /// validated. Errors name the file, the key and what was wrong.
@@ -246,7 +253,9 @@ impl Config {
         Ok(config)
     }
 
-    fn validate_rest(&self) -> Result<()> {
+    /// The checks of the sections above the simulator's (guide, policy, replay, learner,
+    /// actor, ...): for a config changed in code after [`Config::load`].
+    pub fn validate_rest(&self) -> Result<()> {
         self.randomise.validate(&self.sim()).map_err(|e| anyhow!("invalid config: {e}"))?;
         let g = &self.guide;
         for (name, v) in [
@@ -318,9 +327,22 @@ impl Config {
                 self.policy.batch
             );
         }
-        // The rate limiter checks itself (deadlock, min_size, ratio) with the learner's batch.
-        escape_replay::limiter::RateLimiter::of(r, self.policy.batch as u64)
-            .map_err(|e| anyhow!("invalid config: {e}"))?;
+        // The rate limiter checks itself (deadlock, min_size, ratio) with the learner's batch
+        // (a queue: with the rows of one PPO update, which the learner asks for at once).
+        if r.queue && r.prioritized {
+            bail!(
+                "invalid config: replay.queue samples in insertion order; replay.prioritized does not apply (set it false)"
+            );
+        }
+        let batch = if r.queue { self.queue_rows() } else { self.policy.batch as u64 };
+        if r.queue && batch > r.max_sample_batch {
+            bail!(
+                "invalid config: a PPO update takes ppo.rollout x actor.envs = {batch} rows from the queue in one \
+                 request, more than replay.max_sample_batch ({})",
+                r.max_sample_batch
+            );
+        }
+        escape_replay::limiter::RateLimiter::of(r, batch).map_err(|e| anyhow!("invalid config: {e}"))?;
         if self.learner.publish_every == 0 || self.learner.prefetch == 0 {
             bail!("invalid config: learner.publish_every and learner.prefetch must be at least 1");
         }
@@ -425,7 +447,8 @@ pub fn replay_options(
     Ok(escape_replay::ReplayOptions {
         config: config.replay.clone(),
         layout: escape_replay::table::Layout { beams: shape.beams, actions: shape.actions },
-        batch: config.policy.batch as u64,
+        // The largest sample the learner asks for: a batch, or one PPO update's rows.
+        batch: if config.replay.queue { config.queue_rows() } else { config.policy.batch as u64 },
         checkpoint,
         seed,
         bounds: field_bounds(config),
@@ -507,14 +530,9 @@ pub fn run_policy(run: &Config, config: &Config, weights: &str, file: &str) -> R
     Ok(run.policy.clone())
 }
 
-/// The network off-policy `method` trains as services (learner, actors, serve), from
-/// `[policy]` with the method's mask preset applied.
+/// The network of `method` on `config`: `[policy]` with the method's mask preset applied
+/// (what a server, an evaluator or a role of a training run builds).
 pub fn policy_for(config: &Config, m: escape_policy::Method) -> Result<PolicyConfig> {
-    if m.on_policy() {
-        bail!(
-            "method {m} trains in one process (`escape train --method {m}`), not as replay, learner and actors"
-        );
-    }
     Ok(m.policy(config.policy.clone()))
 }
 
@@ -530,9 +548,23 @@ pub struct Plan {
 }
 
 impl Plan {
-    /// The plan of off-policy `method` on `config` (refused for an on-policy method: it
-    /// trains in one process, not as services).
+    /// The plan of `method` on `config`: refused where the replay is not of the method's
+    /// kind (an on-policy method needs `replay.queue`, an off-policy one refuses it).
     pub fn of(config: &Config, method: escape_policy::Method) -> Result<Self> {
+        let m = method;
+        if m.on_policy() && !config.replay.queue {
+            bail!(
+                "method {m} learns from fresh rollouts: as replay, learner and actors its replay must be a queue \
+                 (--set replay.queue=true, as deploy/cluster.toml has it; each item sampled once, in order), or \
+                 train it in one process (`escape train --method {m}`)"
+            );
+        }
+        if !m.on_policy() && config.replay.queue {
+            bail!(
+                "method {m} samples its replay at random, each item many times: replay.queue is for an on-policy \
+                 method (--method ppo); set replay.queue=false"
+            );
+        }
         let policy = policy_for(config, method)?;
         let shape = shape_of(config);
         let hash = escape_policy::config_hash(&policy, &shape);

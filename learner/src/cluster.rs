@@ -55,6 +55,8 @@ pub struct Cluster {
     replay_sd: Shutdown,
     asked: Shutdown,
     out: PathBuf,
+    /// The learner's checkpoint file (learner.ckpt, ppo.ckpt).
+    checkpoint: &'static str,
     start: Instant,
 }
 
@@ -94,7 +96,7 @@ impl Cluster {
                 max_updates: args.max_updates,
                 seed: args.seed,
             },
-            config.learner.clone(),
+            crate::service::Sections::of(config),
             plan.clone(),
             learner_listener,
             learner_sd.clone(),
@@ -149,6 +151,11 @@ impl Cluster {
             replay_sd,
             asked,
             out: args.out.clone(),
+            checkpoint: if plan.method.on_policy() {
+                <crate::ppo::PpoLearner as crate::Learner>::CHECKPOINT
+            } else {
+                <crate::SacLearner as crate::Learner>::CHECKPOINT
+            },
             start: Instant::now(),
         })
     }
@@ -214,7 +221,7 @@ impl Cluster {
             "done: {steps} env steps, {} updates in {:.0} s; checkpoint {} (resume: run the same command again)",
             self.lstats.updates.load(Ordering::Relaxed),
             self.start.elapsed().as_secs_f64(),
-            self.out.join("learner.ckpt").display()
+            self.out.join(self.checkpoint).display()
         );
         Ok(())
     }
@@ -254,16 +261,26 @@ impl Run for Cluster {
         let resumed_from = lstats.resumed_from.load(Ordering::Relaxed);
         let version = lstats.version.load(Ordering::Relaxed);
         let (st, staleness) = *lstats.last.lock().unwrap_or_else(|p| p.into_inner());
+        let ppo = *lstats.ppo.lock().unwrap_or_else(|p| p.into_inner());
         let info = self.core.info();
         let actor_version =
             astats.iter().map(|s| s.weights_version.load(Ordering::Relaxed)).min().unwrap_or(0);
         let e = elapsed_s.max(1e-9);
         let line = format!(
-            "env steps {steps:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  weights v{version} (actors v{actor_version}, staleness {staleness:.0})  replay {}  episodes {episodes}  success(last {n}) {success:.2}  alpha {:.3}  guided {:.2}  rate limiter: inserts held {:.0}%, samples held {:.0}%",
+            "env steps {steps:>8} ({:.0}/s)  updates {updates:>6} ({:.1}/s)  weights v{version} (actors v{actor_version}, staleness {staleness:.0})  replay {}  episodes {episodes}  success(last {n}) {success:.2}  {}  guided {:.2}  rate limiter: inserts held {:.0}%, samples held {:.0}%",
             steps as f64 / e,
             (updates - resumed_from) as f64 / e,
             info.size,
-            st.alpha,
+            match ppo {
+                Some(p) => format!(
+                    "KL {:.4}  clipped {:.2}  expl. var {:.2}  dropped for lag {}",
+                    p.ppo.stats.approx_kl,
+                    p.ppo.stats.clip_fraction,
+                    p.ppo.stats.explained_variance,
+                    lstats.stale_dropped.load(Ordering::Relaxed)
+                ),
+                None => format!("alpha {:.3}", st.alpha),
+            },
             guided as f64 / steps.max(1) as f64,
             // The share of the time the replay's rate limiter held an insert back (the
             // actors wait for the learner: learner-bound when near 100%), and held the
@@ -278,8 +295,13 @@ impl Run for Cluster {
             episodes,
             success_recent: success,
             entropy: st.entropy,
-            alpha: Some(st.alpha),
-            critic_loss: Some(st.critic_loss),
+            alpha: ppo.is_none().then_some(st.alpha),
+            critic_loss: ppo.is_none().then_some(st.critic_loss),
+            policy_loss: ppo.map(|p| p.ppo.stats.policy_loss),
+            value_loss: ppo.map(|p| p.ppo.stats.value_loss),
+            approx_kl: ppo.map(|p| p.ppo.stats.approx_kl),
+            clip_fraction: ppo.map(|p| p.ppo.stats.clip_fraction),
+            explained_variance: ppo.map(|p| p.ppo.stats.explained_variance),
             guided_fraction: Some(guided as f64 / steps.max(1) as f64),
             staleness: Some(staleness),
             replay_size: Some(info.size),
@@ -287,7 +309,6 @@ impl Run for Cluster {
                 let r: Vec<f64> = astats.iter().filter_map(|s| s.mean_return()).collect();
                 (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
             },
-            ..Row::default()
         };
         (line, row)
     }

@@ -36,6 +36,7 @@ pub mod curve;
 pub mod learning;
 pub mod local;
 pub mod ppo;
+pub mod queued;
 pub mod service;
 pub mod train;
 pub mod training;

@@ -385,7 +385,7 @@ impl PpoTrainer {
         (max_updates, average): (u64, usize),
     ) -> Result<Self> {
         let mut pool = EnvPool::new(config, &policy, envs, seed)?;
-        let (opened, start) = PpoLearner::open(out, config, policy, pool.shape(), seed, init)?;
+        let (opened, start) = PpoLearner::open(out, &config.ppo, policy, pool.shape(), seed, init)?;
         pool.env_steps = opened.counters.env_steps;
         pool.episodes = opened.counters.episodes;
         let learning = Learning::start(opened, out, &config.learner, max_updates, Box::new(|_| {}))?;

@@ -7,9 +7,8 @@
 
 use crate::{Diverged, Learner, Opened, RunCounters, VersionMark};
 use anyhow::{Context, Result};
-use escape_config::Config;
 use escape_policy::ppo::{Ppo, PpoStats, Rollout};
-use escape_policy::{ObservationShape, PolicyConfig};
+use escape_policy::{ObservationShape, PolicyConfig, PpoConfig};
 use escape_proto::v1::Weights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -64,7 +63,7 @@ impl PpoLearner {
     /// above every one the folder may have published.
     pub fn open(
         out: &Path,
-        config: &Config,
+        config: &PpoConfig,
         policy: PolicyConfig,
         shape: ObservationShape,
         seed: u64,
@@ -72,10 +71,10 @@ impl PpoLearner {
     ) -> Result<(Opened<Self>, PpoStart)> {
         let ckpt = out.join(Self::CHECKPOINT);
         // A fresh network only where one is kept (decoding a checkpoint seeds its own).
-        let fresh = |policy: &PolicyConfig| Ppo::seeded(policy.clone(), config.ppo.clone(), shape, seed);
+        let fresh = |policy: &PolicyConfig| Ppo::seeded(policy.clone(), config.clone(), shape, seed);
         let (mut learner, counters, start) = if ckpt.exists() {
             let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-            let (ppo, map) = Ppo::decode_checkpoint(&bytes, policy, config.ppo.clone(), shape, seed)
+            let (ppo, map) = Ppo::decode_checkpoint(&bytes, policy, config.clone(), shape, seed)
                 .with_context(|| {
                     format!("{} (delete it, or pick another --out, to start afresh)", ckpt.display())
                 })?;
@@ -89,7 +88,7 @@ impl PpoLearner {
             ppo.actor = actor;
             ppo.updates = version;
             let mut l = Self::new(ppo, seed);
-            l.warmup = config.ppo.critic_warmup;
+            l.warmup = config.critic_warmup;
             (l, RunCounters::default(), PpoStart::FromWeights { version })
         } else {
             (Self::new(fresh(&policy), seed), RunCounters::default(), PpoStart::Fresh)

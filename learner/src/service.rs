@@ -1,13 +1,17 @@
 //! The distributed learner (`escape learner`): samples batches from the replay (prefetching while it computes), runs
-//! SAC updates on a thread of its own, broadcasts versioned actor weights to every watcher,
+//! the updates on a thread of its own, broadcasts versioned actor weights to every watcher,
 //! and checkpoints periodically and on shutdown; on start it resumes from the checkpoint in
-//! `--out` if there is one.
+//! `--out` if there is one. SAC samples its batches from a replay; PPO (`--method ppo`)
+//! takes the rows of each update from the replay as a queue (`replay.queue`), each once,
+//! in order ([`crate::queued`]), and publishes after every update.
 
-use crate::SacLearner;
 use crate::learning::{BatchSource, Learning, Publish, Stopped};
+use crate::ppo::PpoLearner;
+use crate::queued::{QueuedPpo, QueuedRows, QueuedUpdate};
+use crate::{Opened, SacLearner};
 use anyhow::{Context, Result};
-use escape_config::{Config, Plan};
-use escape_policy::UpdateStats;
+use escape_config::{Config, LearnerConfig, Plan};
+use escape_policy::{Batch, PpoConfig, UpdateStats};
 use escape_proto::service::{Backoff, MAX_MESSAGE_BYTES, Shutdown, StatusSvc, endpoint_url};
 use escape_proto::v1::learner_server::{Learner, LearnerServer};
 use escape_proto::v1::replay_client::ReplayClient;
@@ -38,7 +42,8 @@ pub struct LearnerArgs {
     /// Folder of learner.ckpt (resumed from if present) and actor.weights.
     #[cfg_attr(feature = "cli", arg(long, default_value = "runs/default"))]
     pub out: PathBuf,
-    /// Method: ours, sac-am, sac-hy, sac (must match the actors').
+    /// Method: ours, sac-am, sac-hy, sac from a replay; ppo from a queue (`--set
+    /// replay.queue=true` for every role). Must match the actors'.
     #[cfg_attr(feature = "cli", arg(long, default_value = "ours"))]
     pub method: escape_policy::Method,
     /// Stop after this many updates in all (0 = run until SIGINT/SIGTERM).
@@ -77,6 +82,12 @@ pub struct LearnerStats {
     pub refused_watchers: AtomicU64,
     /// The update rate over the last seconds.
     pub rate: RecentRate,
+    /// PPO: the last update's figures.
+    pub ppo: Mutex<Option<QueuedUpdate>>,
+    /// PPO: rows dropped because the weights that acted them were too old (`ppo.max_lag`).
+    pub stale_dropped: AtomicU64,
+    /// PPO: rows learned from.
+    pub rows_learned: AtomicU64,
 }
 
 /// A rate over the last ~10 s: counts noted with their time, the oldest dropped.
@@ -119,7 +130,7 @@ impl LearnerStats {
         let resumed = self.resumed_from.load(Ordering::Relaxed);
         let elapsed =
             self.started.lock().unwrap_or_else(|p| p.into_inner()).map_or(0.0, |t| t.elapsed().as_secs_f64());
-        vec![
+        let mut out: Vec<(String, f64)> = vec![
             ("updates".into(), updates as f64),
             ("weights_version".into(), self.version.load(Ordering::Relaxed) as f64),
             ("resumed_from".into(), resumed as f64),
@@ -150,7 +161,21 @@ impl LearnerStats {
             ("alpha".into(), s.alpha as f64),
             ("entropy".into(), s.entropy as f64),
             ("q_mean".into(), s.q_mean as f64),
-        ]
+        ];
+        if let Some(p) = *self.ppo.lock().unwrap_or_else(|p| p.into_inner()) {
+            let st = p.ppo.stats;
+            out.extend([
+                ("policy_loss".into(), st.policy_loss as f64),
+                ("value_loss".into(), st.value_loss as f64),
+                ("approx_kl".into(), st.approx_kl as f64),
+                ("clip_fraction".into(), st.clip_fraction as f64),
+                ("explained_variance".into(), st.explained_variance as f64),
+                ("rollout_chains".into(), p.chains as f64),
+                ("stale_dropped".into(), self.stale_dropped.load(Ordering::Relaxed) as f64),
+                ("rows_learned".into(), self.rows_learned.load(Ordering::Relaxed) as f64),
+            ]);
+        }
+        out
     }
 }
 
@@ -233,11 +258,93 @@ impl Learner for WeightsSvc {
 
 /// The batches the prefetch task samples from the replay, in the order it sampled them
 /// (blocking: None once the task has stopped).
-struct Prefetched(mpsc::Receiver<(escape_policy::Batch, f64)>);
+struct Prefetched(mpsc::Receiver<(Batch, Vec<u64>)>);
+
+/// The learner's `version` minus the mean of the versions that acted a batch's rows.
+fn staleness(version: u64, acted: &[u64]) -> f64 {
+    version as f64 - acted.iter().map(|&v| v as f64).sum::<f64>() / acted.len().max(1) as f64
+}
 
 impl BatchSource for Prefetched {
-    fn next_batch(&mut self, _version: u64) -> Option<(escape_policy::Batch, f64)> {
-        self.0.blocking_recv()
+    fn next_batch(&mut self, version: u64) -> Option<(Batch, f64)> {
+        let (b, acted) = self.0.blocking_recv()?;
+        Some((b, staleness(version, &acted)))
+    }
+}
+
+impl BatchSource<QueuedRows> for Prefetched {
+    fn next_batch(&mut self, version: u64) -> Option<(QueuedRows, f64)> {
+        let (batch, versions) = self.0.blocking_recv()?;
+        let s = staleness(version, &versions);
+        Some((QueuedRows { batch, versions }, s))
+    }
+}
+
+/// What the learner takes from the config: its own section, PPO's (`--method ppo`) and the
+/// rows one PPO update takes from the queue ([`Config::queue_rows`]).
+#[derive(Debug, Clone)]
+pub struct Sections {
+    pub learner: LearnerConfig,
+    pub ppo: PpoConfig,
+    pub queue_rows: u64,
+}
+
+impl Sections {
+    pub fn of(config: &Config) -> Self {
+        Self { learner: config.learner.clone(), ppo: config.ppo.clone(), queue_rows: config.queue_rows() }
+    }
+}
+
+/// The learner thread's loop, for either learner: the first weights reported on `first_tx`
+/// (or why it could not start), then updates until the source ends, a stop, or
+/// `max_updates`; the final checkpoint. `note` copies a learner's own figures into `stats`.
+fn drive<L: crate::Learner>(
+    started: Result<Learning<L>>,
+    first_tx: std::sync::mpsc::Sender<Result<Weights, String>>,
+    source: &mut dyn BatchSource<L::Data>,
+    shutdown: &Shutdown,
+    stats: &LearnerStats,
+    max_updates: u64,
+    note: &dyn Fn(&Learning<L>, &LearnerStats),
+) -> Result<()> {
+    let mut learning = match started {
+        Ok(l) => {
+            stats.resumed_from.store(l.updates(), Ordering::Relaxed);
+            stats.updates.store(l.updates(), Ordering::Relaxed);
+            let _ = first_tx.send(Ok(l.published.clone()));
+            l
+        }
+        Err(e) => {
+            let _ = first_tx.send(Err(format!("{e:#}")));
+            return Ok(());
+        }
+    };
+    *stats.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+    let stopped = learning.run(source, &|| shutdown.is_triggered(), &mut |l: &Learning<L>| {
+        stats.updates.store(l.updates(), Ordering::Relaxed);
+        stats.checkpoints.store(l.checkpoints, Ordering::Relaxed);
+        stats.rate.note(l.updates());
+        note(l, stats);
+    });
+    let failure = match stopped {
+        Ok(Stopped::MaxUpdates) => {
+            tracing::info!("reached --max-updates {max_updates}");
+            shutdown.trigger();
+            None
+        }
+        Ok(_) => None,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            shutdown.trigger();
+            Some(e)
+        }
+    };
+    // The last good parameters (never non-finite ones: the learners keep those out).
+    learning.finish()?;
+    stats.checkpoints.fetch_add(1, Ordering::Relaxed);
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(()),
     }
 }
 
@@ -252,16 +359,16 @@ pub fn run_service(args: &LearnerArgs, config: &Config) -> Result<()> {
         shutdown.on_signals();
         let plan = Plan::of(config, args.method)?;
         let stats = Arc::new(LearnerStats::default());
-        run(args.clone(), config.learner.clone(), plan, listener, shutdown, stats).await
+        run(args.clone(), Sections::of(config), plan, listener, shutdown, stats).await
     })
 }
 
 /// Runs the learner of `plan` (derived from the config and `args.method` by the caller,
-/// once) with the config's `[learner]` section, until `shutdown` (or `max_updates`),
-/// serving weights on `listener`.
+/// once) with the config's `sections`, until `shutdown` (or `max_updates`), serving
+/// weights on `listener`.
 pub async fn run(
     args: LearnerArgs,
-    learner: escape_config::LearnerConfig,
+    sections: Sections,
     plan: Plan,
     listener: TcpListener,
     shutdown: Shutdown,
@@ -270,20 +377,22 @@ pub async fn run(
     if plan.method != args.method {
         anyhow::bail!("the learner's plan is for method {}, its --method is {}", plan.method, args.method);
     }
-    let Plan { policy, shape, hash, .. } = plan;
-    let batch_size = policy.batch as u32;
+    let Plan { policy, shape, hash, method } = plan;
+    let Sections { learner, ppo, queue_rows } = sections;
+    // PPO asks for one update's rows at once (the queue serves them in order).
+    let batch_size = if method.on_policy() { queue_rows as u32 } else { policy.batch as u32 };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
 
     // The learner state lives on its own thread (burn is synchronous); it reports its
     // first weights before it starts.
     let (first_tx, first_rx) = std::sync::mpsc::channel::<Result<Weights, String>>();
-    let (batch_tx, batch_rx) = mpsc::channel::<(escape_policy::Batch, f64)>(learner.prefetch);
+    let ahead = if method.on_policy() { 1 } else { learner.prefetch };
+    let (batch_tx, batch_rx) = mpsc::channel::<(Batch, Vec<u64>)>(ahead);
     let (weights_tx, weights_rx) = watch::channel(Arc::new(Weights::default()));
     let thread = {
         let (stats, shutdown, learner, args) =
             (Arc::clone(&stats), shutdown.clone(), learner.clone(), args.clone());
         std::thread::Builder::new().name("learner-update".into()).spawn(move || -> Result<()> {
-            let opened = SacLearner::open(&args.out, &policy, shape, args.seed, &learner);
             // Published weights go to every watcher: the version first, then the weights.
             let publish: Publish = {
                 let stats = Arc::clone(&stats);
@@ -294,52 +403,55 @@ pub async fn run(
             };
             // The first weights are published as it starts, then the go-ahead: the server
             // starts on the go-ahead, and a watcher must never see the placeholder.
-            let started =
-                opened.and_then(|o| Learning::start(o, &args.out, &learner, args.max_updates, publish));
-            let mut learning = match started {
-                Ok(l) => {
-                    stats.resumed_from.store(l.updates(), Ordering::Relaxed);
-                    stats.updates.store(l.updates(), Ordering::Relaxed);
-                    let _ = first_tx.send(Ok(l.published.clone()));
-                    l
-                }
-                Err(e) => {
-                    let _ = first_tx.send(Err(format!("{e:#}")));
-                    return Ok(());
-                }
-            };
-            *stats.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
             let mut source = Prefetched(batch_rx);
-            let stopped = learning.run(&mut source, &|| shutdown.is_triggered(), &mut |l: &Learning| {
-                stats.updates.store(l.updates(), Ordering::Relaxed);
-                stats.skipped.store(l.learner.skipped, Ordering::Relaxed);
-                stats.refused_by_learner.store(l.learner.refused, Ordering::Relaxed);
-                stats.fused_fallbacks.store(l.learner.sac.fused_fallbacks, Ordering::Relaxed);
-                stats.checkpoints.store(l.checkpoints, Ordering::Relaxed);
-                stats.rate.note(l.updates());
-                if let Some(last) = l.last {
-                    *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = last;
-                }
-            });
-            let failure = match stopped {
-                Ok(Stopped::MaxUpdates) => {
-                    tracing::info!("reached --max-updates {}", args.max_updates);
-                    shutdown.trigger();
-                    None
-                }
-                Ok(_) => None,
-                Err(e) => {
-                    tracing::error!("{e:#}");
-                    shutdown.trigger();
-                    Some(e)
-                }
-            };
-            // The last good parameters (never non-finite ones: SacLearner keeps those out).
-            learning.finish()?;
-            stats.checkpoints.fetch_add(1, Ordering::Relaxed);
-            match failure {
-                Some(e) => Err(e),
-                None => Ok(()),
+            let max = args.max_updates;
+            if method.on_policy() {
+                // Every PPO update is published at once: the rows of the next one are acted
+                // by it, and the lag the learner corrects for stays one update or two.
+                let every_update = LearnerConfig { publish_every: 1, ..learner.clone() };
+                let started =
+                    PpoLearner::open(&args.out, &ppo, policy, shape, args.seed, None).and_then(|(o, _)| {
+                        let Opened { learner: l, mark, counters, resumed } = o;
+                        let o = Opened { learner: QueuedPpo::new(l), mark, counters, resumed };
+                        Learning::start(o, &args.out, &every_update, max, publish)
+                    });
+                drive(
+                    started,
+                    first_tx,
+                    &mut source,
+                    &shutdown,
+                    &stats,
+                    max,
+                    &|l: &Learning<QueuedPpo>, stats| {
+                        stats.stale_dropped.store(l.learner.stale_dropped, Ordering::Relaxed);
+                        stats.rows_learned.store(l.learner.rows_used, Ordering::Relaxed);
+                        if let Some((u, staleness)) = l.last {
+                            *stats.ppo.lock().unwrap_or_else(|p| p.into_inner()) = Some(u);
+                            let entropy =
+                                UpdateStats { entropy: u.ppo.stats.entropy, ..UpdateStats::default() };
+                            *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = (entropy, staleness);
+                        }
+                    },
+                )
+            } else {
+                let started = SacLearner::open(&args.out, &policy, shape, args.seed, &learner)
+                    .and_then(|o| Learning::start(o, &args.out, &learner, max, publish));
+                drive(
+                    started,
+                    first_tx,
+                    &mut source,
+                    &shutdown,
+                    &stats,
+                    max,
+                    &|l: &Learning<SacLearner>, stats| {
+                        stats.skipped.store(l.learner.skipped, Ordering::Relaxed);
+                        stats.refused_by_learner.store(l.learner.refused, Ordering::Relaxed);
+                        stats.fused_fallbacks.store(l.learner.sac.fused_fallbacks, Ordering::Relaxed);
+                        if let Some(last) = l.last {
+                            *stats.last.lock().unwrap_or_else(|p| p.into_inner()) = last;
+                        }
+                    },
+                )
             }
         })?
     };
@@ -390,6 +502,18 @@ pub async fn run(
                 tracing::info!("connected to replay {url}");
                 backoff.reset();
                 loop {
+                    // PPO samples only once the learner has room for the rows (one waiting
+                    // beside the update in hand): rows taken out of the queue early would
+                    // only age. SAC prefetches `learner.prefetch` batches.
+                    if method.on_policy() {
+                        let room = tokio::select! {
+                            r = batch_tx.reserve() => r.is_ok(),
+                            _ = shutdown.wait() => break 'connect,
+                        };
+                        if !room {
+                            break 'connect;
+                        }
+                    }
                     let t = Instant::now();
                     let req = SampleRequest { batch_size, timeout_ms: 2000 };
                     let r = tokio::select! {
@@ -417,12 +541,8 @@ pub async fn run(
                                     continue;
                                 }
                             };
-                            let version = stats.version.load(Ordering::Relaxed) as f64;
-                            let staleness = version
-                                - b.weights_version.iter().map(|&v| v as f64).sum::<f64>()
-                                    / b.weights_version.len().max(1) as f64;
                             stats.batches.fetch_add(1, Ordering::Relaxed);
-                            if batch_tx.send((batch, staleness)).await.is_err() {
+                            if batch_tx.send((batch, b.weights_version)).await.is_err() {
                                 break 'connect;
                             }
                         }

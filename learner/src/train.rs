@@ -45,6 +45,9 @@ pub struct TrainPlan {
     /// Copies averaged at the end (PPO; 0 = off).
     pub average: usize,
     pub in_process: bool,
+    /// PPO on the services over loopback (a replay as a queue, a learner, `actors` actors),
+    /// as the cluster trains it; SAC always trains so unless `in_process`.
+    pub services: bool,
 }
 
 /// The driver of `--minutes`, `--env-steps`, `--eval-*` and `--stop-at`.
@@ -105,8 +108,29 @@ pub fn run(args: &TrainPlan, config: &Config) -> Result<()> {
             args.out.display()
         );
     }
+    if args.services && args.in_process {
+        bail!("--services and --in-process: pick one (the services over loopback, or one loop)");
+    }
+    if args.services && (args.init_weights.is_some() || args.average > 0) {
+        bail!("--init-weights and --average train PPO in one process: leave out --services");
+    }
     if !args.in_process && !args.method.on_policy() {
         return train_cluster(args, envs, config);
+    }
+    if args.services {
+        // PPO's rollouts through the replay as a queue: each transition learned from once,
+        // one update's worth waiting and a few batches in flight per actor (beyond them the
+        // actors wait), so that rows are two or three updates old when learned from, inside
+        // `ppo.max_lag`; unless the config sets up the queue itself.
+        let mut config = config.clone();
+        if !config.replay.queue {
+            config.replay.queue = true;
+            config.replay.prioritized = false;
+            config.replay.capacity = config.queue_rows() as usize;
+            config.actor.max_unacked = config.actor.max_unacked.min(4);
+        }
+        config.validate_rest().context("--services: the config with replay.queue")?;
+        return train_cluster(args, envs, &config);
     }
     let policy = args.method.policy(config.policy.clone());
     let training = training(args, config, policy.clone())?;

@@ -80,3 +80,93 @@ fn a_replay_a_learner_and_an_actor_train_together_as_libraries() {
     assert!(counters["inserted"] as u64 >= acked, "{counters:?}");
     assert_eq!(counters["evicted"], 0.0);
 }
+
+/// PPO across processes' parts: the actor's transitions go through the replay as a queue
+/// (each sampled once, in order) to the PPO learner, which turns them back into
+/// trajectories, recomputes the acting probabilities from its copies of the weights that
+/// acted them and publishes after every update; until its update budget.
+#[test]
+fn ppo_trains_through_the_replay_as_a_queue() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = Config::load_text(
+        None,
+        &[
+            "policy.d_model=16",
+            "policy.hidden=16",
+            "policy.d_ff=32",
+            "replay.queue=true",
+            "replay.capacity=128",
+            "actor.max_unacked=2",
+            "replay.wal=false",
+            "ppo.rollout=16",
+            "ppo.minibatch=32",
+            "ppo.epochs=2",
+            "actor.envs=4",
+            "actor.send_batch=16",
+            "scenarios.train=10",
+        ]
+        .map(String::from),
+    )
+    .unwrap();
+    // 64 rows an update, 2 epochs of 2 minibatches: 4 minibatch updates each (fewer when
+    // rows were dropped for their lag), 6 updates or so.
+    let (rows, per_update, updates) = (64u64, 4u64, 24u64);
+    assert_eq!(config.queue_rows(), rows);
+    let categories = vec!["simple".to_string()];
+    let args = ClusterArgs {
+        out: dir.path().to_path_buf(),
+        seed: 1,
+        actors: 1,
+        envs: 4,
+        categories: categories.clone(),
+        max_updates: updates,
+        follow_weights: false,
+    };
+    // Refused without the queue, and SAC refused with it.
+    let off = Config::load_text(None, &["replay.queue=false".to_string()]).unwrap();
+    let e = escape_config::Plan::of(&off, escape_policy::Method::Ppo).unwrap_err().to_string();
+    assert!(e.contains("replay.queue"), "{e}");
+    let e = escape_config::Plan::of(&config, escape_policy::Method::Ours).unwrap_err().to_string();
+    assert!(e.contains("replay.queue"), "{e}");
+    let plan = escape_config::Plan::of(&config, escape_policy::Method::Ppo).unwrap();
+    let tasks = Arc::new(escape_actor::training_tasks(&config, &categories, 1).unwrap());
+    let rt = escape_proto::service::runtime().unwrap();
+    let (learner_stats, actor_stats, replay) = rt.block_on(async {
+        let cluster = Cluster::start(&args, &config, &plan, tasks, Shutdown::new()).await.unwrap();
+        let wait = async {
+            while !cluster.part_stopped() {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(300), wait).await.expect("the learner stops by itself");
+        let stats = (
+            Arc::clone(cluster.learner_stats()),
+            Arc::clone(&cluster.actor_stats()[0]),
+            Arc::clone(cluster.replay()),
+        );
+        tokio::time::timeout(Duration::from_secs(60), cluster.stop())
+            .await
+            .expect("the parts stop in order")
+            .unwrap();
+        stats
+    });
+    let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    // A PPO update is whole: the budget is reached within its last one.
+    let done = g(&learner_stats.updates);
+    assert!((updates..updates + per_update).contains(&done), "{done} updates");
+    assert_eq!(g(&learner_stats.version), done, "published after every update");
+    assert!(dir.path().join("ppo.ckpt").exists() && dir.path().join("actor.weights").exists());
+    let counters: std::collections::HashMap<String, f64> = replay.counters().into_iter().collect();
+    let (inserted, sampled) = (counters["inserted"] as u64, counters["sampled"] as u64);
+    // Each row sampled once: never more samples than inserts; whole updates' worth.
+    assert!(sampled <= inserted && sampled % rows == 0, "{counters:?}");
+    let (learned, dropped) = (g(&learner_stats.rows_learned), g(&learner_stats.stale_dropped));
+    assert!((learned + dropped) % rows == 0, "every update on whole samples: {learned} + {dropped}");
+    assert!(learned + dropped <= sampled, "learned {learned} + dropped {dropped} of {sampled} served");
+    assert!(learned >= (updates / per_update) * rows / 2, "learned {learned}, dropped {dropped}");
+    let status: std::collections::HashMap<String, f64> = learner_stats.counters().into_iter().collect();
+    assert!(status["rollout_chains"] >= 4.0, "at least one chain per environment: {status:?}");
+    assert!(status["explained_variance"].is_finite() && status.contains_key("approx_kl"), "{status:?}");
+    let (sent, acked) = (g(&actor_stats.sent), g(&actor_stats.acked));
+    assert!(acked == sent && acked >= sampled, "sent {sent}, acknowledged {acked}, sampled {sampled}");
+}

@@ -34,6 +34,11 @@ pub struct PpoConfig {
     /// --init-weights`) in which only the critic learns, so that the actor's first updates
     /// see advantages from a critic that fits it.
     pub critic_warmup: usize,
+    /// Across processes (`escape learner --method ppo` on a queue): the most updates a
+    /// rollout's acting weights may be behind the learner's. Newer rows are corrected by
+    /// PPO's own importance ratio (against the acting weights' probability, recomputed
+    /// from the learner's copy of them); older ones are dropped, counted (`stale_dropped`).
+    pub max_lag: usize,
 }
 
 impl Default for PpoConfig {
@@ -47,6 +52,7 @@ impl Default for PpoConfig {
             epochs: 4,
             minibatch: 256,
             critic_warmup: 8,
+            max_lag: 4,
         }
     }
 }

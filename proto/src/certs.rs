@@ -46,15 +46,22 @@ fn params(names: Vec<String>, cn: &str, days: u32) -> Result<CertificateParams, 
     Ok(p)
 }
 
-/// A CA, a server certificate for `hosts` (the first is its common name) and a client
-/// certificate, valid `days` days from an hour ago, in the order of [`FILES`].
-pub fn issue(hosts: &[String], days: u32) -> Result<Vec<Pem>, CertsError> {
+/// Whether [`issue`] would take `hosts` and `days` (checked before any file is looked at, so
+/// that a bad option is named whatever the folder holds).
+pub fn check(hosts: &[String], days: u32) -> Result<(), CertsError> {
     if hosts.is_empty() {
         return Err(CertsError::NoHosts);
     }
     if days == 0 {
         return Err(CertsError::NoDays);
     }
+    Ok(())
+}
+
+/// A CA, a server certificate for `hosts` (the first is its common name) and a client
+/// certificate, valid `days` days from an hour ago, in the order of [`FILES`].
+pub fn issue(hosts: &[String], days: u32) -> Result<Vec<Pem>, CertsError> {
+    check(hosts, days)?;
     let mut ca = params(Vec::new(), "escape CA", days)?;
     ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
     ca.key_usages =

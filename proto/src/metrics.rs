@@ -35,6 +35,10 @@ const MONOTONIC: &[(&str, &str)] = &[
         "transitions evicted before capacity newer ones came (observation ring full: observations not shared)",
     ),
     ("observations_stored", "observations written into the observation ring"),
+    (
+        "queue_skipped",
+        "queue items never served: gone from the table before a restored sample count reached them",
+    ),
     ("guided_inserted", "accepted transitions whose action the A* guide chose"),
     ("truncated_inserted", "accepted transitions whose episode the step limit cut"),
     ("rejected", "transitions rejected by validation"),

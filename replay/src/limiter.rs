@@ -6,6 +6,10 @@
 //! learner is behind, samples wait when the actors are. Sampling also waits until the
 //! table holds `min_size` items. `samples_per_insert = 0` switches the ratio off (only the
 //! min-size gate remains).
+//!
+//! As a queue ([`RateLimiter::queue`], Reverb's `Queue` limiter): inserts wait while
+//! `max_size` items wait to be sampled, a sample of n waits until n items wait, and each
+//! item is sampled once (the sample count is the key of the oldest item not yet sampled).
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RateLimiter {
@@ -14,6 +18,8 @@ pub struct RateLimiter {
     pub error_buffer: f64,
     pub inserts: u64,
     pub samples: u64,
+    /// A queue of at most this many waiting items (0: the ratio limiter above).
+    pub queue: u64,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -28,6 +34,11 @@ pub enum LimiterError {
          hold a whole batch plus one insert's worth: error_buffer >= {need}"
     )]
     Deadlock { error_buffer: f64, batch: u64, spi: f64, band: f64, need: f64 },
+    #[error(
+        "replay.queue: a sample of {batch} (the learner's rollout rows) could never be served by a queue of \
+         replay.capacity {capacity}; raise replay.capacity to at least {batch}"
+    )]
+    Queue { capacity: u64, batch: u64 },
 }
 
 impl RateLimiter {
@@ -37,6 +48,9 @@ impl RateLimiter {
     /// learner's batch): the one way the server, the config check and the in-process
     /// replay build it.
     pub fn of(config: &crate::ReplayConfig, batch: u64) -> Result<Self, LimiterError> {
+        if config.queue {
+            return Self::queue(config.capacity as u64, batch);
+        }
         Self::new(
             config.samples_per_insert,
             config.min_size,
@@ -69,7 +83,28 @@ impl RateLimiter {
                 need,
             });
         }
-        Ok(Self { samples_per_insert, min_size, error_buffer, inserts: 0, samples: 0 })
+        Ok(Self { samples_per_insert, min_size, error_buffer, inserts: 0, samples: 0, queue: 0 })
+    }
+
+    /// A queue of at most `max_size` waiting items, for samples of up to `batch` (refused
+    /// when a sample could never be served: a batch larger than the queue).
+    pub fn queue(max_size: u64, batch: u64) -> Result<Self, LimiterError> {
+        if max_size == 0 || batch > max_size {
+            return Err(LimiterError::Queue { capacity: max_size, batch });
+        }
+        Ok(Self {
+            samples_per_insert: 1.0,
+            min_size: 1,
+            error_buffer: 0.0,
+            inserts: 0,
+            samples: 0,
+            queue: max_size,
+        })
+    }
+
+    /// Items inserted and not yet sampled (a queue's length).
+    pub fn waiting(&self) -> u64 {
+        self.inserts.saturating_sub(self.samples)
     }
 
     fn diff(&self, inserts: u64, samples: u64) -> f64 {
@@ -78,6 +113,9 @@ impl RateLimiter {
 
     /// May one more transition be inserted?
     pub fn can_insert(&self) -> bool {
+        if self.queue > 0 {
+            return self.waiting() < self.queue;
+        }
         if self.samples_per_insert == 0.0 || self.inserts < self.min_size {
             return true;
         }
@@ -87,6 +125,9 @@ impl RateLimiter {
 
     /// May `n` transitions be sampled from a table of `size` items?
     pub fn can_sample(&self, n: u64, size: u64) -> bool {
+        if self.queue > 0 {
+            return n > 0 && self.waiting() >= n;
+        }
         if size < self.min_size || size == 0 {
             return false;
         }
@@ -102,6 +143,13 @@ impl RateLimiter {
     /// balance looking as if the learner were behind): the sample count is raised, or
     /// lowered, to the nearest state inside it.
     pub fn settle(&mut self) {
+        if self.queue > 0 {
+            // A sample count from after the last insert the log kept: nothing is owed. One
+            // from before the crash's last second (the count is written every second): at
+            // most `queue` items ever wait, so every older one had been served.
+            self.samples = self.samples.min(self.inserts).max(self.inserts.saturating_sub(self.queue));
+            return;
+        }
         if self.samples_per_insert == 0.0 || self.inserts < self.min_size {
             return;
         }
@@ -118,7 +166,9 @@ impl RateLimiter {
 
     /// The largest sample the band allows at all.
     pub fn max_batch(&self) -> u64 {
-        if self.samples_per_insert == 0.0 {
+        if self.queue > 0 {
+            self.queue
+        } else if self.samples_per_insert == 0.0 {
             u64::MAX
         } else {
             (2.0 * self.error_buffer - self.samples_per_insert).max(0.0) as u64
@@ -186,6 +236,34 @@ mod tests {
         m.inserts = 50;
         m.settle();
         assert_eq!(m.samples, 0);
+    }
+
+    /// A queue: bounded, each item sampled once, in order; a batch larger than it refused.
+    #[test]
+    fn a_queue_holds_inserts_back_and_samples_each_item_once() {
+        let mut q = RateLimiter::queue(10, 4).unwrap();
+        assert!(!q.can_sample(1, 0), "nothing waits");
+        while q.can_insert() {
+            q.inserts += 1;
+        }
+        assert_eq!(q.inserts, 10, "at most capacity waiting");
+        assert!(q.can_sample(4, 10) && !q.can_sample(11, 10));
+        q.samples += 4;
+        assert_eq!(q.waiting(), 6);
+        assert!(q.can_insert());
+        // A restored sample count ahead of the log's inserts: settled to the inserts.
+        q.samples = 30;
+        q.settle();
+        assert_eq!((q.samples, q.waiting()), (10, 0));
+        assert!(q.can_insert() && !q.can_sample(1, 10));
+        // One from long before: the items older than the queue's bound had all been served.
+        (q.inserts, q.samples) = (100, 20);
+        q.settle();
+        assert_eq!((q.samples, q.waiting()), (90, 10));
+        let e = RateLimiter::queue(100, 256).unwrap_err().to_string();
+        assert!(e.contains("replay.capacity") && e.contains("256"), "{e}");
+        let config = crate::ReplayConfig { queue: true, capacity: 2048, ..Default::default() };
+        assert_eq!(RateLimiter::of(&config, 1024).unwrap().max_batch(), 2048);
     }
 
     /// Alternating inserts and samples of a whole batch under the smallest allowed band

@@ -42,6 +42,14 @@ pub struct ReplayConfig {
     /// A write-ahead log damaged before its last entry: restore what is intact (keeping a
     /// copy of the file) instead of refusing to start.
     pub salvage: bool,
+    /// A queue instead of a replay (Reverb's queue table, for on-policy learners: PPO across
+    /// processes): samples take the oldest items in insertion order, each once; inserts
+    /// wait while `capacity` items wait to be sampled (the queue holds the actors back).
+    /// `min_size`, `samples_per_insert`, `error_buffer` and `prioritized` do not apply.
+    /// Restarted from its checkpoint and log, it serves again what it had served after the
+    /// last sample count it wrote (every second), at most `capacity` items: at least once,
+    /// never lost.
+    pub queue: bool,
 }
 
 impl Default for ReplayConfig {
@@ -58,11 +66,19 @@ impl Default for ReplayConfig {
             wal: true,
             max_sample_batch: 8192,
             salvage: false,
+            queue: false,
         }
     }
 }
 
 impl ReplayConfig {
+    /// The records the table keeps: `capacity`, twice that as a queue (the sampled half
+    /// stays until newer items need its slots, so that an item waiting to be sampled never
+    /// gives up its slot or its observations' for another: see `Table`'s early eviction).
+    pub fn table_slots(&self) -> usize {
+        if self.queue { self.capacity.saturating_mul(2) } else { self.capacity }
+    }
+
     /// The interval between checkpoints (at least a second).
     pub fn checkpoint_every(&self) -> Duration {
         Duration::from_secs(self.checkpoint_every_s.max(1))

@@ -125,6 +125,9 @@ struct State {
     /// Accepted transitions the guide chose, and those cut by the step limit.
     guided: u64,
     truncated: u64,
+    /// A queue's items skipped because the table no longer held them (only after a restore
+    /// whose sample count was older than the table's oldest item).
+    queue_skipped: u64,
     /// (time, inserted, sampled) once a second, for recent rates.
     history: VecDeque<(Instant, u64, u64)>,
 }
@@ -190,7 +193,7 @@ impl ReplayCore {
                 let (table, extra) = Table::read_from(
                     &mut std::io::BufReader::new(file),
                     options.layout,
-                    options.config.capacity,
+                    options.config.table_slots(),
                     sampler,
                 )
                 .map_err(restore)?;
@@ -210,7 +213,7 @@ impl ReplayCore {
                 );
                 table
             }
-            None => Table::new(options.layout, options.config.capacity, sampler),
+            None => Table::new(options.layout, options.config.table_slots(), sampler),
         };
         let mut table = table;
         let mut salvaged = false;
@@ -332,6 +335,7 @@ impl ReplayCore {
                 refused_requests: 0,
                 guided: 0,
                 truncated: 0,
+                queue_skipped: 0,
                 history: VecDeque::new(),
             }),
             changed: Notify::new(),
@@ -489,7 +493,28 @@ impl ReplayCore {
             let size = s.table.len() as u64;
             if s.limiter.can_sample(n as u64, size) {
                 let st = &mut *s;
-                let c = st.table.sample(n, &mut st.rng);
+                let c = if st.limiter.queue > 0 {
+                    // A queue: the oldest waiting items, each once. The oldest waiting one
+                    // is always there (at most capacity wait, in twice as many slots); a
+                    // restored sample count from before the table's oldest item is moved
+                    // up to it, the gap said.
+                    let oldest = st.table.oldest_key();
+                    if st.limiter.samples < oldest {
+                        tracing::warn!(
+                            "queue: items {}..{oldest} are no longer in the table (a sample count restored \
+                             from before them); serving from {oldest}",
+                            st.limiter.samples
+                        );
+                        st.queue_skipped += oldest - st.limiter.samples;
+                        st.limiter.samples = oldest;
+                        if !st.limiter.can_sample(n as u64, size) {
+                            return Err((st.limiter, size));
+                        }
+                    }
+                    st.table.take(st.limiter.samples, n)
+                } else {
+                    st.table.sample(n, &mut st.rng)
+                };
                 st.limiter.samples += n as u64;
                 st.sample_blocked += start.elapsed();
                 Ok((c, size))
@@ -512,6 +537,16 @@ impl ReplayCore {
                 }
                 Err((l, size)) if start.elapsed() >= timeout => {
                     lock(&self.state).sample_blocked += start.elapsed();
+                    if l.queue > 0 {
+                        return Err(Status::deadline_exceeded(format!(
+                            "no batch of {n} within {:.1} s: the queue holds {} waiting items \
+                             (inserted {}, sampled {}): the actors are behind",
+                            timeout.as_secs_f64(),
+                            l.waiting(),
+                            l.inserts,
+                            l.samples
+                        )));
+                    }
                     return Err(Status::deadline_exceeded(format!(
                         "no batch of {n} within {:.1} s: the table holds {size} of min_size {} transitions; \
                          inserted {}, sampled {} (samples_per_insert {}, error_buffer {}): the actors are behind",
@@ -628,9 +663,11 @@ impl ReplayCore {
             _ => (0.0, 0.0),
         };
         let o = &self.options;
+        let queue = s.limiter.queue > 0;
         ReplayInfo {
-            capacity: s.table.capacity() as u64,
-            size: s.table.len() as u64,
+            // A queue: its bound and the items waiting in it (the table keeps twice as many).
+            capacity: if queue { s.limiter.queue } else { s.table.capacity() as u64 },
+            size: if queue { s.limiter.waiting() } else { s.table.len() as u64 },
             inserted: s.table.inserted(),
             sampled: s.limiter.samples,
             evicted: s.table.evicted(),
@@ -658,7 +695,7 @@ impl ReplayCore {
     pub fn counters(&self) -> Vec<(String, f64)> {
         let i = self.info();
         // One lock, taken and released here (a guard in the vec! below would live to its end).
-        let (wal_errors, wal_damaged, disk_full, refusing, refusals, streams, refused, by_actor) = {
+        let (wal_errors, wal_damaged, disk_full, refusing, refusals, streams, refused, by_actor, skipped) = {
             let s = lock(&self.state);
             (
                 s.wal_errors,
@@ -669,6 +706,7 @@ impl ReplayCore {
                 s.streams,
                 s.refused_requests,
                 s.rejected_by_actor.clone(),
+                s.queue_skipped,
             )
         };
         let mut out = vec![
@@ -678,6 +716,8 @@ impl ReplayCore {
             ("sampled".into(), i.sampled as f64),
             ("evicted".into(), i.evicted as f64),
             ("evicted_early".into(), i.evicted_early as f64),
+            ("queue".into(), (self.options.config.queue as u8).into()),
+            ("queue_skipped".into(), skipped as f64),
             ("guided_inserted".into(), i.guided_inserted as f64),
             ("truncated_inserted".into(), i.truncated_inserted as f64),
             ("observations_stored".into(), i.observations_stored as f64),

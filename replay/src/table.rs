@@ -290,11 +290,10 @@ impl Table {
         missing
     }
 
-    /// Draws `n` items (with replacement). The table must not be empty.
-    pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Columns {
-        assert!(self.len > 0, "sampling an empty table");
+    /// Columns with room for `n` rows.
+    fn columns(&self, n: usize) -> Columns {
         let (b, a) = (self.layout.beams, self.layout.actions);
-        let mut c = Columns {
+        Columns {
             size: n,
             lidar_q16: Vec::with_capacity(n * 2 * b),
             next_lidar_q16: Vec::with_capacity(n * 2 * b),
@@ -303,7 +302,30 @@ impl Table {
             target: Vec::with_capacity(n * TARGET_LEN),
             next_target: Vec::with_capacity(n * TARGET_LEN),
             ..Columns::default()
-        };
+        }
+    }
+
+    /// Appends the item in slot `i` (key `key`, drawn with probability `prob`) to `c`.
+    fn row(&self, c: &mut Columns, i: usize, key: u64, prob: f64) {
+        let (o, n) = (self.obs.get(self.obs_at[i] as usize), self.obs.get(self.next_at[i] as usize));
+        c.lidar_q16.extend_from_slice(o.lidar);
+        c.next_lidar_q16.extend_from_slice(n.lidar);
+        c.target.extend_from_slice(o.target);
+        c.next_target.extend_from_slice(n.target);
+        c.mask_q8.extend_from_slice(o.mask);
+        c.next_mask_q8.extend_from_slice(n.mask);
+        c.action.push(self.action[i]);
+        c.reward.push(self.reward[i]);
+        c.terminated.push(self.terminated[i]);
+        c.weights_version.push(self.version[i]);
+        c.keys.push(key);
+        c.probability.push(prob);
+    }
+
+    /// Draws `n` items (with replacement). The table must not be empty.
+    pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Columns {
+        assert!(self.len > 0, "sampling an empty table");
+        let mut c = self.columns(n);
         let oldest = self.next_key - self.len as u64;
         for _ in 0..n {
             let (i, prob) = match &self.tree {
@@ -321,23 +343,27 @@ impl Table {
                     ((k % self.capacity as u64) as usize, 1.0 / self.len as f64)
                 }
             };
-            let (o, n) = (self.obs.get(self.obs_at[i] as usize), self.obs.get(self.next_at[i] as usize));
-            c.lidar_q16.extend_from_slice(o.lidar);
-            c.next_lidar_q16.extend_from_slice(n.lidar);
-            c.target.extend_from_slice(o.target);
-            c.next_target.extend_from_slice(n.target);
-            c.mask_q8.extend_from_slice(o.mask);
-            c.next_mask_q8.extend_from_slice(n.mask);
-            c.action.push(self.action[i]);
-            c.reward.push(self.reward[i]);
-            c.terminated.push(self.terminated[i]);
-            c.weights_version.push(self.version[i]);
             // The key of the item in slot i: the newest key congruent to i.
             let newest = self.next_key - 1;
             let back =
                 (newest % self.capacity as u64 + self.capacity as u64 - i as u64) % self.capacity as u64;
-            c.keys.push(newest - back);
-            c.probability.push(prob);
+            self.row(&mut c, i, newest - back, prob);
+        }
+        c
+    }
+
+    /// The key of the oldest item still in the table (= [`Table::inserted`] when empty).
+    pub fn oldest_key(&self) -> u64 {
+        self.next_key - self.len as u64
+    }
+
+    /// A queue's sample: the items of keys `from..from + n` that are in the table, in key
+    /// order (probability 1 each); fewer rows where some are not (gone, or not yet inserted).
+    pub fn take(&self, from: u64, n: usize) -> Columns {
+        let keys = from.max(self.oldest_key())..(from + n as u64).min(self.next_key);
+        let mut c = self.columns(keys.clone().count());
+        for k in keys {
+            self.row(&mut c, (k % self.capacity as u64) as usize, k, 1.0);
         }
         c
     }
@@ -731,6 +757,24 @@ mod tests {
         t.write_to(&mut bytes, &[]).unwrap();
         let (r, _) = Table::read_from(&mut bytes.as_slice(), L, cap, Sampler::Uniform).unwrap();
         assert_eq!((r.len(), r.observations().0), (cap, cap as u64 + envs as u64));
+    }
+
+    #[test]
+    fn taking_in_key_order_gives_each_item_once_and_skips_what_is_gone() {
+        let mut t = Table::new(L, 4, Sampler::Uniform);
+        for v in 0..6u8 {
+            push(&mut t, v, 1.0);
+        }
+        // Keys 0 and 1 were evicted (capacity 4): the take starts at the oldest there is.
+        assert_eq!(t.oldest_key(), 2);
+        let c = t.take(0, 3);
+        assert_eq!(c.keys, vec![2]);
+        let c = t.take(3, 2);
+        assert_eq!((c.size, c.keys.clone(), c.action.clone()), (2, vec![3, 4], vec![3, 4]));
+        assert!(c.probability.iter().all(|&p| p == 1.0));
+        // Past the newest key: only what is there.
+        assert_eq!(t.take(5, 10).keys, vec![5]);
+        assert_eq!(t.take(6, 10).size, 0);
     }
 
     #[test]

@@ -29,6 +29,7 @@ fn options(dir: &std::path::Path) -> ReplayOptions {
             wal: true,
             max_sample_batch: 64,
             salvage: false,
+            queue: false,
         },
         layout: LAYOUT,
         batch: 8,
@@ -447,6 +448,67 @@ async fn a_restarted_replay_takes_inserts_at_once() {
     .unwrap();
     assert_eq!(ack.accepted, 4);
     assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+    shutdown.trigger();
+    task.await.unwrap();
+}
+
+/// A queue (`replay.queue`, for PPO across processes): each item sampled once, in the
+/// order it came; an insert into a full queue waits until a sample makes room; a replay
+/// killed and restarted serves what it had not served yet, nothing acknowledged lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_queue_serves_each_item_once_in_order_holds_inserts_back_and_survives_a_kill() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = options(dir.path());
+    (o.config.queue, o.config.capacity, o.batch) = (true, 12, 4);
+    let run = |o: ReplayOptions| async move {
+        let (core, addr, shutdown, task) = start_core(o).await;
+        (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
+    };
+    let rewards = |b: &escape_proto::v1::SampleBatch| b.reward.iter().map(|&r| r as u8).collect::<Vec<u8>>();
+    let (core, mut c, shutdown, task) = run(o.clone()).await;
+    let ack = insert_once(
+        &mut c,
+        InsertRequest { seq: 1, transitions: (0..12).map(good).collect(), ..Default::default() },
+    )
+    .await
+    .unwrap();
+    assert_eq!(ack.accepted, 12);
+    // Full: the next insert waits (the actors are held back) ...
+    let mut c2 = c.clone();
+    let late = tokio::spawn(async move {
+        insert_once(&mut c2, InsertRequest { seq: 2, transitions: vec![good(12)], ..Default::default() })
+            .await
+    });
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert!(!late.is_finished(), "an insert into a full queue waits");
+    // ... until a sample takes the oldest four, in order, each once.
+    let b = c.sample(SampleRequest { batch_size: 4, timeout_ms: 2000 }).await.unwrap().into_inner();
+    assert_eq!((rewards(&b), b.keys.clone()), (vec![0, 1, 2, 3], vec![0, 1, 2, 3]));
+    assert_eq!(late.await.unwrap().unwrap().accepted, 1);
+    let b = c.sample(SampleRequest { batch_size: 4, timeout_ms: 2000 }).await.unwrap().into_inner();
+    assert_eq!(rewards(&b), vec![4, 5, 6, 7]);
+    // Five wait: a sample of six is not served, and says why; one larger than the queue
+    // is refused at once.
+    let e = c.sample(SampleRequest { batch_size: 6, timeout_ms: 200 }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::DeadlineExceeded);
+    assert!(e.message().contains("the queue holds 5 waiting"), "{}", e.message());
+    let e = c.sample(SampleRequest { batch_size: 13, timeout_ms: 200 }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("replay.capacity"), "{}", e.message());
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!((info.capacity, info.size, info.inserted, info.sampled), (12, 5, 13, 8));
+    assert_eq!(counter(&core, "queue"), 1.0);
+    // Killed (no final checkpoint: the log holds the inserts, the mark the samples).
+    tokio::time::sleep(Duration::from_millis(2500)).await; // the mark is written every second
+    task.abort();
+    let _ = task.await;
+    shutdown.trigger();
+    drop((core, c));
+    let (core, mut c, shutdown, task) = run(o).await;
+    assert_eq!((core.info().sampled, core.info().size), (8, 5), "restored: eight served, five waiting");
+    let b = c.sample(SampleRequest { batch_size: 5, timeout_ms: 2000 }).await.unwrap().into_inner();
+    assert_eq!(rewards(&b), vec![8, 9, 10, 11, 12], "what was not served yet, in order");
+    assert_eq!(counter(&core, "queue_skipped"), 0.0);
     shutdown.trigger();
     task.await.unwrap();
 }

@@ -24,7 +24,7 @@ spec:
       containers:
         - name: actor
           image: escape
-          args: [actor, --replay, "replay-0.replay:50051", --learner, "learner-0.learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /cache/scenes]
+          args: [actor, --method, ppo, --replay, "replay-0.replay:50051", --learner, "learner-0.learner:50052", --id-from-host, --listen, "0.0.0.0:50053", --metrics, "0.0.0.0:9103", --scene-cache, /cache/scenes]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

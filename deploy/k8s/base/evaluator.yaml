@@ -36,7 +36,7 @@ spec:
       containers:
         - name: evaluator
           image: escape
-          args: [eval, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200", --listen, "0.0.0.0:50054", --promote, /data/logs/gate, --gate-per-group, "20"]
+          args: [eval, --method, ppo, --follow, "learner-0.learner:50052", --follow-csv, /data/logs/follow.csv, --mcap, /data/logs, --per-category, "20", --threads, "1", --keep-mcap, "200", --listen, "0.0.0.0:50054", --promote, /data/logs/gate, --gate-per-group, "20"]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

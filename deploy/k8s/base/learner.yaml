@@ -36,7 +36,7 @@ spec:
       containers:
         - name: learner
           image: escape
-          args: [learner, --replay, "replay-0.replay:50051", --listen, "0.0.0.0:50052", --out, /data/run, --metrics, "0.0.0.0:9102"]
+          args: [learner, --method, ppo, --replay, "replay-0.replay:50051", --listen, "0.0.0.0:50052", --out, /data/run, --metrics, "0.0.0.0:9102"]
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

@@ -150,9 +150,6 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
         out: &'a mut Vec<f32>,
         entries: Vec<Entry>,
     }
-    fn no(what: String) -> Unsupported {
-        Unsupported(what)
-    }
     impl Reader<'_> {
         fn push<const D: usize>(
             &mut self,
@@ -164,32 +161,32 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
             let data = p.val().into_data();
             let got = data.shape().as_slice();
             if got != shape {
-                return Err(no(format!("{what} has shape {got:?}, the passes take {shape:?}")));
+                return Err(Unsupported(format!("{what} has shape {got:?}, the passes take {shape:?}")));
             }
             if self.out.len() != at {
-                return Err(no(format!(
+                return Err(Unsupported(format!(
                     "{what} would lie at {}, the passes read it at {at}",
                     self.out.len()
                 )));
             }
-            let v = data.as_slice::<f32>().map_err(|e| no(format!("{what}: not f32 ({e:?})")))?;
+            let v = data.as_slice::<f32>().map_err(|e| Unsupported(format!("{what}: not f32 ({e:?})")))?;
             self.entries.push(Entry { id: p.id, shape: shape.to_vec(), offset: at, len: v.len() });
             self.out.extend_from_slice(v);
             Ok(())
         }
         fn linear(&mut self, what: &str, lin: &Linear, at: Lin) -> Result<(), Unsupported> {
             self.push(&format!("{what}'s weight"), &lin.weight, at.w, &[at.i, at.o])?;
-            let bias = lin.bias.as_ref().ok_or_else(|| no(format!("{what} has no bias")))?;
+            let bias = lin.bias.as_ref().ok_or_else(|| Unsupported(format!("{what} has no bias")))?;
             self.push(&format!("{what}'s bias"), bias, at.b, &[at.o])
         }
         fn norm(&mut self, what: &str, n: &LayerNorm, at: Ln, d: usize) -> Result<(), Unsupported> {
             self.push(&format!("{what}'s gamma"), &n.gamma, at.g, &[d])?;
-            let beta = n.beta.as_ref().ok_or_else(|| no(format!("{what} has no beta")))?;
+            let beta = n.beta.as_ref().ok_or_else(|| Unsupported(format!("{what} has no beta")))?;
             self.push(&format!("{what}'s beta"), beta, at.b, &[d])
         }
         fn mlp(&mut self, what: &str, m: &TokenMlp, at: Mlp) -> Result<(), Unsupported> {
             if !m.is_relu() {
-                return Err(no(format!("{what} is not a ReLU MLP")));
+                return Err(Unsupported(format!("{what} is not a ReLU MLP")));
             }
             self.linear(&format!("{what}'s first layer"), &m.a, at.a)?;
             self.linear(&format!("{what}'s second layer"), &m.b, at.b)
@@ -199,14 +196,14 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
     let mut r = Reader { out, entries: Vec::new() };
     let parts: Vec<&TokenMlp> = net.parts().collect();
     if parts.len() != l.parts.len() {
-        return Err(no(format!("{} token MLPs, the passes take {}", parts.len(), l.parts.len())));
+        return Err(Unsupported(format!("{} token MLPs, the passes take {}", parts.len(), l.parts.len())));
     }
     for (i, (m, at)) in parts.iter().zip(&l.parts).enumerate() {
         r.mlp(&format!("token MLP {i}"), m, *at)?;
     }
     r.push("the token-type embedding", &net.token_type, l.token_type, &[l.t, l.d])?;
     if net.encoder.layers.len() != l.layers.len() {
-        return Err(no(format!(
+        return Err(Unsupported(format!(
             "{} encoder layers, the passes take {}",
             net.encoder.layers.len(),
             l.layers.len()
@@ -215,13 +212,13 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
     for (i, (layer, at)) in net.encoder.layers.iter().zip(&l.layers).enumerate() {
         let what = format!("encoder layer {i}");
         if !layer.norm_first {
-            return Err(no(format!("{what} is post-norm")));
+            return Err(Unsupported(format!("{what} is post-norm")));
         }
         if layer.mha.quiet_softmax {
-            return Err(no(format!("{what} uses the quiet softmax")));
+            return Err(Unsupported(format!("{what} uses the quiet softmax")));
         }
         if layer.mha.n_heads != l.heads || layer.mha.d_k * l.heads != l.d {
-            return Err(no(format!(
+            return Err(Unsupported(format!(
                 "{what} has {} heads of {}, the passes take {} of {}",
                 layer.mha.n_heads,
                 layer.mha.d_k,
@@ -230,10 +227,10 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
             )));
         }
         if [layer.dropout.prob, layer.mha.dropout.prob, layer.pwff.dropout.prob].iter().any(|p| *p != 0.0) {
-            return Err(no(format!("{what} has dropout")));
+            return Err(Unsupported(format!("{what} has dropout")));
         }
         if !matches!(layer.pwff.activation, Activation::Relu(_)) {
-            return Err(no(format!("{what}'s feed-forward is not ReLU")));
+            return Err(Unsupported(format!("{what}'s feed-forward is not ReLU")));
         }
         r.norm(&format!("{what}'s attention norm"), &layer.norm_2, at.ln_attn, l.d)?;
         for (name, lin, at) in [
@@ -250,7 +247,7 @@ pub(super) fn flatten(l: &Layout, net: &PolicyNet, out: &mut Vec<f32>) -> Result
     }
     r.mlp("the head", &net.head, l.head)?;
     if r.out.len() != l.len {
-        return Err(no(format!("{} parameters, the passes take {}", r.out.len(), l.len)));
+        return Err(Unsupported(format!("{} parameters, the passes take {}", r.out.len(), l.len)));
     }
     Ok(r.entries)
 }

@@ -66,6 +66,11 @@ pub enum Fallback {
     /// A network is not one these passes compute (GELU, dropout, another structure).
     #[error(transparent)]
     Networks(#[from] Unsupported),
+    /// A side of the update ended without a result and without a refusal, or handed back
+    /// none of what it was asked for: not reachable by any input (a bug to report); nothing
+    /// was changed, and the caller takes the autodiff path as for the others.
+    #[error("a side of the fused update stopped without a cause")]
+    Stopped,
 }
 
 /// One SAC update of `sac` on `batch` with the gradients computed here, the optimisers'
@@ -104,7 +109,7 @@ pub struct Gradients {
 /// figures (for tests against burn's autodiff).
 pub fn gradients(sac: &mut Sac, batch: &Batch) -> Result<(UpdateStats, Gradients), Fallback> {
     let (stats, grads) = run(sac, batch, false)?;
-    grads.map(|g| (stats, g)).ok_or(Fallback::Batch)
+    grads.map(|g| (stats, g)).ok_or(Fallback::Stopped)
 }
 
 /// [`run_fitted`] on a batch of the networks' shape; an error, nothing changed, otherwise or
@@ -138,7 +143,7 @@ fn run_fitted(
     let s = &mut sac.scratch;
     refresh(&mut s.actor, &sac.actor, &cfg, &shape)?;
     let Scratch { actor, q1, q2, t1, t2, c_q1, c_q2, c_actor, c_next, g_actor, g_q1, g_q2 } = s;
-    let actor: &Net = actor.as_ref().ok_or(Fallback::Batch)?;
+    let actor: &Net = actor.as_ref().ok_or(Fallback::Stopped)?;
     // What stopped a side: a network it read that the passes do not compute.
     let (mut refused_c, mut refused_a) = (None, None);
     let (refused_c_ref, refused_a_ref) = (&mut refused_c, &mut refused_a);
@@ -260,15 +265,14 @@ fn run_fitted(
     if let Some(e) = refused_c.or(refused_a) {
         return Err(Fallback::Networks(e));
     }
-    let stopped = || Fallback::Networks(Unsupported("a side of the update stopped".into()));
     let ((c_value, q_mean, critic_grads, averaged), (a_value, h_mean, actor_grads)) =
-        critic_side.zip(actor_side).ok_or_else(stopped)?;
+        critic_side.zip(actor_side).ok_or(Fallback::Stopped)?;
     let stats = UpdateStats { critic_loss: c_value, actor_loss: a_value, alpha, entropy: h_mean, q_mean };
     if !step {
-        let (critics, (actor, temperature)) = critic_grads.zip(actor_grads).ok_or_else(stopped)?;
+        let (critics, (actor, temperature)) = critic_grads.zip(actor_grads).ok_or(Fallback::Stopped)?;
         return Ok((stats, Some(Gradients { critics, actor, temperature })));
     }
-    sac.targets = averaged.ok_or_else(stopped)?;
+    sac.targets = averaged.ok_or(Fallback::Stopped)?;
     sac.updates += 1;
     Ok((stats, None))
 }

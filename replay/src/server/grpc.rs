@@ -176,11 +176,17 @@ impl Replay for ReplayService {
                 r.batch_size, self.core.options.config.max_sample_batch
             )));
         }
-        let max = lock(&self.core.state).limiter.max_batch();
+        let (max, queue) = {
+            let l = lock(&self.core.state).limiter;
+            (l.max_batch(), l.queue > 0)
+        };
         if r.batch_size as u64 > max {
             self.core.note_refused();
+            let raise =
+                if queue { "the queue holds (replay.capacity)" } else { "the rate limiter's band allows" };
+            let knob = if queue { "replay.capacity" } else { "replay.error_buffer" };
             return Err(Status::invalid_argument(format!(
-                "batch_size: {} is more than the rate limiter's band allows ({max}); raise replay.error_buffer",
+                "batch_size: {} is more than {raise} ({max}); raise {knob}",
                 r.batch_size
             )));
         }
