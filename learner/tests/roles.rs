@@ -44,27 +44,7 @@ fn a_replay_a_learner_and_an_actor_train_together_as_libraries() {
     };
     let plan = escape_config::Plan::of(&config, escape_policy::Method::Ours).unwrap();
     let tasks = Arc::new(escape_actor::training_tasks(&config, &categories, 1).unwrap());
-    let rt = escape_proto::service::runtime().unwrap();
-    let (learner_stats, actor_stats, replay) = rt.block_on(async {
-        let cluster = Cluster::start(&args, &config, &plan, tasks, Shutdown::new()).await.unwrap();
-        // The learner stops at its budget; a bound on the wait.
-        let wait = async {
-            while !cluster.part_stopped() {
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        };
-        tokio::time::timeout(Duration::from_secs(300), wait).await.expect("the learner stops by itself");
-        let stats = (
-            Arc::clone(cluster.learner_stats()),
-            Arc::clone(&cluster.actor_stats()[0]),
-            Arc::clone(cluster.replay()),
-        );
-        tokio::time::timeout(Duration::from_secs(60), cluster.stop())
-            .await
-            .expect("the parts stop in order")
-            .unwrap();
-        stats
-    });
+    let (learner_stats, actor_stats, replay) = train_to_budget(&args, &config, &plan, tasks);
     let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     assert_eq!(g(&learner_stats.updates), updates);
     assert_eq!(g(&learner_stats.version), updates, "the last published version is the update count");
@@ -130,26 +110,7 @@ fn ppo_trains_through_the_replay_as_a_queue() {
     assert!(e.contains("replay.queue"), "{e}");
     let plan = escape_config::Plan::of(&config, escape_policy::Method::Ppo).unwrap();
     let tasks = Arc::new(escape_actor::training_tasks(&config, &categories, 1).unwrap());
-    let rt = escape_proto::service::runtime().unwrap();
-    let (learner_stats, actor_stats, replay) = rt.block_on(async {
-        let cluster = Cluster::start(&args, &config, &plan, tasks, Shutdown::new()).await.unwrap();
-        let wait = async {
-            while !cluster.part_stopped() {
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        };
-        tokio::time::timeout(Duration::from_secs(300), wait).await.expect("the learner stops by itself");
-        let stats = (
-            Arc::clone(cluster.learner_stats()),
-            Arc::clone(&cluster.actor_stats()[0]),
-            Arc::clone(cluster.replay()),
-        );
-        tokio::time::timeout(Duration::from_secs(60), cluster.stop())
-            .await
-            .expect("the parts stop in order")
-            .unwrap();
-        stats
-    });
+    let (learner_stats, actor_stats, replay) = train_to_budget(&args, &config, &plan, tasks);
     let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     // A PPO update is whole: the budget is reached within its last one.
     let done = g(&learner_stats.updates);
@@ -169,4 +130,40 @@ fn ppo_trains_through_the_replay_as_a_queue() {
     assert!(status["explained_variance"].is_finite() && status.contains_key("approx_kl"), "{status:?}");
     let (sent, acked) = (g(&actor_stats.sent), g(&actor_stats.acked));
     assert!(acked == sent && acked >= sampled, "sent {sent}, acknowledged {acked}, sampled {sampled}");
+}
+
+/// The cluster of `plan` started, run until the learner stops at its budget (bounded), and
+/// stopped in order: the learner's, the first actor's and the replay's counters.
+#[expect(clippy::expect_used, reason = "a test's helper: each expectation is what the test needs")]
+fn train_to_budget(
+    args: &ClusterArgs,
+    config: &Config,
+    plan: &escape_config::Plan,
+    tasks: Arc<escape_actor::TaskPool>,
+) -> (
+    Arc<escape_learner::service::LearnerStats>,
+    Arc<escape_actor::remote::ActorStats>,
+    Arc<escape_replay::ReplayCore>,
+) {
+    let rt = escape_proto::service::runtime().unwrap();
+    rt.block_on(async {
+        let cluster = Cluster::start(args, config, plan, tasks, Shutdown::new()).await.unwrap();
+        // The learner stops at its budget; a bound on the wait.
+        let wait = async {
+            while !cluster.part_stopped() {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(300), wait).await.expect("the learner stops by itself");
+        let stats = (
+            Arc::clone(cluster.learner_stats()),
+            Arc::clone(&cluster.actor_stats()[0]),
+            Arc::clone(cluster.replay()),
+        );
+        tokio::time::timeout(Duration::from_secs(60), cluster.stop())
+            .await
+            .expect("the parts stop in order")
+            .unwrap();
+        stats
+    })
 }

@@ -235,6 +235,19 @@ async fn insert_once(
     r
 }
 
+/// A replay started on `options`, and a client connected to it.
+async fn connected(
+    options: ReplayOptions,
+) -> (
+    std::sync::Arc<ReplayCore>,
+    ReplayClient<tonic::transport::Channel>,
+    Shutdown,
+    tokio::task::JoinHandle<()>,
+) {
+    let (core, addr, shutdown, task) = start_core(options).await;
+    (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
+}
+
 fn counter(core: &ReplayCore, name: &str) -> f64 {
     core.counters().into_iter().find(|(n, _)| n == name).map_or(f64::NAN, |(_, v)| v)
 }
@@ -410,11 +423,7 @@ async fn a_restarted_replay_takes_inserts_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let mut o = options(dir.path());
     (o.config.samples_per_insert, o.config.error_buffer, o.config.min_size) = (4.0, 16.0, 4);
-    let run = |o: ReplayOptions| async move {
-        let (core, addr, shutdown, task) = start_core(o).await;
-        (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
-    };
-    let (core, mut c, shutdown, task) = run(o.clone()).await;
+    let (core, mut c, shutdown, task) = connected(o.clone()).await;
     // Inserts and samples in step, as actors and a learner would: 40 inserts, 160 samples.
     for k in 0..10u64 {
         let ack = insert_once(
@@ -433,7 +442,7 @@ async fn a_restarted_replay_takes_inserts_at_once() {
     let _ = task.await;
     shutdown.trigger();
     drop((core, c));
-    let (core, mut c, shutdown, task) = run(o).await;
+    let (core, mut c, shutdown, task) = connected(o).await;
     assert_eq!(core.info().sampled, 160, "the samples after the last checkpoint are known");
     let t = std::time::Instant::now();
     let ack = tokio::time::timeout(
@@ -460,12 +469,8 @@ async fn a_queue_serves_each_item_once_in_order_holds_inserts_back_and_survives_
     let dir = tempfile::tempdir().unwrap();
     let mut o = options(dir.path());
     (o.config.queue, o.config.capacity, o.batch) = (true, 12, 4);
-    let run = |o: ReplayOptions| async move {
-        let (core, addr, shutdown, task) = start_core(o).await;
-        (core, ReplayClient::connect(addr).await.unwrap(), shutdown, task)
-    };
     let rewards = |b: &escape_proto::v1::SampleBatch| b.reward.iter().map(|&r| r as u8).collect::<Vec<u8>>();
-    let (core, mut c, shutdown, task) = run(o.clone()).await;
+    let (core, mut c, shutdown, task) = connected(o.clone()).await;
     let ack = insert_once(
         &mut c,
         InsertRequest { seq: 1, transitions: (0..12).map(good).collect(), ..Default::default() },
@@ -504,7 +509,7 @@ async fn a_queue_serves_each_item_once_in_order_holds_inserts_back_and_survives_
     let _ = task.await;
     shutdown.trigger();
     drop((core, c));
-    let (core, mut c, shutdown, task) = run(o).await;
+    let (core, mut c, shutdown, task) = connected(o).await;
     assert_eq!((core.info().sampled, core.info().size), (8, 5), "restored: eight served, five waiting");
     let b = c.sample(SampleRequest { batch_size: 5, timeout_ms: 2000 }).await.unwrap().into_inner();
     assert_eq!(rewards(&b), vec![8, 9, 10, 11, 12], "what was not served yet, in order");
