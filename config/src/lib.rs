@@ -207,6 +207,12 @@ impl Config {
         (self.ppo.rollout as u64).saturating_mul(self.actor.envs as u64)
     }
 
+    /// The largest sample the learner asks the replay for: `policy.batch`, or with
+    /// `replay.queue` one PPO update's rows ([`Config::queue_rows`]).
+    pub fn sample_batch(&self) -> u64 {
+        if self.replay.queue { self.queue_rows() } else { self.policy.batch as u64 }
+    }
+
     /// The default, overlaid with the file at `path` (if any), then with `overrides`
     /// (`section.key=value`, the value in TOML syntax; a bare word is a string), then
     /// validated. Errors name the file, the key and what was wrong.
@@ -334,7 +340,7 @@ impl Config {
                 "invalid config: replay.queue samples in insertion order; replay.prioritized does not apply (set it false)"
             );
         }
-        let batch = if r.queue { self.queue_rows() } else { self.policy.batch as u64 };
+        let batch = self.sample_batch();
         if r.queue && batch > r.max_sample_batch {
             bail!(
                 "invalid config: a PPO update takes ppo.rollout x actor.envs = {batch} rows from the queue in one \
@@ -447,8 +453,7 @@ pub fn replay_options(
     Ok(escape_replay::ReplayOptions {
         config: config.replay.clone(),
         layout: escape_replay::table::Layout { beams: shape.beams, actions: shape.actions },
-        // The largest sample the learner asks for: a batch, or one PPO update's rows.
-        batch: if config.replay.queue { config.queue_rows() } else { config.policy.batch as u64 },
+        batch: config.sample_batch(),
         checkpoint,
         seed,
         bounds: field_bounds(config),

@@ -314,6 +314,14 @@ pub struct Opened<L> {
     pub resumed: bool,
 }
 
+impl<L> Opened<L> {
+    /// The same opening, its learner wrapped (or replaced) by `f`.
+    pub fn map<M>(self, f: impl FnOnce(L) -> M) -> Opened<M> {
+        let Opened { learner, mark, counters, resumed } = self;
+        Opened { learner: f(learner), mark, counters, resumed }
+    }
+}
+
 impl SacLearner {
     /// Resumes from `<out>/learner.ckpt` when it is there, otherwise a fresh network of
     /// `policy` from `seed`; its versions continue above every one this folder's learner may

@@ -26,7 +26,7 @@ use crate::ppo::{PpoLearner, PpoUpdate};
 use crate::{Diverged, Learner, RunCounters};
 use anyhow::Result;
 use escape_policy::inference::Policy;
-use escape_policy::ppo::Rollout;
+use escape_policy::ppo::{Rollout, gather};
 use escape_policy::{Batch, ObservationShape};
 use escape_proto::v1::Weights;
 use std::collections::{HashMap, VecDeque};
@@ -50,8 +50,6 @@ pub struct QueuedUpdate {
     pub dropped: usize,
     /// The chains (environment trajectories) the rows made.
     pub chains: usize,
-    /// The learner's version minus the mean acting version of the rows learned from.
-    pub staleness: f64,
 }
 
 /// [`PpoLearner`] on rows from the queue.
@@ -156,9 +154,9 @@ impl QueuedPpo {
         self.history.iter().map(|(v, _)| *v).collect()
     }
 
-    /// `rows` as a rollout (envs 1, the chains one after another, each ending `done`),
-    /// with the figures of what was kept; None when every row was dropped.
-    pub fn rollout(&self, rows: &QueuedRows) -> Result<(Option<Rollout>, usize, usize, f64), Diverged> {
+    /// `rows` as a rollout (envs 1, the chains one after another, each ending `done`), the
+    /// rows dropped and the chains; None when every row was dropped.
+    pub fn rollout(&self, rows: &QueuedRows) -> Result<(Option<Rollout>, usize, usize), Diverged> {
         let (b, shape) = (&rows.batch, self.inner.ppo.shape);
         let n = b.size.min(rows.versions.len());
         // The acting probability of each row's action, by the weights that acted it.
@@ -168,11 +166,11 @@ impl QueuedPpo {
             if mine.is_empty() {
                 continue;
             }
-            let pick = |x: &[f32], w: usize| {
-                mine.iter().flat_map(|&i| x[i * w..(i + 1) * w].iter().copied()).collect()
-            };
-            let (l, t, m): (Vec<f32>, Vec<f32>, Vec<f32>) =
-                (pick(&b.lidar, shape.beams), pick(&b.target, shape.target), pick(&b.mask, shape.actions));
+            let (l, t, m) = (
+                gather(&b.lidar, shape.beams, &mine),
+                gather(&b.target, shape.target, &mine),
+                gather(&b.mask, shape.actions, &mine),
+            );
             let decided =
                 policy.act_batch::<rand_chacha::ChaCha8Rng>(&l, &t, &m, mine.len(), None).map_err(|e| {
                     Diverged {
@@ -191,25 +189,38 @@ impl QueuedPpo {
         let kept: Vec<usize> = (0..n).filter(|&i| prob[i].is_finite() && prob[i] > 0.0).collect();
         let dropped = n - kept.len();
         if kept.is_empty() {
-            return Ok((None, dropped, 0, 0.0));
+            return Ok((None, dropped, 0));
         }
         let (order, ends) = chains(b, &shape, &kept);
-        let version = self.inner.version() as f64;
-        let staleness =
-            order.iter().map(|&i| version - rows.versions[i] as f64).sum::<f64>() / order.len() as f64;
-        let pick = |x: &[f32], w: usize| {
-            order.iter().flat_map(|&i| x[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>()
-        };
-        let (l, t, m) =
-            (pick(&b.lidar, shape.beams), pick(&b.target, shape.target), pick(&b.mask, shape.actions));
-        let (nl, nt, nm) = (
-            pick(&b.next_lidar, shape.beams),
-            pick(&b.next_target, shape.target),
-            pick(&b.next_mask, shape.actions),
-        );
         let k = order.len();
+        let terminated = |j: usize| b.terminated[order[j]] != 0.0;
+        let (l, t, m) = (
+            gather(&b.lidar, shape.beams, &order),
+            gather(&b.target, shape.target, &order),
+            gather(&b.mask, shape.actions, &order),
+        );
         let value = self.inner.ppo.values(&l, &t, &m, k);
-        let next = self.inner.ppo.values(&nl, &nt, &nm, k);
+        // V(s') of a row inside a chain is its successor's V(s), the next in `order` (the
+        // same observation, byte for byte); only a chain cut open needs a pass of its own.
+        let open: Vec<usize> = (0..k).filter(|&j| ends[j] && !terminated(j)).map(|j| order[j]).collect();
+        let mut open_values = if open.is_empty() {
+            Vec::new()
+        } else {
+            let (nl, nt, nm) = (
+                gather(&b.next_lidar, shape.beams, &open),
+                gather(&b.next_target, shape.target, &open),
+                gather(&b.next_mask, shape.actions, &open),
+            );
+            self.inner.ppo.values(&nl, &nt, &nm, open.len())
+        }
+        .into_iter();
+        let next_value = (0..k)
+            .map(|j| match (terminated(j), ends[j]) {
+                (true, _) => 0.0,
+                (false, true) => open_values.next().unwrap_or(0.0),
+                (false, false) => value[j + 1],
+            })
+            .collect();
         let chains = ends.iter().filter(|&&e| e).count();
         let r = Rollout {
             envs: 1,
@@ -221,14 +232,10 @@ impl QueuedPpo {
             log_prob: order.iter().map(|&i| prob[i].max(1e-12).ln()).collect(),
             value,
             reward: order.iter().map(|&i| b.reward[i]).collect(),
-            done: order.iter().zip(&ends).map(|(&i, &end)| end || b.terminated[i] != 0.0).collect(),
-            next_value: order
-                .iter()
-                .zip(&next)
-                .map(|(&i, &v)| if b.terminated[i] != 0.0 { 0.0 } else { v })
-                .collect(),
+            done: (0..k).map(|j| ends[j] || terminated(j)).collect(),
+            next_value,
         };
-        Ok((Some(r), dropped, chains, staleness))
+        Ok((Some(r), dropped, chains))
     }
 }
 
@@ -240,7 +247,7 @@ impl Learner for QueuedPpo {
     /// The rows as a rollout, then one PPO update on it; None (nothing learned) when every
     /// row was too old.
     fn update(&mut self, rows: &QueuedRows) -> Result<Option<QueuedUpdate>, Diverged> {
-        let (rollout, dropped, chains, staleness) = self.rollout(rows)?;
+        let (rollout, dropped, chains) = self.rollout(rows)?;
         self.stale_dropped += dropped as u64;
         let Some(rollout) = rollout else {
             tracing::warn!(
@@ -253,7 +260,7 @@ impl Learner for QueuedPpo {
         let Some(ppo) = self.inner.update(&rollout)? else { return Ok(None) };
         self.rows_used += rollout.steps as u64;
         self.remember();
-        Ok(Some(QueuedUpdate { ppo, rows: rollout.steps, dropped, chains, staleness }))
+        Ok(Some(QueuedUpdate { ppo, rows: rollout.steps, dropped, chains }))
     }
 
     fn updates(&self) -> u64 {

@@ -5,10 +5,10 @@
 //! takes the rows of each update from the replay as a queue (`replay.queue`), each once,
 //! in order ([`crate::queued`]), and publishes after every update.
 
+use crate::SacLearner;
 use crate::learning::{BatchSource, Learning, Publish, Stopped};
 use crate::ppo::PpoLearner;
 use crate::queued::{QueuedPpo, QueuedRows, QueuedUpdate};
-use crate::{Opened, SacLearner};
 use anyhow::{Context, Result};
 use escape_config::{Config, LearnerConfig, Plan};
 use escape_policy::{Batch, PpoConfig, UpdateStats};
@@ -281,17 +281,18 @@ impl BatchSource<QueuedRows> for Prefetched {
 }
 
 /// What the learner takes from the config: its own section, PPO's (`--method ppo`) and the
-/// rows one PPO update takes from the queue ([`Config::queue_rows`]).
+/// rows of each sample request ([`Config::sample_batch`]: a SAC batch, or one PPO update's
+/// rows from the queue).
 #[derive(Debug, Clone)]
 pub struct Sections {
     pub learner: LearnerConfig,
     pub ppo: PpoConfig,
-    pub queue_rows: u64,
+    pub sample_batch: u64,
 }
 
 impl Sections {
     pub fn of(config: &Config) -> Self {
-        Self { learner: config.learner.clone(), ppo: config.ppo.clone(), queue_rows: config.queue_rows() }
+        Self { learner: config.learner.clone(), ppo: config.ppo.clone(), sample_batch: config.sample_batch() }
     }
 }
 
@@ -378,9 +379,9 @@ pub async fn run(
         anyhow::bail!("the learner's plan is for method {}, its --method is {}", plan.method, args.method);
     }
     let Plan { policy, shape, hash, method } = plan;
-    let Sections { learner, ppo, queue_rows } = sections;
+    let Sections { learner, ppo, sample_batch } = sections;
     // PPO asks for one update's rows at once (the queue serves them in order).
-    let batch_size = if method.on_policy() { queue_rows as u32 } else { policy.batch as u32 };
+    let batch_size = sample_batch as u32;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
 
     // The learner state lives on its own thread (burn is synchronous); it reports its
@@ -411,9 +412,7 @@ pub async fn run(
                 let every_update = LearnerConfig { publish_every: 1, ..learner.clone() };
                 let started =
                     PpoLearner::open(&args.out, &ppo, policy, shape, args.seed, None).and_then(|(o, _)| {
-                        let Opened { learner: l, mark, counters, resumed } = o;
-                        let o = Opened { learner: QueuedPpo::new(l), mark, counters, resumed };
-                        Learning::start(o, &args.out, &every_update, max, publish)
+                        Learning::start(o.map(QueuedPpo::new), &args.out, &every_update, max, publish)
                     });
                 drive(
                     started,

@@ -34,6 +34,11 @@ pub struct Rollout {
     pub next_value: Vec<f32>,
 }
 
+/// The rows `rows` (indices) of a row-major buffer of rows `width` wide, in that order.
+pub fn gather(buffer: &[f32], width: usize, rows: &[usize]) -> Vec<f32> {
+    rows.iter().flat_map(|&i| buffer[i * width..(i + 1) * width].iter().copied()).collect()
+}
+
 /// Advantages and returns by GAE over a time-major rollout.
 pub fn gae(r: &Rollout, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
     let n = r.envs * r.steps;
@@ -193,9 +198,7 @@ impl Ppo {
             order.shuffle(rng);
             for chunk in order.chunks(self.ppo.minibatch) {
                 let m = chunk.len();
-                let pick = |v: &[f32], w: usize| {
-                    chunk.iter().flat_map(|&i| v[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>()
-                };
+                let pick = |v: &[f32], w: usize| gather(v, w, chunk);
                 let obs = ObsTensors::new(
                     &pick(&rollout.lidar, b),
                     &pick(&rollout.target, t),

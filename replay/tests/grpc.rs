@@ -235,6 +235,14 @@ async fn insert_once(
     r
 }
 
+/// The replay stopped as a crash stops it: the serve task aborted before its final
+/// checkpoint, then the ticker.
+async fn crash(task: tokio::task::JoinHandle<()>, shutdown: &Shutdown) {
+    task.abort();
+    let _ = task.await;
+    shutdown.trigger();
+}
+
 /// A replay started on `options`, and a client connected to it.
 async fn connected(
     options: ReplayOptions,
@@ -353,9 +361,7 @@ async fn crash_with_a_log(dir: &std::path::Path) {
         tx.send(InsertRequest { seq, transitions, ..Default::default() }).await.unwrap();
         assert_eq!(acks.next().await.unwrap().unwrap().seq, seq);
     }
-    task.abort();
-    let _ = task.await;
-    shutdown.trigger(); // the ticker
+    crash(task, &shutdown).await;
     drop((tx, acks, c, core));
     tokio::time::sleep(Duration::from_millis(1200)).await;
 }
@@ -438,9 +444,7 @@ async fn a_restarted_replay_takes_inserts_at_once() {
         }
     }
     tokio::time::sleep(Duration::from_millis(2500)).await; // the mark is written every second
-    task.abort();
-    let _ = task.await;
-    shutdown.trigger();
+    crash(task, &shutdown).await;
     drop((core, c));
     let (core, mut c, shutdown, task) = connected(o).await;
     assert_eq!(core.info().sampled, 160, "the samples after the last checkpoint are known");
@@ -505,9 +509,7 @@ async fn a_queue_serves_each_item_once_in_order_holds_inserts_back_and_survives_
     assert_eq!(counter(&core, "queue"), 1.0);
     // Killed (no final checkpoint: the log holds the inserts, the mark the samples).
     tokio::time::sleep(Duration::from_millis(2500)).await; // the mark is written every second
-    task.abort();
-    let _ = task.await;
-    shutdown.trigger();
+    crash(task, &shutdown).await;
     drop((core, c));
     let (core, mut c, shutdown, task) = connected(o).await;
     assert_eq!((core.info().sampled, core.info().size), (8, 5), "restored: eight served, five waiting");

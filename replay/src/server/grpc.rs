@@ -182,9 +182,11 @@ impl Replay for ReplayService {
         };
         if r.batch_size as u64 > max {
             self.core.note_refused();
-            let raise =
-                if queue { "the queue holds (replay.capacity)" } else { "the rate limiter's band allows" };
-            let knob = if queue { "replay.capacity" } else { "replay.error_buffer" };
+            let (raise, knob) = if queue {
+                ("the queue holds (replay.capacity)", "replay.capacity")
+            } else {
+                ("the rate limiter's band allows", "replay.error_buffer")
+            };
             return Err(Status::invalid_argument(format!(
                 "batch_size: {} is more than {raise} ({max}); raise {knob}",
                 r.batch_size
