@@ -63,6 +63,15 @@ pub enum Bench {
         #[arg(long)]
         autodiff: bool,
     },
+    /// PPO (the shipped method): one update of a rollout the size an actor sends
+    /// (`ppo.rollout` x `actor.envs` rows, `ppo.epochs` passes of minibatches), its rows
+    /// learned per second — the most environment steps/s on-policy training can use — and
+    /// the acting step's inference at `actor.envs`.
+    Ppo {
+        /// Seconds to time the updates.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
     /// `escape serve`'s Act latency over loopback gRPC (p50/p99) at 1 and 16 concurrent
     /// clients, and requests/s, with a 500-beam scan.
     Serve {
@@ -110,6 +119,9 @@ pub fn run(bench: &Bench, config: &Config) -> Result<ExitCode> {
             });
             let device = device.as_deref().unwrap_or(&config.learner.device);
             escape_learner::bench::run(config, *seconds, device, reference.as_ref(), *rounds, *autodiff)?;
+        }
+        Bench::Ppo { seconds } => {
+            escape_learner::bench::ppo(config, *seconds)?;
         }
         Bench::Serve { checkpoint, seconds } => return escape_serve::bench(config, checkpoint, *seconds),
         Bench::Replay { fill: Some(n), .. } => {

@@ -5,6 +5,7 @@ use crate::config::Config;
 use anyhow::{Result, bail};
 use escape_eval::method::Baseline;
 use escape_eval::policy::PolicyMode;
+use escape_eval::run::BaseArg;
 use escape_eval::tables::Tables;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -59,11 +60,19 @@ pub struct EvalArgs {
     /// Follow a running learner (its address, e.g. 127.0.0.1:50052): evaluate each newest
     /// weights version as it arrives (skipping versions published while an evaluation ran),
     /// print one Table I row per version and append it to `--follow-csv`, until Ctrl-C.
-    /// --per-category sets the size (default here 20).
-    #[arg(long, value_name = "ADDR")]
+    /// --per-category sets the size (default here 20); --scenarios and --policy-mode sample
+    /// score that set in that mode instead.
+    #[arg(long, value_name = "ADDR", conflicts_with_all = ["checkpoint", "methods", "render", "mcap_single"])]
     pub follow: Option<String>,
     #[arg(long, default_value = "follow.csv")]
     pub follow_csv: PathBuf,
+    /// With --follow: an evaluation at most every SECS seconds (0: back to back).
+    #[arg(long, default_value_t = 0.0, value_name = "SECS", requires = "follow")]
+    pub every: f64,
+    /// With --follow: the first version this good is recorded in `target/` beside
+    /// --follow-csv, a log line and the status (docs/EVALUATION.md, "The follower as a clock").
+    #[arg(long, value_delimiter = ',', value_name = "SUCCESS[,SPL]", requires = "follow")]
+    pub target: Vec<f64>,
     /// With --follow: serve gRPC health and the status RPC here (host:port, or a port on
     /// 127.0.0.1), for probes and `escape status`: versions evaluated, refused and skipped,
     /// the last version's success and SPL.
@@ -135,17 +144,13 @@ pub struct EvalArgs {
     pub bag: escape_ros2::bag::BagArgs,
 }
 
-/// `escape eval --bag`: the shadow evaluation of one policy on a recorded bag.
-fn bag(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
-    if args.follow.is_some() || args.scenarios.is_some() || !args.methods.is_empty() {
-        bail!("--bag runs on the bag alone: drop --follow, --scenarios and --methods");
-    }
-    escape_ros2::bag::run(&args.bag, config, &args.checkpoint, args.method, args.latency, &args.json)
-}
-
 pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
     if args.bag.bag.is_some() {
-        return bag(args, config);
+        if args.follow.is_some() || args.scenarios.is_some() || !args.methods.is_empty() {
+            bail!("--bag runs on the bag alone: drop --follow, --scenarios and --methods");
+        }
+        let (c, m) = (&args.checkpoint, args.method);
+        return escape_ros2::bag::run(&args.bag, config, c, m, args.latency, &args.json);
     }
     let gate = args.promote.as_ref().map(|dir| escape_evaluator::GateArgs {
         dir: dir.clone(),
@@ -157,6 +162,10 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
         bail!("--gate-scenarios is the gate's: add --promote DIR");
     }
     if let Some(addr) = &args.follow {
+        let masked = matches!(args.base, BaseArg::Masked) && args.latency == 0.0 && args.base_accel.is_none();
+        let mut scoring = escape_evaluator::Scoring::from_flags(args.policy_mode, &args.temperature, masked)?;
+        (scoring.scenarios, scoring.every_s, scoring.target) =
+            (args.scenarios.clone(), args.every, args.target.clone());
         let follow = escape_evaluator::Follow {
             learner: addr.clone(),
             listen: args.listen.clone(),
@@ -167,6 +176,7 @@ pub fn run(args: &EvalArgs, config: &Config) -> Result<ExitCode> {
             keep_mcap: args.keep_mcap,
             csv: args.follow_csv.clone(),
             gate,
+            scoring,
         };
         return escape_evaluator::run(&follow, config).map(|()| ExitCode::SUCCESS);
     }

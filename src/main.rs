@@ -120,7 +120,7 @@ enum Command {
     /// if SERVING, 1 otherwise, with the answer on stdout (container health checks, probes).
     Health(services::HealthArgs),
     /// Evaluate methods on the fixed test set: Tables I and II (Markdown and JSON), MCAP logs.
-    Eval(eval::EvalArgs),
+    Eval(Box<eval::EvalArgs>),
     /// Serve a trained policy to robots over gRPC (escape.v1.Policy: Act and ActStream take a
     /// LaserScan-like scan and the target in the robot frame); health, reflection, hot reload.
     Serve(serve::ServeArgs),
@@ -246,26 +246,6 @@ fn run(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-/// A panic on any thread of any role stops the whole process, loudly: the panic's message
-/// (Rust's own report), an ERROR line naming the thread, and exit status 101. A worker thread
-/// that dies alone (the learner's update thread, a tokio task) would otherwise leave a process
-/// whose health still says SERVING while nothing moves. A panic a GPU probe expects and catches
-/// (`escape_policy::device::probing`) passes through.
-fn stop_on_panic() {
-    let report = std::panic::take_hook();
-    std::panic::set_hook(Box::new(move |info| {
-        report(info);
-        if escape_policy::device::probing() {
-            return;
-        }
-        let thread = std::thread::current();
-        let name = thread.name().unwrap_or("unnamed");
-        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
-        tracing::error!("thread '{name}' panicked{at}; stopping the process (exit status 101)");
-        std::process::exit(101);
-    }));
-}
-
 /// The default disposition of SIGPIPE (the process ends quietly on a closed pipe).
 #[cfg(unix)]
 #[expect(unsafe_code, reason = "libc's signal(); called before any thread starts")]
@@ -289,7 +269,7 @@ fn main() -> ExitCode {
     if matches!(cli.command, Command::Config(_) | Command::Scenarios(_)) {
         default_sigpipe();
     }
-    stop_on_panic();
+    escape_proto::service::stop_on_panic(escape_policy::device::probing);
     match run(cli) {
         Ok(code) => code,
         Err(e) => {

@@ -1180,3 +1180,39 @@ fn training_curves_read_back_in_tensorboard() {
     }
     assert_eq!(steps(&tags, "sac/alpha"), curve_steps(&sac));
 }
+
+/// The follower's flags: the tables' flags it cannot honour are refused with the flag's
+/// name, not ignored, and its own flags are refused without `--follow` — all before any
+/// connection is tried (the address is never reachable here).
+#[test]
+fn eval_follow_refuses_what_it_cannot_honour() {
+    let dir = tempfile::tempdir().unwrap();
+    let follow = format!("127.0.0.1:{}", free_port());
+    let missing = dir.path().join("nothing-here");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["eval", "--target", "0.9"], "--follow <ADDR>"),
+        (vec!["eval", "--every", "60"], "--follow <ADDR>"),
+        (vec!["eval", "--follow", &follow, "--policy-mode", "both"], "one mode"),
+        (
+            vec!["eval", "--follow", &follow, "--policy-mode", "sample", "--temperature", "1,2"],
+            "one --temperature",
+        ),
+        (vec!["eval", "--follow", &follow, "--base", "accel"], "masked base"),
+        (vec!["eval", "--follow", &follow, "--checkpoint", "x.weights"], "cannot be used with"),
+        (vec!["eval", "--follow", &follow, "--target", "1.5"], "--target 1.5"),
+        (vec!["eval", "--follow", &follow, "--target", "0.9,0.8,0.7"], "SUCCESS,SPL"),
+        (vec!["eval", "--follow", &follow, "--every=-1"], "--every -1"),
+        (
+            vec!["eval", "--follow", &follow, "--scenarios", missing.to_str().unwrap()],
+            "no such file or folder",
+        ),
+    ];
+    for (args, says) in cases {
+        let o = escape(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(says),
+            "{args:?}: expected an error saying {says:?}, got: {err}"
+        );
+    }
+}

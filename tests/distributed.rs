@@ -223,6 +223,63 @@ fn replay_learner_and_actors_train_and_survive_faults() {
     assert!(version > 0, "{table}");
     assert_eq!(row.matches('|').count(), 9, "version, five categories, total and SPL: {row}");
 
+    // 1c. The follower as the cluster's clock: a scene set, sampled, an evaluation at most
+    // every 3 s, and a target every version meets (0, 0): the first one is recorded with
+    // its weights and config, and its status says which; the rows are the set's layout.
+    let set = dir.path().join("set");
+    let o = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["scenarios", "families", "--family", "pocket,doorway", "--count", "2", "--suite", "--out"])
+        .arg(&set)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let timed = dir.path().join("timed");
+    std::fs::create_dir_all(&timed).unwrap();
+    let tcsv = timed.join("ttq.csv");
+    let fp = free_port();
+    let follow = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--follow", &format!("127.0.0.1:{lp}"), "--per-category", "1", "--threads", "1"])
+        .args(["--scenarios", set.to_str().unwrap(), "--policy-mode", "sample", "--every", "3"])
+        .args(["--target", "0,0", "--listen", &fp.to_string(), "--follow-csv", tcsv.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(logs.join("timed.log")).unwrap())
+        .spawn()
+        .unwrap();
+    let follow = Proc { name: "timed".into(), child: follow };
+    let rows = wait_for(180, "two rows of the timed follower", logs, || {
+        let text = std::fs::read_to_string(&tcsv).ok()?;
+        let rows: Vec<String> = text.lines().skip(1).map(String::from).collect();
+        (rows.len() >= 2).then_some(rows)
+    });
+    let text = std::fs::read_to_string(&tcsv).unwrap();
+    assert_eq!(
+        text.lines().next().unwrap(),
+        "unix_seconds,received_unix_seconds,weights_version,set,mode,episodes,success,spl,groups"
+    );
+    let fields = |r: &str| r.split(',').map(String::from).collect::<Vec<_>>();
+    let (a, b) = (fields(&rows[0]), fields(&rows[1]));
+    assert_eq!(a[4], "sampled@1", "sampled at T = 1: {a:?}");
+    assert!(a[5].parse::<usize>().unwrap() >= 2, "an episode of each family at least: {a:?}");
+    assert!(a[8].contains("pocket=") && a[8].contains("doorway="), "each family's success: {a:?}");
+    let (ra, rb): (u64, u64) = (a[1].parse().unwrap(), b[1].parse().unwrap());
+    assert!(rb >= ra + 3, "--every 3: evaluations started at {ra} and {rb}");
+    assert!(b[2].parse::<u64>().unwrap() > a[2].parse::<u64>().unwrap(), "newer versions: {a:?} {b:?}");
+    let reached = std::fs::read_to_string(timed.join("target/reached.txt")).unwrap();
+    assert!(
+        reached.starts_with(&format!("version={} received={ra} ", a[2])),
+        "the first row's version: {reached}"
+    );
+    assert!(timed.join("target/actor.weights").exists() && timed.join("target/config.toml").exists());
+    assert_eq!(counter(fp, "target_version").unwrap(), a[2].parse::<f64>().unwrap());
+    follow.stop(30, logs);
+    // The same CSV for the test set's Table I rows: refused, naming the layout.
+    let o = Command::new(env!("CARGO_BIN_EXE_escape"))
+        .args(["eval", "--follow", &format!("127.0.0.1:{lp}"), "--follow-csv", tcsv.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("another layout"), "{err}");
+
     // 2. SIGKILL actor 0: actor 1 goes on.
     let acked0 = counter(a0p, "transitions_acked").unwrap();
     a0.kill9();

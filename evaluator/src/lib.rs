@@ -41,6 +41,153 @@ pub struct Follow {
     pub csv: PathBuf,
     /// The promotion gate, if any.
     pub gate: Option<GateArgs>,
+    /// What each version is scored on, how often, and the target that times the run.
+    pub scoring: Scoring,
+}
+
+/// What the follower scores each version on (`--scenarios`, `--policy-mode sample`), how
+/// often (`--every`) and the quality whose first version it records (`--target`): the
+/// cluster's time to quality (`scripts/cluster-time-to-quality.sh`).
+#[derive(Debug, Clone, Default)]
+pub struct Scoring {
+    /// A scene file or folder (a row per family: the set layout of the CSV, as
+    /// `escape train`'s eval.csv); None with `temperature` None: the test set's Table I row.
+    pub scenarios: Option<PathBuf>,
+    /// Sampled at this temperature, as `escape serve` answers (None: greedy).
+    pub temperature: Option<f32>,
+    /// At least this many seconds from one evaluation's start to the next (0: back to back).
+    pub every_s: f64,
+    /// [success] or [success, SPL]: the first version at least this good is recorded
+    /// ([`TARGET_DIR`] beside the CSV, the status's `target_version`). Empty: none.
+    pub target: Vec<f64>,
+}
+
+impl Scoring {
+    /// The set layout (a scene set, or sampling) instead of the test set's Table I row.
+    fn set_layout(&self) -> bool {
+        self.scenarios.is_some() || self.temperature.is_some()
+    }
+
+    /// From `escape eval --follow`'s mode flags: greedy, or sampled at one temperature, on
+    /// the masked base only (`masked`: no --base, --latency or --base-accel); the rest is
+    /// set by the caller and checked by [`run`].
+    pub fn from_flags(
+        mode: escape_eval::policy::PolicyMode,
+        temperatures: &[f32],
+        masked: bool,
+    ) -> Result<Self> {
+        use escape_eval::policy::PolicyMode;
+        if !masked {
+            bail!(
+                "--follow scores on the masked base (the gate, --promote, scores as serve answers): drop --base, --latency and --base-accel"
+            );
+        }
+        let temperature = match (mode, temperatures) {
+            (PolicyMode::Greedy, _) => None,
+            (PolicyMode::Sample, [t]) => Some(*t),
+            (PolicyMode::Sample, _) => bail!("--follow samples at one --temperature, not {temperatures:?}"),
+            (PolicyMode::Both, _) => bail!("--follow scores in one mode: --policy-mode greedy or sample"),
+        };
+        Ok(Self { temperature, ..Self::default() })
+    }
+
+    /// Bad values, named by their flags.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.every_s.is_finite() && self.every_s >= 0.0) {
+            bail!("--every {}: seconds, 0 or more", self.every_s);
+        }
+        if let Some(t) = self.temperature
+            && !(t.is_finite() && t > 0.0)
+        {
+            bail!("--temperature {t}: above 0 to sample (--policy-mode greedy for the most likely action)");
+        }
+        if self.target.len() > 2 {
+            bail!("--target takes SUCCESS or SUCCESS,SPL, not {} values", self.target.len());
+        }
+        if let Some(bad) = self.target.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
+            bail!("--target {bad}: success and SPL are between 0 and 1");
+        }
+        if let Some(d) = &self.scenarios
+            && !d.exists()
+        {
+            bail!(
+                "--scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
+                d.display()
+            );
+        }
+        Ok(())
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{} ({})",
+            self.scenarios.as_ref().map_or("the test set".into(), |d| d.display().to_string()),
+            self.temperature.map_or("greedy".into(), |t| format!("sampled at T = {t}"))
+        )
+    }
+
+    fn reached(&self, success: f64, spl: f64) -> bool {
+        self.target.first().is_some_and(|g| success >= *g) && self.target.get(1).is_none_or(|g| spl >= *g)
+    }
+}
+
+/// The folder beside the follower's CSV that holds the first version reaching `--target`:
+/// `actor.weights`, the run's `config.toml` (so `escape eval --checkpoint` reads its
+/// network) and `reached.txt` (version, when its weights arrived, its scores).
+pub const TARGET_DIR: &str = "target";
+
+const TABLE_HEADER: &str = "unix_seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl";
+const SET_HEADER: &str =
+    "unix_seconds,received_unix_seconds,weights_version,set,mode,episodes,success,spl,groups";
+
+/// Opens the follower's CSV for appending, with `header` written when it is new; refuses a
+/// file that holds rows of another layout (another --follow-csv, or remove it).
+fn open_csv(path: &std::path::Path, header: &str) -> Result<std::fs::File> {
+    use std::io::Write;
+    if let Ok(text) = std::fs::read_to_string(path)
+        && let Some(first) = text.lines().next()
+        && first != header
+    {
+        bail!(
+            "--follow-csv {}: its rows have another layout ({first}); this evaluation writes {header}: pick another file or remove it",
+            path.display()
+        );
+    }
+    let new = std::fs::metadata(path).map_or(true, |m| m.len() == 0);
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    if new {
+        writeln!(f, "{header}")?;
+    }
+    Ok(f)
+}
+
+fn unix_now() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+}
+
+/// A version's result, as the follower records it.
+struct Scored {
+    version: u64,
+    success: f64,
+    spl: f64,
+    /// The Markdown row printed.
+    line: String,
+    /// The CSV row (without the time columns).
+    row: String,
+}
+
+/// The target's record of an earlier start: (version, received unix seconds).
+fn target_reached(dir: &std::path::Path) -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string(dir.join("reached.txt")).ok()?;
+    let mut fields = text.split_whitespace();
+    Some((
+        fields.next()?.strip_prefix("version=")?.parse().ok()?,
+        fields.next()?.strip_prefix("received=")?.parse().ok()?,
+    ))
 }
 
 /// The promotion gate: its folder, its rule and its scene set.
@@ -91,6 +238,10 @@ pub struct FollowStats {
     promoted_version: AtomicU64,
     reference_success: AtomicU64,
     reference_spl: AtomicU64,
+    /// With --target: the first version that reached it (0: none yet) and when its weights
+    /// arrived (unix seconds).
+    target_version: AtomicU64,
+    target_received: AtomicU64,
 }
 
 impl FollowStats {
@@ -113,6 +264,8 @@ impl FollowStats {
             ("gate_promoted_version".into(), self.promoted_version.load(Ordering::Relaxed) as f64),
             ("gate_reference_success".into(), f(&self.reference_success)),
             ("gate_reference_spl".into(), f(&self.reference_spl)),
+            ("target_version".into(), self.target_version.load(Ordering::Relaxed) as f64),
+            ("target_received_unix_seconds".into(), self.target_received.load(Ordering::Relaxed) as f64),
         ]
     }
 
@@ -304,28 +457,46 @@ pub fn promote(
 }
 
 /// The evaluator role (`escape eval --follow ADDR`): evaluates each newest version the
-/// learner at `args.learner` publishes, a row of the table and of `args.csv` each; with a
-/// gate, judges it for promotion. Runs until a signal, or an error the gate cannot go on
-/// from.
+/// learner at `args.learner` publishes (at most one start every `scoring.every_s`), a row of
+/// the table and of `args.csv` each; with a gate, judges it for promotion; with a target,
+/// records the first version that reached it. Runs until a signal, or an error the gate
+/// cannot go on from.
 pub fn run(args: &Follow, config: &Config) -> Result<()> {
     use std::io::Write;
     escape_proto::service::init_logs();
+    let scoring = args.scoring.clone();
+    scoring.validate()?;
     let policy = escape_config::policy_for(config, args.method)?;
     let per = args.per_category;
-    let threads = escape_eval::run::threads_or_all(args.threads);
-    let new = !args.csv.exists();
-    let mut csv = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&args.csv)
-        .with_context(|| format!("opening {}", args.csv.display()))?;
-    if new {
-        writeln!(csv, "unix_seconds,weights_version,simple,N,N+C,N+C+S,N+C+S+L,total,spl")?;
+    if per == 0 {
+        bail!("--per-category must be at least 1");
     }
-    println!(
-        "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total | SPL |\n|---|---|---|---|---|---|---|---|"
-    );
+    let threads = escape_eval::run::threads_or_all(args.threads);
+    let set = scoring.set_layout();
+    if set && args.mcap.is_some() {
+        bail!("--mcap logs the test set's episodes: not with --scenarios or --policy-mode sample");
+    }
+    let mut csv = open_csv(&args.csv, if set { SET_HEADER } else { TABLE_HEADER })?;
+    let target_dir = args.csv.parent().unwrap_or(std::path::Path::new(".")).join(TARGET_DIR);
+    if set {
+        println!("| weights version | episodes | success | SPL | groups |\n|---|---|---|---|---|");
+    } else {
+        println!(
+            "| weights version | simple | N | N+C | N+C+S | N+C+S+L | total | SPL |\n|---|---|---|---|---|---|---|---|"
+        );
+    }
     let stats = std::sync::Arc::new(FollowStats::default());
+    if !scoring.target.is_empty()
+        && let Some((v, t)) = target_reached(&target_dir)
+    {
+        tracing::info!(
+            "target {:?}: reached by version {v} before this start ({})",
+            scoring.target,
+            target_dir.display()
+        );
+        stats.target_version.store(v, Ordering::Relaxed);
+        stats.target_received.store(t, Ordering::Relaxed);
+    }
     escape_proto::service::runtime()?.block_on(async move {
         let shutdown = escape_proto::service::Shutdown::new();
         shutdown.on_signals();
@@ -360,10 +531,22 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
             }
         });
         let mut last = None;
+        let mut started: Option<std::time::Instant> = None;
         loop {
             tokio::select! {
                 r = rx.changed() => if r.is_err() { break },
                 _ = shutdown.wait() => break,
+            }
+            // --every: the next evaluation starts no sooner than every_s after the last
+            // one started, on the newest version by then.
+            if let Some(t) = started {
+                let wait = std::time::Duration::from_secs_f64(scoring.every_s).saturating_sub(t.elapsed());
+                if !wait.is_zero() {
+                    tokio::select! {
+                        _ = tokio::time::sleep(wait) => {}
+                        _ = shutdown.wait() => break,
+                    }
+                }
             }
             let Some(w) = rx.borrow_and_update().clone() else { continue };
             if last.is_some_and(|v| w.version <= v) {
@@ -377,20 +560,22 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
                 }
                 continue;
             }
-            let (config, policy, mcap) = (config.clone(), policy.clone(), args.mcap.clone());
+            started = Some(std::time::Instant::now());
+            let received = unix_now();
+            let (c, p, mcap, sc) = (config.clone(), policy.clone(), args.mcap.clone(), scoring.clone());
             let (keep, version) = (args.keep_mcap, w.version);
             let (gate, s) = (promoter.clone(), std::sync::Arc::clone(&stats));
-            let (q, judged) = tokio::task::spawn_blocking(move || {
-                let q = eval_weights(&config, &policy, &w.data, per, threads, mcap.as_deref());
+            let (q, judged, w) = tokio::task::spawn_blocking(move || {
+                let q = score(&c, &p, &w.data, per, threads, mcap.as_deref(), &sc);
                 if let (Some(dir), true) = (mcap.as_deref(), keep > 0) {
                     prune_mcap(dir, keep);
                 }
                 // Weights that load are judged by the gate too.
                 let judged = match (&gate, &q) {
-                    (Some(g), Ok(_)) => Some(g.judge(&policy, &w.data, threads, &s)),
+                    (Some(g), Ok(_)) => Some(g.judge(&p, &w.data, threads, &s)),
                     _ => None,
                 };
-                (q, judged)
+                (q, judged, w)
             })
             .await?;
             if let Some(Err(e)) = judged {
@@ -409,17 +594,110 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
                 }
             };
             last = Some(version);
-            let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
-            stats.record(version, total, spl);
-            let cells: Vec<String> = q.rates.iter().map(|r| format!("{r:.3}")).collect();
-            println!("| {version} | {} | **{total:.3}** | {spl:.3} |", cells.join(" | "));
-            let now =
-                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-            writeln!(csv, "{now},{version},{},{total:.4},{spl:.4}", cells.join(","))?;
+            stats.record(q.version, q.success, q.spl);
+            println!("{}", q.line);
+            if set {
+                writeln!(csv, "{},{received},{},{}", unix_now(), q.version, q.row)?;
+            } else {
+                writeln!(csv, "{},{},{}", unix_now(), q.version, q.row)?;
+            }
             csv.flush()?;
+            if stats.target_version.load(Ordering::Relaxed) == 0 && scoring.reached(q.success, q.spl) {
+                record_target(&target_dir, config, args.method, policy.clone(), &w.data, q.version, received, &q)?;
+                stats.target_version.store(q.version, Ordering::Relaxed);
+                stats.target_received.store(received, Ordering::Relaxed);
+                tracing::info!(
+                    "time to quality: version {} reached success {:.3} and SPL {:.3} on {} (--target {:?}); its weights arrived at unix {received}: {}",
+                    q.version,
+                    q.success,
+                    q.spl,
+                    scoring.describe(),
+                    scoring.target,
+                    target_dir.join("actor.weights").display()
+                );
+            }
         }
         Ok(())
     })
+}
+
+/// One version scored: on the test set (a Table I row) or on `scoring`'s set.
+fn score(
+    config: &Config,
+    policy: &escape_policy::PolicyConfig,
+    bytes: &[u8],
+    per: usize,
+    threads: usize,
+    mcap: Option<&std::path::Path>,
+    scoring: &Scoring,
+) -> Result<Scored> {
+    if !scoring.set_layout() {
+        let q = eval_weights(config, policy, bytes, per, threads, mcap)?;
+        let (version, total, spl) = (q.version, q.total(), q.spl.unwrap_or(f64::NAN));
+        let cells: Vec<String> = q.rates.iter().map(|r| format!("{r:.3}")).collect();
+        return Ok(Scored {
+            version,
+            success: total,
+            spl,
+            line: format!("| {version} | {} | **{total:.3}** | {spl:.3} |", cells.join(" | ")),
+            row: format!("{},{total:.4},{spl:.4}", cells.join(",")),
+        });
+    }
+    let q = escape_eval::policy::eval_set(
+        config,
+        policy,
+        bytes,
+        scoring.scenarios.as_deref(),
+        per,
+        scoring.temperature,
+        threads,
+    )?;
+    let spl = q.spl.unwrap_or(f64::NAN);
+    let groups: Vec<String> = q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect();
+    Ok(Scored {
+        version: q.version,
+        success: q.success,
+        spl,
+        line: format!(
+            "| {} | {} | **{:.3}** | {spl:.3} | {} |",
+            q.version,
+            q.episodes,
+            q.success,
+            groups.join(" ")
+        ),
+        row: format!(
+            "{},{},{},{:.4},{spl:.4},{}",
+            scoring.scenarios.as_ref().map_or("test".into(), |d| d.display().to_string()),
+            scoring.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
+            q.episodes,
+            q.success,
+            groups.join(" ")
+        ),
+    })
+}
+
+/// Writes the first version that reached `--target` into `dir` (its weights, the run's
+/// config, `reached.txt`), the record last so that a crash leaves no half record.
+#[allow(clippy::too_many_arguments)]
+fn record_target(
+    dir: &std::path::Path,
+    config: &Config,
+    method: escape_policy::Method,
+    policy: escape_policy::PolicyConfig,
+    bytes: &[u8],
+    version: u64,
+    received: u64,
+    q: &Scored,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    escape_sim::files::write_atomic(&dir.join("actor.weights"), bytes)?;
+    escape_sim::files::write_atomic(
+        &dir.join("config.toml"),
+        config.run_toml(method.name(), policy).as_bytes(),
+    )?;
+    let line = format!("version={version} received={received} success={:.4} spl={:.4}\n", q.success, q.spl);
+    escape_sim::files::write_atomic(&dir.join("reached.txt"), line.as_bytes())?;
+    Ok(())
 }
 
 #[cfg(test)]

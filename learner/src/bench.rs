@@ -218,3 +218,101 @@ pub fn run(
     }
     Ok(figures)
 }
+
+/// One figure of `escape bench ppo`: a PPO update of a rollout the size the actors send
+/// (`ppo.rollout` x `actor.envs` rows), and the acting step at `actor.envs`.
+#[derive(Debug, Clone, Copy)]
+pub struct PpoFigure {
+    /// Rows of one update.
+    pub rows: usize,
+    /// Minibatch updates in one update (epochs x ceil(rows / minibatch)).
+    pub minibatches: usize,
+    /// Milliseconds per update (median over the run).
+    pub update_ms: f64,
+    /// Rows learned per second: the most environment steps/s on-policy training can use.
+    pub rows_per_s: f64,
+    /// The actors' batched inference at `actor.envs`, milliseconds (median).
+    pub act_ms: f64,
+}
+
+/// `escape bench ppo`: PPO updates of the configured network on a random rollout of
+/// `ppo.rollout` x `actor.envs` rows for `seconds`, and the acting step — the figures the
+/// cluster's cost model rests on (BENCHMARKS.md, "Time to quality on the cluster").
+pub fn ppo(config: &escape_config::Config, seconds: f64) -> Result<PpoFigure> {
+    use escape_policy::ppo::{Ppo, Rollout};
+    let shape = escape_config::shape_of(config);
+    let (envs, steps) = (config.actor.envs, config.ppo.rollout);
+    if envs == 0 || steps == 0 {
+        bail!("actor.envs and ppo.rollout must be at least 1");
+    }
+    let rows = envs * steps;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let b = random_batch(rows, &shape, &mut rng);
+    let valid =
+        |r: usize| b.mask[r * shape.actions..(r + 1) * shape.actions].iter().filter(|m| **m > 0.0).count();
+    let rollout = Rollout {
+        envs,
+        steps,
+        action: (0..rows)
+            .map(|r| {
+                let m = &b.mask[r * shape.actions..(r + 1) * shape.actions];
+                m.iter().position(|v| *v > 0.0).unwrap_or(0) as i64
+            })
+            .collect(),
+        log_prob: (0..rows).map(|r| -(valid(r).max(1) as f32).ln()).collect(),
+        value: vec![0.0; rows],
+        reward: b.reward.clone(),
+        done: b.terminated.iter().map(|t| *t > 0.0).collect(),
+        next_value: vec![0.0; rows],
+        lidar: b.lidar,
+        target: b.target,
+        mask: b.mask,
+    };
+    let mut ppo = Ppo::seeded(config.policy.clone(), config.ppo.clone(), shape, 0);
+    let minibatches = config.ppo.epochs * rows.div_ceil(config.ppo.minibatch.max(1));
+    println!(
+        "escape bench ppo: an update of {rows} rows (ppo.rollout {steps} x actor.envs {envs}), {} epochs of minibatches of {}: {minibatches} minibatch updates; {} CPU threads available",
+        config.ppo.epochs,
+        config.ppo.minibatch,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    let _ = ppo.update(&rollout, &mut rng, false); // warm-up
+    let mut times = Vec::new();
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds || times.len() < 3 {
+        let t = Instant::now();
+        black_box(ppo.update(&rollout, &mut rng, false));
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let update_ms = median(&times);
+    let policy = Policy::from_actor(&ppo.actor, config.policy.clone(), shape);
+    let (l, tg, m) = (
+        &rollout.lidar[..envs * shape.beams],
+        &rollout.target[..envs * shape.target],
+        &rollout.mask[..envs * shape.actions],
+    );
+    let mut acts = Vec::new();
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds.min(2.0) || acts.len() < 5 {
+        let t = Instant::now();
+        black_box(policy.act_batch::<ChaCha8Rng>(l, tg, m, envs, None).context("the acting step")?);
+        acts.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let fig = PpoFigure {
+        rows,
+        minibatches,
+        update_ms,
+        rows_per_s: rows as f64 / (update_ms / 1e3),
+        act_ms: median(&acts),
+    };
+    println!(
+        "  {} updates: {:.1} ms an update (median), {:.0} rows learned/s ({:.1} minibatch updates/s); acting at batch {envs}: {:.3} ms ({:.0} env steps/s of inference)",
+        times.len(),
+        fig.update_ms,
+        fig.rows_per_s,
+        minibatches as f64 / (update_ms / 1e3),
+        fig.act_ms,
+        envs as f64 / (fig.act_ms / 1e3)
+    );
+    Ok(fig)
+}

@@ -427,6 +427,16 @@ impl PpoTrainer {
 }
 
 impl Run for PpoTrainer {
+    /// A line every 5 s (a rollout takes a fifth of a second on 2 cores: a line each would
+    /// be 18,000 lines an hour), a curve row per rollout.
+    fn print_every_s(&self) -> f64 {
+        5.0
+    }
+
+    fn curve_every_s(&self) -> f64 {
+        0.0
+    }
+
     fn at(&self) -> At {
         At { env_steps: self.pool.env_steps, updates: self.learning.updates() }
     }

@@ -74,6 +74,12 @@ pub trait Run {
     fn print_every_s(&self) -> f64 {
         0.0
     }
+    /// Seconds between curve rows (and their TensorBoard scalars): at most
+    /// [`Run::print_every_s`]; 0: a row after every turn (PPO: a row per rollout, a line
+    /// every few seconds).
+    fn curve_every_s(&self) -> f64 {
+        self.print_every_s()
+    }
     /// The learner's weights now (or as it last published them), to be evaluated; None if
     /// it has none yet.
     fn live_weights(&self) -> Result<Option<Vec<u8>>>;
@@ -135,6 +141,7 @@ impl Training {
         let start = Instant::now();
         let first = run.at().updates;
         let (mut paused, mut last_eval, mut last_print) = (0.0f64, 0.0f64, f64::NEG_INFINITY);
+        let mut last_row = f64::NEG_INFINITY;
         let trained = |paused: f64| before + start.elapsed().as_secs_f64() - paused;
         let done = |stop: Stop, at: At, trained_s: f64, reached: Option<(f64, f64, f64)>| {
             Ok(Outcome { stop, at, trained_s, reached })
@@ -169,10 +176,14 @@ impl Training {
             let elapsed = start.elapsed().as_secs_f64();
             // A line every print_every_s, and the last one when the run reaches --env-steps.
             let finishing = s.env_steps > 0 && run.at().env_steps >= s.env_steps;
-            if elapsed - last_print >= run.print_every_s() || finishing {
-                last_print = elapsed;
+            let line_due = elapsed - last_print >= run.print_every_s() || finishing;
+            if line_due || elapsed - last_row >= run.curve_every_s().min(run.print_every_s()) {
+                last_row = elapsed;
                 let (line, row) = run.progress(elapsed, trained(paused));
-                eprintln!("[{elapsed:>6.0} s] {line}");
+                if line_due {
+                    last_print = elapsed;
+                    eprintln!("[{elapsed:>6.0} s] {line}");
+                }
                 curve.write(&row)?;
             }
         }

@@ -18,6 +18,26 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 pub type Counters = Vec<(String, f64)>;
 pub type CounterFn = Arc<dyn Fn() -> Counters + Send + Sync>;
 
+/// A panic on any thread of any role stops the whole process, loudly: the panic's message
+/// (Rust's own report), an ERROR line naming the thread, and exit status 101. A worker thread
+/// that dies alone (the learner's update thread, a tokio task) would otherwise leave a process
+/// whose health still says SERVING while nothing moves. A panic a GPU probe expects and catches
+/// (`expected()` true: `escape_policy::device::probing`) passes through.
+pub fn stop_on_panic(expected: fn() -> bool) {
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        report(info);
+        if expected() {
+            return;
+        }
+        let thread = std::thread::current();
+        let name = thread.name().unwrap_or("unnamed");
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        tracing::error!("thread '{name}' panicked{at}; stopping the process (exit status 101)");
+        std::process::exit(101);
+    }));
+}
+
 /// Structured logs to stderr; `RUST_LOG` (e.g. `RUST_LOG=escape=debug`) picks the level,
 /// info by default. Safe to call more than once.
 pub fn init_logs() {
