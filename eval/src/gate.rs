@@ -178,7 +178,8 @@ pub struct Gate {
     dir: PathBuf,
 }
 
-fn now() -> u64 {
+/// Seconds since the Unix epoch (0 before it).
+pub fn now() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
 }
 

@@ -58,17 +58,8 @@ impl PeriodicEval {
         if per_group == 0 {
             bail!("--eval-per-category must be at least 1");
         }
-        if let Some(d) = &dir
-            && !d.exists()
-        {
-            bail!(
-                "--eval-scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
-                d.display()
-            );
-        }
-        if let Some(bad) = stop_at.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
-            bail!("--stop-at {bad}: success and SPL are between 0 and 1");
-        }
+        check_scenes("--eval-scenarios", dir.as_deref())?;
+        check_goal("--stop-at", &stop_at)?;
         Ok(Self { dir, per_group, temperature: (t > 0.0).then_some(t), stop_at, events: Default::default() })
     }
 
@@ -114,18 +105,8 @@ impl PeriodicEval {
         if new {
             writeln!(f, "{EVAL_CSV_HEADER}")?;
         }
-        writeln!(
-            f,
-            "{:.1},{},{},{},{},{},{:.4},{spl:.4},{}",
-            at.trained_s,
-            at.env_steps,
-            at.updates,
-            self.dir.as_ref().map_or("test".into(), |d| d.display().to_string()),
-            self.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
-            q.episodes,
-            q.success,
-            q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
-        )?;
+        let columns = set_columns(self.dir.as_deref(), self.temperature, &q);
+        writeln!(f, "{:.1},{},{},{columns}", at.trained_s, at.env_steps, at.updates)?;
         {
             let mut events = self.events.lock().unwrap_or_else(|p| p.into_inner());
             if matches!(*events, Events::Unopened) {
@@ -148,9 +129,7 @@ impl PeriodicEval {
                 }
             }
         }
-        let goal_success = self.stop_at.first().copied();
-        let goal_spl = self.stop_at.get(1).copied();
-        let reached = goal_success.is_some_and(|g| q.success >= g) && goal_spl.is_none_or(|g| spl >= g);
+        let reached = reaches(&self.stop_at, q.success, spl);
         Ok((q, reached))
     }
 
@@ -179,4 +158,53 @@ impl PeriodicEval {
             self.temperature.map_or("greedy".into(), |t| format!("sampled at T = {t}"))
         )
     }
+}
+
+/// A scene set given by `flag` must exist (None: the test set).
+pub fn check_scenes(flag: &str, dir: Option<&std::path::Path>) -> Result<()> {
+    if let Some(d) = dir
+        && !d.exists()
+    {
+        bail!(
+            "{flag} {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
+            d.display()
+        );
+    }
+    Ok(())
+}
+
+/// A quality to reach, `[success]` or `[success, SPL]` (`--stop-at`, the follower's
+/// `--target`): at most two values, each between 0 and 1.
+pub fn check_goal(flag: &str, goal: &[f64]) -> Result<()> {
+    if goal.len() > 2 {
+        bail!("{flag} takes SUCCESS or SUCCESS,SPL, not {} values", goal.len());
+    }
+    if let Some(bad) = goal.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
+        bail!("{flag} {bad}: success and SPL are between 0 and 1");
+    }
+    Ok(())
+}
+
+/// Whether `success` and `spl` reach `goal` (empty: never).
+pub fn reaches(goal: &[f64], success: f64, spl: f64) -> bool {
+    goal.first().is_some_and(|g| success >= *g) && goal.get(1).is_none_or(|g| spl >= *g)
+}
+
+/// The columns `set,mode,episodes,success,spl,groups` of an evaluation of the set `dir`
+/// (None: the test set) at `temperature` (None: greedy): `escape train`'s eval.csv and the
+/// follower's CSV of a set.
+pub fn set_columns(
+    dir: Option<&std::path::Path>,
+    temperature: Option<f32>,
+    q: &crate::policy::SetEval,
+) -> String {
+    format!(
+        "{},{},{},{:.4},{:.4},{}",
+        dir.map_or("test".into(), |d| d.display().to_string()),
+        temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
+        q.episodes,
+        q.success,
+        q.spl.unwrap_or(f64::NAN),
+        q.groups.iter().map(|(g, r)| format!("{g}={r:.3}")).collect::<Vec<_>>().join(" ")
+    )
 }

@@ -101,20 +101,8 @@ impl Scoring {
         {
             bail!("--temperature {t}: above 0 to sample (--policy-mode greedy for the most likely action)");
         }
-        if self.target.len() > 2 {
-            bail!("--target takes SUCCESS or SUCCESS,SPL, not {} values", self.target.len());
-        }
-        if let Some(bad) = self.target.iter().find(|v| !(v.is_finite() && (0.0..=1.0).contains(*v))) {
-            bail!("--target {bad}: success and SPL are between 0 and 1");
-        }
-        if let Some(d) = &self.scenarios
-            && !d.exists()
-        {
-            bail!(
-                "--scenarios {}: no such file or folder (make the suite: escape scenarios suite --out suite)",
-                d.display()
-            );
-        }
+        escape_eval::periodic::check_goal("--target", &self.target)?;
+        escape_eval::periodic::check_scenes("--scenarios", self.scenarios.as_deref())?;
         Ok(())
     }
 
@@ -127,7 +115,7 @@ impl Scoring {
     }
 
     fn reached(&self, success: f64, spl: f64) -> bool {
-        self.target.first().is_some_and(|g| success >= *g) && self.target.get(1).is_none_or(|g| spl >= *g)
+        escape_eval::periodic::reaches(&self.target, success, spl)
     }
 }
 
@@ -143,9 +131,10 @@ const SET_HEADER: &str =
 /// Opens the follower's CSV for appending, with `header` written when it is new; refuses a
 /// file that holds rows of another layout (another --follow-csv, or remove it).
 fn open_csv(path: &std::path::Path, header: &str) -> Result<std::fs::File> {
+    use std::io::BufRead;
     use std::io::Write;
-    if let Ok(text) = std::fs::read_to_string(path)
-        && let Some(first) = text.lines().next()
+    let first = std::fs::File::open(path).ok().and_then(|f| std::io::BufReader::new(f).lines().next()?.ok());
+    if let Some(first) = first
         && first != header
     {
         bail!(
@@ -163,10 +152,6 @@ fn open_csv(path: &std::path::Path, header: &str) -> Result<std::fs::File> {
         writeln!(f, "{header}")?;
     }
     Ok(f)
-}
-
-fn unix_now() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
 }
 
 /// A version's result, as the follower records it.
@@ -561,7 +546,7 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
                 continue;
             }
             started = Some(std::time::Instant::now());
-            let received = unix_now();
+            let received = escape_eval::gate::now();
             let (c, p, mcap, sc) = (config.clone(), policy.clone(), args.mcap.clone(), scoring.clone());
             let (keep, version) = (args.keep_mcap, w.version);
             let (gate, s) = (promoter.clone(), std::sync::Arc::clone(&stats));
@@ -597,9 +582,9 @@ pub fn run(args: &Follow, config: &Config) -> Result<()> {
             stats.record(q.version, q.success, q.spl);
             println!("{}", q.line);
             if set {
-                writeln!(csv, "{},{received},{},{}", unix_now(), q.version, q.row)?;
+                writeln!(csv, "{},{received},{},{}", escape_eval::gate::now(), q.version, q.row)?;
             } else {
-                writeln!(csv, "{},{},{}", unix_now(), q.version, q.row)?;
+                writeln!(csv, "{},{},{}", escape_eval::gate::now(), q.version, q.row)?;
             }
             csv.flush()?;
             if stats.target_version.load(Ordering::Relaxed) == 0 && scoring.reached(q.success, q.spl) {
@@ -665,14 +650,7 @@ fn score(
             q.success,
             groups.join(" ")
         ),
-        row: format!(
-            "{},{},{},{:.4},{spl:.4},{}",
-            scoring.scenarios.as_ref().map_or("test".into(), |d| d.display().to_string()),
-            scoring.temperature.map_or("greedy".into(), |t| format!("sampled@{t}")),
-            q.episodes,
-            q.success,
-            groups.join(" ")
-        ),
+        row: escape_eval::periodic::set_columns(scoring.scenarios.as_deref(), scoring.temperature, &q),
     })
 }
 
